@@ -1,0 +1,221 @@
+//! Time stepping of the plant over a zero-order-hold thrust interval.
+//!
+//! The plant is stiff (J2/M ~ 1e4 1/s): explicit RK4 needs substeps of at
+//! most ~100 us and diverges beyond ~270 us. [`ExponentialStep`] solves the
+//! velocity equation exactly for coefficients frozen over a substep and the
+//! bristle equation exponentially, so it is A-stable and accurate at one
+//! substep per millisecond. [`Rk4`] is kept as the independent cross-check.
+
+use crate::model::{PlantParams, PlantState};
+
+/// Advances the plant over `dt` seconds from time `t` with thrust `f_u` held.
+pub trait Integrator {
+    /// Step `state` from `t` to `t + dt` under constant thrust `f_u` [N].
+    fn advance(&self, p: &PlantParams, t: f64, state: &mut PlantState, f_u: f64, dt: f64);
+}
+
+/// Exponential (exponential-Euler, predictor-corrector) stepping with a
+/// fixed number of equal substeps per call.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ExponentialStep {
+    /// Substeps per `advance` call (>= 1).
+    pub substeps: u32,
+}
+
+impl Default for ExponentialStep {
+    fn default() -> Self {
+        Self { substeps: 1 }
+    }
+}
+
+/// (1 - exp(-y)) / y, well conditioned at y -> 0.
+#[inline]
+fn phi(y: f64) -> f64 {
+    if y.abs() < 1e-8 {
+        1.0 - 0.5 * y
+    } else {
+        -(-y).exp_m1() / y
+    }
+}
+
+/// Exact solution of x2' = (a - j2 x2)/m over h: returns (delta x1, x2(h)).
+#[inline]
+fn velocity_update(x2_0: f64, a: f64, j2: f64, m: f64, h: f64) -> (f64, f64) {
+    let x_inf = a / j2;
+    let y = j2 / m * h;
+    let decay = (-y).exp();
+    let x2_end = x_inf + (x2_0 - x_inf) * decay;
+    // integral of x2 over the step: x_inf h + (x2_0 - x_inf) (1 - e^-y)/lambda
+    let dx1 = x_inf * h + (x2_0 - x_inf) * h * phi(y);
+    (dx1, x2_end)
+}
+
+/// z' = x2 - k z with k = sigma0 |x̄|/g(x̄) frozen at the step's mean
+/// velocity x̄ = dx1/h; the forcing integrates to exactly dx1.
+#[inline]
+fn bristle_update(p: &PlantParams, z0: f64, dx1: f64, h: f64) -> f64 {
+    let xbar = dx1 / h;
+    let k = p.sigma0_n_per_m * xbar.abs() / p.g(xbar);
+    let y = k * h;
+    z0 * (-y).exp() + dx1 * phi(y)
+}
+
+impl ExponentialStep {
+    #[inline]
+    fn substep(p: &PlantParams, t: f64, s: &mut PlantState, f_u: f64, h: f64) {
+        let m = p.mass(t + 0.5 * h);
+        let j2 = p.j2();
+        let drive = f_u - p.earth_pressure_n;
+        // Predictor: friction from the start state gives the mean velocity,
+        // which gives the bristle state at mid-step.
+        let (dx1_p, _) = velocity_update(s.x2, drive - p.j1(s.x2) * s.z, j2, m, h);
+        let z_mid = bristle_update(p, s.z, 0.5 * dx1_p, 0.5 * h);
+        // Corrector: friction at mid-step.
+        let xbar = dx1_p / h;
+        let (dx1, x2_end) = velocity_update(s.x2, drive - p.j1(xbar) * z_mid, j2, m, h);
+        s.z = bristle_update(p, s.z, dx1, h);
+        s.x1 += dx1;
+        s.x2 = x2_end;
+    }
+}
+
+impl Integrator for ExponentialStep {
+    fn advance(&self, p: &PlantParams, t: f64, state: &mut PlantState, f_u: f64, dt: f64) {
+        let n = self.substeps.max(1);
+        let h = dt / f64::from(n);
+        for i in 0..n {
+            Self::substep(p, t + f64::from(i) * h, state, f_u, h);
+        }
+    }
+}
+
+/// Classic fourth-order Runge-Kutta with substeps no longer than
+/// `max_substep_s` (keep it <= 1e-4 s: the plant is stiff).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Rk4 {
+    /// Longest substep [s].
+    pub max_substep_s: f64,
+}
+
+impl Rk4 {
+    #[inline]
+    fn substep(p: &PlantParams, t: f64, s: &mut PlantState, f_u: f64, h: f64) {
+        let add = |a: &PlantState, k: &PlantState, c: f64| PlantState {
+            x1: a.x1 + c * k.x1,
+            x2: a.x2 + c * k.x2,
+            z: a.z + c * k.z,
+        };
+        let k1 = p.derivative(t, s, f_u);
+        let k2 = p.derivative(t + 0.5 * h, &add(s, &k1, 0.5 * h), f_u);
+        let k3 = p.derivative(t + 0.5 * h, &add(s, &k2, 0.5 * h), f_u);
+        let k4 = p.derivative(t + h, &add(s, &k3, h), f_u);
+        s.x1 += h / 6.0 * (k1.x1 + 2.0 * k2.x1 + 2.0 * k3.x1 + k4.x1);
+        s.x2 += h / 6.0 * (k1.x2 + 2.0 * k2.x2 + 2.0 * k3.x2 + k4.x2);
+        s.z += h / 6.0 * (k1.z + 2.0 * k2.z + 2.0 * k3.z + k4.z);
+    }
+}
+
+impl Integrator for Rk4 {
+    fn advance(&self, p: &PlantParams, t: f64, state: &mut PlantState, f_u: f64, dt: f64) {
+        let n = (dt / self.max_substep_s).ceil().max(1.0) as u64;
+        let h = dt / n as f64;
+        for i in 0..n {
+            Self::substep(p, t + i as f64 * h, state, f_u, h);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const P: PlantParams = PlantParams::PAPER;
+
+    /// A thrust schedule that visits start-up, steady advance, the Stribeck
+    /// region, a push-back (x2 < 0) and a stop, held piecewise constant.
+    fn thrust_profile(t: f64) -> f64 {
+        let steady = P.steady_thrust(1e-3);
+        match t {
+            t if t < 0.5 => 7.77e6,             // start from rest: stiction holds
+            t if t < 3.0 => steady,             // break away, advance at ~1 mm/s
+            t if t < 4.0 => P.earth_pressure_n + P.fc_n + P.sigma2_n_s_per_m * 2e-4, // Stribeck region
+            t if t < 5.0 => 6.0e6,              // earth pressure pushes back
+            t if t < 6.0 => P.earth_pressure_n, // balanced: the shield stops
+            t if t < 7.0 => 1.28e7,             // full thrust
+            _ => 0.0,                           // thrust removed
+        }
+    }
+
+    fn run(integ: &dyn Integrator, dt: f64, t_end: f64, mut on_tick: impl FnMut(usize, &PlantState)) {
+        let mut s = PlantState::default();
+        let n = (t_end / dt).round() as usize;
+        for k in 0..n {
+            let t = k as f64 * dt;
+            integ.advance(&P, t, &mut s, thrust_profile(t), dt);
+            on_tick(k, &s);
+        }
+    }
+
+    /// Reference: RK4 at 2 us substeps, sampled every 1 ms.
+    fn reference(t_end: f64) -> Vec<PlantState> {
+        let mut out = Vec::new();
+        run(&Rk4 { max_substep_s: 2e-6 }, 1e-3, t_end, |_, s| out.push(*s));
+        out
+    }
+
+    fn max_errors(integ: &dyn Integrator, reference: &[PlantState]) -> (f64, f64, f64) {
+        let (mut e1, mut e2, mut ez) = (0.0f64, 0.0f64, 0.0f64);
+        run(integ, 1e-3, reference.len() as f64 * 1e-3, |k, s| {
+            let r = reference[k];
+            e1 = e1.max((s.x1 - r.x1).abs());
+            e2 = e2.max((s.x2 - r.x2).abs());
+            ez = ez.max((s.z - r.z).abs());
+        });
+        (e1, e2, ez)
+    }
+
+    #[test]
+    fn exponential_step_matches_fine_reference_at_one_step_per_ms() {
+        let reference = reference(8.0);
+        // The profile must really visit the regimes it claims to.
+        assert!(reference.iter().any(|s| s.x2 > 9e-4));
+        assert!(reference.iter().any(|s| s.x2 < -1e-4), "no push-back");
+        assert!(reference.iter().any(|s| s.x2.abs() < 3e-4 && s.x2.abs() > 1e-4));
+        let (e1, e2, ez) = max_errors(&ExponentialStep { substeps: 1 }, &reference);
+        eprintln!("exponential 1/ms: max |dx1| {e1:.3e} m, |dx2| {e2:.3e} m/s, |dz| {ez:.3e} m");
+        assert!(e2 < 1e-6, "velocity error {e2:.3e} m/s");
+        assert!(e1 < 1e-6, "displacement error {e1:.3e} m");
+        let (_, e2_4, _) = max_errors(&ExponentialStep { substeps: 4 }, &reference);
+        eprintln!("exponential 4/ms: max |dx2| {e2_4:.3e} m/s");
+        assert!(e2_4 < e2, "refinement must reduce the error");
+    }
+
+    #[test]
+    fn rk4_converges_to_the_same_reference() {
+        let reference = reference(2.0);
+        let (_, e2, _) = max_errors(&Rk4 { max_substep_s: 2e-5 }, &reference);
+        assert!(e2 < 1e-8, "{e2:.3e}");
+    }
+
+    #[test]
+    fn rk4_is_unstable_at_one_step_per_ms_but_exponential_is_not() {
+        let mut s = PlantState::default();
+        Rk4 { max_substep_s: 1e-3 }.advance(&P, 0.0, &mut s, 1.2e7, 0.02);
+        assert!(!s.is_finite() || s.x2.abs() > 1.0, "RK4 at 1 ms should blow up: {s:?}");
+        let mut s = PlantState::default();
+        for k in 0..20_000 {
+            ExponentialStep::default().advance(&P, k as f64 * 1e-3, &mut s, 1.2e7, 1e-3);
+            assert!(s.is_finite() && s.x2.abs() < 0.01);
+        }
+    }
+
+    #[test]
+    fn steady_state_velocity_is_reached() {
+        let mut s = PlantState { x1: 0.0, x2: 1e-3, z: P.g(1e-3) / P.sigma0_n_per_m };
+        let f = P.steady_thrust(1e-3);
+        for k in 0..1000 {
+            ExponentialStep::default().advance(&P, k as f64 * 1e-3, &mut s, f, 1e-3);
+        }
+        assert!((s.x2 - 1e-3).abs() < 1e-8, "{}", s.x2);
+    }
+}
