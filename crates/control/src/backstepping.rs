@@ -1,0 +1,302 @@
+//! The paper's adaptive finite-time backstepping law (eqs. 14-34) with RBF
+//! approximators, barrier Lyapunov functions on eta2/eta3 and the auxiliary
+//! input filter, written out exactly as SPEC §2 (every sign re-derived).
+//!
+//! Discretisation: the adaptive laws and the input filter are integrated by
+//! forward Euler over the `dt` passed in; the output of a tick is the filter
+//! state at the tick (strictly proper), the unfiltered variant outputs
+//! alpha2 directly (paper Fig. 8).
+
+use nalgebra::SVector;
+
+use crate::model::NominalModel;
+use crate::rbf::RbfLayout;
+
+/// Whether the auxiliary input filter u' = -c u + v is used.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum InputFilter {
+    /// u is the filter state (eqs. 28-34); F_u = u + P_max/2.
+    Filtered,
+    /// u = alpha2 (paper Fig. 8); F_u = alpha2 + P_max/2.
+    Unfiltered,
+}
+
+/// Gains and design constants (SPEC §2; the paper's values in [`Self::PAPER`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BacksteppingGains {
+    /// Barrier on eta2, kb2 [m/s].
+    pub kb2: f64,
+    /// Barrier on eta3, kb3 [N].
+    pub kb3: f64,
+    /// RBF approximation constant a.
+    pub a: f64,
+    /// Young's-inequality constant b.
+    pub b: f64,
+    /// Filter constant c [1/s] (cancels in the closed loop, SPEC §2).
+    pub c: f64,
+    /// Position error gain c1 [1/s].
+    pub c1: f64,
+    /// Velocity error gain c2.
+    pub c2: f64,
+    /// Input filter gain c3 [1/s].
+    pub c3: f64,
+    /// Adaptation rates r1..r7.
+    pub r: [f64; 7],
+    /// Leakage of every adaptive law (the printed law uses 2) [1/s].
+    pub leakage: f64,
+    /// Bound on |M'(t)|, Md [kg/s].
+    pub md_kg_per_s: f64,
+    /// RBF centres and width.
+    pub rbf: RbfLayout,
+    /// Clamp the filter state to the thrust range (anti-windup).
+    pub anti_windup: bool,
+}
+
+impl BacksteppingGains {
+    /// The printed gains (SPEC §2).
+    pub const PAPER: BacksteppingGains = BacksteppingGains {
+        kb2: 0.0012,
+        kb3: 1e4,
+        a: 0.1,
+        b: 0.3,
+        c: 50.0,
+        c1: 100.0,
+        c2: 100.0,
+        c3: 500.0,
+        r: [0.05; 7],
+        leakage: 2.0,
+        md_kg_per_s: 5e4,
+        rbf: RbfLayout::PAPER,
+        anti_windup: false,
+    };
+}
+
+/// Adaptive state of the law (all estimates start at 0, SPEC §2).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct BacksteppingState {
+    /// RBF weight-norm estimate of step 1.
+    pub theta1: f64,
+    /// RBF weight-norm estimate of step 2.
+    pub theta2: f64,
+    /// RBF weight-norm estimate of step 3.
+    pub theta3: f64,
+    /// Estimate of the lumped disturbance d = P_max/2 - F [N].
+    pub d_hat: f64,
+    /// Estimate of sigma0 [N/m].
+    pub sigma0_hat: f64,
+    /// Estimate of sigma1 [N s/m].
+    pub sigma1_hat: f64,
+    /// Estimate of J2 [N s/m].
+    pub j2_hat: f64,
+    /// Filter state u = F_u - P_max/2 [N].
+    pub u: f64,
+}
+
+/// Every internal signal of one tick, for telemetry and tests.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct BacksteppingSignals {
+    /// eta1 = e1 [m].
+    pub eta1: f64,
+    /// eta2 = e2 - alpha1 [m/s].
+    pub eta2: f64,
+    /// eta3 = u - alpha2 [N].
+    pub eta3: f64,
+    /// Virtual control alpha1 [m/s].
+    pub alpha1: f64,
+    /// Virtual control alpha2 [N].
+    pub alpha2: f64,
+    /// kb2^2 - eta2^2 (<= 0 means the barrier was crossed).
+    pub d2: f64,
+    /// Symmetric input u used this tick [N].
+    pub u: f64,
+    /// Thrust demand F_u = u + P_max/2 before any interlock [N].
+    pub f_u: f64,
+}
+
+/// The backstepping controller.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Backstepping {
+    gains: BacksteppingGains,
+    model: NominalModel,
+    filter: InputFilter,
+    state: BacksteppingState,
+}
+
+impl Backstepping {
+    /// Law with zero initial estimates and initial thrust `f_u0_n` [N].
+    pub fn new(gains: BacksteppingGains, model: NominalModel, filter: InputFilter, f_u0_n: f64) -> Self {
+        let state = BacksteppingState {
+            u: f_u0_n - 0.5 * model.p_max_n,
+            ..BacksteppingState::default()
+        };
+        Self { gains, model, filter, state }
+    }
+
+    /// Adaptive state (estimates and filter).
+    pub fn state(&self) -> &BacksteppingState {
+        &self.state
+    }
+
+    /// Replace the adaptive state (used to roll back to the last good one).
+    pub fn set_state(&mut self, s: BacksteppingState) {
+        self.state = s;
+    }
+
+    /// Gains in use.
+    pub fn gains(&self) -> &BacksteppingGains {
+        &self.gains
+    }
+
+    /// Bumpless re-start: the filter continues from the thrust that is
+    /// being actuated, so the next demand equals it.
+    pub fn reset_bumpless(&mut self, f_u_actuated_n: f64) {
+        self.state.u = f_u_actuated_n - 0.5 * self.model.p_max_n;
+    }
+
+    /// eta2 = e2 - alpha1 for the given data, without changing any state
+    /// (barrier monitoring while the law is suspended).
+    pub fn eta2(&self, x1: f64, x2: f64, x1d: f64, x2d: f64) -> f64 {
+        let g = &self.gains;
+        let eta1 = x1 - x1d;
+        let s1 = g.rbf.energy(&SVector::<f64, 2>::from([x1, x1d]));
+        let alpha1 = -g.c1 * eta1 - eta1 * self.state.theta1 * s1 / (2.0 * g.a * g.a) - eta1 / (2.0 * g.b * g.b);
+        x2 - x2d - alpha1
+    }
+
+    /// One tick: measured x1 [m], x2 [m/s], friction state z [m] (observer
+    /// or truth), reference x1d [m], x2d [m/s], integration step dt [s].
+    pub fn step(&mut self, x1: f64, x2: f64, z: f64, x1d: f64, x2d: f64, dt: f64) -> BacksteppingSignals {
+        let g = &self.gains;
+        let st = self.state;
+        let two_a2 = 2.0 * g.a * g.a;
+        let two_b2 = 2.0 * g.b * g.b;
+        let half_p = 0.5 * self.model.p_max_n;
+        let gx = self.model.g(x2);
+
+        // Step 1 (eqs. 14-20).
+        let eta1 = x1 - x1d;
+        let s1 = g.rbf.energy(&SVector::<f64, 2>::from([x1, x1d]));
+        let alpha1 = -g.c1 * eta1 - eta1 * st.theta1 * s1 / two_a2 - eta1 / two_b2; // (19)
+
+        // Step 2 (eqs. 21-27).
+        let e2 = x2 - x2d;
+        let eta2 = e2 - alpha1;
+        let d2 = g.kb2 * g.kb2 - eta2 * eta2;
+        let xi = eta2 / d2;
+        let s2 = g.rbf.energy(&SVector::<f64, 5>::from([x1, x1d, st.theta1, x2, x2d]));
+        let friction_comp = st.sigma0_hat * z - st.sigma0_hat * st.sigma1_hat * x2.abs() * z / gx + st.j2_hat * x2;
+        let alpha2 = -g.c2 * eta2 - eta2 * st.theta2 * s2 / (two_a2 * d2) - eta2 / (two_b2 * d2)
+            - g.md_kg_per_s * eta2 / 2.0
+            - st.d_hat
+            + friction_comp; // (26)
+
+        // Step 3 (eqs. 28-34): the input filter.
+        let u = match self.filter {
+            InputFilter::Filtered => st.u,
+            InputFilter::Unfiltered => alpha2,
+        };
+        let eta3 = u - alpha2;
+        let d3 = g.kb3 * g.kb3 - eta3 * eta3;
+        // d is unknown to the controller; its estimate stands in for it in Z3.
+        let z3 = SVector::<f64, 11>::from([
+            x1,
+            x2,
+            u,
+            x1d,
+            x2d,
+            st.theta1,
+            st.theta2,
+            st.d_hat,
+            st.sigma0_hat,
+            st.sigma1_hat,
+            st.j2_hat,
+        ]);
+        let s3 = g.rbf.energy(&z3);
+        let v = -g.c3 * eta3 + g.c * u - eta3 * st.theta3 * s3 / (two_a2 * d3) - eta3 / (two_b2 * d3); // (33)
+
+        // Adaptive laws, forward Euler.
+        let lk = g.leakage;
+        let r = &g.r;
+        let z_over_g = x2.abs() * z / gx;
+        let mut next = st;
+        next.theta1 += dt * (r[0] * eta1 * eta1 * s1 / two_a2 - lk * st.theta1); // (20)
+        next.theta2 += dt * (r[1] * eta2 * eta2 * s2 / (two_a2 * d2 * d2) - lk * st.theta2); // (27)
+        next.d_hat += dt * (r[2] * xi - lk * st.d_hat);
+        next.sigma0_hat += dt * (-r[3] * xi * (z - st.sigma1_hat * z_over_g) - lk * st.sigma0_hat);
+        next.sigma1_hat += dt * (r[4] * xi * z_over_g - lk * st.sigma1_hat);
+        next.j2_hat += dt * (-r[5] * xi * x2 - lk * st.j2_hat);
+        next.theta3 += dt * (r[6] * eta3 * eta3 * s3 / (two_a2 * d3 * d3) - lk * st.theta3); // (34)
+        if self.filter == InputFilter::Filtered {
+            next.u += dt * (-g.c * st.u + v);
+            if g.anti_windup {
+                next.u = next.u.clamp(-half_p, half_p);
+            }
+        } else {
+            next.u = alpha2;
+        }
+        self.state = next;
+
+        BacksteppingSignals {
+            eta1,
+            eta2,
+            eta3,
+            alpha1,
+            alpha2,
+            d2,
+            u,
+            f_u: u + half_p,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn law(filter: InputFilter) -> Backstepping {
+        Backstepping::new(BacksteppingGains::PAPER, NominalModel::PAPER, filter, 7.77e6)
+    }
+
+    #[test]
+    fn first_tick_matches_hand_computation() {
+        let mut l = law(InputFilter::Filtered);
+        let s = l.step(0.0, 0.0, 0.0, 0.0, 1e-3, 2e-5);
+        // eta1 = 0 -> alpha1 = 0, eta2 = -x2d
+        assert_eq!(s.alpha1, 0.0);
+        assert_eq!(s.eta2, -1e-3);
+        assert!((s.eta2.abs() / 0.0012 - 0.8333).abs() < 1e-3);
+        // filter output is the initial thrust
+        assert_eq!(s.f_u, 7.77e6);
+        // eta3 = u - alpha2, u = 7.77e6 - 6.4e6 = 1.37e6
+        let d2 = 0.0012f64.powi(2) - 1e-6;
+        let alpha2 = 100.0 * 1e-3 + 1e-3 / (2.0 * 0.09 * d2) + 5e4 * 1e-3 / 2.0;
+        assert!((s.alpha2 - alpha2).abs() < 1e-9 * alpha2, "{} {}", s.alpha2, alpha2);
+        assert!((s.eta3 - (1.37e6 - alpha2)).abs() < 1e-3);
+    }
+
+    #[test]
+    fn theta2_grows_when_velocity_lags() {
+        let mut l = law(InputFilter::Filtered);
+        for _ in 0..10 {
+            l.step(0.0, 0.0, 0.0, 0.0, 1e-3, 2e-5);
+        }
+        assert!(l.state().theta2 > 0.0);
+        assert!(l.state().u > 1.37e6, "thrust must rise when the shield lags");
+    }
+
+    #[test]
+    fn bumpless_reset_continues_from_actuated_thrust() {
+        let mut l = law(InputFilter::Filtered);
+        l.reset_bumpless(1.0e7);
+        let s = l.step(0.0, 1e-3, 0.0, 0.0, 1e-3, 1e-3);
+        assert_eq!(s.f_u, 1.0e7);
+    }
+
+    #[test]
+    fn unfiltered_outputs_alpha2() {
+        let mut l = law(InputFilter::Unfiltered);
+        let s = l.step(0.0, 0.0, 0.0, 0.0, 1e-3, 2e-5);
+        assert_eq!(s.u, s.alpha2);
+        assert_eq!(s.eta3, 0.0);
+    }
+}

@@ -1,0 +1,322 @@
+//! The soft-PLC program of one cycle: validate the measurement, estimate
+//! the friction state, run the chosen law against the reference, interlock
+//! the output, and decide when the law may take over again. `simulate` and
+//! the real-time `run` drive this same code.
+
+use crate::backstepping::{Backstepping, BacksteppingGains, BacksteppingSignals, BacksteppingState, InputFilter};
+use crate::interlock::{Fault, Interlock, InterlockConfig, ValidationLimits};
+use crate::model::NominalModel;
+use crate::observer::FrictionObserver;
+use crate::pi_ff::{PiFf, PiFfGains};
+use crate::reference::{Reference, ReferenceConfig};
+
+/// Which control law runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LawKind {
+    /// The paper's law with its input filter.
+    Backstepping,
+    /// The paper's law without the filter (paper Fig. 8).
+    BacksteppingUnfiltered,
+    /// PI + friction feed-forward baseline.
+    PiFf,
+}
+
+impl LawKind {
+    /// Name as used in config files and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            LawKind::Backstepping => "backstepping",
+            LawKind::BacksteppingUnfiltered => "backstepping-unfiltered",
+            LawKind::PiFf => "pi-ff",
+        }
+    }
+}
+
+/// Where the law takes the (unmeasurable) friction state z from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FrictionSource {
+    /// Model-copy observer from measured x2 (the product default).
+    Observer,
+    /// The emulator's true z ("truth" mode, for comparison only).
+    Truth,
+    /// z = 0.
+    Zero,
+}
+
+/// Everything the controller program needs, valid by construction (the
+/// config crate validates ranges before building it).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ControllerConfig {
+    /// Law to run.
+    pub law: LawKind,
+    /// Friction-state source for the backstepping law.
+    pub friction: FrictionSource,
+    /// Controller's nominal model.
+    pub model: NominalModel,
+    /// Backstepping gains.
+    pub gains: BacksteppingGains,
+    /// PI + FF tuning.
+    pub pi: PiFfGains,
+    /// Reference shape.
+    pub reference: ReferenceConfig,
+    /// Interlock settings.
+    pub interlock: InterlockConfig,
+    /// Measurement plausibility limits.
+    pub limits: ValidationLimits,
+    /// Thrust at start [N].
+    pub f_u0_n: f64,
+    /// Displacement the reference starts from [m].
+    pub x1_0_m: f64,
+    /// Observer's initial bristle state [m].
+    pub z0_m: f64,
+    /// After recovery, any remaining thrust step is blended out over this
+    /// time [s].
+    pub recovery_blend_s: f64,
+}
+
+/// One cycle's input.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Input {
+    /// Controller time [s] (time of validity of the measurement).
+    pub t: f64,
+    /// Time since the previous cycle [s] (the real elapsed time).
+    pub dt: f64,
+    /// Measured displacement [m].
+    pub x1: f64,
+    /// Measured velocity [m/s].
+    pub x2: f64,
+    /// True bristle state from an emulator [m]; NaN when there is none.
+    pub z_truth: f64,
+    /// A fault the runtime detected on the link (stale, lost, gaps, overruns).
+    pub link_fault: Option<Fault>,
+}
+
+/// One cycle's output and every signal worth recording.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Output {
+    /// Thrust to actuate [N]: finite and in [f_min, P_max], always.
+    pub f_u_n: f64,
+    /// What the law asked for before the interlock [N] (the actuated value
+    /// while the law is suspended).
+    pub f_u_law_n: f64,
+    /// True while the law ran this cycle.
+    pub law_active: bool,
+    /// Safe state and its reason.
+    pub fault: Option<Fault>,
+    /// This cycle's measurement was rejected.
+    pub rejected: Option<Fault>,
+    /// Reference displacement [m].
+    pub x1d: f64,
+    /// Reference velocity [m/s].
+    pub x2d: f64,
+    /// Friction state the law used [m].
+    pub z_used: f64,
+    /// Law signals (NaN for the PI baseline's eta2/eta3).
+    pub signals: BacksteppingSignals,
+    /// Backstepping adaptive state after the cycle.
+    pub state: BacksteppingState,
+    /// |eta2| / kb2 (NaN when the law has no barrier).
+    pub barrier_ratio: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Law {
+    Backstepping(Backstepping),
+    PiFf(PiFf),
+}
+
+/// The controller program (pure; no allocation in `step`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Controller {
+    cfg: ControllerConfig,
+    law: Law,
+    reference: Reference,
+    observer: FrictionObserver,
+    interlock: Interlock,
+    prev: Option<(f64, f64)>,
+    since_prev: f64,
+    blend_offset: f64,
+    blend_left_s: f64,
+}
+
+impl Controller {
+    /// Controller at t = 0 with thrust F_u(0).
+    pub fn new(cfg: ControllerConfig) -> Self {
+        let law = match cfg.law {
+            LawKind::Backstepping => Law::Backstepping(Backstepping::new(cfg.gains, cfg.model, InputFilter::Filtered, cfg.f_u0_n)),
+            LawKind::BacksteppingUnfiltered => {
+                Law::Backstepping(Backstepping::new(cfg.gains, cfg.model, InputFilter::Unfiltered, cfg.f_u0_n))
+            }
+            LawKind::PiFf => Law::PiFf(PiFf::new(cfg.pi, cfg.model, cfg.interlock.f_min_n, cfg.f_u0_n)),
+        };
+        Self {
+            cfg,
+            law,
+            reference: Reference::new(cfg.reference, cfg.x1_0_m),
+            observer: FrictionObserver::new(cfg.z0_m),
+            interlock: Interlock::new(cfg.interlock, cfg.f_u0_n),
+            prev: None,
+            since_prev: 0.0,
+            blend_offset: 0.0,
+            blend_left_s: 0.0,
+        }
+    }
+
+    /// Configuration in use.
+    pub fn config(&self) -> &ControllerConfig {
+        &self.cfg
+    }
+
+    /// The interlock (safe state, reason, entries).
+    pub fn interlock(&self) -> &Interlock {
+        &self.interlock
+    }
+
+    /// The reference generator.
+    pub fn reference(&self) -> &Reference {
+        &self.reference
+    }
+
+    /// Operator: hold the thrust (latched until `resume`).
+    pub fn hold(&mut self) {
+        self.interlock.engage(Fault::OperatorHold);
+    }
+
+    /// Operator: end an operator hold; the law takes over after the
+    /// configured number of good samples.
+    pub fn resume(&mut self) -> bool {
+        self.interlock.unlatch(Some(Fault::OperatorHold))
+    }
+
+    /// Operator: acknowledge a latched law fault.
+    pub fn acknowledge(&mut self) -> bool {
+        if self.interlock.reason() == Some(Fault::OperatorHold) {
+            return false;
+        }
+        self.interlock.unlatch(None)
+    }
+
+    /// Operator: new advance-speed setpoint [m/s], reached smoothly.
+    pub fn set_velocity(&mut self, t: f64, v_mps: f64) {
+        self.reference.retarget(t, v_mps);
+    }
+
+    /// One cycle.
+    pub fn step(&mut self, inp: &Input) -> Output {
+        let dt = inp.dt.max(0.0);
+        self.since_prev += dt;
+        let prev = self.prev.map(|(x1, x2)| (x1, x2, self.since_prev));
+        let rejected = inp.link_fault.or_else(|| Interlock::validate(&self.cfg.limits, inp.x1, inp.x2, prev));
+
+        let z_hat = match rejected {
+            None => {
+                self.prev = Some((inp.x1, inp.x2));
+                self.since_prev = 0.0;
+                self.observer.update(&self.cfg.model, inp.x2, dt)
+            }
+            Some(fault) => {
+                self.observer.restart();
+                self.interlock.engage(fault);
+                self.observer.z_hat()
+            }
+        };
+        let z = match self.cfg.friction {
+            FrictionSource::Observer => z_hat,
+            FrictionSource::Truth if inp.z_truth.is_finite() => inp.z_truth,
+            FrictionSource::Truth => z_hat,
+            FrictionSource::Zero => 0.0,
+        };
+
+        if rejected.is_none() && self.interlock.is_safe() && self.interlock.good_sample() {
+            self.recover(inp, z);
+        }
+
+        let (x1d, x2d) = self.reference.at(inp.t);
+        let mut signals = BacksteppingSignals {
+            eta1: inp.x1 - x1d,
+            eta2: f64::NAN,
+            eta3: f64::NAN,
+            ..BacksteppingSignals::default()
+        };
+        let mut law_active = false;
+        let mut demand = self.interlock.last_output();
+        if !self.interlock.is_safe() {
+            law_active = true;
+            demand = match &mut self.law {
+                Law::Backstepping(b) => {
+                    let before = *b.state();
+                    signals = b.step(inp.x1, inp.x2, z, x1d, x2d, dt);
+                    let kb2 = b.gains().kb2;
+                    if signals.d2 <= 0.0 || signals.eta2.abs() >= kb2 {
+                        b.set_state(before);
+                        self.interlock.engage(Fault::BarrierEscape);
+                    } else if !signals.f_u.is_finite() || !b.state().u.is_finite() {
+                        b.set_state(before);
+                        self.interlock.engage(Fault::NonFiniteLawOutput);
+                    }
+                    signals.f_u
+                }
+                Law::PiFf(p) => {
+                    let f = p.step(inp.x1, x1d, x2d, dt);
+                    signals.eta2 = inp.x2 - x2d;
+                    signals.f_u = f;
+                    signals.u = f - 0.5 * self.cfg.model.p_max_n;
+                    if !f.is_finite() {
+                        self.interlock.engage(Fault::NonFiniteLawOutput);
+                    }
+                    f
+                }
+            };
+            if self.blend_left_s > 0.0 {
+                let w = (self.blend_left_s / self.cfg.recovery_blend_s).clamp(0.0, 1.0);
+                demand += self.blend_offset * w;
+                self.blend_left_s -= dt;
+            }
+        }
+        if !law_active && let Law::Backstepping(b) = &self.law {
+            // Keep the barrier margin visible while the law is suspended.
+            signals.eta2 = b.eta2(inp.x1, inp.x2, x1d, x2d);
+        }
+        let f_u = self.interlock.output(demand, dt);
+        let (state, barrier_ratio) = match &self.law {
+            Law::Backstepping(b) => (*b.state(), signals.eta2.abs() / b.gains().kb2),
+            Law::PiFf(_) => (BacksteppingState { u: signals.u, ..BacksteppingState::default() }, f64::NAN),
+        };
+        Output {
+            f_u_n: f_u,
+            f_u_law_n: if law_active { demand } else { f_u },
+            law_active,
+            fault: self.interlock.reason(),
+            rejected,
+            x1d,
+            x2d,
+            z_used: z,
+            signals,
+            state,
+            barrier_ratio,
+        }
+    }
+
+    /// Hand control back to the law without a thrust step: restart the
+    /// reference from where the machine is, re-seed the law from the thrust
+    /// being actuated, and blend out any remaining difference.
+    fn recover(&mut self, inp: &Input, z: f64) {
+        let f_now = self.interlock.last_output();
+        self.reference.reanchor(inp.t, inp.x1, inp.x2);
+        match &mut self.law {
+            Law::Backstepping(b) => b.reset_bumpless(f_now),
+            Law::PiFf(p) => p.reset_bumpless(f_now),
+        }
+        self.interlock.release();
+        // The first demand after release is evaluated by a probe copy, so the
+        // blend offset is known before anything is actuated.
+        let mut probe = self.law;
+        let (x1d, x2d) = self.reference.at(inp.t);
+        let first = match &mut probe {
+            Law::Backstepping(b) => b.step(inp.x1, inp.x2, z, x1d, x2d, 0.0).f_u,
+            Law::PiFf(p) => p.step(inp.x1, x1d, x2d, 0.0),
+        };
+        self.blend_offset = if first.is_finite() { f_now - first } else { 0.0 };
+        self.blend_left_s = self.cfg.recovery_blend_s;
+    }
+}

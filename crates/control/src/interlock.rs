@@ -1,0 +1,319 @@
+//! Safety interlock between the law and the actuator: measurement
+//! plausibility, the defined safe output, and when the law may take over
+//! again. Always on, independent of which law runs.
+
+/// Why the output is (or went) into the safe state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Fault {
+    /// A measured value is NaN or infinite.
+    NonFiniteMeasurement,
+    /// A measured value lies outside its configured plausible range.
+    OutOfRangeMeasurement,
+    /// Displacement jumped further than physics allows in one period.
+    MeasurementJump,
+    /// The newest measurement is older than allowed (reported by the runtime).
+    StaleMeasurement,
+    /// Too many measurement sequence gaps (reported by the runtime).
+    SequenceGapStorm,
+    /// The plant / adapter process is gone (reported by the runtime).
+    PlantLost,
+    /// |eta2| >= kb2: the sampled law left its barrier and would turn into
+    /// positive feedback.
+    BarrierEscape,
+    /// The law produced NaN or infinity.
+    NonFiniteLawOutput,
+    /// Too many missed deadlines (reported by the runtime).
+    OverrunBudget,
+    /// An operator asked to hold.
+    OperatorHold,
+}
+
+impl Fault {
+    /// Every fault, for tables and exhaustive tests.
+    pub const ALL: [Fault; 10] = [
+        Fault::NonFiniteMeasurement,
+        Fault::OutOfRangeMeasurement,
+        Fault::MeasurementJump,
+        Fault::StaleMeasurement,
+        Fault::SequenceGapStorm,
+        Fault::PlantLost,
+        Fault::BarrierEscape,
+        Fault::NonFiniteLawOutput,
+        Fault::OverrunBudget,
+        Fault::OperatorHold,
+    ];
+
+    /// Short human-readable reason.
+    pub fn describe(self) -> &'static str {
+        match self {
+            Fault::NonFiniteMeasurement => "non-finite measurement",
+            Fault::OutOfRangeMeasurement => "measurement out of range",
+            Fault::MeasurementJump => "implausible displacement jump",
+            Fault::StaleMeasurement => "stale measurement",
+            Fault::SequenceGapStorm => "measurement sequence gap storm",
+            Fault::PlantLost => "plant link lost",
+            Fault::BarrierEscape => "barrier escape |eta2| >= kb2",
+            Fault::NonFiniteLawOutput => "non-finite law output",
+            Fault::OverrunBudget => "deadline overrun budget exceeded",
+            Fault::OperatorHold => "operator hold",
+        }
+    }
+
+    /// Faults of the law or an operator stay latched until acknowledged
+    /// (or resumed); data faults clear when good data returns.
+    pub fn is_latching(self, latch_law_faults: bool) -> bool {
+        match self {
+            Fault::OperatorHold => true,
+            Fault::BarrierEscape | Fault::NonFiniteLawOutput | Fault::OverrunBudget => latch_law_faults,
+            _ => false,
+        }
+    }
+}
+
+/// What the output does in the safe state.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SafeAction {
+    /// Hold the last thrust that was actuated (keeps the shield against the
+    /// face; dropping thrust would let earth pressure push it back).
+    Hold,
+    /// Ramp to `target_n` [N] at `rate_n_per_s` [N/s].
+    Ramp {
+        /// Thrust to settle at [N].
+        target_n: f64,
+        /// Ramp rate [N/s].
+        rate_n_per_s: f64,
+    },
+}
+
+/// Plausibility limits on the measurement.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ValidationLimits {
+    /// Smallest plausible displacement [m].
+    pub x1_min_m: f64,
+    /// Largest plausible displacement [m].
+    pub x1_max_m: f64,
+    /// Largest plausible |velocity| [m/s].
+    pub x2_max_abs_mps: f64,
+    /// Largest deviation of x1 from x1_prev + x2_prev dt in one sample [m].
+    pub max_jump_m: f64,
+}
+
+/// Interlock settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct InterlockConfig {
+    /// Smallest thrust ever sent [N] (> 0: the range is (0, P_max]).
+    pub f_min_n: f64,
+    /// Largest thrust ever sent, P_max [N].
+    pub p_max_n: f64,
+    /// Safe-state behaviour.
+    pub action: SafeAction,
+    /// Consecutive good samples before the law takes over again.
+    pub recovery_samples: u32,
+    /// Latch law faults (barrier escape, non-finite output, overruns) until
+    /// an operator acknowledges.
+    pub latch_law_faults: bool,
+}
+
+/// The interlock's state machine.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Interlock {
+    cfg: InterlockConfig,
+    reason: Option<Fault>,
+    latched: bool,
+    good_run: u32,
+    last_out: f64,
+    entries: u64,
+}
+
+impl Interlock {
+    /// Interlock in normal state, last output `f_u0_n` (clamped).
+    pub fn new(cfg: InterlockConfig, f_u0_n: f64) -> Self {
+        let mut s = Self { cfg, reason: None, latched: false, good_run: 0, last_out: 0.0, entries: 0 };
+        s.last_out = s.clamp(f_u0_n);
+        s
+    }
+
+    /// Clamp into [f_min, P_max]; a non-finite value maps to the last output.
+    #[inline]
+    pub fn clamp(&self, f: f64) -> f64 {
+        if f.is_finite() {
+            f.clamp(self.cfg.f_min_n, self.cfg.p_max_n)
+        } else {
+            self.last_out
+        }
+    }
+
+    /// Check a measurement; `prev` is the last accepted (x1, x2) and the
+    /// time since it.
+    pub fn validate(limits: &ValidationLimits, x1: f64, x2: f64, prev: Option<(f64, f64, f64)>) -> Option<Fault> {
+        if !x1.is_finite() || !x2.is_finite() {
+            return Some(Fault::NonFiniteMeasurement);
+        }
+        if x1 < limits.x1_min_m || x1 > limits.x1_max_m || x2.abs() > limits.x2_max_abs_mps {
+            return Some(Fault::OutOfRangeMeasurement);
+        }
+        if let Some((x1p, x2p, dt)) = prev
+            && (x1 - (x1p + x2p * dt)).abs() > limits.max_jump_m
+        {
+            return Some(Fault::MeasurementJump);
+        }
+        None
+    }
+
+    /// Enter (or stay in) the safe state for `fault`.
+    pub fn engage(&mut self, fault: Fault) {
+        let latching = fault.is_latching(self.cfg.latch_law_faults);
+        if self.reason.is_none() {
+            self.entries += 1;
+            self.reason = Some(fault);
+        } else if latching && !self.latched {
+            self.reason = Some(fault);
+        }
+        self.latched |= latching;
+        self.good_run = 0;
+    }
+
+    /// Count one good sample; true when the law may take over now.
+    pub fn good_sample(&mut self) -> bool {
+        if self.reason.is_none() || self.latched {
+            return false;
+        }
+        self.good_run = self.good_run.saturating_add(1);
+        self.good_run >= self.cfg.recovery_samples
+    }
+
+    /// Leave the safe state (the caller re-initialised the law).
+    pub fn release(&mut self) {
+        self.reason = None;
+        self.latched = false;
+        self.good_run = 0;
+    }
+
+    /// Clear a latch (operator acknowledge / resume); `only` restricts it
+    /// to one reason.
+    pub fn unlatch(&mut self, only: Option<Fault>) -> bool {
+        if self.latched && (only.is_none() || only == self.reason) {
+            self.latched = false;
+            self.good_run = 0;
+            return true;
+        }
+        false
+    }
+
+    /// True in the safe state.
+    pub fn is_safe(&self) -> bool {
+        self.reason.is_some()
+    }
+
+    /// The reason of the current safe state.
+    pub fn reason(&self) -> Option<Fault> {
+        self.reason
+    }
+
+    /// True while a latched fault waits for an operator.
+    pub fn is_latched(&self) -> bool {
+        self.latched
+    }
+
+    /// How often the safe state was entered.
+    pub fn entries(&self) -> u64 {
+        self.entries
+    }
+
+    /// Last actuated thrust [N].
+    pub fn last_output(&self) -> f64 {
+        self.last_out
+    }
+
+    /// The thrust to actuate: the clamped demand in normal state, the safe
+    /// action otherwise. Always finite and in [f_min, P_max].
+    pub fn output(&mut self, demand: f64, dt: f64) -> f64 {
+        let out = if self.reason.is_none() {
+            self.clamp(demand)
+        } else {
+            match self.cfg.action {
+                SafeAction::Hold => self.last_out,
+                SafeAction::Ramp { target_n, rate_n_per_s } => {
+                    let step = (rate_n_per_s * dt.max(0.0)).abs();
+                    let d = (target_n - self.last_out).clamp(-step, step);
+                    self.clamp(self.last_out + d)
+                }
+            }
+        };
+        self.last_out = out;
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const CFG: InterlockConfig = InterlockConfig {
+        f_min_n: 1e5,
+        p_max_n: 1.28e7,
+        action: SafeAction::Hold,
+        recovery_samples: 3,
+        latch_law_faults: true,
+    };
+
+    #[test]
+    fn clamps_and_rejects_non_finite() {
+        let mut i = Interlock::new(CFG, 7.77e6);
+        assert_eq!(i.output(2e7, 1e-3), 1.28e7);
+        assert_eq!(i.output(-5.0, 1e-3), 1e5);
+        assert_eq!(i.output(f64::NAN, 1e-3), 1e5);
+        assert_eq!(i.output(f64::INFINITY, 1e-3), 1e5);
+    }
+
+    #[test]
+    fn data_fault_recovers_after_good_samples() {
+        let mut i = Interlock::new(CFG, 7.77e6);
+        i.output(9e6, 1e-3);
+        i.engage(Fault::StaleMeasurement);
+        assert_eq!(i.output(1e7, 1e-3), 9e6, "hold");
+        assert!(!i.good_sample());
+        assert!(!i.good_sample());
+        assert!(i.good_sample());
+        i.release();
+        assert!(!i.is_safe());
+        assert_eq!(i.entries(), 1);
+    }
+
+    #[test]
+    fn law_fault_latches_until_acknowledged() {
+        let mut i = Interlock::new(CFG, 7.77e6);
+        i.engage(Fault::BarrierEscape);
+        for _ in 0..10 {
+            assert!(!i.good_sample());
+        }
+        assert!(i.unlatch(None));
+        for _ in 0..2 {
+            assert!(!i.good_sample());
+        }
+        assert!(i.good_sample());
+    }
+
+    #[test]
+    fn ramp_moves_at_the_configured_rate() {
+        let cfg = InterlockConfig { action: SafeAction::Ramp { target_n: 5e6, rate_n_per_s: 1e6 }, ..CFG };
+        let mut i = Interlock::new(cfg, 7e6);
+        i.engage(Fault::PlantLost);
+        assert!((i.output(0.0, 0.5) - 6.5e6).abs() < 1e-6);
+        for _ in 0..10 {
+            i.output(0.0, 0.5);
+        }
+        assert_eq!(i.last_output(), 5e6);
+    }
+
+    #[test]
+    fn validation_catches_each_fault() {
+        let l = ValidationLimits { x1_min_m: -1.0, x1_max_m: 10.0, x2_max_abs_mps: 0.1, max_jump_m: 0.01 };
+        assert_eq!(Interlock::validate(&l, f64::NAN, 0.0, None), Some(Fault::NonFiniteMeasurement));
+        assert_eq!(Interlock::validate(&l, 0.0, f64::INFINITY, None), Some(Fault::NonFiniteMeasurement));
+        assert_eq!(Interlock::validate(&l, 11.0, 0.0, None), Some(Fault::OutOfRangeMeasurement));
+        assert_eq!(Interlock::validate(&l, 0.0, 0.2, None), Some(Fault::OutOfRangeMeasurement));
+        assert_eq!(Interlock::validate(&l, 1.0, 0.0, Some((0.0, 0.0, 1e-3))), Some(Fault::MeasurementJump));
+        assert_eq!(Interlock::validate(&l, 1e-6, 1e-3, Some((0.0, 1e-3, 1e-3))), None);
+    }
+}

@@ -1,0 +1,48 @@
+//! The controller's nominal model of the shield: what the law and the
+//! observer believe about friction, load and actuator limits.
+
+/// Nominal parameters the controller is configured with (SI units). On the
+/// emulator they may equal the plant's; on a machine they are estimates.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NominalModel {
+    /// Coulomb friction Fc [N].
+    pub fc_n: f64,
+    /// Stiction level Fs [N].
+    pub fs_n: f64,
+    /// Bristle stiffness sigma0 [N/m].
+    pub sigma0_n_per_m: f64,
+    /// Bristle damping sigma1 [N s/m].
+    pub sigma1_n_s_per_m: f64,
+    /// Viscous friction sigma2 [N s/m].
+    pub sigma2_n_s_per_m: f64,
+    /// Stribeck velocity vs [m/s].
+    pub vs_mps: f64,
+    /// Largest thrust the cylinders can deliver, P_max [N].
+    pub p_max_n: f64,
+}
+
+impl NominalModel {
+    /// The paper's values (SPEC §1).
+    pub const PAPER: NominalModel = NominalModel {
+        fc_n: 6.99e5,
+        fs_n: 7.77e6,
+        sigma0_n_per_m: 5e8,
+        sigma1_n_s_per_m: 200.0,
+        sigma2_n_s_per_m: 4.1e9,
+        vs_mps: 3e-4,
+        p_max_n: 1.28e7,
+    };
+
+    /// Stribeck curve g(x2) [N].
+    #[inline]
+    pub fn g(&self, x2: f64) -> f64 {
+        let r = x2 / self.vs_mps;
+        self.fc_n + (self.fs_n - self.fc_n) * (-r * r).exp()
+    }
+
+    /// J2 = sigma1 + sigma2 [N s/m].
+    #[inline]
+    pub fn j2(&self) -> f64 {
+        self.sigma1_n_s_per_m + self.sigma2_n_s_per_m
+    }
+}

@@ -1,0 +1,123 @@
+//! Displacement and velocity reference: constant advance speed with an
+//! optional first-order soft start, re-anchorable without a jump.
+
+/// Reference shape.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReferenceConfig {
+    /// Advance speed setpoint v [m/s].
+    pub velocity_mps: f64,
+    /// Soft-start time constant tau [s]; 0 = step (the paper's x2d = v).
+    pub soft_start_tau_s: f64,
+    /// Time constant used when the setpoint changes or the reference is
+    /// re-anchored after a fault [s]; must be > 0 so no change is a step.
+    pub retarget_tau_s: f64,
+}
+
+/// x2d(t) = v + (v0 - v) exp(-(t - ta)/tau), x1d its integral from xa.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Reference {
+    cfg: ReferenceConfig,
+    v: f64,
+    v0: f64,
+    tau: f64,
+    t_anchor: f64,
+    x1_anchor: f64,
+}
+
+impl Reference {
+    /// Reference starting at t = 0 from x1d = x1_0, x2d = v0 (0 with a soft
+    /// start, v without).
+    pub fn new(cfg: ReferenceConfig, x1_0: f64) -> Self {
+        let soft = cfg.soft_start_tau_s > 0.0;
+        Self {
+            cfg,
+            v: cfg.velocity_mps,
+            v0: if soft { 0.0 } else { cfg.velocity_mps },
+            tau: cfg.soft_start_tau_s,
+            t_anchor: 0.0,
+            x1_anchor: x1_0,
+        }
+    }
+
+    /// Reference (x1d [m], x2d [m/s]) at time t [s].
+    #[inline]
+    pub fn at(&self, t: f64) -> (f64, f64) {
+        let s = t - self.t_anchor;
+        if self.tau > 0.0 {
+            let e = (-s / self.tau).exp();
+            let dv = self.v0 - self.v;
+            (
+                self.x1_anchor + self.v * s - dv * self.tau * (-s / self.tau).exp_m1(),
+                self.v + dv * e,
+            )
+        } else {
+            (self.x1_anchor + self.v * s, self.v)
+        }
+    }
+
+    /// Current setpoint v [m/s].
+    pub fn setpoint(&self) -> f64 {
+        self.v
+    }
+
+    /// Change the setpoint at time t, continuing smoothly from the current
+    /// reference (no jump in x1d or x2d).
+    pub fn retarget(&mut self, t: f64, v_new: f64) {
+        let (x1d, x2d) = self.at(t);
+        self.x1_anchor = x1d;
+        self.v0 = x2d;
+        self.t_anchor = t;
+        self.v = v_new;
+        self.tau = self.cfg.retarget_tau_s;
+    }
+
+    /// Restart the reference from the measured state (x1, x2) at time t:
+    /// after a fault the machine is not asked to catch up a lost distance.
+    pub fn reanchor(&mut self, t: f64, x1: f64, x2: f64) {
+        self.x1_anchor = x1;
+        self.v0 = x2;
+        self.t_anchor = t;
+        self.tau = self.cfg.retarget_tau_s;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const CFG: ReferenceConfig = ReferenceConfig {
+        velocity_mps: 1e-3,
+        soft_start_tau_s: 1.0,
+        retarget_tau_s: 0.5,
+    };
+
+    #[test]
+    fn paper_reference_is_a_ramp() {
+        let r = Reference::new(ReferenceConfig { soft_start_tau_s: 0.0, ..CFG }, 0.0);
+        assert_eq!(r.at(2.0), (0.002, 0.001));
+    }
+
+    #[test]
+    fn soft_start_integrates_to_x1d() {
+        let r = Reference::new(CFG, 0.0);
+        assert_eq!(r.at(0.0), (0.0, 0.0));
+        let (mut x, dt) = (0.0, 1e-5);
+        for k in 0..300_000 {
+            x += r.at((k as f64 + 0.5) * dt).1 * dt;
+        }
+        let (x1d, x2d) = r.at(3.0);
+        assert!((x - x1d).abs() < 1e-12, "{x} {x1d}");
+        assert!((x2d - 1e-3 * (1.0 - (-3.0f64).exp())).abs() < 1e-15);
+    }
+
+    #[test]
+    fn retarget_and_reanchor_are_continuous() {
+        let mut r = Reference::new(CFG, 0.0);
+        let before = r.at(2.0);
+        r.retarget(2.0, 2e-3);
+        assert_eq!(r.at(2.0), before);
+        assert!((r.at(20.0).1 - 2e-3).abs() < 1e-12);
+        r.reanchor(20.0, 0.5, 1.5e-3);
+        assert_eq!(r.at(20.0), (0.5, 1.5e-3));
+    }
+}
