@@ -163,9 +163,10 @@ impl Backstepping {
         x2 - x2d - alpha1
     }
 
-    /// One tick: measured x1 [m], x2 [m/s], friction state z [m] (observer
-    /// or truth), reference x1d [m], x2d [m/s], integration step dt [s].
-    pub fn step(&mut self, x1: f64, x2: f64, z: f64, x1d: f64, x2d: f64, dt: f64) -> BacksteppingSignals {
+    /// The law's signals and the time derivatives of its adaptive state at
+    /// the given data (the continuous-time right-hand side; `u` of the
+    /// returned rates is u' for the filtered law and alpha2 otherwise).
+    pub fn evaluate(&self, x1: f64, x2: f64, z: f64, x1d: f64, x2d: f64) -> (BacksteppingSignals, BacksteppingState) {
         let g = &self.gains;
         let st = self.state;
         let two_a2 = 2.0 * g.a * g.a;
@@ -214,29 +215,24 @@ impl Backstepping {
         let s3 = g.rbf.energy(&z3);
         let v = -g.c3 * eta3 + g.c * u - eta3 * st.theta3 * s3 / (two_a2 * d3) - eta3 / (two_b2 * d3); // (33)
 
-        // Adaptive laws, forward Euler.
+        // Adaptive laws.
         let lk = g.leakage;
         let r = &g.r;
         let z_over_g = x2.abs() * z / gx;
-        let mut next = st;
-        next.theta1 += dt * (r[0] * eta1 * eta1 * s1 / two_a2 - lk * st.theta1); // (20)
-        next.theta2 += dt * (r[1] * eta2 * eta2 * s2 / (two_a2 * d2 * d2) - lk * st.theta2); // (27)
-        next.d_hat += dt * (r[2] * xi - lk * st.d_hat);
-        next.sigma0_hat += dt * (-r[3] * xi * (z - st.sigma1_hat * z_over_g) - lk * st.sigma0_hat);
-        next.sigma1_hat += dt * (r[4] * xi * z_over_g - lk * st.sigma1_hat);
-        next.j2_hat += dt * (-r[5] * xi * x2 - lk * st.j2_hat);
-        next.theta3 += dt * (r[6] * eta3 * eta3 * s3 / (two_a2 * d3 * d3) - lk * st.theta3); // (34)
-        if self.filter == InputFilter::Filtered {
-            next.u += dt * (-g.c * st.u + v);
-            if g.anti_windup {
-                next.u = next.u.clamp(-half_p, half_p);
-            }
-        } else {
-            next.u = alpha2;
-        }
-        self.state = next;
-
-        BacksteppingSignals {
+        let rates = BacksteppingState {
+            theta1: r[0] * eta1 * eta1 * s1 / two_a2 - lk * st.theta1, // (20)
+            theta2: r[1] * eta2 * eta2 * s2 / (two_a2 * d2 * d2) - lk * st.theta2, // (27)
+            d_hat: r[2] * xi - lk * st.d_hat,
+            sigma0_hat: -r[3] * xi * (z - st.sigma1_hat * z_over_g) - lk * st.sigma0_hat,
+            sigma1_hat: r[4] * xi * z_over_g - lk * st.sigma1_hat,
+            j2_hat: -r[5] * xi * x2 - lk * st.j2_hat,
+            theta3: r[6] * eta3 * eta3 * s3 / (two_a2 * d3 * d3) - lk * st.theta3, // (34)
+            u: match self.filter {
+                InputFilter::Filtered => -g.c * st.u + v, // u' = -c u + v
+                InputFilter::Unfiltered => alpha2,
+            },
+        };
+        let signals = BacksteppingSignals {
             eta1,
             eta2,
             eta3,
@@ -245,7 +241,34 @@ impl Backstepping {
             d2,
             u,
             f_u: u + half_p,
+        };
+        (signals, rates)
+    }
+
+    /// One tick: measured x1 [m], x2 [m/s], friction state z [m] (observer
+    /// or truth), reference x1d [m], x2d [m/s], integration step dt [s].
+    /// Forward Euler on the adaptive laws and the filter.
+    pub fn step(&mut self, x1: f64, x2: f64, z: f64, x1d: f64, x2d: f64, dt: f64) -> BacksteppingSignals {
+        let (signals, rate) = self.evaluate(x1, x2, z, x1d, x2d);
+        let st = &mut self.state;
+        st.theta1 += dt * rate.theta1;
+        st.theta2 += dt * rate.theta2;
+        st.theta3 += dt * rate.theta3;
+        st.d_hat += dt * rate.d_hat;
+        st.sigma0_hat += dt * rate.sigma0_hat;
+        st.sigma1_hat += dt * rate.sigma1_hat;
+        st.j2_hat += dt * rate.j2_hat;
+        match self.filter {
+            InputFilter::Filtered => {
+                st.u += dt * rate.u;
+                if self.gains.anti_windup {
+                    let half_p = 0.5 * self.model.p_max_n;
+                    st.u = st.u.clamp(-half_p, half_p);
+                }
+            }
+            InputFilter::Unfiltered => st.u = rate.u,
         }
+        signals
     }
 }
 

@@ -1,0 +1,184 @@
+//! Stage one: the TOML file as written, every table closed to unknown keys.
+
+use serde::Deserialize;
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawConfig {
+    pub plant: RawPlant,
+    pub actuator: RawActuator,
+    pub model: Option<RawModel>,
+    pub reference: RawReference,
+    pub law: RawLaw,
+    pub cycle: RawCycle,
+    pub safety: RawSafety,
+    pub simulate: RawSimulate,
+    pub rt: RawRt,
+    pub watchdog: RawWatchdog,
+    pub emulator: RawEmulator,
+    pub ipc: RawIpc,
+    pub hmi: RawHmi,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawPlant {
+    pub fc_n: f64,
+    pub fs_n: f64,
+    pub sigma0_n_per_m: f64,
+    pub sigma1_n_s_per_m: f64,
+    pub sigma2_n_s_per_m: f64,
+    pub vs_mps: f64,
+    pub earth_pressure_n: f64,
+    pub mass_base_kg: f64,
+    pub mass_amplitude_kg: f64,
+    pub mass_omega_rad_per_s: f64,
+    pub x1_0_m: f64,
+    pub x2_0_mps: f64,
+    pub z0_m: f64,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawActuator {
+    pub p_max_n: f64,
+    pub f_min_n: f64,
+    pub f_u0_n: f64,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawModel {
+    pub fc_n: f64,
+    pub fs_n: f64,
+    pub sigma0_n_per_m: f64,
+    pub sigma1_n_s_per_m: f64,
+    pub sigma2_n_s_per_m: f64,
+    pub vs_mps: f64,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawReference {
+    pub velocity_mps: f64,
+    pub soft_start_tau_s: f64,
+    pub retarget_tau_s: f64,
+    pub velocity_max_mps: f64,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawLaw {
+    pub kind: String,
+    pub friction_state: String,
+    pub backstepping: RawBackstepping,
+    pub pi_ff: RawPiFf,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawBackstepping {
+    pub kb2: f64,
+    pub kb3: f64,
+    pub a: f64,
+    pub b: f64,
+    pub c: f64,
+    pub c1: f64,
+    pub c2: f64,
+    pub c3: f64,
+    pub r: Vec<f64>,
+    pub leakage: f64,
+    pub md_kg_per_s: f64,
+    pub rbf_centres: Vec<f64>,
+    pub rbf_width: f64,
+    pub anti_windup: bool,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawPiFf {
+    pub wc_rad_per_s: f64,
+    pub ki_ratio: f64,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawCycle {
+    pub period_s: f64,
+    pub delay_samples: i64,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawSafety {
+    pub action: String,
+    pub ramp_target_n: f64,
+    pub ramp_rate_n_per_s: f64,
+    pub recovery_samples: i64,
+    pub recovery_blend_s: f64,
+    pub latch_law_faults: bool,
+    pub x1_min_m: f64,
+    pub x1_max_m: f64,
+    pub x2_max_abs_mps: f64,
+    pub max_jump_m: f64,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawSimulate {
+    pub duration_s: f64,
+    pub plant_max_substep_s: f64,
+    pub metrics_after_s: f64,
+    pub preflight_duration_s: f64,
+    pub preflight_max_abs_e1_m: f64,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawRt {
+    pub cpu: i64,
+    pub fifo_priority: i64,
+    pub lock_memory: bool,
+    pub hold_cpu_dma_latency: bool,
+    pub timer_slack_ns: i64,
+    pub prefault_stack_bytes: i64,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawWatchdog {
+    pub stale_periods: i64,
+    pub gap_storm_gaps: i64,
+    pub gap_storm_window_periods: i64,
+    pub plant_lost_s: f64,
+    pub overrun_budget: i64,
+    pub overrun_window_periods: i64,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawEmulator {
+    pub mode: String,
+    pub noise_x1_m: f64,
+    pub noise_x2_mps: f64,
+    pub quantization_x1_m: f64,
+    pub noise_seed: i64,
+    pub command_timeout_s: f64,
+    pub safe_thrust_n: f64,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawIpc {
+    pub prefix: String,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawHmi {
+    pub listen: String,
+    pub history_s: f64,
+    pub history_rate_hz: f64,
+    pub token_env: String,
+    pub token: String,
+}
