@@ -119,6 +119,8 @@ pub struct Output {
     pub barrier_ratio: f64,
 }
 
+// Both variants live inline on purpose: boxing would put the law on the heap.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Law {
     Backstepping(Backstepping),

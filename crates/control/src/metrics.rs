@@ -163,7 +163,8 @@ impl MetricsAccumulator {
         m.f_u_min = nan_min(m.f_u_min, s.f_u_law);
         m.f_u_max = nan_max(m.f_u_max, s.f_u_law);
         m.f_u_final = s.f_u_law;
-        if !(s.f_u_law > 0.0 && s.f_u_law <= s.p_max) {
+        let inside = s.f_u_law > 0.0 && s.f_u_law <= s.p_max;
+        if !inside {
             m.time_f_u_outside_s += s.dt;
         }
         if let Some(p) = self.prev_f {
@@ -198,7 +199,7 @@ impl MetricsAccumulator {
         }
         let tol = band * fin.abs();
         // First history point after the last one outside the band.
-        match self.history.iter().rposition(|&(_, f)| !((f - fin).abs() <= tol)) {
+        match self.history.iter().rposition(|&(_, f)| f.is_nan() || (f - fin).abs() > tol) {
             None => self.history[0].0,
             Some(i) => self.history.get(i + 1).map_or(f64::NAN, |&(t, _)| t),
         }
