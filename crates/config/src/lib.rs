@@ -447,6 +447,14 @@ impl Validator<'_> {
             preflight_max_abs_e1_m: self.pos("simulate.preflight_max_abs_e1_m", sm.preflight_max_abs_e1_m)?,
         };
 
+        if simulate.preflight_duration_s <= simulate.metrics_after_s {
+            return Err(self.err(
+                "simulate.preflight_duration_s",
+                simulate.preflight_duration_s,
+                &format!("must be > simulate.metrics_after_s = {}", simulate.metrics_after_s),
+            ));
+        }
+
         let rt = &r.rt;
         let rt = RtConfig {
             cpu: (rt.cpu >= 0).then_some(self.int("rt.cpu", rt.cpu, -1, 1023)? as usize),
@@ -479,8 +487,8 @@ impl Validator<'_> {
             command_timeout_s: self.pos("emulator.command_timeout_s", e.command_timeout_s)?,
             safe_thrust_n: self.range("emulator.safe_thrust_n", e.safe_thrust_n, 0.0, p_max)?,
         };
-        if !r.ipc.prefix.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-') || r.ipc.prefix.len() > 32 {
-            return Err(self.err("ipc.prefix", format!("\"{}\"", r.ipc.prefix), "must be at most 32 characters of [A-Za-z0-9_-]"));
+        if !r.ipc.prefix.chars().all(|c| c.is_ascii_alphanumeric() || c == '-') || r.ipc.prefix.len() > 48 {
+            return Err(self.err("ipc.prefix", format!("\"{}\"", r.ipc.prefix), "must be at most 48 characters of [A-Za-z0-9-]"));
         }
         let h = &r.hmi;
         if h.listen.parse::<std::net::SocketAddr>().is_err() {

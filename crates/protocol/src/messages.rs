@@ -1,0 +1,457 @@
+//! Wire messages exchanged over iceoryx2 shared memory.
+//!
+//! Layout rules (checked at compile time by the `message!` macro):
+//! * `#[repr(C)]`, only `u64` / `f64` / `u32` fields, 8-byte fields first, then 4-byte fields,
+//!   an explicit `_pad` where the number of 4-byte fields is odd: the size of every message is
+//!   exactly the sum of its field sizes, so there are no (uninitialised) padding bytes.
+//! * No `bool`: a peer could write any byte and an invalid `bool` is undefined behaviour.
+//!   Flags are `u32` (0 = false, anything else = true, writers write 0/1).
+//! * Coded fields are `u32`; decode with the enums in [`crate::codes`].
+//! * Physical quantities carry their unit in the name (`_m`, `_mps`, `_n`, `_ns`, `_s`).
+
+use iceoryx2::prelude::ZeroCopySend;
+
+use crate::SCHEMA_VERSION;
+use crate::codes::{CommandMode, OperatorAction};
+
+/// Common accessors of all wire messages.
+pub trait Message: Copy + Default + core::fmt::Debug {
+    /// The `#[type_name]` under which the type is registered with iceoryx2.
+    const TYPE_NAME: &'static str;
+    /// Sequence number (for request/response messages: the request id).
+    fn seq(&self) -> u64;
+    /// Monotonic time (ns) at which the content was valid.
+    fn t_valid_ns(&self) -> u64;
+    /// Schema version the writer speaks.
+    fn schema_version(&self) -> u32;
+}
+
+/// Defines a wire struct and asserts at compile time that it has no padding.
+macro_rules! message {
+    (
+        $(#[$meta:meta])*
+        pub struct $name:ident : $type_name:literal {
+            $( $(#[$fmeta:meta])* pub $field:ident : $ty:ty ),+ $(,)?
+        }
+    ) => {
+        $(#[$meta])*
+        #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+        #[type_name($type_name)]
+        #[repr(C)]
+        pub struct $name {
+            $( $(#[$fmeta])* pub $field: $ty ),+
+        }
+
+        const _: () = assert!(
+            core::mem::size_of::<$name>() == 0 $(+ core::mem::size_of::<$ty>())+,
+            concat!(stringify!($name), " has padding bytes")
+        );
+        const _: () = assert!(core::mem::align_of::<$name>() == 8);
+
+        impl $name {
+            /// The `#[type_name]` under which iceoryx2 registers this type.
+            pub const TYPE_NAME: &'static str = $type_name;
+        }
+    };
+}
+
+message! {
+    /// Plant state published by the emulator or a hardware adapter every cycle.
+    pub struct PlantMeasurement: "shield::PlantMeasurement" {
+        /// Sequence number, incremented by one per published measurement.
+        pub seq: u64,
+        /// Monotonic time (ns, `CLOCK_MONOTONIC`) at which the state was sampled.
+        pub t_valid_ns: u64,
+        /// `seq` of the [`ThrustCommand`] currently applied to the actuator (0 = none yet).
+        pub cmd_seq_applied: u64,
+        /// Shield position (m).
+        pub x1_m: f64,
+        /// Shield advance velocity (m/s).
+        pub x2_mps: f64,
+        /// Emulator ground truth of the LuGre bristle deflection z (m); NaN from hardware.
+        pub truth_z_m: f64,
+        /// Thrust force actually applied to the plant (N), after actuator limits.
+        pub f_u_applied_n: f64,
+        /// Schema version the writer speaks (see [`SCHEMA_VERSION`]).
+        pub schema_version: u32,
+        /// Status bitfield, see [`crate::codes::measurement_status`].
+        pub status: u32,
+        /// 1 when the `truth_*` fields are valid (emulator), 0 otherwise (hardware).
+        pub truth_valid: u32,
+        /// Explicit padding, always 0.
+        pub _pad: u32,
+    }
+}
+
+impl Default for PlantMeasurement {
+    /// All zero except the schema version; the truth is marked invalid (`truth_z_m` = NaN).
+    fn default() -> Self {
+        Self {
+            seq: 0,
+            t_valid_ns: 0,
+            cmd_seq_applied: 0,
+            x1_m: 0.0,
+            x2_mps: 0.0,
+            truth_z_m: f64::NAN,
+            f_u_applied_n: 0.0,
+            schema_version: SCHEMA_VERSION,
+            status: 0,
+            truth_valid: 0,
+            _pad: 0,
+        }
+    }
+}
+
+message! {
+    /// Thrust force command published by the controller every cycle.
+    pub struct ThrustCommand: "shield::ThrustCommand" {
+        /// Sequence number, incremented by one per published command.
+        pub seq: u64,
+        /// Monotonic time (ns) at which the command was computed.
+        pub t_valid_ns: u64,
+        /// `seq` of the [`PlantMeasurement`] this command was computed from.
+        pub answers_measurement_seq: u64,
+        /// Commanded thrust force (N).
+        pub f_u_n: f64,
+        /// Schema version the writer speaks.
+        pub schema_version: u32,
+        /// Command mode, a [`CommandMode`] code.
+        pub mode: u32,
+    }
+}
+
+impl Default for ThrustCommand {
+    /// Zero force in [`CommandMode::SafeHold`] (zero is not a valid mode code).
+    fn default() -> Self {
+        Self {
+            seq: 0,
+            t_valid_ns: 0,
+            answers_measurement_seq: 0,
+            f_u_n: 0.0,
+            schema_version: SCHEMA_VERSION,
+            mode: CommandMode::SafeHold.as_u32(),
+        }
+    }
+}
+
+message! {
+    /// Controller internals published every cycle for HMI, logging and tests.
+    pub struct ControllerTelemetry: "shield::ControllerTelemetry" {
+        /// Sequence number, incremented by one per published telemetry sample.
+        pub seq: u64,
+        /// Monotonic time (ns) of the controller cycle this sample describes.
+        pub t_valid_ns: u64,
+        /// Number of controller cycles executed since start.
+        pub cycles: u64,
+        /// Number of cycles whose compute finished after the next deadline.
+        pub overruns: u64,
+        /// Number of periods skipped entirely (missed wake-ups).
+        pub skipped_cycles: u64,
+        /// Wake-up latency of this cycle (ns): actual wake time minus scheduled time.
+        pub wake_latency_ns: u64,
+        /// Compute time of this cycle (ns).
+        pub compute_ns: u64,
+        /// Running 99th percentile of the wake-up latency (ns).
+        pub wake_latency_p99_ns: u64,
+        /// Maximum wake-up latency since start (ns).
+        pub wake_latency_max_ns: u64,
+        /// Age of the measurement used in this cycle (ns): cycle time minus its `t_valid_ns`.
+        pub measurement_age_ns: u64,
+        /// Number of measurements rejected by validation since start.
+        pub rejected_measurements: u64,
+        /// Number of transitions into the safe state since start.
+        pub safe_state_entries: u64,
+        /// Controller time since start (s).
+        pub t_s: f64,
+        /// Measured position used by the law (m).
+        pub x1_m: f64,
+        /// Measured velocity used by the law (m/s).
+        pub x2_mps: f64,
+        /// Observer estimate of the LuGre bristle deflection z (m).
+        pub z_hat_m: f64,
+        /// Reference position (m).
+        pub x1d_m: f64,
+        /// Reference velocity (m/s).
+        pub x2d_mps: f64,
+        /// Actuated thrust force actually commanded (N), after interlocks.
+        pub f_u_n: f64,
+        /// Control law output before interlocks / saturation (N).
+        pub f_u_law_n: f64,
+        /// Law-internal virtual input u (N).
+        pub u_n: f64,
+        /// Backstepping error coordinate 1 (position error, m).
+        pub eta1: f64,
+        /// Backstepping error coordinate 2 (velocity-level error, constrained by `kb2`).
+        pub eta2: f64,
+        /// Backstepping error coordinate 3 (force-level error).
+        pub eta3: f64,
+        /// Adaptive parameter estimate 1.
+        pub theta1: f64,
+        /// Adaptive parameter estimate 2.
+        pub theta2: f64,
+        /// Adaptive parameter estimate 3.
+        pub theta3: f64,
+        /// Disturbance estimate d_hat (N).
+        pub d_hat: f64,
+        /// LuGre bristle stiffness estimate sigma0_hat (N/m).
+        pub sigma0_hat: f64,
+        /// LuGre bristle damping estimate sigma1_hat (N s/m).
+        pub sigma1_hat: f64,
+        /// Inertia-related estimate j2_hat.
+        pub j2_hat: f64,
+        /// Barrier bound on |eta2|; the HMI shows |eta2| / kb2.
+        pub kb2: f64,
+        /// Maximum admissible thrust force (N).
+        pub p_max_n: f64,
+        /// Reference advance velocity setpoint (m/s).
+        pub v_set_mps: f64,
+        /// Schema version the writer speaks.
+        pub schema_version: u32,
+        /// 1 while the controller is in a safe state, 0 otherwise.
+        pub safe: u32,
+        /// Reason of the (last) safe state, a [`SafeReason`](crate::SafeReason) code.
+        pub safe_reason: u32,
+        /// Active control law, a [`LawKind`](crate::LawKind) code.
+        pub law_kind: u32,
+        /// Current command mode, a [`CommandMode`] code.
+        pub mode: u32,
+        /// Applied real-time measures, see [`crate::codes::rt_flags`].
+        pub rt_flags: u32,
+    }
+}
+
+impl Default for ControllerTelemetry {
+    /// All zero except the schema version and `mode` = [`CommandMode::SafeHold`].
+    fn default() -> Self {
+        Self {
+            seq: 0,
+            t_valid_ns: 0,
+            cycles: 0,
+            overruns: 0,
+            skipped_cycles: 0,
+            wake_latency_ns: 0,
+            compute_ns: 0,
+            wake_latency_p99_ns: 0,
+            wake_latency_max_ns: 0,
+            measurement_age_ns: 0,
+            rejected_measurements: 0,
+            safe_state_entries: 0,
+            t_s: 0.0,
+            x1_m: 0.0,
+            x2_mps: 0.0,
+            z_hat_m: 0.0,
+            x1d_m: 0.0,
+            x2d_mps: 0.0,
+            f_u_n: 0.0,
+            f_u_law_n: 0.0,
+            u_n: 0.0,
+            eta1: 0.0,
+            eta2: 0.0,
+            eta3: 0.0,
+            theta1: 0.0,
+            theta2: 0.0,
+            theta3: 0.0,
+            d_hat: 0.0,
+            sigma0_hat: 0.0,
+            sigma1_hat: 0.0,
+            j2_hat: 0.0,
+            kb2: 0.0,
+            p_max_n: 0.0,
+            v_set_mps: 0.0,
+            schema_version: SCHEMA_VERSION,
+            safe: 0,
+            safe_reason: 0,
+            law_kind: 0,
+            mode: CommandMode::SafeHold.as_u32(),
+            rt_flags: 0,
+        }
+    }
+}
+
+message! {
+    /// Liveness signal, published periodically by every process on its role's service.
+    pub struct Heartbeat: "shield::Heartbeat" {
+        /// Sequence number, incremented by one per heartbeat.
+        pub seq: u64,
+        /// Monotonic time (ns) at which the heartbeat was sent.
+        pub t_valid_ns: u64,
+        /// Schema version the writer speaks.
+        pub schema_version: u32,
+        /// Sender role, a [`Role`](crate::Role) code.
+        pub role: u32,
+        /// Process id of the sender.
+        pub pid: u32,
+        /// Lifecycle state of the sender, a [`ProcessState`](crate::ProcessState) code.
+        pub state: u32,
+    }
+}
+
+impl Default for Heartbeat {
+    /// All zero except the schema version (role 0 / state 0 are invalid codes).
+    fn default() -> Self {
+        Self {
+            seq: 0,
+            t_valid_ns: 0,
+            schema_version: SCHEMA_VERSION,
+            role: 0,
+            pid: 0,
+            state: 0,
+        }
+    }
+}
+
+message! {
+    /// Operator request (iceoryx2 request-response, client = HMI, server = controller).
+    pub struct OperatorRequest: "shield::OperatorRequest" {
+        /// Client-chosen id, echoed in the response; unique per client session.
+        pub request_id: u64,
+        /// Monotonic time (ns) at which the request was issued.
+        pub t_valid_ns: u64,
+        /// Value for [`OperatorAction::SetVelocity`] (m/s); ignored by other actions.
+        pub value_mps: f64,
+        /// Requested action, an [`OperatorAction`] code.
+        pub action: u32,
+        /// Schema version the writer speaks.
+        pub schema_version: u32,
+    }
+}
+
+impl Default for OperatorRequest {
+    /// All zero except the schema version and `action` = [`OperatorAction::Hold`] (the
+    /// harmless action).
+    fn default() -> Self {
+        Self {
+            request_id: 0,
+            t_valid_ns: 0,
+            value_mps: 0.0,
+            action: OperatorAction::Hold.as_u32(),
+            schema_version: SCHEMA_VERSION,
+        }
+    }
+}
+
+message! {
+    /// Controller's answer to an [`OperatorRequest`].
+    pub struct OperatorResponse: "shield::OperatorResponse" {
+        /// `request_id` of the request this answers.
+        pub request_id: u64,
+        /// Monotonic time (ns) at which the response was produced.
+        pub t_valid_ns: u64,
+        /// Value now in effect (m/s), e.g. the clamped/accepted velocity setpoint.
+        pub applied_value_mps: f64,
+        /// 1 when the request was accepted, 0 when rejected.
+        pub accepted: u32,
+        /// Result, a [`ResponseCode`](crate::ResponseCode) code.
+        pub code: u32,
+        /// Schema version the writer speaks.
+        pub schema_version: u32,
+        /// Explicit padding, always 0.
+        pub _pad: u32,
+    }
+}
+
+impl Default for OperatorResponse {
+    /// All zero (not accepted, code OK) except the schema version.
+    fn default() -> Self {
+        Self {
+            request_id: 0,
+            t_valid_ns: 0,
+            applied_value_mps: 0.0,
+            accepted: 0,
+            code: 0,
+            schema_version: SCHEMA_VERSION,
+            _pad: 0,
+        }
+    }
+}
+
+macro_rules! impl_message {
+    ($name:ident, $seq:ident) => {
+        impl Message for $name {
+            const TYPE_NAME: &'static str = $name::TYPE_NAME;
+            fn seq(&self) -> u64 {
+                self.$seq
+            }
+            fn t_valid_ns(&self) -> u64 {
+                self.t_valid_ns
+            }
+            fn schema_version(&self) -> u32 {
+                self.schema_version
+            }
+        }
+    };
+}
+
+impl_message!(PlantMeasurement, seq);
+impl_message!(ThrustCommand, seq);
+impl_message!(ControllerTelemetry, seq);
+impl_message!(Heartbeat, seq);
+impl_message!(OperatorRequest, request_id);
+impl_message!(OperatorResponse, request_id);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use core::mem::size_of;
+
+    #[test]
+    fn sizes_are_stable() {
+        // Changing a size is a wire change: bump SCHEMA_VERSION and update these.
+        assert_eq!(size_of::<PlantMeasurement>(), 72);
+        assert_eq!(size_of::<ThrustCommand>(), 40);
+        assert_eq!(size_of::<ControllerTelemetry>(), 12 * 8 + 22 * 8 + 6 * 4);
+        assert_eq!(size_of::<Heartbeat>(), 32);
+        assert_eq!(size_of::<OperatorRequest>(), 32);
+        assert_eq!(size_of::<OperatorResponse>(), 40);
+    }
+
+    #[test]
+    fn type_names_match_iceoryx2() {
+        // The derive registers the literal from #[type_name]; it must be what TYPE_NAME says.
+        unsafe {
+            assert_eq!(
+                <PlantMeasurement as ZeroCopySend>::type_name(),
+                PlantMeasurement::TYPE_NAME
+            );
+            assert_eq!(
+                <ThrustCommand as ZeroCopySend>::type_name(),
+                ThrustCommand::TYPE_NAME
+            );
+            assert_eq!(
+                <ControllerTelemetry as ZeroCopySend>::type_name(),
+                ControllerTelemetry::TYPE_NAME
+            );
+            assert_eq!(
+                <Heartbeat as ZeroCopySend>::type_name(),
+                Heartbeat::TYPE_NAME
+            );
+            assert_eq!(
+                <OperatorRequest as ZeroCopySend>::type_name(),
+                OperatorRequest::TYPE_NAME
+            );
+            assert_eq!(
+                <OperatorResponse as ZeroCopySend>::type_name(),
+                OperatorResponse::TYPE_NAME
+            );
+        }
+    }
+
+    #[test]
+    fn defaults_carry_schema_version() {
+        assert_eq!(PlantMeasurement::default().schema_version(), SCHEMA_VERSION);
+        assert!(PlantMeasurement::default().truth_z_m.is_nan());
+        assert_eq!(ThrustCommand::default().schema_version, SCHEMA_VERSION);
+        assert_eq!(
+            CommandMode::try_from(ThrustCommand::default().mode),
+            Ok(CommandMode::SafeHold)
+        );
+        assert_eq!(
+            ControllerTelemetry::default().schema_version,
+            SCHEMA_VERSION
+        );
+        assert_eq!(Heartbeat::default().schema_version, SCHEMA_VERSION);
+        assert_eq!(OperatorRequest::default().schema_version, SCHEMA_VERSION);
+        assert_eq!(OperatorResponse::default().schema_version, SCHEMA_VERSION);
+        assert_eq!(OperatorRequest::default().seq(), 0);
+    }
+}
