@@ -1,0 +1,220 @@
+//! Command line: `run`, `simulate`, `reproduce`, `check-config`.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+use clap::{Parser, Subcommand, ValueEnum};
+use shield_config::Config;
+use shield_control::LawKind;
+
+use crate::output::write_run;
+use crate::preflight::preflight;
+use crate::sim::{SimSpec, simulate};
+
+/// Exit code for bad configuration or usage.
+pub const EXIT_CONFIG: u8 = 2;
+/// Exit code for a runtime failure.
+pub const EXIT_RUNTIME: u8 = 1;
+
+#[derive(Debug, Parser)]
+#[command(name = "rt-controller", version, about = "Shield thrust soft-PLC: the 1 kHz controller, its simulator and its preflight")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Command,
+}
+
+/// Law names as on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum LawArg {
+    Backstepping,
+    BacksteppingUnfiltered,
+    PiFf,
+}
+
+impl From<LawArg> for LawKind {
+    fn from(l: LawArg) -> Self {
+        match l {
+            LawArg::Backstepping => LawKind::Backstepping,
+            LawArg::BacksteppingUnfiltered => LawKind::BacksteppingUnfiltered,
+            LawArg::PiFf => LawKind::PiFf,
+        }
+    }
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Software in the loop on simulated time; writes run.csv, summary.json and PNG figures.
+    Simulate {
+        /// Configuration file (default: the embedded 1 kHz profile).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// Simulated time [s] (default: simulate.duration_s).
+        #[arg(long)]
+        duration: Option<f64>,
+        /// Controller period [s] (default: cycle.period_s).
+        #[arg(long)]
+        period: Option<f64>,
+        /// Transport delay [samples] (default: cycle.delay_samples).
+        #[arg(long)]
+        delay: Option<u32>,
+        /// Law (default: law.kind).
+        #[arg(long, value_enum)]
+        law: Option<LawArg>,
+    },
+    /// Run the paper's cases and write their figures and a markdown table.
+    Reproduce {
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// Shorten every case to this many seconds (for a quick look).
+        #[arg(long)]
+        duration: Option<f64>,
+    },
+    /// Validate a configuration and run its preflight; exit 2 if refused.
+    CheckConfig {
+        /// Configuration file.
+        file: PathBuf,
+    },
+}
+
+fn load(path: Option<&Path>) -> Result<Config, ExitCode> {
+    match path {
+        None => Ok(Config::embedded_default()),
+        Some(p) => Config::load(p).map_err(|e| {
+            eprintln!("error: {e}");
+            ExitCode::from(EXIT_CONFIG)
+        }),
+    }
+}
+
+fn usage_error(msg: &str) -> ExitCode {
+    eprintln!("error: {msg}");
+    ExitCode::from(EXIT_CONFIG)
+}
+
+/// Prints progress to stderr once a run has taken more than two seconds.
+pub fn progress_printer(what: &str) -> impl FnMut(f64) + '_ {
+    let start = Instant::now();
+    let mut last_pct = -1i64;
+    move |f| {
+        let pct = (f * 100.0).round() as i64;
+        if start.elapsed().as_secs_f64() > 2.0 && pct / 10 != last_pct / 10 {
+            eprintln!("{what}: {pct:3} % ({:.1} s wall)", start.elapsed().as_secs_f64());
+            last_pct = pct;
+        }
+    }
+}
+
+/// Entry point of the binary.
+pub fn main() -> ExitCode {
+    let cli = match Cli::try_parse() {
+        Ok(c) => c,
+        Err(e) => {
+            let code = if e.use_stderr() { EXIT_CONFIG } else { 0 };
+            let _ = e.print();
+            return ExitCode::from(code);
+        }
+    };
+    match cli.cmd {
+        Command::Simulate { config, out, duration, period, delay, law } => {
+            let cfg = match load(config.as_deref()) {
+                Ok(c) => c,
+                Err(code) => return code,
+            };
+            let mut spec = SimSpec::from_config(&cfg);
+            if let Some(d) = duration {
+                if !(d.is_finite() && d > 0.0) {
+                    return usage_error(&format!("--duration {d}: must be a finite number of seconds > 0"));
+                }
+                spec.duration_s = d;
+            }
+            if let Some(p) = period {
+                if !(p.is_finite() && (1e-6..=1.0).contains(&p)) {
+                    return usage_error(&format!("--period {p}: must be in [1e-6, 1] s"));
+                }
+                spec.period_s = p;
+            }
+            if let Some(n) = delay {
+                if n > 100 {
+                    return usage_error(&format!("--delay {n}: must be in [0, 100] samples"));
+                }
+                spec.delay_samples = n;
+            }
+            if let Some(l) = law {
+                spec.law = l.into();
+            }
+            let started = Instant::now();
+            let r = simulate(&cfg, &spec, progress_printer("simulate"));
+            let wall = started.elapsed().as_secs_f64();
+            if let Err(e) = write_run(&out, &r, &spec, &cfg.source, cfg.controller.interlock.p_max_n) {
+                eprintln!("error: {e}");
+                return ExitCode::from(EXIT_RUNTIME);
+            }
+            let m = &r.metrics;
+            println!(
+                "simulated {} s of {} at period {} s, delay {}: {} ticks in {wall:.2} s wall",
+                spec.duration_s,
+                spec.law.name(),
+                spec.period_s,
+                spec.delay_samples,
+                r.ticks
+            );
+            println!(
+                "max |e1| after {} s = {:.3e} m, F_u final = {:.6e} N, F_u outside (0, P_max] for {} s, max |eta2|/kb2 = {:.3}, safe-state entries = {}",
+                cfg.simulate.metrics_after_s,
+                m.max_abs_e1_after_10s,
+                m.f_u_final,
+                m.time_f_u_outside_s,
+                m.max_abs_eta2_over_kb2,
+                m.safe_state_entries
+            );
+            println!("wrote {}/run.csv, summary.json, displacement.png, tracking_error.png, velocity.png, thrust.png", out.display());
+            ExitCode::SUCCESS
+        }
+        Command::Reproduce { out, duration } => match crate::reproduce::reproduce(&out, duration) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("error: {e}");
+                ExitCode::from(EXIT_RUNTIME)
+            }
+        },
+        Command::CheckConfig { file } => {
+            let cfg = match load(Some(&file)) {
+                Ok(c) => c,
+                Err(code) => return code,
+            };
+            check_config(&cfg)
+        }
+    }
+}
+
+/// Print the preflight verdict; exit 2 when refused.
+pub fn check_config(cfg: &Config) -> ExitCode {
+    let v = preflight(cfg);
+    let m = &v.metrics;
+    println!(
+        "{}: valid; preflight of {} at period {} s, delay {} samples, {} s simulated",
+        cfg.source,
+        v.spec.law.name(),
+        v.spec.period_s,
+        v.spec.delay_samples,
+        v.spec.duration_s
+    );
+    println!(
+        "  max |eta2|/kb2 = {:.3}, law demand F_u in [{:.4e}, {:.4e}] N, max |e1| after {} s = {:.3e} m",
+        m.max_abs_eta2_over_kb2, m.f_u_min, m.f_u_max, cfg.simulate.metrics_after_s, m.max_abs_e1_after_10s
+    );
+    if v.accepted() {
+        println!("accepted");
+        ExitCode::SUCCESS
+    } else {
+        for r in &v.reasons {
+            eprintln!("refused: {r}");
+        }
+        ExitCode::from(EXIT_CONFIG)
+    }
+}

@@ -1,0 +1,9 @@
+//! The shield thrust soft-PLC controller process: the 1 kHz service, the
+//! software-in-the-loop simulator, the paper reproduction and the preflight.
+
+pub mod cli;
+pub mod output;
+pub mod plot;
+pub mod preflight;
+pub mod reproduce;
+pub mod sim;

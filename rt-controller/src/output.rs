@@ -1,0 +1,124 @@
+//! Files a run leaves behind: `run.csv`, `summary.json` and the figures.
+
+use std::fs;
+use std::path::Path;
+
+use serde_json::{Map, Value, json};
+use shield_control::metrics::Metrics;
+
+use crate::plot::{Chart, Series, colors, render};
+use crate::sim::{CSV_HEADER, Row, SimResult, SimSpec};
+
+/// A JSON number, or null for NaN / infinity (JSON has neither).
+pub fn num(v: f64) -> Value {
+    serde_json::Number::from_f64(v).map_or(Value::Null, Value::Number)
+}
+
+/// The SPEC metrics as a JSON object under their documented keys.
+pub fn metrics_json(m: &Metrics) -> Map<String, Value> {
+    let mut o = Map::new();
+    for (k, v) in m.fields() {
+        o.insert(k.to_string(), num(v));
+    }
+    o.insert("safe_state_entries".into(), json!(m.safe_state_entries));
+    o.insert("samples".into(), json!(m.samples));
+    o
+}
+
+/// `summary.json` of a simulation.
+pub fn summary_json(r: &SimResult, spec: &SimSpec, config_source: &str) -> Value {
+    let mut o = metrics_json(&r.metrics);
+    o.insert("config".into(), json!(config_source));
+    o.insert("law".into(), json!(spec.law.name()));
+    o.insert("period_s".into(), num(spec.period_s));
+    o.insert("delay_samples".into(), json!(spec.delay_samples));
+    o.insert("duration_s".into(), num(spec.duration_s));
+    o.insert("ticks".into(), json!(r.ticks));
+    Value::Object(o)
+}
+
+/// Write `run.csv`.
+pub fn write_csv(path: &Path, rows: &[Row]) -> std::io::Result<()> {
+    let mut s = String::with_capacity(rows.len() * 300 + 256);
+    s.push_str(CSV_HEADER);
+    s.push('\n');
+    for r in rows {
+        r.write_csv(&mut s);
+        s.push('\n');
+    }
+    fs::write(path, s)
+}
+
+/// Write `run.csv`, `summary.json` and the PNG figures into `dir`.
+pub fn write_run(dir: &Path, r: &SimResult, spec: &SimSpec, config_source: &str, p_max: f64) -> Result<(), String> {
+    fs::create_dir_all(dir).map_err(|e| format!("{}: cannot create: {e}", dir.display()))?;
+    write_csv(&dir.join("run.csv"), &r.rows).map_err(|e| format!("{}: {e}", dir.join("run.csv").display()))?;
+    let summary = serde_json::to_string_pretty(&summary_json(r, spec, config_source)).map_err(|e| e.to_string())?;
+    fs::write(dir.join("summary.json"), summary + "\n").map_err(|e| format!("{}: {e}", dir.join("summary.json").display()))?;
+    write_figures(dir, &r.rows, &format!("{} at {} s period", spec.law.name(), spec.period_s), p_max)
+}
+
+/// Displacement, tracking error, velocity and thrust figures.
+pub fn write_figures(dir: &Path, rows: &[Row], what: &str, p_max: f64) -> Result<(), String> {
+    let pts = |f: &dyn Fn(&Row) -> f64| rows.iter().map(|r| (r.t, f(r))).collect::<Vec<_>>();
+    let line = |label: &str, color, points| Series { label: label.to_string(), color, points };
+    let charts = [
+        (
+            "displacement.png",
+            Chart {
+                title: &format!("Displacement: {what}"),
+                x_label: "t [s]",
+                y_label: "x1 [m]",
+                series: vec![
+                    line("x1 (measured)", colors::ACTUAL, pts(&|r| r.plant.x1)),
+                    line("x1d (reference)", colors::REFERENCE, pts(&|r| r.out.x1d)),
+                ],
+                band: None,
+                y_range: None,
+            },
+        ),
+        (
+            "tracking_error.png",
+            Chart {
+                title: &format!("Tracking error e1 = x1 - x1d: {what}"),
+                x_label: "t [s]",
+                y_label: "e1 [m]",
+                series: vec![line("e1", colors::ACTUAL, pts(&|r| r.plant.x1 - r.out.x1d))],
+                band: None,
+                y_range: None,
+            },
+        ),
+        (
+            "velocity.png",
+            Chart {
+                title: &format!("Advance velocity: {what}"),
+                x_label: "t [s]",
+                y_label: "x2 [m/s]",
+                series: vec![
+                    line("x2 (measured)", colors::ACTUAL, pts(&|r| r.plant.x2)),
+                    line("x2d (reference)", colors::REFERENCE, pts(&|r| r.out.x2d)),
+                ],
+                band: None,
+                y_range: None,
+            },
+        ),
+        (
+            "thrust.png",
+            Chart {
+                title: &format!("Thrust: {what}"),
+                x_label: "t [s]",
+                y_label: "F_u [N]",
+                series: vec![
+                    line("F_u law demand", colors::SECONDARY, pts(&|r| r.out.f_u_law_n)),
+                    line("F_u actuated", colors::ACTUAL, pts(&|r| r.out.f_u_n)),
+                ],
+                band: Some((0.0, p_max, "allowed (0, P_max]")),
+                y_range: Some((-0.1 * p_max, 1.25 * p_max)),
+            },
+        ),
+    ];
+    for (name, chart) in &charts {
+        render(&dir.join(name), chart).map_err(|e| format!("{}: {e}", dir.join(name).display()))?;
+    }
+    Ok(())
+}

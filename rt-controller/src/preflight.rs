@@ -1,0 +1,58 @@
+//! Preflight: before a configuration may drive the machine, its law and
+//! gains are run in the loop against the model at the configured period and
+//! delay; a closed loop that leaves the barrier, the thrust range or the
+//! tracking bound is refused.
+
+use shield_config::Config;
+use shield_control::metrics::Metrics;
+
+use crate::sim::{SimSpec, simulate};
+
+/// Preflight verdict.
+#[derive(Debug, Clone)]
+pub struct Verdict {
+    /// Metrics of the preflight run.
+    pub metrics: Metrics,
+    /// Why the configuration is refused; empty when accepted.
+    pub reasons: Vec<String>,
+    /// The run that was checked.
+    pub spec: SimSpec,
+}
+
+impl Verdict {
+    /// True when the configuration may run.
+    pub fn accepted(&self) -> bool {
+        self.reasons.is_empty()
+    }
+}
+
+/// Run the preflight of `cfg` at its configured period, delay and law.
+pub fn preflight(cfg: &Config) -> Verdict {
+    let spec = SimSpec { duration_s: cfg.simulate.preflight_duration_s, ..SimSpec::from_config(cfg) };
+    let r = simulate(cfg, &spec, |_| {});
+    let m = r.metrics;
+    let mut reasons = Vec::new();
+    if m.time_eta2_outside_s > 0.0 || m.max_abs_eta2_over_kb2 >= 1.0 {
+        reasons.push(format!(
+            "barrier: |eta2| reached {:.3} kb2 (>= 1) for {:.4} s; the sampled law leaves its barrier at period {} s",
+            m.max_abs_eta2_over_kb2, m.time_eta2_outside_s, spec.period_s
+        ));
+    }
+    if m.time_f_u_outside_s > 0.0 {
+        reasons.push(format!(
+            "thrust range: the law demands F_u outside (0, P_max] for {:.4} s (demand from {:.4e} N to {:.4e} N)",
+            m.time_f_u_outside_s, m.f_u_min, m.f_u_max
+        ));
+    }
+    if m.safe_state_entries > 0 {
+        reasons.push(format!("safety: the interlock entered the safe state {} times", m.safe_state_entries));
+    }
+    let bound = cfg.simulate.preflight_max_abs_e1_m;
+    if m.max_abs_e1_after_10s.is_nan() || m.max_abs_e1_after_10s > bound {
+        reasons.push(format!(
+            "tracking: max |e1| after {} s is {:.3e} m, bound simulate.preflight_max_abs_e1_m = {:.1e} m",
+            cfg.simulate.metrics_after_s, m.max_abs_e1_after_10s, bound
+        ));
+    }
+    Verdict { metrics: m, reasons, spec }
+}

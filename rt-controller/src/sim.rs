@@ -1,0 +1,191 @@
+//! Software in the loop: the controller program against the plant model on
+//! simulated time. The law is sampled at the period with a zero-order hold
+//! and N samples of transport delay; the plant is integrated accurately
+//! between ticks. Deterministic: same config, same bits.
+
+use shield_config::Config;
+use shield_control::controller::{Input, Output};
+use shield_control::metrics::{Metrics, MetricsAccumulator, Sample};
+use shield_control::{Controller, LawKind};
+use shield_plant::{ExponentialStep, Integrator, PlantState};
+
+/// What to simulate (overrides of the config's cycle and law).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SimSpec {
+    /// Simulated time [s].
+    pub duration_s: f64,
+    /// Controller period [s].
+    pub period_s: f64,
+    /// Transport delay [samples].
+    pub delay_samples: u32,
+    /// Law to run.
+    pub law: LawKind,
+    /// Interval between recorded rows [s] (rows are never denser than the
+    /// period).
+    pub record_interval_s: f64,
+}
+
+impl SimSpec {
+    /// The config's own cycle, law and default duration.
+    pub fn from_config(cfg: &Config) -> Self {
+        Self {
+            duration_s: cfg.simulate.duration_s,
+            period_s: cfg.cycle.period_s,
+            delay_samples: cfg.cycle.delay_samples,
+            law: cfg.controller.law,
+            record_interval_s: 1e-3,
+        }
+    }
+}
+
+/// One recorded row (the columns of `run.csv`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Row {
+    /// Time [s].
+    pub t: f64,
+    /// Plant state at t.
+    pub plant: PlantState,
+    /// Thrust the plant received over [t, t + h) [N] (after the delay).
+    pub f_applied: f64,
+    /// Controller output at t.
+    pub out: Output,
+}
+
+/// CSV header matching [`Row::write_csv`].
+pub const CSV_HEADER: &str = "t,x1,x2,z,x1d,x2d,f_u,f_u_law,f_u_applied,u,eta1,eta2,eta3,theta1,theta2,theta3,d_hat,sigma0_hat,sigma1_hat,j2_hat,z_used,safe,reason";
+
+impl Row {
+    /// Append the row as CSV (no newline).
+    pub fn write_csv(&self, out: &mut String) {
+        use std::fmt::Write;
+        let o = &self.out;
+        let s = &o.state;
+        let g = &o.signals;
+        let reason = o.fault.map_or("", |f| f.describe());
+        // Writing to a String cannot fail.
+        let _ = write!(
+            out,
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            self.t,
+            self.plant.x1,
+            self.plant.x2,
+            self.plant.z,
+            o.x1d,
+            o.x2d,
+            o.f_u_n,
+            o.f_u_law_n,
+            self.f_applied,
+            g.u,
+            g.eta1,
+            g.eta2,
+            g.eta3,
+            s.theta1,
+            s.theta2,
+            s.theta3,
+            s.d_hat,
+            s.sigma0_hat,
+            s.sigma1_hat,
+            s.j2_hat,
+            o.z_used,
+            u8::from(o.fault.is_some()),
+            reason
+        );
+    }
+}
+
+/// Result of a run: decimated rows and the metrics over every tick.
+#[derive(Debug, Clone)]
+pub struct SimResult {
+    /// At most one row per millisecond (every row at coarser periods).
+    pub rows: Vec<Row>,
+    /// SPEC §6 metrics.
+    pub metrics: Metrics,
+    /// Ticks executed.
+    pub ticks: u64,
+}
+
+/// Run the closed loop. `progress(fraction)` is called now and then.
+pub fn simulate(cfg: &Config, spec: &SimSpec, mut progress: impl FnMut(f64)) -> SimResult {
+    let h = spec.period_s;
+    let n = (spec.duration_s / h).round() as u64;
+    let mut ccfg = cfg.controller;
+    ccfg.law = spec.law;
+    let mut controller = Controller::new(ccfg);
+    let params = cfg.plant.params;
+    let integrator = ExponentialStep { substeps: (h / cfg.simulate.plant_max_substep_s).ceil().max(1.0) as u32 };
+    let mut plant = cfg.plant.initial;
+    let delay = spec.delay_samples as usize;
+    let mut line = vec![ccfg.f_u0_n; delay];
+    let decimate = ((spec.record_interval_s / h).round() as u64).max(1);
+    let mut rows = Vec::with_capacity((n / decimate + 1) as usize);
+    let mut acc = MetricsAccumulator::new(cfg.simulate.metrics_after_s);
+    let p_max = ccfg.interlock.p_max_n;
+    let progress_every = (n / 20).max(1);
+
+    for k in 0..n {
+        let t = k as f64 * h;
+        let out = controller.step(&Input {
+            t,
+            dt: h,
+            x1: plant.x1,
+            x2: plant.x2,
+            z_truth: plant.z,
+            link_fault: None,
+        });
+        let f_applied = if delay == 0 {
+            out.f_u_n
+        } else {
+            let slot = (k as usize) % delay;
+            std::mem::replace(&mut line[slot], out.f_u_n)
+        };
+        acc.push(&Sample {
+            t,
+            dt: h,
+            e1: plant.x1 - out.x1d,
+            e2: plant.x2 - out.x2d,
+            f_u_law: out.f_u_law_n,
+            f_u: out.f_u_n,
+            barrier_ratio: out.barrier_ratio,
+            p_max,
+        });
+        if k % decimate == 0 {
+            rows.push(Row { t, plant, f_applied, out });
+        }
+        integrator.advance(&params, t, &mut plant, f_applied, h);
+        if k % progress_every == 0 {
+            progress(k as f64 / n as f64);
+        }
+    }
+    progress(1.0);
+    SimResult { rows, metrics: acc.finish(controller.interlock().entries()), ticks: n }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn deterministic_bit_for_bit() {
+        let cfg = Config::embedded_default();
+        let spec = SimSpec { duration_s: 2.0, ..SimSpec::from_config(&cfg) };
+        let a = simulate(&cfg, &spec, |_| {});
+        let b = simulate(&cfg, &spec, |_| {});
+        assert_eq!(a.rows.len(), 2000);
+        for (x, y) in a.rows.iter().zip(&b.rows) {
+            assert_eq!(x.plant.x1.to_bits(), y.plant.x1.to_bits());
+            assert_eq!(x.out.f_u_n.to_bits(), y.out.f_u_n.to_bits());
+        }
+    }
+
+    #[test]
+    fn delay_line_applies_commands_n_samples_late() {
+        let cfg = Config::embedded_default();
+        let spec = SimSpec { duration_s: 0.01, delay_samples: 2, ..SimSpec::from_config(&cfg) };
+        let r = simulate(&cfg, &spec, |_| {});
+        assert_eq!(r.rows[0].f_applied, cfg.controller.f_u0_n);
+        assert_eq!(r.rows[1].f_applied, cfg.controller.f_u0_n);
+        for k in 2..r.rows.len() {
+            assert_eq!(r.rows[k].f_applied, r.rows[k - 2].out.f_u_n);
+        }
+    }
+}
