@@ -179,6 +179,26 @@ impl Controller {
         &self.reference
     }
 
+    /// Take over a machine at time t: start the reference from the measured
+    /// (x1, x2) and continue from the thrust `f_u_now_n` the actuator is
+    /// applying, so the first demand equals it (bumpless start).
+    pub fn start_at(&mut self, t: f64, x1: f64, x2: f64, f_u_now_n: f64) {
+        self.reference.start_at(t, x1, x2);
+        self.interlock.set_last_output(f_u_now_n);
+        let f = self.interlock.last_output();
+        match &mut self.law {
+            Law::Backstepping(b) => b.reset_bumpless(f),
+            Law::PiFf(p) => p.reset_bumpless(f),
+        }
+        self.prev = None;
+        self.observer.restart();
+    }
+
+    /// The service is stopping: go to the safe state (latched).
+    pub fn shutdown(&mut self) {
+        self.interlock.engage(Fault::Shutdown);
+    }
+
     /// Operator: hold the thrust (latched until `resume`).
     pub fn hold(&mut self) {
         self.interlock.engage(Fault::OperatorHold);

@@ -26,11 +26,13 @@ pub enum Fault {
     OverrunBudget,
     /// An operator asked to hold.
     OperatorHold,
+    /// The service is stopping (SIGTERM / SIGINT).
+    Shutdown,
 }
 
 impl Fault {
     /// Every fault, for tables and exhaustive tests.
-    pub const ALL: [Fault; 10] = [
+    pub const ALL: [Fault; 11] = [
         Fault::NonFiniteMeasurement,
         Fault::OutOfRangeMeasurement,
         Fault::MeasurementJump,
@@ -41,6 +43,7 @@ impl Fault {
         Fault::NonFiniteLawOutput,
         Fault::OverrunBudget,
         Fault::OperatorHold,
+        Fault::Shutdown,
     ];
 
     /// Short human-readable reason.
@@ -56,6 +59,7 @@ impl Fault {
             Fault::NonFiniteLawOutput => "non-finite law output",
             Fault::OverrunBudget => "deadline overrun budget exceeded",
             Fault::OperatorHold => "operator hold",
+            Fault::Shutdown => "service stopping",
         }
     }
 
@@ -63,7 +67,7 @@ impl Fault {
     /// (or resumed); data faults clear when good data returns.
     pub fn is_latching(self, latch_law_faults: bool) -> bool {
         match self {
-            Fault::OperatorHold => true,
+            Fault::OperatorHold | Fault::Shutdown => true,
             Fault::BarrierEscape | Fault::NonFiniteLawOutput | Fault::OverrunBudget => latch_law_faults,
             _ => false,
         }
@@ -223,6 +227,11 @@ impl Interlock {
     /// Last actuated thrust [N].
     pub fn last_output(&self) -> f64 {
         self.last_out
+    }
+
+    /// Take over from a thrust that is already being actuated [N].
+    pub fn set_last_output(&mut self, f_u_n: f64) {
+        self.last_out = self.clamp(f_u_n);
     }
 
     /// The thrust to actuate: the clamped demand in normal state, the safe

@@ -71,6 +71,22 @@ impl Reference {
         self.tau = self.cfg.retarget_tau_s;
     }
 
+    /// Start the reference at time t from the measured displacement x1 and
+    /// velocity x2, with the configured soft start (a controller that takes
+    /// over a machine that is already advancing starts from where it is).
+    pub fn start_at(&mut self, t: f64, x1: f64, x2: f64) {
+        self.x1_anchor = x1;
+        self.t_anchor = t;
+        self.v = self.cfg.velocity_mps;
+        if self.cfg.soft_start_tau_s > 0.0 {
+            self.v0 = x2;
+            self.tau = self.cfg.soft_start_tau_s;
+        } else {
+            self.v0 = self.v;
+            self.tau = 0.0;
+        }
+    }
+
     /// Restart the reference from the measured state (x1, x2) at time t:
     /// after a fault the machine is not asked to catch up a lost distance.
     pub fn reanchor(&mut self, t: f64, x1: f64, x2: f64) {

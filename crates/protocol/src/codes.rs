@@ -130,6 +130,8 @@ coded_enum! {
         SchemaMismatch = 11 => "schema version mismatch with peer",
         /// Displacement jumped further than physics allows in one period.
         MeasurementJump = 12 => "implausible displacement jump",
+        /// The service is stopping.
+        Shutdown = 13 => "service stopping",
     }
 }
 
