@@ -18,7 +18,11 @@ pub const EXIT_CONFIG: u8 = 2;
 pub const EXIT_RUNTIME: u8 = 1;
 
 #[derive(Debug, Parser)]
-#[command(name = "rt-controller", version, about = "Shield thrust soft-PLC: the 1 kHz controller, its simulator and its preflight")]
+#[command(
+    name = "rt-controller",
+    version,
+    about = "Shield thrust soft-PLC: the 1 kHz controller, its simulator and its preflight"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Command,
@@ -74,6 +78,27 @@ enum Command {
         #[arg(long)]
         duration: Option<f64>,
     },
+    /// The 1 kHz real-time service against the plant (emulator or adapter) over iceoryx2.
+    Run {
+        /// Configuration file (default: the embedded 1 kHz profile).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Stop after this many seconds (default: run until SIGINT/SIGTERM).
+        #[arg(long)]
+        duration: Option<f64>,
+        /// Record every cycle to this CSV file.
+        #[arg(long)]
+        record: Option<PathBuf>,
+        /// Write the run's summary (metrics, cycle statistics, RT rights) to this JSON file.
+        #[arg(long)]
+        summary: Option<PathBuf>,
+        /// Start without the preflight software-in-the-loop check (logged as a warning).
+        #[arg(long)]
+        skip_preflight: bool,
+        /// Test hook: stall the cycle once, AFTER seconds into the run, for FOR seconds.
+        #[arg(long, num_args = 2, value_names = ["AFTER", "FOR"], hide = true)]
+        debug_stall: Option<Vec<f64>>,
+    },
     /// Validate a configuration and run its preflight; exit 2 if refused.
     CheckConfig {
         /// Configuration file.
@@ -103,10 +128,28 @@ pub fn progress_printer(what: &str) -> impl FnMut(f64) + '_ {
     move |f| {
         let pct = (f * 100.0).round() as i64;
         if start.elapsed().as_secs_f64() > 2.0 && pct / 10 != last_pct / 10 {
-            eprintln!("{what}: {pct:3} % ({:.1} s wall)", start.elapsed().as_secs_f64());
+            eprintln!(
+                "{what}: {pct:3} % ({:.1} s wall)",
+                start.elapsed().as_secs_f64()
+            );
             last_pct = pct;
         }
     }
+}
+
+/// tracing to stderr: JSON lines under systemd (journald), readable text in
+/// a terminal; the filter comes from RUST_LOG (default `info`).
+pub fn init_logging() {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    let _ = if std::env::var_os("JOURNAL_STREAM").is_some() {
+        builder.json().with_current_span(false).try_init()
+    } else {
+        builder.try_init()
+    };
 }
 
 /// Entry point of the binary.
@@ -120,7 +163,14 @@ pub fn main() -> ExitCode {
         }
     };
     match cli.cmd {
-        Command::Simulate { config, out, duration, period, delay, law } => {
+        Command::Simulate {
+            config,
+            out,
+            duration,
+            period,
+            delay,
+            law,
+        } => {
             let cfg = match load(config.as_deref()) {
                 Ok(c) => c,
                 Err(code) => return code,
@@ -128,7 +178,9 @@ pub fn main() -> ExitCode {
             let mut spec = SimSpec::from_config(&cfg);
             if let Some(d) = duration {
                 if !(d.is_finite() && d > 0.0) {
-                    return usage_error(&format!("--duration {d}: must be a finite number of seconds > 0"));
+                    return usage_error(&format!(
+                        "--duration {d}: must be a finite number of seconds > 0"
+                    ));
                 }
                 spec.duration_s = d;
             }
@@ -150,7 +202,13 @@ pub fn main() -> ExitCode {
             let started = Instant::now();
             let r = simulate(&cfg, &spec, progress_printer("simulate"));
             let wall = started.elapsed().as_secs_f64();
-            if let Err(e) = write_run(&out, &r, &spec, &cfg.source, cfg.controller.interlock.p_max_n) {
+            if let Err(e) = write_run(
+                &out,
+                &r,
+                &spec,
+                &cfg.source,
+                cfg.controller.interlock.p_max_n,
+            ) {
                 eprintln!("error: {e}");
                 return ExitCode::from(EXIT_RUNTIME);
             }
@@ -172,7 +230,10 @@ pub fn main() -> ExitCode {
                 m.max_abs_eta2_over_kb2,
                 m.safe_state_entries
             );
-            println!("wrote {}/run.csv, summary.json, displacement.png, tracking_error.png, velocity.png, thrust.png", out.display());
+            println!(
+                "wrote {}/run.csv, summary.json, displacement.png, tracking_error.png, velocity.png, thrust.png",
+                out.display()
+            );
             ExitCode::SUCCESS
         }
         Command::Reproduce { out, duration } => match crate::reproduce::reproduce(&out, duration) {
@@ -182,6 +243,56 @@ pub fn main() -> ExitCode {
                 ExitCode::from(EXIT_RUNTIME)
             }
         },
+        Command::Run {
+            config,
+            duration,
+            record,
+            summary,
+            skip_preflight,
+            debug_stall,
+        } => {
+            init_logging();
+            let cfg = match load(config.as_deref()) {
+                Ok(c) => c,
+                Err(code) => return code,
+            };
+            if let Some(d) = duration
+                && !(d.is_finite() && d > 0.0)
+            {
+                return usage_error(&format!(
+                    "--duration {d}: must be a finite number of seconds > 0"
+                ));
+            }
+            if skip_preflight {
+                tracing::warn!(
+                    "preflight skipped (--skip-preflight): the configured law and gains were not checked in the loop"
+                );
+            } else {
+                let v = preflight(&cfg);
+                if !v.accepted() {
+                    for r in &v.reasons {
+                        eprintln!("refused: {}: {r}", cfg.source);
+                    }
+                    return ExitCode::from(EXIT_CONFIG);
+                }
+                tracing::info!(
+                    "preflight passed: {} s at period {} s, delay {}: max |eta2|/kb2 {:.3}, max |e1| after {} s {:.3e} m",
+                    v.spec.duration_s,
+                    v.spec.period_s,
+                    v.spec.delay_samples,
+                    v.metrics.max_abs_eta2_over_kb2,
+                    cfg.simulate.metrics_after_s,
+                    v.metrics.max_abs_e1_after_10s
+                );
+            }
+            let opts = crate::run::RunOptions {
+                duration_s: duration,
+                record,
+                summary,
+                debug_stall: debug_stall.and_then(|v| (v.len() == 2).then(|| (v[0], v[1]))),
+            };
+            ExitCode::from(crate::run::run(&cfg, &opts))
+        }
         Command::CheckConfig { file } => {
             let cfg = match load(Some(&file)) {
                 Ok(c) => c,
@@ -206,7 +317,11 @@ pub fn check_config(cfg: &Config) -> ExitCode {
     );
     println!(
         "  max |eta2|/kb2 = {:.3}, law demand F_u in [{:.4e}, {:.4e}] N, max |e1| after {} s = {:.3e} m",
-        m.max_abs_eta2_over_kb2, m.f_u_min, m.f_u_max, cfg.simulate.metrics_after_s, m.max_abs_e1_after_10s
+        m.max_abs_eta2_over_kb2,
+        m.f_u_min,
+        m.f_u_max,
+        cfg.simulate.metrics_after_s,
+        m.max_abs_e1_after_10s
     );
     if v.accepted() {
         println!("accepted");

@@ -7,4 +7,5 @@ pub mod output;
 pub mod plot;
 pub mod preflight;
 pub mod reproduce;
+pub mod run;
 pub mod sim;

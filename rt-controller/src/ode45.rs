@@ -43,7 +43,11 @@ struct ClosedLoop {
 impl ClosedLoop {
     fn unpack(y: &Y) -> (PlantState, BacksteppingState) {
         (
-            PlantState { x1: y[0], x2: y[1], z: y[2] },
+            PlantState {
+                x1: y[0],
+                x2: y[1],
+                z: y[2],
+            },
             BacksteppingState {
                 theta1: y[3],
                 theta2: y[4],
@@ -67,7 +71,18 @@ impl ClosedLoop {
         let f_u = sig.f_u;
         let d = self.cfg.plant.params.derivative(t, &p, f_u);
         (
-            [d.x1, d.x2, d.z, r.theta1, r.theta2, r.theta3, r.d_hat, r.sigma0_hat, r.sigma1_hat, r.j2_hat],
+            [
+                d.x1,
+                d.x2,
+                d.z,
+                r.theta1,
+                r.theta2,
+                r.theta3,
+                r.d_hat,
+                r.sigma0_hat,
+                r.sigma1_hat,
+                r.j2_hat,
+            ],
             f_u,
         )
     }
@@ -80,9 +95,30 @@ const A: [[f64; 6]; 7] = [
     [1.0 / 5.0, 0.0, 0.0, 0.0, 0.0, 0.0],
     [3.0 / 40.0, 9.0 / 40.0, 0.0, 0.0, 0.0, 0.0],
     [44.0 / 45.0, -56.0 / 15.0, 32.0 / 9.0, 0.0, 0.0, 0.0],
-    [19372.0 / 6561.0, -25360.0 / 2187.0, 64448.0 / 6561.0, -212.0 / 729.0, 0.0, 0.0],
-    [9017.0 / 3168.0, -355.0 / 33.0, 46732.0 / 5247.0, 49.0 / 176.0, -5103.0 / 18656.0, 0.0],
-    [35.0 / 384.0, 0.0, 500.0 / 1113.0, 125.0 / 192.0, -2187.0 / 6784.0, 11.0 / 84.0],
+    [
+        19372.0 / 6561.0,
+        -25360.0 / 2187.0,
+        64448.0 / 6561.0,
+        -212.0 / 729.0,
+        0.0,
+        0.0,
+    ],
+    [
+        9017.0 / 3168.0,
+        -355.0 / 33.0,
+        46732.0 / 5247.0,
+        49.0 / 176.0,
+        -5103.0 / 18656.0,
+        0.0,
+    ],
+    [
+        35.0 / 384.0,
+        0.0,
+        500.0 / 1113.0,
+        125.0 / 192.0,
+        -2187.0 / 6784.0,
+        11.0 / 84.0,
+    ],
 ];
 // Error coefficients: 5th-order weights minus 4th-order weights.
 const E: [f64; 7] = [
@@ -110,8 +146,15 @@ pub fn solve_unfiltered(cfg: &Config, t_end: f64, tol: Tolerances) -> Ode45Run {
     let threshold = tol.atol / tol.rtol;
     let (mut f0, mut fu) = sys.rhs(t, &y);
     // ode45's initial step: h = rtol^(1/5) / max(|f|/max(|y|, threshold)) / 0.8
-    let rh = (0..N).map(|i| f0[i].abs() / y[i].abs().max(threshold)).fold(0.0, f64::max) / (0.8 * tol.rtol.powf(0.2));
-    let mut h = if rh > 0.0 { (1.0 / rh).min(t_end) } else { t_end / 10.0 };
+    let rh = (0..N)
+        .map(|i| f0[i].abs() / y[i].abs().max(threshold))
+        .fold(0.0, f64::max)
+        / (0.8 * tol.rtol.powf(0.2));
+    let mut h = if rh > 0.0 {
+        (1.0 / rh).min(t_end)
+    } else {
+        t_end / 10.0
+    };
     let hmin = 16.0 * f64::EPSILON;
     let mut run = Ode45Run::default();
     run.thrust.push((t, fu));
@@ -150,11 +193,19 @@ pub fn solve_unfiltered(cfg: &Config, t_end: f64, tol: Tolerances) -> Ode45Run {
             run.accepted += 1;
             run.thrust.push((t, fu));
             run.velocity.push((t, y[1]));
-            let fac = if err > 0.0 { 0.8 * (tol.rtol / err).powf(0.2) } else { 5.0 };
+            let fac = if err > 0.0 {
+                0.8 * (tol.rtol / err).powf(0.2)
+            } else {
+                5.0
+            };
             h *= fac.clamp(0.1, 5.0);
         } else {
             run.rejected += 1;
-            let fac = if err.is_finite() { 0.8 * (tol.rtol / err).powf(0.2) } else { 0.1 };
+            let fac = if err.is_finite() {
+                0.8 * (tol.rtol / err).powf(0.2)
+            } else {
+                0.1
+            };
             h *= fac.clamp(0.1, 0.9);
             if h <= hmin {
                 break;

@@ -50,18 +50,36 @@ pub fn write_csv(path: &Path, rows: &[Row]) -> std::io::Result<()> {
 }
 
 /// Write `run.csv`, `summary.json` and the PNG figures into `dir`.
-pub fn write_run(dir: &Path, r: &SimResult, spec: &SimSpec, config_source: &str, p_max: f64) -> Result<(), String> {
+pub fn write_run(
+    dir: &Path,
+    r: &SimResult,
+    spec: &SimSpec,
+    config_source: &str,
+    p_max: f64,
+) -> Result<(), String> {
     fs::create_dir_all(dir).map_err(|e| format!("{}: cannot create: {e}", dir.display()))?;
-    write_csv(&dir.join("run.csv"), &r.rows).map_err(|e| format!("{}: {e}", dir.join("run.csv").display()))?;
-    let summary = serde_json::to_string_pretty(&summary_json(r, spec, config_source)).map_err(|e| e.to_string())?;
-    fs::write(dir.join("summary.json"), summary + "\n").map_err(|e| format!("{}: {e}", dir.join("summary.json").display()))?;
-    write_figures(dir, &r.rows, &format!("{} at {} s period", spec.law.name(), spec.period_s), p_max)
+    write_csv(&dir.join("run.csv"), &r.rows)
+        .map_err(|e| format!("{}: {e}", dir.join("run.csv").display()))?;
+    let summary = serde_json::to_string_pretty(&summary_json(r, spec, config_source))
+        .map_err(|e| e.to_string())?;
+    fs::write(dir.join("summary.json"), summary + "\n")
+        .map_err(|e| format!("{}: {e}", dir.join("summary.json").display()))?;
+    write_figures(
+        dir,
+        &r.rows,
+        &format!("{} at {} s period", spec.law.name(), spec.period_s),
+        p_max,
+    )
 }
 
 /// Displacement, tracking error, velocity and thrust figures.
 pub fn write_figures(dir: &Path, rows: &[Row], what: &str, p_max: f64) -> Result<(), String> {
     let pts = |f: &dyn Fn(&Row) -> f64| rows.iter().map(|r| (r.t, f(r))).collect::<Vec<_>>();
-    let line = |label: &str, color, points| Series { label: label.to_string(), color, points };
+    let line = |label: &str, color, points| Series {
+        label: label.to_string(),
+        color,
+        points,
+    };
     let charts = [
         (
             "displacement.png",
@@ -109,7 +127,11 @@ pub fn write_figures(dir: &Path, rows: &[Row], what: &str, p_max: f64) -> Result
                 x_label: "t [s]",
                 y_label: "F_u [N]",
                 series: vec![
-                    line("F_u law demand", colors::SECONDARY, pts(&|r| r.out.f_u_law_n)),
+                    line(
+                        "F_u law demand",
+                        colors::SECONDARY,
+                        pts(&|r| r.out.f_u_law_n),
+                    ),
                     line("F_u actuated", colors::ACTUAL, pts(&|r| r.out.f_u_n)),
                 ],
                 band: Some((0.0, p_max, "allowed (0, P_max]")),

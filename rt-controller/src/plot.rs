@@ -52,7 +52,12 @@ pub mod colors {
 }
 
 fn fit(series: &[Series]) -> (f64, f64, f64, f64) {
-    let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+    let (mut x0, mut x1, mut y0, mut y1) = (
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    );
     for s in series {
         for &(x, y) in &s.points {
             if x.is_finite() && y.is_finite() {
@@ -69,7 +74,9 @@ fn fit(series: &[Series]) -> (f64, f64, f64, f64) {
     if x1 <= x0 {
         x1 = x0 + 1.0;
     }
-    let pad = ((y1 - y0) * 0.05).max(y1.abs().max(y0.abs()) * 1e-9).max(1e-300);
+    let pad = ((y1 - y0) * 0.05)
+        .max(y1.abs().max(y0.abs()) * 1e-9)
+        .max(1e-300);
     (x0, x1, y0 - pad, y1 + pad)
 }
 
@@ -106,18 +113,27 @@ pub fn render(path: &Path, chart: &Chart<'_>) -> Result<(), String> {
         .draw()
         .map_err(|e| e.to_string())?;
     if let Some((lo, hi, label)) = chart.band {
-        c.draw_series(std::iter::once(Rectangle::new([(x0, lo), (x1, hi)], colors::BAND.mix(0.25).filled())))
-            .map_err(|e| e.to_string())?
-            .label(label)
-            .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 20, y + 5)], colors::BAND.filled()));
+        c.draw_series(std::iter::once(Rectangle::new(
+            [(x0, lo), (x1, hi)],
+            colors::BAND.mix(0.25).filled(),
+        )))
+        .map_err(|e| e.to_string())?
+        .label(label)
+        .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 20, y + 5)], colors::BAND.filled()));
     }
     for s in &chart.series {
         let color = s.color;
-        let pts = s.points.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite());
+        let pts = s
+            .points
+            .iter()
+            .copied()
+            .filter(|(x, y)| x.is_finite() && y.is_finite());
         c.draw_series(LineSeries::new(pts, color.stroke_width(2)))
             .map_err(|e| e.to_string())?
             .label(s.label.as_str())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(3)));
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(3))
+            });
     }
     c.configure_series_labels()
         .background_style(WHITE.mix(0.85))

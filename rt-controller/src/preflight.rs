@@ -28,7 +28,10 @@ impl Verdict {
 
 /// Run the preflight of `cfg` at its configured period, delay and law.
 pub fn preflight(cfg: &Config) -> Verdict {
-    let spec = SimSpec { duration_s: cfg.simulate.preflight_duration_s, ..SimSpec::from_config(cfg) };
+    let spec = SimSpec {
+        duration_s: cfg.simulate.preflight_duration_s,
+        ..SimSpec::from_config(cfg)
+    };
     let r = simulate(cfg, &spec, |_| {});
     let m = r.metrics;
     let mut reasons = Vec::new();
@@ -45,7 +48,10 @@ pub fn preflight(cfg: &Config) -> Verdict {
         ));
     }
     if m.safe_state_entries > 0 {
-        reasons.push(format!("safety: the interlock entered the safe state {} times", m.safe_state_entries));
+        reasons.push(format!(
+            "safety: the interlock entered the safe state {} times",
+            m.safe_state_entries
+        ));
     }
     let bound = cfg.simulate.preflight_max_abs_e1_m;
     if m.max_abs_e1_after_10s.is_nan() || m.max_abs_e1_after_10s > bound {
@@ -54,5 +60,9 @@ pub fn preflight(cfg: &Config) -> Verdict {
             cfg.simulate.metrics_after_s, m.max_abs_e1_after_10s, bound
         ));
     }
-    Verdict { metrics: m, reasons, spec }
+    Verdict {
+        metrics: m,
+        reasons,
+        spec,
+    }
 }

@@ -35,7 +35,13 @@ fn default_cfg() -> Config {
 }
 
 fn spec(cfg: &Config, duration_s: f64, period_s: f64, delay: u32, law: LawKind) -> SimSpec {
-    SimSpec { duration_s, period_s, delay_samples: delay, law, ..SimSpec::from_config(cfg) }
+    SimSpec {
+        duration_s,
+        period_s,
+        delay_samples: delay,
+        law,
+        ..SimSpec::from_config(cfg)
+    }
 }
 
 fn fmt(v: f64) -> String {
@@ -97,13 +103,19 @@ pub fn reproduce(out: &Path, duration: Option<f64>) -> Result<(), String> {
             id: "paper-start-1us",
             what: "the first 20 ms of the same case at a 1 us period: the start transient converged",
             cfg: p.clone(),
-            spec: SimSpec { record_interval_s: 1e-5, ..spec(&p, 0.02, 1e-6, 0, LawKind::Backstepping) },
+            spec: SimSpec {
+                record_interval_s: 1e-5,
+                ..spec(&p, 0.02, 1e-6, 0, LawKind::Backstepping)
+            },
         },
         Case {
             id: "paper-unfiltered-1us",
             what: "Fig. 8: the law without its input filter, solved accurately (1 us period)",
             cfg: p.clone(),
-            spec: SimSpec { record_interval_s: 1e-4, ..spec(&p, long(2.0), 1e-6, 0, LawKind::BacksteppingUnfiltered) },
+            spec: SimSpec {
+                record_interval_s: 1e-4,
+                ..spec(&p, long(2.0), 1e-6, 0, LawKind::BacksteppingUnfiltered)
+            },
         },
         Case {
             id: "paper-printed-gains-1khz",
@@ -141,10 +153,25 @@ pub fn reproduce(out: &Path, duration: Option<f64>) -> Result<(), String> {
         let r = simulate(&c.cfg, &c.spec, progress_printer(c.id));
         let dir = out.join(c.id);
         fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-        write_json(&dir.join("summary.json"), &summary_json(&r, &c.spec, &c.cfg.source))?;
-        write_figures(&dir, &r.rows, &format!("{} ({} at {} s)", c.id, c.spec.law.name(), c.spec.period_s), c.cfg.controller.interlock.p_max_n)?;
+        write_json(
+            &dir.join("summary.json"),
+            &summary_json(&r, &c.spec, &c.cfg.source),
+        )?;
+        write_figures(
+            &dir,
+            &r.rows,
+            &format!("{} ({} at {} s)", c.id, c.spec.law.name(), c.spec.period_s),
+            c.cfg.controller.interlock.p_max_n,
+        )?;
         md.push_str(&table_row(c.id, &c.spec, &r));
-        let _ = writeln!(notes, "- **{}**: {} ({:.1} s wall). Figures: `{}/`.", c.id, c.what, started.elapsed().as_secs_f64(), c.id);
+        let _ = writeln!(
+            notes,
+            "- **{}**: {} ({:.1} s wall). Figures: `{}/`.",
+            c.id,
+            c.what,
+            started.elapsed().as_secs_f64(),
+            c.id
+        );
         eprintln!("reproduce: {} done", c.id);
     }
     md.push('\n');
@@ -163,13 +190,31 @@ pub fn reproduce(out: &Path, duration: Option<f64>) -> Result<(), String> {
 
 fn ode45_case(out: &Path, p: &Config, t_end: f64) -> Result<String, String> {
     let started = Instant::now();
-    let loose = solve_unfiltered(p, t_end, Tolerances { rtol: 1e-3, atol: 1e-6 });
+    let loose = solve_unfiltered(
+        p,
+        t_end,
+        Tolerances {
+            rtol: 1e-3,
+            atol: 1e-6,
+        },
+    );
     let tight_end = t_end.min(5.0);
-    let tight = solve_unfiltered(p, tight_end, Tolerances { rtol: 1e-9, atol: 1e-12 });
+    let tight = solve_unfiltered(
+        p,
+        tight_end,
+        Tolerances {
+            rtol: 1e-9,
+            atol: 1e-12,
+        },
+    );
     // Over the same window [1 s, tight_end]: range, and total variation per
     // second (chatter shows as variation far above the slow drift).
     let window = |run: &[(f64, f64)]| {
-        let pts: Vec<f64> = run.iter().filter(|(t, _)| *t >= 1.0 && *t <= tight_end).map(|&(_, f)| f).collect();
+        let pts: Vec<f64> = run
+            .iter()
+            .filter(|(t, _)| *t >= 1.0 && *t <= tight_end)
+            .map(|&(_, f)| f)
+            .collect();
         let lo = pts.iter().copied().fold(f64::INFINITY, f64::min);
         let hi = pts.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         let tv: f64 = pts.windows(2).map(|w| (w[1] - w[0]).abs()).sum();
@@ -187,8 +232,16 @@ fn ode45_case(out: &Path, p: &Config, t_end: f64) -> Result<String, String> {
             x_label: "t [s]",
             y_label: "F_u [N]",
             series: vec![
-                Series { label: "ode45 rtol 1e-3, atol 1e-6".into(), color: colors::REFERENCE, points: loose.thrust.clone() },
-                Series { label: "rtol 1e-9, atol 1e-12".into(), color: colors::ACTUAL, points: tight.thrust.clone() },
+                Series {
+                    label: "ode45 rtol 1e-3, atol 1e-6".into(),
+                    color: colors::REFERENCE,
+                    points: loose.thrust.clone(),
+                },
+                Series {
+                    label: "rtol 1e-9, atol 1e-12".into(),
+                    color: colors::ACTUAL,
+                    points: tight.thrust.clone(),
+                },
             ],
             band: Some((0.0, pmax, "allowed (0, P_max]")),
             y_range: Some((0.9e7, 1.6e7)),
@@ -223,12 +276,20 @@ fn friction_source_table(p: &Config, t: f64) -> String {
     let mut s = String::from(
         "\n## Friction state z: truth, observer or zero\n\nz is not measurable; the product runs the law on a model-copy observer. The paper's case at 20 us with each source:\n\n| z source | max abs e1 after 10 s [m] | F_u final [N] | max abs eta2/kb2 |\n|---|---|---|---|\n",
     );
-    for (name, src) in [("truth (emulator)", FrictionSource::Truth), ("observer", FrictionSource::Observer), ("zero", FrictionSource::Zero)] {
+    for (name, src) in [
+        ("truth (emulator)", FrictionSource::Truth),
+        ("observer", FrictionSource::Observer),
+        ("zero", FrictionSource::Zero),
+    ] {
         let mut cfg = p.clone();
         cfg.controller.friction = src;
         let r = simulate(&cfg, &spec(&cfg, t, 2e-5, 0, LawKind::Backstepping), |_| {});
         let m = r.metrics;
-        let _ = writeln!(s, "| {name} | {:.6e} | {:.9e} | {:.6} |", m.max_abs_e1_after_10s, m.f_u_final, m.max_abs_eta2_over_kb2);
+        let _ = writeln!(
+            s,
+            "| {name} | {:.6e} | {:.9e} | {:.6} |",
+            m.max_abs_e1_after_10s, m.f_u_final, m.max_abs_eta2_over_kb2
+        );
     }
     s
 }

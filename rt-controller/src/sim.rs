@@ -112,7 +112,9 @@ pub fn simulate(cfg: &Config, spec: &SimSpec, mut progress: impl FnMut(f64)) -> 
     ccfg.law = spec.law;
     let mut controller = Controller::new(ccfg);
     let params = cfg.plant.params;
-    let integrator = ExponentialStep { substeps: (h / cfg.simulate.plant_max_substep_s).ceil().max(1.0) as u32 };
+    let integrator = ExponentialStep {
+        substeps: (h / cfg.simulate.plant_max_substep_s).ceil().max(1.0) as u32,
+    };
     let mut plant = cfg.plant.initial;
     let delay = spec.delay_samples as usize;
     let mut line = vec![ccfg.f_u0_n; delay];
@@ -149,7 +151,12 @@ pub fn simulate(cfg: &Config, spec: &SimSpec, mut progress: impl FnMut(f64)) -> 
             p_max,
         });
         if k % decimate == 0 {
-            rows.push(Row { t, plant, f_applied, out });
+            rows.push(Row {
+                t,
+                plant,
+                f_applied,
+                out,
+            });
         }
         integrator.advance(&params, t, &mut plant, f_applied, h);
         if k % progress_every == 0 {
@@ -157,7 +164,11 @@ pub fn simulate(cfg: &Config, spec: &SimSpec, mut progress: impl FnMut(f64)) -> 
         }
     }
     progress(1.0);
-    SimResult { rows, metrics: acc.finish(controller.interlock().entries()), ticks: n }
+    SimResult {
+        rows,
+        metrics: acc.finish(controller.interlock().entries()),
+        ticks: n,
+    }
 }
 
 #[cfg(test)]
@@ -167,7 +178,10 @@ mod tests {
     #[test]
     fn deterministic_bit_for_bit() {
         let cfg = Config::embedded_default();
-        let spec = SimSpec { duration_s: 2.0, ..SimSpec::from_config(&cfg) };
+        let spec = SimSpec {
+            duration_s: 2.0,
+            ..SimSpec::from_config(&cfg)
+        };
         let a = simulate(&cfg, &spec, |_| {});
         let b = simulate(&cfg, &spec, |_| {});
         assert_eq!(a.rows.len(), 2000);
@@ -180,7 +194,11 @@ mod tests {
     #[test]
     fn delay_line_applies_commands_n_samples_late() {
         let cfg = Config::embedded_default();
-        let spec = SimSpec { duration_s: 0.01, delay_samples: 2, ..SimSpec::from_config(&cfg) };
+        let spec = SimSpec {
+            duration_s: 0.01,
+            delay_samples: 2,
+            ..SimSpec::from_config(&cfg)
+        };
         let r = simulate(&cfg, &spec, |_| {});
         assert_eq!(r.rows[0].f_applied, cfg.controller.f_u0_n);
         assert_eq!(r.rows[1].f_applied, cfg.controller.f_u0_n);

@@ -9,7 +9,10 @@ use std::path::Path;
 
 use shield_control::interlock::{InterlockConfig, SafeAction, ValidationLimits};
 use shield_control::rbf::RbfLayout;
-use shield_control::{BacksteppingGains, ControllerConfig, FrictionSource, LawKind, NominalModel, PiFfGains, ReferenceConfig};
+use shield_control::{
+    BacksteppingGains, ControllerConfig, FrictionSource, LawKind, NominalModel, PiFfGains,
+    ReferenceConfig,
+};
 use shield_plant::{PlantParams, PlantState};
 
 /// The stack's embedded default profile (the 1 kHz service profile).
@@ -197,7 +200,10 @@ impl Config {
     /// Load and validate a file.
     pub fn load(path: &Path) -> Result<Config, ConfigError> {
         let file = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Read { file: file.clone(), reason: e.to_string() })?;
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Read {
+            file: file.clone(),
+            reason: e.to_string(),
+        })?;
         Self::parse(&text, &file)
     }
 
@@ -246,22 +252,39 @@ struct Validator<'a> {
 
 impl Validator<'_> {
     fn err(&self, key: &str, value: impl fmt::Display, allowed: &str) -> ConfigError {
-        ConfigError::Invalid { file: self.file.to_string(), key: key.to_string(), value: value.to_string(), allowed: allowed.to_string() }
+        ConfigError::Invalid {
+            file: self.file.to_string(),
+            key: key.to_string(),
+            value: value.to_string(),
+            allowed: allowed.to_string(),
+        }
     }
 
     /// Finite and strictly positive.
     fn pos(&self, key: &str, v: f64) -> Result<f64, ConfigError> {
-        if v.is_finite() && v > 0.0 { Ok(v) } else { Err(self.err(key, v, "must be finite and > 0")) }
+        if v.is_finite() && v > 0.0 {
+            Ok(v)
+        } else {
+            Err(self.err(key, v, "must be finite and > 0"))
+        }
     }
 
     /// Finite and >= 0.
     fn nonneg(&self, key: &str, v: f64) -> Result<f64, ConfigError> {
-        if v.is_finite() && v >= 0.0 { Ok(v) } else { Err(self.err(key, v, "must be finite and >= 0")) }
+        if v.is_finite() && v >= 0.0 {
+            Ok(v)
+        } else {
+            Err(self.err(key, v, "must be finite and >= 0"))
+        }
     }
 
     /// Finite.
     fn finite(&self, key: &str, v: f64) -> Result<f64, ConfigError> {
-        if v.is_finite() { Ok(v) } else { Err(self.err(key, v, "must be finite")) }
+        if v.is_finite() {
+            Ok(v)
+        } else {
+            Err(self.err(key, v, "must be finite"))
+        }
     }
 
     /// Finite and in [lo, hi].
@@ -275,7 +298,11 @@ impl Validator<'_> {
 
     /// Integer in [lo, hi].
     fn int(&self, key: &str, v: i64, lo: i64, hi: i64) -> Result<i64, ConfigError> {
-        if (lo..=hi).contains(&v) { Ok(v) } else { Err(self.err(key, v, &format!("must be an integer in [{lo}, {hi}]"))) }
+        if (lo..=hi).contains(&v) {
+            Ok(v)
+        } else {
+            Err(self.err(key, v, &format!("must be an integer in [{lo}, {hi}]")))
+        }
     }
 
     fn build(&self, r: raw::RawConfig) -> Result<Config, ConfigError> {
@@ -290,10 +317,15 @@ impl Validator<'_> {
             earth_pressure_n: self.nonneg("plant.earth_pressure_n", p.earth_pressure_n)?,
             mass_base_kg: self.pos("plant.mass_base_kg", p.mass_base_kg)?,
             mass_amplitude_kg: self.nonneg("plant.mass_amplitude_kg", p.mass_amplitude_kg)?,
-            mass_omega_rad_per_s: self.nonneg("plant.mass_omega_rad_per_s", p.mass_omega_rad_per_s)?,
+            mass_omega_rad_per_s: self
+                .nonneg("plant.mass_omega_rad_per_s", p.mass_omega_rad_per_s)?,
         };
         if params.fs_n < params.fc_n {
-            return Err(self.err("plant.fs_n", params.fs_n, &format!("must be >= plant.fc_n = {}", params.fc_n)));
+            return Err(self.err(
+                "plant.fs_n",
+                params.fs_n,
+                &format!("must be >= plant.fc_n = {}", params.fc_n),
+            ));
         }
         let initial = PlantState {
             x1: self.finite("plant.x1_0_m", p.x1_0_m)?,
@@ -305,7 +337,11 @@ impl Validator<'_> {
         let p_max = self.pos("actuator.p_max_n", a.p_max_n)?;
         let f_min = self.pos("actuator.f_min_n", a.f_min_n)?;
         if f_min >= p_max {
-            return Err(self.err("actuator.f_min_n", f_min, &format!("must be in (0, actuator.p_max_n = {p_max})")));
+            return Err(self.err(
+                "actuator.f_min_n",
+                f_min,
+                &format!("must be in (0, actuator.p_max_n = {p_max})"),
+            ));
         }
         let f_u0 = self.range("actuator.f_u0_n", a.f_u0_n, f_min, p_max)?;
 
@@ -343,7 +379,11 @@ impl Validator<'_> {
             "backstepping-unfiltered" => LawKind::BacksteppingUnfiltered,
             "pi-ff" => LawKind::PiFf,
             other => {
-                return Err(self.err("law.kind", format!("\"{other}\""), "must be one of \"backstepping\", \"backstepping-unfiltered\", \"pi-ff\""));
+                return Err(self.err(
+                    "law.kind",
+                    format!("\"{other}\""),
+                    "must be one of \"backstepping\", \"backstepping-unfiltered\", \"pi-ff\"",
+                ));
             }
         };
         let friction = match r.law.friction_state.as_str() {
@@ -351,23 +391,31 @@ impl Validator<'_> {
             "truth" => FrictionSource::Truth,
             "zero" => FrictionSource::Zero,
             other => {
-                return Err(self.err("law.friction_state", format!("\"{other}\""), "must be one of \"observer\", \"truth\", \"zero\""));
+                return Err(self.err(
+                    "law.friction_state",
+                    format!("\"{other}\""),
+                    "must be one of \"observer\", \"truth\", \"zero\"",
+                ));
             }
         };
         let b = &r.law.backstepping;
-        let rates: [f64; 7] = b
-            .r
-            .as_slice()
-            .try_into()
-            .map_err(|_| self.err("law.backstepping.r", format!("{:?}", b.r), "must be an array of 7 adaptation rates r1..r7"))?;
+        let rates: [f64; 7] = b.r.as_slice().try_into().map_err(|_| {
+            self.err(
+                "law.backstepping.r",
+                format!("{:?}", b.r),
+                "must be an array of 7 adaptation rates r1..r7",
+            )
+        })?;
         for (i, &ri) in rates.iter().enumerate() {
             self.pos(&format!("law.backstepping.r[{i}]"), ri)?;
         }
-        let centres: [f64; 7] = b
-            .rbf_centres
-            .as_slice()
-            .try_into()
-            .map_err(|_| self.err("law.backstepping.rbf_centres", format!("{:?}", b.rbf_centres), "must be an array of 7 centres"))?;
+        let centres: [f64; 7] = b.rbf_centres.as_slice().try_into().map_err(|_| {
+            self.err(
+                "law.backstepping.rbf_centres",
+                format!("{:?}", b.rbf_centres),
+                "must be an array of 7 centres",
+            )
+        })?;
         for (i, &ci) in centres.iter().enumerate() {
             self.finite(&format!("law.backstepping.rbf_centres[{i}]"), ci)?;
         }
@@ -383,7 +431,10 @@ impl Validator<'_> {
             r: rates,
             leakage: self.pos("law.backstepping.leakage", b.leakage)?,
             md_kg_per_s: self.nonneg("law.backstepping.md_kg_per_s", b.md_kg_per_s)?,
-            rbf: RbfLayout { centres, width: self.pos("law.backstepping.rbf_width", b.rbf_width)? },
+            rbf: RbfLayout {
+                centres,
+                width: self.pos("law.backstepping.rbf_width", b.rbf_width)?,
+            },
             anti_windup: b.anti_windup,
         };
         let pi = PiFfGains {
@@ -403,19 +454,34 @@ impl Validator<'_> {
                 target_n: self.range("safety.ramp_target_n", s.ramp_target_n, f_min, p_max)?,
                 rate_n_per_s: self.pos("safety.ramp_rate_n_per_s", s.ramp_rate_n_per_s)?,
             },
-            other => return Err(self.err("safety.action", format!("\"{other}\""), "must be \"hold\" or \"ramp\"")),
+            other => {
+                return Err(self.err(
+                    "safety.action",
+                    format!("\"{other}\""),
+                    "must be \"hold\" or \"ramp\"",
+                ));
+            }
         };
         let interlock = InterlockConfig {
             f_min_n: f_min,
             p_max_n: p_max,
             action,
-            recovery_samples: self.int("safety.recovery_samples", s.recovery_samples, 1, 1_000_000)? as u32,
+            recovery_samples: self.int(
+                "safety.recovery_samples",
+                s.recovery_samples,
+                1,
+                1_000_000,
+            )? as u32,
             latch_law_faults: s.latch_law_faults,
         };
         let x1_min = self.finite("safety.x1_min_m", s.x1_min_m)?;
         let x1_max = self.finite("safety.x1_max_m", s.x1_max_m)?;
         if x1_max <= x1_min {
-            return Err(self.err("safety.x1_max_m", x1_max, &format!("must be > safety.x1_min_m = {x1_min}")));
+            return Err(self.err(
+                "safety.x1_max_m",
+                x1_max,
+                &format!("must be > safety.x1_min_m = {x1_min}"),
+            ));
         }
         let limits = ValidationLimits {
             x1_min_m: x1_min,
@@ -441,44 +507,87 @@ impl Validator<'_> {
         let sm = &r.simulate;
         let simulate = SimulateConfig {
             duration_s: self.pos("simulate.duration_s", sm.duration_s)?,
-            plant_max_substep_s: self.range("simulate.plant_max_substep_s", sm.plant_max_substep_s, 1e-7, 1e-3)?,
+            plant_max_substep_s: self.range(
+                "simulate.plant_max_substep_s",
+                sm.plant_max_substep_s,
+                1e-7,
+                1e-3,
+            )?,
             metrics_after_s: self.nonneg("simulate.metrics_after_s", sm.metrics_after_s)?,
-            preflight_duration_s: self.pos("simulate.preflight_duration_s", sm.preflight_duration_s)?,
-            preflight_max_abs_e1_m: self.pos("simulate.preflight_max_abs_e1_m", sm.preflight_max_abs_e1_m)?,
+            preflight_duration_s: self
+                .pos("simulate.preflight_duration_s", sm.preflight_duration_s)?,
+            preflight_max_abs_e1_m: self
+                .pos("simulate.preflight_max_abs_e1_m", sm.preflight_max_abs_e1_m)?,
         };
 
         if simulate.preflight_duration_s <= simulate.metrics_after_s {
             return Err(self.err(
                 "simulate.preflight_duration_s",
                 simulate.preflight_duration_s,
-                &format!("must be > simulate.metrics_after_s = {}", simulate.metrics_after_s),
+                &format!(
+                    "must be > simulate.metrics_after_s = {}",
+                    simulate.metrics_after_s
+                ),
             ));
         }
 
         let rt = &r.rt;
         let rt = RtConfig {
             cpu: (rt.cpu >= 0).then_some(self.int("rt.cpu", rt.cpu, -1, 1023)? as usize),
-            fifo_priority: (rt.fifo_priority > 0).then_some(self.int("rt.fifo_priority", rt.fifo_priority, 0, 99)? as i32),
+            fifo_priority: (rt.fifo_priority > 0).then_some(self.int(
+                "rt.fifo_priority",
+                rt.fifo_priority,
+                0,
+                99,
+            )? as i32),
             lock_memory: rt.lock_memory,
             hold_cpu_dma_latency: rt.hold_cpu_dma_latency,
-            timer_slack_ns: (rt.timer_slack_ns > 0).then_some(self.int("rt.timer_slack_ns", rt.timer_slack_ns, 0, 1_000_000_000)? as u64),
-            prefault_stack_bytes: self.int("rt.prefault_stack_bytes", rt.prefault_stack_bytes, 0, 64 << 20)? as usize,
+            timer_slack_ns: (rt.timer_slack_ns > 0).then_some(self.int(
+                "rt.timer_slack_ns",
+                rt.timer_slack_ns,
+                0,
+                1_000_000_000,
+            )? as u64),
+            prefault_stack_bytes: self.int(
+                "rt.prefault_stack_bytes",
+                rt.prefault_stack_bytes,
+                0,
+                64 << 20,
+            )? as usize,
         };
         let w = &r.watchdog;
         let watchdog = WatchdogConfig {
             stale_periods: self.int("watchdog.stale_periods", w.stale_periods, 1, 100_000)? as u32,
-            gap_storm_gaps: self.int("watchdog.gap_storm_gaps", w.gap_storm_gaps, 1, 100_000)? as u32,
-            gap_storm_window_periods: self.int("watchdog.gap_storm_window_periods", w.gap_storm_window_periods, 1, 1_000_000)? as u32,
+            gap_storm_gaps: self.int("watchdog.gap_storm_gaps", w.gap_storm_gaps, 1, 100_000)?
+                as u32,
+            gap_storm_window_periods: self.int(
+                "watchdog.gap_storm_window_periods",
+                w.gap_storm_window_periods,
+                1,
+                1_000_000,
+            )? as u32,
             plant_lost_s: self.pos("watchdog.plant_lost_s", w.plant_lost_s)?,
-            overrun_budget: self.int("watchdog.overrun_budget", w.overrun_budget, 1, 1_000_000)? as u32,
-            overrun_window_periods: self.int("watchdog.overrun_window_periods", w.overrun_window_periods, 1, 10_000_000)? as u32,
+            overrun_budget: self.int("watchdog.overrun_budget", w.overrun_budget, 1, 1_000_000)?
+                as u32,
+            overrun_window_periods: self.int(
+                "watchdog.overrun_window_periods",
+                w.overrun_window_periods,
+                1,
+                10_000_000,
+            )? as u32,
         };
         let e = &r.emulator;
         let emulator = EmulatorConfig {
             mode: match e.mode.as_str() {
                 "lockstep" => EmulatorMode::Lockstep,
                 "free-running" => EmulatorMode::FreeRunning,
-                other => return Err(self.err("emulator.mode", format!("\"{other}\""), "must be \"lockstep\" or \"free-running\"")),
+                other => {
+                    return Err(self.err(
+                        "emulator.mode",
+                        format!("\"{other}\""),
+                        "must be \"lockstep\" or \"free-running\"",
+                    ));
+                }
             },
             noise_x1_m: self.nonneg("emulator.noise_x1_m", e.noise_x1_m)?,
             noise_x2_mps: self.nonneg("emulator.noise_x2_mps", e.noise_x2_mps)?,
@@ -487,12 +596,26 @@ impl Validator<'_> {
             command_timeout_s: self.pos("emulator.command_timeout_s", e.command_timeout_s)?,
             safe_thrust_n: self.range("emulator.safe_thrust_n", e.safe_thrust_n, 0.0, p_max)?,
         };
-        if !r.ipc.prefix.chars().all(|c| c.is_ascii_alphanumeric() || c == '-') || r.ipc.prefix.len() > 48 {
-            return Err(self.err("ipc.prefix", format!("\"{}\"", r.ipc.prefix), "must be at most 48 characters of [A-Za-z0-9-]"));
+        if !r
+            .ipc
+            .prefix
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '-')
+            || r.ipc.prefix.len() > 48
+        {
+            return Err(self.err(
+                "ipc.prefix",
+                format!("\"{}\"", r.ipc.prefix),
+                "must be at most 48 characters of [A-Za-z0-9-]",
+            ));
         }
         let h = &r.hmi;
         if h.listen.parse::<std::net::SocketAddr>().is_err() {
-            return Err(self.err("hmi.listen", format!("\"{}\"", h.listen), "must be an address:port such as 127.0.0.1:8080"));
+            return Err(self.err(
+                "hmi.listen",
+                format!("\"{}\"", h.listen),
+                "must be an address:port such as 127.0.0.1:8080",
+            ));
         }
         let hmi = HmiConfig {
             listen: h.listen.clone(),
@@ -549,26 +672,58 @@ mod tests {
 
     #[test]
     fn range_errors_name_key_value_and_range() {
-        let line = DEFAULT_TOML.lines().find(|l| l.starts_with("kb2 = ")).unwrap();
-        let e = Config::parse(&with(line, "kb2 = 0.0"), "x.toml").unwrap_err().to_string();
-        assert_eq!(e, "x.toml: law.backstepping.kb2 = 0: must be finite and > 0");
-        let line = DEFAULT_TOML.lines().find(|l| l.starts_with("period_s = ")).unwrap();
-        let e = Config::parse(&with(line, "period_s = 0.0"), "x.toml").unwrap_err().to_string();
-        assert!(e.contains("cycle.period_s = 0") && e.contains("[1e-6, 1]") || e.contains("[0.000001, 1]"), "{e}");
-        let line = DEFAULT_TOML.lines().find(|l| l.starts_with("p_max_n = ")).unwrap();
-        let e = Config::parse(&with(line, "p_max_n = -1.0"), "x.toml").unwrap_err().to_string();
+        let line = DEFAULT_TOML
+            .lines()
+            .find(|l| l.starts_with("kb2 = "))
+            .unwrap();
+        let e = Config::parse(&with(line, "kb2 = 0.0"), "x.toml")
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            "x.toml: law.backstepping.kb2 = 0: must be finite and > 0"
+        );
+        let line = DEFAULT_TOML
+            .lines()
+            .find(|l| l.starts_with("period_s = "))
+            .unwrap();
+        let e = Config::parse(&with(line, "period_s = 0.0"), "x.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("cycle.period_s = 0") && e.contains("[1e-6, 1]")
+                || e.contains("[0.000001, 1]"),
+            "{e}"
+        );
+        let line = DEFAULT_TOML
+            .lines()
+            .find(|l| l.starts_with("p_max_n = "))
+            .unwrap();
+        let e = Config::parse(&with(line, "p_max_n = -1.0"), "x.toml")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("actuator.p_max_n = -1"), "{e}");
-        let line = DEFAULT_TOML.lines().find(|l| l.starts_with("c3 = ")).unwrap();
-        let e = Config::parse(&with(line, "c3 = nan"), "x.toml").unwrap_err().to_string();
+        let line = DEFAULT_TOML
+            .lines()
+            .find(|l| l.starts_with("c3 = "))
+            .unwrap();
+        let e = Config::parse(&with(line, "c3 = nan"), "x.toml")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("law.backstepping.c3 = NaN"), "{e}");
     }
 
     #[test]
     fn wrong_type_and_missing_key_are_parse_errors() {
-        let line = DEFAULT_TOML.lines().find(|l| l.starts_with("kb2 = ")).unwrap();
+        let line = DEFAULT_TOML
+            .lines()
+            .find(|l| l.starts_with("kb2 = "))
+            .unwrap();
         let e = Config::parse(&with(line, "kb2 = \"big\""), "x.toml").unwrap_err();
         assert!(matches!(e, ConfigError::Parse { .. }), "{e}");
-        let e = Config::parse(&with(line, ""), "x.toml").unwrap_err().to_string();
+        let e = Config::parse(&with(line, ""), "x.toml")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("kb2"), "{e}");
     }
 
@@ -576,6 +731,9 @@ mod tests {
     fn missing_file_is_a_read_error() {
         let e = Config::load(Path::new("/nonexistent/shield.toml")).unwrap_err();
         assert!(matches!(e, ConfigError::Read { .. }));
-        assert!(e.to_string().starts_with("/nonexistent/shield.toml: cannot read"));
+        assert!(
+            e.to_string()
+                .starts_with("/nonexistent/shield.toml: cannot read")
+        );
     }
 }

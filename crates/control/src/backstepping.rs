@@ -124,12 +124,22 @@ pub struct Backstepping {
 
 impl Backstepping {
     /// Law with zero initial estimates and initial thrust `f_u0_n` [N].
-    pub fn new(gains: BacksteppingGains, model: NominalModel, filter: InputFilter, f_u0_n: f64) -> Self {
+    pub fn new(
+        gains: BacksteppingGains,
+        model: NominalModel,
+        filter: InputFilter,
+        f_u0_n: f64,
+    ) -> Self {
         let state = BacksteppingState {
             u: f_u0_n - 0.5 * model.p_max_n,
             ..BacksteppingState::default()
         };
-        Self { gains, model, filter, state }
+        Self {
+            gains,
+            model,
+            filter,
+            state,
+        }
     }
 
     /// Adaptive state (estimates and filter).
@@ -159,14 +169,23 @@ impl Backstepping {
         let g = &self.gains;
         let eta1 = x1 - x1d;
         let s1 = g.rbf.energy(&SVector::<f64, 2>::from([x1, x1d]));
-        let alpha1 = -g.c1 * eta1 - eta1 * self.state.theta1 * s1 / (2.0 * g.a * g.a) - eta1 / (2.0 * g.b * g.b);
+        let alpha1 = -g.c1 * eta1
+            - eta1 * self.state.theta1 * s1 / (2.0 * g.a * g.a)
+            - eta1 / (2.0 * g.b * g.b);
         x2 - x2d - alpha1
     }
 
     /// The law's signals and the time derivatives of its adaptive state at
     /// the given data (the continuous-time right-hand side; `u` of the
     /// returned rates is u' for the filtered law and alpha2 otherwise).
-    pub fn evaluate(&self, x1: f64, x2: f64, z: f64, x1d: f64, x2d: f64) -> (BacksteppingSignals, BacksteppingState) {
+    pub fn evaluate(
+        &self,
+        x1: f64,
+        x2: f64,
+        z: f64,
+        x1d: f64,
+        x2d: f64,
+    ) -> (BacksteppingSignals, BacksteppingState) {
         let g = &self.gains;
         let st = self.state;
         let two_a2 = 2.0 * g.a * g.a;
@@ -184,9 +203,14 @@ impl Backstepping {
         let eta2 = e2 - alpha1;
         let d2 = g.kb2 * g.kb2 - eta2 * eta2;
         let xi = eta2 / d2;
-        let s2 = g.rbf.energy(&SVector::<f64, 5>::from([x1, x1d, st.theta1, x2, x2d]));
-        let friction_comp = st.sigma0_hat * z - st.sigma0_hat * st.sigma1_hat * x2.abs() * z / gx + st.j2_hat * x2;
-        let alpha2 = -g.c2 * eta2 - eta2 * st.theta2 * s2 / (two_a2 * d2) - eta2 / (two_b2 * d2)
+        let s2 = g
+            .rbf
+            .energy(&SVector::<f64, 5>::from([x1, x1d, st.theta1, x2, x2d]));
+        let friction_comp =
+            st.sigma0_hat * z - st.sigma0_hat * st.sigma1_hat * x2.abs() * z / gx + st.j2_hat * x2;
+        let alpha2 = -g.c2 * eta2
+            - eta2 * st.theta2 * s2 / (two_a2 * d2)
+            - eta2 / (two_b2 * d2)
             - g.md_kg_per_s * eta2 / 2.0
             - st.d_hat
             + friction_comp; // (26)
@@ -213,7 +237,8 @@ impl Backstepping {
             st.j2_hat,
         ]);
         let s3 = g.rbf.energy(&z3);
-        let v = -g.c3 * eta3 + g.c * u - eta3 * st.theta3 * s3 / (two_a2 * d3) - eta3 / (two_b2 * d3); // (33)
+        let v =
+            -g.c3 * eta3 + g.c * u - eta3 * st.theta3 * s3 / (two_a2 * d3) - eta3 / (two_b2 * d3); // (33)
 
         // Adaptive laws.
         let lk = g.leakage;
@@ -248,7 +273,15 @@ impl Backstepping {
     /// One tick: measured x1 [m], x2 [m/s], friction state z [m] (observer
     /// or truth), reference x1d [m], x2d [m/s], integration step dt [s].
     /// Forward Euler on the adaptive laws and the filter.
-    pub fn step(&mut self, x1: f64, x2: f64, z: f64, x1d: f64, x2d: f64, dt: f64) -> BacksteppingSignals {
+    pub fn step(
+        &mut self,
+        x1: f64,
+        x2: f64,
+        z: f64,
+        x1d: f64,
+        x2d: f64,
+        dt: f64,
+    ) -> BacksteppingSignals {
         let (signals, rate) = self.evaluate(x1, x2, z, x1d, x2d);
         let st = &mut self.state;
         st.theta1 += dt * rate.theta1;
@@ -277,7 +310,12 @@ mod tests {
     use super::*;
 
     fn law(filter: InputFilter) -> Backstepping {
-        Backstepping::new(BacksteppingGains::PAPER, NominalModel::PAPER, filter, 7.77e6)
+        Backstepping::new(
+            BacksteppingGains::PAPER,
+            NominalModel::PAPER,
+            filter,
+            7.77e6,
+        )
     }
 
     #[test]
@@ -293,7 +331,12 @@ mod tests {
         // eta3 = u - alpha2, u = 7.77e6 - 6.4e6 = 1.37e6
         let d2 = 0.0012f64.powi(2) - 1e-6;
         let alpha2 = 100.0 * 1e-3 + 1e-3 / (2.0 * 0.09 * d2) + 5e4 * 1e-3 / 2.0;
-        assert!((s.alpha2 - alpha2).abs() < 1e-9 * alpha2, "{} {}", s.alpha2, alpha2);
+        assert!(
+            (s.alpha2 - alpha2).abs() < 1e-9 * alpha2,
+            "{} {}",
+            s.alpha2,
+            alpha2
+        );
         assert!((s.eta3 - (1.37e6 - alpha2)).abs() < 1e-3);
     }
 
@@ -304,7 +347,10 @@ mod tests {
             l.step(0.0, 0.0, 0.0, 0.0, 1e-3, 2e-5);
         }
         assert!(l.state().theta2 > 0.0);
-        assert!(l.state().u > 1.37e6, "thrust must rise when the shield lags");
+        assert!(
+            l.state().u > 1.37e6,
+            "thrust must rise when the shield lags"
+        );
     }
 
     #[test]

@@ -3,7 +3,9 @@
 //! the output, and decide when the law may take over again. `simulate` and
 //! the real-time `run` drive this same code.
 
-use crate::backstepping::{Backstepping, BacksteppingGains, BacksteppingSignals, BacksteppingState, InputFilter};
+use crate::backstepping::{
+    Backstepping, BacksteppingGains, BacksteppingSignals, BacksteppingState, InputFilter,
+};
 use crate::interlock::{Fault, Interlock, InterlockConfig, ValidationLimits};
 use crate::model::NominalModel;
 use crate::observer::FrictionObserver;
@@ -145,11 +147,24 @@ impl Controller {
     /// Controller at t = 0 with thrust F_u(0).
     pub fn new(cfg: ControllerConfig) -> Self {
         let law = match cfg.law {
-            LawKind::Backstepping => Law::Backstepping(Backstepping::new(cfg.gains, cfg.model, InputFilter::Filtered, cfg.f_u0_n)),
-            LawKind::BacksteppingUnfiltered => {
-                Law::Backstepping(Backstepping::new(cfg.gains, cfg.model, InputFilter::Unfiltered, cfg.f_u0_n))
-            }
-            LawKind::PiFf => Law::PiFf(PiFf::new(cfg.pi, cfg.model, cfg.interlock.f_min_n, cfg.f_u0_n)),
+            LawKind::Backstepping => Law::Backstepping(Backstepping::new(
+                cfg.gains,
+                cfg.model,
+                InputFilter::Filtered,
+                cfg.f_u0_n,
+            )),
+            LawKind::BacksteppingUnfiltered => Law::Backstepping(Backstepping::new(
+                cfg.gains,
+                cfg.model,
+                InputFilter::Unfiltered,
+                cfg.f_u0_n,
+            )),
+            LawKind::PiFf => Law::PiFf(PiFf::new(
+                cfg.pi,
+                cfg.model,
+                cfg.interlock.f_min_n,
+                cfg.f_u0_n,
+            )),
         };
         Self {
             cfg,
@@ -228,7 +243,9 @@ impl Controller {
         let dt = inp.dt.max(0.0);
         self.since_prev += dt;
         let prev = self.prev.map(|(x1, x2)| (x1, x2, self.since_prev));
-        let rejected = inp.link_fault.or_else(|| Interlock::validate(&self.cfg.limits, inp.x1, inp.x2, prev));
+        let rejected = inp
+            .link_fault
+            .or_else(|| Interlock::validate(&self.cfg.limits, inp.x1, inp.x2, prev));
 
         let z_hat = match rejected {
             None => {
@@ -302,7 +319,13 @@ impl Controller {
         let f_u = self.interlock.output(demand, dt);
         let (state, barrier_ratio) = match &self.law {
             Law::Backstepping(b) => (*b.state(), signals.eta2.abs() / b.gains().kb2),
-            Law::PiFf(_) => (BacksteppingState { u: signals.u, ..BacksteppingState::default() }, f64::NAN),
+            Law::PiFf(_) => (
+                BacksteppingState {
+                    u: signals.u,
+                    ..BacksteppingState::default()
+                },
+                f64::NAN,
+            ),
         };
         Output {
             f_u_n: f_u,
@@ -338,7 +361,11 @@ impl Controller {
             Law::Backstepping(b) => b.step(inp.x1, inp.x2, z, x1d, x2d, 0.0).f_u,
             Law::PiFf(p) => p.step(inp.x1, x1d, x2d, 0.0),
         };
-        self.blend_offset = if first.is_finite() { f_now - first } else { 0.0 };
+        self.blend_offset = if first.is_finite() {
+            f_now - first
+        } else {
+            0.0
+        };
         self.blend_left_s = self.cfg.recovery_blend_s;
     }
 }

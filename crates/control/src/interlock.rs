@@ -68,7 +68,9 @@ impl Fault {
     pub fn is_latching(self, latch_law_faults: bool) -> bool {
         match self {
             Fault::OperatorHold | Fault::Shutdown => true,
-            Fault::BarrierEscape | Fault::NonFiniteLawOutput | Fault::OverrunBudget => latch_law_faults,
+            Fault::BarrierEscape | Fault::NonFiniteLawOutput | Fault::OverrunBudget => {
+                latch_law_faults
+            }
             _ => false,
         }
     }
@@ -132,7 +134,14 @@ pub struct Interlock {
 impl Interlock {
     /// Interlock in normal state, last output `f_u0_n` (clamped).
     pub fn new(cfg: InterlockConfig, f_u0_n: f64) -> Self {
-        let mut s = Self { cfg, reason: None, latched: false, good_run: 0, last_out: 0.0, entries: 0 };
+        let mut s = Self {
+            cfg,
+            reason: None,
+            latched: false,
+            good_run: 0,
+            last_out: 0.0,
+            entries: 0,
+        };
         s.last_out = s.clamp(f_u0_n);
         s
     }
@@ -149,7 +158,12 @@ impl Interlock {
 
     /// Check a measurement; `prev` is the last accepted (x1, x2) and the
     /// time since it.
-    pub fn validate(limits: &ValidationLimits, x1: f64, x2: f64, prev: Option<(f64, f64, f64)>) -> Option<Fault> {
+    pub fn validate(
+        limits: &ValidationLimits,
+        x1: f64,
+        x2: f64,
+        prev: Option<(f64, f64, f64)>,
+    ) -> Option<Fault> {
         if !x1.is_finite() || !x2.is_finite() {
             return Some(Fault::NonFiniteMeasurement);
         }
@@ -242,7 +256,10 @@ impl Interlock {
         } else {
             match self.cfg.action {
                 SafeAction::Hold => self.last_out,
-                SafeAction::Ramp { target_n, rate_n_per_s } => {
+                SafeAction::Ramp {
+                    target_n,
+                    rate_n_per_s,
+                } => {
                     let step = (rate_n_per_s * dt.max(0.0)).abs();
                     let d = (target_n - self.last_out).clamp(-step, step);
                     self.clamp(self.last_out + d)
@@ -305,7 +322,13 @@ mod tests {
 
     #[test]
     fn ramp_moves_at_the_configured_rate() {
-        let cfg = InterlockConfig { action: SafeAction::Ramp { target_n: 5e6, rate_n_per_s: 1e6 }, ..CFG };
+        let cfg = InterlockConfig {
+            action: SafeAction::Ramp {
+                target_n: 5e6,
+                rate_n_per_s: 1e6,
+            },
+            ..CFG
+        };
         let mut i = Interlock::new(cfg, 7e6);
         i.engage(Fault::PlantLost);
         assert!((i.output(0.0, 0.5) - 6.5e6).abs() < 1e-6);
@@ -317,12 +340,35 @@ mod tests {
 
     #[test]
     fn validation_catches_each_fault() {
-        let l = ValidationLimits { x1_min_m: -1.0, x1_max_m: 10.0, x2_max_abs_mps: 0.1, max_jump_m: 0.01 };
-        assert_eq!(Interlock::validate(&l, f64::NAN, 0.0, None), Some(Fault::NonFiniteMeasurement));
-        assert_eq!(Interlock::validate(&l, 0.0, f64::INFINITY, None), Some(Fault::NonFiniteMeasurement));
-        assert_eq!(Interlock::validate(&l, 11.0, 0.0, None), Some(Fault::OutOfRangeMeasurement));
-        assert_eq!(Interlock::validate(&l, 0.0, 0.2, None), Some(Fault::OutOfRangeMeasurement));
-        assert_eq!(Interlock::validate(&l, 1.0, 0.0, Some((0.0, 0.0, 1e-3))), Some(Fault::MeasurementJump));
-        assert_eq!(Interlock::validate(&l, 1e-6, 1e-3, Some((0.0, 1e-3, 1e-3))), None);
+        let l = ValidationLimits {
+            x1_min_m: -1.0,
+            x1_max_m: 10.0,
+            x2_max_abs_mps: 0.1,
+            max_jump_m: 0.01,
+        };
+        assert_eq!(
+            Interlock::validate(&l, f64::NAN, 0.0, None),
+            Some(Fault::NonFiniteMeasurement)
+        );
+        assert_eq!(
+            Interlock::validate(&l, 0.0, f64::INFINITY, None),
+            Some(Fault::NonFiniteMeasurement)
+        );
+        assert_eq!(
+            Interlock::validate(&l, 11.0, 0.0, None),
+            Some(Fault::OutOfRangeMeasurement)
+        );
+        assert_eq!(
+            Interlock::validate(&l, 0.0, 0.2, None),
+            Some(Fault::OutOfRangeMeasurement)
+        );
+        assert_eq!(
+            Interlock::validate(&l, 1.0, 0.0, Some((0.0, 0.0, 1e-3))),
+            Some(Fault::MeasurementJump)
+        );
+        assert_eq!(
+            Interlock::validate(&l, 1e-6, 1e-3, Some((0.0, 1e-3, 1e-3))),
+            None
+        );
     }
 }

@@ -20,7 +20,7 @@ pub mod rbf;
 pub mod reference;
 
 pub use backstepping::{Backstepping, BacksteppingGains, BacksteppingSignals, InputFilter};
-pub use controller::{Controller, ControllerConfig, Input, LawKind, Output, FrictionSource};
+pub use controller::{Controller, ControllerConfig, FrictionSource, Input, LawKind, Output};
 pub use interlock::{Fault, Interlock, InterlockConfig, SafeAction, ValidationLimits};
 pub use metrics::{Metrics, MetricsAccumulator};
 pub use model::NominalModel;

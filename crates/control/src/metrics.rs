@@ -108,11 +108,23 @@ impl Metrics {
 }
 
 fn nan_max(a: f64, b: f64) -> f64 {
-    if a.is_nan() { b } else if b.is_nan() { a } else { a.max(b) }
+    if a.is_nan() {
+        b
+    } else if b.is_nan() {
+        a
+    } else {
+        a.max(b)
+    }
 }
 
 fn nan_min(a: f64, b: f64) -> f64 {
-    if a.is_nan() { b } else if b.is_nan() { a } else { a.min(b) }
+    if a.is_nan() {
+        b
+    } else if b.is_nan() {
+        a
+    } else {
+        a.min(b)
+    }
 }
 
 impl MetricsAccumulator {
@@ -199,7 +211,11 @@ impl MetricsAccumulator {
         }
         let tol = band * fin.abs();
         // First history point after the last one outside the band.
-        match self.history.iter().rposition(|&(_, f)| f.is_nan() || (f - fin).abs() > tol) {
+        match self
+            .history
+            .iter()
+            .rposition(|&(_, f)| f.is_nan() || (f - fin).abs() > tol)
+        {
             None => self.history[0].0,
             Some(i) => self.history.get(i + 1).map_or(f64::NAN, |&(t, _)| t),
         }
@@ -211,7 +227,16 @@ mod tests {
     use super::*;
 
     fn sample(t: f64, e1: f64, f: f64) -> Sample {
-        Sample { t, dt: 1e-3, e1, e2: 0.0, f_u_law: f, f_u: f.clamp(1.0, 10.0), barrier_ratio: 0.5, p_max: 10.0 }
+        Sample {
+            t,
+            dt: 1e-3,
+            e1,
+            e2: 0.0,
+            f_u_law: f,
+            f_u: f.clamp(1.0, 10.0),
+            barrier_ratio: 0.5,
+            p_max: 10.0,
+        }
     }
 
     #[test]

@@ -14,7 +14,10 @@ pub struct FrictionObserver {
 impl FrictionObserver {
     /// Observer starting from z_hat = z0 [m].
     pub fn new(z0: f64) -> Self {
-        Self { z_hat: z0, x2_prev: None }
+        Self {
+            z_hat: z0,
+            x2_prev: None,
+        }
     }
 
     /// Current estimate z_hat [m].
@@ -33,7 +36,11 @@ impl FrictionObserver {
         self.x2_prev = Some(x2);
         if dt > 0.0 {
             let y = m.sigma0_n_per_m * xbar.abs() / m.g(xbar) * dt;
-            let phi = if y < 1e-8 { 1.0 - 0.5 * y } else { -(-y).exp_m1() / y };
+            let phi = if y < 1e-8 {
+                1.0 - 0.5 * y
+            } else {
+                -(-y).exp_m1() / y
+            };
             self.z_hat = self.z_hat * (-y).exp() + xbar * dt * phi;
         }
         self.z_hat
@@ -57,7 +64,11 @@ mod tests {
             o.update(&m, 1e-3, 1e-3);
         }
         let z_ss = m.g(1e-3) / m.sigma0_n_per_m;
-        assert!((o.z_hat() - z_ss).abs() < 1e-6 * z_ss, "{} {z_ss}", o.z_hat());
+        assert!(
+            (o.z_hat() - z_ss).abs() < 1e-6 * z_ss,
+            "{} {z_ss}",
+            o.z_hat()
+        );
     }
 
     #[test]

@@ -31,7 +31,15 @@ impl PiFf {
     pub fn new(gains: PiFfGains, model: NominalModel, f_min_n: f64, f_u0_n: f64) -> Self {
         let kp = gains.wc_rad_per_s * model.j2();
         let ki = kp * gains.wc_rad_per_s / gains.ki_ratio;
-        Self { kp, ki, model, f_min_n, integral: 0.0, started: false, f_u0_n }
+        Self {
+            kp,
+            ki,
+            model,
+            f_min_n,
+            integral: 0.0,
+            started: false,
+            f_u0_n,
+        }
     }
 
     /// Proportional gain Kp [N/m].
@@ -74,7 +82,15 @@ mod tests {
     use super::*;
 
     fn pi() -> PiFf {
-        PiFf::new(PiFfGains { wc_rad_per_s: 20.0, ki_ratio: 5.0 }, NominalModel::PAPER, 1e5, 7.77e6)
+        PiFf::new(
+            PiFfGains {
+                wc_rad_per_s: 20.0,
+                ki_ratio: 5.0,
+            },
+            NominalModel::PAPER,
+            1e5,
+            7.77e6,
+        )
     }
 
     #[test]

@@ -42,7 +42,11 @@ mod tests {
     fn energy_of_small_inputs_is_about_3_5() {
         // Z1 = [x1, x1d] ~ 0: sum_j exp(-2 * 2 mu_j^2 / 4) = sum exp(-mu_j^2)
         let s = RbfLayout::PAPER.energy(&SVector::<f64, 2>::zeros());
-        let expect: f64 = RbfLayout::PAPER.centres.iter().map(|m| (-m * m).exp()).sum();
+        let expect: f64 = RbfLayout::PAPER
+            .centres
+            .iter()
+            .map(|m| (-m * m).exp())
+            .sum();
         assert!((s - expect).abs() < 1e-15);
         assert!((s - 3.504).abs() < 1e-3, "{s}");
     }

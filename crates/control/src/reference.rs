@@ -109,7 +109,13 @@ mod tests {
 
     #[test]
     fn paper_reference_is_a_ramp() {
-        let r = Reference::new(ReferenceConfig { soft_start_tau_s: 0.0, ..CFG }, 0.0);
+        let r = Reference::new(
+            ReferenceConfig {
+                soft_start_tau_s: 0.0,
+                ..CFG
+            },
+            0.0,
+        );
         assert_eq!(r.at(2.0), (0.002, 0.001));
     }
 

@@ -136,8 +136,8 @@ mod tests {
     fn thrust_profile(t: f64) -> f64 {
         let steady = P.steady_thrust(1e-3);
         match t {
-            t if t < 0.5 => 7.77e6,             // start from rest: stiction holds
-            t if t < 3.0 => steady,             // break away, advance at ~1 mm/s
+            t if t < 0.5 => 7.77e6, // start from rest: stiction holds
+            t if t < 3.0 => steady, // break away, advance at ~1 mm/s
             t if t < 4.0 => P.earth_pressure_n + P.fc_n + P.sigma2_n_s_per_m * 2e-4, // Stribeck region
             t if t < 5.0 => 6.0e6,              // earth pressure pushes back
             t if t < 6.0 => P.earth_pressure_n, // balanced: the shield stops
@@ -146,7 +146,12 @@ mod tests {
         }
     }
 
-    fn run(integ: &dyn Integrator, dt: f64, t_end: f64, mut on_tick: impl FnMut(usize, &PlantState)) {
+    fn run(
+        integ: &dyn Integrator,
+        dt: f64,
+        t_end: f64,
+        mut on_tick: impl FnMut(usize, &PlantState),
+    ) {
         let mut s = PlantState::default();
         let n = (t_end / dt).round() as usize;
         for k in 0..n {
@@ -159,7 +164,14 @@ mod tests {
     /// Reference: RK4 at 2 us substeps, sampled every 1 ms.
     fn reference(t_end: f64) -> Vec<PlantState> {
         let mut out = Vec::new();
-        run(&Rk4 { max_substep_s: 2e-6 }, 1e-3, t_end, |_, s| out.push(*s));
+        run(
+            &Rk4 {
+                max_substep_s: 2e-6,
+            },
+            1e-3,
+            t_end,
+            |_, s| out.push(*s),
+        );
         out
     }
 
@@ -180,7 +192,11 @@ mod tests {
         // The profile must really visit the regimes it claims to.
         assert!(reference.iter().any(|s| s.x2 > 9e-4));
         assert!(reference.iter().any(|s| s.x2 < -1e-4), "no push-back");
-        assert!(reference.iter().any(|s| s.x2.abs() < 3e-4 && s.x2.abs() > 1e-4));
+        assert!(
+            reference
+                .iter()
+                .any(|s| s.x2.abs() < 3e-4 && s.x2.abs() > 1e-4)
+        );
         let (e1, e2, ez) = max_errors(&ExponentialStep { substeps: 1 }, &reference);
         eprintln!("exponential 1/ms: max |dx1| {e1:.3e} m, |dx2| {e2:.3e} m/s, |dz| {ez:.3e} m");
         assert!(e2 < 1e-6, "velocity error {e2:.3e} m/s");
@@ -193,15 +209,26 @@ mod tests {
     #[test]
     fn rk4_converges_to_the_same_reference() {
         let reference = reference(2.0);
-        let (_, e2, _) = max_errors(&Rk4 { max_substep_s: 2e-5 }, &reference);
+        let (_, e2, _) = max_errors(
+            &Rk4 {
+                max_substep_s: 2e-5,
+            },
+            &reference,
+        );
         assert!(e2 < 1e-8, "{e2:.3e}");
     }
 
     #[test]
     fn rk4_is_unstable_at_one_step_per_ms_but_exponential_is_not() {
         let mut s = PlantState::default();
-        Rk4 { max_substep_s: 1e-3 }.advance(&P, 0.0, &mut s, 1.2e7, 0.02);
-        assert!(!s.is_finite() || s.x2.abs() > 1.0, "RK4 at 1 ms should blow up: {s:?}");
+        Rk4 {
+            max_substep_s: 1e-3,
+        }
+        .advance(&P, 0.0, &mut s, 1.2e7, 0.02);
+        assert!(
+            !s.is_finite() || s.x2.abs() > 1.0,
+            "RK4 at 1 ms should blow up: {s:?}"
+        );
         let mut s = PlantState::default();
         for k in 0..20_000 {
             ExponentialStep::default().advance(&P, k as f64 * 1e-3, &mut s, 1.2e7, 1e-3);
@@ -211,7 +238,11 @@ mod tests {
 
     #[test]
     fn steady_state_velocity_is_reached() {
-        let mut s = PlantState { x1: 0.0, x2: 1e-3, z: P.g(1e-3) / P.sigma0_n_per_m };
+        let mut s = PlantState {
+            x1: 0.0,
+            x2: 1e-3,
+            z: P.g(1e-3) / P.sigma0_n_per_m,
+        };
         let f = P.steady_thrust(1e-3);
         for k in 0..1000 {
             ExponentialStep::default().advance(&P, k as f64 * 1e-3, &mut s, f, 1e-3);

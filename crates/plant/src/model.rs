@@ -142,7 +142,10 @@ mod tests {
             let rhs = p.sigma0_n_per_m * z
                 + p.sigma1_n_s_per_m * p.z_dot(x2, z)
                 + p.sigma2_n_s_per_m * x2;
-            assert!((lhs - rhs).abs() <= 1e-6 * rhs.abs().max(1.0), "{lhs} {rhs}");
+            assert!(
+                (lhs - rhs).abs() <= 1e-6 * rhs.abs().max(1.0),
+                "{lhs} {rhs}"
+            );
         }
     }
 

@@ -1,0 +1,336 @@
+//! Link supervision, pure: which measurement the cycle may use and which
+//! link fault it reports (stale, lost, gap storm, out of order, from the
+//! future, schema), plus the overrun budget. No clock, no I/O: every call
+//! takes `now_ns`; all storage is allocated at construction.
+
+use shield_control::Fault;
+use shield_protocol::{PlantMeasurement, SCHEMA_VERSION};
+
+/// Counts events and says when `n` of them fell within a window of `w`
+/// cycles (a fixed ring of the last `n` event indices).
+#[derive(Debug, Clone)]
+pub struct WindowCounter {
+    ring: Vec<u64>,
+    next: usize,
+    filled: usize,
+    window: u64,
+    total: u64,
+}
+
+impl WindowCounter {
+    /// `n` events within `window` cycles trip the counter.
+    pub fn new(n: u32, window: u32) -> Self {
+        Self {
+            ring: vec![0; n.max(1) as usize],
+            next: 0,
+            filled: 0,
+            window: u64::from(window),
+            total: 0,
+        }
+    }
+
+    /// Record one event at cycle `index`; true when the budget is exceeded.
+    pub fn record(&mut self, index: u64) -> bool {
+        self.total += 1;
+        let n = self.ring.len();
+        self.ring[self.next] = index;
+        self.next = (self.next + 1) % n;
+        self.filled = (self.filled + 1).min(n);
+        // The oldest of the last n events is at `next` once the ring is full.
+        self.filled == n && index.saturating_sub(self.ring[self.next % n]) < self.window
+    }
+
+    /// Events recorded so far.
+    pub fn total(&self) -> u64 {
+        self.total
+    }
+}
+
+/// Settings of the link supervision, in nanoseconds and counts.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LinkLimits {
+    /// A measurement older than this is stale [ns].
+    pub stale_ns: u64,
+    /// No new measurement for this long: plant lost [ns].
+    pub lost_ns: u64,
+    /// Tolerated clock skew for a timestamp ahead of now [ns].
+    pub future_tolerance_ns: u64,
+    /// Sequence gaps that make a storm ...
+    pub gap_storm_gaps: u32,
+    /// ... within this many cycles.
+    pub gap_storm_window: u32,
+    /// Overruns that exceed the budget ...
+    pub overrun_budget: u32,
+    /// ... within this many cycles.
+    pub overrun_window: u32,
+}
+
+/// What the cycle gets from the link this time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LinkView {
+    /// The newest accepted measurement (None before the first one).
+    pub measurement: Option<PlantMeasurement>,
+    /// True when `measurement` arrived in this cycle.
+    pub fresh: bool,
+    /// Fault to report this cycle.
+    pub fault: Option<Fault>,
+    /// Age of the measurement at this cycle [ns] (0 before the first).
+    pub age_ns: u64,
+}
+
+/// Why a received measurement was not accepted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Rejection {
+    /// Sequence number not above the last accepted one.
+    OutOfOrder,
+    /// Time of validity ahead of the controller's clock.
+    FromTheFuture,
+    /// Peer speaks another schema version.
+    Schema(u32),
+}
+
+/// The supervisor.
+#[derive(Debug, Clone)]
+pub struct LinkMonitor {
+    limits: LinkLimits,
+    last: Option<PlantMeasurement>,
+    last_arrival_ns: u64,
+    gaps: WindowCounter,
+    overruns: WindowCounter,
+    rejected: u64,
+    gap_total: u64,
+    last_rejection: Option<Rejection>,
+    overrun_tripped: bool,
+}
+
+impl LinkMonitor {
+    /// Monitor with the given limits; `now_ns` is the start time.
+    pub fn new(limits: LinkLimits, now_ns: u64) -> Self {
+        Self {
+            limits,
+            last: None,
+            last_arrival_ns: now_ns,
+            gaps: WindowCounter::new(limits.gap_storm_gaps, limits.gap_storm_window),
+            overruns: WindowCounter::new(limits.overrun_budget, limits.overrun_window),
+            rejected: 0,
+            gap_total: 0,
+            last_rejection: None,
+            overrun_tripped: false,
+        }
+    }
+
+    /// Measurements rejected so far (out of order, future, schema).
+    pub fn rejected(&self) -> u64 {
+        self.rejected
+    }
+
+    /// Sequence gaps seen so far.
+    pub fn gaps(&self) -> u64 {
+        self.gap_total
+    }
+
+    /// The most recent rejection.
+    pub fn last_rejection(&self) -> Option<Rejection> {
+        self.last_rejection
+    }
+
+    /// Record an overrun at cycle `index`.
+    pub fn overrun(&mut self, index: u64) {
+        if self.overruns.record(index) {
+            self.overrun_tripped = true;
+        }
+    }
+
+    /// Forget the previous peer (a restarted emulator starts at seq 1).
+    pub fn peer_restarted(&mut self) {
+        self.last = None;
+    }
+
+    /// Take this cycle's receive result at cycle `index`, time `now_ns`.
+    pub fn update(
+        &mut self,
+        index: u64,
+        now_ns: u64,
+        received: Option<PlantMeasurement>,
+    ) -> LinkView {
+        let mut fresh = false;
+        let mut fault = None;
+        if let Some(m) = received {
+            match self.check(&m, now_ns) {
+                Ok(()) => {
+                    if let Some(prev) = self.last
+                        && m.seq > prev.seq + 1
+                    {
+                        self.gap_total += m.seq - prev.seq - 1;
+                        if self.gaps.record(index) {
+                            fault = Some(Fault::SequenceGapStorm);
+                        }
+                    }
+                    self.last = Some(m);
+                    self.last_arrival_ns = now_ns;
+                    fresh = true;
+                }
+                Err(r) => {
+                    self.rejected += 1;
+                    self.last_rejection = Some(r);
+                    fault = Some(match r {
+                        Rejection::Schema(_) => Fault::PlantLost,
+                        Rejection::OutOfOrder | Rejection::FromTheFuture => {
+                            Fault::OutOfRangeMeasurement
+                        }
+                    });
+                }
+            }
+        }
+        let age_ns = self.last.map_or(0, |m| now_ns.saturating_sub(m.t_valid_ns));
+        if fault.is_none() {
+            fault = if now_ns.saturating_sub(self.last_arrival_ns) > self.limits.lost_ns {
+                Some(Fault::PlantLost)
+            } else if self.last.is_some() && age_ns > self.limits.stale_ns {
+                Some(Fault::StaleMeasurement)
+            } else if self.last.is_none() {
+                Some(Fault::PlantLost)
+            } else {
+                None
+            };
+        }
+        if self.overrun_tripped {
+            self.overrun_tripped = false;
+            fault = fault.or(Some(Fault::OverrunBudget));
+        }
+        LinkView {
+            measurement: self.last,
+            fresh,
+            fault,
+            age_ns,
+        }
+    }
+
+    fn check(&self, m: &PlantMeasurement, now_ns: u64) -> Result<(), Rejection> {
+        if m.schema_version != SCHEMA_VERSION {
+            return Err(Rejection::Schema(m.schema_version));
+        }
+        if m.t_valid_ns > now_ns.saturating_add(self.limits.future_tolerance_ns) {
+            return Err(Rejection::FromTheFuture);
+        }
+        if let Some(prev) = self.last
+            && m.seq <= prev.seq
+        {
+            return Err(Rejection::OutOfOrder);
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MS: u64 = 1_000_000;
+    const L: LinkLimits = LinkLimits {
+        stale_ns: 5 * MS,
+        lost_ns: 50 * MS,
+        future_tolerance_ns: MS,
+        gap_storm_gaps: 3,
+        gap_storm_window: 100,
+        overrun_budget: 2,
+        overrun_window: 10,
+    };
+
+    fn m(seq: u64, t: u64) -> PlantMeasurement {
+        PlantMeasurement {
+            seq,
+            t_valid_ns: t,
+            ..PlantMeasurement::default()
+        }
+    }
+
+    #[test]
+    fn fresh_data_has_no_fault_and_staleness_is_detected() {
+        let mut l = LinkMonitor::new(L, 0);
+        assert_eq!(
+            l.update(0, 0, None).fault,
+            Some(Fault::PlantLost),
+            "no data yet"
+        );
+        let v = l.update(1, MS, Some(m(1, MS)));
+        assert!(v.fresh && v.fault.is_none());
+        assert_eq!(l.update(2, 3 * MS, None).fault, None);
+        assert_eq!(
+            l.update(7, 7 * MS, None).fault,
+            Some(Fault::StaleMeasurement)
+        );
+        assert_eq!(l.update(60, 60 * MS, None).fault, Some(Fault::PlantLost));
+    }
+
+    #[test]
+    fn out_of_order_future_and_schema_are_rejected() {
+        let mut l = LinkMonitor::new(L, 0);
+        l.update(1, MS, Some(m(5, MS)));
+        assert_eq!(
+            l.update(2, 2 * MS, Some(m(4, 2 * MS))).fault,
+            Some(Fault::OutOfRangeMeasurement)
+        );
+        assert_eq!(l.last_rejection(), Some(Rejection::OutOfOrder));
+        assert_eq!(
+            l.update(3, 3 * MS, Some(m(6, 10 * MS))).fault,
+            Some(Fault::OutOfRangeMeasurement)
+        );
+        assert_eq!(l.last_rejection(), Some(Rejection::FromTheFuture));
+        let mut bad = m(7, 4 * MS);
+        bad.schema_version = 99;
+        l.update(4, 4 * MS, Some(bad));
+        assert_eq!(l.last_rejection(), Some(Rejection::Schema(99)));
+        assert_eq!(l.rejected(), 3);
+        assert_eq!(
+            l.update(5, 5 * MS, None).measurement.map(|x| x.seq),
+            Some(5)
+        );
+    }
+
+    #[test]
+    fn gap_storm_needs_n_gaps_in_the_window() {
+        let mut l = LinkMonitor::new(L, 0);
+        let mut seq = 1;
+        l.update(0, 0, Some(m(seq, 0)));
+        for k in 1..=2 {
+            seq += 2;
+            assert_eq!(l.update(k, k * MS, Some(m(seq, k * MS))).fault, None);
+        }
+        seq += 2;
+        assert_eq!(
+            l.update(3, 3 * MS, Some(m(seq, 3 * MS))).fault,
+            Some(Fault::SequenceGapStorm)
+        );
+        assert_eq!(l.gaps(), 3);
+    }
+
+    #[test]
+    fn overrun_budget() {
+        let mut l = LinkMonitor::new(L, 0);
+        l.update(0, 0, Some(m(1, 0)));
+        l.overrun(1);
+        assert_eq!(l.update(1, MS, Some(m(2, MS))).fault, None);
+        l.overrun(5);
+        assert_eq!(
+            l.update(5, 2 * MS, Some(m(3, 2 * MS))).fault,
+            Some(Fault::OverrunBudget)
+        );
+        l.overrun(50);
+        assert_eq!(
+            l.update(50, 3 * MS, Some(m(4, 3 * MS))).fault,
+            None,
+            "outside the window"
+        );
+    }
+
+    #[test]
+    fn window_counter_wraps() {
+        let mut w = WindowCounter::new(2, 10);
+        assert!(!w.record(0));
+        assert!(w.record(5));
+        assert!(!w.record(20));
+        assert!(w.record(25));
+        assert_eq!(w.total(), 4);
+    }
+}

@@ -1,0 +1,457 @@
+//! `run`: the real-time service. The main thread supervises (signals,
+//! duration, heartbeat, sd_notify); the cycle runs on its own pinned
+//! SCHED_FIFO thread; a recorder thread and an operator-server thread do
+//! everything the cycle must not.
+
+pub mod cycle;
+pub mod ipc;
+pub mod link;
+pub mod recorder;
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+use std::time::{Duration, Instant};
+
+use serde_json::{Value, json};
+use shield_config::Config;
+use shield_control::Controller;
+use shield_protocol::{
+    Heartbeat as HeartbeatMsg, ProcessState, QOS_LATEST, Role, SCHEMA_VERSION,
+    SERVICE_HEARTBEAT_CONTROLLER, create_node, node_config_with_prefix, open_operator_service,
+    open_pubsub, rt_flags,
+};
+use shield_rt::{Clock, HeartbeatMonitor, Liveness, MonotonicClock, RtRequest, Schedule, SdNotify};
+
+use crate::output::{metrics_json, num};
+use cycle::{Cycle, CycleSettings, NoProbe, Shared};
+use link::{LinkLimits, LinkMonitor};
+use recorder::{RecorderSettings, run_recorder};
+
+/// Options of `run`.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// Stop after this long [s]; None = until a signal.
+    pub duration_s: Option<f64>,
+    /// CSV recording.
+    pub record: Option<PathBuf>,
+    /// JSON summary.
+    pub summary: Option<PathBuf>,
+    /// Stall the cycle for this long once, this far into the run (watchdog
+    /// tests): (after_s, stall_s).
+    pub debug_stall: Option<(f64, f64)>,
+}
+
+/// The iceoryx2 prefix tag: SHIELD_IPC_PREFIX, else the config's, else the default.
+pub fn prefix_tag(cfg: &Config) -> String {
+    match std::env::var(shield_protocol::SHIELD_IPC_PREFIX) {
+        Ok(v) if !v.is_empty() => v,
+        _ if !cfg.ipc_prefix.is_empty() => cfg.ipc_prefix.clone(),
+        _ => shield_protocol::ipc::DEFAULT_PREFIX_TAG.to_string(),
+    }
+}
+
+fn rt_request(cfg: &Config) -> RtRequest {
+    RtRequest {
+        cpu: cfg.rt.cpu.filter(|&c| c < shield_rt::online_cpus()),
+        fifo_priority: cfg.rt.fifo_priority,
+        lock_memory: cfg.rt.lock_memory,
+        prefault_stack_bytes: cfg.rt.prefault_stack_bytes,
+        timer_slack_ns: cfg.rt.timer_slack_ns,
+        hold_cpu_dma_latency: cfg.rt.hold_cpu_dma_latency,
+    }
+}
+
+fn flags_of(r: &shield_rt::RtReport) -> u32 {
+    let mut f = 0;
+    if r.fifo_ok() {
+        f |= rt_flags::RT_FIFO;
+    }
+    if r.mlock_ok() {
+        f |= rt_flags::RT_MLOCK;
+    }
+    if r.affinity_ok() {
+        f |= rt_flags::RT_AFFINITY;
+    }
+    if r.cpu_dma_latency.is_obtained() {
+        f |= rt_flags::RT_DMA_LATENCY;
+    }
+    if r.timer_slack.is_obtained() {
+        f |= rt_flags::RT_TIMERSLACK;
+    }
+    f
+}
+
+/// Operator requests from the HMI: received here (allocates, so not on the
+/// cycle), handed to the cycle through a queue, answered from its reply.
+fn operator_server(
+    shared: Arc<Shared>,
+    ipc: iceoryx2::config::Config,
+    done: Arc<AtomicBool>,
+) -> Result<(), String> {
+    let node = create_node(&ipc, "rt-controller-operator").map_err(|e| e.to_string())?;
+    let service = open_operator_service(&node).map_err(|e| e.to_string())?;
+    let server = service
+        .server_builder()
+        .create()
+        .map_err(|e| format!("operator server: {e:?}"))?;
+    while !done.load(Ordering::Acquire) {
+        match server.receive() {
+            Ok(Some(active)) => {
+                let req = *active.payload();
+                tracing::info!(
+                    request_id = req.request_id,
+                    action = req.action,
+                    value_mps = req.value_mps,
+                    "operator request"
+                );
+                let _ = shared.requests.push(req);
+                let end = Instant::now() + Duration::from_millis(500);
+                let mut answered = false;
+                while Instant::now() < end && !answered {
+                    while let Some(resp) = shared.responses.pop() {
+                        if resp.request_id == req.request_id {
+                            tracing::info!(
+                                request_id = resp.request_id,
+                                accepted = resp.accepted,
+                                code = resp.code,
+                                "operator response"
+                            );
+                            let _ = active.send_copy(resp);
+                            answered = true;
+                        }
+                    }
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+            }
+            Ok(None) => std::thread::sleep(Duration::from_millis(5)),
+            Err(e) => {
+                tracing::warn!("operator server receive: {e:?}");
+                std::thread::sleep(Duration::from_millis(100));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Run the service; returns the process exit code.
+pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
+    let tag = prefix_tag(cfg);
+    let ipc = match node_config_with_prefix(&tag) {
+        Ok(c) => c,
+        Err(e) => {
+            tracing::error!("iceoryx2 prefix {tag:?}: {e}");
+            return crate::cli::EXIT_CONFIG;
+        }
+    };
+    let cleaned = ipc::clean_stale_nodes(&ipc);
+    tracing::info!(prefix = %tag, cleaned_stale_nodes = cleaned, "rt-controller starting: law {}, period {} s", cfg.controller.law.name(), cfg.cycle.period_s);
+
+    let req = rt_request(cfg);
+    if let Some(c) = cfg.rt.cpu
+        && req.cpu.is_none()
+    {
+        tracing::warn!(
+            "rt.cpu = {c} does not exist on this machine ({} CPUs): not pinning",
+            shield_rt::online_cpus()
+        );
+    }
+    let (_process_report, dma_guard) = shield_rt::apply_process_wide(&req);
+
+    let period_ns = (cfg.cycle.period_s * 1e9).round() as u64;
+    let capacity = (16.0 / cfg.cycle.period_s).clamp(1024.0, 65536.0) as usize;
+    let shared = Shared::new(capacity);
+    let rt_flags_atomic = Arc::new(AtomicU32::new(0));
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<shield_rt::RtReport, String>>();
+
+    let w = &cfg.watchdog;
+    let limits = LinkLimits {
+        stale_ns: u64::from(w.stale_periods) * period_ns,
+        lost_ns: (w.plant_lost_s * 1e9) as u64,
+        future_tolerance_ns: period_ns,
+        gap_storm_gaps: w.gap_storm_gaps,
+        gap_storm_window: w.gap_storm_window_periods,
+        overrun_budget: w.overrun_budget,
+        overrun_window: w.overrun_window_periods,
+    };
+    let settings = CycleSettings {
+        velocity_max_mps: cfg.velocity_max_mps,
+        stop_cycles: (0.2 / cfg.cycle.period_s).ceil() as u64,
+    };
+    let controller = Controller::new(cfg.controller);
+    let cycle_shared = Arc::clone(&shared);
+    let cycle_ipc = ipc.clone();
+    let cycle_flags = Arc::clone(&rt_flags_atomic);
+    let cycle = shield_rt::spawn_rt_thread("shield-cycle", req, move |report| {
+        let node = match create_node(&cycle_ipc, "rt-controller") {
+            Ok(n) => n,
+            Err(e) => {
+                let _ = ready_tx.send(Err(e.to_string()));
+                return None;
+            }
+        };
+        let mut link = match ipc::IceoryxLink::open(&node, Duration::from_secs(5)) {
+            Ok(l) => l,
+            Err(e) => {
+                let _ = ready_tx.send(Err(e.to_string()));
+                return None;
+            }
+        };
+        cycle_flags.store(flags_of(&report), Ordering::Relaxed);
+        let _ = ready_tx.send(Ok(report));
+        let clock = MonotonicClock;
+        let now = clock.now_ns();
+        // First deadline one period from now, on a whole-period grid.
+        let start = (now / period_ns + 1) * period_ns;
+        let schedule = match Schedule::new(start, period_ns) {
+            Ok(s) => s,
+            Err(_) => return None,
+        };
+        let mut cycle = Cycle::new(controller, LinkMonitor::new(limits, now), settings);
+        cycle::run_loop(
+            &mut cycle,
+            &mut link,
+            &clock,
+            schedule,
+            &cycle_shared,
+            &mut NoProbe,
+        );
+        Some((
+            cycle.controller().interlock().entries(),
+            link.receive_errors,
+        ))
+    });
+    let cycle = match cycle {
+        Ok(h) => h,
+        Err(e) => {
+            tracing::error!("cannot start the cycle thread: {e}");
+            return crate::cli::EXIT_RUNTIME;
+        }
+    };
+    let report = match ready_rx.recv() {
+        Ok(Ok(r)) => r,
+        Ok(Err(e)) => {
+            tracing::error!("cannot open the plant link: {e}");
+            let _ = cycle.join();
+            return crate::cli::EXIT_RUNTIME;
+        }
+        Err(_) => {
+            tracing::error!("the cycle thread ended during start-up");
+            return crate::cli::EXIT_RUNTIME;
+        }
+    };
+    for line in report.summary_lines() {
+        if line.contains("failed") || line.contains("FAILED") || line.contains("Failed") {
+            tracing::warn!("real-time: {line}");
+        } else {
+            tracing::info!("real-time: {line}");
+        }
+    }
+    if !report.fifo_ok() || !report.mlock_ok() {
+        tracing::warn!(
+            "running without full real-time rights: timing figures will be worse than on a tuned host"
+        );
+    }
+
+    let rec_shared = Arc::clone(&shared);
+    let rec_settings = RecorderSettings {
+        record: opts.record.clone(),
+        ipc: ipc.clone(),
+        law: cfg.controller.law,
+        kb2: cfg.controller.gains.kb2,
+        p_max_n: cfg.controller.interlock.p_max_n,
+        metrics_after_s: cfg.simulate.metrics_after_s,
+        rt_flags: Arc::clone(&rt_flags_atomic),
+    };
+    let recorder = std::thread::Builder::new()
+        .name("shield-recorder".into())
+        .spawn(move || run_recorder(rec_shared, rec_settings));
+    let op_done = Arc::new(AtomicBool::new(false));
+    let op_shared = Arc::clone(&shared);
+    let op_ipc = ipc.clone();
+    let op_flag = Arc::clone(&op_done);
+    let operator = std::thread::Builder::new()
+        .name("shield-operator".into())
+        .spawn(move || operator_server(op_shared, op_ipc, op_flag));
+
+    // Supervision on the main thread.
+    let term = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        if let Err(e) = signal_hook::flag::register(sig, Arc::clone(&term)) {
+            tracing::warn!("cannot install the handler for signal {sig}: {e}");
+        }
+    }
+    let notify = SdNotify::from_env();
+    let ping = SdNotify::watchdog_ping_interval();
+    let node = create_node(&ipc, "rt-controller-supervisor").ok();
+    let hb_service = node.as_ref().and_then(|n| {
+        open_pubsub::<HeartbeatMsg>(n, SERVICE_HEARTBEAT_CONTROLLER, &QOS_LATEST).ok()
+    });
+    let hb_pub = hb_service
+        .as_ref()
+        .and_then(|s| s.publisher_builder().create().ok());
+    let hb_arc = Arc::new(shield_rt::Heartbeat::new());
+    let clock = MonotonicClock;
+    // The monitor watches a mirror of the cycle's counter (the cycle's own
+    // heartbeat lives inside `Shared`).
+    let mut monitor = HeartbeatMonitor::new(
+        Arc::clone(&hb_arc),
+        4 * period_ns.max(50_000_000),
+        clock.now_ns(),
+    );
+    let started = Instant::now();
+    let mut ready_sent = false;
+    let mut hb_seq = 0u64;
+    let mut last_ping = Instant::now();
+    let mut stall_armed = opts.debug_stall;
+    let mut stopping_sent = false;
+    while !shared.finished.load(Ordering::Acquire) {
+        std::thread::sleep(Duration::from_millis(20));
+        let elapsed = started.elapsed().as_secs_f64();
+        if let Some((after, len)) = stall_armed
+            && elapsed >= after
+        {
+            tracing::warn!("debug: stalling the cycle for {len} s");
+            shared.stall_ms.store((len * 1e3) as u64, Ordering::Release);
+            stall_armed = None;
+        }
+        let stop_now =
+            term.load(Ordering::Acquire) || opts.duration_s.is_some_and(|d| elapsed >= d);
+        if stop_now && !shared.stop.load(Ordering::Acquire) {
+            tracing::info!("stopping: thrust to the safe state");
+            shared.stop.store(true, Ordering::Release);
+        }
+        while hb_arc.count() < shared.heartbeat.count() {
+            hb_arc.beat();
+        }
+        let alive = matches!(monitor.check(clock.now_ns()), Liveness::Alive);
+        if let Some(n) = &notify {
+            if !ready_sent && shared.first_good_cycle.load(Ordering::Acquire) {
+                let _ = n.ready();
+                let _ = n.status("running: law active on plant data");
+                ready_sent = true;
+                tracing::info!("ready: first good cycle ran");
+            }
+            if let Some(p) = ping
+                && alive
+                && last_ping.elapsed() >= p
+            {
+                let _ = n.watchdog();
+                last_ping = Instant::now();
+            }
+            if shared.stop.load(Ordering::Acquire) && !stopping_sent {
+                let _ = n.stopping();
+                stopping_sent = true;
+            }
+        }
+        if let Some(p) = &hb_pub {
+            hb_seq += 1;
+            let _ = p.send_copy(HeartbeatMsg {
+                seq: hb_seq,
+                t_valid_ns: clock.now_ns(),
+                schema_version: SCHEMA_VERSION,
+                role: Role::Controller.as_u32(),
+                pid: std::process::id(),
+                state: if shared.stop.load(Ordering::Acquire) {
+                    ProcessState::ShuttingDown.as_u32()
+                } else if alive {
+                    ProcessState::Running.as_u32()
+                } else {
+                    ProcessState::Safe.as_u32()
+                },
+            });
+        }
+    }
+    let cycle_result = cycle.join().ok().flatten();
+    op_done.store(true, Ordering::Release);
+    let recorder = recorder
+        .map_err(|e| e.to_string())
+        .and_then(|h| h.join().map_err(|_| "recorder panicked".to_string()));
+    let _ = operator.map(|h| h.join());
+    drop(dma_guard);
+    let rec = match recorder {
+        Ok(Ok(r)) => r,
+        Ok(Err(e)) | Err(e) => {
+            tracing::error!("recorder: {e}");
+            return crate::cli::EXIT_RUNTIME;
+        }
+    };
+    let Some((safe_state_entries, receive_errors)) = cycle_result else {
+        tracing::error!("the cycle thread failed");
+        return crate::cli::EXIT_RUNTIME;
+    };
+    let summary = summary_json(&rec, safe_state_entries, &report, receive_errors, cfg);
+    let last = rec.last;
+    tracing::info!(
+        cycles = last.map_or(0, |r| r.executed),
+        skipped = last.map_or(0, |r| r.skipped),
+        overruns = last.map_or(0, |r| r.overruns),
+        wake_p50_ns = rec.wake.percentile(50.0),
+        wake_p99_ns = rec.wake.percentile(99.0),
+        wake_max_ns = rec.wake.max(),
+        "stopped"
+    );
+    if let Some(path) = &opts.summary {
+        let text = serde_json::to_string_pretty(&summary).unwrap_or_default();
+        if let Err(e) = std::fs::write(path, text + "\n") {
+            tracing::error!("{}: {e}", path.display());
+            return crate::cli::EXIT_RUNTIME;
+        }
+    }
+    0
+}
+
+fn summary_json(
+    rec: &recorder::RecorderReport,
+    safe_state_entries: u64,
+    report: &shield_rt::RtReport,
+    receive_errors: u64,
+    cfg: &Config,
+) -> Value {
+    let last = rec.last;
+    let executed = last.map_or(0, |r| r.executed);
+    let skipped = last.map_or(0, |r| r.skipped);
+    let overruns = last.map_or(0, |r| r.overruns);
+    let elapsed_periods = last.map_or(0, |r| r.index + 1);
+    let mut o = metrics_json(&rec.metrics);
+    let mut put = |k: &str, v: Value| {
+        o.insert(k.to_string(), v);
+    };
+    put("config", json!(cfg.source));
+    put("law", json!(cfg.controller.law.name()));
+    put("period_s", num(cfg.cycle.period_s));
+    put("cycles", json!(executed));
+    put("overruns", json!(overruns));
+    put("skipped_cycles", json!(skipped));
+    put("elapsed_periods", json!(elapsed_periods));
+    put("records", json!(rec.records));
+    put("rows_written", json!(rec.rows_written));
+    put(
+        "dropped_records",
+        json!(last.map_or(0, |r| r.dropped_records)),
+    );
+    put(
+        "rejected_measurements",
+        json!(last.map_or(0, |r| r.rejected)),
+    );
+    put("receive_errors", json!(receive_errors));
+    put("telemetry_sent", json!(rec.telemetry_sent));
+    put("wake_latency_p50_ns", json!(rec.wake.percentile(50.0)));
+    put("wake_latency_p99_ns", json!(rec.wake.percentile(99.0)));
+    put("wake_latency_p999_ns", json!(rec.wake.percentile(99.9)));
+    put("wake_latency_max_ns", json!(rec.wake.max()));
+    put("compute_p50_ns", json!(rec.compute.percentile(50.0)));
+    put("compute_p99_ns", json!(rec.compute.percentile(99.0)));
+    put("compute_max_ns", json!(rec.compute.max()));
+    put("safe_state_entries", json!(safe_state_entries));
+    put("rt_fifo", json!(report.fifo_ok()));
+    put("rt_mlock", json!(report.mlock_ok()));
+    put("rt_affinity", json!(report.affinity_ok()));
+    put(
+        "rt_cpu_dma_latency",
+        json!(report.cpu_dma_latency.is_obtained()),
+    );
+    put("rt_timer_slack", json!(report.timer_slack.is_obtained()));
+    put("rt_report", json!(report.summary_lines()));
+    Value::Object(o)
+}
