@@ -1,3 +1,4 @@
+#![allow(clippy::unwrap_used)] // a panic in a test is a failed test
 //! The checks of the paper reproduction (SPEC §3-5), run through the same
 //! `simulate` code path the command line uses.
 

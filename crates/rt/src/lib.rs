@@ -31,6 +31,7 @@
 #![cfg_attr(test, allow(clippy::unwrap_used))]
 
 pub mod clock;
+pub mod notify;
 pub mod schedule;
 pub mod stats;
 mod sys;
@@ -38,6 +39,7 @@ pub mod thread;
 pub mod watchdog;
 
 pub use clock::{Clock, ManualClock, MonotonicClock, sleep_until_ns};
+pub use notify::SdNotify;
 pub use schedule::{Completion, Schedule, ScheduleError, Tick};
 pub use stats::LatencyHistogram;
 pub use thread::{

@@ -1,0 +1,377 @@
+// Shield thrust HMI: live values from /api/stream (SSE, ~20 Hz), history from
+// /api/history, plots drawn on <canvas>, operator commands to /api/command.
+// No external libraries; everything is served by hmi-bridge.
+'use strict';
+
+const KEEP_S = 600;            // longest plot window [s]
+const TOKEN_KEY = 'shield.hmi.token';
+const $ = (id) => document.getElementById(id);
+
+let windowS = 60;
+let vmaxMps = null;
+let lastSamples = -1;
+let lastEventAt = 0;           // performance.now() of the last SSE event [ms]
+let lastStatus = null;
+let dirty = true;
+
+// Plot buffers (SI units, bridge time axis t_hmi_s).
+const buf = { t: [], x1: [], x1d: [], x2: [], x2d: [], fu: [], pmax: [], br: [], lat: [] };
+
+function pushPoint(t, x1, x1d, x2, x2d, fu, pmax, br, latNs) {
+  const n = buf.t.length;
+  if (n > 0 && t <= buf.t[n - 1]) return;
+  buf.t.push(t); buf.x1.push(x1); buf.x1d.push(x1d); buf.x2.push(x2); buf.x2d.push(x2d);
+  buf.fu.push(fu); buf.pmax.push(pmax); buf.br.push(br); buf.lat.push(latNs);
+  // Trim in batches: cheap amortised, keeps a little more than the longest window.
+  if (buf.t.length > 64 && buf.t[63] < t - KEEP_S - 5) {
+    let k = 0;
+    while (k < buf.t.length && buf.t[k] < t - KEEP_S) k++;
+    for (const key of Object.keys(buf)) buf[key].splice(0, k);
+  }
+  dirty = true;
+}
+
+const num = (v) => (typeof v === 'number' && isFinite(v)) ? v : NaN;
+function fmt(v, digits) {
+  v = num(v);
+  return isFinite(v) ? v.toFixed(digits) : '–';
+}
+function fmtInt(v) {
+  return (typeof v === 'number' && isFinite(v)) ? v.toLocaleString('en-US') : '–';
+}
+function setText(id, text) {
+  const el = $(id);
+  if (el && el.textContent !== text) el.textContent = text;
+}
+function setFlag(id, on) {
+  const el = $(id);
+  el.classList.toggle('yes', on === true);
+  el.classList.toggle('no', on === false);
+  el.title = on === true ? 'obtained' : on === false ? 'not obtained' : 'unknown';
+}
+
+// ---------- live status ----------
+
+function applyStatus(s) {
+  lastStatus = s;
+  vmaxMps = s.velocity_max_mps;
+  setText('vmax', fmt(vmaxMps * 1000, 3));
+  setText('vmax2', fmt(vmaxMps * 1000, 3));
+  setText('writes', s.writes_enabled ? '' : 'Operator commands are disabled on this bridge (no token configured).');
+
+  const conn = $('connection');
+  conn.textContent = s.connected ? 'CONTROLLER CONNECTED' : 'NO DATA';
+  conn.className = 'badge ' + (s.connected ? 'on' : 'off');
+  setText('data-age', s.data_age_s == null ? 'never' : fmtAge(s.data_age_s));
+
+  const t = s.telemetry;
+  const banner = $('safe-banner');
+  if (!s.connected) {
+    banner.className = 'banner nodata';
+    setText('banner-title', 'NO DATA');
+    setText('safe-reason', s.data_age_s == null
+      ? 'no telemetry received from the controller yet'
+      : 'last telemetry ' + fmtAge(s.data_age_s) + ' ago');
+  } else if (t && t.safe) {
+    banner.className = 'banner';
+    setText('banner-title', 'SAFE STATE');
+    setText('safe-reason', t.safe_reason_name + ' (mode: ' + t.mode_name + ')');
+  } else {
+    banner.className = 'banner hidden';
+    setText('banner-title', 'SAFE STATE');
+    setText('safe-reason', '');
+  }
+  if (!t) return;
+
+  setText('x1', fmt(t.x1_m, 4));
+  setText('x1d', fmt(t.x1d_m, 4));
+  setText('e1', fmt(t.tracking_error_m * 1000, 3));
+  setText('x2', fmt(t.x2_mps * 1000, 3));
+  setText('x2d', fmt(t.x2d_mps * 1000, 3));
+  setText('f_u', fmt(t.f_u_n / 1e6, 3));
+  setText('f_u_law', fmt(t.f_u_law_n / 1e6, 3));
+  setText('p_max', fmt(t.p_max_n / 1e6, 3));
+  setText('barrier', fmt(t.barrier_ratio, 3));
+  $('barrier').style.color = num(t.barrier_ratio) >= 0.8 ? 'var(--bad)' : '';
+  setText('setpoint', fmt(t.v_set_mps * 1000, 3));
+  setText('mode', t.mode_name);
+  setText('law', t.law_name);
+  setText('safe', t.safe ? 'YES' : 'no');
+  $('safe').style.color = t.safe ? 'var(--bad)' : 'var(--ok)';
+  setText('reason', t.safe_reason_name);
+  setFlag('rt-fifo', t.rt.fifo);
+  setFlag('rt-mlock', t.rt.mlock);
+  setFlag('rt-affinity', t.rt.affinity);
+  setFlag('rt-dma', t.rt.dma_latency);
+  setFlag('rt-slack', t.rt.timerslack);
+  setText('cycles', fmtInt(t.cycles));
+  setText('overruns', fmtInt(t.overruns));
+  setText('skipped', fmtInt(t.skipped_cycles));
+  setText('rejected', fmtInt(t.rejected_measurements));
+  setText('entries', fmtInt(t.safe_state_entries));
+  setText('lat-p99', fmt(t.wake_latency_p99_ns / 1000, 1));
+  setText('lat-max', fmt(t.wake_latency_max_ns / 1000, 1));
+  setText('meas-age', fmt(t.measurement_age_ns / 1e6, 3));
+  setText('t-s', fmt(t.t_s, 3));
+  setText('seq', fmtInt(t.seq));
+
+  if (s.samples_received !== lastSamples) {
+    lastSamples = s.samples_received;
+    pushPoint(t.rx_t_hmi_s, t.x1_m, t.x1d_m, t.x2_mps, t.x2d_mps, t.f_u_n, t.p_max_n,
+      t.barrier_ratio, t.wake_latency_ns);
+  }
+}
+
+function fmtAge(s) {
+  if (s < 10) return s.toFixed(2) + ' s';
+  if (s < 120) return s.toFixed(0) + ' s';
+  return (s / 60).toFixed(1) + ' min';
+}
+
+function connectStream() {
+  const es = new EventSource('/api/stream');
+  es.onmessage = (ev) => {
+    lastEventAt = performance.now();
+    try { applyStatus(JSON.parse(ev.data)); } catch (e) { console.error(e); }
+  };
+  // EventSource reconnects by itself; the watchdog below shows the outage.
+}
+
+function watchdog() {
+  if (performance.now() - lastEventAt > 1500) {
+    const conn = $('connection');
+    conn.textContent = 'HMI LINK LOST';
+    conn.className = 'badge off';
+    const banner = $('safe-banner');
+    banner.className = 'banner nodata';
+    setText('banner-title', 'NO DATA');
+    setText('safe-reason', 'no connection to hmi-bridge');
+  }
+  dirty = true; // keep the time axis moving
+}
+
+async function loadHistory() {
+  try {
+    const r = await fetch('/api/history?seconds=' + KEEP_S, { cache: 'no-store' });
+    if (!r.ok) return;
+    const h = await r.json();
+    for (let i = 0; i < h.count; i++) {
+      pushPoint(h.t_hmi_s[i], h.x1_m[i], h.x1d_m[i], h.x2_mps[i], h.x2d_mps[i], h.f_u_n[i],
+        h.p_max_n[i], h.barrier_ratio[i], h.wake_latency_ns[i]);
+    }
+  } catch (e) { console.error('history', e); }
+}
+
+// ---------- plots ----------
+
+function nowT() {
+  // Bridge time of "now": the last status time plus what elapsed since it arrived.
+  if (!lastStatus) return 0;
+  return lastStatus.hmi_time_s + (performance.now() - lastEventAt) / 1000;
+}
+
+function lowerBound(a, x) {
+  let lo = 0, hi = a.length;
+  while (lo < hi) { const m = (lo + hi) >> 1; if (a[m] < x) lo = m + 1; else hi = m; }
+  return lo;
+}
+
+function niceStep(range, n) {
+  const raw = range / n;
+  const p = Math.pow(10, Math.floor(Math.log10(raw)));
+  const f = raw / p;
+  return (f < 1.5 ? 1 : f < 3 ? 2 : f < 7 ? 5 : 10) * p;
+}
+
+function tickLabel(v, step) {
+  const d = Math.max(0, -Math.floor(Math.log10(step)));
+  return v.toFixed(Math.min(d, 6));
+}
+
+// opts: { lines: [{ys, scale, color, dash}], band: {ys, scale} | null, hline: value | null,
+//         ymin0: bool, yminSpan: number }
+function drawPlot(canvas, opts, t0, t1) {
+  const dpr = window.devicePixelRatio || 1;
+  const w = Math.max(50, Math.round(canvas.clientWidth * dpr));
+  const h = Math.max(50, Math.round(canvas.clientHeight * dpr));
+  if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; }
+  const g = canvas.getContext('2d');
+  g.clearRect(0, 0, w, h);
+  const font = Math.round(14 * dpr);
+  g.font = font + 'px ui-monospace, monospace';
+  const padL = 8 * font / 1.6, padR = 10 * dpr, padT = 8 * dpr, padB = font * 1.8;
+  const pw = w - padL - padR, ph = h - padT - padB;
+
+  const i0 = Math.max(0, lowerBound(buf.t, t0) - 1);
+  const i1 = buf.t.length;
+  let lo = Infinity, hi = -Infinity;
+  const consider = (v) => { if (isFinite(v)) { if (v < lo) lo = v; if (v > hi) hi = v; } };
+  for (const L of opts.lines) for (let i = i0; i < i1; i++) consider(L.ys[i] * L.scale);
+  if (opts.band) { consider(0); for (let i = i0; i < i1; i++) consider(opts.band.ys[i] * opts.band.scale); }
+  if (opts.hline != null) consider(opts.hline);
+  if (opts.ymin0) consider(0);
+  if (!isFinite(lo)) { lo = 0; hi = 1; }
+  const span = Math.max(hi - lo, opts.yminSpan || Math.abs(hi) * 1e-3 || 1e-9);
+  const mid = (hi + lo) / 2;
+  lo = mid - span * 0.55; hi = mid + span * 0.55;
+  if (opts.ymin0 && lo < 0 && (mid - span / 2) >= 0) lo = 0;
+  const X = (t) => padL + (t - t0) / (t1 - t0) * pw;
+  const Y = (v) => padT + (hi - v) / (hi - lo) * ph;
+
+  // grid + labels
+  g.strokeStyle = '#30363d'; g.fillStyle = '#8b949e'; g.lineWidth = dpr;
+  const ys = niceStep(hi - lo, 4);
+  g.textAlign = 'right'; g.textBaseline = 'middle';
+  for (let v = Math.ceil(lo / ys) * ys; v <= hi; v += ys) {
+    const y = Y(v);
+    g.beginPath(); g.moveTo(padL, y); g.lineTo(padL + pw, y); g.stroke();
+    g.fillText(tickLabel(v, ys), padL - 6 * dpr, y);
+  }
+  const xs = niceStep(t1 - t0, 6);
+  g.textAlign = 'center'; g.textBaseline = 'top';
+  for (let k = 0; k * xs <= (t1 - t0) + 1e-9; k++) {
+    const x = X(t1 - k * xs);
+    g.beginPath(); g.moveTo(x, padT); g.lineTo(x, padT + ph); g.stroke();
+    const label = k === 0 ? 'now' : '-' + (xs * k >= 60 && (xs * k) % 60 === 0 ? (xs * k / 60) + ' min' : (xs * k).toFixed(0) + ' s');
+    g.fillText(label, x, padT + ph + 4 * dpr);
+  }
+
+  g.save();
+  g.beginPath(); g.rect(padL, padT, pw, ph); g.clip();
+  if (opts.band) {
+    // Admissible thrust band (0, P_max] as a shaded area following P_max.
+    g.fillStyle = 'rgba(63,185,80,0.15)';
+    g.beginPath();
+    let started = false;
+    for (let i = i0; i < i1; i++) {
+      const v = opts.band.ys[i] * opts.band.scale;
+      if (!isFinite(v)) continue;
+      const x = X(buf.t[i]);
+      if (!started) { g.moveTo(x, Y(0)); started = true; }
+      g.lineTo(x, Y(v));
+    }
+    if (started) { g.lineTo(X(buf.t[i1 - 1]), Y(0)); g.closePath(); g.fill(); }
+  }
+  if (opts.hline != null) {
+    g.strokeStyle = '#f85149'; g.lineWidth = 2 * dpr; g.setLineDash([8 * dpr, 6 * dpr]);
+    g.beginPath(); g.moveTo(padL, Y(opts.hline)); g.lineTo(padL + pw, Y(opts.hline)); g.stroke();
+    g.setLineDash([]);
+  }
+  for (const L of opts.lines) drawLine(g, L, i0, i1, X, Y, dpr);
+  g.restore();
+}
+
+// One polyline, reduced to min/max per pixel column so 10 min of data stays cheap and
+// spikes stay visible.
+function drawLine(g, L, i0, i1, X, Y, dpr) {
+  g.strokeStyle = L.color; g.lineWidth = (L.width || 2) * dpr;
+  g.setLineDash(L.dash ? L.dash.map((d) => d * dpr) : []);
+  g.beginPath();
+  let col = NaN, mn = 0, mx = 0, first = true, pen = false;
+  const flush = () => {
+    if (isNaN(col)) return;
+    if (!pen) { g.moveTo(col, Y(mn)); pen = true; } else g.lineTo(col, Y(mn));
+    if (mx !== mn) g.lineTo(col, Y(mx));
+  };
+  for (let i = i0; i < i1; i++) {
+    const v = L.ys[i] * L.scale;
+    if (!isFinite(v)) { flush(); col = NaN; pen = false; continue; }
+    const c = Math.round(X(buf.t[i]));
+    if (c !== col) { flush(); col = c; mn = v; mx = v; first = false; }
+    else { if (v < mn) mn = v; if (v > mx) mx = v; }
+  }
+  if (!first) flush();
+  g.stroke();
+  g.setLineDash([]);
+}
+
+const C1 = '#4fc3f7', C2 = '#ffb74d', CB = 'rgba(63,185,80,0.9)';
+const plots = [
+  ['plot-x1', { lines: [{ ys: buf.x1d, scale: 1, color: C2, dash: [6, 4] }, { ys: buf.x1, scale: 1, color: C1 }], yminSpan: 1e-4 }],
+  ['plot-x2', { lines: [{ ys: buf.x2d, scale: 1000, color: C2, dash: [6, 4] }, { ys: buf.x2, scale: 1000, color: C1 }], yminSpan: 0.01 }],
+  ['plot-fu', { lines: [{ ys: buf.pmax, scale: 1e-6, color: CB, width: 1, dash: [4, 4] }, { ys: buf.fu, scale: 1e-6, color: C1 }], band: { ys: buf.pmax, scale: 1e-6 }, ymin0: true, yminSpan: 0.1 }],
+  ['plot-barrier', { lines: [{ ys: buf.br, scale: 1, color: C1 }], hline: 1.0, ymin0: true, yminSpan: 0.2 }],
+  ['plot-latency', { lines: [{ ys: buf.lat, scale: 1e-3, color: C1 }], ymin0: true, yminSpan: 10 }],
+];
+
+function frame() {
+  if (dirty) {
+    dirty = false;
+    const t1 = nowT();
+    const t0 = t1 - windowS;
+    for (const [id, opts] of plots) drawPlot($(id), opts, t0, t1);
+  }
+  requestAnimationFrame(frame);
+}
+
+// ---------- operator commands ----------
+
+function showResult(cls, text, status) {
+  const el = $('cmd-result');
+  el.className = 'result ' + cls;
+  el.textContent = text;
+  el.dataset.status = String(status);
+}
+
+async function sendCommand(body, button) {
+  const token = $('token').value.trim();
+  sessionStorage.setItem(TOKEN_KEY, token);
+  const label = body.action.replace('_', ' ');
+  showResult('', label + ': sending…', 0);
+  button.disabled = true;
+  try {
+    const r = await fetch('/api/command', {
+      method: 'POST',
+      headers: { 'Content-Type': 'application/json', 'Authorization': 'Bearer ' + token },
+      body: JSON.stringify(body),
+    });
+    let j = {};
+    try { j = await r.json(); } catch (e) { /* non-JSON error body */ }
+    const time = new Date().toLocaleTimeString();
+    if (r.status === 200 && j.accepted) {
+      let text = '✔ ' + label + ' accepted (' + j.code_name + ')';
+      if (body.action === 'set_velocity') text += ', applied ' + fmt(j.applied_value_mps * 1000, 3) + ' mm/s';
+      showResult('ok', text + ' · ' + time, r.status);
+    } else if (r.status === 409) {
+      showResult('bad', '✘ ' + label + ' refused by the controller: ' + j.code_name + ' · ' + time, r.status);
+    } else {
+      showResult('bad', '✘ ' + label + ' failed (HTTP ' + r.status + '): ' + (j.error || r.statusText) + ' · ' + time, r.status);
+    }
+  } catch (e) {
+    showResult('bad', '✘ ' + label + ': no connection to hmi-bridge', -1);
+  } finally {
+    button.disabled = false;
+  }
+}
+
+function setup() {
+  $('token').value = sessionStorage.getItem(TOKEN_KEY) || '';
+  $('token').addEventListener('change', () => sessionStorage.setItem(TOKEN_KEY, $('token').value.trim()));
+  $('btn-hold').addEventListener('click', (e) => sendCommand({ action: 'hold' }, e.currentTarget));
+  $('btn-resume').addEventListener('click', (e) => sendCommand({ action: 'resume' }, e.currentTarget));
+  $('btn-ack').addEventListener('click', (e) => sendCommand({ action: 'acknowledge' }, e.currentTarget));
+  const apply = (e) => {
+    const mmps = parseFloat($('velocity').value);
+    if (!isFinite(mmps)) { showResult('bad', '✘ enter a velocity in mm/s', 0); return; }
+    if (vmaxMps != null && (mmps < 0 || mmps > vmaxMps * 1000 + 1e-9)) {
+      showResult('bad', '✘ velocity must be within 0 … ' + fmt(vmaxMps * 1000, 3) + ' mm/s', 0);
+      return;
+    }
+    sendCommand({ action: 'set_velocity', value_mps: mmps / 1000 }, $('btn-apply'));
+  };
+  $('btn-apply').addEventListener('click', apply);
+  $('velocity').addEventListener('keydown', (e) => { if (e.key === 'Enter') apply(e); });
+  for (const b of document.querySelectorAll('button.win')) {
+    b.addEventListener('click', () => {
+      windowS = Number(b.dataset.win);
+      for (const o of document.querySelectorAll('button.win')) o.classList.toggle('active', o === b);
+      dirty = true;
+    });
+  }
+  window.addEventListener('resize', () => { dirty = true; });
+  setInterval(watchdog, 250);
+  loadHistory().finally(connectStream);
+  requestAnimationFrame(frame);
+}
+
+setup();

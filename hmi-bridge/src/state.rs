@@ -1,0 +1,471 @@
+//! The shared snapshot between the iceoryx2 thread (writer) and the web side (readers):
+//! the newest telemetry sample, the decimated history ring, the wake-latency histogram and
+//! the command counters.
+//!
+//! One `Mutex` guards it. The writer holds it for one sample update (a few hundred ns); the
+//! readers copy what they need under the lock and format outside it, so neither side ever
+//! waits long. The controller never sees this lock: it only writes shared memory.
+
+use std::collections::VecDeque;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Mutex, MutexGuard};
+use std::time::Instant;
+
+use shield_protocol::ControllerTelemetry;
+
+/// Telemetry older than this counts as "no data" (controller disconnected) [s].
+pub const STALE_AFTER_S: f64 = 0.5;
+
+/// Most history points ever kept, whatever the config asks (~100 MB at 104 B each).
+pub const MAX_HISTORY_POINTS: usize = 1_000_000;
+
+/// Upper bounds of the wake-latency histogram buckets [s] (+Inf is implicit).
+pub const LATENCY_BUCKETS_S: [f64; 11] = [
+    10e-6, 20e-6, 50e-6, 100e-6, 200e-6, 500e-6, 1e-3, 2e-3, 5e-3, 10e-3, 20e-3,
+];
+
+/// Fixed settings of this bridge, known at start-up.
+#[derive(Debug, Clone)]
+pub struct Settings {
+    /// History kept [s].
+    pub history_s: f64,
+    /// History sample rate [Hz].
+    pub history_rate_hz: f64,
+    /// Largest velocity an operator may command, V_max [m/s].
+    pub velocity_max_mps: f64,
+    /// Operator writes are possible (a token is configured).
+    pub writes_enabled: bool,
+    /// iceoryx2 prefix tag in use.
+    pub ipc_prefix: String,
+}
+
+/// The newest telemetry sample and when this bridge received it.
+#[derive(Debug, Clone, Copy)]
+pub struct Latest {
+    /// The sample as published by the controller.
+    pub tel: ControllerTelemetry,
+    /// Receipt time on the bridge's clock [s since bridge start].
+    pub rx_t_hmi_s: f64,
+}
+
+/// One decimated history point (SI units).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HistPoint {
+    /// Receipt time [s since bridge start]; monotonic across controller restarts.
+    pub t_hmi_s: f64,
+    /// Controller time [s since controller start].
+    pub t_s: f64,
+    /// Telemetry sequence number.
+    pub seq: u64,
+    /// Position [m].
+    pub x1_m: f64,
+    /// Reference position [m].
+    pub x1d_m: f64,
+    /// Velocity [m/s].
+    pub x2_mps: f64,
+    /// Reference velocity [m/s].
+    pub x2d_mps: f64,
+    /// Actuated thrust [N].
+    pub f_u_n: f64,
+    /// Maximum admissible thrust [N].
+    pub p_max_n: f64,
+    /// |eta2| / kb2 [-].
+    pub barrier_ratio: f64,
+    /// Wake-up latency of the cycle [ns].
+    pub wake_latency_ns: u64,
+    /// Velocity setpoint [m/s].
+    pub v_set_mps: f64,
+    /// 1 in a safe state.
+    pub safe: u32,
+    /// Command mode code.
+    pub mode: u32,
+}
+
+impl HistPoint {
+    fn from_sample(t_hmi_s: f64, t: &ControllerTelemetry) -> Self {
+        Self {
+            t_hmi_s,
+            t_s: t.t_s,
+            seq: t.seq,
+            x1_m: t.x1_m,
+            x1d_m: t.x1d_m,
+            x2_mps: t.x2_mps,
+            x2d_mps: t.x2d_mps,
+            f_u_n: t.f_u_n,
+            p_max_n: t.p_max_n,
+            barrier_ratio: barrier_ratio(t),
+            wake_latency_ns: t.wake_latency_ns,
+            v_set_mps: t.v_set_mps,
+            safe: u32::from(t.safe != 0),
+            mode: t.mode,
+        }
+    }
+}
+
+/// |eta2| / kb2, NaN when kb2 is not a positive finite number.
+#[must_use]
+pub fn barrier_ratio(t: &ControllerTelemetry) -> f64 {
+    if t.kb2.is_finite() && t.kb2 > 0.0 {
+        t.eta2.abs() / t.kb2
+    } else {
+        f64::NAN
+    }
+}
+
+/// Cumulative-on-output histogram of the wake-up latency.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Histogram {
+    /// Per-bucket (non-cumulative) counts; the last entry is the +Inf overflow.
+    pub counts: [u64; LATENCY_BUCKETS_S.len() + 1],
+    /// Number of observations.
+    pub count: u64,
+    /// Sum of the observations [s].
+    pub sum_s: f64,
+}
+
+impl Histogram {
+    /// Records one observation [s].
+    pub fn observe(&mut self, v_s: f64) {
+        let i = LATENCY_BUCKETS_S
+            .iter()
+            .position(|b| v_s <= *b)
+            .unwrap_or(LATENCY_BUCKETS_S.len());
+        self.counts[i] += 1;
+        self.count += 1;
+        self.sum_s += v_s;
+    }
+}
+
+/// Bounded FIFO of history points, decimated to the configured rate.
+#[derive(Debug)]
+pub struct History {
+    points: VecDeque<HistPoint>,
+    capacity: usize,
+    period_s: f64,
+    next_due_s: f64,
+}
+
+impl History {
+    /// A ring holding `seconds` at `rate_hz` (capped at [`MAX_HISTORY_POINTS`]).
+    #[must_use]
+    pub fn new(seconds: f64, rate_hz: f64) -> Self {
+        let wanted = (seconds * rate_hz).ceil().max(1.0);
+        let capacity = if wanted >= MAX_HISTORY_POINTS as f64 {
+            MAX_HISTORY_POINTS
+        } else {
+            wanted as usize + 1
+        };
+        Self {
+            // Grows on demand: a long history does not cost memory before it has data.
+            points: VecDeque::with_capacity(capacity.min(16_384)),
+            capacity,
+            period_s: 1.0 / rate_hz,
+            next_due_s: f64::NEG_INFINITY,
+        }
+    }
+
+    /// Ring capacity in points.
+    #[must_use]
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    /// Offers a sample received at `t_s`; kept if the decimation period has passed.
+    pub fn offer(&mut self, p: HistPoint) {
+        if p.t_hmi_s < self.next_due_s {
+            return;
+        }
+        // Fixed grid while samples come in on time; restart the grid after a gap.
+        let next = self.next_due_s + self.period_s;
+        self.next_due_s = if next > p.t_hmi_s {
+            next
+        } else {
+            p.t_hmi_s + self.period_s
+        };
+        if self.points.len() >= self.capacity {
+            self.points.pop_front();
+        }
+        self.points.push_back(p);
+    }
+
+    /// Copies the points received in the last `seconds` before `now_s`.
+    #[must_use]
+    pub fn tail(&self, now_s: f64, seconds: f64) -> Vec<HistPoint> {
+        let from = now_s - seconds;
+        let start = self.points.partition_point(|p| p.t_hmi_s < from);
+        self.points.range(start..).copied().collect()
+    }
+
+    /// Number of points held.
+    #[must_use]
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    /// True when no point is held.
+    #[must_use]
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+}
+
+/// Outcome classes of `POST /api/command`, the `result` label of
+/// `shield_hmi_commands_total`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CommandResult {
+    /// Forwarded and accepted by the controller.
+    Accepted,
+    /// Forwarded and refused by the controller.
+    Refused,
+    /// No controller answered.
+    Timeout,
+    /// Missing or wrong token.
+    Unauthorized,
+    /// Writes disabled (no token configured).
+    Forbidden,
+    /// Malformed or out-of-range request.
+    BadRequest,
+    /// Body above the limit.
+    TooLarge,
+    /// Rate limit hit.
+    RateLimited,
+    /// Internal failure (IPC unavailable).
+    Error,
+}
+
+impl CommandResult {
+    /// Every result, in label order.
+    pub const ALL: [CommandResult; 9] = [
+        CommandResult::Accepted,
+        CommandResult::Refused,
+        CommandResult::Timeout,
+        CommandResult::Unauthorized,
+        CommandResult::Forbidden,
+        CommandResult::BadRequest,
+        CommandResult::TooLarge,
+        CommandResult::RateLimited,
+        CommandResult::Error,
+    ];
+
+    /// Label value.
+    #[must_use]
+    pub const fn label(self) -> &'static str {
+        match self {
+            CommandResult::Accepted => "accepted",
+            CommandResult::Refused => "refused",
+            CommandResult::Timeout => "timeout",
+            CommandResult::Unauthorized => "unauthorized",
+            CommandResult::Forbidden => "forbidden",
+            CommandResult::BadRequest => "bad_request",
+            CommandResult::TooLarge => "too_large",
+            CommandResult::RateLimited => "rate_limited",
+            CommandResult::Error => "error",
+        }
+    }
+}
+
+/// Everything under the lock.
+#[derive(Debug)]
+pub struct Inner {
+    /// Newest sample, None before the first one.
+    pub latest: Option<Latest>,
+    /// Distinct samples received since start.
+    pub samples_received: u64,
+    /// Samples dropped because of a different schema version.
+    pub schema_rejected: u64,
+    /// Decimated history.
+    pub history: History,
+    /// Wake-latency histogram over every received sample.
+    pub latency: Histogram,
+    /// The iceoryx2 telemetry subscriber is currently open.
+    pub subscriber_open: bool,
+    /// Times the subscriber was (re-)created.
+    pub subscriber_opens: u64,
+}
+
+/// The shared state.
+#[derive(Debug)]
+pub struct Shared {
+    inner: Mutex<Inner>,
+    /// Bridge start (time base of `t_hmi_s`).
+    pub start: Instant,
+    /// Fixed settings.
+    pub settings: Settings,
+    commands: [AtomicU64; CommandResult::ALL.len()],
+}
+
+/// What a reader copies out under the lock (no history).
+#[derive(Debug, Clone, Copy)]
+pub struct Snapshot {
+    /// Bridge time at the copy [s since start].
+    pub now_s: f64,
+    /// Newest sample.
+    pub latest: Option<Latest>,
+    /// Distinct samples received.
+    pub samples_received: u64,
+    /// Samples rejected for their schema version.
+    pub schema_rejected: u64,
+    /// Wake-latency histogram.
+    pub latency: Histogram,
+    /// Subscriber open.
+    pub subscriber_open: bool,
+}
+
+impl Snapshot {
+    /// Seconds since the newest sample arrived; None before the first.
+    #[must_use]
+    pub fn data_age_s(&self) -> Option<f64> {
+        self.latest.map(|l| (self.now_s - l.rx_t_hmi_s).max(0.0))
+    }
+
+    /// Telemetry arrived within [`STALE_AFTER_S`].
+    #[must_use]
+    pub fn connected(&self) -> bool {
+        self.data_age_s().is_some_and(|a| a <= STALE_AFTER_S)
+    }
+}
+
+impl Shared {
+    /// Empty state.
+    #[must_use]
+    pub fn new(settings: Settings) -> Self {
+        let history = History::new(settings.history_s, settings.history_rate_hz);
+        Self {
+            inner: Mutex::new(Inner {
+                latest: None,
+                samples_received: 0,
+                schema_rejected: 0,
+                history,
+                latency: Histogram::default(),
+                subscriber_open: false,
+                subscriber_opens: 0,
+            }),
+            start: Instant::now(),
+            settings,
+            commands: Default::default(),
+        }
+    }
+
+    /// Bridge time [s since start].
+    #[must_use]
+    pub fn now_s(&self) -> f64 {
+        self.start.elapsed().as_secs_f64()
+    }
+
+    /// The lock; a panic of another holder does not make the data unusable.
+    pub fn lock(&self) -> MutexGuard<'_, Inner> {
+        self.inner
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// Records a sample; returns false if it repeats the newest one (same seq and time,
+    /// as a re-created subscriber receives the last sample again from the history).
+    pub fn record(&self, tel: &ControllerTelemetry) -> bool {
+        let now = self.now_s();
+        let mut g = self.lock();
+        if let Some(l) = &g.latest
+            && l.tel.seq == tel.seq
+            && l.tel.t_valid_ns == tel.t_valid_ns
+        {
+            return false;
+        }
+        g.latest = Some(Latest {
+            tel: *tel,
+            rx_t_hmi_s: now,
+        });
+        g.samples_received += 1;
+        g.latency.observe(tel.wake_latency_ns as f64 * 1e-9);
+        g.history.offer(HistPoint::from_sample(now, tel));
+        true
+    }
+
+    /// Copies the small part of the state.
+    #[must_use]
+    pub fn snapshot(&self) -> Snapshot {
+        let g = self.lock();
+        Snapshot {
+            now_s: self.now_s(),
+            latest: g.latest,
+            samples_received: g.samples_received,
+            schema_rejected: g.schema_rejected,
+            latency: g.latency,
+            subscriber_open: g.subscriber_open,
+        }
+    }
+
+    /// Copies the history of the last `seconds` (clamped to what is kept).
+    #[must_use]
+    pub fn history(&self, seconds: f64) -> (f64, Vec<HistPoint>) {
+        let g = self.lock();
+        let now = self.now_s();
+        (now, g.history.tail(now, seconds))
+    }
+
+    /// Counts a command outcome.
+    pub fn count_command(&self, r: CommandResult) {
+        let i = CommandResult::ALL
+            .iter()
+            .position(|x| *x == r)
+            .unwrap_or(CommandResult::ALL.len() - 1);
+        self.commands[i].fetch_add(1, Ordering::Relaxed);
+    }
+
+    /// Command outcome counters, in [`CommandResult::ALL`] order.
+    #[must_use]
+    pub fn command_counts(&self) -> [u64; CommandResult::ALL.len()] {
+        std::array::from_fn(|i| self.commands[i].load(Ordering::Relaxed))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn point(t: f64) -> HistPoint {
+        HistPoint::from_sample(t, &ControllerTelemetry::default())
+    }
+
+    #[test]
+    fn history_decimates_and_is_bounded() {
+        let mut h = History::new(10.0, 20.0);
+        // 1 kHz input for 20 s.
+        for i in 0..20_000 {
+            h.offer(point(f64::from(i) * 1e-3));
+        }
+        assert!(h.len() <= h.capacity());
+        assert!(h.len() >= 199, "{}", h.len());
+        let tail = h.tail(20.0, 1.0);
+        assert!((19..=21).contains(&tail.len()), "{}", tail.len());
+    }
+
+    #[test]
+    fn histogram_buckets() {
+        let mut hist = Histogram::default();
+        hist.observe(5e-6);
+        hist.observe(15e-6);
+        hist.observe(1.0);
+        assert_eq!(hist.counts[0], 1);
+        assert_eq!(hist.counts[1], 1);
+        assert_eq!(hist.counts[LATENCY_BUCKETS_S.len()], 1);
+        assert_eq!(hist.count, 3);
+    }
+
+    #[test]
+    fn record_dedupes_repeated_sample() {
+        let s = Shared::new(Settings {
+            history_s: 10.0,
+            history_rate_hz: 10.0,
+            velocity_max_mps: 0.005,
+            writes_enabled: false,
+            ipc_prefix: "x".into(),
+        });
+        let t = ControllerTelemetry {
+            seq: 3,
+            ..Default::default()
+        };
+        assert!(s.record(&t));
+        assert!(!s.record(&t));
+        assert_eq!(s.snapshot().samples_received, 1);
+    }
+}

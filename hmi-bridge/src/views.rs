@@ -1,0 +1,630 @@
+//! Formatting of the shared snapshot for the outside: the status JSON (also the SSE event
+//! payload), the history as JSON columns and CSV, and the Prometheus text exposition.
+//! Everything here works on copies taken under the lock, never under it.
+
+use std::borrow::Cow;
+use std::fmt::Write as _;
+
+use serde::Serialize;
+use shield_protocol::{CommandMode, ControllerTelemetry, LawKind, SafeReason, rt_flags};
+
+use crate::state::{
+    CommandResult, HistPoint, LATENCY_BUCKETS_S, Settings, Snapshot, barrier_ratio,
+};
+
+fn code_name<T>(v: u32) -> Cow<'static, str>
+where
+    T: TryFrom<u32> + NameOf,
+{
+    match T::try_from(v) {
+        Ok(c) => Cow::Borrowed(c.name_of()),
+        Err(_) => Cow::Owned(format!("unknown ({v})")),
+    }
+}
+
+/// `name()` of the coded enums, as a trait so [`code_name`] can be generic.
+trait NameOf {
+    fn name_of(&self) -> &'static str;
+}
+impl NameOf for CommandMode {
+    fn name_of(&self) -> &'static str {
+        self.name()
+    }
+}
+impl NameOf for SafeReason {
+    fn name_of(&self) -> &'static str {
+        self.name()
+    }
+}
+impl NameOf for LawKind {
+    fn name_of(&self) -> &'static str {
+        self.name()
+    }
+}
+
+/// Decoded real-time privileges of the controller.
+#[derive(Debug, Serialize)]
+pub struct RtView {
+    /// SCHED_FIFO obtained.
+    pub fifo: bool,
+    /// mlockall obtained.
+    pub mlock: bool,
+    /// CPU affinity set.
+    pub affinity: bool,
+    /// /dev/cpu_dma_latency held.
+    pub dma_latency: bool,
+    /// Timer slack reduced.
+    pub timerslack: bool,
+}
+
+/// The newest telemetry with units in the key names and decoded codes.
+#[derive(Debug, Serialize)]
+pub struct TelemetryView {
+    seq: u64,
+    t_valid_ns: u64,
+    rx_t_hmi_s: f64,
+    t_s: f64,
+    x1_m: f64,
+    x1d_m: f64,
+    tracking_error_m: f64,
+    x2_mps: f64,
+    x2d_mps: f64,
+    v_set_mps: f64,
+    z_hat_m: f64,
+    f_u_n: f64,
+    f_u_law_n: f64,
+    u_n: f64,
+    p_max_n: f64,
+    eta1: f64,
+    eta2: f64,
+    eta3: f64,
+    kb2: f64,
+    barrier_ratio: f64,
+    theta1: f64,
+    theta2: f64,
+    theta3: f64,
+    d_hat_n: f64,
+    sigma0_hat_n_per_m: f64,
+    sigma1_hat_n_s_per_m: f64,
+    j2_hat: f64,
+    safe: bool,
+    safe_reason: u32,
+    safe_reason_name: Cow<'static, str>,
+    mode: u32,
+    mode_name: Cow<'static, str>,
+    law_kind: u32,
+    law_name: Cow<'static, str>,
+    rt_flags: u32,
+    rt_flags_names: String,
+    rt: RtView,
+    cycles: u64,
+    overruns: u64,
+    skipped_cycles: u64,
+    rejected_measurements: u64,
+    safe_state_entries: u64,
+    wake_latency_ns: u64,
+    wake_latency_p99_ns: u64,
+    wake_latency_max_ns: u64,
+    compute_ns: u64,
+    measurement_age_ns: u64,
+}
+
+impl TelemetryView {
+    fn new(t: &ControllerTelemetry, rx_t_hmi_s: f64) -> Self {
+        Self {
+            seq: t.seq,
+            t_valid_ns: t.t_valid_ns,
+            rx_t_hmi_s,
+            t_s: t.t_s,
+            x1_m: t.x1_m,
+            x1d_m: t.x1d_m,
+            tracking_error_m: t.x1_m - t.x1d_m,
+            x2_mps: t.x2_mps,
+            x2d_mps: t.x2d_mps,
+            v_set_mps: t.v_set_mps,
+            z_hat_m: t.z_hat_m,
+            f_u_n: t.f_u_n,
+            f_u_law_n: t.f_u_law_n,
+            u_n: t.u_n,
+            p_max_n: t.p_max_n,
+            eta1: t.eta1,
+            eta2: t.eta2,
+            eta3: t.eta3,
+            kb2: t.kb2,
+            barrier_ratio: barrier_ratio(t),
+            theta1: t.theta1,
+            theta2: t.theta2,
+            theta3: t.theta3,
+            d_hat_n: t.d_hat,
+            sigma0_hat_n_per_m: t.sigma0_hat,
+            sigma1_hat_n_s_per_m: t.sigma1_hat,
+            j2_hat: t.j2_hat,
+            safe: t.safe != 0,
+            safe_reason: t.safe_reason,
+            safe_reason_name: code_name::<SafeReason>(t.safe_reason),
+            mode: t.mode,
+            mode_name: code_name::<CommandMode>(t.mode),
+            law_kind: t.law_kind,
+            law_name: code_name::<LawKind>(t.law_kind),
+            rt_flags: t.rt_flags,
+            rt_flags_names: rt_flags::describe(t.rt_flags),
+            rt: RtView {
+                fifo: t.rt_flags & rt_flags::RT_FIFO != 0,
+                mlock: t.rt_flags & rt_flags::RT_MLOCK != 0,
+                affinity: t.rt_flags & rt_flags::RT_AFFINITY != 0,
+                dma_latency: t.rt_flags & rt_flags::RT_DMA_LATENCY != 0,
+                timerslack: t.rt_flags & rt_flags::RT_TIMERSLACK != 0,
+            },
+            cycles: t.cycles,
+            overruns: t.overruns,
+            skipped_cycles: t.skipped_cycles,
+            rejected_measurements: t.rejected_measurements,
+            safe_state_entries: t.safe_state_entries,
+            wake_latency_ns: t.wake_latency_ns,
+            wake_latency_p99_ns: t.wake_latency_p99_ns,
+            wake_latency_max_ns: t.wake_latency_max_ns,
+            compute_ns: t.compute_ns,
+            measurement_age_ns: t.measurement_age_ns,
+        }
+    }
+}
+
+/// `GET /api/status` and the SSE payload.
+#[derive(Debug, Serialize)]
+pub struct StatusView<'a> {
+    connected: bool,
+    data_age_s: Option<f64>,
+    hmi_time_s: f64,
+    samples_received: u64,
+    schema_rejected: u64,
+    subscriber_open: bool,
+    ipc_prefix: &'a str,
+    velocity_max_mps: f64,
+    writes_enabled: bool,
+    history_s: f64,
+    history_rate_hz: f64,
+    telemetry: Option<TelemetryView>,
+}
+
+/// The status JSON text.
+#[must_use]
+pub fn status_json(s: &Snapshot, settings: &Settings) -> String {
+    let v = StatusView {
+        connected: s.connected(),
+        data_age_s: s.data_age_s(),
+        hmi_time_s: s.now_s,
+        samples_received: s.samples_received,
+        schema_rejected: s.schema_rejected,
+        subscriber_open: s.subscriber_open,
+        ipc_prefix: &settings.ipc_prefix,
+        velocity_max_mps: settings.velocity_max_mps,
+        writes_enabled: settings.writes_enabled,
+        history_s: settings.history_s,
+        history_rate_hz: settings.history_rate_hz,
+        telemetry: s.latest.map(|l| TelemetryView::new(&l.tel, l.rx_t_hmi_s)),
+    };
+    // Serialising plain numbers/strings cannot fail (non-finite floats become null).
+    serde_json::to_string(&v).unwrap_or_else(|_| "{}".into())
+}
+
+/// History columns (one array per quantity, SI units in the names).
+#[derive(Debug, Serialize)]
+struct HistoryView {
+    seconds: f64,
+    rate_hz: f64,
+    count: usize,
+    hmi_time_s: f64,
+    t_hmi_s: Vec<f64>,
+    t_s: Vec<f64>,
+    seq: Vec<u64>,
+    x1_m: Vec<f64>,
+    x1d_m: Vec<f64>,
+    x2_mps: Vec<f64>,
+    x2d_mps: Vec<f64>,
+    f_u_n: Vec<f64>,
+    p_max_n: Vec<f64>,
+    barrier_ratio: Vec<f64>,
+    wake_latency_ns: Vec<u64>,
+    v_set_mps: Vec<f64>,
+    safe: Vec<u32>,
+    mode: Vec<u32>,
+}
+
+/// `GET /api/history` JSON.
+#[must_use]
+pub fn history_json(now_s: f64, seconds: f64, rate_hz: f64, pts: &[HistPoint]) -> String {
+    fn col<T>(pts: &[HistPoint], f: impl Fn(&HistPoint) -> T) -> Vec<T> {
+        pts.iter().map(f).collect()
+    }
+    let v = HistoryView {
+        seconds,
+        rate_hz,
+        count: pts.len(),
+        hmi_time_s: now_s,
+        t_hmi_s: col(pts, |p| p.t_hmi_s),
+        t_s: col(pts, |p| p.t_s),
+        seq: col(pts, |p| p.seq),
+        x1_m: col(pts, |p| p.x1_m),
+        x1d_m: col(pts, |p| p.x1d_m),
+        x2_mps: col(pts, |p| p.x2_mps),
+        x2d_mps: col(pts, |p| p.x2d_mps),
+        f_u_n: col(pts, |p| p.f_u_n),
+        p_max_n: col(pts, |p| p.p_max_n),
+        barrier_ratio: col(pts, |p| p.barrier_ratio),
+        wake_latency_ns: col(pts, |p| p.wake_latency_ns),
+        v_set_mps: col(pts, |p| p.v_set_mps),
+        safe: col(pts, |p| p.safe),
+        mode: col(pts, |p| p.mode),
+    };
+    serde_json::to_string(&v).unwrap_or_else(|_| "{}".into())
+}
+
+/// Header of `GET /api/history.csv`.
+pub const CSV_HEADER: &str = "t_hmi_s,t_s,seq,x1_m,x1d_m,x2_mps,x2d_mps,f_u_n,p_max_n,\
+barrier_ratio,wake_latency_ns,v_set_mps,safe,mode";
+
+/// `GET /api/history.csv` text.
+#[must_use]
+pub fn history_csv(pts: &[HistPoint]) -> String {
+    let mut s = String::with_capacity(64 + pts.len() * 160);
+    s.push_str(CSV_HEADER);
+    s.push('\n');
+    for p in pts {
+        let _ = writeln!(
+            s,
+            "{:.6},{:.6},{},{},{},{},{},{},{},{},{},{},{},{}",
+            p.t_hmi_s,
+            p.t_s,
+            p.seq,
+            p.x1_m,
+            p.x1d_m,
+            p.x2_mps,
+            p.x2d_mps,
+            p.f_u_n,
+            p.p_max_n,
+            p.barrier_ratio,
+            p.wake_latency_ns,
+            p.v_set_mps,
+            p.safe,
+            p.mode
+        );
+    }
+    s
+}
+
+/// A Prometheus sample value: Prometheus spells non-finite values `NaN`, `+Inf`, `-Inf`.
+struct Num(f64);
+
+impl std::fmt::Display for Num {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let v = self.0;
+        if v.is_nan() {
+            f.write_str("NaN")
+        } else if v == f64::INFINITY {
+            f.write_str("+Inf")
+        } else if v == f64::NEG_INFINITY {
+            f.write_str("-Inf")
+        } else {
+            write!(f, "{v}")
+        }
+    }
+}
+
+fn escape_label(v: &str) -> String {
+    v.replace('\\', "\\\\")
+        .replace('"', "\\\"")
+        .replace('\n', "\\n")
+}
+
+/// `GET /metrics`: Prometheus text exposition format 0.0.4.
+#[must_use]
+pub fn metrics_text(s: &Snapshot, commands: &[u64]) -> String {
+    let mut o = String::with_capacity(6 * 1024);
+    let t = s.latest.map(|l| l.tel);
+    let g = |f: fn(&ControllerTelemetry) -> f64| t.as_ref().map_or(f64::NAN, f);
+    let gauge = |o: &mut String, name: &str, help: &str, v: f64| {
+        let _ = writeln!(
+            o,
+            "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {}",
+            Num(v)
+        );
+    };
+    gauge(
+        &mut o,
+        "shield_thrust_newtons",
+        "Actuated thrust force F_u commanded by the controller (N).",
+        g(|t| t.f_u_n),
+    );
+    gauge(
+        &mut o,
+        "shield_thrust_law_newtons",
+        "Control law output before interlocks (N).",
+        g(|t| t.f_u_law_n),
+    );
+    gauge(
+        &mut o,
+        "shield_thrust_max_newtons",
+        "Maximum admissible thrust force P_max (N).",
+        g(|t| t.p_max_n),
+    );
+    gauge(
+        &mut o,
+        "shield_displacement_meters",
+        "Measured shield position x1 (m).",
+        g(|t| t.x1_m),
+    );
+    gauge(
+        &mut o,
+        "shield_displacement_reference_meters",
+        "Reference position x1d (m).",
+        g(|t| t.x1d_m),
+    );
+    gauge(
+        &mut o,
+        "shield_velocity_meters_per_second",
+        "Measured advance velocity x2 (m/s).",
+        g(|t| t.x2_mps),
+    );
+    gauge(
+        &mut o,
+        "shield_velocity_reference_meters_per_second",
+        "Reference velocity x2d (m/s).",
+        g(|t| t.x2d_mps),
+    );
+    gauge(
+        &mut o,
+        "shield_velocity_setpoint_meters_per_second",
+        "Operator velocity setpoint (m/s).",
+        g(|t| t.v_set_mps),
+    );
+    gauge(
+        &mut o,
+        "shield_tracking_error_meters",
+        "Position tracking error x1 - x1d (m).",
+        g(|t| t.x1_m - t.x1d_m),
+    );
+    gauge(
+        &mut o,
+        "shield_barrier_ratio",
+        "Barrier margin |eta2| / kb2 (1 = constraint reached).",
+        g(barrier_ratio),
+    );
+    gauge(
+        &mut o,
+        "shield_safe_state",
+        "1 while the controller is in a safe state, else 0.",
+        g(|t| f64::from(u32::from(t.safe != 0))),
+    );
+    gauge(
+        &mut o,
+        "shield_mode_code",
+        "Controller command mode code (1 normal, 2 safe hold, 3 safe ramp, 4 stopping).",
+        g(|t| f64::from(t.mode)),
+    );
+    gauge(
+        &mut o,
+        "shield_safe_reason_code",
+        "Reason code of the (last) safe state (0 none).",
+        g(|t| f64::from(t.safe_reason)),
+    );
+    gauge(
+        &mut o,
+        "shield_cycle_wake_latency_p99_seconds",
+        "Controller's running p99 of the wake-up latency (s).",
+        g(|t| t.wake_latency_p99_ns as f64 * 1e-9),
+    );
+    gauge(
+        &mut o,
+        "shield_cycle_wake_latency_max_seconds",
+        "Controller's maximum wake-up latency since start (s).",
+        g(|t| t.wake_latency_max_ns as f64 * 1e-9),
+    );
+    gauge(
+        &mut o,
+        "shield_cycle_compute_seconds",
+        "Compute time of the newest cycle (s).",
+        g(|t| t.compute_ns as f64 * 1e-9),
+    );
+    gauge(
+        &mut o,
+        "shield_measurement_age_seconds",
+        "Age of the measurement used in the newest cycle (s).",
+        g(|t| t.measurement_age_ns as f64 * 1e-9),
+    );
+    gauge(
+        &mut o,
+        "shield_data_age_seconds",
+        "Time since the bridge received the newest telemetry sample (s); NaN before the first.",
+        s.data_age_s().unwrap_or(f64::NAN),
+    );
+    gauge(
+        &mut o,
+        "shield_controller_connected",
+        "1 when telemetry arrived within the last 0.5 s, else 0.",
+        f64::from(u32::from(s.connected())),
+    );
+
+    let _ = writeln!(
+        o,
+        "# HELP shield_rt_privilege Real-time measure obtained by the controller (1) or not (0).\n# TYPE shield_rt_privilege gauge"
+    );
+    for (bit, name) in [
+        (rt_flags::RT_FIFO, "fifo"),
+        (rt_flags::RT_MLOCK, "mlock"),
+        (rt_flags::RT_AFFINITY, "affinity"),
+        (rt_flags::RT_DMA_LATENCY, "dma_latency"),
+        (rt_flags::RT_TIMERSLACK, "timerslack"),
+    ] {
+        let v = t.map_or(f64::NAN, |t| f64::from(u32::from(t.rt_flags & bit != 0)));
+        let _ = writeln!(o, "shield_rt_privilege{{privilege=\"{name}\"}} {}", Num(v));
+    }
+    if let Some(t) = &t {
+        let _ = writeln!(
+            o,
+            "# HELP shield_controller_info Decoded mode, law and safe reason of the newest sample.\n# TYPE shield_controller_info gauge\nshield_controller_info{{mode=\"{}\",law=\"{}\",safe_reason=\"{}\"}} 1",
+            escape_label(&code_name::<CommandMode>(t.mode)),
+            escape_label(&code_name::<LawKind>(t.law_kind)),
+            escape_label(&code_name::<SafeReason>(t.safe_reason)),
+        );
+    }
+
+    let counter = |o: &mut String, name: &str, help: &str, v: Option<u64>| {
+        let _ = write!(o, "# HELP {name} {help}\n# TYPE {name} counter\n");
+        match v {
+            Some(v) => writeln!(o, "{name} {v}"),
+            None => writeln!(o, "{name} NaN"),
+        }
+        .ok();
+    };
+    counter(
+        &mut o,
+        "shield_cycles_total",
+        "Controller cycles executed since the controller started.",
+        t.map(|t| t.cycles),
+    );
+    counter(
+        &mut o,
+        "shield_cycle_overruns_total",
+        "Cycles whose compute finished after the next deadline.",
+        t.map(|t| t.overruns),
+    );
+    counter(
+        &mut o,
+        "shield_cycle_skipped_total",
+        "Periods skipped entirely (missed wake-ups).",
+        t.map(|t| t.skipped_cycles),
+    );
+    counter(
+        &mut o,
+        "shield_rejected_measurements_total",
+        "Plant measurements rejected by the controller's validation.",
+        t.map(|t| t.rejected_measurements),
+    );
+    counter(
+        &mut o,
+        "shield_safe_state_entries_total",
+        "Transitions of the controller into the safe state.",
+        t.map(|t| t.safe_state_entries),
+    );
+    counter(
+        &mut o,
+        "shield_hmi_telemetry_samples_total",
+        "Telemetry samples received by the bridge.",
+        Some(s.samples_received),
+    );
+    counter(
+        &mut o,
+        "shield_hmi_telemetry_schema_rejected_total",
+        "Telemetry samples ignored for a different schema version.",
+        Some(s.schema_rejected),
+    );
+
+    let _ = writeln!(
+        o,
+        "# HELP shield_hmi_commands_total Operator commands handled by the bridge, by result.\n# TYPE shield_hmi_commands_total counter"
+    );
+    for (r, n) in CommandResult::ALL.iter().zip(commands) {
+        let _ = writeln!(
+            o,
+            "shield_hmi_commands_total{{result=\"{}\"}} {n}",
+            r.label()
+        );
+    }
+
+    let h = &s.latency;
+    let _ = writeln!(
+        o,
+        "# HELP shield_cycle_wake_latency_seconds Wake-up latency of the controller cycles in the received telemetry samples (s).\n# TYPE shield_cycle_wake_latency_seconds histogram"
+    );
+    let mut cum = 0u64;
+    for (i, b) in LATENCY_BUCKETS_S.iter().enumerate() {
+        cum += h.counts[i];
+        let _ = writeln!(
+            o,
+            "shield_cycle_wake_latency_seconds_bucket{{le=\"{b}\"}} {cum}"
+        );
+    }
+    let _ = writeln!(
+        o,
+        "shield_cycle_wake_latency_seconds_bucket{{le=\"+Inf\"}} {}\nshield_cycle_wake_latency_seconds_sum {}\nshield_cycle_wake_latency_seconds_count {}",
+        h.count,
+        Num(h.sum_s),
+        h.count
+    );
+    o
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::state::{Histogram, Latest};
+
+    fn snap(t: Option<ControllerTelemetry>) -> Snapshot {
+        Snapshot {
+            now_s: 1.0,
+            latest: t.map(|tel| Latest {
+                tel,
+                rx_t_hmi_s: 0.9,
+            }),
+            samples_received: 1,
+            schema_rejected: 0,
+            latency: Histogram::default(),
+            subscriber_open: true,
+        }
+    }
+
+    /// Every sample line is `name{labels} value` with a parseable value.
+    fn check_exposition(text: &str) {
+        for line in text.lines() {
+            if line.starts_with('#') || line.is_empty() {
+                continue;
+            }
+            let (name_labels, value) = line.rsplit_once(' ').expect("name value");
+            assert!(
+                matches!(value, "NaN" | "+Inf" | "-Inf") || value.parse::<f64>().is_ok(),
+                "{line}"
+            );
+            let name = name_labels.split('{').next().unwrap_or("");
+            assert!(
+                name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_'),
+                "{line}"
+            );
+        }
+    }
+
+    #[test]
+    fn metrics_parse_with_and_without_data() {
+        let counts = [0u64; CommandResult::ALL.len()];
+        check_exposition(&metrics_text(&snap(None), &counts));
+        let t = ControllerTelemetry {
+            kb2: 0.1,
+            eta2: 0.05,
+            ..Default::default()
+        };
+        let m = metrics_text(&snap(Some(t)), &counts);
+        check_exposition(&m);
+        assert!(m.contains("shield_barrier_ratio 0.5"));
+        assert!(m.contains("shield_controller_info{mode=\"safe hold\""));
+    }
+
+    #[test]
+    fn status_has_decoded_names() {
+        let s = status_json(
+            &snap(Some(ControllerTelemetry::default())),
+            &Settings {
+                history_s: 600.0,
+                history_rate_hz: 20.0,
+                velocity_max_mps: 0.005,
+                writes_enabled: false,
+                ipc_prefix: "p".into(),
+            },
+        );
+        let v: serde_json::Value = serde_json::from_str(&s).expect("json");
+        assert_eq!(v["telemetry"]["mode_name"], "safe hold");
+        assert_eq!(v["telemetry"]["safe_reason_name"], "none");
+        assert_eq!(v["telemetry"]["rt_flags_names"], "none");
+        assert_eq!(v["connected"], true);
+        // kb2 = 0: ratio undefined -> null.
+        assert!(v["telemetry"]["barrier_ratio"].is_null());
+    }
+}

@@ -1,0 +1,323 @@
+//! The deployment files: the systemd units pass `systemd-analyze verify`, and
+//! `deploy/install.sh` / `deploy/uninstall.sh` lay out and remove the stack
+//! in a temporary DESTDIR without overwriting a site's edited config.
+
+use std::fs;
+use std::os::unix::fs::PermissionsExt;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use system_tests::{bin, scratch, workspace_root};
+
+const UNITS: [&str; 4] = [
+    "rt-controller.service",
+    "plant-emulator.service",
+    "hmi-bridge.service",
+    "shield-plc.target",
+];
+const BINS: [&str; 3] = ["rt-controller", "plant-emulator", "hmi-bridge"];
+const CONFIGS: [&str; 3] = ["controller.toml", "emulator.toml", "hmi.toml"];
+
+fn deploy_dir() -> PathBuf {
+    workspace_root().join("deploy")
+}
+
+fn show(out: &Output) -> String {
+    format!(
+        "status {}\n--- stdout\n{}\n--- stderr\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    )
+}
+
+/// `systemd-analyze`, or a failure that says how to get it.
+fn systemd_analyze() -> Command {
+    match Command::new("systemd-analyze").arg("--version").output() {
+        Ok(out) if out.status.success() => Command::new("systemd-analyze"),
+        Ok(out) => panic!("systemd-analyze --version failed:\n{}", show(&out)),
+        Err(e) => panic!(
+            "systemd-analyze not found ({e}); it is needed to verify deploy/*.service. \
+             Install it (Debian: apt-get install systemd) and re-run"
+        ),
+    }
+}
+
+/// Run `systemd-analyze verify` on `units` (all in `dir`) and fail on a
+/// non-zero exit or on any message about our units (unknown keys, bad
+/// values and missing executables are only warnings for some versions).
+fn verify_units(dir: &Path, units: &[&str]) {
+    let mut cmd = systemd_analyze();
+    // Our directory first, then the built-in search path (trailing ':'), so
+    // references such as multi-user.target resolve.
+    cmd.env("SYSTEMD_UNIT_PATH", format!("{}:", dir.display()))
+        .env("SYSTEMD_LOG_COLOR", "0")
+        .args(["verify", "--man=no"]);
+    for u in units {
+        cmd.arg(dir.join(u));
+    }
+    let out = cmd.output().expect("run systemd-analyze verify");
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let ours: Vec<&str> = text
+        .lines()
+        .filter(|l| {
+            l.contains(&*dir.to_string_lossy())
+                || UNITS.iter().any(|u| l.contains(u))
+                || BINS.iter().any(|b| l.contains(b))
+        })
+        .collect();
+    assert!(
+        out.status.success() && ours.is_empty(),
+        "systemd-analyze verify complains about the units in {}:\n{}\n(all output: {})",
+        dir.display(),
+        ours.join("\n"),
+        show(&out)
+    );
+}
+
+/// Copy the units from `src` to `dst`, replacing `from` (a bin directory
+/// prefix such as "/usr/local/bin/") with `to`.
+fn copy_units_rewritten(src: &Path, dst: &Path, from: &str, to: &str) {
+    fs::create_dir_all(dst).expect("unit dir");
+    for u in UNITS {
+        let text = fs::read_to_string(src.join(u)).unwrap_or_else(|e| panic!("{u}: {e}"));
+        fs::write(dst.join(u), text.replace(from, to)).expect("write unit copy");
+    }
+}
+
+fn is_executable(p: &Path) -> bool {
+    fs::metadata(p).is_ok_and(|m| m.is_file() && m.permissions().mode() & 0o111 != 0)
+}
+
+#[test]
+fn units_pass_systemd_analyze_verify() {
+    let dir = scratch("deploy-verify");
+    // verify checks that ExecStart= executables exist; stand-ins suffice (the
+    // real binaries are checked against the installed units below).
+    let stubs = dir.join("bin");
+    fs::create_dir_all(&stubs).expect("stub dir");
+    for b in BINS {
+        let p = stubs.join(b);
+        fs::write(&p, "#!/bin/sh\nexit 0\n").expect("stub");
+        fs::set_permissions(&p, fs::Permissions::from_mode(0o755)).expect("chmod stub");
+    }
+    let units = dir.join("units");
+    copy_units_rewritten(
+        &deploy_dir(),
+        &units,
+        "/usr/local/bin/",
+        &format!("{}/", stubs.display()),
+    );
+    verify_units(&units, &UNITS);
+}
+
+#[test]
+fn units_reference_the_installed_paths_and_say_why() {
+    let d = deploy_dir();
+    let ctl = fs::read_to_string(d.join("rt-controller.service")).expect("controller unit");
+    for needle in [
+        "Type=notify",
+        "NotifyAccess=main",
+        "WatchdogSec=",
+        "Restart=on-failure",
+        "ExecStartPre=/usr/local/bin/rt-controller check-config /etc/shield-plc/controller.toml",
+        "ExecStart=/usr/local/bin/rt-controller run --config /etc/shield-plc/controller.toml",
+        "LimitMEMLOCK=infinity",
+        "PrivateTmp=no",
+        "User=shield-plc",
+        "Environment=SHIELD_IPC_PREFIX=plc",
+    ] {
+        assert!(
+            ctl.lines()
+                .any(|l| l.trim() == needle || l.starts_with(needle)),
+            "missing {needle:?}"
+        );
+    }
+    // Every unit: each setting line is preceded (within its block) by a comment.
+    for u in UNITS {
+        let text = fs::read_to_string(d.join(u)).expect("unit");
+        let mut commented = false;
+        for (n, line) in text.lines().enumerate() {
+            let l = line.trim();
+            if l.is_empty() || l.starts_with('[') {
+                commented = false;
+            } else if l.starts_with('#') {
+                commented = true;
+            } else {
+                assert!(
+                    commented,
+                    "{u}:{}: setting without a comment above it: {l}",
+                    n + 1
+                );
+            }
+        }
+    }
+    // Every unit shares the same iceoryx2 prefix and keeps /tmp shared.
+    for u in &UNITS[..3] {
+        let text = fs::read_to_string(d.join(u)).expect("unit");
+        assert!(
+            text.contains("Environment=SHIELD_IPC_PREFIX=plc"),
+            "{u}: prefix"
+        );
+        assert!(text.contains("PrivateTmp=no"), "{u}: PrivateTmp");
+        assert!(text.contains("RemoveIPC=no"), "{u}: RemoveIPC");
+    }
+}
+
+#[test]
+fn scripts_parse() {
+    for s in ["install.sh", "uninstall.sh"] {
+        let p = deploy_dir().join(s);
+        assert!(is_executable(&p), "{s} is not executable");
+        let out = Command::new("bash")
+            .arg("-n")
+            .arg(&p)
+            .output()
+            .expect("bash -n");
+        assert!(out.status.success(), "bash -n {s}:\n{}", show(&out));
+        // shellcheck when present (not required).
+        if let Ok(out) = Command::new("shellcheck").arg(&p).output() {
+            assert!(out.status.success(), "shellcheck {s}:\n{}", show(&out));
+        }
+    }
+}
+
+fn run_script(script: &str, args: &[&str], destdir: &Path, prefix: &str, bin_dir: &Path) -> Output {
+    let out = Command::new("bash")
+        .arg(deploy_dir().join(script))
+        .args(args)
+        .env("DESTDIR", destdir)
+        .env("PREFIX", prefix)
+        .env("SHIELD_BIN_DIR", bin_dir)
+        .output()
+        .unwrap_or_else(|e| panic!("run {script}: {e}"));
+    assert!(
+        out.status.success(),
+        "{script} {args:?} failed:\n{}",
+        show(&out)
+    );
+    out
+}
+
+#[test]
+fn install_and_uninstall_into_destdir() {
+    let built = bin("rt-controller");
+    let bin_dir = built.parent().expect("bin dir").to_path_buf();
+    let dir = scratch("deploy-install");
+    let dest = dir.join("root");
+    let prefix = "/opt/shield-plc";
+    let default_toml =
+        fs::read_to_string(workspace_root().join("config/default.toml")).expect("default.toml");
+
+    let out = run_script("install.sh", &["--no-build"], &dest, prefix, &bin_dir);
+    let log = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(
+        log.contains("would create the system user"),
+        "DESTDIR mode must not create users:\n{log}"
+    );
+
+    for b in BINS {
+        let p = dest.join(format!("opt/shield-plc/bin/{b}"));
+        assert!(
+            is_executable(&p),
+            "{} missing or not executable",
+            p.display()
+        );
+        assert_eq!(
+            fs::metadata(&p).expect("installed").len(),
+            fs::metadata(bin_dir.join(b)).expect("built").len(),
+            "{b} is not the built binary"
+        );
+    }
+    let unit_dir = dest.join("etc/systemd/system");
+    for u in UNITS {
+        let text = fs::read_to_string(unit_dir.join(u)).unwrap_or_else(|e| panic!("{u}: {e}"));
+        assert!(
+            !text.contains("/usr/local/"),
+            "{u}: paths not rewritten to PREFIX"
+        );
+    }
+    let ctl = fs::read_to_string(unit_dir.join("rt-controller.service")).expect("unit");
+    assert!(ctl.contains(
+        "ExecStart=/opt/shield-plc/bin/rt-controller run --config /etc/shield-plc/controller.toml"
+    ));
+    // The installed units verify against the installed binaries.
+    let staged = dir.join("verify");
+    copy_units_rewritten(
+        &unit_dir,
+        &staged,
+        "/opt/shield-plc/bin/",
+        &format!("{}/opt/shield-plc/bin/", dest.display()),
+    );
+    verify_units(&staged, &UNITS);
+
+    let conf = dest.join("etc/shield-plc");
+    for c in CONFIGS {
+        let text = fs::read_to_string(conf.join(c)).unwrap_or_else(|e| panic!("{c}: {e}"));
+        assert_eq!(text, default_toml, "{c} is not config/default.toml");
+    }
+    assert!(conf.join("hmi.env").is_file(), "hmi.env template");
+    for f in [
+        "etc/udev/rules.d/99-shield-plc-cpu-dma-latency.rules",
+        "etc/tmpfiles.d/shield-plc.conf",
+        "etc/security/limits.d/shield-plc.conf",
+        "opt/shield-plc/share/doc/shield-plc/README.md",
+    ] {
+        assert!(dest.join(f).is_file(), "{f} missing");
+    }
+
+    // A site edit survives a re-install; the new default lands beside it.
+    let edited = format!("{default_toml}\n# site edit\n");
+    fs::write(conf.join("controller.toml"), &edited).expect("edit");
+    fs::write(conf.join("hmi.env"), "SHIELD_HMI_TOKEN=secret\n").expect("token");
+    let out = run_script("install.sh", &["--no-build"], &dest, prefix, &bin_dir);
+    let log = String::from_utf8_lossy(&out.stdout).to_string();
+    assert_eq!(
+        fs::read_to_string(conf.join("controller.toml")).expect("kept"),
+        edited
+    );
+    assert_eq!(
+        fs::read_to_string(conf.join("controller.toml.new")).expect(".new"),
+        default_toml
+    );
+    assert!(
+        log.contains("controller.toml.new"),
+        "install.sh must say where the new default went:\n{log}"
+    );
+    assert!(
+        !conf.join("emulator.toml.new").exists(),
+        "unchanged configs get no .new"
+    );
+    assert_eq!(
+        fs::read_to_string(conf.join("hmi.env")).expect("env"),
+        "SHIELD_HMI_TOKEN=secret\n"
+    );
+
+    // Uninstall keeps the site's configs; --purge removes them.
+    run_script("uninstall.sh", &[], &dest, prefix, &bin_dir);
+    for b in BINS {
+        assert!(
+            !dest.join(format!("opt/shield-plc/bin/{b}")).exists(),
+            "{b} left behind"
+        );
+    }
+    for u in UNITS {
+        assert!(!unit_dir.join(u).exists(), "{u} left behind");
+    }
+    assert!(
+        !dest
+            .join("etc/udev/rules.d/99-shield-plc-cpu-dma-latency.rules")
+            .exists()
+    );
+    assert!(!dest.join("etc/tmpfiles.d/shield-plc.conf").exists());
+    assert_eq!(
+        fs::read_to_string(conf.join("controller.toml")).expect("kept"),
+        edited
+    );
+    run_script("uninstall.sh", &["--purge"], &dest, prefix, &bin_dir);
+    assert!(!conf.exists(), "--purge must remove etc/shield-plc");
+}
