@@ -141,6 +141,12 @@ pub struct Cycle {
     settings: CycleSettings,
     cmd_seq: u64,
     dropped: u64,
+    /// Time of validity of the last sample the law ran on [ns].
+    last_used_t_valid_ns: u64,
+    /// The last output (held while a sample is merely late).
+    last_out: Option<Output>,
+    /// Start of the schedule [ns]: time zero of the controller.
+    t0_ns: u64,
 }
 
 impl Cycle {
@@ -154,6 +160,9 @@ impl Cycle {
             settings,
             cmd_seq: 0,
             dropped: 0,
+            last_used_t_valid_ns: 0,
+            last_out: None,
+            t0_ns: 0,
         }
     }
 
@@ -245,24 +254,47 @@ impl Cycle {
                 } else {
                     self.controller.config().f_u0_n
                 };
-                self.controller.start_at(t, m.x1_m, m.x2_mps, f_now);
+                let t_m = if m.t_valid_ns >= self.t0_ns { (m.t_valid_ns - self.t0_ns) as f64 * 1e-9 } else { t };
+                self.controller.start_at(t_m, m.x1_m, m.x2_mps, f_now);
+                self.last_used_t_valid_ns = 0;
                 self.started = true;
             }
         }
         let (out, f_u, mode) = if self.started {
             let m = view.measurement.unwrap_or_default();
-            let out = self.controller.step(&Input {
-                t,
-                dt,
-                x1: m.x1_m,
-                x2: m.x2_mps,
-                z_truth: if m.truth_valid != 0 {
-                    m.truth_z_m
-                } else {
-                    f64::NAN
-                },
-                link_fault: view.fault,
-            });
+            let out = match self.last_out {
+                // No new sample and nothing wrong (it is merely late): hold
+                // the output. Stepping the law on a repeated sample would
+                // compare an old position with a newer reference and kick
+                // the thrust; the law runs on samples, at their own times.
+                Some(prev) if !view.fresh && view.fault.is_none() => prev,
+                _ => {
+                    // Time and dt from the sample's time of validity, so the
+                    // reference is evaluated when the position was true.
+                    let on_sample = view.fresh && view.fault.is_none() && m.t_valid_ns >= self.t0_ns;
+                    let (t_law, dt_law) = if on_sample {
+                        let t_m = (m.t_valid_ns - self.t0_ns) as f64 * 1e-9;
+                        let dt_m = if self.last_used_t_valid_ns == 0 {
+                            dt
+                        } else {
+                            m.t_valid_ns.saturating_sub(self.last_used_t_valid_ns) as f64 * 1e-9
+                        };
+                        self.last_used_t_valid_ns = m.t_valid_ns;
+                        (t_m, dt_m)
+                    } else {
+                        (t, dt)
+                    };
+                    self.controller.step(&Input {
+                        t: t_law,
+                        dt: dt_law,
+                        x1: m.x1_m,
+                        x2: m.x2_mps,
+                        z_truth: if m.truth_valid != 0 { m.truth_z_m } else { f64::NAN },
+                        link_fault: view.fault,
+                    })
+                }
+            };
+            self.last_out = Some(out);
             let mode = if stopping {
                 CommandMode::Stopping
             } else if out.fault.is_some() {
@@ -309,6 +341,7 @@ pub fn run_loop<L: Link, C: Clock, P: Probe>(
     probe: &mut P,
 ) {
     let start = schedule.start_ns();
+    cycle.t0_ns = start;
     let mut stop_left: Option<u64> = None;
     loop {
         let due = schedule.next_deadline();

@@ -49,7 +49,10 @@ impl WindowCounter {
 /// Settings of the link supervision, in nanoseconds and counts.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LinkLimits {
-    /// A measurement older than this is stale [ns].
+    /// No new measurement for this many cycles (deadlines): stale.
+    pub stale_periods: u64,
+    /// A new measurement already older than this at the previous cycle is
+    /// stale (a frozen clock upstream) [ns].
     pub stale_ns: u64,
     /// No new measurement for this long: plant lost [ns].
     pub lost_ns: u64,
@@ -95,6 +98,8 @@ pub struct LinkMonitor {
     limits: LinkLimits,
     last: Option<PlantMeasurement>,
     last_arrival_ns: u64,
+    last_fresh_index: u64,
+    prev_now_ns: u64,
     gaps: WindowCounter,
     overruns: WindowCounter,
     rejected: u64,
@@ -110,6 +115,8 @@ impl LinkMonitor {
             limits,
             last: None,
             last_arrival_ns: now_ns,
+            last_fresh_index: 0,
+            prev_now_ns: now_ns,
             gaps: WindowCounter::new(limits.gap_storm_gaps, limits.gap_storm_window),
             overruns: WindowCounter::new(limits.overrun_budget, limits.overrun_window),
             rejected: 0,
@@ -155,6 +162,11 @@ impl LinkMonitor {
     ) -> LinkView {
         let mut fresh = false;
         let mut fault = None;
+        if self.last.is_some() && now_ns.saturating_sub(self.last_arrival_ns) > self.limits.lost_ns {
+            // The plant was lost: whatever arrives next is a new peer (a
+            // restarted emulator or adapter starts its sequence anew).
+            self.last = None;
+        }
         if let Some(m) = received {
             match self.check(&m, now_ns) {
                 Ok(()) => {
@@ -168,6 +180,7 @@ impl LinkMonitor {
                     }
                     self.last = Some(m);
                     self.last_arrival_ns = now_ns;
+                    self.last_fresh_index = index;
                     fresh = true;
                 }
                 Err(r) => {
@@ -183,13 +196,23 @@ impl LinkMonitor {
             }
         }
         let age_ns = self.last.map_or(0, |m| now_ns.saturating_sub(m.t_valid_ns));
+        // Stale: no new sample for too many deadlines, or a new sample that
+        // was already too old when the previous cycle ran. Measured this way
+        // a stall of the controller itself (the sample waiting for it is old
+        // only because we are late) is not mistaken for a stale plant.
+        let stale = self.last.is_some_and(|m| {
+            index.saturating_sub(self.last_fresh_index) > self.limits.stale_periods
+                || (fresh && self.prev_now_ns.saturating_sub(m.t_valid_ns) > self.limits.stale_ns)
+        });
+        self.prev_now_ns = now_ns;
         if fault.is_none() {
             fault = if now_ns.saturating_sub(self.last_arrival_ns) > self.limits.lost_ns {
                 Some(Fault::PlantLost)
-            } else if self.last.is_some() && age_ns > self.limits.stale_ns {
+            } else if stale {
                 Some(Fault::StaleMeasurement)
             } else if self.last.is_none() {
                 Some(Fault::PlantLost)
+
             } else {
                 None
             };
@@ -228,6 +251,7 @@ mod tests {
 
     const MS: u64 = 1_000_000;
     const L: LinkLimits = LinkLimits {
+        stale_periods: 5,
         stale_ns: 5 * MS,
         lost_ns: 50 * MS,
         future_tolerance_ns: MS,
@@ -286,6 +310,38 @@ mod tests {
             l.update(5, 5 * MS, None).measurement.map(|x| x.seq),
             Some(5)
         );
+    }
+
+    #[test]
+    fn a_controller_stall_is_not_a_stale_plant_but_a_frozen_clock_is() {
+        let mut l = LinkMonitor::new(L, 0);
+        l.update(0, 0, Some(m(1, 0)));
+        assert_eq!(l.update(5, 5 * MS, None).fault, None, "5 deadlines without data");
+        assert_eq!(l.update(6, 6 * MS, None).fault, Some(Fault::StaleMeasurement));
+        let mut l = LinkMonitor::new(L, 0);
+        l.update(0, 0, Some(m(1, 0)));
+        // We slept 9 ms; the sample waiting for us was made right after our
+        // last cycle: new, old only because we are late.
+        let v = l.update(9, 9 * MS + 100, Some(m(2, 100_000)));
+        assert_eq!(v.fault, None, "{v:?}");
+        // Upstream clock frozen: new samples keep an old timestamp.
+        for k in 10..20u64 {
+            let v = l.update(k, k * MS, Some(m(k, 100_000)));
+            if k >= 16 {
+                assert_eq!(v.fault, Some(Fault::StaleMeasurement), "cycle {k}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_restarted_peer_is_accepted_after_the_plant_was_lost() {
+        let mut l = LinkMonitor::new(L, 0);
+        l.update(0, 0, Some(m(500, 0)));
+        assert_eq!(l.update(1, MS, Some(m(1, MS))).fault, Some(Fault::OutOfRangeMeasurement), "while alive: out of order");
+        assert_eq!(l.update(60, 60 * MS, None).fault, Some(Fault::PlantLost));
+        let v = l.update(61, 61 * MS, Some(m(1, 61 * MS)));
+        assert!(v.fresh && v.fault.is_none(), "{v:?}");
+        assert_eq!(l.update(62, 62 * MS, Some(m(2, 62 * MS))).fault, None);
     }
 
     #[test]

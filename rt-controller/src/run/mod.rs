@@ -166,6 +166,7 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
 
     let w = &cfg.watchdog;
     let limits = LinkLimits {
+        stale_periods: u64::from(w.stale_periods),
         stale_ns: u64::from(w.stale_periods) * period_ns,
         lost_ns: (w.plant_lost_s * 1e9) as u64,
         future_tolerance_ns: period_ns,
@@ -216,9 +217,11 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
             &cycle_shared,
             &mut NoProbe,
         );
+        let wall_elapsed_ns = clock.now_ns().saturating_sub(start);
         Some((
             cycle.controller().interlock().entries(),
             link.receive_errors,
+            wall_elapsed_ns,
         ))
     });
     let cycle = match cycle {
@@ -376,11 +379,12 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
             return crate::cli::EXIT_RUNTIME;
         }
     };
-    let Some((safe_state_entries, receive_errors)) = cycle_result else {
+    let Some((safe_state_entries, receive_errors, wall_elapsed_ns)) = cycle_result else {
         tracing::error!("the cycle thread failed");
         return crate::cli::EXIT_RUNTIME;
     };
-    let summary = summary_json(&rec, safe_state_entries, &report, receive_errors, cfg);
+    let mut summary = summary_json(&rec, safe_state_entries, &report, receive_errors, cfg);
+    summary["wall_elapsed_s"] = num(wall_elapsed_ns as f64 * 1e-9);
     let last = rec.last;
     tracing::info!(
         cycles = last.map_or(0, |r| r.executed),

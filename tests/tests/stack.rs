@@ -1,0 +1,218 @@
+//! The real stack over shared memory: plant-emulator + rt-controller run,
+//! each test on its own iceoryx2 prefix. What must always hold is asserted
+//! (thrust in range, barrier held, every cycle accounted, no drift); timing
+//! is printed, and bounded only loosely (this is a shared VM).
+
+#![allow(clippy::unwrap_used)] // a panic in a test is a failed test
+
+use std::path::Path;
+use std::time::Duration;
+
+use serde_json::Value;
+use system_tests::{Proc, bin, scratch, unique_prefix, wait_for};
+
+fn read_json(path: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())))
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// The recording: header names and rows of floats (the `reason` column is text).
+struct Recording {
+    header: Vec<String>,
+    rows: Vec<Vec<String>>,
+}
+
+impl Recording {
+    fn load(path: &Path) -> Recording {
+        let text = std::fs::read_to_string(path).unwrap();
+        let mut lines = text.lines();
+        let header: Vec<String> = lines.next().unwrap().split(',').map(str::to_string).collect();
+        let rows = lines.map(|l| l.split(',').map(str::to_string).collect()).collect();
+        Recording { header, rows }
+    }
+    fn col(&self, name: &str) -> Vec<f64> {
+        let i = self.header.iter().position(|h| h == name).unwrap_or_else(|| panic!("no column {name}"));
+        self.rows.iter().map(|r| r[i].parse::<f64>().unwrap_or(f64::NAN)).collect()
+    }
+}
+
+/// A config for tests: the default profile with a shorter metrics window.
+fn test_config(dir: &Path, after_s: f64) -> String {
+    let text = std::fs::read_to_string(system_tests::workspace_root().join("config/default.toml")).unwrap();
+    let text = text.replace("metrics_after_s = 10.0", &format!("metrics_after_s = {after_s}"));
+    let text = text.replace("preflight_duration_s = 20.0", "preflight_duration_s = 12.0");
+    let path = dir.join("test.toml");
+    std::fs::write(&path, text).unwrap();
+    path.display().to_string()
+}
+
+fn emulator(dir: &Path, prefix: &str, cfg: &str, name: &str) -> Proc {
+    Proc::start(name, &bin("plant-emulator"), &["--config", cfg], &[("SHIELD_IPC_PREFIX", prefix)], dir)
+}
+
+fn controller(dir: &Path, prefix: &str, cfg: &str, secs: f64) -> Proc {
+    let rec = dir.join("run.csv").display().to_string();
+    let sum = dir.join("summary.json").display().to_string();
+    let d = secs.to_string();
+    Proc::start(
+        "rt-controller",
+        &bin("rt-controller"),
+        &["run", "--config", cfg, "--duration", &d, "--record", &rec, "--summary", &sum, "--skip-preflight"],
+        &[("SHIELD_IPC_PREFIX", prefix)],
+        dir,
+    )
+}
+
+fn finish(mut p: Proc, timeout: Duration, dir: &Path) {
+    let status = p.wait_timeout(timeout).unwrap_or_else(|| panic!("{} did not stop; logs in {}", p.name, dir.display()));
+    assert!(status.success(), "{} exited with {status}; logs in {}", p.name, dir.display());
+}
+
+fn print_latency(s: &Value) {
+    eprintln!(
+        "cycles {} skipped {} overruns {} | wake latency p50 {} us, p99 {} us, p99.9 {} us, max {} us | compute p99 {} us | rt_fifo {} rt_mlock {} rt_affinity {}",
+        s["cycles"],
+        s["skipped_cycles"],
+        s["overruns"],
+        s["wake_latency_p50_ns"].as_u64().unwrap_or(0) / 1000,
+        s["wake_latency_p99_ns"].as_u64().unwrap_or(0) / 1000,
+        s["wake_latency_p999_ns"].as_u64().unwrap_or(0) / 1000,
+        s["wake_latency_max_ns"].as_u64().unwrap_or(0) / 1000,
+        s["compute_p99_ns"].as_u64().unwrap_or(0) / 1000,
+        s["rt_fifo"],
+        s["rt_mlock"],
+        s["rt_affinity"],
+    );
+}
+
+#[test]
+fn closed_loop_over_shared_memory_meets_the_1khz_profile() {
+    let dir = scratch("closed_loop");
+    let prefix = unique_prefix("closed_loop");
+    let cfg = test_config(&dir, 6.0);
+    let emu = emulator(&dir, &prefix, &cfg, "plant-emulator");
+    let ctl = controller(&dir, &prefix, &cfg, 10.0);
+    finish(ctl, Duration::from_secs(30), &dir);
+    drop(emu);
+    let s = read_json(&dir.join("summary.json"));
+    print_latency(&s);
+    let rec = Recording::load(&dir.join("run.csv"));
+    let p_max = 1.28e7;
+    // The actuated thrust: always finite and in (0, P_max].
+    for f in rec.col("f_u") {
+        assert!(f.is_finite() && f > 0.0 && f <= p_max, "thrust {f}");
+    }
+    assert_eq!(s["time_f_u_outside_s"].as_f64(), Some(0.0), "law demand left (0, P_max]");
+    assert_eq!(s["time_eta2_outside_s"].as_f64(), Some(0.0));
+    let ratio = s["max_abs_eta2_over_kb2"].as_f64().unwrap();
+    assert!(ratio < 1.0, "|eta2|/kb2 reached {ratio}");
+    let e1 = s["max_abs_e1_after_10s"].as_f64().unwrap();
+    assert!(e1 <= 1e-6, "max |e1| after 6 s = {e1} m");
+    // The machine advanced at about the reference speed.
+    let x1 = rec.col("x1");
+    let advanced = x1.last().unwrap() - x1.first().unwrap();
+    assert!(advanced > 5e-3 && advanced < 1e-2, "advanced {advanced} m in 10 s");
+    assert_eq!(s["rows_written"], s["cycles"], "every cycle recorded");
+}
+
+#[test]
+fn jitter_check_every_cycle_accounted_and_no_drift() {
+    let dir = scratch("jitter");
+    let prefix = unique_prefix("jitter");
+    let cfg = test_config(&dir, 1.0);
+    let emu = emulator(&dir, &prefix, &cfg, "plant-emulator");
+    let ctl = controller(&dir, &prefix, &cfg, 4.0);
+    finish(ctl, Duration::from_secs(20), &dir);
+    drop(emu);
+    let s = read_json(&dir.join("summary.json"));
+    print_latency(&s);
+    let cycles = s["cycles"].as_u64().unwrap();
+    let skipped = s["skipped_cycles"].as_u64().unwrap();
+    let elapsed = s["elapsed_periods"].as_u64().unwrap();
+    let wall = s["wall_elapsed_s"].as_f64().unwrap();
+    let period = s["period_s"].as_f64().unwrap();
+    // Every deadline either ran or was counted as skipped.
+    assert_eq!(cycles + skipped, elapsed, "cycles {cycles} + skipped {skipped} != elapsed periods {elapsed}");
+    // No drift: the deadlines kept pace with the wall clock.
+    let expected = wall / period;
+    assert!(((cycles + skipped) as f64 - expected).abs() <= 1.0 + 1e-9, "{cycles} + {skipped} vs {expected:.2} periods of wall time");
+    assert_eq!(s["records"], s["cycles"], "a record per executed cycle");
+    assert_eq!(s["dropped_records"].as_u64(), Some(0));
+    let p50 = s["wake_latency_p50_ns"].as_u64().unwrap();
+    assert!(p50 < 500_000, "median wake latency {p50} ns");
+    // Every run of at least 4 s has cycles: guard against a vacuous pass.
+    assert!(cycles > 3500, "only {cycles} cycles in 4 s");
+}
+
+#[test]
+fn killed_emulator_gives_safe_state_within_10_periods_and_recovery_after_restart() {
+    let dir = scratch("kill_emulator");
+    let prefix = unique_prefix("kill_emulator");
+    let cfg = test_config(&dir, 1.0);
+    let mut emu = emulator(&dir, &prefix, &cfg, "plant-emulator");
+    let ctl = controller(&dir, &prefix, &cfg, 8.0);
+    std::thread::sleep(Duration::from_secs(3));
+    emu.signal(libc::SIGKILL);
+    emu.wait_timeout(Duration::from_secs(2)).expect("emulator killed");
+    std::thread::sleep(Duration::from_secs(1));
+    let emu2 = emulator(&dir, &prefix, &cfg, "plant-emulator-2");
+    finish(ctl, Duration::from_secs(30), &dir);
+    drop(emu2);
+    let rec = Recording::load(&dir.join("run.csv"));
+    let seq = rec.col("seq");
+    let safe = rec.col("safe");
+    let f = rec.col("f_u");
+    let t = rec.col("t");
+    // The first safe state after the start-up, and the last new
+    // measurement before it.
+    let first_safe = (1..safe.len()).find(|&k| t[k] > 2.0 && safe[k] == 1.0).expect("safe state after the kill");
+    let last_new = (1..first_safe).rev().find(|&k| seq[k] != seq[k - 1]).unwrap();
+    let periods = first_safe - last_new;
+    eprintln!("emulator killed: last new measurement at t = {:.3} s, safe state {periods} periods later", t[last_new]);
+    assert!(periods <= 10, "safe state {periods} periods after the last measurement");
+    // Thrust held while the plant was gone, never outside the range.
+    for &x in &f {
+        assert!(x.is_finite() && x > 0.0 && x <= 1.28e7);
+    }
+    // Recovery: the law is active again at the end, with a continuous thrust.
+    let recovered = (first_safe..safe.len()).find(|&k| safe[k] == 0.0).expect("law active again after restart");
+    assert_eq!(*safe.last().unwrap(), 1.0, "the run ends in the stopping safe state");
+    let jump = (f[recovered] - f[recovered - 1]).abs();
+    eprintln!("recovered at t = {:.3} s, thrust step at take-over {jump:.1} N", t[recovered]);
+    assert!(jump < 1e5, "bumpless recovery: thrust jumped {jump} N");
+    let max_step = (recovered..f.len().min(recovered + 2000)).map(|k| (f[k] - f[k - 1]).abs()).fold(0.0, f64::max);
+    // The restarted emulator's plant starts from rest at the origin: the law
+    // reacts to that new machine; printed, not bounded.
+    eprintln!("largest thrust step in the 2 s after recovery: {max_step:.0} N per cycle");
+    let s = read_json(&dir.join("summary.json"));
+    print_latency(&s);
+}
+
+#[test]
+fn controller_waits_for_a_late_emulator_and_stops_cleanly_on_sigterm() {
+    let dir = scratch("late_emulator");
+    let prefix = unique_prefix("late_emulator");
+    let cfg = test_config(&dir, 1.0);
+    let ctl = controller(&dir, &prefix, &cfg, 60.0);
+    std::thread::sleep(Duration::from_millis(700));
+    let emu = emulator(&dir, &prefix, &cfg, "plant-emulator");
+    let csv = dir.join("run.csv");
+    // Wait until the law runs (the recording shows safe = 0).
+    let active = wait_for(Duration::from_secs(10), || {
+        std::fs::read_to_string(&csv).ok().filter(|t| t.lines().count() > 1500).map(|_| ())
+    });
+    assert!(active.is_some(), "controller did not record");
+    std::thread::sleep(Duration::from_millis(500));
+    ctl.signal(libc::SIGTERM);
+    finish(ctl, Duration::from_secs(10), &dir);
+    drop(emu);
+    let s = read_json(&dir.join("summary.json"));
+    assert_eq!(s["rows_written"], s["cycles"], "recording flushed completely");
+    let rec = Recording::load(&csv);
+    assert_eq!(rec.rows.len() as u64, s["cycles"].as_u64().unwrap());
+    let safe = rec.col("safe");
+    assert!(safe.contains(&0.0), "the law ran");
+    assert_eq!(*safe.last().unwrap(), 1.0, "stopped in the safe state");
+    let stderr = std::fs::read_to_string(dir.join("rt-controller.stderr")).unwrap();
+    assert!(stderr.contains("stopping: thrust to the safe state"), "{stderr}");
+}
