@@ -103,6 +103,12 @@ enum Command {
     CheckConfig {
         /// Configuration file.
         file: PathBuf,
+        /// Check at this controller period [s] instead of cycle.period_s.
+        #[arg(long)]
+        period: Option<f64>,
+        /// Check with this transport delay [samples] instead of cycle.delay_samples.
+        #[arg(long)]
+        delay: Option<u32>,
     },
 }
 
@@ -293,11 +299,23 @@ pub fn main() -> ExitCode {
             };
             ExitCode::from(crate::run::run(&cfg, &opts))
         }
-        Command::CheckConfig { file } => {
-            let cfg = match load(Some(&file)) {
+        Command::CheckConfig { file, period, delay } => {
+            let mut cfg = match load(Some(&file)) {
                 Ok(c) => c,
                 Err(code) => return code,
             };
+            if let Some(p) = period {
+                if !(p.is_finite() && (1e-6..=1.0).contains(&p)) {
+                    return usage_error(&format!("--period {p}: must be in [1e-6, 1] s"));
+                }
+                cfg.cycle.period_s = p;
+            }
+            if let Some(n) = delay {
+                if n > 100 {
+                    return usage_error(&format!("--delay {n}: must be in [0, 100] samples"));
+                }
+                cfg.cycle.delay_samples = n;
+            }
             check_config(&cfg)
         }
     }

@@ -231,8 +231,18 @@ fn parse_error(text: &str, file: &str, e: &toml::de::Error) -> ConfigError {
                 .rev()
                 .map(str::trim)
                 .find(|l| l.starts_with('['))
-                .map(|l| format!("{} ", l.split('#').next().unwrap_or(l).trim()))
+                .map(|l| l.split('#').next().unwrap_or(l).trim().to_string())
                 .unwrap_or_default();
+            // The key on the offending line, when it is an assignment.
+            let this_line = text.lines().nth(line - 1).unwrap_or("");
+            let key = this_line.split_once('=').map(|(k, _)| k.trim()).filter(|k| !k.is_empty() && !k.starts_with('['));
+            let table = section.trim_start_matches('[').trim_end_matches(']');
+            let section = match key {
+                Some(k) if !table.is_empty() => format!("{section} {table}.{k}: "),
+                Some(k) => format!("{k}: "),
+                None if section.is_empty() => String::new(),
+                None => format!("{section} "),
+            };
             (line, column, section)
         }
         None => (0, 0, String::new()),
