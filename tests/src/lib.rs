@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::sync::Once;
+use std::sync::{Mutex, MutexGuard, Once};
 use std::time::{Duration, Instant};
 
 static BUILD: Once = Once::new();
@@ -31,6 +31,14 @@ pub fn bin(name: &str) -> PathBuf {
         assert!(status.success(), "building the binaries failed");
     });
     dir.join(name)
+}
+
+static EXCLUSIVE: Mutex<()> = Mutex::new(());
+
+/// Held by tests that run a real-time controller: one 1 kHz cycle on the
+/// RT CPU at a time, so parallel tests do not measure each other.
+pub fn exclusive() -> MutexGuard<'static, ()> {
+    EXCLUSIVE.lock().unwrap_or_else(|p| p.into_inner())
 }
 
 /// A prefix tag unique to this test and process (iceoryx2 resources of

@@ -8,7 +8,7 @@ use std::os::unix::net::UnixDatagram;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use system_tests::{Proc, bin, scratch, unique_prefix, workspace_root};
+use system_tests::{Proc, bin, exclusive, scratch, unique_prefix, workspace_root};
 
 fn check_config(args: &[&str]) -> (i32, String) {
     let out = Command::new(bin("rt-controller")).arg("check-config").args(args).current_dir(workspace_root()).output().unwrap();
@@ -65,6 +65,7 @@ fn malformed_configurations_are_refused_naming_the_key() {
 
 #[test]
 fn sd_notify_ready_after_a_good_cycle_watchdog_stops_when_the_cycle_stalls() {
+    let _rt = exclusive();
     let dir = scratch("sdnotify");
     let prefix = unique_prefix("sdnotify");
     let sock_path = dir.join("notify.sock");

@@ -9,7 +9,7 @@ use std::path::Path;
 use std::time::Duration;
 
 use serde_json::Value;
-use system_tests::{Proc, bin, scratch, unique_prefix, wait_for};
+use system_tests::{Proc, bin, exclusive, scratch, unique_prefix, wait_for};
 
 fn read_json(path: &Path) -> Value {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())))
@@ -87,6 +87,7 @@ fn print_latency(s: &Value) {
 
 #[test]
 fn closed_loop_over_shared_memory_meets_the_1khz_profile() {
+    let _rt = exclusive();
     let dir = scratch("closed_loop");
     let prefix = unique_prefix("closed_loop");
     let cfg = test_config(&dir, 6.0);
@@ -117,6 +118,7 @@ fn closed_loop_over_shared_memory_meets_the_1khz_profile() {
 
 #[test]
 fn jitter_check_every_cycle_accounted_and_no_drift() {
+    let _rt = exclusive();
     let dir = scratch("jitter");
     let prefix = unique_prefix("jitter");
     let cfg = test_config(&dir, 1.0);
@@ -146,6 +148,7 @@ fn jitter_check_every_cycle_accounted_and_no_drift() {
 
 #[test]
 fn killed_emulator_gives_safe_state_within_10_periods_and_recovery_after_restart() {
+    let _rt = exclusive();
     let dir = scratch("kill_emulator");
     let prefix = unique_prefix("kill_emulator");
     let cfg = test_config(&dir, 1.0);
@@ -190,6 +193,7 @@ fn killed_emulator_gives_safe_state_within_10_periods_and_recovery_after_restart
 
 #[test]
 fn controller_waits_for_a_late_emulator_and_stops_cleanly_on_sigterm() {
+    let _rt = exclusive();
     let dir = scratch("late_emulator");
     let prefix = unique_prefix("late_emulator");
     let cfg = test_config(&dir, 1.0);
