@@ -235,7 +235,10 @@ fn parse_error(text: &str, file: &str, e: &toml::de::Error) -> ConfigError {
                 .unwrap_or_default();
             // The key on the offending line, when it is an assignment.
             let this_line = text.lines().nth(line - 1).unwrap_or("");
-            let key = this_line.split_once('=').map(|(k, _)| k.trim()).filter(|k| !k.is_empty() && !k.starts_with('['));
+            let key = this_line
+                .split_once('=')
+                .map(|(k, _)| k.trim())
+                .filter(|k| !k.is_empty() && !k.starts_with('['));
             let table = section.trim_start_matches('[').trim_end_matches(']');
             let section = match key {
                 Some(k) if !table.is_empty() => format!("{section} {table}.{k}: "),
@@ -498,6 +501,8 @@ impl Validator<'_> {
             x1_max_m: x1_max,
             x2_max_abs_mps: self.pos("safety.x2_max_abs_mps", s.x2_max_abs_mps)?,
             max_jump_m: self.pos("safety.max_jump_m", s.max_jump_m)?,
+            consistency_limit_m: self.pos("safety.consistency_limit_m", s.consistency_limit_m)?,
+            consistency_tau_s: self.pos("safety.consistency_tau_s", s.consistency_tau_s)?,
         };
         let controller = ControllerConfig {
             law,

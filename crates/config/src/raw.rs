@@ -121,6 +121,8 @@ pub struct RawSafety {
     pub x1_max_m: f64,
     pub x2_max_abs_mps: f64,
     pub max_jump_m: f64,
+    pub consistency_limit_m: f64,
+    pub consistency_tau_s: f64,
 }
 
 #[derive(Debug, Deserialize)]

@@ -6,7 +6,7 @@
 use crate::backstepping::{
     Backstepping, BacksteppingGains, BacksteppingSignals, BacksteppingState, InputFilter,
 };
-use crate::interlock::{Fault, Interlock, InterlockConfig, ValidationLimits};
+use crate::interlock::{Fault, Interlock, InterlockConfig, KinematicCheck, ValidationLimits};
 use crate::model::NominalModel;
 use crate::observer::FrictionObserver;
 use crate::pi_ff::{PiFf, PiFfGains};
@@ -139,6 +139,7 @@ pub struct Controller {
     interlock: Interlock,
     prev: Option<(f64, f64)>,
     since_prev: f64,
+    kinematics: KinematicCheck,
     blend_offset: f64,
     blend_left_s: f64,
 }
@@ -174,6 +175,7 @@ impl Controller {
             interlock: Interlock::new(cfg.interlock, cfg.f_u0_n),
             prev: None,
             since_prev: 0.0,
+            kinematics: KinematicCheck::default(),
             blend_offset: 0.0,
             blend_left_s: 0.0,
         }
@@ -245,7 +247,16 @@ impl Controller {
         let prev = self.prev.map(|(x1, x2)| (x1, x2, self.since_prev));
         let rejected = inp
             .link_fault
-            .or_else(|| Interlock::validate(&self.cfg.limits, inp.x1, inp.x2, prev));
+            .or_else(|| Interlock::validate(&self.cfg.limits, inp.x1, inp.x2, prev))
+            .or_else(|| {
+                self.kinematics
+                    .check(&self.cfg.limits, inp.x1, inp.x2, prev)
+            });
+        if rejected == Some(Fault::PlantLost) {
+            // Whatever comes back is judged on its own, not against the
+            // last sample of a plant that went away.
+            self.prev = None;
+        }
 
         let z_hat = match rejected {
             None => {

@@ -28,11 +28,14 @@ pub enum Fault {
     OperatorHold,
     /// The service is stopping (SIGTERM / SIGINT).
     Shutdown,
+    /// Displacement and velocity disagree over time (a frozen or drifting
+    /// sensor): the integral of x2 no longer matches the change of x1.
+    InconsistentMeasurement,
 }
 
 impl Fault {
     /// Every fault, for tables and exhaustive tests.
-    pub const ALL: [Fault; 11] = [
+    pub const ALL: [Fault; 12] = [
         Fault::NonFiniteMeasurement,
         Fault::OutOfRangeMeasurement,
         Fault::MeasurementJump,
@@ -44,6 +47,7 @@ impl Fault {
         Fault::OverrunBudget,
         Fault::OperatorHold,
         Fault::Shutdown,
+        Fault::InconsistentMeasurement,
     ];
 
     /// Short human-readable reason.
@@ -60,6 +64,9 @@ impl Fault {
             Fault::OverrunBudget => "deadline overrun budget exceeded",
             Fault::OperatorHold => "operator hold",
             Fault::Shutdown => "service stopping",
+            Fault::InconsistentMeasurement => {
+                "inconsistent measurement (frozen or drifting sensor)"
+            }
         }
     }
 
@@ -67,7 +74,8 @@ impl Fault {
     /// (or resumed); data faults clear when good data returns.
     pub fn is_latching(self, latch_law_faults: bool) -> bool {
         match self {
-            Fault::OperatorHold | Fault::Shutdown => true,
+            // A sensor that lies needs a person to look at it.
+            Fault::OperatorHold | Fault::Shutdown | Fault::InconsistentMeasurement => true,
             Fault::BarrierEscape | Fault::NonFiniteLawOutput | Fault::OverrunBudget => {
                 latch_law_faults
             }
@@ -102,6 +110,54 @@ pub struct ValidationLimits {
     pub x2_max_abs_mps: f64,
     /// Largest deviation of x1 from x1_prev + x2_prev dt in one sample [m].
     pub max_jump_m: f64,
+    /// Largest accumulated disagreement between the change of x1 and the
+    /// integral of x2 [m] (catches frozen or drifting sensors).
+    pub consistency_limit_m: f64,
+    /// Forgetting time of that disagreement [s].
+    pub consistency_tau_s: f64,
+}
+
+/// Kinematic consistency of the measurement stream: the residual
+/// r <- r exp(-dt/tau) + (x1 - x1_prev) - (x2 + x2_prev)/2 dt stays near zero
+/// for a real machine and grows when x1 is frozen while x2 says the machine
+/// moves (or the other way round).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct KinematicCheck {
+    residual_m: f64,
+}
+
+impl KinematicCheck {
+    /// Current residual [m].
+    pub fn residual_m(&self) -> f64 {
+        self.residual_m
+    }
+
+    /// Forget the history (after a gap or a restart).
+    pub fn reset(&mut self) {
+        self.residual_m = 0.0;
+    }
+
+    /// Check the new sample against the last accepted one.
+    pub fn check(
+        &mut self,
+        limits: &ValidationLimits,
+        x1: f64,
+        x2: f64,
+        prev: Option<(f64, f64, f64)>,
+    ) -> Option<Fault> {
+        let Some((x1p, x2p, dt)) = prev else {
+            self.reset();
+            return None;
+        };
+        let decay = (-dt.max(0.0) / limits.consistency_tau_s).exp();
+        let r = self.residual_m * decay + (x1 - x1p) - 0.5 * (x2 + x2p) * dt;
+        if r.abs() > limits.consistency_limit_m {
+            self.reset();
+            return Some(Fault::InconsistentMeasurement);
+        }
+        self.residual_m = r;
+        None
+    }
 }
 
 /// Interlock settings.
@@ -321,6 +377,42 @@ mod tests {
     }
 
     #[test]
+    fn a_frozen_displacement_is_caught_within_a_second() {
+        let l = ValidationLimits {
+            x1_min_m: -1.0,
+            x1_max_m: 10.0,
+            x2_max_abs_mps: 0.1,
+            max_jump_m: 0.01,
+            consistency_limit_m: 5e-4,
+            consistency_tau_s: 2.0,
+        };
+        let mut k = KinematicCheck::default();
+        // A real machine at 1 mm/s with noise stays consistent for minutes.
+        let mut x1 = 0.0;
+        let mut seed = 1u64;
+        for _ in 0..300_000 {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            let noise = (seed % 2001) as f64 * 1e-9 - 1e-6;
+            let prev = (x1, 1e-3, 1e-3);
+            x1 += 1e-6;
+            assert_eq!(
+                k.check(&l, x1 + noise, 1e-3 + noise * 10.0, Some(prev)),
+                None
+            );
+        }
+        // Then x1 freezes while x2 still reads 1 mm/s.
+        let frozen = x1;
+        let caught = (1..2000).find(|_| {
+            k.check(&l, frozen, 1e-3, Some((frozen, 1e-3, 1e-3)))
+                .is_some()
+        });
+        let ms = caught.expect("frozen sensor detected");
+        assert!(ms < 1000, "detected after {ms} ms");
+    }
+
+    #[test]
     fn ramp_moves_at_the_configured_rate() {
         let cfg = InterlockConfig {
             action: SafeAction::Ramp {
@@ -345,6 +437,8 @@ mod tests {
             x1_max_m: 10.0,
             x2_max_abs_mps: 0.1,
             max_jump_m: 0.01,
+            consistency_limit_m: 5e-4,
+            consistency_tau_s: 2.0,
         };
         assert_eq!(
             Interlock::validate(&l, f64::NAN, 0.0, None),

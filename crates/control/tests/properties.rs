@@ -44,6 +44,8 @@ fn config(law: LawKind, action: SafeAction, latch: bool) -> ControllerConfig {
             x1_max_m: 1e4,
             x2_max_abs_mps: 0.05,
             max_jump_m: 5e-3,
+            consistency_limit_m: 5e-4,
+            consistency_tau_s: 2.0,
         },
         f_u0_n: 7.77e6,
         x1_0_m: 0.0,

@@ -132,6 +132,8 @@ coded_enum! {
         MeasurementJump = 12 => "implausible displacement jump",
         /// The service is stopping.
         Shutdown = 13 => "service stopping",
+        /// Displacement and velocity disagree over time (frozen or drifting sensor).
+        InconsistentMeasurement = 14 => "inconsistent measurement (frozen or drifting sensor)",
     }
 }
 

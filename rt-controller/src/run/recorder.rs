@@ -37,6 +37,7 @@ pub fn safe_reason(f: Option<Fault>) -> SafeReason {
         Some(Fault::OverrunBudget) => SafeReason::OverrunBudget,
         Some(Fault::OperatorHold) => SafeReason::OperatorHold,
         Some(Fault::Shutdown) => SafeReason::Shutdown,
+        Some(Fault::InconsistentMeasurement) => SafeReason::InconsistentMeasurement,
     }
 }
 
