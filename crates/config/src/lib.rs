@@ -379,6 +379,10 @@ impl Validator<'_> {
             },
         };
 
+        if model.fs_n < model.fc_n {
+            return Err(self.err("model.fs_n", model.fs_n, &format!("must be >= model.fc_n = {}", model.fc_n)));
+        }
+
         let rf = &r.reference;
         let v_max = self.pos("reference.velocity_max_mps", rf.velocity_max_mps)?;
         let reference = ReferenceConfig {
