@@ -13,13 +13,18 @@ let lastSamples = -1;
 let lastEventAt = 0;           // performance.now() of the last SSE event [ms]
 let lastStatus = null;
 let dirty = true;
+let startedAt = 0;             // performance.now() when the page started [ms]
 
 // Plot buffers (SI units, bridge time axis t_hmi_s).
 const buf = { t: [], x1: [], x1d: [], x2: [], x2d: [], fu: [], pmax: [], br: [], lat: [] };
 
 function pushPoint(t, x1, x1d, x2, x2d, fu, pmax, br, latNs) {
   const n = buf.t.length;
-  if (n > 0 && t <= buf.t[n - 1]) return;
+  t = num(t);
+  if (!isFinite(t) || (n > 0 && t <= buf.t[n - 1])) return;
+  // JSON null (a non-finite value on the bridge) must be a gap in the plot, never a 0.
+  x1 = num(x1); x1d = num(x1d); x2 = num(x2); x2d = num(x2d);
+  fu = num(fu); pmax = num(pmax); br = num(br); latNs = num(latNs);
   buf.t.push(t); buf.x1.push(x1); buf.x1d.push(x1d); buf.x2.push(x2); buf.x2d.push(x2d);
   buf.fu.push(fu); buf.pmax.push(pmax); buf.br.push(br); buf.lat.push(latNs);
   // Trim in batches: cheap amortised, keeps a little more than the longest window.
@@ -31,10 +36,14 @@ function pushPoint(t, x1, x1d, x2, x2d, fu, pmax, br, latNs) {
   dirty = true;
 }
 
-const num = (v) => (typeof v === 'number' && isFinite(v)) ? v : NaN;
-function fmt(v, digits) {
-  v = num(v);
-  return isFinite(v) ? v.toFixed(digits) : '–';
+function num(v) { return (typeof v === 'number' && isFinite(v)) ? v : NaN; }
+// A value in display units: `scale` converts from SI (a null or non-finite value shows '–',
+// never 0), and a value that rounds to zero is shown without a minus sign.
+function fmt(v, digits, scale) {
+  v = num(v) * (scale === undefined ? 1 : scale);
+  if (!isFinite(v)) return '–';
+  const s = v.toFixed(digits);
+  return /^-0(\.0*)?$/.test(s) ? s.slice(1) : s;
 }
 function fmtInt(v) {
   return (typeof v === 'number' && isFinite(v)) ? v.toLocaleString('en-US') : '–';
@@ -55,8 +64,8 @@ function setFlag(id, on) {
 function applyStatus(s) {
   lastStatus = s;
   vmaxMps = s.velocity_max_mps;
-  setText('vmax', fmt(vmaxMps * 1000, 3));
-  setText('vmax2', fmt(vmaxMps * 1000, 3));
+  setText('vmax', fmt(vmaxMps, 3, 1000));
+  setText('vmax2', fmt(vmaxMps, 3, 1000));
   setText('writes', s.writes_enabled ? '' : 'Operator commands are disabled on this bridge (no token configured).');
 
   const conn = $('connection');
@@ -65,6 +74,8 @@ function applyStatus(s) {
   setText('data-age', s.data_age_s == null ? 'never' : fmtAge(s.data_age_s));
 
   const t = s.telemetry;
+  // Values that are no longer live are greyed out, so nobody reads them as current.
+  document.body.classList.toggle('stale', !s.connected);
   const banner = $('safe-banner');
   if (!s.connected) {
     banner.className = 'banner nodata';
@@ -85,20 +96,25 @@ function applyStatus(s) {
 
   setText('x1', fmt(t.x1_m, 4));
   setText('x1d', fmt(t.x1d_m, 4));
-  setText('e1', fmt(t.tracking_error_m * 1000, 3));
-  setText('x2', fmt(t.x2_mps * 1000, 3));
-  setText('x2d', fmt(t.x2d_mps * 1000, 3));
-  setText('f_u', fmt(t.f_u_n / 1e6, 3));
-  setText('f_u_law', fmt(t.f_u_law_n / 1e6, 3));
-  setText('p_max', fmt(t.p_max_n / 1e6, 3));
-  setText('barrier', fmt(t.barrier_ratio, 3));
+  setText('e1', fmt(t.tracking_error_m, 3, 1000));
+  setText('x2', fmt(t.x2_mps, 3, 1000));
+  setText('x2d', fmt(t.x2d_mps, 3, 1000));
+  setText('f_u', fmt(t.f_u_n, 3, 1e-6));
+  setText('f_u_law', fmt(t.f_u_law_n, 3, 1e-6));
+  setText('p_max', fmt(t.p_max_n, 3, 1e-6));
+  // Far outside the barrier (a latched escape) the ratio grows large: fewer decimals.
+  const br = Math.abs(num(t.barrier_ratio));
+  setText('barrier', fmt(t.barrier_ratio, br >= 1000 ? 0 : br >= 100 ? 1 : br >= 10 ? 2 : 3));
   $('barrier').style.color = num(t.barrier_ratio) >= 0.8 ? 'var(--bad)' : '';
-  setText('setpoint', fmt(t.v_set_mps * 1000, 3));
+  setText('setpoint', fmt(t.v_set_mps, 3, 1000));
   setText('mode', t.mode_name);
   setText('law', t.law_name);
   setText('safe', t.safe ? 'YES' : 'no');
   $('safe').style.color = t.safe ? 'var(--bad)' : 'var(--ok)';
   setText('reason', t.safe_reason_name);
+  // Out of the safe state the controller still reports the reason of the last one.
+  setText('reason-sep', !t.safe && t.safe_reason !== 0 ? ' · last: ' : ' · ');
+  $('reason').classList.toggle('dim', !t.safe);
   setFlag('rt-fifo', t.rt.fifo);
   setFlag('rt-mlock', t.rt.mlock);
   setFlag('rt-affinity', t.rt.affinity);
@@ -109,9 +125,9 @@ function applyStatus(s) {
   setText('skipped', fmtInt(t.skipped_cycles));
   setText('rejected', fmtInt(t.rejected_measurements));
   setText('entries', fmtInt(t.safe_state_entries));
-  setText('lat-p99', fmt(t.wake_latency_p99_ns / 1000, 1));
-  setText('lat-max', fmt(t.wake_latency_max_ns / 1000, 1));
-  setText('meas-age', fmt(t.measurement_age_ns / 1e6, 3));
+  setText('lat-p99', fmt(t.wake_latency_p99_ns, 1, 1e-3));
+  setText('lat-max', fmt(t.wake_latency_max_ns, 1, 1e-3));
+  setText('meas-age', fmt(t.measurement_age_ns, 3, 1e-6));
   setText('t-s', fmt(t.t_s, 3));
   setText('seq', fmtInt(t.seq));
 
@@ -138,7 +154,11 @@ function connectStream() {
 }
 
 function watchdog() {
-  if (performance.now() - lastEventAt > 1500) {
+  const now = performance.now();
+  // Before the first event the page says "connecting"; only then does silence count.
+  const quiet = lastEventAt === 0 ? now - startedAt > 3000 : now - lastEventAt > 1500;
+  if (quiet) {
+    document.body.classList.add('stale');
     const conn = $('connection');
     conn.textContent = 'HMI LINK LOST';
     conn.className = 'badge off';
@@ -183,25 +203,33 @@ function niceStep(range, n) {
   return (f < 1.5 ? 1 : f < 3 ? 2 : f < 7 ? 5 : 10) * p;
 }
 
-function tickLabel(v, step) {
-  const d = Math.max(0, -Math.floor(Math.log10(step)));
-  return v.toFixed(Math.min(d, 6));
+// Time-axis steps an operator reads at a glance: seconds, then whole minutes.
+const TIME_STEPS_S = [1, 2, 5, 10, 15, 30, 60, 120, 300, 600];
+function niceTimeStep(range, n) {
+  const raw = range / n;
+  for (const s of TIME_STEPS_S) if (s >= raw) return s;
+  return TIME_STEPS_S[TIME_STEPS_S.length - 1];
+}
+function timeLabel(ago, step) {
+  if (ago === 0) return 'now';
+  return step >= 60 ? '−' + (ago / 60) + ' min' : '−' + ago + ' s';
 }
 
-// opts: { lines: [{ys, scale, color, dash}], band: {ys, scale} | null, hline: value | null,
-//         ymin0: bool, yminSpan: number }
-function drawPlot(canvas, opts, t0, t1) {
-  const dpr = window.devicePixelRatio || 1;
-  const w = Math.max(50, Math.round(canvas.clientWidth * dpr));
-  const h = Math.max(50, Math.round(canvas.clientHeight * dpr));
-  if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; }
-  const g = canvas.getContext('2d');
-  g.clearRect(0, 0, w, h);
-  const font = Math.round(14 * dpr);
-  g.font = font + 'px ui-monospace, monospace';
-  const padL = 8 * font / 1.6, padR = 10 * dpr, padT = 8 * dpr, padB = font * 1.8;
-  const pw = w - padL - padR, ph = h - padT - padB;
+function tickLabel(v, step) {
+  const d = Math.max(0, -Math.floor(Math.log10(step) + 1e-9));
+  return fmt(v, Math.min(d, 6));
+}
 
+const PLOT_FONT_PX = 14;
+// Samples further apart than this [s] are a gap in the data (the bridge reports "no data"
+// after 0.5 s without telemetry): the plots leave it open instead of bridging it.
+const GAP_S = 0.5;
+
+// First pass: y range, ticks and the labels of one plot (so all plots can share the width
+// of the widest label and their time axes line up).
+// opts: { lines: [{ys, scale, color, dash, width}], band: {ys, scale} | null,
+//         hline: value | null, ymin0: bool, yminSpan: number }
+function layoutPlot(g, opts, t0) {
   const i0 = Math.max(0, lowerBound(buf.t, t0) - 1);
   const i1 = buf.t.length;
   let lo = Infinity, hi = -Infinity;
@@ -210,31 +238,57 @@ function drawPlot(canvas, opts, t0, t1) {
   if (opts.band) { consider(0); for (let i = i0; i < i1; i++) consider(opts.band.ys[i] * opts.band.scale); }
   if (opts.hline != null) consider(opts.hline);
   if (opts.ymin0) consider(0);
-  if (!isFinite(lo)) { lo = 0; hi = 1; }
+  const empty = !isFinite(lo);
+  if (empty) { lo = 0; hi = opts.hline != null ? opts.hline : 1; }
   const span = Math.max(hi - lo, opts.yminSpan || Math.abs(hi) * 1e-3 || 1e-9);
   const mid = (hi + lo) / 2;
   lo = mid - span * 0.55; hi = mid + span * 0.55;
   if (opts.ymin0 && lo < 0 && (mid - span / 2) >= 0) lo = 0;
+  const step = niceStep(hi - lo, 4);
+  const ticks = [];
+  for (let k = Math.ceil(lo / step - 1e-9); k * step <= hi + step * 1e-9; k++) {
+    const v = Math.abs(k * step) < step * 1e-6 ? 0 : k * step;
+    ticks.push({ v, label: tickLabel(v, step) });
+  }
+  let labelW = 0;
+  for (const t of ticks) labelW = Math.max(labelW, g.measureText(t.label).width);
+  return { i0, i1, lo, hi, ticks, labelW, empty };
+}
+
+function drawPlot(canvas, g, opts, L, t0, t1, padL) {
+  const dpr = window.devicePixelRatio || 1;
+  const w = canvas.width, h = canvas.height;
+  const font = PLOT_FONT_PX * dpr;
+  const padR = 8 * dpr, padT = 8 * dpr, padB = font * 1.6;
+  const pw = w - padL - padR, ph = h - padT - padB;
+  const { i0, i1, lo, hi } = L;
   const X = (t) => padL + (t - t0) / (t1 - t0) * pw;
   const Y = (v) => padT + (hi - v) / (hi - lo) * ph;
 
   // grid + labels
-  g.strokeStyle = '#30363d'; g.fillStyle = '#8b949e'; g.lineWidth = dpr;
-  const ys = niceStep(hi - lo, 4);
+  g.strokeStyle = '#30363d'; g.fillStyle = '#9da7b3'; g.lineWidth = dpr;
   g.textAlign = 'right'; g.textBaseline = 'middle';
-  for (let v = Math.ceil(lo / ys) * ys; v <= hi; v += ys) {
-    const y = Y(v);
+  for (const tk of L.ticks) {
+    const y = Math.round(Y(tk.v)) + 0.5;
     g.beginPath(); g.moveTo(padL, y); g.lineTo(padL + pw, y); g.stroke();
-    g.fillText(tickLabel(v, ys), padL - 6 * dpr, y);
+    g.fillText(tk.label, padL - 6 * dpr, y);
   }
-  const xs = niceStep(t1 - t0, 6);
+  const xs = niceTimeStep(t1 - t0, 6);
   g.textAlign = 'center'; g.textBaseline = 'top';
+  let freeRight = Infinity; // labels are placed from "now" leftwards; none may overlap
   for (let k = 0; k * xs <= (t1 - t0) + 1e-9; k++) {
-    const x = X(t1 - k * xs);
+    const x = Math.round(X(t1 - k * xs)) + 0.5;
     g.beginPath(); g.moveTo(x, padT); g.lineTo(x, padT + ph); g.stroke();
-    const label = k === 0 ? 'now' : '-' + (xs * k >= 60 && (xs * k) % 60 === 0 ? (xs * k / 60) + ' min' : (xs * k).toFixed(0) + ' s');
-    g.fillText(label, x, padT + ph + 4 * dpr);
+    const label = timeLabel(k * xs, xs);
+    // Labels at the ends stay inside the plot instead of being cut off.
+    const half = g.measureText(label).width / 2;
+    const lx = Math.min(Math.max(x, padL + half), padL + pw - half);
+    if (lx + half > freeRight - 8 * dpr) continue;
+    g.fillText(label, lx, padT + ph + 3 * dpr);
+    freeRight = lx - half;
   }
+  g.strokeStyle = '#484f58';
+  g.strokeRect(padL + 0.5, padT + 0.5, pw - 1, ph - 1);
 
   g.save();
   g.beginPath(); g.rect(padL, padT, pw, ph); g.clip();
@@ -242,23 +296,31 @@ function drawPlot(canvas, opts, t0, t1) {
     // Admissible thrust band (0, P_max] as a shaded area following P_max.
     g.fillStyle = 'rgba(63,185,80,0.15)';
     g.beginPath();
-    let started = false;
+    let started = false, lastX = 0;
+    const close = () => { if (started) { g.lineTo(lastX, Y(0)); g.closePath(); started = false; } };
     for (let i = i0; i < i1; i++) {
       const v = opts.band.ys[i] * opts.band.scale;
+      if (!isFinite(v) || (i > i0 && buf.t[i] - buf.t[i - 1] > GAP_S)) close();
       if (!isFinite(v)) continue;
       const x = X(buf.t[i]);
       if (!started) { g.moveTo(x, Y(0)); started = true; }
       g.lineTo(x, Y(v));
+      lastX = x;
     }
-    if (started) { g.lineTo(X(buf.t[i1 - 1]), Y(0)); g.closePath(); g.fill(); }
+    close();
+    g.fill();
   }
   if (opts.hline != null) {
     g.strokeStyle = '#f85149'; g.lineWidth = 2 * dpr; g.setLineDash([8 * dpr, 6 * dpr]);
     g.beginPath(); g.moveTo(padL, Y(opts.hline)); g.lineTo(padL + pw, Y(opts.hline)); g.stroke();
     g.setLineDash([]);
   }
-  for (const L of opts.lines) drawLine(g, L, i0, i1, X, Y, dpr);
+  for (const line of opts.lines) drawLine(g, line, i0, i1, X, Y, dpr);
   g.restore();
+  if (L.empty) {
+    g.fillStyle = '#9da7b3'; g.textAlign = 'center'; g.textBaseline = 'middle';
+    g.fillText('no data in this window', padL + pw / 2, padT + ph / 2);
+  }
 }
 
 // One polyline, reduced to min/max per pixel column so 10 min of data stays cheap and
@@ -275,6 +337,9 @@ function drawLine(g, L, i0, i1, X, Y, dpr) {
   };
   for (let i = i0; i < i1; i++) {
     const v = L.ys[i] * L.scale;
+    // No line across a gap in the data (no telemetry) or a missing value.
+    const gap = i > i0 && buf.t[i] - buf.t[i - 1] > GAP_S;
+    if (gap) { flush(); col = NaN; pen = false; }
     if (!isFinite(v)) { flush(); col = NaN; pen = false; continue; }
     const c = Math.round(X(buf.t[i]));
     if (c !== col) { flush(); col = c; mn = v; mx = v; first = false; }
@@ -287,8 +352,9 @@ function drawLine(g, L, i0, i1, X, Y, dpr) {
 
 const C1 = '#4fc3f7', C2 = '#ffb74d', CB = 'rgba(63,185,80,0.9)';
 const plots = [
-  ['plot-x1', { lines: [{ ys: buf.x1d, scale: 1, color: C2, dash: [6, 4] }, { ys: buf.x1, scale: 1, color: C1 }], yminSpan: 1e-4 }],
-  ['plot-x2', { lines: [{ ys: buf.x2d, scale: 1000, color: C2, dash: [6, 4] }, { ys: buf.x2, scale: 1000, color: C1 }], yminSpan: 0.01 }],
+  // The measurement first, its reference dashed on top: both stay visible when they agree.
+  ['plot-x1', { lines: [{ ys: buf.x1, scale: 1, color: C1, width: 2.5 }, { ys: buf.x1d, scale: 1, color: C2, dash: [6, 6], width: 1.5 }], yminSpan: 1e-4 }],
+  ['plot-x2', { lines: [{ ys: buf.x2, scale: 1000, color: C1, width: 2.5 }, { ys: buf.x2d, scale: 1000, color: C2, dash: [6, 6], width: 1.5 }], yminSpan: 0.01 }],
   ['plot-fu', { lines: [{ ys: buf.pmax, scale: 1e-6, color: CB, width: 1, dash: [4, 4] }, { ys: buf.fu, scale: 1e-6, color: C1 }], band: { ys: buf.pmax, scale: 1e-6 }, ymin0: true, yminSpan: 0.1 }],
   ['plot-barrier', { lines: [{ ys: buf.br, scale: 1, color: C1 }], hline: 1.0, ymin0: true, yminSpan: 0.2 }],
   ['plot-latency', { lines: [{ ys: buf.lat, scale: 1e-3, color: C1 }], ymin0: true, yminSpan: 10 }],
@@ -299,7 +365,24 @@ function frame() {
     dirty = false;
     const t1 = nowT();
     const t0 = t1 - windowS;
-    for (const [id, opts] of plots) drawPlot($(id), opts, t0, t1);
+    const dpr = window.devicePixelRatio || 1;
+    const work = [];
+    let padL = 0;
+    for (const [id, opts] of plots) {
+      const canvas = $(id);
+      const w = Math.max(50, Math.round(canvas.clientWidth * dpr));
+      const h = Math.max(50, Math.round(canvas.clientHeight * dpr));
+      if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; }
+      const g = canvas.getContext('2d');
+      g.clearRect(0, 0, w, h);
+      g.font = Math.round(PLOT_FONT_PX * dpr) + 'px ui-monospace, "DejaVu Sans Mono", monospace';
+      const L = layoutPlot(g, opts, t0);
+      padL = Math.max(padL, L.labelW);
+      work.push([canvas, g, opts, L]);
+    }
+    // One left margin for all plots (at least 5 digits wide) so their time axes line up.
+    padL = Math.ceil(Math.max(padL, 5 * 8.5 * dpr) + 10 * dpr);
+    for (const [canvas, g, opts, L] of work) drawPlot(canvas, g, opts, L, t0, t1, padL);
   }
   requestAnimationFrame(frame);
 }
@@ -313,10 +396,20 @@ function showResult(cls, text, status) {
   el.dataset.status = String(status);
 }
 
+function clock() {
+  // 24-hour wall-clock time, as in the control room.
+  return new Date().toTimeString().slice(0, 8);
+}
+
 async function sendCommand(body, button) {
   const token = $('token').value.trim();
   sessionStorage.setItem(TOKEN_KEY, token);
   const label = body.action.replace('_', ' ');
+  if (!token) {
+    showResult('bad', '✘ ' + label + ': enter the operator token first · ' + clock(), 0);
+    $('token').focus();
+    return;
+  }
   showResult('', label + ': sending…', 0);
   button.disabled = true;
   try {
@@ -327,10 +420,10 @@ async function sendCommand(body, button) {
     });
     let j = {};
     try { j = await r.json(); } catch (e) { /* non-JSON error body */ }
-    const time = new Date().toLocaleTimeString();
+    const time = clock();
     if (r.status === 200 && j.accepted) {
       let text = '✔ ' + label + ' accepted (' + j.code_name + ')';
-      if (body.action === 'set_velocity') text += ', applied ' + fmt(j.applied_value_mps * 1000, 3) + ' mm/s';
+      if (body.action === 'set_velocity') text += ', applied ' + fmt(j.applied_value_mps, 3, 1000) + ' mm/s';
       showResult('ok', text + ' · ' + time, r.status);
     } else if (r.status === 409) {
       showResult('bad', '✘ ' + label + ' refused by the controller: ' + j.code_name + ' · ' + time, r.status);
@@ -345,6 +438,9 @@ async function sendCommand(body, button) {
 }
 
 function setup() {
+  startedAt = performance.now();
+  // The fields sit in a form (password managers expect that); it is never submitted.
+  $('operator-form').addEventListener('submit', (e) => e.preventDefault());
   $('token').value = sessionStorage.getItem(TOKEN_KEY) || '';
   $('token').addEventListener('change', () => sessionStorage.setItem(TOKEN_KEY, $('token').value.trim()));
   $('btn-hold').addEventListener('click', (e) => sendCommand({ action: 'hold' }, e.currentTarget));
@@ -354,7 +450,7 @@ function setup() {
     const mmps = parseFloat($('velocity').value);
     if (!isFinite(mmps)) { showResult('bad', '✘ enter a velocity in mm/s', 0); return; }
     if (vmaxMps != null && (mmps < 0 || mmps > vmaxMps * 1000 + 1e-9)) {
-      showResult('bad', '✘ velocity must be within 0 … ' + fmt(vmaxMps * 1000, 3) + ' mm/s', 0);
+      showResult('bad', '✘ velocity must be within 0 … ' + fmt(vmaxMps, 3, 1000) + ' mm/s', 0);
       return;
     }
     sendCommand({ action: 'set_velocity', value_mps: mmps / 1000 }, $('btn-apply'));

@@ -32,6 +32,7 @@ pub const STREAM_PERIOD: Duration = Duration::from_millis(50);
 const INDEX_HTML: &str = include_str!("../assets/index.html");
 const APP_JS: &str = include_str!("../assets/app.js");
 const APP_CSS: &str = include_str!("../assets/app.css");
+const FAVICON_SVG: &str = include_str!("../assets/favicon.svg");
 
 /// The operator token; never printed.
 #[derive(Clone)]
@@ -138,6 +139,9 @@ pub fn router(app: Arc<App>) -> Router {
         .route("/index.html", get(index))
         .route("/app.js", get(app_js))
         .route("/app.css", get(app_css))
+        // Browsers ask for an icon; without one every page load logs a 404 in the console.
+        .route("/favicon.svg", get(favicon))
+        .route("/favicon.ico", get(favicon))
         .route("/healthz", get(healthz))
         .route("/api/status", get(status))
         .route("/api/stream", get(stream))
@@ -176,6 +180,10 @@ async fn app_js() -> Response {
 
 async fn app_css() -> Response {
     asset("text/css; charset=utf-8", APP_CSS)
+}
+
+async fn favicon() -> Response {
+    asset("image/svg+xml", FAVICON_SVG)
 }
 
 fn json_response(status: StatusCode, body: String) -> Response {

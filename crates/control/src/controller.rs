@@ -323,8 +323,13 @@ impl Controller {
                 self.blend_left_s -= dt;
             }
         }
-        if !law_active && let Law::Backstepping(b) = &self.law {
-            // Keep the barrier margin visible while the law is suspended.
+        if !law_active
+            && rejected.is_none()
+            && let Law::Backstepping(b) = &self.law
+        {
+            // Keep the barrier margin visible while the law is suspended, on
+            // samples that are valid (a rejected or stale one would show a
+            // margin that is not the machine's).
             signals.eta2 = b.eta2(inp.x1, inp.x2, x1d, x2d);
         }
         let f_u = self.interlock.output(demand, dt);

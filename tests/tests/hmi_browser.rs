@@ -1,0 +1,904 @@
+//! The HMI page in a real browser: Debian's headless Chromium driven by chromedriver over the
+//! W3C WebDriver HTTP API (a small HTTP/1.1 client on `TcpStream`), against the real stack:
+//! `plant-emulator` (lockstep), `rt-controller run` and `hmi-bridge`.
+//!
+//! The page must show live values, send a velocity setpoint that the controller applies, show
+//! and clear the SAFE STATE banner for an operator hold, draw its plots, fit a 1600 x 1000
+//! window and log no console errors. A screenshot lands in the scratch directory, and in
+//! `docs/hmi.png` when `SHIELD_UPDATE_SCREENSHOT=1`.
+//!
+//! Needs the Debian packages `chromium` and `chromium-driver`
+//! (`apt-get install -y chromium chromium-driver`).
+
+#![allow(clippy::unwrap_used)]
+
+use std::io::{Read, Write};
+use std::net::{TcpListener, TcpStream};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use serde_json::{Value, json};
+use shield_protocol::node_config_with_prefix;
+use system_tests::{Proc, bin, scratch, unique_prefix, wait_for, workspace_root};
+
+const TOKEN: &str = "some-test-token";
+const CHROMIUM: &str = "/usr/bin/chromium";
+const APT_HINT: &str = "install the Debian packages `chromium` and `chromium-driver` \
+                        (apt-get install -y chromium chromium-driver)";
+/// The velocity the operator enters [mm/s].
+const V_SET_MM_PER_S: f64 = 0.8;
+/// Name of the W3C element reference key.
+const ELEMENT_KEY: &str = "element-6066-11e4-a52e-4f735466cecf";
+
+fn free_port() -> u16 {
+    let l = TcpListener::bind("127.0.0.1:0").expect("bind port 0");
+    l.local_addr().expect("local addr").port()
+}
+
+// ---------------------------------------------------------------- tiny HTTP/1.1 client
+
+#[derive(Debug)]
+struct Resp {
+    status: u16,
+    body: String,
+}
+
+fn dechunk(raw: &[u8]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(raw.len());
+    let mut rest = raw;
+    while let Some(eol) = rest.windows(2).position(|w| w == b"\r\n") {
+        let size = String::from_utf8_lossy(&rest[..eol]);
+        let size = size.split(';').next().unwrap_or("").trim();
+        let Ok(n) = usize::from_str_radix(size, 16) else {
+            break;
+        };
+        let data = &rest[eol + 2..];
+        if n == 0 || data.len() < n {
+            break;
+        }
+        out.extend_from_slice(&data[..n]);
+        rest = data[n..].strip_prefix(b"\r\n").unwrap_or(&data[n..]);
+    }
+    out
+}
+
+/// One request on a fresh connection (`Connection: close`), the whole answer read.
+fn http(
+    port: u16,
+    method: &str,
+    path: &str,
+    body: Option<&str>,
+    timeout: Duration,
+) -> Result<Resp, String> {
+    let mut s = TcpStream::connect(("127.0.0.1", port))
+        .map_err(|e| format!("connect 127.0.0.1:{port}: {e}"))?;
+    s.set_read_timeout(Some(timeout))
+        .map_err(|e| e.to_string())?;
+    let body = body.unwrap_or("");
+    let mut req = format!(
+        "{method} {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nConnection: close\r\nAccept: application/json\r\n"
+    );
+    if method != "GET" && method != "DELETE" {
+        req.push_str(&format!(
+            "Content-Type: application/json; charset=utf-8\r\nContent-Length: {}\r\n",
+            body.len()
+        ));
+    }
+    req.push_str("\r\n");
+    req.push_str(body);
+    s.write_all(req.as_bytes())
+        .map_err(|e| format!("{method} {path}: write: {e}"))?;
+    // chromedriver keeps the connection open whatever the request says: read the head, then
+    // exactly Content-Length bytes (or chunks up to the last one, or to the end).
+    let mut raw = Vec::new();
+    let mut chunk = [0u8; 64 * 1024];
+    let mut head_end = None;
+    loop {
+        if let Some(split) = head_end {
+            let head = String::from_utf8_lossy(&raw[..split]).to_ascii_lowercase();
+            let have = raw.len() - split - 4;
+            let length = head
+                .lines()
+                .find_map(|l| l.strip_prefix("content-length:"))
+                .and_then(|v| v.trim().parse::<usize>().ok());
+            let done = match length {
+                Some(n) => have >= n,
+                None if head.contains("transfer-encoding: chunked") => {
+                    raw.ends_with(b"\r\n0\r\n\r\n") || (have == 5 && raw.ends_with(b"0\r\n\r\n"))
+                }
+                None => false,
+            };
+            if done {
+                break;
+            }
+        }
+        let n = s
+            .read(&mut chunk)
+            .map_err(|e| format!("{method} {path}: read: {e}"))?;
+        if n == 0 {
+            break;
+        }
+        raw.extend_from_slice(&chunk[..n]);
+        if head_end.is_none() {
+            head_end = raw.windows(4).position(|w| w == b"\r\n\r\n");
+        }
+    }
+    let split = head_end
+        .ok_or_else(|| format!("{method} {path}: no response head in {} bytes", raw.len()))?;
+    let head = String::from_utf8_lossy(&raw[..split]).into_owned();
+    let payload = &raw[split + 4..];
+    let status = head
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .ok_or_else(|| format!("{method} {path}: bad status line: {head}"))?;
+    let payload = if head
+        .to_ascii_lowercase()
+        .contains("transfer-encoding: chunked")
+    {
+        dechunk(payload)
+    } else {
+        payload.to_vec()
+    };
+    Ok(Resp {
+        status,
+        body: String::from_utf8_lossy(&payload).into_owned(),
+    })
+}
+
+fn base64_decode(s: &str) -> Result<Vec<u8>, String> {
+    let mut out = Vec::with_capacity(s.len() / 4 * 3);
+    let (mut acc, mut bits) = (0u32, 0u32);
+    for c in s.bytes() {
+        let v = match c {
+            b'A'..=b'Z' => c - b'A',
+            b'a'..=b'z' => c - b'a' + 26,
+            b'0'..=b'9' => c - b'0' + 52,
+            b'+' => 62,
+            b'/' => 63,
+            b'=' | b'\r' | b'\n' => continue,
+            _ => return Err(format!("bad base64 byte {c:#x}")),
+        };
+        acc = (acc << 6) | u32::from(v);
+        bits += 6;
+        if bits >= 8 {
+            bits -= 8;
+            out.push((acc >> bits) as u8);
+            acc &= (1 << bits) - 1;
+        }
+    }
+    Ok(out)
+}
+
+// ---------------------------------------------------------------- processes
+
+/// A stack process stopped with SIGTERM at the end (so it removes its iceoryx2 resources),
+/// SIGKILL (Proc's drop) only if that does not work.
+struct Graceful(Proc);
+
+impl Drop for Graceful {
+    fn drop(&mut self) {
+        if let Ok(None) = self.0.child.try_wait() {
+            self.0.signal(libc::SIGTERM);
+            let _ = self.0.wait_timeout(Duration::from_secs(5));
+        }
+    }
+}
+
+/// Removes the domain's iceoryx2 management segment when the test ends (after the processes).
+struct Domain(iceoryx2::config::Config);
+
+impl Drop for Domain {
+    fn drop(&mut self) {
+        // SAFETY: the prefix is unique to this test and process, and every process of the
+        // domain has exited by now (they are dropped before this value).
+        let _ = unsafe {
+            iceoryx2::testing::remove_global_mgmt_segment::<iceoryx2::prelude::ipc::Service>(
+                &self.0,
+            )
+        };
+    }
+}
+
+fn find_chromedriver() -> Option<PathBuf> {
+    let path = std::env::var_os("PATH").unwrap_or_default();
+    std::env::split_paths(&path)
+        .chain([
+            PathBuf::from("/usr/bin"),
+            PathBuf::from("/usr/lib/chromium"),
+        ])
+        .map(|d| d.join("chromedriver"))
+        .find(|p| p.is_file())
+}
+
+/// The paths a reader of a failure needs.
+#[derive(Debug, Clone)]
+struct Logs {
+    dir: PathBuf,
+}
+
+impl Logs {
+    fn file(&self, name: &str) -> String {
+        self.dir.join(name).display().to_string()
+    }
+
+    fn describe(&self) -> String {
+        format!(
+            "logs: hmi-bridge stderr {}, rt-controller stderr {}, plant-emulator stderr {}, chromedriver {}",
+            self.file("hmi-bridge.stderr"),
+            self.file("rt-controller.stderr"),
+            self.file("plant-emulator.stderr"),
+            self.file("chromedriver.stderr"),
+        )
+    }
+}
+
+// ---------------------------------------------------------------- WebDriver
+
+struct Browser {
+    port: u16,
+    session: String,
+    console: std::cell::RefCell<Vec<String>>,
+    logs: Logs,
+    _driver: Proc,
+}
+
+impl Browser {
+    fn start(logs: &Logs) -> Browser {
+        assert!(
+            Path::new(CHROMIUM).is_file(),
+            "{CHROMIUM} not found: {APT_HINT}"
+        );
+        let driver_bin = find_chromedriver()
+            .unwrap_or_else(|| panic!("chromedriver not found on PATH or in /usr/bin: {APT_HINT}"));
+        let port = free_port();
+        let driver = Proc::start(
+            "chromedriver",
+            &driver_bin,
+            &[&format!("--port={port}")],
+            &[],
+            &logs.dir,
+        );
+        // The browser is the observer: it runs (and Chromium, its child, inherits) nice 10, so
+        // it does not take CPU time from the processes under test on a small machine.
+        // SAFETY: setpriority(2) on our own child's pid has no memory-safety preconditions.
+        unsafe {
+            libc::setpriority(libc::PRIO_PROCESS, driver.pid() as libc::id_t, 10);
+        }
+        let ready = wait_for(Duration::from_secs(15), || {
+            let r = http(port, "GET", "/status", None, Duration::from_secs(2)).ok()?;
+            let v: Value = serde_json::from_str(&r.body).ok()?;
+            (v["value"]["ready"] == true).then_some(())
+        });
+        assert!(
+            ready.is_some(),
+            "chromedriver ({}) did not become ready on port {port}; {}",
+            driver_bin.display(),
+            logs.describe()
+        );
+        let profile = logs.dir.join("chromium-profile");
+        std::fs::create_dir_all(&profile).expect("profile dir");
+        let caps = json!({
+            "capabilities": {
+                "alwaysMatch": {
+                    "browserName": "chrome",
+                    "pageLoadStrategy": "normal",
+                    "goog:loggingPrefs": {"browser": "ALL"},
+                    "goog:chromeOptions": {
+                        "binary": CHROMIUM,
+                        "args": [
+                            "--headless=new",
+                            "--no-sandbox",
+                            "--disable-gpu",
+                            "--disable-dev-shm-usage",
+                            "--disable-quic",
+                            "--no-first-run",
+                            "--disable-background-networking",
+                            "--disable-component-update",
+                            "--disable-sync",
+                            "--window-size=1600,1000",
+                            format!("--user-data-dir={}", profile.display()),
+                        ],
+                    },
+                },
+            },
+        });
+        let r = http(
+            port,
+            "POST",
+            "/session",
+            Some(&caps.to_string()),
+            Duration::from_secs(60),
+        )
+        .unwrap_or_else(|e| panic!("new WebDriver session: {e}; {}", logs.describe()));
+        let v: Value = serde_json::from_str(&r.body).unwrap_or(Value::Null);
+        let session = v["value"]["sessionId"]
+            .as_str()
+            .unwrap_or_else(|| {
+                panic!(
+                    "chromedriver refused the session (HTTP {}): {}; is {CHROMIUM} working? {}",
+                    r.status,
+                    r.body,
+                    logs.describe()
+                )
+            })
+            .to_owned();
+        Browser {
+            port,
+            session,
+            console: std::cell::RefCell::new(Vec::new()),
+            logs: logs.clone(),
+            _driver: driver,
+        }
+    }
+
+    /// A WebDriver command; the `value` of the answer, or the error it reported.
+    fn cmd(&self, method: &str, path: &str, body: Option<Value>) -> Result<Value, String> {
+        let path = format!("/session/{}{path}", self.session);
+        let body = body.map(|b| b.to_string());
+        let r = http(
+            self.port,
+            method,
+            &path,
+            body.as_deref(),
+            Duration::from_secs(30),
+        )?;
+        let v: Value = serde_json::from_str(&r.body)
+            .map_err(|e| format!("{method} {path}: not JSON ({e}): {:.300}", r.body))?;
+        if r.status == 200 {
+            Ok(v["value"].clone())
+        } else {
+            Err(format!(
+                "{method} {path}: HTTP {} {}: {}",
+                r.status, v["value"]["error"], v["value"]["message"]
+            ))
+        }
+    }
+
+    /// The browser console so far (chromedriver's log endpoint drains; entries are kept).
+    fn console_log(&self) -> Vec<String> {
+        if let Ok(Value::Array(entries)) =
+            self.cmd("POST", "/se/log", Some(json!({"type": "browser"})))
+        {
+            let mut c = self.console.borrow_mut();
+            for e in entries {
+                c.push(format!(
+                    "{} {}",
+                    e["level"].as_str().unwrap_or("?"),
+                    e["message"].as_str().unwrap_or("")
+                ));
+            }
+        }
+        self.console.borrow().clone()
+    }
+
+    /// Everything a failure message should carry.
+    fn context(&self) -> String {
+        let console = self.console_log();
+        let shot = self.logs.dir.join("failure.png");
+        let shot = match self
+            .cmd("GET", "/screenshot", None)
+            .map(|v| base64_decode(v.as_str().unwrap_or("")).map(|png| std::fs::write(&shot, png)))
+        {
+            Ok(Ok(Ok(()))) => format!("screenshot of the page: {}", shot.display()),
+            _ => "no screenshot of the page".to_owned(),
+        };
+        format!(
+            "\n--- browser console ({} entries)\n{}\n--- {shot}\n--- {}",
+            console.len(),
+            console.join("\n"),
+            self.logs.describe()
+        )
+    }
+
+    fn ok<T>(&self, r: Result<T, String>, what: &str) -> T {
+        r.unwrap_or_else(|e| panic!("{what}: {e}{}", self.context()))
+    }
+
+    fn element(&self, testid: &str) -> String {
+        let v = self.cmd(
+            "POST",
+            "/element",
+            Some(json!({"using": "css selector", "value": format!("[data-testid=\"{testid}\"]")})),
+        );
+        let v = self.ok(v, &format!("find element data-testid={testid}"));
+        v[ELEMENT_KEY]
+            .as_str()
+            .unwrap_or_else(|| panic!("no element reference for {testid}: {v}"))
+            .to_owned()
+    }
+
+    fn click(&self, testid: &str) {
+        let id = self.element(testid);
+        let r = self.cmd("POST", &format!("/element/{id}/click"), Some(json!({})));
+        self.ok(r, &format!("click {testid}"));
+    }
+
+    fn type_into(&self, testid: &str, text: &str) {
+        let id = self.element(testid);
+        let r = self.cmd("POST", &format!("/element/{id}/clear"), Some(json!({})));
+        self.ok(r, &format!("clear {testid}"));
+        let r = self.cmd(
+            "POST",
+            &format!("/element/{id}/value"),
+            Some(json!({"text": text})),
+        );
+        self.ok(r, &format!("type into {testid}"));
+    }
+
+    fn script(&self, js: &str) -> Value {
+        let r = self.cmd(
+            "POST",
+            "/execute/sync",
+            Some(json!({"script": js, "args": []})),
+        );
+        self.ok(r, "execute script")
+    }
+
+    /// What the operator sees of the elements this test reads, in one round trip.
+    fn view(&self) -> View {
+        let v = self.script(
+            r#"const q = (id) => document.querySelector('[data-testid="' + id + '"]');
+               const text = (id) => { const e = q(id); return e ? e.textContent.trim() : null; };
+               const b = q('safe-banner');
+               return {
+                 x1: text('x1'), f_u: text('f_u'), setpoint: text('setpoint'),
+                 banner_shown: !!b && getComputedStyle(b).display !== 'none',
+                 banner: b ? b.innerText.replace(/\s+/g, ' ').trim() : null,
+                 reason: text('safe-reason'),
+                 result: text('cmd-result'),
+                 result_status: q('cmd-result') ? q('cmd-result').dataset.status || null : null,
+                 connection: text('connection'),
+               };"#,
+        );
+        let text = |k: &str| v[k].as_str().map(str::to_owned);
+        View {
+            x1: text("x1"),
+            f_u: text("f_u"),
+            setpoint: text("setpoint"),
+            banner_shown: v["banner_shown"] == true,
+            banner: text("banner"),
+            reason: text("reason"),
+            result: text("result"),
+            result_status: text("result_status"),
+            connection: text("connection"),
+        }
+    }
+
+    fn screenshot(&self) -> Vec<u8> {
+        let v = self.cmd("GET", "/screenshot", None);
+        let v = self.ok(v, "screenshot");
+        let png = base64_decode(v.as_str().unwrap_or("")).expect("screenshot base64");
+        assert!(
+            png.starts_with(b"\x89PNG\r\n\x1a\n"),
+            "screenshot is not a PNG"
+        );
+        png
+    }
+}
+
+impl Drop for Browser {
+    fn drop(&mut self) {
+        // Ends Chromium; chromedriver itself is killed by its Proc.
+        let _ = http(
+            self.port,
+            "DELETE",
+            &format!("/session/{}", self.session),
+            None,
+            Duration::from_secs(10),
+        );
+    }
+}
+
+#[derive(Debug, Clone)]
+struct View {
+    x1: Option<String>,
+    f_u: Option<String>,
+    setpoint: Option<String>,
+    banner_shown: bool,
+    banner: Option<String>,
+    reason: Option<String>,
+    result: Option<String>,
+    result_status: Option<String>,
+    connection: Option<String>,
+}
+
+fn number(s: &Option<String>) -> Option<f64> {
+    s.as_deref()?.trim().parse().ok()
+}
+
+fn status(port: u16) -> Value {
+    let r = http(port, "GET", "/api/status", None, Duration::from_secs(5))
+        .unwrap_or_else(|e| panic!("GET /api/status: {e}"));
+    assert_eq!(r.status, 200, "GET /api/status: {}", r.body);
+    serde_json::from_str(&r.body).unwrap_or_else(|e| panic!("status not JSON ({e}): {}", r.body))
+}
+
+/// Safe-state reasons the controller latches until an operator acknowledges them.
+const LATCHED_LAW_FAULTS: [&str; 3] = ["barrier escape", "non-finite law output", "overrun budget"];
+
+/// If the page shows a latched law fault, press Acknowledge on the page (at most once a
+/// second). On a loaded machine the emulator, which is not a real-time process, can miss
+/// periods; the controller then sees stale measurements and may latch a barrier escape. That
+/// is the controller's business (it has its own tests); this test is about the page, so it
+/// acknowledges like an operator would, and says so.
+fn acknowledge_latched(b: &Browser, v: &View, what: &str, last: &mut Option<Instant>) -> bool {
+    let reason = v.reason.clone().unwrap_or_default();
+    let latched = v.banner_shown && LATCHED_LAW_FAULTS.iter().any(|r| reason.contains(r));
+    if latched && last.is_none_or(|t| t.elapsed() > Duration::from_secs(1)) {
+        eprintln!(
+            "note: {what}: the controller latched {reason:?} (machine load?); acknowledging it on the page"
+        );
+        b.click("btn-ack");
+        *last = Some(Instant::now());
+    }
+    latched
+}
+
+/// Wait until the page shows no safe state (acknowledging latched law faults, see
+/// [`acknowledge_latched`]); returns how long it took.
+fn wait_banner_cleared(b: &Browser, bridge_port: u16, what: &str) -> Duration {
+    let t0 = Instant::now();
+    let mut last_ack = None;
+    loop {
+        let v = b.view();
+        if !v.banner_shown {
+            return t0.elapsed();
+        }
+        acknowledge_latched(b, &v, what, &mut last_ack);
+        assert!(
+            t0.elapsed() < Duration::from_secs(8),
+            "{what}: the SAFE STATE banner did not clear within 8 s: page {v:?}; controller status {}{}",
+            status(bridge_port)["telemetry"],
+            b.context()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// The top edges [px] of the operator buttons and the first plot.
+fn button_tops(b: &Browser) -> Value {
+    b.script(
+        r#"return ['btn-hold', 'btn-resume', 'btn-apply', 'plot-x1'].map(
+             (id) => Math.round(document.querySelector('[data-testid="' + id + '"]').getBoundingClientRect().top));"#,
+    )
+}
+
+/// Count of pixels in the canvas close to the plot's line colour (#4fc3f7).
+fn line_pixels(b: &Browser, testid: &str) -> u64 {
+    let v = b.script(&format!(
+        r#"const c = document.querySelector('[data-testid="{testid}"]');
+           const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+           let n = 0;
+           for (let i = 0; i < d.length; i += 4)
+             if (Math.abs(d[i] - 79) < 40 && Math.abs(d[i + 1] - 195) < 40 && Math.abs(d[i + 2] - 247) < 40) n++;
+           return n;"#
+    ));
+    v.as_u64().unwrap_or(0)
+}
+
+#[test]
+fn hmi_page_in_headless_chromium() {
+    let name = "hmi_browser";
+    let dir = scratch(name);
+    let logs = Logs { dir: dir.clone() };
+    let tag = unique_prefix(name);
+    let domain = Domain(node_config_with_prefix(&tag).expect("prefix"));
+    let (emulator_bin, controller_bin, bridge_bin) = (
+        bin("plant-emulator"),
+        bin("rt-controller"),
+        bin("hmi-bridge"),
+    );
+    let env = [("SHIELD_IPC_PREFIX", tag.as_str()), ("RUST_LOG", "info")];
+    let t_start = Instant::now(); // after the build: the timings are the test's own
+
+    // The browser starts first: its start-up is the heaviest load of the test and should
+    // not land on the running control loop.
+    let b = Browser::start(&logs);
+
+    // --- the stack
+    let emulator = Graceful(Proc::start(
+        "plant-emulator",
+        &emulator_bin,
+        &["--mode", "lockstep"],
+        &env,
+        &dir,
+    ));
+    let controller = Graceful(Proc::start(
+        "rt-controller",
+        &controller_bin,
+        &["run", "--duration", "90"],
+        &env,
+        &dir,
+    ));
+    let bridge_port = free_port();
+    let listen = format!("127.0.0.1:{bridge_port}");
+    let bridge = Graceful(Proc::start(
+        "hmi-bridge",
+        &bridge_bin,
+        &["--listen", &listen],
+        &[env[0], env[1], ("SHIELD_HMI_TOKEN", TOKEN)],
+        &dir,
+    ));
+    let connected = wait_for(Duration::from_secs(30), || {
+        let r = http(
+            bridge_port,
+            "GET",
+            "/api/status",
+            None,
+            Duration::from_secs(2),
+        )
+        .ok()?;
+        let v: Value = serde_json::from_str(&r.body).ok()?;
+        (v["connected"] == true).then_some(())
+    });
+    assert!(
+        connected.is_some(),
+        "the bridge on {listen} never saw controller telemetry within 30 s; {}",
+        logs.describe()
+    );
+    let t_stack = t_start.elapsed();
+
+    // --- the page
+    let url = format!("http://{listen}/");
+    let r = b.cmd("POST", "/url", Some(json!({"url": url})));
+    b.ok(r, &format!("open {url}"));
+    let t_page = Instant::now();
+
+    // Live values: present, then changing (the SSE stream works).
+    let first = wait_for(Duration::from_secs(10), || {
+        let v = b.view();
+        Some((number(&v.x1)?, number(&v.f_u)?))
+    });
+    let Some((x1_0, fu_0)) = first else {
+        panic!(
+            "the page never showed numbers for x1 / f_u within 10 s: {:?}{}",
+            b.view(),
+            b.context()
+        );
+    };
+    // The operator token first (an acknowledge below may need it; it stays in the field).
+    b.type_into("token", TOKEN);
+    let mut last_ack = None;
+    let changed = wait_for(Duration::from_secs(5), || {
+        let v = b.view();
+        // A held thrust does not change; see acknowledge_latched.
+        acknowledge_latched(&b, &v, "live values", &mut last_ack);
+        let (x1, fu) = (number(&v.x1)?, number(&v.f_u)?);
+        (x1 != x1_0 && fu != fu_0).then_some((x1, fu))
+    });
+    assert!(
+        changed.is_some(),
+        "x1 / f_u on the page did not both change within 5 s (first {x1_0} m / {fu_0} MN, now {:?}): \
+         the live stream does not reach the page{}",
+        b.view(),
+        b.context()
+    );
+    let t_live = t_page.elapsed();
+
+    // Normal operation after the start-up transients: the banner is hidden.
+    wait_banner_cleared(&b, bridge_port, "start-up");
+
+    // --- velocity setpoint through the page
+    b.type_into("velocity-input", &V_SET_MM_PER_S.to_string());
+    b.click("btn-apply");
+    let accepted = wait_for(Duration::from_secs(5), || {
+        let v = b.view();
+        let text = v.result.clone().unwrap_or_default();
+        (text.contains("set velocity accepted") && v.result_status.as_deref() == Some("200"))
+            .then_some(text)
+    });
+    let Some(result_text) = accepted else {
+        panic!(
+            "Apply: the result line never said accepted: {:?}{}",
+            b.view(),
+            b.context()
+        );
+    };
+    assert!(
+        result_text.starts_with('✔') && result_text.contains("0.800 mm/s"),
+        "Apply: result line {result_text:?}"
+    );
+    let v_set_mps = V_SET_MM_PER_S / 1000.0;
+    let applied = wait_for(Duration::from_secs(3), || {
+        let s = status(bridge_port);
+        let v = s["telemetry"]["v_set_mps"].as_f64()?;
+        ((v - v_set_mps).abs() < 1e-9).then_some(v)
+    });
+    assert!(
+        applied.is_some(),
+        "the controller did not apply v_set = {v_set_mps} m/s: telemetry v_set_mps = {}{}",
+        status(bridge_port)["telemetry"]["v_set_mps"],
+        b.context()
+    );
+    let shown = wait_for(Duration::from_secs(3), || {
+        (b.view().setpoint.as_deref() == Some("0.800")).then_some(())
+    });
+    assert!(
+        shown.is_some(),
+        "the page's setpoint does not show 0.800 mm/s: {:?}",
+        b.view()
+    );
+
+    // --- operator hold: the SAFE STATE banner with the reason. A latched fault of the
+    // controller that happens to arrive just before the click hides the hold reason; then
+    // acknowledge it and hold again.
+    let mut held = None;
+    let mut buttons_before = Value::Null;
+    for attempt in 1..=3 {
+        wait_banner_cleared(&b, bridge_port, "before Hold");
+        buttons_before = button_tops(&b);
+        b.click("btn-hold");
+        let mut other = None;
+        held = wait_for(Duration::from_secs(5), || {
+            let v = b.view();
+            let banner = v.banner.clone().unwrap_or_default();
+            if v.banner_shown && banner.contains("SAFE STATE") && banner.contains("operator hold") {
+                return Some(banner);
+            }
+            if LATCHED_LAW_FAULTS.iter().any(|r| banner.contains(r)) {
+                other = Some(banner);
+                return Some(String::new());
+            }
+            None
+        })
+        .filter(|b| !b.is_empty());
+        if held.is_some() {
+            break;
+        }
+        eprintln!("note: Hold attempt {attempt}: the banner shows {other:?} instead of the hold");
+    }
+    assert!(
+        held.is_some(),
+        "Hold: no SAFE STATE banner with the reason operator hold within 5 s: {:?}{}",
+        b.view(),
+        b.context()
+    );
+    let v = b.view();
+    assert!(
+        v.result.as_deref().unwrap_or("").contains("hold accepted"),
+        "Hold: result line {:?}",
+        v.result
+    );
+    // The banner must not push the page around under the operator's hand.
+    let buttons_after = button_tops(&b);
+    assert_eq!(
+        buttons_before, buttons_after,
+        "the SAFE STATE banner moved the buttons (tops in px before / after)"
+    );
+    let s = status(bridge_port);
+    assert_eq!(
+        s["telemetry"]["safe_reason_name"], "operator hold",
+        "controller status after Hold: {}",
+        s["telemetry"]
+    );
+
+    // --- resume: the banner clears once the controller has its good samples again
+    b.click("btn-resume");
+    let t_click = Instant::now();
+    let answered = wait_for(Duration::from_secs(5), || {
+        let v = b.view();
+        let text = v.result.unwrap_or_default();
+        (text.contains("resume") && !text.contains("sending")).then_some(text)
+    });
+    assert!(
+        answered
+            .as_deref()
+            .is_some_and(|t| t.contains("resume accepted")),
+        "Resume: result line {answered:?}{}",
+        b.context()
+    );
+    wait_banner_cleared(&b, bridge_port, "Resume");
+    let cleared_after = t_click.elapsed();
+    let t_resumed = Instant::now();
+
+    // --- plots: all five draw their line
+    b.click("win-10");
+    for id in [
+        "plot-x1",
+        "plot-x2",
+        "plot-fu",
+        "plot-barrier",
+        "plot-latency",
+    ] {
+        let drawn = wait_for(Duration::from_secs(3), || {
+            (line_pixels(&b, id) > 50).then_some(())
+        });
+        assert!(
+            drawn.is_some(),
+            "{id}: no data line drawn ({} line pixels){}",
+            line_pixels(&b, id),
+            b.context()
+        );
+    }
+
+    // The page fits the window: nothing to scroll in a 1600 x 1000 browser window.
+    let fit = b.script(
+        "const d = document.documentElement; \
+         return [d.scrollWidth, d.scrollHeight, window.innerWidth, window.innerHeight];",
+    );
+    let f: Vec<i64> = fit
+        .as_array()
+        .map(|a| a.iter().filter_map(Value::as_i64).collect())
+        .unwrap_or_default();
+    assert!(
+        f.len() == 4 && f[0] <= f[2] && f[1] <= f[3],
+        "the page needs scrolling in the 1600 x 1000 window (content {fit}: width, height, viewport width, height)"
+    );
+
+    // --- screenshot while the machine advances: a few seconds into the run and after the
+    // resume, so the plots show the motion.
+    let mut last_ack = None;
+    let advancing = wait_for(Duration::from_secs(15), || {
+        if acknowledge_latched(&b, &b.view(), "before the screenshot", &mut last_ack) {
+            return None;
+        }
+        let s = status(bridge_port);
+        let t = &s["telemetry"];
+        let moving = t["x2_mps"].as_f64().unwrap_or(0.0) > 0.5 * v_set_mps;
+        (t["t_s"].as_f64().unwrap_or(0.0) > 9.0
+            && t_resumed.elapsed() > Duration::from_secs(2)
+            && t["safe"] == false
+            && moving)
+            .then_some(())
+    });
+    assert!(
+        advancing.is_some(),
+        "the machine is not advancing in normal operation for the screenshot: {}{}",
+        status(bridge_port)["telemetry"],
+        b.context()
+    );
+    let png = b.screenshot();
+    let (w, h) = (
+        u32::from_be_bytes(png[16..20].try_into().unwrap()),
+        u32::from_be_bytes(png[20..24].try_into().unwrap()),
+    );
+    assert_eq!(w, 1600, "screenshot width");
+    let shot = dir.join("hmi.png");
+    std::fs::write(&shot, &png).expect("write screenshot");
+    eprintln!("screenshot {w} x {h}: {}", shot.display());
+    if std::env::var("SHIELD_UPDATE_SCREENSHOT").as_deref() == Ok("1") {
+        let docs = workspace_root().join("docs").join("hmi.png");
+        std::fs::write(&docs, &png).expect("write docs/hmi.png");
+        eprintln!("updated {}", docs.display());
+    }
+
+    // --- no errors in the browser console
+    let console = b.console_log();
+    let errors: Vec<&String> = console
+        .iter()
+        .filter(|l| l.starts_with("SEVERE") || l.starts_with("WARNING"))
+        .collect();
+    assert!(
+        errors.is_empty(),
+        "the page logged errors or warnings in the console:\n{}{}",
+        errors
+            .iter()
+            .map(|s| s.as_str())
+            .collect::<Vec<_>>()
+            .join("\n"),
+        b.context()
+    );
+    let v = b.view();
+    assert_eq!(
+        v.connection.as_deref(),
+        Some("CONTROLLER CONNECTED"),
+        "{v:?}"
+    );
+    if !console.is_empty() {
+        eprintln!("browser console:\n{}", console.join("\n"));
+    }
+
+    eprintln!(
+        "hmi_browser: stack up {:.1} s, live values {:.1} s after opening the page, banner cleared {:.0} ms after Resume, total {:.1} s",
+        t_stack.as_secs_f64(),
+        t_live.as_secs_f64(),
+        cleared_after.as_secs_f64() * 1e3,
+        t_start.elapsed().as_secs_f64()
+    );
+    drop(b);
+    drop(bridge);
+    drop(controller);
+    drop(emulator);
+    drop(domain);
+}
