@@ -596,7 +596,8 @@ fn hmi_page_in_headless_chromium() {
     // not land on the running control loop.
     let b = Browser::start(&logs);
 
-    // --- the stack
+    // --- the stack (the controller records every cycle: evidence if it misbehaves)
+    let record = dir.join("run.csv").display().to_string();
     let emulator = Graceful(Proc::start(
         "plant-emulator",
         &emulator_bin,
@@ -607,7 +608,7 @@ fn hmi_page_in_headless_chromium() {
     let controller = Graceful(Proc::start(
         "rt-controller",
         &controller_bin,
-        &["run", "--duration", "90"],
+        &["run", "--duration", "90", "--record", &record],
         &env,
         &dir,
     ));
