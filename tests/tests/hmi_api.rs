@@ -780,11 +780,11 @@ fn hmi_bad_config_exits_2() {
     assert_eq!(out.status.code(), Some(2));
 }
 
-/// Latency of /metrics and /api/status at 50 requests/s while telemetry flows at ~1 kHz.
-/// A measurement, not a pass/fail timing test: run with
-/// `cargo test --release -p system-tests --test hmi_api -- --ignored --nocapture`.
+/// Latency of /metrics and /api/status at 50 requests/s (a bounded load: 250 requests per
+/// endpoint, 5 s each) while telemetry flows at ~1 kHz. The figures are printed and recorded
+/// in docs/PERFORMANCE.md; the assertion is only a loose sanity bound (50 ms, ten times the
+/// 5 ms goal) that a noisy shared machine cannot break.
 #[test]
-#[ignore = "measurement; prints a table"]
 fn hmi_endpoint_latency() {
     let domain = IsolatedDomain::new("hmi-lat").expect("domain");
     let bridge = start_bridge("hmi_latency", domain.tag(), Some(TOKEN));
