@@ -299,7 +299,11 @@ pub fn main() -> ExitCode {
             };
             ExitCode::from(crate::run::run(&cfg, &opts))
         }
-        Command::CheckConfig { file, period, delay } => {
+        Command::CheckConfig {
+            file,
+            period,
+            delay,
+        } => {
             let mut cfg = match load(Some(&file)) {
                 Ok(c) => c,
                 Err(code) => return code,

@@ -22,8 +22,9 @@ use shield_config::Config;
 use shield_control::Controller;
 use shield_plant::{ExponentialStep, Integrator};
 use shield_protocol::{
-    EVENT_COMMAND_READY, IsolatedDomain, PlantMeasurement, QOS_LATEST, SCHEMA_VERSION, SERVICE_COMMAND, SERVICE_MEASUREMENT, ThrustCommand,
-    create_node, open_board, open_event, open_pubsub,
+    EVENT_COMMAND_READY, IsolatedDomain, PlantMeasurement, QOS_LATEST, SCHEMA_VERSION,
+    SERVICE_COMMAND, SERVICE_MEASUREMENT, ThrustCommand, create_node, open_board, open_event,
+    open_pubsub,
 };
 use shield_rt::{Clock, MonotonicClock, Schedule};
 
@@ -94,7 +95,11 @@ impl Probe for AllocProbe {
 /// commanded interval, publishes the measurement.
 fn plant_thread(ipc: iceoryx2::config::Config, cfg: Config, stop: Arc<AtomicU64>) {
     let node = create_node(&ipc, "fake-plant").unwrap();
-    let publisher = open_pubsub::<PlantMeasurement>(&node, SERVICE_MEASUREMENT, &QOS_LATEST).unwrap().publisher_builder().create().unwrap();
+    let publisher = open_pubsub::<PlantMeasurement>(&node, SERVICE_MEASUREMENT, &QOS_LATEST)
+        .unwrap()
+        .publisher_builder()
+        .create()
+        .unwrap();
     let board = loop {
         match open_board(&node, SERVICE_COMMAND) {
             Ok(b) => break b,
@@ -103,7 +108,11 @@ fn plant_thread(ipc: iceoryx2::config::Config, cfg: Config, stop: Arc<AtomicU64>
     };
     let reader = board.reader_builder().create().unwrap();
     let entry = reader.entry::<ThrustCommand>(&0).unwrap();
-    let listener = open_event(&node, EVENT_COMMAND_READY).unwrap().listener_builder().create().unwrap();
+    let listener = open_event(&node, EVENT_COMMAND_READY)
+        .unwrap()
+        .listener_builder()
+        .create()
+        .unwrap();
     let mut state = cfg.plant.initial;
     let integ = ExponentialStep { substeps: 4 };
     let (mut last_seq, mut last_t, mut seq, mut t_s) = (0u64, 0u64, 0u64, 0.0f64);
@@ -114,7 +123,11 @@ fn plant_thread(ipc: iceoryx2::config::Config, cfg: Config, stop: Arc<AtomicU64>
         if cmd.seq == 0 || cmd.seq == last_seq {
             continue;
         }
-        let dt_ns = if last_t == 0 { period_ns } else { cmd.t_valid_ns - last_t };
+        let dt_ns = if last_t == 0 {
+            period_ns
+        } else {
+            cmd.t_valid_ns - last_t
+        };
         last_seq = cmd.seq;
         last_t = cmd.t_valid_ns;
         let dt = dt_ns as f64 * 1e-9;
@@ -167,10 +180,25 @@ fn the_cycle_does_not_allocate() {
                 overrun_budget: 1000,
                 overrun_window: 1000,
             };
-            let settings = CycleSettings { velocity_max_mps: cfg.velocity_max_mps, stop_cycles: 50 };
-            let mut cycle = Cycle::new(Controller::new(cfg.controller), LinkMonitor::new(limits, now), settings);
+            let settings = CycleSettings {
+                velocity_max_mps: cfg.velocity_max_mps,
+                stop_cycles: 50,
+            };
+            let mut cycle = Cycle::new(
+                Controller::new(cfg.controller),
+                LinkMonitor::new(limits, now),
+                settings,
+            );
             let schedule = Schedule::new((now / period_ns + 1) * period_ns, period_ns).unwrap();
-            let mut probe = AllocProbe { cycle: 0, warmup: 200, before: 0, warmup_allocs: 0, steady_allocs: 0, steady_cycles: 0, worst_cycle: 0 };
+            let mut probe = AllocProbe {
+                cycle: 0,
+                warmup: 200,
+                before: 0,
+                warmup_allocs: 0,
+                steady_allocs: 0,
+                steady_cycles: 0,
+                worst_cycle: 0,
+            };
             run_loop(&mut cycle, &mut link, &clock, schedule, &shared, &mut probe);
             probe
         })
@@ -193,9 +221,20 @@ fn the_cycle_does_not_allocate() {
     }
     eprintln!(
         "allocations: {} in the first {} cycles (peer connection set-up inside iceoryx2), {} in {} steady cycles (worst cycle {}); law active in {law_cycles} cycles",
-        probe.warmup_allocs, probe.warmup, probe.steady_allocs, probe.steady_cycles, probe.worst_cycle
+        probe.warmup_allocs,
+        probe.warmup,
+        probe.steady_allocs,
+        probe.steady_cycles,
+        probe.worst_cycle
     );
-    assert!(probe.steady_cycles > 1500, "only {} cycles ran", probe.steady_cycles);
-    assert!(law_cycles > 1500, "the law ran in only {law_cycles} cycles: the test would prove nothing");
+    assert!(
+        probe.steady_cycles > 1500,
+        "only {} cycles ran",
+        probe.steady_cycles
+    );
+    assert!(
+        law_cycles > 1500,
+        "the law ran in only {law_cycles} cycles: the test would prove nothing"
+    );
     assert_eq!(probe.steady_allocs, 0, "the cycle allocated");
 }

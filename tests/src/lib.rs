@@ -11,19 +11,27 @@ static BUILD: Once = Once::new();
 
 /// The workspace root.
 pub fn workspace_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().map(Path::to_path_buf).unwrap_or_default()
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .map(Path::to_path_buf)
+        .unwrap_or_default()
 }
 
 /// Path of a workspace binary, built in the profile the tests run in.
 pub fn bin(name: &str) -> PathBuf {
     let exe = std::env::current_exe().unwrap_or_default();
     // target/<profile>/deps/<test> -> target/<profile>
-    let dir = exe.parent().and_then(Path::parent).map(Path::to_path_buf).unwrap_or_default();
+    let dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .map(Path::to_path_buf)
+        .unwrap_or_default();
     let release = dir.file_name().is_some_and(|n| n == "release");
     BUILD.call_once(|| {
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
         let mut cmd = Command::new(cargo);
-        cmd.current_dir(workspace_root()).args(["build", "--bins", "--workspace"]);
+        cmd.current_dir(workspace_root())
+            .args(["build", "--bins", "--workspace"]);
         if release {
             cmd.arg("--release");
         }
@@ -44,7 +52,11 @@ pub fn exclusive() -> MutexGuard<'static, ()> {
 /// A prefix tag unique to this test and process (iceoryx2 resources of
 /// parallel tests never meet).
 pub fn unique_prefix(test: &str) -> String {
-    let clean: String = test.chars().filter(|c| c.is_ascii_alphanumeric()).take(20).collect();
+    let clean: String = test
+        .chars()
+        .filter(|c| c.is_ascii_alphanumeric())
+        .take(20)
+        .collect();
     format!("t{}-{}", std::process::id(), clean)
 }
 
@@ -59,7 +71,13 @@ pub struct Proc {
 
 impl Proc {
     /// Start `bin` with `args`, environment `env`, output to files in `dir`.
-    pub fn start(name: &str, program: &Path, args: &[&str], env: &[(&str, &str)], dir: &Path) -> Proc {
+    pub fn start(
+        name: &str,
+        program: &Path,
+        args: &[&str],
+        env: &[(&str, &str)],
+        dir: &Path,
+    ) -> Proc {
         std::fs::create_dir_all(dir).expect("log dir");
         let out = std::fs::File::create(dir.join(format!("{name}.stdout"))).expect("stdout file");
         let err = std::fs::File::create(dir.join(format!("{name}.stderr"))).expect("stderr file");
@@ -68,8 +86,13 @@ impl Proc {
         for (k, v) in env {
             cmd.env(k, v);
         }
-        let child = cmd.spawn().unwrap_or_else(|e| panic!("cannot start {}: {e}", program.display()));
-        Proc { child, name: name.to_string() }
+        let child = cmd
+            .spawn()
+            .unwrap_or_else(|e| panic!("cannot start {}: {e}", program.display()));
+        Proc {
+            child,
+            name: name.to_string(),
+        }
     }
 
     /// Process id.
@@ -125,7 +148,10 @@ pub fn wait_for<T>(timeout: Duration, mut f: impl FnMut() -> Option<T>) -> Optio
 
 /// A fresh scratch directory under target/ for one test.
 pub fn scratch(test: &str) -> PathBuf {
-    let d = workspace_root().join("target").join("system-tests").join(unique_prefix(test));
+    let d = workspace_root()
+        .join("target")
+        .join("system-tests")
+        .join(unique_prefix(test));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).expect("scratch dir");
     d

@@ -341,11 +341,23 @@ fn lockstep_physics_matches_the_plant_crate() {
     let seq = c.send_at(f2, t0 + (n + 4) * period_ns);
     let m = c.next_measurement(Duration::from_secs(2)).unwrap();
     assert_eq!(m.cmd_seq_applied, seq);
-    assert_eq!(m.t_valid_ns, t0 + (n + 5) * period_ns, "valid at the next deadline");
+    assert_eq!(
+        m.t_valid_ns,
+        t0 + (n + 5) * period_ns,
+        "valid at the next deadline"
+    );
     let gap = 3.0 * period;
-    ExponentialStep { substeps: (gap / cfg.simulate.plant_max_substep_s).ceil() as u32 }.advance(&p, n as f64 * period, &mut truth, f, gap);
+    ExponentialStep {
+        substeps: (gap / cfg.simulate.plant_max_substep_s).ceil() as u32,
+    }
+    .advance(&p, n as f64 * period, &mut truth, f, gap);
     integ.advance(&p, n as f64 * period + gap, &mut truth, f2, period);
-    assert!(rel(m.x1_m, truth.x1) < 1e-12 && rel(m.x2_mps, truth.x2) < 1e-12, "{} vs {}", m.x1_m, truth.x1);
+    assert!(
+        rel(m.x1_m, truth.x1) < 1e-12 && rel(m.x2_mps, truth.x2) < 1e-12,
+        "{} vs {}",
+        m.x1_m,
+        truth.x1
+    );
     assert!(truth.x2 > 0.0 && truth.x1 > 0.0);
     // No extra measurement without a command.
     assert!(c.next_measurement(Duration::from_millis(30)).is_none());

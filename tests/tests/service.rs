@@ -11,8 +11,14 @@ use std::time::{Duration, Instant};
 use system_tests::{Proc, bin, exclusive, scratch, unique_prefix, workspace_root};
 
 fn check_config(args: &[&str]) -> (i32, String) {
-    let out = Command::new(bin("rt-controller")).arg("check-config").args(args).current_dir(workspace_root()).output().unwrap();
-    let text = String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
+    let out = Command::new(bin("rt-controller"))
+        .arg("check-config")
+        .args(args)
+        .current_dir(workspace_root())
+        .output()
+        .unwrap();
+    let text =
+        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
     (out.status.code().unwrap_or(-1), text)
 }
 
@@ -31,13 +37,38 @@ fn malformed_configurations_are_refused_naming_the_key() {
     let dir = scratch("badconfig");
     let base = std::fs::read_to_string(workspace_root().join("config/default.toml")).unwrap();
     let cases: &[(&str, &str, &str, &str)] = &[
-        ("unknown key", "kb2 = 0.0012", "kb2 = 0.0012\nkb7 = 1.0", "kb7"),
+        (
+            "unknown key",
+            "kb2 = 0.0012",
+            "kb2 = 0.0012\nkb7 = 1.0",
+            "kb7",
+        ),
         ("wrong type", "c1 = 100.0", "c1 = \"fast\"", "c1"),
-        ("negative gain", "c2 = 100.0", "c2 = -100.0", "law.backstepping.c2"),
-        ("kb2 = 0", "kb2 = 0.0012", "kb2 = 0.0", "law.backstepping.kb2"),
+        (
+            "negative gain",
+            "c2 = 100.0",
+            "c2 = -100.0",
+            "law.backstepping.c2",
+        ),
+        (
+            "kb2 = 0",
+            "kb2 = 0.0012",
+            "kb2 = 0.0",
+            "law.backstepping.kb2",
+        ),
         ("NaN", "c3 = 10.0", "c3 = nan", "law.backstepping.c3"),
-        ("P_max <= 0", "p_max_n = 1.28e7", "p_max_n = 0.0", "actuator.p_max_n"),
-        ("period 0", "period_s = 1e-3", "period_s = 0.0", "cycle.period_s"),
+        (
+            "P_max <= 0",
+            "p_max_n = 1.28e7",
+            "p_max_n = 0.0",
+            "actuator.p_max_n",
+        ),
+        (
+            "period 0",
+            "period_s = 1e-3",
+            "period_s = 0.0",
+            "cycle.period_s",
+        ),
         ("missing key", "a = 0.1\n", "", "missing field `a`"),
     ];
     for (what, from, to, key) in cases {
@@ -46,17 +77,32 @@ fn malformed_configurations_are_refused_naming_the_key() {
         std::fs::write(&path, base.replacen(from, to, 1)).unwrap();
         let (code, text) = check_config(&[path.to_str().unwrap()]);
         assert_eq!(code, 2, "{what}: {text}");
-        assert!(text.contains(key), "{what}: message must name {key}: {text}");
-        assert!(text.contains(path.to_str().unwrap()), "{what}: message must name the file: {text}");
+        assert!(
+            text.contains(key),
+            "{what}: message must name {key}: {text}"
+        );
+        assert!(
+            text.contains(path.to_str().unwrap()),
+            "{what}: message must name the file: {text}"
+        );
         assert_eq!(text.lines().count(), 1, "{what}: one line: {text}");
         // `run` refuses the same file before any cycle starts.
-        let out = Command::new(bin("rt-controller")).args(["run", "--duration", "1", "--config", path.to_str().unwrap()]).output().unwrap();
+        let out = Command::new(bin("rt-controller"))
+            .args(["run", "--duration", "1", "--config", path.to_str().unwrap()])
+            .output()
+            .unwrap();
         assert_eq!(out.status.code(), Some(2), "{what}: run must refuse");
-        assert!(!String::from_utf8_lossy(&out.stderr).contains("real-time:"), "{what}: the cycle started");
+        assert!(
+            !String::from_utf8_lossy(&out.stderr).contains("real-time:"),
+            "{what}: the cycle started"
+        );
     }
     let (code, text) = check_config(&["/nonexistent/controller.toml"]);
     assert_eq!(code, 2, "{text}");
-    assert!(text.contains("/nonexistent/controller.toml: cannot read"), "{text}");
+    assert!(
+        text.contains("/nonexistent/controller.toml: cannot read"),
+        "{text}"
+    );
     // Unreadable (a directory cannot be read as a file, even by root).
     let (code, text) = check_config(&[dir.to_str().unwrap()]);
     assert_eq!(code, 2, "{text}");
@@ -70,13 +116,32 @@ fn sd_notify_ready_after_a_good_cycle_watchdog_stops_when_the_cycle_stalls() {
     let prefix = unique_prefix("sdnotify");
     let sock_path = dir.join("notify.sock");
     let sock = UnixDatagram::bind(&sock_path).unwrap();
-    sock.set_read_timeout(Some(Duration::from_millis(50))).unwrap();
-    let emu = Proc::start("plant-emulator", &bin("plant-emulator"), &[], &[("SHIELD_IPC_PREFIX", &prefix)], &dir);
+    sock.set_read_timeout(Some(Duration::from_millis(50)))
+        .unwrap();
+    let emu = Proc::start(
+        "plant-emulator",
+        &bin("plant-emulator"),
+        &[],
+        &[("SHIELD_IPC_PREFIX", &prefix)],
+        &dir,
+    );
     let ctl = Proc::start(
         "rt-controller",
         &bin("rt-controller"),
-        &["run", "--duration", "4", "--skip-preflight", "--debug-stall", "2", "0.8"],
-        &[("SHIELD_IPC_PREFIX", &prefix), ("NOTIFY_SOCKET", sock_path.to_str().unwrap()), ("WATCHDOG_USEC", "200000")],
+        &[
+            "run",
+            "--duration",
+            "4",
+            "--skip-preflight",
+            "--debug-stall",
+            "2",
+            "0.8",
+        ],
+        &[
+            ("SHIELD_IPC_PREFIX", &prefix),
+            ("NOTIFY_SOCKET", sock_path.to_str().unwrap()),
+            ("WATCHDOG_USEC", "200000"),
+        ],
         &dir,
     );
     let start = Instant::now();
@@ -84,7 +149,10 @@ fn sd_notify_ready_after_a_good_cycle_watchdog_stops_when_the_cycle_stalls() {
     let mut buf = [0u8; 512];
     while start.elapsed() < Duration::from_secs(8) {
         if let Ok(n) = sock.recv(&mut buf) {
-            msgs.push((start.elapsed().as_secs_f64(), String::from_utf8_lossy(&buf[..n]).to_string()));
+            msgs.push((
+                start.elapsed().as_secs_f64(),
+                String::from_utf8_lossy(&buf[..n]).to_string(),
+            ));
             if msgs.last().unwrap().1.contains("STOPPING=1") {
                 break;
             }
@@ -93,16 +161,33 @@ fn sd_notify_ready_after_a_good_cycle_watchdog_stops_when_the_cycle_stalls() {
     drop(ctl);
     drop(emu);
     let stderr = std::fs::read_to_string(dir.join("rt-controller.stderr")).unwrap_or_default();
-    let ready = msgs.iter().find(|(_, m)| m.contains("READY=1")).unwrap_or_else(|| panic!("no READY: {msgs:?}\n{stderr}")).0;
-    let pings: Vec<f64> = msgs.iter().filter(|(_, m)| m.contains("WATCHDOG=1")).map(|(t, _)| *t).collect();
+    let ready = msgs
+        .iter()
+        .find(|(_, m)| m.contains("READY=1"))
+        .unwrap_or_else(|| panic!("no READY: {msgs:?}\n{stderr}"))
+        .0;
+    let pings: Vec<f64> = msgs
+        .iter()
+        .filter(|(_, m)| m.contains("WATCHDOG=1"))
+        .map(|(t, _)| *t)
+        .collect();
     assert!(pings.len() >= 5, "pings {pings:?}");
     assert!(pings.iter().any(|&t| t < ready + 1.0), "pings after READY");
     // The stall: the longest silence between pings covers most of it.
     let longest = pings.windows(2).map(|w| w[1] - w[0]).fold(0.0, f64::max);
-    eprintln!("READY at {ready:.3} s, {} pings, longest gap {longest:.3} s (stall 0.8 s)", pings.len());
-    assert!(longest > 0.5, "pings did not stop while the cycle stalled: {pings:?}");
+    eprintln!(
+        "READY at {ready:.3} s, {} pings, longest gap {longest:.3} s (stall 0.8 s)",
+        pings.len()
+    );
+    assert!(
+        longest > 0.5,
+        "pings did not stop while the cycle stalled: {pings:?}"
+    );
     let after_stall = pings.iter().filter(|&&t| t > ready + 3.0).count();
     assert!(after_stall > 0, "pings resumed after the stall: {pings:?}");
-    assert!(msgs.iter().any(|(_, m)| m.contains("STOPPING=1")), "{msgs:?}");
+    assert!(
+        msgs.iter().any(|(_, m)| m.contains("STOPPING=1")),
+        "{msgs:?}"
+    );
     assert!(msgs.iter().any(|(_, m)| m.contains("STATUS=")), "{msgs:?}");
 }

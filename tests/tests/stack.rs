@@ -12,8 +12,10 @@ use serde_json::Value;
 use system_tests::{Proc, bin, exclusive, scratch, unique_prefix, wait_for};
 
 fn read_json(path: &Path) -> Value {
-    serde_json::from_str(&std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())))
-        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+    serde_json::from_str(
+        &std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())),
+    )
+    .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
 /// The recording: header names and rows of floats (the `reason` column is text).
@@ -26,20 +28,38 @@ impl Recording {
     fn load(path: &Path) -> Recording {
         let text = std::fs::read_to_string(path).unwrap();
         let mut lines = text.lines();
-        let header: Vec<String> = lines.next().unwrap().split(',').map(str::to_string).collect();
-        let rows = lines.map(|l| l.split(',').map(str::to_string).collect()).collect();
+        let header: Vec<String> = lines
+            .next()
+            .unwrap()
+            .split(',')
+            .map(str::to_string)
+            .collect();
+        let rows = lines
+            .map(|l| l.split(',').map(str::to_string).collect())
+            .collect();
         Recording { header, rows }
     }
     fn col(&self, name: &str) -> Vec<f64> {
-        let i = self.header.iter().position(|h| h == name).unwrap_or_else(|| panic!("no column {name}"));
-        self.rows.iter().map(|r| r[i].parse::<f64>().unwrap_or(f64::NAN)).collect()
+        let i = self
+            .header
+            .iter()
+            .position(|h| h == name)
+            .unwrap_or_else(|| panic!("no column {name}"));
+        self.rows
+            .iter()
+            .map(|r| r[i].parse::<f64>().unwrap_or(f64::NAN))
+            .collect()
     }
 }
 
 /// A config for tests: the default profile with a shorter metrics window.
 fn test_config(dir: &Path, after_s: f64) -> String {
-    let text = std::fs::read_to_string(system_tests::workspace_root().join("config/default.toml")).unwrap();
-    let text = text.replace("metrics_after_s = 10.0", &format!("metrics_after_s = {after_s}"));
+    let text = std::fs::read_to_string(system_tests::workspace_root().join("config/default.toml"))
+        .unwrap();
+    let text = text.replace(
+        "metrics_after_s = 10.0",
+        &format!("metrics_after_s = {after_s}"),
+    );
     let text = text.replace("preflight_duration_s = 20.0", "preflight_duration_s = 12.0");
     let path = dir.join("test.toml");
     std::fs::write(&path, text).unwrap();
@@ -47,7 +67,13 @@ fn test_config(dir: &Path, after_s: f64) -> String {
 }
 
 fn emulator(dir: &Path, prefix: &str, cfg: &str, name: &str) -> Proc {
-    Proc::start(name, &bin("plant-emulator"), &["--config", cfg], &[("SHIELD_IPC_PREFIX", prefix)], dir)
+    Proc::start(
+        name,
+        &bin("plant-emulator"),
+        &["--config", cfg],
+        &[("SHIELD_IPC_PREFIX", prefix)],
+        dir,
+    )
 }
 
 fn controller(dir: &Path, prefix: &str, cfg: &str, secs: f64) -> Proc {
@@ -57,15 +83,33 @@ fn controller(dir: &Path, prefix: &str, cfg: &str, secs: f64) -> Proc {
     Proc::start(
         "rt-controller",
         &bin("rt-controller"),
-        &["run", "--config", cfg, "--duration", &d, "--record", &rec, "--summary", &sum, "--skip-preflight"],
+        &[
+            "run",
+            "--config",
+            cfg,
+            "--duration",
+            &d,
+            "--record",
+            &rec,
+            "--summary",
+            &sum,
+            "--skip-preflight",
+        ],
         &[("SHIELD_IPC_PREFIX", prefix)],
         dir,
     )
 }
 
 fn finish(mut p: Proc, timeout: Duration, dir: &Path) {
-    let status = p.wait_timeout(timeout).unwrap_or_else(|| panic!("{} did not stop; logs in {}", p.name, dir.display()));
-    assert!(status.success(), "{} exited with {status}; logs in {}", p.name, dir.display());
+    let status = p
+        .wait_timeout(timeout)
+        .unwrap_or_else(|| panic!("{} did not stop; logs in {}", p.name, dir.display()));
+    assert!(
+        status.success(),
+        "{} exited with {status}; logs in {}",
+        p.name,
+        dir.display()
+    );
 }
 
 fn print_latency(s: &Value) {
@@ -103,7 +147,11 @@ fn closed_loop_over_shared_memory_meets_the_1khz_profile() {
     for f in rec.col("f_u") {
         assert!(f.is_finite() && f > 0.0 && f <= p_max, "thrust {f}");
     }
-    assert_eq!(s["time_f_u_outside_s"].as_f64(), Some(0.0), "law demand left (0, P_max]");
+    assert_eq!(
+        s["time_f_u_outside_s"].as_f64(),
+        Some(0.0),
+        "law demand left (0, P_max]"
+    );
     assert_eq!(s["time_eta2_outside_s"].as_f64(), Some(0.0));
     let ratio = s["max_abs_eta2_over_kb2"].as_f64().unwrap();
     assert!(ratio < 1.0, "|eta2|/kb2 reached {ratio}");
@@ -112,7 +160,10 @@ fn closed_loop_over_shared_memory_meets_the_1khz_profile() {
     // The machine advanced at about the reference speed.
     let x1 = rec.col("x1");
     let advanced = x1.last().unwrap() - x1.first().unwrap();
-    assert!(advanced > 5e-3 && advanced < 1e-2, "advanced {advanced} m in 10 s");
+    assert!(
+        advanced > 5e-3 && advanced < 1e-2,
+        "advanced {advanced} m in 10 s"
+    );
     assert_eq!(s["rows_written"], s["cycles"], "every cycle recorded");
 }
 
@@ -134,10 +185,17 @@ fn jitter_check_every_cycle_accounted_and_no_drift() {
     let wall = s["wall_elapsed_s"].as_f64().unwrap();
     let period = s["period_s"].as_f64().unwrap();
     // Every deadline either ran or was counted as skipped.
-    assert_eq!(cycles + skipped, elapsed, "cycles {cycles} + skipped {skipped} != elapsed periods {elapsed}");
+    assert_eq!(
+        cycles + skipped,
+        elapsed,
+        "cycles {cycles} + skipped {skipped} != elapsed periods {elapsed}"
+    );
     // No drift: the deadlines kept pace with the wall clock.
     let expected = wall / period;
-    assert!(((cycles + skipped) as f64 - expected).abs() <= 1.0 + 1e-9, "{cycles} + {skipped} vs {expected:.2} periods of wall time");
+    assert!(
+        ((cycles + skipped) as f64 - expected).abs() <= 1.0 + 1e-9,
+        "{cycles} + {skipped} vs {expected:.2} periods of wall time"
+    );
     assert_eq!(s["records"], s["cycles"], "a record per executed cycle");
     assert_eq!(s["dropped_records"].as_u64(), Some(0));
     let p50 = s["wake_latency_p50_ns"].as_u64().unwrap();
@@ -156,7 +214,8 @@ fn killed_emulator_gives_safe_state_within_10_periods_and_recovery_after_restart
     let ctl = controller(&dir, &prefix, &cfg, 8.0);
     std::thread::sleep(Duration::from_secs(3));
     emu.signal(libc::SIGKILL);
-    emu.wait_timeout(Duration::from_secs(2)).expect("emulator killed");
+    emu.wait_timeout(Duration::from_secs(2))
+        .expect("emulator killed");
     std::thread::sleep(Duration::from_secs(1));
     let emu2 = emulator(&dir, &prefix, &cfg, "plant-emulator-2");
     finish(ctl, Duration::from_secs(30), &dir);
@@ -168,22 +227,44 @@ fn killed_emulator_gives_safe_state_within_10_periods_and_recovery_after_restart
     let t = rec.col("t");
     // The first safe state after the start-up, and the last new
     // measurement before it.
-    let first_safe = (1..safe.len()).find(|&k| t[k] > 2.0 && safe[k] == 1.0).expect("safe state after the kill");
-    let last_new = (1..first_safe).rev().find(|&k| seq[k] != seq[k - 1]).unwrap();
+    let first_safe = (1..safe.len())
+        .find(|&k| t[k] > 2.0 && safe[k] == 1.0)
+        .expect("safe state after the kill");
+    let last_new = (1..first_safe)
+        .rev()
+        .find(|&k| seq[k] != seq[k - 1])
+        .unwrap();
     let periods = first_safe - last_new;
-    eprintln!("emulator killed: last new measurement at t = {:.3} s, safe state {periods} periods later", t[last_new]);
-    assert!(periods <= 10, "safe state {periods} periods after the last measurement");
+    eprintln!(
+        "emulator killed: last new measurement at t = {:.3} s, safe state {periods} periods later",
+        t[last_new]
+    );
+    assert!(
+        periods <= 10,
+        "safe state {periods} periods after the last measurement"
+    );
     // Thrust held while the plant was gone, never outside the range.
     for &x in &f {
         assert!(x.is_finite() && x > 0.0 && x <= 1.28e7);
     }
     // Recovery: the law is active again at the end, with a continuous thrust.
-    let recovered = (first_safe..safe.len()).find(|&k| safe[k] == 0.0).expect("law active again after restart");
-    assert_eq!(*safe.last().unwrap(), 1.0, "the run ends in the stopping safe state");
+    let recovered = (first_safe..safe.len())
+        .find(|&k| safe[k] == 0.0)
+        .expect("law active again after restart");
+    assert_eq!(
+        *safe.last().unwrap(),
+        1.0,
+        "the run ends in the stopping safe state"
+    );
     let jump = (f[recovered] - f[recovered - 1]).abs();
-    eprintln!("recovered at t = {:.3} s, thrust step at take-over {jump:.1} N", t[recovered]);
+    eprintln!(
+        "recovered at t = {:.3} s, thrust step at take-over {jump:.1} N",
+        t[recovered]
+    );
     assert!(jump < 1e5, "bumpless recovery: thrust jumped {jump} N");
-    let max_step = (recovered..f.len().min(recovered + 2000)).map(|k| (f[k] - f[k - 1]).abs()).fold(0.0, f64::max);
+    let max_step = (recovered..f.len().min(recovered + 2000))
+        .map(|k| (f[k] - f[k - 1]).abs())
+        .fold(0.0, f64::max);
     // The restarted emulator's plant starts from rest at the origin: the law
     // reacts to that new machine; printed, not bounded.
     eprintln!("largest thrust step in the 2 s after recovery: {max_step:.0} N per cycle");
@@ -203,7 +284,10 @@ fn controller_waits_for_a_late_emulator_and_stops_cleanly_on_sigterm() {
     let csv = dir.join("run.csv");
     // Wait until the law runs (the recording shows safe = 0).
     let active = wait_for(Duration::from_secs(10), || {
-        std::fs::read_to_string(&csv).ok().filter(|t| t.lines().count() > 1500).map(|_| ())
+        std::fs::read_to_string(&csv)
+            .ok()
+            .filter(|t| t.lines().count() > 1500)
+            .map(|_| ())
     });
     assert!(active.is_some(), "controller did not record");
     std::thread::sleep(Duration::from_millis(500));
@@ -211,12 +295,18 @@ fn controller_waits_for_a_late_emulator_and_stops_cleanly_on_sigterm() {
     finish(ctl, Duration::from_secs(10), &dir);
     drop(emu);
     let s = read_json(&dir.join("summary.json"));
-    assert_eq!(s["rows_written"], s["cycles"], "recording flushed completely");
+    assert_eq!(
+        s["rows_written"], s["cycles"],
+        "recording flushed completely"
+    );
     let rec = Recording::load(&csv);
     assert_eq!(rec.rows.len() as u64, s["cycles"].as_u64().unwrap());
     let safe = rec.col("safe");
     assert!(safe.contains(&0.0), "the law ran");
     assert_eq!(*safe.last().unwrap(), 1.0, "stopped in the safe state");
     let stderr = std::fs::read_to_string(dir.join("rt-controller.stderr")).unwrap();
-    assert!(stderr.contains("stopping: thrust to the safe state"), "{stderr}");
+    assert!(
+        stderr.contains("stopping: thrust to the safe state"),
+        "{stderr}"
+    );
 }

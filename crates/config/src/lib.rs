@@ -380,7 +380,11 @@ impl Validator<'_> {
         };
 
         if model.fs_n < model.fc_n {
-            return Err(self.err("model.fs_n", model.fs_n, &format!("must be >= model.fc_n = {}", model.fc_n)));
+            return Err(self.err(
+                "model.fs_n",
+                model.fs_n,
+                &format!("must be >= model.fc_n = {}", model.fc_n),
+            ));
         }
 
         let rf = &r.reference;

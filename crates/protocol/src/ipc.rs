@@ -353,7 +353,11 @@ pub type Board = blackboard::PortFactory<ipc::Service, u64>;
 /// iceoryx2 0.10: `update_with_copy` never allocates, while every publish-subscribe
 /// loan does (see docs/notes-iceoryx2.md). Readers check freshness from the data's
 /// `seq` / `t_valid_ns`.
-pub fn create_board<T>(node: &Node<ipc::Service>, name: &'static str, initial: T) -> Result<Board, IpcError>
+pub fn create_board<T>(
+    node: &Node<ipc::Service>,
+    name: &'static str,
+    initial: T,
+) -> Result<Board, IpcError>
 where
     T: Copy + core::fmt::Debug + ZeroCopySend + 'static,
 {

@@ -254,7 +254,11 @@ impl Cycle {
                 } else {
                     self.controller.config().f_u0_n
                 };
-                let t_m = if m.t_valid_ns >= self.t0_ns { (m.t_valid_ns - self.t0_ns) as f64 * 1e-9 } else { t };
+                let t_m = if m.t_valid_ns >= self.t0_ns {
+                    (m.t_valid_ns - self.t0_ns) as f64 * 1e-9
+                } else {
+                    t
+                };
                 self.controller.start_at(t_m, m.x1_m, m.x2_mps, f_now);
                 self.last_used_t_valid_ns = 0;
                 self.started = true;
@@ -271,7 +275,8 @@ impl Cycle {
                 _ => {
                     // Time and dt from the sample's time of validity, so the
                     // reference is evaluated when the position was true.
-                    let on_sample = view.fresh && view.fault.is_none() && m.t_valid_ns >= self.t0_ns;
+                    let on_sample =
+                        view.fresh && view.fault.is_none() && m.t_valid_ns >= self.t0_ns;
                     let (t_law, dt_law) = if on_sample {
                         let t_m = (m.t_valid_ns - self.t0_ns) as f64 * 1e-9;
                         let dt_m = if self.last_used_t_valid_ns == 0 {
@@ -289,7 +294,11 @@ impl Cycle {
                         dt: dt_law,
                         x1: m.x1_m,
                         x2: m.x2_mps,
-                        z_truth: if m.truth_valid != 0 { m.truth_z_m } else { f64::NAN },
+                        z_truth: if m.truth_valid != 0 {
+                            m.truth_z_m
+                        } else {
+                            f64::NAN
+                        },
                         link_fault: view.fault,
                     })
                 }

@@ -162,7 +162,8 @@ impl LinkMonitor {
     ) -> LinkView {
         let mut fresh = false;
         let mut fault = None;
-        if self.last.is_some() && now_ns.saturating_sub(self.last_arrival_ns) > self.limits.lost_ns {
+        if self.last.is_some() && now_ns.saturating_sub(self.last_arrival_ns) > self.limits.lost_ns
+        {
             // The plant was lost: whatever arrives next is a new peer (a
             // restarted emulator or adapter starts its sequence anew).
             self.last = None;
@@ -212,7 +213,6 @@ impl LinkMonitor {
                 Some(Fault::StaleMeasurement)
             } else if self.last.is_none() {
                 Some(Fault::PlantLost)
-
             } else {
                 None
             };
@@ -316,8 +316,15 @@ mod tests {
     fn a_controller_stall_is_not_a_stale_plant_but_a_frozen_clock_is() {
         let mut l = LinkMonitor::new(L, 0);
         l.update(0, 0, Some(m(1, 0)));
-        assert_eq!(l.update(5, 5 * MS, None).fault, None, "5 deadlines without data");
-        assert_eq!(l.update(6, 6 * MS, None).fault, Some(Fault::StaleMeasurement));
+        assert_eq!(
+            l.update(5, 5 * MS, None).fault,
+            None,
+            "5 deadlines without data"
+        );
+        assert_eq!(
+            l.update(6, 6 * MS, None).fault,
+            Some(Fault::StaleMeasurement)
+        );
         let mut l = LinkMonitor::new(L, 0);
         l.update(0, 0, Some(m(1, 0)));
         // We slept 9 ms; the sample waiting for us was made right after our
@@ -337,7 +344,11 @@ mod tests {
     fn a_restarted_peer_is_accepted_after_the_plant_was_lost() {
         let mut l = LinkMonitor::new(L, 0);
         l.update(0, 0, Some(m(500, 0)));
-        assert_eq!(l.update(1, MS, Some(m(1, MS))).fault, Some(Fault::OutOfRangeMeasurement), "while alive: out of order");
+        assert_eq!(
+            l.update(1, MS, Some(m(1, MS))).fault,
+            Some(Fault::OutOfRangeMeasurement),
+            "while alive: out of order"
+        );
         assert_eq!(l.update(60, 60 * MS, None).fault, Some(Fault::PlantLost));
         let v = l.update(61, 61 * MS, Some(m(1, 61 * MS)));
         assert!(v.fresh && v.fault.is_none(), "{v:?}");
