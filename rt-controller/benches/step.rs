@@ -1,0 +1,286 @@
+//! `cargo bench -p rt-controller --bench step`: the cost of the pure core.
+//!
+//! * `step/<law>`: one `Controller::step` (validation, observer, law,
+//!   interlock) of a *warm* controller: the closed loop (embedded 1 kHz
+//!   profile, ExponentialStep plant, one sample of delay) is simulated for
+//!   3 s, the controller is snapshotted and the next 1000 inputs the loop fed
+//!   it are recorded. The bench replays those inputs from the snapshot
+//!   (restoring it every 1000 steps), so every timed step sees the state and
+//!   inputs of a real run at t = 3..4 s.
+//! * `plant/advance_1ms`: one 1 ms plant interval (the other half of a
+//!   simulated tick), for context.
+//! * `simulate/<law>/<duration>@<period>`: `rt_controller::sim::simulate`
+//!   end to end (10 samples, flat sampling).
+//!
+//! After criterion's own report a table with the median, its 95 % confidence
+//! interval and the goal is printed (read back from criterion's
+//! `estimates.json`).
+
+use std::hint::black_box;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use criterion::{Criterion, SamplingMode};
+use rt_controller::sim::{SimSpec, simulate};
+use shield_config::Config;
+use shield_control::controller::Input;
+use shield_control::{Controller, LawKind};
+use shield_plant::{ExponentialStep, Integrator};
+
+/// Simulated time before the snapshot [s].
+const WARM_S: f64 = 3.0;
+/// Recorded inputs replayed from the snapshot.
+const REPLAY: usize = 1000;
+
+/// A controller a few seconds into a closed-loop run and the inputs it got next.
+struct Warm {
+    controller: Controller,
+    inputs: Vec<Input>,
+}
+
+/// The closed loop of `sim::simulate` (same plant, delay line and inputs),
+/// stopped at `WARM_S` to snapshot the controller and record what follows.
+fn warm(cfg: &Config, law: LawKind) -> Warm {
+    let h = cfg.cycle.period_s;
+    let mut ccfg = cfg.controller;
+    ccfg.law = law;
+    let mut controller = Controller::new(ccfg);
+    let params = cfg.plant.params;
+    let integrator = ExponentialStep {
+        substeps: (h / cfg.simulate.plant_max_substep_s).ceil().max(1.0) as u32,
+    };
+    let mut plant = cfg.plant.initial;
+    let delay = cfg.cycle.delay_samples as usize;
+    let mut line = vec![ccfg.f_u0_n; delay];
+    let warm_ticks = (WARM_S / h).round() as usize;
+    let mut snapshot = None;
+    let mut inputs = Vec::with_capacity(REPLAY);
+    for k in 0..warm_ticks + REPLAY {
+        let t = k as f64 * h;
+        let input = Input {
+            t,
+            dt: h,
+            x1: plant.x1,
+            x2: plant.x2,
+            z_truth: plant.z,
+            link_fault: None,
+        };
+        if k == warm_ticks {
+            snapshot = Some(controller);
+        }
+        if k >= warm_ticks {
+            inputs.push(input);
+        }
+        let out = controller.step(&input);
+        let f = if delay == 0 {
+            out.f_u_n
+        } else {
+            std::mem::replace(&mut line[k % delay], out.f_u_n)
+        };
+        integrator.advance(&params, t, &mut plant, f, h);
+    }
+    let controller = snapshot.expect("warm_ticks < warm_ticks + REPLAY");
+    // The run must be a normal one: law active, no safe state.
+    let mut check = controller;
+    for inp in &inputs {
+        let out = check.step(inp);
+        assert!(
+            out.law_active && out.fault.is_none(),
+            "{}: warm run is not in normal operation at t = {} s",
+            law.name(),
+            inp.t
+        );
+    }
+    Warm { controller, inputs }
+}
+
+fn bench_step(c: &mut Criterion, cfg: &Config) {
+    let mut group = c.benchmark_group("step");
+    for law in [LawKind::Backstepping, LawKind::PiFf] {
+        let w = warm(cfg, law);
+        group.bench_function(law.name(), |b| {
+            b.iter_custom(|iters| {
+                let mut ctl = w.controller;
+                let mut i = 0;
+                let start = Instant::now();
+                for _ in 0..iters {
+                    if i == w.inputs.len() {
+                        // Back to the snapshot: a memcpy per 1000 steps.
+                        ctl = w.controller;
+                        i = 0;
+                    }
+                    black_box(ctl.step(black_box(&w.inputs[i])));
+                    i += 1;
+                }
+                start.elapsed()
+            });
+        });
+    }
+    group.finish();
+}
+
+fn bench_plant(c: &mut Criterion, cfg: &Config) {
+    let h = cfg.cycle.period_s;
+    let integrator = ExponentialStep {
+        substeps: (h / cfg.simulate.plant_max_substep_s).ceil().max(1.0) as u32,
+    };
+    let params = cfg.plant.params;
+    let start = cfg.plant.initial;
+    let f = cfg.controller.f_u0_n;
+    let mut group = c.benchmark_group("plant");
+    group.bench_function("advance_1ms", |b| {
+        b.iter_custom(|iters| {
+            let mut s = start;
+            let t0 = Instant::now();
+            for k in 0..iters {
+                if k % 1000 == 0 {
+                    s = start;
+                }
+                integrator.advance(&params, black_box(k as f64 * h), &mut s, black_box(f), h);
+            }
+            black_box(s);
+            t0.elapsed()
+        });
+    });
+    group.finish();
+}
+
+/// `full`: the real 300 s runs; otherwise (`cargo test --benches`, where
+/// criterion runs each bench once, in a debug build) a 1 s smoke run.
+fn bench_simulate(c: &mut Criterion, cfg: &Config, full: bool) {
+    let mut group = c.benchmark_group("simulate");
+    group.sample_size(10).sampling_mode(SamplingMode::Flat);
+    let cases = [
+        (LawKind::Backstepping, 300.0, 1e-3, 5),
+        (LawKind::PiFf, 300.0, 1e-3, 5),
+        (LawKind::Backstepping, 300.0, 2e-5, 90),
+    ];
+    for (law, duration_s, period_s, budget_s) in cases {
+        let duration_s = if full { duration_s } else { 1.0 };
+        let spec = SimSpec {
+            duration_s,
+            period_s,
+            law,
+            ..SimSpec::from_config(cfg)
+        };
+        group
+            .warm_up_time(Duration::from_millis(500))
+            .measurement_time(Duration::from_secs(budget_s));
+        let id = format!("{}/{duration_s}s@{period_s:e}", law.name());
+        group.bench_function(id, |b| {
+            b.iter(|| {
+                let r = simulate(cfg, &spec, |_| {});
+                assert_eq!(r.metrics.safe_state_entries, 0, "simulate went safe");
+                black_box(r.ticks)
+            });
+        });
+    }
+    group.finish();
+}
+
+/// criterion's output directory (`target/criterion`, or CRITERION_HOME).
+fn criterion_dir() -> Option<PathBuf> {
+    if let Some(h) = std::env::var_os("CRITERION_HOME") {
+        return Some(PathBuf::from(h));
+    }
+    if let Some(t) = std::env::var_os("CARGO_TARGET_DIR") {
+        return Some(PathBuf::from(t).join("criterion"));
+    }
+    // target/release/deps/step-<hash> -> target
+    let exe = std::env::current_exe().ok()?;
+    Some(exe.parent()?.parent()?.parent()?.join("criterion"))
+}
+
+/// (median, ci_low, ci_high) in ns from criterion's estimates.json.
+fn median_of(dir: &std::path::Path, id: &str) -> Option<(f64, f64, f64)> {
+    let text = std::fs::read_to_string(dir.join(id).join("new/estimates.json")).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    let m = &v["median"];
+    Some((
+        m["point_estimate"].as_f64()?,
+        m["confidence_interval"]["lower_bound"].as_f64()?,
+        m["confidence_interval"]["upper_bound"].as_f64()?,
+    ))
+}
+
+fn fmt_ns(ns: f64) -> String {
+    if ns < 1e3 {
+        format!("{ns:.1} ns")
+    } else if ns < 1e6 {
+        format!("{:.2} us", ns * 1e-3)
+    } else if ns < 1e9 {
+        format!("{:.1} ms", ns * 1e-6)
+    } else {
+        format!("{:.2} s", ns * 1e-9)
+    }
+}
+
+fn print_table() {
+    let Some(dir) = criterion_dir() else {
+        return;
+    };
+    // (criterion directory, label, goal in ns)
+    let rows: [(&str, &str, Option<f64>); 6] = [
+        (
+            "step/backstepping",
+            "step, backstepping (warm, t = 3-4 s)",
+            Some(1e3),
+        ),
+        ("step/pi-ff", "step, pi-ff (warm, t = 3-4 s)", Some(1e3)),
+        (
+            "plant/advance_1ms",
+            "plant, one 1 ms interval (4 substeps)",
+            None,
+        ),
+        (
+            "simulate/backstepping_300s@1e-3",
+            "simulate 300 s @ 1 ms, backstepping",
+            Some(1e9),
+        ),
+        (
+            "simulate/pi-ff_300s@1e-3",
+            "simulate 300 s @ 1 ms, pi-ff",
+            Some(1e9),
+        ),
+        (
+            "simulate/backstepping_300s@2e-5",
+            "simulate 300 s @ 2e-5 s, backstepping",
+            Some(10e9),
+        ),
+    ];
+    println!();
+    println!("| bench | median | 95 % CI of the median | goal | met |");
+    println!("|---|---:|---:|---:|:---:|");
+    for (id, label, goal) in rows {
+        let Some((m, lo, hi)) = median_of(&dir, id) else {
+            continue;
+        };
+        let (goal_s, met) = match goal {
+            Some(g) => (
+                format!("< {}", fmt_ns(g)),
+                if hi < g { "yes" } else { "NO" },
+            ),
+            None => ("-".to_string(), "-"),
+        };
+        println!(
+            "| {label} | {} | [{}, {}] | {goal_s} | {met} |",
+            fmt_ns(m),
+            fmt_ns(lo),
+            fmt_ns(hi)
+        );
+    }
+}
+
+fn main() {
+    let cfg = Config::embedded_default();
+    // `cargo bench` passes --bench; `cargo test --benches` does not.
+    let full = std::env::args().any(|a| a == "--bench");
+    let mut c = Criterion::default().configure_from_args();
+    bench_step(&mut c, &cfg);
+    bench_plant(&mut c, &cfg);
+    bench_simulate(&mut c, &cfg, full);
+    c.final_summary();
+    if full {
+        print_table();
+    }
+}
