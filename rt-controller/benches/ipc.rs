@@ -463,6 +463,11 @@ struct Case {
     stats: Stats,
 }
 
+/// The pacing column of a paced case.
+fn paced_label(n: usize) -> String {
+    format!("1 kHz ({} s)", n as f64 / 1000.0)
+}
+
 fn run_cases(
     x: &mut dyn Exchange,
     s: &Settings,
@@ -483,7 +488,7 @@ fn run_cases(
         out.push(Case {
             transport,
             peer,
-            pacing: format!("1 kHz ({} s)", s.paced_n / 1000),
+            pacing: paced_label(s.paced_n),
             n: s.paced_n,
             stats: measure(x, &mut seq, s.paced_n, Some(s.period_ns))?,
         });
@@ -562,6 +567,21 @@ fn place_peer(cmd: &mut Command, peer: Option<(usize, i32)>) {
                 sched_priority: prio,
             };
             if libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+}
+
+/// SIGTERM to the child if this bench dies without its destructors.
+fn term_with_parent(cmd: &mut Command) {
+    use std::os::unix::process::CommandExt;
+    // SAFETY: the closure runs between fork and exec and only calls prctl
+    // with integer arguments (async-signal-safe, no allocation).
+    unsafe {
+        cmd.pre_exec(|| {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM as libc::c_ulong) != 0 {
                 return Err(std::io::Error::last_os_error());
             }
             Ok(())
@@ -761,8 +781,12 @@ fn main() {
     match emulator_binary() {
         Ok(emu) => {
             let mut cmd = Command::new(emu);
+            term_with_parent(&mut cmd);
             place_peer(&mut cmd, s.peer);
-            cmd.args(["--mode", "lockstep"])
+            // Ends by itself, should every other stop fail; SIGTERM if we die.
+            let budget = 120 + 2 * (s.n + s.paced_n) / 1000;
+            cmd.args(["--mode", "lockstep", "--duration"])
+                .arg(budget.to_string())
                 .env("RUST_LOG", "warn")
                 .stdout(Stdio::null())
                 .stderr(Stdio::null());
@@ -816,10 +840,7 @@ fn main() {
         }
     }
     println!();
-    for pacing in [
-        "back to back".to_string(),
-        format!("1 kHz ({} s)", s.paced_n / 1000),
-    ] {
+    for pacing in ["back to back".to_string(), paced_label(s.paced_n)] {
         let iox = p50.get(&(pacing.clone(), false, "echo process"));
         let udp = p50.get(&(pacing.clone(), true, "echo process"));
         if let (Some(a), Some(b)) = (iox, udp) {

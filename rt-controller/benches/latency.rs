@@ -293,6 +293,7 @@ fn cyclictest_cmd(s: &Settings, json: &Path) -> Result<Command, String> {
     let err =
         std::fs::File::create(&err_path).map_err(|e| format!("{}: {e}", err_path.display()))?;
     let mut c = Command::new("cyclictest");
+    term_with_parent(&mut c);
     c.args(["-m", "-t1", "-a"])
         .arg(s.cpu.to_string())
         .arg("-p")
@@ -419,6 +420,22 @@ struct StackRun {
     _domain: IsolatedDomain,
 }
 
+/// The child gets SIGTERM (a graceful stop for both of our binaries) if
+/// this bench dies without running its destructors (SIGKILL).
+fn term_with_parent(cmd: &mut Command) {
+    use std::os::unix::process::CommandExt;
+    // SAFETY: the closure runs between fork and exec and only calls prctl
+    // with integer arguments (async-signal-safe, no allocation).
+    unsafe {
+        cmd.pre_exec(|| {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM as libc::c_ulong) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+}
+
 /// Start `cmd` with a CPU mask of every online CPU but `rt_cpu` (threads
 /// that pin themselves, like the cycle thread, still may move to it).
 fn keep_off_cpu(cmd: &mut Command, rt_cpu: usize) {
@@ -456,7 +473,10 @@ fn start_stack(
     };
     let (_, emu_log) = log("emulator")?;
     let mut emu = Command::new(&bins.emulator);
-    emu.args(["--mode", "lockstep"])
+    term_with_parent(&mut emu);
+    // The emulator ends by itself too, should every other stop fail.
+    emu.args(["--mode", "lockstep", "--duration"])
+        .arg((s.seconds + 180).to_string())
         .env(SHIELD_IPC_PREFIX, domain.tag())
         .stdout(Stdio::null())
         .stderr(emu_log);
@@ -473,6 +493,7 @@ fn start_stack(
     let summary = dir.join(format!("summary-{tag}.json"));
     let (ctl_log, ctl_file) = log("controller")?;
     let mut ctl = Command::new(&bins.controller);
+    term_with_parent(&mut ctl);
     ctl.arg("run")
         .arg("--duration")
         .arg(s.seconds.to_string())

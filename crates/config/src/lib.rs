@@ -469,11 +469,12 @@ impl Validator<'_> {
         };
 
         let s = &r.safety;
+        let rate_n_per_s = self.pos("safety.ramp_rate_n_per_s", s.ramp_rate_n_per_s)?;
         let action = match s.action.as_str() {
-            "hold" => SafeAction::Hold,
+            "hold" => SafeAction::Hold { rate_n_per_s },
             "ramp" => SafeAction::Ramp {
                 target_n: self.range("safety.ramp_target_n", s.ramp_target_n, f_min, p_max)?,
-                rate_n_per_s: self.pos("safety.ramp_rate_n_per_s", s.ramp_rate_n_per_s)?,
+                rate_n_per_s,
             },
             other => {
                 return Err(self.err(

@@ -252,7 +252,10 @@ impl Controller {
                 self.kinematics
                     .check(&self.cfg.limits, inp.x1, inp.x2, prev)
             });
-        if rejected == Some(Fault::PlantLost) {
+        if matches!(
+            rejected,
+            Some(Fault::PlantLost | Fault::InconsistentMeasurement)
+        ) {
             // Whatever comes back is judged on its own, not against the
             // last sample of a plant that went away.
             self.prev = None;

@@ -31,11 +31,16 @@ pub enum Fault {
     /// Displacement and velocity disagree over time (a frozen or drifting
     /// sensor): the integral of x2 no longer matches the change of x1.
     InconsistentMeasurement,
+    /// A sample older than the last one, or stamped in the future
+    /// (reported by the runtime).
+    OutOfOrderSample,
+    /// The plant side speaks another schema version (reported by the runtime).
+    SchemaMismatch,
 }
 
 impl Fault {
     /// Every fault, for tables and exhaustive tests.
-    pub const ALL: [Fault; 12] = [
+    pub const ALL: [Fault; 14] = [
         Fault::NonFiniteMeasurement,
         Fault::OutOfRangeMeasurement,
         Fault::MeasurementJump,
@@ -48,6 +53,8 @@ impl Fault {
         Fault::OperatorHold,
         Fault::Shutdown,
         Fault::InconsistentMeasurement,
+        Fault::OutOfOrderSample,
+        Fault::SchemaMismatch,
     ];
 
     /// Short human-readable reason.
@@ -67,6 +74,8 @@ impl Fault {
             Fault::InconsistentMeasurement => {
                 "inconsistent measurement (frozen or drifting sensor)"
             }
+            Fault::OutOfOrderSample => "sample out of order or from the future",
+            Fault::SchemaMismatch => "schema version mismatch with the plant side",
         }
     }
 
@@ -87,9 +96,15 @@ impl Fault {
 /// What the output does in the safe state.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum SafeAction {
-    /// Hold the last thrust that was actuated (keeps the shield against the
-    /// face; dropping thrust would let earth pressure push it back).
-    Hold,
+    /// Hold the thrust the machine was advancing with: the actuated thrust
+    /// averaged over the last second of normal operation (not the last
+    /// value, which after a runaway of the law may be anything), approached
+    /// at `rate_n_per_s`. Keeps the shield against the face; dropping
+    /// thrust would let the earth pressure push it back.
+    Hold {
+        /// Rate at which the output moves to the held thrust [N/s].
+        rate_n_per_s: f64,
+    },
     /// Ramp to `target_n` [N] at `rate_n_per_s` [N/s].
     Ramp {
         /// Thrust to settle at [N].
@@ -98,6 +113,9 @@ pub enum SafeAction {
         rate_n_per_s: f64,
     },
 }
+
+/// Averaging time of the trusted thrust that `SafeAction::Hold` holds [s].
+pub const TRUSTED_THRUST_TAU_S: f64 = 1.0;
 
 /// Plausibility limits on the measurement.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -124,7 +142,16 @@ pub struct ValidationLimits {
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct KinematicCheck {
     residual_m: f64,
+    last_bits: Option<(u64, u64)>,
+    repeats: u32,
 }
+
+/// A sample repeated bit for bit this many times while the velocity says
+/// the machine moves is a frozen sensor (real sensors always differ in
+/// their last bits; a standing machine reads x2 near zero).
+pub const FROZEN_REPEATS: u32 = 5;
+/// Velocity above which a repeated sample cannot be a standing machine [m/s].
+pub const FROZEN_MIN_SPEED_MPS: f64 = 1e-5;
 
 impl KinematicCheck {
     /// Current residual [m].
@@ -135,6 +162,8 @@ impl KinematicCheck {
     /// Forget the history (after a gap or a restart).
     pub fn reset(&mut self) {
         self.residual_m = 0.0;
+        self.last_bits = None;
+        self.repeats = 0;
     }
 
     /// Check the new sample against the last accepted one.
@@ -145,8 +174,19 @@ impl KinematicCheck {
         x2: f64,
         prev: Option<(f64, f64, f64)>,
     ) -> Option<Fault> {
-        let Some((x1p, x2p, dt)) = prev else {
+        let bits = (x1.to_bits(), x2.to_bits());
+        if self.last_bits == Some(bits) && x2.abs() > FROZEN_MIN_SPEED_MPS {
+            self.repeats += 1;
+        } else {
+            self.repeats = 0;
+        }
+        self.last_bits = Some(bits);
+        if self.repeats >= FROZEN_REPEATS {
             self.reset();
+            return Some(Fault::InconsistentMeasurement);
+        }
+        let Some((x1p, x2p, dt)) = prev else {
+            self.residual_m = 0.0;
             return None;
         };
         let decay = (-dt.max(0.0) / limits.consistency_tau_s).exp();
@@ -184,6 +224,7 @@ pub struct Interlock {
     latched: bool,
     good_run: u32,
     last_out: f64,
+    trusted: f64,
     entries: u64,
 }
 
@@ -196,9 +237,11 @@ impl Interlock {
             latched: false,
             good_run: 0,
             last_out: 0.0,
+            trusted: 0.0,
             entries: 0,
         };
         s.last_out = s.clamp(f_u0_n);
+        s.trusted = s.last_out;
         s
     }
 
@@ -302,25 +345,33 @@ impl Interlock {
     /// Take over from a thrust that is already being actuated [N].
     pub fn set_last_output(&mut self, f_u_n: f64) {
         self.last_out = self.clamp(f_u_n);
+        self.trusted = self.last_out;
+    }
+
+    /// The thrust `SafeAction::Hold` holds [N].
+    pub fn trusted_output(&self) -> f64 {
+        self.trusted
     }
 
     /// The thrust to actuate: the clamped demand in normal state, the safe
     /// action otherwise. Always finite and in [f_min, P_max].
     pub fn output(&mut self, demand: f64, dt: f64) -> f64 {
+        let dt = dt.max(0.0);
         let out = if self.reason.is_none() {
-            self.clamp(demand)
+            let out = self.clamp(demand);
+            self.trusted += (out - self.trusted) * (dt / TRUSTED_THRUST_TAU_S).min(1.0);
+            out
         } else {
-            match self.cfg.action {
-                SafeAction::Hold => self.last_out,
+            let (target, rate) = match self.cfg.action {
+                SafeAction::Hold { rate_n_per_s } => (self.trusted, rate_n_per_s),
                 SafeAction::Ramp {
                     target_n,
                     rate_n_per_s,
-                } => {
-                    let step = (rate_n_per_s * dt.max(0.0)).abs();
-                    let d = (target_n - self.last_out).clamp(-step, step);
-                    self.clamp(self.last_out + d)
-                }
-            }
+                } => (target_n, rate_n_per_s),
+            };
+            let step = (rate * dt).abs();
+            let d = (target - self.last_out).clamp(-step, step);
+            self.clamp(self.last_out + d)
         };
         self.last_out = out;
         out
@@ -334,7 +385,7 @@ mod tests {
     const CFG: InterlockConfig = InterlockConfig {
         f_min_n: 1e5,
         p_max_n: 1.28e7,
-        action: SafeAction::Hold,
+        action: SafeAction::Hold { rate_n_per_s: 1e6 },
         recovery_samples: 3,
         latch_law_faults: true,
     };
@@ -351,9 +402,12 @@ mod tests {
     #[test]
     fn data_fault_recovers_after_good_samples() {
         let mut i = Interlock::new(CFG, 7.77e6);
-        i.output(9e6, 1e-3);
+        for _ in 0..5000 {
+            i.output(9e6, 1e-3);
+        }
         i.engage(Fault::StaleMeasurement);
-        assert_eq!(i.output(1e7, 1e-3), 9e6, "hold");
+        // Held at the thrust of the last second, approached at 1e6 N/s.
+        assert!((i.output(1e7, 1e-3) - 9e6).abs() <= 1e3 + 1.0, "hold");
         assert!(!i.good_sample());
         assert!(!i.good_sample());
         assert!(i.good_sample());
@@ -410,6 +464,27 @@ mod tests {
         });
         let ms = caught.expect("frozen sensor detected");
         assert!(ms < 1000, "detected after {ms} ms");
+    }
+
+    #[test]
+    fn hold_returns_to_the_thrust_of_the_last_second_not_a_runaway() {
+        let mut i = Interlock::new(CFG, 7.77e6);
+        for _ in 0..5000 {
+            i.output(1.2e7, 1e-3);
+        }
+        // The law runs away for 50 ms before the fault is detected.
+        for _ in 0..50 {
+            i.output(1e5, 1e-3);
+        }
+        i.engage(Fault::BarrierEscape);
+        let held = i.trusted_output();
+        assert!(held > 1.1e7, "trusted thrust {held}");
+        let mut f = 0.0;
+        // From 0.1 MN back to the held thrust at 1e6 N/s: about 11.3 s.
+        for _ in 0..12_000 {
+            f = i.output(0.0, 1e-3);
+        }
+        assert!((f - held).abs() < 1.0, "held {f}, expected {held}");
     }
 
     #[test]

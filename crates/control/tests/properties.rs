@@ -100,7 +100,7 @@ fn law() -> impl Strategy<Value = LawKind> {
 
 fn action() -> impl Strategy<Value = SafeAction> {
     prop_oneof![
-        Just(SafeAction::Hold),
+        (1e3f64..1e8).prop_map(|r| SafeAction::Hold { rate_n_per_s: r }),
         (1e5f64..1.28e7, 1e3f64..1e8).prop_map(|(t, r)| SafeAction::Ramp {
             target_n: t,
             rate_n_per_s: r
@@ -146,7 +146,7 @@ proptest! {
         law in law(), noise in proptest::collection::vec((-1e-6f64..1e-6, -1e-5f64..1e-5), 200..400)
     ) {
         // A machine advancing at about the reference speed with sensor noise.
-        let mut c = Controller::new(config(law, SafeAction::Hold, true));
+        let mut c = Controller::new(config(law, SafeAction::Hold { rate_n_per_s: 1e6 }, true));
         for (k, (n1, n2)) in noise.into_iter().enumerate() {
             let t = k as f64 * 1e-3;
             let out = c.step(&Input { t, dt: 1e-3, x1: 1e-3 * t + n1, x2: 1e-3 + n2, z_truth: f64::NAN, link_fault: None });

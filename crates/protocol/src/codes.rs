@@ -134,6 +134,8 @@ coded_enum! {
         Shutdown = 13 => "service stopping",
         /// Displacement and velocity disagree over time (frozen or drifting sensor).
         InconsistentMeasurement = 14 => "inconsistent measurement (frozen or drifting sensor)",
+        /// A sample older than the last one, or stamped in the future.
+        OutOfOrderSample = 15 => "sample out of order or from the future",
     }
 }
 

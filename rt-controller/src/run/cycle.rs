@@ -12,7 +12,7 @@ use shield_control::controller::{Input, Output};
 use shield_control::{Controller, Fault};
 use shield_protocol::{
     CommandMode, OperatorAction, OperatorRequest, OperatorResponse, PlantMeasurement, ResponseCode,
-    SCHEMA_VERSION, ThrustCommand,
+    SCHEMA_VERSION, ThrustCommand, measurement_status,
 };
 use shield_rt::{Clock, Heartbeat, Schedule};
 
@@ -66,6 +66,8 @@ pub struct CycleRecord {
     pub executed: u64,
     /// Measurements rejected so far.
     pub rejected: u64,
+    /// Measurement sequence numbers missed so far.
+    pub sequence_gaps: u64,
     /// Records dropped because the queue was full, so far.
     pub dropped_records: u64,
     /// Current speed setpoint [m/s].
@@ -242,12 +244,25 @@ impl Cycle {
         if stopping {
             self.controller.shutdown();
         }
-        let view = self.link.update(index, now_ns, link.receive());
+        let mut view = self.link.update(index, now_ns, link.receive());
+        let plant_in_own_safe_behaviour = view
+            .measurement
+            .is_some_and(|m| m.status & measurement_status::SAFE_BEHAVIOUR != 0);
+        if self.started && plant_in_own_safe_behaviour && view.fault.is_none() {
+            // The plant has stopped following our commands (it missed them
+            // and applies its own safe thrust): not a sample to control on.
+            view.fault = Some(Fault::PlantLost);
+        }
         if view.fresh && !self.started {
-            // First good measurement: take over bumplessly from what the
-            // actuator applies and from where the machine stands.
+            // Take over only on a sample that answers one of our own
+            // commands and comes from a plant that follows them: then the
+            // thrust it reports is the one we hold, and the law starts
+            // bumplessly from it and from where the machine stands.
             if let Some(m) = view.measurement
                 && view.fault.is_none()
+                && !plant_in_own_safe_behaviour
+                && m.cmd_seq_applied > 0
+                && m.cmd_seq_applied <= self.cmd_seq
             {
                 let f_now = if m.f_u_applied_n.is_finite() && m.f_u_applied_n > 0.0 {
                     m.f_u_applied_n
@@ -308,7 +323,7 @@ impl Cycle {
                 CommandMode::Stopping
             } else if out.fault.is_some() {
                 match self.controller.config().interlock.action {
-                    shield_control::SafeAction::Hold => CommandMode::SafeHold,
+                    shield_control::SafeAction::Hold { .. } => CommandMode::SafeHold,
                     shield_control::SafeAction::Ramp { .. } => CommandMode::SafeRamp,
                 }
             } else {
@@ -316,12 +331,17 @@ impl Cycle {
             };
             (Some(out), out.f_u_n, mode)
         } else {
-            // Waiting for the plant: hold the start thrust.
-            (
-                None,
-                self.controller.interlock().last_output(),
-                CommandMode::SafeHold,
-            )
+            // Waiting to take over: command what the actuator already
+            // applies (a running machine is not jolted by a new controller),
+            // or the start thrust before anything is known.
+            let f = view
+                .measurement
+                .map(|m| m.f_u_applied_n)
+                .filter(|f| f.is_finite() && *f > 0.0)
+                .map_or(self.controller.interlock().last_output(), |f| {
+                    self.controller.interlock().clamp(f)
+                });
+            (None, f, CommandMode::SafeHold)
         };
         self.cmd_seq += 1;
         let cmd = ThrustCommand {
@@ -390,6 +410,11 @@ pub fn run_loop<L: Link, C: Clock, P: Probe>(
         if completion.overrun {
             cycle.link.overrun(tick.index);
         }
+        // Deadlines missed entirely (a late wake-up) spend the same budget:
+        // a starved cycle must reach the safe state, not just count.
+        for _ in 0..tick.skipped.min(u64::from(u16::MAX)) {
+            cycle.link.overrun(tick.index);
+        }
         let record = CycleRecord {
             index: tick.index,
             deadline_ns: tick.deadline_ns,
@@ -409,6 +434,7 @@ pub fn run_loop<L: Link, C: Clock, P: Probe>(
             skipped: schedule.skipped(),
             executed: schedule.executed(),
             rejected: cycle.link.rejected(),
+            sequence_gaps: cycle.link.gaps(),
             dropped_records: cycle.dropped,
             v_set_mps: cycle.controller.reference().setpoint(),
         };

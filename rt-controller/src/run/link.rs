@@ -188,10 +188,8 @@ impl LinkMonitor {
                     self.rejected += 1;
                     self.last_rejection = Some(r);
                     fault = Some(match r {
-                        Rejection::Schema(_) => Fault::PlantLost,
-                        Rejection::OutOfOrder | Rejection::FromTheFuture => {
-                            Fault::OutOfRangeMeasurement
-                        }
+                        Rejection::Schema(_) => Fault::SchemaMismatch,
+                        Rejection::OutOfOrder | Rejection::FromTheFuture => Fault::OutOfOrderSample,
                     });
                 }
             }
@@ -293,12 +291,12 @@ mod tests {
         l.update(1, MS, Some(m(5, MS)));
         assert_eq!(
             l.update(2, 2 * MS, Some(m(4, 2 * MS))).fault,
-            Some(Fault::OutOfRangeMeasurement)
+            Some(Fault::OutOfOrderSample)
         );
         assert_eq!(l.last_rejection(), Some(Rejection::OutOfOrder));
         assert_eq!(
             l.update(3, 3 * MS, Some(m(6, 10 * MS))).fault,
-            Some(Fault::OutOfRangeMeasurement)
+            Some(Fault::OutOfOrderSample)
         );
         assert_eq!(l.last_rejection(), Some(Rejection::FromTheFuture));
         let mut bad = m(7, 4 * MS);
@@ -346,7 +344,7 @@ mod tests {
         l.update(0, 0, Some(m(500, 0)));
         assert_eq!(
             l.update(1, MS, Some(m(1, MS))).fault,
-            Some(Fault::OutOfRangeMeasurement),
+            Some(Fault::OutOfOrderSample),
             "while alive: out of order"
         );
         assert_eq!(l.update(60, 60 * MS, None).fault, Some(Fault::PlantLost));

@@ -434,6 +434,7 @@ fn summary_json(
         "dropped_records",
         json!(last.map_or(0, |r| r.dropped_records)),
     );
+    put("sequence_gaps", json!(last.map_or(0, |r| r.sequence_gaps)));
     put(
         "rejected_measurements",
         json!(last.map_or(0, |r| r.rejected)),

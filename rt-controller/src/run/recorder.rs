@@ -38,6 +38,8 @@ pub fn safe_reason(f: Option<Fault>) -> SafeReason {
         Some(Fault::OperatorHold) => SafeReason::OperatorHold,
         Some(Fault::Shutdown) => SafeReason::Shutdown,
         Some(Fault::InconsistentMeasurement) => SafeReason::InconsistentMeasurement,
+        Some(Fault::OutOfOrderSample) => SafeReason::OutOfOrderSample,
+        Some(Fault::SchemaMismatch) => SafeReason::SchemaMismatch,
     }
 }
 

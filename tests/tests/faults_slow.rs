@@ -1,0 +1,207 @@
+//! The slow half of the fault-injection suite (docs/RELIABILITY.md), run only with
+//! `SHIELD_SLOW_TESTS=1` (CI's `.ci/run` sets it); without it every test prints
+//! "skipped: set SHIELD_SLOW_TESTS=1" and returns.
+//!
+//! * the emulator killed with SIGKILL 20 times in a row under one controller: no leak of
+//!   iceoryx2 files or controller file descriptors;
+//! * host load: `stress-ng --cpu 2 --timeout 30s` while the loop runs 30 s, against the
+//!   same run without load (latency table);
+//! * SIGTERM while advancing under `stress-ng`;
+//! * 2000 fuzzed `POST /api/command` bodies, each paced through the rate limit so that
+//!   every one reaches the parser.
+//!
+//! Needs `stress-ng` (Debian: `apt-get install -y stress-ng`). The helpers come from
+//! `faults.rs`, compiled here as a module (its own tests do nothing in this binary).
+
+#![allow(clippy::unwrap_used)] // a panic in a test is a failed test
+
+#[path = "faults.rs"]
+mod fast;
+
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+
+use fast::{
+    Domain, Recording, assert_thrust_in_range, controller, emulator, finish, fuzz_commands,
+    hmi_under_attack, log_of, read_json, stop, test_config, unexplained,
+};
+use system_tests::{Proc, exclusive, scratch};
+
+/// Slow tests run only with SHIELD_SLOW_TESTS=1.
+fn slow_enabled() -> bool {
+    if std::env::var("SHIELD_SLOW_TESTS").as_deref() == Ok("1") {
+        true
+    } else {
+        eprintln!("skipped: set SHIELD_SLOW_TESTS=1");
+        false
+    }
+}
+
+fn require_stress_ng() {
+    let ok = Command::new("stress-ng")
+        .arg("--version")
+        .output()
+        .is_ok_and(|o| o.status.success());
+    assert!(
+        ok,
+        "stress-ng is not installed: apt-get install -y stress-ng"
+    );
+}
+
+/// Start `stress-ng` with `args` (its output in `dir`).
+fn stress(dir: &Path, args: &[&str]) -> Proc {
+    Proc::start("stress-ng", Path::new("stress-ng"), args, &[], dir)
+}
+
+/// Stop `stress-ng` so that it stops its workers (SIGKILL would orphan them).
+fn stop_stress(mut p: Proc) {
+    p.signal(libc::SIGTERM);
+    let _ = p.wait_timeout(Duration::from_secs(10));
+}
+
+#[test]
+fn emulator_killed_20_times_in_a_row_leaks_nothing() {
+    if !slow_enabled() {
+        return;
+    }
+    fast::emulator_kill_rounds("slow_killemu", 20);
+}
+
+#[test]
+fn sigterm_under_stress_ng_stops_in_the_safe_state_with_everything_flushed() {
+    if !slow_enabled() {
+        return;
+    }
+    require_stress_ng();
+    fast::sigterm_while_advancing("slow_sigterm", Some(&["--cpu", "2", "--timeout", "20s"]));
+}
+
+#[test]
+fn hmi_fuzz_2000_bodies_all_through_the_parser() {
+    if !slow_enabled() {
+        return;
+    }
+    hmi_under_attack("slow_hmi", |port, _| {
+        // 105 ms apart: under the bridge's 10 commands/s, so no 429; every body parsed.
+        let (hist, skipped) =
+            fuzz_commands(port, 0x0dd_ba11, 2000, Duration::from_millis(105), false);
+        eprintln!(
+            "paced fuzz: 2000 bodies with the operator token, statuses {hist:?}, {skipped} acceptable bodies not sent"
+        );
+        assert_eq!(hist, vec![(400, 2000)], "every body refused by the parser");
+    });
+}
+
+/// Overruns that trip the budget: the cycle index of the 50th overrun within 1000
+/// periods (`watchdog.overrun_budget` / `overrun_window_periods`), if any.
+fn budget_trip(rec: &Recording, period_s: f64) -> Option<u64> {
+    let (t, ov) = (rec.col("t"), rec.col("overruns"));
+    let mut at: Vec<u64> = Vec::new();
+    let mut prev = 0.0;
+    for (k, &o) in ov.iter().enumerate() {
+        for _ in 0..(o - prev).max(0.0) as u64 {
+            at.push((t[k] / period_s).round() as u64);
+        }
+        prev = o;
+    }
+    at.windows(50).find(|w| w[49] - w[0] < 1000).map(|w| w[49])
+}
+
+/// The stack for 30 s, with `stress-ng --cpu 2 --timeout 30s` when `load`: every deadline
+/// accounted, no thrust outside the range, no panic, the overrun budget honoured.
+fn thirty_seconds(test: &str, load: bool) -> serde_json::Value {
+    let _rt = exclusive();
+    let domain = Domain::new(test);
+    let dir = scratch(test);
+    let cfg = test_config(&dir, &[]);
+    let mut emu = emulator(&dir, &domain, &cfg, "plant-emulator");
+    let load_proc = load.then(|| stress(&dir, &["--cpu", "2", "--timeout", "30s"]));
+    let mut ctl = controller(&dir, &domain, &cfg, 30.0, "rt-controller", &[]);
+    finish(&mut ctl, Duration::from_secs(90), &dir);
+    if let Some(p) = load_proc {
+        stop_stress(p);
+    }
+    stop(&mut emu, &dir);
+    let log = log_of(&dir, "rt-controller");
+    assert!(!log.contains("panicked"), "{log}");
+    let s = read_json(&dir.join("rt-controller.json"));
+    let rec = Recording::load(&dir.join("rt-controller.csv"));
+    assert_thrust_in_range(&rec);
+    let cycles = s["cycles"].as_u64().unwrap();
+    let skipped = s["skipped_cycles"].as_u64().unwrap();
+    let overruns = s["overruns"].as_u64().unwrap();
+    assert_eq!(
+        cycles + skipped,
+        s["elapsed_periods"].as_u64().unwrap(),
+        "every deadline ran or was counted as skipped"
+    );
+    assert_eq!(rec.rows.len() as u64, cycles, "a row per cycle");
+    assert_eq!(
+        rec.col("overruns").last().copied(),
+        Some(overruns as f64),
+        "overruns counted"
+    );
+    assert!(cycles > 25_000, "only {cycles} cycles in 30 s");
+    // The overrun budget: exceeded <=> the safe state "overrun budget" follows.
+    let period_s = s["period_s"].as_f64().unwrap();
+    let trip = budget_trip(&rec, period_s);
+    let reasons = rec.text("reason");
+    let t = rec.col("t");
+    let budget_row = reasons.iter().position(|r| r.contains("overrun budget"));
+    match (trip, budget_row) {
+        (Some(i), Some(k)) => {
+            let at = (t[k] / period_s).round() as u64;
+            assert!(
+                at > i && at <= i + 2,
+                "budget tripped at cycle {i}, safe state at {at}"
+            );
+        }
+        (None, None) => {}
+        (trip, row) => panic!("overrun budget tripped at {trip:?}, safe state at row {row:?}"),
+    }
+    let unexpected: Vec<_> = unexplained(&rec, 1, rec.stop_row())
+        .into_iter()
+        .filter(|e| !e.1.contains("overrun budget"))
+        .collect();
+    assert!(
+        unexpected.is_empty(),
+        "safe states other than plant stalls and the overrun budget: {unexpected:?}"
+    );
+    eprintln!(
+        "{test}: overrun budget {}",
+        match trip {
+            Some(i) => format!("exceeded at cycle {i}: safe state \"overrun budget\""),
+            None => "not exceeded".to_string(),
+        }
+    );
+    s
+}
+
+#[test]
+fn host_load_stress_ng_overruns_counted_no_unsafe_thrust_latency_table() {
+    if !slow_enabled() {
+        return;
+    }
+    require_stress_ng();
+    let quiet = thirty_seconds("slow_noload", false);
+    let loaded = thirty_seconds("slow_stressng", true);
+    eprintln!("| run (30 s) | cycles | skipped | overruns | wake p50 | p99 | p99.9 | max |");
+    eprintln!("|---|---|---|---|---|---|---|---|");
+    for (name, s) in [
+        ("no load", &quiet),
+        ("stress-ng --cpu 2 --timeout 30s", &loaded),
+    ] {
+        let us = |k: &str| s[k].as_u64().unwrap_or(0) as f64 / 1000.0;
+        eprintln!(
+            "| {name} | {} | {} | {} | {:.0} us | {:.0} us | {:.0} us | {:.0} us |",
+            s["cycles"],
+            s["skipped_cycles"],
+            s["overruns"],
+            us("wake_latency_p50_ns"),
+            us("wake_latency_p99_ns"),
+            us("wake_latency_p999_ns"),
+            us("wake_latency_max_ns"),
+        );
+    }
+}
