@@ -410,11 +410,6 @@ pub fn run_loop<L: Link, C: Clock, P: Probe>(
         if completion.overrun {
             cycle.link.overrun(tick.index);
         }
-        // Deadlines missed entirely (a late wake-up) spend the same budget:
-        // a starved cycle must reach the safe state, not just count.
-        for _ in 0..tick.skipped.min(u64::from(u16::MAX)) {
-            cycle.link.overrun(tick.index);
-        }
         let record = CycleRecord {
             index: tick.index,
             deadline_ns: tick.deadline_ns,
