@@ -1,11 +1,13 @@
 //! Harness for tests that start the real binaries: locating (and if needed
 //! building) them, unique iceoryx2 prefixes per test, child processes that
-//! are killed when the test ends, and small waiting helpers.
+//! are killed when the test ends, small waiting helpers, and readers for the controller's recording and summary.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::{Mutex, MutexGuard, Once};
 use std::time::{Duration, Instant};
+
+use serde_json::Value;
 
 static BUILD: Once = Once::new();
 
@@ -155,4 +157,70 @@ pub fn scratch(test: &str) -> PathBuf {
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).expect("scratch dir");
     d
+}
+
+/// A JSON file.
+pub fn read_json(path: &Path) -> Value {
+    serde_json::from_str(
+        &std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())),
+    )
+    .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// The controller's recording: header and rows (the `reason` column is text).
+#[derive(Debug)]
+pub struct Recording {
+    /// Column names.
+    pub header: Vec<String>,
+    /// Rows of fields.
+    pub rows: Vec<Vec<String>>,
+}
+
+impl Recording {
+    /// Load a CSV recording.
+    pub fn load(path: &Path) -> Recording {
+        let text =
+            std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let mut lines = text.lines();
+        let header: Vec<String> = lines
+            .next()
+            .unwrap_or_else(|| panic!("{}: empty recording", path.display()))
+            .split(',')
+            .map(str::to_string)
+            .collect();
+        let rows = lines
+            .map(|l| l.split(',').map(str::to_string).collect())
+            .collect();
+        Recording { header, rows }
+    }
+
+    fn index(&self, name: &str) -> usize {
+        self.header
+            .iter()
+            .position(|h| h == name)
+            .unwrap_or_else(|| panic!("no column {name}"))
+    }
+
+    /// A numeric column.
+    pub fn col(&self, name: &str) -> Vec<f64> {
+        let i = self.index(name);
+        self.rows
+            .iter()
+            .map(|r| r[i].parse::<f64>().unwrap_or(f64::NAN))
+            .collect()
+    }
+
+    /// A text column.
+    pub fn text(&self, name: &str) -> Vec<String> {
+        let i = self.index(name);
+        self.rows.iter().map(|r| r[i].clone()).collect()
+    }
+
+    /// First row of the stopping ramp (reason "service stopping"), or the row count.
+    pub fn stop_row(&self) -> usize {
+        self.text("reason")
+            .iter()
+            .position(|r| r == "service stopping")
+            .unwrap_or(self.rows.len())
+    }
 }

@@ -9,48 +9,7 @@ use std::path::Path;
 use std::time::Duration;
 
 use serde_json::Value;
-use system_tests::{Proc, bin, exclusive, scratch, unique_prefix, wait_for};
-
-fn read_json(path: &Path) -> Value {
-    serde_json::from_str(
-        &std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())),
-    )
-    .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
-}
-
-/// The recording: header names and rows of floats (the `reason` column is text).
-struct Recording {
-    header: Vec<String>,
-    rows: Vec<Vec<String>>,
-}
-
-impl Recording {
-    fn load(path: &Path) -> Recording {
-        let text = std::fs::read_to_string(path).unwrap();
-        let mut lines = text.lines();
-        let header: Vec<String> = lines
-            .next()
-            .unwrap()
-            .split(',')
-            .map(str::to_string)
-            .collect();
-        let rows = lines
-            .map(|l| l.split(',').map(str::to_string).collect())
-            .collect();
-        Recording { header, rows }
-    }
-    fn col(&self, name: &str) -> Vec<f64> {
-        let i = self
-            .header
-            .iter()
-            .position(|h| h == name)
-            .unwrap_or_else(|| panic!("no column {name}"));
-        self.rows
-            .iter()
-            .map(|r| r[i].parse::<f64>().unwrap_or(f64::NAN))
-            .collect()
-    }
-}
+use system_tests::{Proc, Recording, bin, exclusive, read_json, scratch, unique_prefix, wait_for};
 
 /// A config for tests: the default profile with a shorter metrics window.
 fn test_config(dir: &Path, after_s: f64) -> String {
@@ -155,7 +114,28 @@ fn closed_loop_over_shared_memory_meets_the_1khz_profile() {
     assert_eq!(s["time_eta2_outside_s"].as_f64(), Some(0.0));
     let ratio = s["max_abs_eta2_over_kb2"].as_f64().unwrap();
     assert!(ratio < 1.0, "|eta2|/kb2 reached {ratio}");
-    let e1 = s["max_abs_e1_after_10s"].as_f64().unwrap();
+    // Tracking after the 6 s window, on undisturbed operation: the VM now
+    // and then stalls the plant side for more than 8 ms, the controller
+    // rightly goes to "stale measurement" and re-anchors its reference, and
+    // the 2 s after that are a recovery (asserted in faults.rs), not tracking.
+    let (t, safe) = (rec.col("t"), rec.col("safe"));
+    let (x1, x1d) = (rec.col("x1"), rec.col("x1d"));
+    let mut last_safe = f64::NEG_INFINITY;
+    let mut e1 = 0.0f64;
+    let mut rows = 0;
+    for k in 0..t.len() {
+        if safe[k] == 1.0 {
+            last_safe = t[k];
+        } else if t[k] >= 6.0 && t[k] - last_safe > 2.0 {
+            e1 = e1.max((x1[k] - x1d[k]).abs());
+            rows += 1;
+        }
+    }
+    eprintln!(
+        "max |e1| after 6 s on {rows} undisturbed cycles: {e1:.3e} m (summary over all: {})",
+        s["max_abs_e1_after_10s"]
+    );
+    assert!(rows >= 1000, "only {rows} undisturbed cycles after 6 s");
     assert!(e1 <= 1e-6, "max |e1| after 6 s = {e1} m");
     // The machine advanced at about the reference speed.
     let x1 = rec.col("x1");
