@@ -8,4 +8,5 @@ pub mod plot;
 pub mod preflight;
 pub mod reproduce;
 pub mod run;
+pub mod setup;
 pub mod sim;

@@ -4,10 +4,13 @@
 //! between ticks. Deterministic: same config, same bits.
 
 use shield_config::Config;
-use shield_control::controller::{Input, Output};
+use shield_control::controller::Output;
 use shield_control::metrics::{Metrics, MetricsAccumulator, Sample};
-use shield_control::{Controller, LawKind};
-use shield_plant::{ExponentialStep, Integrator, PlantState};
+use shield_control::{BacksteppingSignals, Fault, LawKind};
+use shield_plant::PlantState;
+use shield_program::{ClosedLoop, ControllerProgram, Injection, LoopbackLink};
+
+use crate::setup::{loopback_config, program_config};
 
 /// What to simulate (overrides of the config's cycle and law).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -93,6 +96,34 @@ impl Row {
     }
 }
 
+/// The output recorded for a cycle in which the law did not run (waiting
+/// to take over): the thrust sent, the link fault, NaN for every signal.
+pub fn placeholder_output(f_u_sent_n: f64, fault: Option<Fault>) -> Output {
+    let nan = f64::NAN;
+    Output {
+        f_u_n: f_u_sent_n,
+        f_u_law_n: f_u_sent_n,
+        law_active: false,
+        fault,
+        rejected: None,
+        x1d: nan,
+        x2d: nan,
+        z_used: nan,
+        signals: BacksteppingSignals {
+            eta1: nan,
+            eta2: nan,
+            eta3: nan,
+            alpha1: nan,
+            alpha2: nan,
+            d2: nan,
+            u: nan,
+            f_u: f_u_sent_n,
+        },
+        state: Default::default(),
+        barrier_ratio: nan,
+    }
+}
+
 /// Result of a run: decimated rows and the metrics over every tick.
 #[derive(Debug, Clone)]
 pub struct SimResult {
@@ -105,60 +136,60 @@ pub struct SimResult {
 }
 
 /// Run the closed loop. `progress(fraction)` is called now and then.
-pub fn simulate(cfg: &Config, spec: &SimSpec, mut progress: impl FnMut(f64)) -> SimResult {
+pub fn simulate(cfg: &Config, spec: &SimSpec, progress: impl FnMut(f64)) -> SimResult {
+    simulate_with(cfg, spec, &[], progress)
+}
+
+/// The closed loop of `cfg` as `spec` says: the controller program the
+/// service runs, stepped through the loopback link with `injections`.
+pub fn simulate_with(
+    cfg: &Config,
+    spec: &SimSpec,
+    injections: &[Injection],
+    mut progress: impl FnMut(f64),
+) -> SimResult {
     let h = spec.period_s;
     let n = (spec.duration_s / h).round() as u64;
-    let mut ccfg = cfg.controller;
-    ccfg.law = spec.law;
-    let mut controller = Controller::new(ccfg);
-    let params = cfg.plant.params;
-    let integrator = ExponentialStep {
-        substeps: (h / cfg.simulate.plant_max_substep_s).ceil().max(1.0) as u32,
-    };
-    let mut plant = cfg.plant.initial;
-    let delay = spec.delay_samples as usize;
-    let mut line = vec![ccfg.f_u0_n; delay];
+    let mut pc = program_config(cfg, h);
+    pc.controller.law = spec.law;
+    let lc = loopback_config(cfg, h, spec.delay_samples);
+    let mut cl = ClosedLoop::new(
+        ControllerProgram::new(pc, lc.t0_ns),
+        LoopbackLink::new(lc, injections),
+    );
     let decimate = ((spec.record_interval_s / h).round() as u64).max(1);
     let mut rows = Vec::with_capacity((n / decimate + 1) as usize);
     let mut acc = MetricsAccumulator::new(cfg.simulate.metrics_after_s);
-    let p_max = ccfg.interlock.p_max_n;
+    let p_max = pc.controller.interlock.p_max_n;
     let progress_every = (n / 20).max(1);
 
     for k in 0..n {
-        let t = k as f64 * h;
-        let out = controller.step(&Input {
-            t,
-            dt: h,
-            x1: plant.x1,
-            x2: plant.x2,
-            z_truth: plant.z,
-            link_fault: None,
-        });
-        let f_applied = if delay == 0 {
-            out.f_u_n
-        } else {
-            let slot = (k as usize) % delay;
-            std::mem::replace(&mut line[slot], out.f_u_n)
-        };
-        acc.push(&Sample {
-            t,
-            dt: h,
-            e1: plant.x1 - out.x1d,
-            e2: plant.x2 - out.x2d,
-            f_u_law: out.f_u_law_n,
-            f_u: out.f_u_n,
-            barrier_ratio: out.barrier_ratio,
-            p_max,
-        });
-        if k % decimate == 0 {
-            rows.push(Row {
-                t,
-                plant,
-                f_applied,
-                out,
-            });
+        let lt = cl.tick(&[], false);
+        if let Some(step) = &lt.step {
+            let r = &step.record;
+            if let Some(out) = &r.out {
+                acc.push(&Sample {
+                    t: r.t,
+                    dt: r.dt,
+                    e1: lt.plant.x1 - out.x1d,
+                    e2: lt.plant.x2 - out.x2d,
+                    f_u_law: out.f_u_law_n,
+                    f_u: out.f_u_n,
+                    barrier_ratio: out.barrier_ratio,
+                    p_max,
+                });
+            }
+            if k % decimate == 0 {
+                rows.push(Row {
+                    t: r.t,
+                    plant: lt.plant,
+                    f_applied: cl.link.thrust_in_effect_n(),
+                    out: r
+                        .out
+                        .unwrap_or_else(|| placeholder_output(r.f_u_sent_n, r.link_fault)),
+                });
+            }
         }
-        integrator.advance(&params, t, &mut plant, f_applied, h);
         if k % progress_every == 0 {
             progress(k as f64 / n as f64);
         }
@@ -166,7 +197,7 @@ pub fn simulate(cfg: &Config, spec: &SimSpec, mut progress: impl FnMut(f64)) -> 
     progress(1.0);
     SimResult {
         rows,
-        metrics: acc.finish(controller.interlock().entries()),
+        metrics: acc.finish(cl.program.controller().interlock().entries()),
         ticks: n,
     }
 }
@@ -203,6 +234,7 @@ mod tests {
         assert_eq!(r.rows[0].f_applied, cfg.controller.f_u0_n);
         assert_eq!(r.rows[1].f_applied, cfg.controller.f_u0_n);
         for k in 2..r.rows.len() {
+            // The command of tick k - 2 acts over [t_k, t_k+1).
             assert_eq!(r.rows[k].f_applied, r.rows[k - 2].out.f_u_n);
         }
     }

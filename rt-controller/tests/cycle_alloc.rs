@@ -15,12 +15,12 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::time::Duration;
 
-use rt_controller::run::cycle::{Cycle, CycleSettings, Probe, Shared, run_loop};
+use rt_controller::run::cycle::{Probe, Shared, run_loop};
 use rt_controller::run::ipc::IceoryxLink;
-use rt_controller::run::link::{LinkLimits, LinkMonitor};
+use rt_controller::setup::program_config;
 use shield_config::Config;
-use shield_control::Controller;
 use shield_plant::{ExponentialStep, Integrator};
+use shield_program::ControllerProgram;
 use shield_protocol::{
     EVENT_COMMAND_READY, IsolatedDomain, PlantMeasurement, QOS_LATEST, SCHEMA_VERSION,
     SERVICE_COMMAND, SERVICE_MEASUREMENT, ThrustCommand, create_node, open_board, open_event,
@@ -167,29 +167,20 @@ fn the_cycle_does_not_allocate() {
         std::thread::spawn(move || {
             let node = create_node(&ipc, "rt-controller").unwrap();
             let mut link = IceoryxLink::open(&node, Duration::from_secs(2)).unwrap();
-            let period_ns = (cfg.cycle.period_s * 1e9) as u64;
+            let period_ns = cfg.cycle.period_ns();
             let clock = MonotonicClock;
             let now = clock.now_ns();
-            let limits = LinkLimits {
-                stale_periods: 50,
-                stale_ns: 50 * period_ns,
-                lost_ns: 1_000_000_000,
-                future_tolerance_ns: period_ns,
-                gap_storm_gaps: 1000,
-                gap_storm_window: 1000,
-                overrun_budget: 1000,
-                overrun_window: 1000,
-            };
-            let settings = CycleSettings {
-                velocity_max_mps: cfg.velocity_max_mps,
-                stop_cycles: 50,
-            };
-            let mut cycle = Cycle::new(
-                Controller::new(cfg.controller),
-                LinkMonitor::new(limits, now),
-                settings,
-            );
-            let schedule = Schedule::new((now / period_ns + 1) * period_ns, period_ns).unwrap();
+            // Loose link limits: this test is about allocation, not about a
+            // shared VM's scheduling of the plant thread.
+            let mut pc = program_config(&cfg, cfg.cycle.period_s);
+            pc.limits.stale_periods = 50;
+            pc.limits.stale_ns = 50 * period_ns;
+            pc.limits.lost_ns = 1_000_000_000;
+            pc.limits.gap_storm_gaps = 1000;
+            pc.overrun_budget = 1000;
+            let start = (now / period_ns + 1) * period_ns;
+            let mut program = ControllerProgram::new(pc, start);
+            let schedule = Schedule::new(start, period_ns).unwrap();
             let mut probe = AllocProbe {
                 cycle: 0,
                 warmup: 200,
@@ -199,7 +190,15 @@ fn the_cycle_does_not_allocate() {
                 steady_cycles: 0,
                 worst_cycle: 0,
             };
-            run_loop(&mut cycle, &mut link, &clock, schedule, &shared, &mut probe);
+            run_loop(
+                &mut program,
+                &mut link,
+                &clock,
+                schedule,
+                &shared,
+                &mut probe,
+                50,
+            );
             probe
         })
     };

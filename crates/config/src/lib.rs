@@ -77,6 +77,19 @@ pub struct CycleConfig {
     pub delay_samples: u32,
 }
 
+/// A period in seconds as whole nanoseconds (at least 1): the one rule
+/// every process uses to put a period on the monotonic clock.
+pub fn period_ns(period_s: f64) -> u64 {
+    (period_s * 1e9).round().max(1.0) as u64
+}
+
+impl CycleConfig {
+    /// The period in whole nanoseconds.
+    pub fn period_ns(&self) -> u64 {
+        period_ns(self.period_s)
+    }
+}
+
 /// Software-in-the-loop settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SimulateConfig {

@@ -235,6 +235,35 @@ impl Controller {
         self.interlock.unlatch(None)
     }
 
+    /// A fault the runtime detected outside any sample (the overrun
+    /// budget): engaged now, whatever the sample of this cycle says.
+    pub fn engage(&mut self, fault: Fault) {
+        self.interlock.engage(fault);
+    }
+
+    /// A cycle without a new sample while nothing is wrong with the link:
+    /// the law is not stepped (it runs on samples at their own times), but
+    /// the interlock acts on this cycle, so a hold, a stop or any fault
+    /// engaged since `prev` changes the output now. Otherwise the last
+    /// demand is held.
+    pub fn hold_cycle(&mut self, prev: &Output, dt: f64) -> Output {
+        let safe = self.interlock.is_safe();
+        let demand = if prev.law_active && !safe {
+            prev.f_u_law_n
+        } else {
+            self.interlock.last_output()
+        };
+        let f_u = self.interlock.output(demand, dt);
+        Output {
+            f_u_n: f_u,
+            f_u_law_n: if safe { f_u } else { demand },
+            law_active: prev.law_active && !safe,
+            fault: self.interlock.reason(),
+            rejected: None,
+            ..*prev
+        }
+    }
+
     /// Operator: new advance-speed setpoint [m/s], reached smoothly.
     pub fn set_velocity(&mut self, t: f64, v_mps: f64) {
         self.reference.retarget(t, v_mps);

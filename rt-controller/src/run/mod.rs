@@ -5,7 +5,6 @@
 
 pub mod cycle;
 pub mod ipc;
-pub mod link;
 pub mod recorder;
 
 use std::path::PathBuf;
@@ -15,7 +14,7 @@ use std::time::{Duration, Instant};
 
 use serde_json::{Value, json};
 use shield_config::Config;
-use shield_control::Controller;
+use shield_program::ControllerProgram;
 use shield_protocol::{
     Heartbeat as HeartbeatMsg, ProcessState, QOS_LATEST, Role, SCHEMA_VERSION,
     SERVICE_HEARTBEAT_CONTROLLER, create_node, node_config_with_prefix, open_operator_service,
@@ -24,8 +23,8 @@ use shield_protocol::{
 use shield_rt::{Clock, HeartbeatMonitor, Liveness, MonotonicClock, RtRequest, Schedule, SdNotify};
 
 use crate::output::{metrics_json, num};
-use cycle::{Cycle, CycleSettings, NoProbe, Shared};
-use link::{LinkLimits, LinkMonitor};
+use crate::setup::program_config;
+use cycle::{NoProbe, Shared};
 use recorder::{RecorderSettings, run_recorder};
 
 /// Options of `run`.
@@ -158,28 +157,14 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
     }
     let (_process_report, dma_guard) = shield_rt::apply_process_wide(&req);
 
-    let period_ns = (cfg.cycle.period_s * 1e9).round() as u64;
+    let period_ns = cfg.cycle.period_ns();
     let capacity = (16.0 / cfg.cycle.period_s).clamp(1024.0, 65536.0) as usize;
     let shared = Shared::new(capacity);
     let rt_flags_atomic = Arc::new(AtomicU32::new(0));
     let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<shield_rt::RtReport, String>>();
 
-    let w = &cfg.watchdog;
-    let limits = LinkLimits {
-        stale_periods: u64::from(w.stale_periods),
-        stale_ns: u64::from(w.stale_periods) * period_ns,
-        lost_ns: (w.plant_lost_s * 1e9) as u64,
-        future_tolerance_ns: period_ns,
-        gap_storm_gaps: w.gap_storm_gaps,
-        gap_storm_window: w.gap_storm_window_periods,
-        overrun_budget: w.overrun_budget,
-        overrun_window: w.overrun_window_periods,
-    };
-    let settings = CycleSettings {
-        velocity_max_mps: cfg.velocity_max_mps,
-        stop_cycles: (0.2 / cfg.cycle.period_s).ceil() as u64,
-    };
-    let controller = Controller::new(cfg.controller);
+    let program_cfg = program_config(cfg, cfg.cycle.period_s);
+    let stop_cycles = (0.2 / cfg.cycle.period_s).ceil() as u64;
     let cycle_shared = Arc::clone(&shared);
     let cycle_ipc = ipc.clone();
     let cycle_flags = Arc::clone(&rt_flags_atomic);
@@ -208,18 +193,19 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
             Ok(s) => s,
             Err(_) => return None,
         };
-        let mut cycle = Cycle::new(controller, LinkMonitor::new(limits, now), settings);
+        let mut program = ControllerProgram::new(program_cfg, start);
         cycle::run_loop(
-            &mut cycle,
+            &mut program,
             &mut link,
             &clock,
             schedule,
             &cycle_shared,
             &mut NoProbe,
+            stop_cycles,
         );
         let wall_elapsed_ns = clock.now_ns().saturating_sub(start);
         Some((
-            cycle.controller().interlock().entries(),
+            program.controller().interlock().entries(),
             link.receive_errors,
             wall_elapsed_ns,
         ))
@@ -387,9 +373,9 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
     summary["wall_elapsed_s"] = num(wall_elapsed_ns as f64 * 1e-9);
     let last = rec.last;
     tracing::info!(
-        cycles = last.map_or(0, |r| r.executed),
-        skipped = last.map_or(0, |r| r.skipped),
-        overruns = last.map_or(0, |r| r.overruns),
+        cycles = last.map_or(0, |r| r.timing.executed),
+        skipped = last.map_or(0, |r| r.timing.skipped),
+        overruns = last.map_or(0, |r| r.timing.overruns),
         wake_p50_ns = rec.wake.percentile(50.0),
         wake_p99_ns = rec.wake.percentile(99.0),
         wake_max_ns = rec.wake.max(),
@@ -413,9 +399,9 @@ fn summary_json(
     cfg: &Config,
 ) -> Value {
     let last = rec.last;
-    let executed = last.map_or(0, |r| r.executed);
-    let skipped = last.map_or(0, |r| r.skipped);
-    let overruns = last.map_or(0, |r| r.overruns);
+    let executed = last.map_or(0, |r| r.timing.executed);
+    let skipped = last.map_or(0, |r| r.timing.skipped);
+    let overruns = last.map_or(0, |r| r.timing.overruns);
     let elapsed_periods = last.map_or(0, |r| r.index + 1);
     let mut o = metrics_json(&rec.metrics);
     let mut put = |k: &str, v: Value| {
@@ -432,7 +418,7 @@ fn summary_json(
     put("rows_written", json!(rec.rows_written));
     put(
         "dropped_records",
-        json!(last.map_or(0, |r| r.dropped_records)),
+        json!(last.map_or(0, |r| r.timing.dropped_records)),
     );
     put("sequence_gaps", json!(last.map_or(0, |r| r.sequence_gaps)));
     put(

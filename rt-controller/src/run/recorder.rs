@@ -9,47 +9,18 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::Duration;
 
-use shield_control::controller::Output;
 use shield_control::metrics::{Metrics, MetricsAccumulator, Sample};
-use shield_control::{BacksteppingSignals, Fault, LawKind};
+use shield_control::{Fault, LawKind};
 use shield_plant::PlantState;
+use shield_program::codes::{law_code, safe_reason};
+use shield_program::{CycleRecord, Rejection};
 use shield_protocol::{
-    ControllerTelemetry, QOS_LATEST, SCHEMA_VERSION, SERVICE_TELEMETRY, SafeReason, open_pubsub,
+    ControllerTelemetry, QOS_LATEST, SCHEMA_VERSION, SERVICE_TELEMETRY, open_pubsub,
 };
 use shield_rt::LatencyHistogram;
 
-use super::cycle::{CycleRecord, Shared};
-use super::link::Rejection;
-use crate::sim::{CSV_HEADER, Row};
-
-/// Map the control crate's fault onto the wire code.
-pub fn safe_reason(f: Option<Fault>) -> SafeReason {
-    match f {
-        None => SafeReason::None,
-        Some(Fault::NonFiniteMeasurement) => SafeReason::NonFiniteMeasurement,
-        Some(Fault::OutOfRangeMeasurement) => SafeReason::OutOfRangeMeasurement,
-        Some(Fault::MeasurementJump) => SafeReason::MeasurementJump,
-        Some(Fault::StaleMeasurement) => SafeReason::StaleMeasurement,
-        Some(Fault::SequenceGapStorm) => SafeReason::SequenceGapStorm,
-        Some(Fault::PlantLost) => SafeReason::PlantLost,
-        Some(Fault::BarrierEscape) => SafeReason::BarrierEscape,
-        Some(Fault::NonFiniteLawOutput) => SafeReason::NonFiniteLawOutput,
-        Some(Fault::OverrunBudget) => SafeReason::OverrunBudget,
-        Some(Fault::OperatorHold) => SafeReason::OperatorHold,
-        Some(Fault::Shutdown) => SafeReason::Shutdown,
-        Some(Fault::InconsistentMeasurement) => SafeReason::InconsistentMeasurement,
-        Some(Fault::OutOfOrderSample) => SafeReason::OutOfOrderSample,
-        Some(Fault::SchemaMismatch) => SafeReason::SchemaMismatch,
-    }
-}
-
-fn law_code(l: LawKind) -> shield_protocol::LawKind {
-    match l {
-        LawKind::Backstepping => shield_protocol::LawKind::Backstepping,
-        LawKind::BacksteppingUnfiltered => shield_protocol::LawKind::BacksteppingUnfiltered,
-        LawKind::PiFf => shield_protocol::LawKind::PiFf,
-    }
-}
+use super::cycle::Shared;
+use crate::sim::{CSV_HEADER, Row, placeholder_output};
 
 /// What the recorder hands back at the end of the run.
 #[derive(Debug, Clone)]
@@ -87,32 +58,6 @@ pub struct RecorderSettings {
     pub metrics_after_s: f64,
     /// RT flags obtained (set by the cycle thread at start).
     pub rt_flags: Arc<AtomicU32>,
-}
-
-fn placeholder_output(r: &CycleRecord) -> Output {
-    let nan = f64::NAN;
-    Output {
-        f_u_n: r.f_u_sent_n,
-        f_u_law_n: r.f_u_sent_n,
-        law_active: false,
-        fault: r.link_fault,
-        rejected: None,
-        x1d: nan,
-        x2d: nan,
-        z_used: nan,
-        signals: BacksteppingSignals {
-            eta1: nan,
-            eta2: nan,
-            eta3: nan,
-            alpha1: nan,
-            alpha2: nan,
-            d2: nan,
-            u: nan,
-            f_u: r.f_u_sent_n,
-        },
-        state: Default::default(),
-        barrier_ratio: nan,
-    }
 }
 
 /// Consume records until the cycle has finished and the queue is empty.
@@ -154,9 +99,11 @@ pub fn run_recorder(shared: Arc<Shared>, s: RecorderSettings) -> Result<Recorder
             continue;
         };
         records += 1;
-        wake.record(r.wake_latency_ns);
-        compute.record(r.compute_ns);
-        let out = r.out.unwrap_or_else(|| placeholder_output(&r));
+        wake.record(r.timing.wake_latency_ns);
+        compute.record(r.timing.compute_ns);
+        let out = r
+            .out
+            .unwrap_or_else(|| placeholder_output(r.f_u_sent_n, r.link_fault));
         let fault = out.fault;
         if fault != last_fault {
             match fault {
@@ -217,7 +164,7 @@ pub fn run_recorder(shared: Arc<Shared>, s: RecorderSettings) -> Result<Recorder
             let _ = writeln!(
                 line,
                 ",{},{},{},{}",
-                m.seq, r.wake_latency_ns, r.compute_ns, r.overruns
+                m.seq, r.timing.wake_latency_ns, r.timing.compute_ns, r.timing.overruns
             );
             w.write_all(line.as_bytes()).map_err(|e| e.to_string())?;
             rows += 1;
@@ -227,11 +174,11 @@ pub fn run_recorder(shared: Arc<Shared>, s: RecorderSettings) -> Result<Recorder
         let tel = ControllerTelemetry {
             seq: r.index + 1,
             t_valid_ns: r.deadline_ns,
-            cycles: r.executed,
-            overruns: r.overruns,
-            skipped_cycles: r.skipped,
-            wake_latency_ns: r.wake_latency_ns,
-            compute_ns: r.compute_ns,
+            cycles: r.timing.executed,
+            overruns: r.timing.overruns,
+            skipped_cycles: r.timing.skipped,
+            wake_latency_ns: r.timing.wake_latency_ns,
+            compute_ns: r.timing.compute_ns,
             wake_latency_p99_ns: wake.percentile(99.0),
             wake_latency_max_ns: wake.max(),
             measurement_age_ns: r.age_ns,

@@ -1,7 +1,8 @@
 //! Link supervision, pure: which measurement the cycle may use and which
 //! link fault it reports (stale, lost, gap storm, out of order, from the
-//! future, schema), plus the overrun budget. No clock, no I/O: every call
-//! takes `now_ns`; all storage is allocated at construction.
+//! future, schema). No clock, no I/O: every call takes `now_ns`; all
+//! storage is allocated at construction. The overrun budget is not a link
+//! fault and lives in the program (`crate::program`).
 
 use shield_control::Fault;
 use shield_protocol::{PlantMeasurement, SCHEMA_VERSION};
@@ -62,10 +63,6 @@ pub struct LinkLimits {
     pub gap_storm_gaps: u32,
     /// ... within this many cycles.
     pub gap_storm_window: u32,
-    /// Overruns that exceed the budget ...
-    pub overrun_budget: u32,
-    /// ... within this many cycles.
-    pub overrun_window: u32,
 }
 
 /// What the cycle gets from the link this time.
@@ -101,11 +98,9 @@ pub struct LinkMonitor {
     last_fresh_index: u64,
     prev_now_ns: u64,
     gaps: WindowCounter,
-    overruns: WindowCounter,
     rejected: u64,
     gap_total: u64,
     last_rejection: Option<Rejection>,
-    overrun_tripped: bool,
 }
 
 impl LinkMonitor {
@@ -118,11 +113,9 @@ impl LinkMonitor {
             last_fresh_index: 0,
             prev_now_ns: now_ns,
             gaps: WindowCounter::new(limits.gap_storm_gaps, limits.gap_storm_window),
-            overruns: WindowCounter::new(limits.overrun_budget, limits.overrun_window),
             rejected: 0,
             gap_total: 0,
             last_rejection: None,
-            overrun_tripped: false,
         }
     }
 
@@ -139,13 +132,6 @@ impl LinkMonitor {
     /// The most recent rejection.
     pub fn last_rejection(&self) -> Option<Rejection> {
         self.last_rejection
-    }
-
-    /// Record an overrun at cycle `index`.
-    pub fn overrun(&mut self, index: u64) {
-        if self.overruns.record(index) {
-            self.overrun_tripped = true;
-        }
     }
 
     /// Forget the previous peer (a restarted emulator starts at seq 1).
@@ -215,10 +201,6 @@ impl LinkMonitor {
                 None
             };
         }
-        if self.overrun_tripped {
-            self.overrun_tripped = false;
-            fault = fault.or(Some(Fault::OverrunBudget));
-        }
         LinkView {
             measurement: self.last,
             fresh,
@@ -255,8 +237,6 @@ mod tests {
         future_tolerance_ns: MS,
         gap_storm_gaps: 3,
         gap_storm_window: 100,
-        overrun_budget: 2,
-        overrun_window: 10,
     };
 
     fn m(seq: u64, t: u64) -> PlantMeasurement {
@@ -368,25 +348,6 @@ mod tests {
             Some(Fault::SequenceGapStorm)
         );
         assert_eq!(l.gaps(), 3);
-    }
-
-    #[test]
-    fn overrun_budget() {
-        let mut l = LinkMonitor::new(L, 0);
-        l.update(0, 0, Some(m(1, 0)));
-        l.overrun(1);
-        assert_eq!(l.update(1, MS, Some(m(2, MS))).fault, None);
-        l.overrun(5);
-        assert_eq!(
-            l.update(5, 2 * MS, Some(m(3, 2 * MS))).fault,
-            Some(Fault::OverrunBudget)
-        );
-        l.overrun(50);
-        assert_eq!(
-            l.update(50, 3 * MS, Some(m(4, 3 * MS))).fault,
-            None,
-            "outside the window"
-        );
     }
 
     #[test]

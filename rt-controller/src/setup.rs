@@ -1,0 +1,50 @@
+//! The one place a validated [`Config`] becomes the controller program's
+//! and the loopback plant's settings, so `run`, `simulate`, the preflight
+//! and the tests build the program the same way.
+
+use shield_config::{Config, period_ns};
+use shield_program::{LinkLimits, LoopbackConfig, ProgramConfig};
+
+/// The program of `cfg` at period `period_s` (the config's own period for
+/// the service; `simulate` may override it).
+pub fn program_config(cfg: &Config, period_s: f64) -> ProgramConfig {
+    let p_ns = period_ns(period_s);
+    let w = &cfg.watchdog;
+    ProgramConfig {
+        controller: cfg.controller,
+        limits: LinkLimits {
+            stale_periods: u64::from(w.stale_periods),
+            stale_ns: u64::from(w.stale_periods) * p_ns,
+            lost_ns: (w.plant_lost_s * 1e9) as u64,
+            future_tolerance_ns: p_ns,
+            gap_storm_gaps: w.gap_storm_gaps,
+            gap_storm_window: w.gap_storm_window_periods,
+        },
+        period_ns: p_ns,
+        velocity_max_mps: cfg.velocity_max_mps,
+        overrun_budget: w.overrun_budget,
+        overrun_window: w.overrun_window_periods,
+    }
+}
+
+/// Start of the simulated schedule [ns]. Not zero: a monotonic clock never
+/// reads zero, and neither does the loopback's.
+pub const SIM_T0_NS: u64 = 1_000_000_000;
+
+/// The loopback plant of `cfg` at `period_s` with `delay_samples` of
+/// command transport delay.
+pub fn loopback_config(cfg: &Config, period_s: f64, delay_samples: u32) -> LoopbackConfig {
+    LoopbackConfig {
+        params: cfg.plant.params,
+        initial: cfg.plant.initial,
+        f_u0_n: cfg.controller.f_u0_n,
+        p_max_n: cfg.controller.interlock.p_max_n,
+        t0_ns: SIM_T0_NS,
+        period_ns: period_ns(period_s),
+        max_substep_s: cfg.simulate.plant_max_substep_s,
+        command_delay_samples: delay_samples,
+        measurement_delay_samples: 0,
+        command_timeout_ns: (cfg.emulator.command_timeout_s * 1e9).round() as u64,
+        safe_thrust_n: cfg.emulator.safe_thrust_n,
+    }
+}
