@@ -36,7 +36,8 @@ pub enum Injected {
     Stale,
     /// The previous sample is delivered again (same seq) instead of a new one.
     Duplicated,
-    /// An older sample (two ticks old) is delivered instead of the new one.
+    /// The sample delivered before the last one is delivered again instead
+    /// of the new one (older than what the receiver already has).
     Reordered,
     /// Samples are stamped this far in the future [ns].
     FutureStamped {
@@ -142,7 +143,8 @@ pub struct LoopbackLink {
     commands: VecDeque<(u64, ThrustCommand)>,
     /// Samples on their way: (delivery tick, sample).
     samples: VecDeque<(u64, PlantMeasurement)>,
-    /// Every sample made, newest last (for duplicates and reordering).
+    /// The last samples queued for delivery, newest first (what a
+    /// duplicate repeats and a reordering delivers again).
     history: [Option<PlantMeasurement>; 3],
     seq: u64,
     /// Values frozen at the start of a window (x1, x2, t_valid).
@@ -343,7 +345,7 @@ impl LoopbackLink {
         }
         for inj in self.injections.iter().filter(|i| i.covers(k)) {
             match inj.what {
-                Injected::Lost => return self.remember(m),
+                Injected::Lost => return,
                 Injected::Late { ticks } => deliver += ticks,
                 Injected::Stale => {
                     let f = *self.frozen.get_or_insert((m.x1_m, m.x2_mps, t_valid));
@@ -358,7 +360,7 @@ impl LoopbackLink {
                 Injected::Reordered => {
                     if let Some(old) = self.history[1] {
                         self.samples.push_back((deliver, old));
-                        return self.remember(m);
+                        return;
                     }
                 }
                 Injected::FutureStamped { ahead_ns } => m.t_valid_ns += ahead_ns,

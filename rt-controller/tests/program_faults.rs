@@ -1,0 +1,400 @@
+//! Data and timing faults, deterministic: the shipped 1 kHz profile's
+//! `ControllerProgram` driven through the loopback link with faults
+//! injected on simulated time. Each test states the exact cycle in which
+//! the safe state is entered and the exact number of cycles to recovery,
+//! derived from the rules (`watchdog.*`, `safety.recovery_samples`), and
+//! runs in milliseconds. The faults only processes have (kill -9, host
+//! load, signals, HMI fuzz) stay in `tests/tests/faults*.rs`.
+
+#![allow(clippy::unwrap_used)] // a panic in a test is a failed test
+
+use rt_controller::setup::{loopback_config, program_config};
+use shield_config::Config;
+use shield_control::Fault;
+use shield_program::{ClosedLoop, ControllerProgram, Injected, Injection, LoopTick, LoopbackLink};
+use shield_protocol::{OperatorAction, OperatorRequest, ResponseCode, SCHEMA_VERSION};
+
+/// Where the faults start: 5 s in, the machine advancing steadily.
+const AT: u64 = 5000;
+/// `safety.recovery_samples` of the embedded profile.
+const RECOVERY: u64 = 50;
+/// `watchdog.stale_periods` of the embedded profile.
+const STALE_PERIODS: u64 = 8;
+/// `watchdog.plant_lost_s` of the embedded profile, in 1 ms ticks.
+const LOST_TICKS: u64 = 50;
+
+fn cfg() -> Config {
+    let c = Config::embedded_default();
+    assert_eq!(c.controller.interlock.recovery_samples as u64, RECOVERY);
+    assert_eq!(u64::from(c.watchdog.stale_periods), STALE_PERIODS);
+    assert_eq!((c.watchdog.plant_lost_s * 1e3).round() as u64, LOST_TICKS);
+    c
+}
+
+fn closed_loop(c: &Config, injections: &[Injection]) -> ClosedLoop {
+    let pc = program_config(c, c.cycle.period_s);
+    let lc = loopback_config(c, c.cycle.period_s, c.cycle.delay_samples);
+    ClosedLoop::new(
+        ControllerProgram::new(pc, lc.t0_ns),
+        LoopbackLink::new(lc, injections),
+    )
+}
+
+/// A run of `n` ticks, each with its requests.
+fn run_with(
+    injections: &[Injection],
+    n: u64,
+    mut requests: impl FnMut(u64) -> Vec<OperatorRequest>,
+) -> Vec<LoopTick> {
+    let c = cfg();
+    let mut cl = closed_loop(&c, injections);
+    (0..n)
+        .map(|k| {
+            let r = requests(k);
+            cl.tick(&r, false)
+        })
+        .collect()
+}
+
+fn run(injections: &[Injection], n: u64) -> Vec<LoopTick> {
+    run_with(injections, n, |_| Vec::new())
+}
+
+fn fault_at(t: &LoopTick) -> Option<Fault> {
+    t.step.and_then(|s| s.record.out).and_then(|o| o.fault)
+}
+
+fn law_active(t: &LoopTick) -> bool {
+    t.step
+        .and_then(|s| s.record.out)
+        .is_some_and(|o| o.law_active)
+}
+
+/// (first tick in the safe state at or after `from`, its reason, first
+/// tick after that with the law active again).
+fn entry_and_recovery(ticks: &[LoopTick], from: u64) -> (u64, Fault, Option<u64>) {
+    let entry = ticks[from as usize..]
+        .iter()
+        .find(|t| fault_at(t).is_some())
+        .unwrap_or_else(|| panic!("no safe state after tick {from}"));
+    let back = ticks[entry.index as usize..]
+        .iter()
+        .find(|t| law_active(t))
+        .map(|t| t.index);
+    (entry.index, fault_at(entry).unwrap(), back)
+}
+
+fn window(from_tick: u64, ticks: u64, what: Injected) -> Injection {
+    Injection {
+        from_tick,
+        ticks,
+        what,
+    }
+}
+
+/// Every tick: the thrust sent is finite and inside [f_min, P_max].
+fn assert_thrust_in_range(ticks: &[LoopTick]) {
+    let c = cfg();
+    let (lo, hi) = (
+        c.controller.interlock.f_min_n,
+        c.controller.interlock.p_max_n,
+    );
+    for t in ticks {
+        if let Some(s) = t.step {
+            let f = s.command.f_u_n;
+            assert!(
+                f.is_finite() && f >= lo && f <= hi,
+                "tick {}: {f} N",
+                t.index
+            );
+        }
+    }
+}
+
+/// The largest thrust step between consecutive commands in [from, to) [N].
+fn max_thrust_step(ticks: &[LoopTick], from: u64, to: u64) -> f64 {
+    let f: Vec<f64> = ticks[from as usize..to as usize]
+        .iter()
+        .filter_map(|t| t.step.map(|s| s.command.f_u_n))
+        .collect();
+    f.windows(2)
+        .map(|w| (w[1] - w[0]).abs())
+        .fold(0.0, f64::max)
+}
+
+/// A bumpless hand-back moves the thrust by less than this per cycle [N]
+/// (the law's own per-cycle motion while advancing is far below it).
+const BUMPLESS_N: f64 = 1e5;
+
+#[test]
+fn no_fault_no_safe_state_and_the_law_takes_over_at_the_first_answer() {
+    let ticks = run(&[], 8000);
+    // Tick 0: nothing commanded yet. Tick 1's sample answers command 1,
+    // which (one sample of delay) acts from tick 1: the law takes over at 2.
+    assert!(!law_active(&ticks[0]) && !law_active(&ticks[1]));
+    assert!(law_active(&ticks[2]));
+    assert!(ticks[2..].iter().all(|t| fault_at(t).is_none()));
+    assert_thrust_in_range(&ticks);
+}
+
+fn data_fault(what: Injected, len: u64) -> (u64, Fault, u64) {
+    let ticks = run(&[window(AT, len, what)], AT + len + 2000);
+    let (entry, reason, back) = entry_and_recovery(&ticks, AT - 10);
+    let back = back.expect("the law came back");
+    assert_thrust_in_range(&ticks);
+    let step = max_thrust_step(&ticks, back - 1, back + 1000);
+    assert!(step < BUMPLESS_N, "hand-back step {step} N");
+    (entry, reason, back)
+}
+
+#[test]
+fn a_nan_in_x1_enters_at_once_and_recovers_after_the_recovery_count() {
+    let (entry, reason, back) = data_fault(Injected::NanX1, 10);
+    assert_eq!((entry, reason), (AT, Fault::NonFiniteMeasurement));
+    // 10 bad samples, then the 50th good one hands back.
+    assert_eq!(back, AT + 10 + RECOVERY - 1);
+}
+
+#[test]
+fn an_infinite_x2_enters_at_once_and_recovers_after_the_recovery_count() {
+    let (entry, reason, back) = data_fault(Injected::InfX2, 3);
+    assert_eq!((entry, reason), (AT, Fault::NonFiniteMeasurement));
+    assert_eq!(back, AT + 3 + RECOVERY - 1);
+}
+
+#[test]
+fn a_1m_jump_in_x1_enters_at_once_and_recovers() {
+    let (entry, reason, back) = data_fault(Injected::JumpX1 { offset_m: 1.0 }, 1);
+    assert_eq!((entry, reason), (AT, Fault::MeasurementJump));
+    // The jump back is judged against the last accepted sample, which is
+    // before the jump: the first sample after the window is good.
+    assert_eq!(back, AT + 1 + RECOVERY - 1);
+}
+
+#[test]
+fn one_lost_sample_is_tolerated_and_counted_as_one_gap() {
+    let ticks = run(&[window(AT, 1, Injected::Lost)], AT + 200);
+    assert!(ticks[2..].iter().all(|t| fault_at(t).is_none()));
+    let last = ticks.last().unwrap().step.unwrap().record;
+    assert_eq!(last.sequence_gaps, 1);
+    // The cycle without a sample holds the thrust, it does not step the law.
+    let held = ticks[AT as usize].step.unwrap();
+    let before = ticks[AT as usize - 1].step.unwrap();
+    assert!(!held.record.fresh);
+    assert_eq!(held.command.f_u_n, before.command.f_u_n);
+    assert_thrust_in_range(&ticks);
+}
+
+#[test]
+fn a_gap_storm_enters_at_the_20th_gap_and_recovers_50_good_samples_after_the_last() {
+    // Every 10th sample lost for 0.5 s: 50 gaps; 20 within 1000 periods trip.
+    let inj: Vec<Injection> = (0..50)
+        .map(|i| window(AT + 10 * i, 1, Injected::Lost))
+        .collect();
+    let ticks = run(&inj, AT + 2000);
+    let (entry, reason, back) = entry_and_recovery(&ticks, AT - 10);
+    // The 20th gap is the sample lost at AT + 190, seen at AT + 191.
+    assert_eq!((entry, reason), (AT + 191, Fault::SequenceGapStorm));
+    // Every later gap re-trips; the last is seen at AT + 491, then 50 good.
+    assert_eq!(back, Some(AT + 491 + RECOVERY));
+    assert_thrust_in_range(&ticks);
+}
+
+fn rejected_for(what: Injected, expect: Fault) {
+    let len = 5;
+    let (entry, reason, back) = data_fault(what, len);
+    assert_eq!((entry, reason), (AT, expect));
+    // The first new sample after the window is good.
+    assert_eq!(back, AT + len + RECOVERY - 1);
+}
+
+#[test]
+fn out_of_order_samples_are_rejected_then_recovered() {
+    rejected_for(Injected::Reordered, Fault::OutOfOrderSample);
+}
+
+#[test]
+fn duplicated_samples_are_rejected_then_recovered() {
+    rejected_for(Injected::Duplicated, Fault::OutOfOrderSample);
+}
+
+#[test]
+fn samples_from_the_future_are_rejected_then_recovered() {
+    rejected_for(
+        Injected::FutureStamped {
+            ahead_ns: 10_000_000,
+        },
+        Fault::OutOfOrderSample,
+    );
+}
+
+#[test]
+fn a_schema_99_peer_is_refused_then_recovered() {
+    rejected_for(Injected::Schema { version: 99 }, Fault::SchemaMismatch);
+    let ticks = run(&[window(AT, 5, Injected::Schema { version: 99 })], AT + 10);
+    let r = ticks[AT as usize].step.unwrap().record;
+    assert_eq!(r.rejection, Some(shield_program::Rejection::Schema(99)));
+}
+
+#[test]
+fn a_silent_plant_is_stale_after_8_deadlines_lost_after_50_ms_and_recovers() {
+    let len = 100;
+    let ticks = run(&[window(AT, len, Injected::Lost)], AT + len + 500);
+    let (entry, reason, back) = entry_and_recovery(&ticks, AT - 10);
+    // Last sample at AT - 1; more than 8 deadlines without one at AT + 8.
+    assert_eq!(
+        (entry, reason),
+        (AT + STALE_PERIODS, Fault::StaleMeasurement)
+    );
+    // No sample for more than 50 ms (the last arrived at AT - 1) at AT + 50.
+    let lost_at = ticks[AT as usize..]
+        .iter()
+        .find(|t| t.step.unwrap().record.link_fault == Some(Fault::PlantLost))
+        .unwrap()
+        .index;
+    assert_eq!(lost_at, AT + LOST_TICKS);
+    assert_eq!(back, Some(AT + len + RECOVERY - 1));
+    assert_thrust_in_range(&ticks);
+}
+
+#[test]
+fn a_frozen_timestamp_upstream_is_stale_and_recovers() {
+    let len = 40;
+    let ticks = run(&[window(AT, len, Injected::Stale)], AT + len + 500);
+    let (entry, reason, back) = entry_and_recovery(&ticks, AT - 10);
+    // Samples keep t_valid = D_AT: stale once the previous cycle's time is
+    // more than 8 periods past it, at AT + 10.
+    assert_eq!(
+        (entry, reason),
+        (AT + STALE_PERIODS + 2, Fault::StaleMeasurement)
+    );
+    assert_eq!(back, Some(AT + len + RECOVERY - 1));
+    assert_thrust_in_range(&ticks);
+}
+
+#[test]
+fn a_restarted_plant_is_lost_then_taken_back_bumplessly() {
+    let len = 100;
+    let ticks = run(&[window(AT, len, Injected::PlantRestart)], AT + len + 2000);
+    let (entry, reason, back) = entry_and_recovery(&ticks, AT - 10);
+    assert_eq!(
+        (entry, reason),
+        (AT + STALE_PERIODS, Fault::StaleMeasurement)
+    );
+    // It comes back at AT + len applying its own safe thrust (a lost plant
+    // for the program) until our command, one sample of delay later, is
+    // applied: the first good sample is at AT + len + 2.
+    assert_eq!(back, Some(AT + len + 2 + RECOVERY - 1));
+    let s = ticks[(AT + len) as usize].step.unwrap().record;
+    assert_eq!(
+        s.measurement.seq, 1,
+        "a restarted plant starts its sequence anew"
+    );
+    assert_thrust_in_range(&ticks);
+}
+
+#[test]
+fn a_short_controller_stall_is_not_a_stale_plant() {
+    // 30 ms without a cycle: the plant holds the thrust (its command timeout
+    // is 50 ms), the next cycle gets the newest sample and carries on.
+    let ticks = run(&[window(AT, 30, Injected::ControllerStall)], AT + 1000);
+    assert!(
+        ticks[AT as usize..(AT + 30) as usize]
+            .iter()
+            .all(|t| t.step.is_none())
+    );
+    assert!(ticks[2..].iter().all(|t| fault_at(t).is_none()));
+    let r = ticks[(AT + 30) as usize].step.unwrap().record;
+    assert!(r.fresh);
+    assert!((r.dt - 0.031).abs() < 1e-12, "dt spans the stall: {}", r.dt);
+    assert_eq!(r.timing.skipped, 30);
+    assert_thrust_in_range(&ticks);
+}
+
+#[test]
+fn a_long_controller_stall_lets_the_plant_time_out_and_the_program_takes_it_back() {
+    // 80 ms without a cycle: the plant applies its own safe thrust after
+    // its 50 ms command timeout; the program sees a lost plant and takes it
+    // back once its commands are applied again.
+    let len = 80;
+    let ticks = run(
+        &[window(AT, len, Injected::ControllerStall)],
+        AT + len + 1000,
+    );
+    let (entry, reason, back) = entry_and_recovery(&ticks, AT);
+    assert_eq!((entry, reason), (AT + len, Fault::PlantLost));
+    // Our command of AT + len acts from AT + len + 1; the sample made there
+    // still shows the safe behaviour, the next is good.
+    assert_eq!(back, Some(AT + len + 2 + RECOVERY - 1));
+    assert_thrust_in_range(&ticks);
+}
+
+fn request(action: OperatorAction, id: u64) -> OperatorRequest {
+    OperatorRequest {
+        request_id: id,
+        action: action.as_u32(),
+        schema_version: SCHEMA_VERSION,
+        ..OperatorRequest::default()
+    }
+}
+
+#[test]
+fn a_hold_takes_effect_in_the_next_cycle_even_without_a_new_sample() {
+    // The plant is silent from AT on; HOLD arrives at AT + 1, before the
+    // link is stale: the very cycle that receives it is in the safe state.
+    let ticks = run_with(&[window(AT, 20, Injected::Lost)], AT + 30, |k| {
+        if k == AT + 1 {
+            vec![request(OperatorAction::Hold, 7)]
+        } else {
+            Vec::new()
+        }
+    });
+    let s = ticks[(AT + 1) as usize].step.unwrap();
+    assert!(!s.record.fresh);
+    assert_eq!(s.responses.as_slice()[0].code, ResponseCode::Ok.as_u32());
+    assert_eq!(s.record.out.unwrap().fault, Some(Fault::OperatorHold));
+    assert_eq!(
+        s.record.mode,
+        shield_protocol::CommandMode::SafeHold,
+        "the command sent in that cycle says so"
+    );
+}
+
+#[test]
+fn a_stop_takes_effect_in_the_next_cycle_even_without_a_new_sample() {
+    let c = cfg();
+    let mut cl = closed_loop(&c, &[window(AT, 20, Injected::Lost)]);
+    for _ in 0..=AT {
+        cl.tick(&[], false);
+    }
+    let t = cl.tick(&[], true);
+    let s = t.step.unwrap();
+    assert!(!s.record.fresh);
+    assert_eq!(s.record.out.unwrap().fault, Some(Fault::Shutdown));
+    assert_eq!(s.record.mode, shield_protocol::CommandMode::Stopping);
+}
+
+#[test]
+fn the_overrun_budget_is_not_lost_when_a_link_fault_happens_in_the_same_cycle() {
+    let c = cfg();
+    let budget = u64::from(c.watchdog.overrun_budget);
+    let mut cl = closed_loop(&c, &[window(AT, 100, Injected::Lost)]);
+    for _ in 0..AT + STALE_PERIODS {
+        cl.tick(&[], false);
+    }
+    // The budget is exceeded right before the cycle that finds the link stale.
+    for i in 0..budget {
+        cl.program.note_overrun(AT + i % STALE_PERIODS);
+    }
+    let t = cl.tick(&[], false);
+    let r = t.step.unwrap().record;
+    assert_eq!(r.link_fault, Some(Fault::StaleMeasurement));
+    let il = cl.program.controller().interlock();
+    assert!(il.is_latched(), "the overrun budget latches");
+    assert_eq!(il.reason(), Some(Fault::OverrunBudget));
+    // It stays after the link recovers: only an acknowledge clears it.
+    for _ in 0..300 {
+        cl.tick(&[], false);
+    }
+    assert!(cl.program.controller().interlock().is_latched());
+}
