@@ -309,6 +309,20 @@ impl Validator<'_> {
         }
     }
 
+    /// A thrust: finite and in (0, p_max] (zero thrust lets the earth
+    /// pressure push the shield back off the face).
+    fn thrust(&self, key: &str, v: f64, p_max: f64) -> Result<f64, ConfigError> {
+        if v.is_finite() && v > 0.0 && v <= p_max {
+            Ok(v)
+        } else {
+            Err(self.err(
+                key,
+                v,
+                &format!("must be in (0, actuator.p_max_n = {p_max}]"),
+            ))
+        }
+    }
+
     /// Integer in [lo, hi].
     fn int(&self, key: &str, v: i64, lo: i64, hi: i64) -> Result<i64, ConfigError> {
         if (lo..=hi).contains(&v) {
@@ -618,7 +632,7 @@ impl Validator<'_> {
             quantization_x1_m: self.nonneg("emulator.quantization_x1_m", e.quantization_x1_m)?,
             noise_seed: self.int("emulator.noise_seed", e.noise_seed, 0, i64::MAX)? as u64,
             command_timeout_s: self.pos("emulator.command_timeout_s", e.command_timeout_s)?,
-            safe_thrust_n: self.range("emulator.safe_thrust_n", e.safe_thrust_n, 0.0, p_max)?,
+            safe_thrust_n: self.thrust("emulator.safe_thrust_n", e.safe_thrust_n, p_max)?,
         };
         if !r
             .ipc
@@ -749,6 +763,30 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("kb2"), "{e}");
+    }
+
+    /// Defect 7 of issue 9: a safe thrust of 0 N was accepted, so the
+    /// emulator (an adapter) could drop the shield off the face when the
+    /// commands stop. The thrust range is (0, P_max].
+    #[test]
+    fn emulator_safe_thrust_must_be_in_the_thrust_range() {
+        let line = DEFAULT_TOML
+            .lines()
+            .find(|l| l.starts_with("safe_thrust_n = "))
+            .unwrap();
+        for bad in ["0.0", "-1.0", "1.3e7", "nan"] {
+            let e = Config::parse(&with(line, &format!("safe_thrust_n = {bad}")), "x.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.starts_with("x.toml: emulator.safe_thrust_n = ")
+                    && e.ends_with("must be in (0, actuator.p_max_n = 12800000]"),
+                "{e}"
+            );
+        }
+        let p_max = Config::embedded_default().controller.interlock.p_max_n;
+        let ok = Config::parse(&with(line, &format!("safe_thrust_n = {p_max:e}")), "x.toml");
+        assert_eq!(ok.unwrap().emulator.safe_thrust_n, p_max);
     }
 
     #[test]
