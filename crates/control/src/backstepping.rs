@@ -92,6 +92,24 @@ pub struct BacksteppingState {
     pub u: f64,
 }
 
+impl BacksteppingState {
+    /// True when every estimate and the filter state are finite.
+    pub fn is_finite(&self) -> bool {
+        [
+            self.theta1,
+            self.theta2,
+            self.theta3,
+            self.d_hat,
+            self.sigma0_hat,
+            self.sigma1_hat,
+            self.j2_hat,
+            self.u,
+        ]
+        .iter()
+        .all(|v| v.is_finite())
+    }
+}
+
 /// Every internal signal of one tick, for telemetry and tests.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct BacksteppingSignals {
@@ -120,6 +138,9 @@ pub struct Backstepping {
     model: NominalModel,
     filter: InputFilter,
     state: BacksteppingState,
+    // Anti-windup range of the filter state u [N] (F_u in [f_min, P_max]
+    // shifted by P_max/2); [-P_max/2, P_max/2] until told the actuator's.
+    u_range: (f64, f64),
 }
 
 impl Backstepping {
@@ -134,12 +155,31 @@ impl Backstepping {
             u: f_u0_n - 0.5 * model.p_max_n,
             ..BacksteppingState::default()
         };
+        let half_p = 0.5 * model.p_max_n;
         Self {
             gains,
             model,
             filter,
             state,
+            u_range: (-half_p, half_p),
         }
+    }
+
+    /// Clamp the filter (anti-windup, when enabled) to the thrust range
+    /// [f_min_n, p_max_n] [N] the interlock actuates, so the filter never
+    /// winds into thrust that is never sent.
+    pub fn with_thrust_range(mut self, f_min_n: f64, p_max_n: f64) -> Self {
+        let half_p = 0.5 * self.model.p_max_n;
+        self.u_range = (f_min_n - half_p, p_max_n - half_p);
+        self
+    }
+
+    /// Re-start from the initial estimates (all zero, SPEC §2) with the
+    /// filter at the thrust being actuated [N]: bumpless, and without the
+    /// wind-up that the law may have gathered before a fault.
+    pub fn reseed(&mut self, f_u_actuated_n: f64) {
+        self.state = BacksteppingState::default();
+        self.reset_bumpless(f_u_actuated_n);
     }
 
     /// Adaptive state (estimates and filter).
@@ -295,8 +335,7 @@ impl Backstepping {
             InputFilter::Filtered => {
                 st.u += dt * rate.u;
                 if self.gains.anti_windup {
-                    let half_p = 0.5 * self.model.p_max_n;
-                    st.u = st.u.clamp(-half_p, half_p);
+                    st.u = st.u.clamp(self.u_range.0, self.u_range.1);
                 }
             }
             InputFilter::Unfiltered => st.u = rate.u,

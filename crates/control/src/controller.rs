@@ -6,7 +6,9 @@
 use crate::backstepping::{
     Backstepping, BacksteppingGains, BacksteppingSignals, BacksteppingState, InputFilter,
 };
-use crate::interlock::{Fault, Interlock, InterlockConfig, KinematicCheck, ValidationLimits};
+use crate::interlock::{
+    Fault, FaultSet, Interlock, InterlockConfig, KinematicCheck, ValidationLimits,
+};
 use crate::model::NominalModel;
 use crate::observer::FrictionObserver;
 use crate::pi_ff::{PiFf, PiFfGains};
@@ -103,8 +105,10 @@ pub struct Output {
     pub f_u_law_n: f64,
     /// True while the law ran this cycle.
     pub law_active: bool,
-    /// Safe state and its reason.
+    /// Primary reason of the safe state: the earliest-engaged active fault.
     pub fault: Option<Fault>,
+    /// Every active fault (empty exactly when `fault` is None).
+    pub faults: FaultSet,
     /// This cycle's measurement was rejected.
     pub rejected: Option<Fault>,
     /// Reference displacement [m].
@@ -137,8 +141,10 @@ pub struct Controller {
     reference: Reference,
     observer: FrictionObserver,
     interlock: Interlock,
-    prev: Option<(f64, f64)>,
-    since_prev: f64,
+    // Last accepted sample (x1 [m], x2 [m/s], t [s]): the interval to a new
+    // sample is the difference of the times of validity, never a sum of
+    // cycle dts (which counted a gap twice).
+    prev: Option<(f64, f64, f64)>,
     kinematics: KinematicCheck,
     blend_offset: f64,
     blend_left_s: f64,
@@ -148,18 +154,15 @@ impl Controller {
     /// Controller at t = 0 with thrust F_u(0).
     pub fn new(cfg: ControllerConfig) -> Self {
         let law = match cfg.law {
-            LawKind::Backstepping => Law::Backstepping(Backstepping::new(
-                cfg.gains,
-                cfg.model,
-                InputFilter::Filtered,
-                cfg.f_u0_n,
-            )),
-            LawKind::BacksteppingUnfiltered => Law::Backstepping(Backstepping::new(
-                cfg.gains,
-                cfg.model,
-                InputFilter::Unfiltered,
-                cfg.f_u0_n,
-            )),
+            // The filter's anti-windup range is the interlock's: one range.
+            LawKind::Backstepping => Law::Backstepping(
+                Backstepping::new(cfg.gains, cfg.model, InputFilter::Filtered, cfg.f_u0_n)
+                    .with_thrust_range(cfg.interlock.f_min_n, cfg.interlock.p_max_n),
+            ),
+            LawKind::BacksteppingUnfiltered => Law::Backstepping(
+                Backstepping::new(cfg.gains, cfg.model, InputFilter::Unfiltered, cfg.f_u0_n)
+                    .with_thrust_range(cfg.interlock.f_min_n, cfg.interlock.p_max_n),
+            ),
             LawKind::PiFf => Law::PiFf(PiFf::new(
                 cfg.pi,
                 cfg.model,
@@ -174,7 +177,6 @@ impl Controller {
             observer: FrictionObserver::new(cfg.z0_m),
             interlock: Interlock::new(cfg.interlock, cfg.f_u0_n),
             prev: None,
-            since_prev: 0.0,
             kinematics: KinematicCheck::default(),
             blend_offset: 0.0,
             blend_left_s: 0.0,
@@ -204,7 +206,7 @@ impl Controller {
         self.interlock.set_last_output(f_u_now_n);
         let f = self.interlock.last_output();
         match &mut self.law {
-            Law::Backstepping(b) => b.reset_bumpless(f),
+            Law::Backstepping(b) => b.reseed(f),
             Law::PiFf(p) => p.reset_bumpless(f),
         }
         self.prev = None;
@@ -216,23 +218,34 @@ impl Controller {
         self.interlock.engage(Fault::Shutdown);
     }
 
-    /// Operator: hold the thrust (latched until `resume`).
+    /// Operator: hold the thrust, from this call on (latched until `resume`,
+    /// whatever else is active).
     pub fn hold(&mut self) {
         self.interlock.engage(Fault::OperatorHold);
     }
 
-    /// Operator: end an operator hold; the law takes over after the
-    /// configured number of good samples.
+    /// Operator: end an operator hold (true when one was active); the law
+    /// takes over once no other fault is active and the recovery count of
+    /// good samples is met.
     pub fn resume(&mut self) -> bool {
-        self.interlock.unlatch(Some(Fault::OperatorHold))
+        self.interlock.resume()
     }
 
-    /// Operator: acknowledge a latched law fault.
+    /// Operator: acknowledge the latched law and sensor faults (never a hold
+    /// or the shutdown); true when something was unlatched.
     pub fn acknowledge(&mut self) -> bool {
-        if self.interlock.reason() == Some(Fault::OperatorHold) {
-            return false;
-        }
-        self.interlock.unlatch(None)
+        self.interlock.acknowledge()
+    }
+
+    /// Every active fault.
+    pub fn faults(&self) -> FaultSet {
+        self.interlock.faults()
+    }
+
+    /// Disagreement between the change of x1 and the integral of x2 over
+    /// the accepted samples [m].
+    pub fn kinematic_residual_m(&self) -> f64 {
+        self.kinematics.residual_m()
     }
 
     /// Operator: new advance-speed setpoint [m/s], reached smoothly.
@@ -243,8 +256,9 @@ impl Controller {
     /// One cycle.
     pub fn step(&mut self, inp: &Input) -> Output {
         let dt = inp.dt.max(0.0);
-        self.since_prev += dt;
-        let prev = self.prev.map(|(x1, x2)| (x1, x2, self.since_prev));
+        // A NaN or backwards time gives 0 (max ignores NaN): the predictor
+        // then expects the last position, which is the conservative guess.
+        let prev = self.prev.map(|(x1, x2, t)| (x1, x2, (inp.t - t).max(0.0)));
         let rejected = inp
             .link_fault
             .or_else(|| Interlock::validate(&self.cfg.limits, inp.x1, inp.x2, prev))
@@ -263,8 +277,7 @@ impl Controller {
 
         let z_hat = match rejected {
             None => {
-                self.prev = Some((inp.x1, inp.x2));
-                self.since_prev = 0.0;
+                self.prev = Some((inp.x1, inp.x2, inp.t));
                 self.observer.update(&self.cfg.model, inp.x2, dt)
             }
             Some(fault) => {
@@ -303,7 +316,7 @@ impl Controller {
                     if signals.d2 <= 0.0 || signals.eta2.abs() >= kb2 {
                         b.set_state(before);
                         self.interlock.engage(Fault::BarrierEscape);
-                    } else if !signals.f_u.is_finite() || !b.state().u.is_finite() {
+                    } else if !signals.f_u.is_finite() || !b.state().is_finite() {
                         b.set_state(before);
                         self.interlock.engage(Fault::NonFiniteLawOutput);
                     }
@@ -350,7 +363,8 @@ impl Controller {
             f_u_n: f_u,
             f_u_law_n: if law_active { demand } else { f_u },
             law_active,
-            fault: self.interlock.reason(),
+            fault: self.interlock.primary(),
+            faults: self.interlock.faults(),
             rejected,
             x1d,
             x2d,
@@ -363,12 +377,14 @@ impl Controller {
 
     /// Hand control back to the law without a thrust step: restart the
     /// reference from where the machine is, re-seed the law from the thrust
-    /// being actuated, and blend out any remaining difference.
+    /// being actuated, and blend out any remaining difference. Every
+    /// estimate restarts from its initial value: the state the law faulted
+    /// in is wound up (or non-finite) and caused the fault.
     fn recover(&mut self, inp: &Input, z: f64) {
         let f_now = self.interlock.last_output();
         self.reference.reanchor(inp.t, inp.x1, inp.x2);
         match &mut self.law {
-            Law::Backstepping(b) => b.reset_bumpless(f_now),
+            Law::Backstepping(b) => b.reseed(f_now),
             Law::PiFf(p) => p.reset_bumpless(f_now),
         }
         self.interlock.release();
@@ -386,5 +402,158 @@ impl Controller {
             0.0
         };
         self.blend_left_s = self.cfg.recovery_blend_s;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::interlock::SafeAction;
+    use crate::rbf::RbfLayout;
+
+    const V: f64 = 1e-3;
+    const MS: f64 = 1e-3;
+
+    fn config(law: LawKind) -> ControllerConfig {
+        ControllerConfig {
+            law,
+            friction: FrictionSource::Observer,
+            model: NominalModel::PAPER,
+            gains: BacksteppingGains {
+                c3: 10.0,
+                anti_windup: true,
+                rbf: RbfLayout::PAPER,
+                ..BacksteppingGains::PAPER
+            },
+            pi: PiFfGains {
+                wc_rad_per_s: 20.0,
+                ki_ratio: 5.0,
+            },
+            reference: ReferenceConfig {
+                velocity_mps: V,
+                soft_start_tau_s: 0.0,
+                retarget_tau_s: 1.0,
+            },
+            interlock: InterlockConfig {
+                f_min_n: 1e5,
+                p_max_n: 1.28e7,
+                action: SafeAction::Hold { rate_n_per_s: 1e6 },
+                recovery_samples: 3,
+                latch_law_faults: true,
+            },
+            limits: ValidationLimits {
+                x1_min_m: -1.0,
+                x1_max_m: 1e4,
+                x2_max_abs_mps: 0.05,
+                max_jump_m: 5e-3,
+                consistency_limit_m: 5e-4,
+                consistency_tau_s: 2.0,
+            },
+            f_u0_n: 7.77e6,
+            x1_0_m: 0.0,
+            z0_m: 0.0,
+            recovery_blend_s: 0.5,
+        }
+    }
+
+    fn sample(k: u32, x2: f64) -> Input {
+        let t = f64::from(k) * MS;
+        Input {
+            t,
+            dt: MS,
+            x1: V * t,
+            x2,
+            z_truth: f64::NAN,
+            link_fault: None,
+        }
+    }
+
+    fn law_state(c: &mut Controller) -> &mut Backstepping {
+        match &mut c.law {
+            Law::Backstepping(b) => b,
+            Law::PiFf(_) => unreachable!("backstepping configured"),
+        }
+    }
+
+    /// The state a sampled law is in when it leaves its barrier: theta2 two
+    /// orders of magnitude past its continuous-time value.
+    const WOUND_UP: BacksteppingState = BacksteppingState {
+        theta1: 40.0,
+        theta2: 1.7e5,
+        theta3: 3.0,
+        d_hat: -5e3,
+        sigma0_hat: 0.2,
+        sigma1_hat: 0.1,
+        j2_hat: 0.3,
+        u: 4e6,
+    };
+
+    /// Defect 3: the law came back from a barrier escape with the wound-up
+    /// estimates that caused it (only u was re-seeded).
+    #[test]
+    fn recovery_after_a_barrier_escape_reseeds_every_estimate() {
+        let mut c = Controller::new(config(LawKind::Backstepping));
+        for k in 1..5 {
+            assert!(c.step(&sample(k, V)).law_active);
+        }
+        law_state(&mut c).set_state(WOUND_UP);
+        // 10 mm/s too fast: |eta2| = 9e-3 >= kb2.
+        let out = c.step(&sample(5, 10.0 * V));
+        assert_eq!(out.fault, Some(Fault::BarrierEscape));
+        assert!(c.acknowledge());
+        let mut k = 6;
+        let out = loop {
+            let out = c.step(&sample(k, V));
+            k += 1;
+            if out.law_active {
+                break out;
+            }
+            assert!(k < 20, "law never returned");
+        };
+        let s = out.state;
+        // One tick from the initial estimates, not from the wound-up ones.
+        assert!(s.theta2.abs() < 1e3, "theta2 {} after recovery", s.theta2);
+        assert!(s.theta1.abs() < 1.0, "theta1 {}", s.theta1);
+        assert!(s.d_hat.abs() < 1.0, "d_hat {}", s.d_hat);
+        // Bumpless: the first demand is the thrust being actuated.
+        assert!((out.f_u_law_n - out.f_u_n).abs() < 1.0, "{out:?}");
+    }
+
+    /// Defect 3: a non-finite estimate that does not reach u this tick (theta3
+    /// of the unfiltered law never does) was never detected.
+    #[test]
+    fn a_non_finite_estimate_is_a_law_fault_even_when_u_is_finite() {
+        let mut c = Controller::new(config(LawKind::BacksteppingUnfiltered));
+        c.step(&sample(1, V));
+        let s = BacksteppingState {
+            theta3: f64::NAN,
+            ..*law_state(&mut c).state()
+        };
+        law_state(&mut c).set_state(s);
+        let out = c.step(&sample(2, V));
+        assert_eq!(out.fault, Some(Fault::NonFiniteLawOutput), "{out:?}");
+    }
+
+    /// Defect 3: the rollback restored a state with a NaN estimate and the
+    /// recovery kept it, so the law faulted again on its first tick back.
+    #[test]
+    fn the_law_returns_finite_after_a_non_finite_estimate() {
+        let mut c = Controller::new(config(LawKind::Backstepping));
+        c.step(&sample(1, V));
+        let s = BacksteppingState {
+            theta1: f64::NAN,
+            ..*law_state(&mut c).state()
+        };
+        law_state(&mut c).set_state(s);
+        assert_eq!(c.step(&sample(2, V)).fault, Some(Fault::NonFiniteLawOutput));
+        assert!(c.acknowledge());
+        for k in 3..6 {
+            c.step(&sample(k, V));
+        }
+        for k in 6..30 {
+            let out = c.step(&sample(k, V));
+            assert!(out.law_active && out.fault.is_none(), "cycle {k}: {out:?}");
+            assert!(out.f_u_law_n.is_finite());
+        }
     }
 }

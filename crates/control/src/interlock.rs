@@ -57,6 +57,46 @@ impl Fault {
         Fault::SchemaMismatch,
     ];
 
+    /// Number of faults (the width of a [`FaultSet`]).
+    pub const COUNT: usize = Self::ALL.len();
+
+    /// Stable index in 0..COUNT: the bit of this fault in [`FaultSet::bits`].
+    /// Written out so that telemetry keeps its meaning when variants move;
+    /// a new fault takes the next free index.
+    pub const fn index(self) -> usize {
+        match self {
+            Fault::NonFiniteMeasurement => 0,
+            Fault::OutOfRangeMeasurement => 1,
+            Fault::MeasurementJump => 2,
+            Fault::StaleMeasurement => 3,
+            Fault::SequenceGapStorm => 4,
+            Fault::PlantLost => 5,
+            Fault::BarrierEscape => 6,
+            Fault::NonFiniteLawOutput => 7,
+            Fault::OverrunBudget => 8,
+            Fault::OperatorHold => 9,
+            Fault::Shutdown => 10,
+            Fault::InconsistentMeasurement => 11,
+            Fault::OutOfOrderSample => 12,
+            Fault::SchemaMismatch => 13,
+        }
+    }
+
+    /// The fault with stable index `i`, if any.
+    pub const fn from_index(i: usize) -> Option<Fault> {
+        if i < Self::COUNT {
+            Some(Self::ALL[i])
+        } else {
+            None
+        }
+    }
+
+    /// True for faults an operator acknowledge may unlatch: every latching
+    /// fault except the operator's own hold and the shutdown.
+    pub const fn is_acknowledgeable(self) -> bool {
+        !matches!(self, Fault::OperatorHold | Fault::Shutdown)
+    }
+
     /// Short human-readable reason.
     pub fn describe(self) -> &'static str {
         match self {
@@ -92,6 +132,149 @@ impl Fault {
         }
     }
 }
+
+/// A set of faults (the PLC alarm list): a bitmask over [`Fault::index`].
+/// Copy, allocation-free; iterates in index order.
+#[derive(Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub struct FaultSet(u32);
+
+impl FaultSet {
+    /// No fault.
+    pub const EMPTY: FaultSet = FaultSet(0);
+    /// Every fault.
+    pub const ALL: FaultSet = FaultSet((1 << Fault::COUNT) - 1);
+
+    /// The set holding only `f`.
+    pub const fn only(f: Fault) -> Self {
+        FaultSet(1 << f.index())
+    }
+
+    /// True when `f` is in the set.
+    pub const fn contains(self, f: Fault) -> bool {
+        self.0 & (1 << f.index()) != 0
+    }
+
+    /// Add `f`; true when it was not in the set before.
+    pub fn insert(&mut self, f: Fault) -> bool {
+        let new = !self.contains(f);
+        self.0 |= 1 << f.index();
+        new
+    }
+
+    /// Remove `f`; true when it was in the set.
+    pub fn remove(&mut self, f: Fault) -> bool {
+        let had = self.contains(f);
+        self.0 &= !(1 << f.index());
+        had
+    }
+
+    /// True when no fault is in the set.
+    pub const fn is_empty(self) -> bool {
+        self.0 == 0
+    }
+
+    /// Number of faults in the set.
+    pub const fn len(self) -> usize {
+        self.0.count_ones() as usize
+    }
+
+    /// Faults in both sets.
+    pub const fn intersection(self, other: FaultSet) -> FaultSet {
+        FaultSet(self.0 & other.0)
+    }
+
+    /// Faults in either set.
+    pub const fn union(self, other: FaultSet) -> FaultSet {
+        FaultSet(self.0 | other.0)
+    }
+
+    /// Faults of `self` not in `other`.
+    pub const fn difference(self, other: FaultSet) -> FaultSet {
+        FaultSet(self.0 & !other.0)
+    }
+
+    /// True when every fault of `self` is in `other`.
+    pub const fn is_subset(self, other: FaultSet) -> bool {
+        self.0 & !other.0 == 0
+    }
+
+    /// The faults in index order.
+    pub fn iter(self) -> FaultSetIter {
+        FaultSetIter(self.0)
+    }
+
+    /// Bit i set for the fault with index i (for telemetry).
+    pub const fn bits(self) -> u32 {
+        self.0
+    }
+
+    /// The set from telemetry bits; bits of no known fault are dropped.
+    pub const fn from_bits(bits: u32) -> Self {
+        FaultSet(bits & Self::ALL.0)
+    }
+}
+
+impl FromIterator<Fault> for FaultSet {
+    fn from_iter<I: IntoIterator<Item = Fault>>(iter: I) -> Self {
+        let mut s = FaultSet::EMPTY;
+        for f in iter {
+            s.insert(f);
+        }
+        s
+    }
+}
+
+impl IntoIterator for FaultSet {
+    type Item = Fault;
+    type IntoIter = FaultSetIter;
+    fn into_iter(self) -> FaultSetIter {
+        self.iter()
+    }
+}
+
+impl std::fmt::Debug for FaultSet {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_set().entries(self.iter()).finish()
+    }
+}
+
+impl std::fmt::Display for FaultSet {
+    /// The faults' descriptions, comma separated ("none" when empty).
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        if self.is_empty() {
+            return f.write_str("none");
+        }
+        for (i, fault) in self.iter().enumerate() {
+            if i > 0 {
+                f.write_str(", ")?;
+            }
+            f.write_str(fault.describe())?;
+        }
+        Ok(())
+    }
+}
+
+/// Iterator over a [`FaultSet`] in index order.
+#[derive(Debug, Clone, Copy)]
+pub struct FaultSetIter(u32);
+
+impl Iterator for FaultSetIter {
+    type Item = Fault;
+    fn next(&mut self) -> Option<Fault> {
+        if self.0 == 0 {
+            return None;
+        }
+        let i = self.0.trailing_zeros() as usize;
+        self.0 &= self.0 - 1;
+        Fault::from_index(i)
+    }
+    fn size_hint(&self) -> (usize, Option<usize>) {
+        let n = self.0.count_ones() as usize;
+        (n, Some(n))
+    }
+}
+
+impl ExactSizeIterator for FaultSetIter {}
 
 /// What the output does in the safe state.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -216,12 +399,23 @@ pub struct InterlockConfig {
     pub latch_law_faults: bool,
 }
 
-/// The interlock's state machine.
+/// The interlock's state machine: the set of active faults, each with its
+/// own latch, and when the law may take over again.
+///
+/// Rules (PLC alarm list): a data fault stays active until
+/// `recovery_samples` consecutive good samples; a latching fault stays
+/// until its latch is cleared (acknowledge for law and sensor faults,
+/// resume for the operator hold, never for the shutdown) and then also
+/// needs the recovery count; the law returns only when the set is empty.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Interlock {
     cfg: InterlockConfig,
-    reason: Option<Fault>,
-    latched: bool,
+    active: FaultSet,
+    latched: FaultSet,
+    // Engagement stamp per fault index: the earliest still-active one is
+    // the primary reason, whatever was engaged later.
+    engaged_at: [u64; Fault::COUNT],
+    stamp: u64,
     good_run: u32,
     last_out: f64,
     trusted: f64,
@@ -233,8 +427,10 @@ impl Interlock {
     pub fn new(cfg: InterlockConfig, f_u0_n: f64) -> Self {
         let mut s = Self {
             cfg,
-            reason: None,
-            latched: false,
+            active: FaultSet::EMPTY,
+            latched: FaultSet::EMPTY,
+            engaged_at: [0; Fault::COUNT],
+            stamp: 0,
             good_run: 0,
             last_out: 0.0,
             trusted: 0.0,
@@ -243,6 +439,11 @@ impl Interlock {
         s.last_out = s.clamp(f_u0_n);
         s.trusted = s.last_out;
         s
+    }
+
+    /// Settings in use.
+    pub fn config(&self) -> &InterlockConfig {
+        &self.cfg
     }
 
     /// Clamp into [f_min, P_max]; a non-finite value maps to the last output.
@@ -277,62 +478,109 @@ impl Interlock {
         None
     }
 
-    /// Enter (or stay in) the safe state for `fault`.
+    /// Add `fault` to the active set (latched if it latches) and restart
+    /// the recovery count; an already active fault keeps its place in the
+    /// engagement order.
     pub fn engage(&mut self, fault: Fault) {
-        let latching = fault.is_latching(self.cfg.latch_law_faults);
-        if self.reason.is_none() {
+        if self.active.is_empty() {
             self.entries += 1;
-            self.reason = Some(fault);
-        } else if latching && !self.latched {
-            self.reason = Some(fault);
         }
-        self.latched |= latching;
+        if self.active.insert(fault) {
+            self.stamp += 1;
+            self.engaged_at[fault.index()] = self.stamp;
+        }
+        if fault.is_latching(self.cfg.latch_law_faults) {
+            self.latched.insert(fault);
+        }
         self.good_run = 0;
     }
 
-    /// Count one good sample; true when the law may take over now.
+    /// Count one good sample; once `recovery_samples` are met in a row,
+    /// every unlatched fault clears. True when the set is then empty: the
+    /// law may take over now (the caller re-initialises it and calls
+    /// [`Self::release`]).
     pub fn good_sample(&mut self) -> bool {
-        if self.reason.is_none() || self.latched {
+        if self.active.is_empty() {
             return false;
         }
         self.good_run = self.good_run.saturating_add(1);
-        self.good_run >= self.cfg.recovery_samples
+        if self.good_run >= self.cfg.recovery_samples {
+            self.active = self.active.intersection(self.latched);
+        }
+        self.active.is_empty()
     }
 
-    /// Leave the safe state (the caller re-initialised the law).
+    /// Leave the safe state after [`Self::good_sample`] said so. Drops only
+    /// unlatched faults: a latched one is never cleared here.
     pub fn release(&mut self) {
-        self.reason = None;
-        self.latched = false;
+        self.active = self.latched;
         self.good_run = 0;
     }
 
-    /// Clear a latch (operator acknowledge / resume); `only` restricts it
-    /// to one reason.
-    pub fn unlatch(&mut self, only: Option<Fault>) -> bool {
-        if self.latched && (only.is_none() || only == self.reason) {
-            self.latched = false;
-            self.good_run = 0;
-            return true;
+    /// Operator acknowledge: unlatch every latched law and sensor fault
+    /// (never the operator hold or the shutdown). True when it unlatched
+    /// something; those faults then clear after the recovery count.
+    pub fn acknowledge(&mut self) -> bool {
+        let ack = self
+            .latched
+            .iter()
+            .filter(|f| f.is_acknowledgeable())
+            .collect::<FaultSet>();
+        if ack.is_empty() {
+            return false;
         }
-        false
+        self.latched = self.latched.difference(ack);
+        self.good_run = 0;
+        true
     }
 
-    /// True in the safe state.
+    /// Operator resume: unlatch the operator hold, and nothing else. True
+    /// when a hold was active; it then clears after the recovery count.
+    pub fn resume(&mut self) -> bool {
+        if self.latched.remove(Fault::OperatorHold) {
+            self.good_run = 0;
+        }
+        self.active.contains(Fault::OperatorHold)
+    }
+
+    /// True in the safe state (the fault set is not empty).
     pub fn is_safe(&self) -> bool {
-        self.reason.is_some()
+        !self.active.is_empty()
     }
 
-    /// The reason of the current safe state.
+    /// Every active fault.
+    pub fn faults(&self) -> FaultSet {
+        self.active
+    }
+
+    /// The active faults that wait for an operator (a subset of `faults`).
+    pub fn latched(&self) -> FaultSet {
+        self.latched
+    }
+
+    /// The earliest-engaged fault still active: the reason telemetry shows.
+    pub fn primary(&self) -> Option<Fault> {
+        self.active
+            .iter()
+            .min_by_key(|f| self.engaged_at[f.index()])
+    }
+
+    /// Alias of [`Self::primary`].
     pub fn reason(&self) -> Option<Fault> {
-        self.reason
+        self.primary()
     }
 
     /// True while a latched fault waits for an operator.
     pub fn is_latched(&self) -> bool {
-        self.latched
+        !self.latched.is_empty()
     }
 
-    /// How often the safe state was entered.
+    /// Consecutive good samples counted towards recovery.
+    pub fn good_run(&self) -> u32 {
+        self.good_run
+    }
+
+    /// How often the safe state was entered (transitions from an empty set).
     pub fn entries(&self) -> u64 {
         self.entries
     }
@@ -357,7 +605,7 @@ impl Interlock {
     /// action otherwise. Always finite and in [f_min, P_max].
     pub fn output(&mut self, demand: f64, dt: f64) -> f64 {
         let dt = dt.max(0.0);
-        let out = if self.reason.is_none() {
+        let out = if self.active.is_empty() {
             let out = self.clamp(demand);
             self.trusted += (out - self.trusted) * (dt / TRUSTED_THRUST_TAU_S).min(1.0);
             out
@@ -423,11 +671,117 @@ mod tests {
         for _ in 0..10 {
             assert!(!i.good_sample());
         }
-        assert!(i.unlatch(None));
+        assert!(i.acknowledge());
         for _ in 0..2 {
             assert!(!i.good_sample());
         }
         assert!(i.good_sample());
+    }
+
+    #[test]
+    fn fault_indices_are_stable_and_dense() {
+        for (i, f) in Fault::ALL.iter().enumerate() {
+            assert_eq!(f.index(), i, "{f:?}");
+            assert_eq!(Fault::from_index(i), Some(*f));
+        }
+        assert_eq!(Fault::from_index(Fault::COUNT), None);
+        // Telemetry decodes these bits: they must never move.
+        assert_eq!(FaultSet::only(Fault::OperatorHold).bits(), 1 << 9);
+        assert_eq!(FaultSet::only(Fault::SchemaMismatch).bits(), 1 << 13);
+    }
+
+    #[test]
+    fn fault_set_operations() {
+        let mut s = FaultSet::EMPTY;
+        assert!(s.is_empty() && s.iter().len() == 0 && s.iter().next().is_none());
+        assert!(s.insert(Fault::Shutdown));
+        assert!(!s.insert(Fault::Shutdown), "already in");
+        assert!(s.insert(Fault::NonFiniteMeasurement));
+        assert_eq!(s.len(), 2);
+        assert!(s.contains(Fault::Shutdown) && !s.contains(Fault::PlantLost));
+        let v: Vec<Fault> = s.iter().collect();
+        assert_eq!(v, [Fault::NonFiniteMeasurement, Fault::Shutdown]);
+        assert_eq!(FaultSet::from_bits(s.bits()), s);
+        assert_eq!(FaultSet::from_bits(u32::MAX), FaultSet::ALL);
+        assert_eq!(FaultSet::ALL.len(), Fault::COUNT);
+        assert!(s.remove(Fault::Shutdown) && !s.remove(Fault::Shutdown));
+        assert_eq!(s, FaultSet::only(Fault::NonFiniteMeasurement));
+        assert_eq!(format!("{s}"), "non-finite measurement");
+        assert_eq!(format!("{}", FaultSet::EMPTY), "none");
+    }
+
+    #[test]
+    fn every_fault_is_kept_and_the_earliest_is_primary() {
+        let mut i = Interlock::new(CFG, 7.77e6);
+        i.engage(Fault::StaleMeasurement);
+        i.engage(Fault::BarrierEscape);
+        i.engage(Fault::OperatorHold);
+        i.engage(Fault::StaleMeasurement); // again: keeps its place
+        assert_eq!(i.faults().len(), 3);
+        assert_eq!(i.primary(), Some(Fault::StaleMeasurement));
+        assert_eq!(
+            i.latched(),
+            [Fault::BarrierEscape, Fault::OperatorHold]
+                .into_iter()
+                .collect()
+        );
+        assert_eq!(i.entries(), 1, "one entry into the safe state");
+        // The data fault clears after the recovery count; the latched ones stay.
+        for _ in 0..3 {
+            assert!(!i.good_sample());
+        }
+        assert_eq!(i.primary(), Some(Fault::BarrierEscape));
+        assert!(!i.faults().contains(Fault::StaleMeasurement));
+    }
+
+    #[test]
+    fn acknowledge_and_resume_clear_only_their_own_latches() {
+        let mut i = Interlock::new(CFG, 7.77e6);
+        i.engage(Fault::OperatorHold);
+        i.engage(Fault::InconsistentMeasurement);
+        i.engage(Fault::Shutdown);
+        assert!(i.acknowledge(), "the sensor fault");
+        assert!(!i.acknowledge(), "nothing acknowledgeable left");
+        assert!(i.latched().contains(Fault::OperatorHold));
+        assert!(i.resume());
+        for _ in 0..100 {
+            assert!(!i.good_sample());
+        }
+        // The shutdown is never cleared.
+        assert_eq!(i.faults(), FaultSet::only(Fault::Shutdown));
+        assert!(!i.resume() && !i.acknowledge());
+        i.release();
+        assert!(i.is_safe(), "release never drops a latched fault");
+    }
+
+    #[test]
+    fn a_cleared_latch_still_needs_the_recovery_count() {
+        let mut i = Interlock::new(CFG, 7.77e6);
+        i.engage(Fault::OperatorHold);
+        for _ in 0..10 {
+            assert!(!i.good_sample());
+        }
+        assert!(i.resume());
+        assert!(i.faults().contains(Fault::OperatorHold), "until recovered");
+        assert!(!i.good_sample());
+        assert!(!i.good_sample());
+        assert!(i.good_sample());
+        i.release();
+        assert!(!i.is_safe());
+        i.engage(Fault::PlantLost);
+        assert_eq!(i.entries(), 2);
+    }
+
+    #[test]
+    fn a_law_fault_need_not_latch() {
+        let cfg = InterlockConfig {
+            latch_law_faults: false,
+            ..CFG
+        };
+        let mut i = Interlock::new(cfg, 7.77e6);
+        i.engage(Fault::BarrierEscape);
+        assert!(!i.is_latched());
+        assert!(!i.good_sample() && !i.good_sample() && i.good_sample());
     }
 
     #[test]

@@ -21,7 +21,7 @@ pub mod reference;
 
 pub use backstepping::{Backstepping, BacksteppingGains, BacksteppingSignals, InputFilter};
 pub use controller::{Controller, ControllerConfig, FrictionSource, Input, LawKind, Output};
-pub use interlock::{Fault, Interlock, InterlockConfig, SafeAction, ValidationLimits};
+pub use interlock::{Fault, FaultSet, Interlock, InterlockConfig, SafeAction, ValidationLimits};
 pub use metrics::{Metrics, MetricsAccumulator};
 pub use model::NominalModel;
 pub use observer::FrictionObserver;

@@ -96,6 +96,7 @@ fn placeholder_output(r: &CycleRecord) -> Output {
         f_u_law_n: r.f_u_sent_n,
         law_active: false,
         fault: r.link_fault,
+        faults: r.link_fault.into_iter().collect(),
         rejected: None,
         x1d: nan,
         x2d: nan,
