@@ -148,7 +148,18 @@ pub struct Controller {
     kinematics: KinematicCheck,
     blend_offset: f64,
     blend_left_s: f64,
+    // The law's estimates are not to be trusted at the next recovery.
+    law_suspect: bool,
 }
+
+/// Faults after which the law's estimates restart from their initial
+/// values: the law left its barrier or went non-finite (its state is wound
+/// up, SPEC §4), or it adapted on a sensor that lied. After other faults the
+/// estimates came from validated samples and are kept: resetting them costs
+/// a thrust transient on every data gap.
+const LAW_STATE_SUSPECT: FaultSet = FaultSet::only(Fault::BarrierEscape)
+    .union(FaultSet::only(Fault::NonFiniteLawOutput))
+    .union(FaultSet::only(Fault::InconsistentMeasurement));
 
 impl Controller {
     /// Controller at t = 0 with thrust F_u(0).
@@ -180,6 +191,7 @@ impl Controller {
             kinematics: KinematicCheck::default(),
             blend_offset: 0.0,
             blend_left_s: 0.0,
+            law_suspect: false,
         }
     }
 
@@ -209,6 +221,7 @@ impl Controller {
             Law::Backstepping(b) => b.reseed(f),
             Law::PiFf(p) => p.reset_bumpless(f),
         }
+        self.law_suspect = false;
         self.prev = None;
         self.observer.restart();
     }
@@ -348,6 +361,14 @@ impl Controller {
             // margin that is not the machine's).
             signals.eta2 = b.eta2(inp.x1, inp.x2, x1d, x2d);
         }
+        if !self
+            .interlock
+            .faults()
+            .intersection(LAW_STATE_SUSPECT)
+            .is_empty()
+        {
+            self.law_suspect = true;
+        }
         let f_u = self.interlock.output(demand, dt);
         let (state, barrier_ratio) = match &self.law {
             Law::Backstepping(b) => (*b.state(), signals.eta2.abs() / b.gains().kb2),
@@ -377,16 +398,19 @@ impl Controller {
 
     /// Hand control back to the law without a thrust step: restart the
     /// reference from where the machine is, re-seed the law from the thrust
-    /// being actuated, and blend out any remaining difference. Every
-    /// estimate restarts from its initial value: the state the law faulted
-    /// in is wound up (or non-finite) and caused the fault.
+    /// being actuated, and blend out any remaining difference. After a
+    /// fault of [`LAW_STATE_SUSPECT`] (or with any estimate non-finite)
+    /// every estimate restarts from its initial value: the rolled-back state
+    /// is the wound-up one that caused the fault.
     fn recover(&mut self, inp: &Input, z: f64) {
         let f_now = self.interlock.last_output();
         self.reference.reanchor(inp.t, inp.x1, inp.x2);
         match &mut self.law {
-            Law::Backstepping(b) => b.reseed(f_now),
+            Law::Backstepping(b) if self.law_suspect || !b.state().is_finite() => b.reseed(f_now),
+            Law::Backstepping(b) => b.reset_bumpless(f_now),
             Law::PiFf(p) => p.reset_bumpless(f_now),
         }
+        self.law_suspect = false;
         self.interlock.release();
         // The first demand after release is evaluated by a probe copy, so the
         // blend offset is known before anything is actuated.
@@ -517,6 +541,39 @@ mod tests {
         assert!(s.d_hat.abs() < 1.0, "d_hat {}", s.d_hat);
         // Bumpless: the first demand is the thrust being actuated.
         assert!((out.f_u_law_n - out.f_u_n).abs() < 1.0, "{out:?}");
+    }
+
+    /// After a data fault the estimates came from validated samples: they
+    /// are kept (re-seeding them would cost a thrust transient per gap).
+    #[test]
+    fn recovery_after_a_data_fault_keeps_the_estimates() {
+        let mut c = Controller::new(config(LawKind::Backstepping));
+        // 0.1 mm/s behind the reference: theta2 adapts.
+        for k in 1..20 {
+            c.step(&sample(k, 0.9 * V));
+        }
+        let before = *law_state(&mut c).state();
+        assert!(before.theta2 > 1.0, "{before:?}");
+        for k in 20..40 {
+            let out = c.step(&Input {
+                link_fault: Some(Fault::StaleMeasurement),
+                ..sample(k, 0.9 * V)
+            });
+            assert!(!out.law_active);
+        }
+        let out = (40..43)
+            .map(|k| c.step(&sample(k, 0.9 * V)))
+            .last()
+            .unwrap();
+        assert!(out.law_active);
+        // One tick of adaptation and leakage away from where it stopped.
+        let rel = (out.state.theta2 - before.theta2).abs() / before.theta2;
+        assert!(
+            rel < 0.05,
+            "theta2 {} -> {}",
+            before.theta2,
+            out.state.theta2
+        );
     }
 
     /// Defect 3: a non-finite estimate that does not reach u this tick (theta3
