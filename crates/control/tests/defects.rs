@@ -164,6 +164,12 @@ fn a_gap_is_counted_once_by_the_jump_predictor_and_the_kinematic_check() {
         ..on_reference(31)
     });
     assert_eq!(first.rejected, None, "{first:?}");
+    // 21 um travelled in 21 ms at 1 mm/s: no disagreement is left behind.
+    assert!(
+        c.kinematic_residual_m().abs() < 1e-12,
+        "residual {} m",
+        c.kinematic_residual_m()
+    );
     for k in 32..40 {
         let out = c.step(&on_reference(k));
         assert_eq!(out.rejected, None, "cycle {k}");
