@@ -105,6 +105,7 @@ pub fn placeholder_output(f_u_sent_n: f64, fault: Option<Fault>) -> Output {
         f_u_law_n: f_u_sent_n,
         law_active: false,
         fault,
+        faults: fault.into_iter().collect(),
         rejected: None,
         x1d: nan,
         x2d: nan,
