@@ -86,7 +86,9 @@ function applyStatus(s) {
   } else if (t && t.safe) {
     banner.className = 'banner';
     setText('banner-title', 'SAFE STATE');
-    setText('safe-reason', t.safe_reason_name + ' (mode: ' + t.mode_name + ')');
+    // Every active fault, the primary reason first (a PLC's alarm list).
+    const faults = t.active_faults && t.active_faults.length ? t.active_faults : [t.safe_reason_name];
+    setText('safe-reason', faults.join(' + ') + ' (mode: ' + t.mode_name + ')');
   } else {
     banner.className = 'banner hidden';
     setText('banner-title', 'SAFE STATE');

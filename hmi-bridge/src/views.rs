@@ -90,6 +90,8 @@ pub struct TelemetryView {
     safe: bool,
     safe_reason: u32,
     safe_reason_name: Cow<'static, str>,
+    /// Every active fault, the primary reason first.
+    active_faults: Vec<Cow<'static, str>>,
     mode: u32,
     mode_name: Cow<'static, str>,
     law_kind: u32,
@@ -107,6 +109,23 @@ pub struct TelemetryView {
     wake_latency_max_ns: u64,
     compute_ns: u64,
     measurement_age_ns: u64,
+}
+
+/// Names of every active fault of `t`, the primary reason first.
+fn active_fault_names(t: &ControllerTelemetry) -> Vec<Cow<'static, str>> {
+    let primary = (t.safe_reason != SafeReason::None.as_u32()
+        && t.active_faults & (1 << t.safe_reason.min(31)) != 0)
+        .then_some(t.safe_reason);
+    primary
+        .into_iter()
+        .chain(
+            SafeReason::ALL
+                .iter()
+                .map(|c| c.as_u32())
+                .filter(|&c| Some(c) != primary && c < 32 && t.active_faults & (1 << c) != 0),
+        )
+        .map(code_name::<SafeReason>)
+        .collect()
 }
 
 impl TelemetryView {
@@ -142,6 +161,7 @@ impl TelemetryView {
             safe: t.safe != 0,
             safe_reason: t.safe_reason,
             safe_reason_name: code_name::<SafeReason>(t.safe_reason),
+            active_faults: active_fault_names(t),
             mode: t.mode,
             mode_name: code_name::<CommandMode>(t.mode),
             law_kind: t.law_kind,
@@ -446,6 +466,22 @@ pub fn metrics_text(s: &Snapshot, commands: &[u64]) -> String {
 
     let _ = writeln!(
         o,
+        "# HELP shield_fault_active Fault in the controller's active fault set (1) or not (0).\n# TYPE shield_fault_active gauge"
+    );
+    for code in SafeReason::ALL.iter().filter(|c| **c != SafeReason::None) {
+        let v = t.map_or(f64::NAN, |t| {
+            f64::from(u32::from(t.active_faults & (1 << code.as_u32()) != 0))
+        });
+        let _ = writeln!(
+            o,
+            "shield_fault_active{{reason=\"{}\"}} {}",
+            escape_label(code.name()),
+            Num(v)
+        );
+    }
+
+    let _ = writeln!(
+        o,
         "# HELP shield_rt_privilege Real-time measure obtained by the controller (1) or not (0).\n# TYPE shield_rt_privilege gauge"
     );
     for (bit, name) in [
@@ -559,7 +595,7 @@ mod tests {
     use super::*;
     use crate::state::{Histogram, Latest};
 
-    fn snap(t: Option<ControllerTelemetry>) -> Snapshot {
+    pub(super) fn snap(t: Option<ControllerTelemetry>) -> Snapshot {
         Snapshot {
             now_s: 1.0,
             latest: t.map(|tel| Latest {
@@ -574,7 +610,7 @@ mod tests {
     }
 
     /// Every sample line is `name{labels} value` with a parseable value.
-    fn check_exposition(text: &str) {
+    pub(super) fn check_exposition(text: &str) {
         for line in text.lines() {
             if line.starts_with('#') || line.is_empty() {
                 continue;
@@ -626,5 +662,56 @@ mod tests {
         assert_eq!(v["connected"], true);
         // kb2 = 0: ratio undefined -> null.
         assert!(v["telemetry"]["barrier_ratio"].is_null());
+    }
+}
+
+#[cfg(test)]
+mod fault_list_tests {
+    use super::*;
+
+    fn with_faults(primary: SafeReason, all: &[SafeReason]) -> ControllerTelemetry {
+        ControllerTelemetry {
+            safe: 1,
+            safe_reason: primary.as_u32(),
+            active_faults: all.iter().fold(0, |b, c| b | 1 << c.as_u32()),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn every_active_fault_is_listed_primary_first() {
+        let t = with_faults(
+            SafeReason::OperatorHold,
+            &[SafeReason::BarrierEscape, SafeReason::OperatorHold],
+        );
+        let names = active_fault_names(&t);
+        assert_eq!(
+            names,
+            vec![
+                code_name::<SafeReason>(SafeReason::OperatorHold.as_u32()),
+                code_name::<SafeReason>(SafeReason::BarrierEscape.as_u32())
+            ]
+        );
+        assert!(active_fault_names(&ControllerTelemetry::default()).is_empty());
+    }
+
+    #[test]
+    fn metrics_expose_one_gauge_per_fault() {
+        let t = with_faults(
+            SafeReason::StaleMeasurement,
+            &[SafeReason::StaleMeasurement, SafeReason::OverrunBudget],
+        );
+        let counts = [0u64; CommandResult::ALL.len()];
+        let m = metrics_text(&tests::snap(Some(t)), &counts);
+        tests::check_exposition(&m);
+        let on: Vec<&str> = m
+            .lines()
+            .filter(|l| l.starts_with("shield_fault_active{") && l.ends_with(" 1"))
+            .collect();
+        assert_eq!(on.len(), 2, "{on:?}");
+        assert!(
+            on.iter()
+                .any(|l| l.contains(SafeReason::OverrunBudget.name()))
+        );
     }
 }

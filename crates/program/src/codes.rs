@@ -2,7 +2,7 @@
 //! the protocol (telemetry, commands, HMI): fault -> `SafeReason`, law ->
 //! `LawKind`, safe action -> `CommandMode`.
 
-use shield_control::{Fault, LawKind, SafeAction};
+use shield_control::{Fault, FaultSet, LawKind, SafeAction};
 use shield_protocol::{CommandMode, SafeReason};
 
 /// The wire code of a fault (`None` = not in a safe state).
@@ -24,6 +24,13 @@ pub fn safe_reason(f: Option<Fault>) -> SafeReason {
         Some(Fault::OutOfOrderSample) => SafeReason::OutOfOrderSample,
         Some(Fault::SchemaMismatch) => SafeReason::SchemaMismatch,
     }
+}
+
+/// The telemetry bitmask of a fault set: bit `c` for `SafeReason` code `c`.
+pub fn fault_bits(faults: FaultSet) -> u32 {
+    faults
+        .iter()
+        .fold(0, |bits, f| bits | 1 << safe_reason(Some(f)).as_u32())
 }
 
 /// The wire code of a law.
@@ -70,5 +77,13 @@ mod tests {
         assert_eq!(codes.len(), all.len());
         assert!(!codes.contains(&SafeReason::None.as_u32()));
         assert_eq!(safe_reason(None), SafeReason::None);
+        let set: FaultSet = [Fault::OperatorHold, Fault::BarrierEscape]
+            .into_iter()
+            .collect();
+        assert_eq!(
+            fault_bits(set),
+            1 << SafeReason::OperatorHold.as_u32() | 1 << SafeReason::BarrierEscape.as_u32()
+        );
+        assert!(SafeReason::ALL.iter().all(|c| c.as_u32() < 32));
     }
 }

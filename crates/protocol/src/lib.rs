@@ -26,7 +26,7 @@ pub use messages::{
 };
 
 /// Version of the wire schema. Bump on any change of a message layout or code meaning.
-pub const SCHEMA_VERSION: u32 = 1;
+pub const SCHEMA_VERSION: u32 = 2;
 
 /// A peer speaks a different [`SCHEMA_VERSION`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -68,10 +68,12 @@ mod tests {
     #[test]
     fn schema_check() {
         assert!(check_schema(SCHEMA_VERSION).is_ok());
-        let e = check_schema(7).expect_err("7 != 1");
+        let e = check_schema(7).expect_err("7 is not ours");
         assert_eq!(
             e.to_string(),
-            "schema mismatch: peer speaks version 7, this build speaks version 1"
+            format!(
+                "schema mismatch: peer speaks version 7, this build speaks version {SCHEMA_VERSION}"
+            )
         );
     }
 }

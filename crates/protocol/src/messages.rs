@@ -217,6 +217,11 @@ message! {
         pub mode: u32,
         /// Applied real-time measures, see [`crate::codes::rt_flags`].
         pub rt_flags: u32,
+        /// Every active fault: bit `c` set for [`SafeReason`](crate::SafeReason) code `c`
+        /// (`safe_reason` is the first of them, the primary reason).
+        pub active_faults: u32,
+        /// Explicit padding, always 0.
+        pub _pad: u32,
     }
 }
 
@@ -264,6 +269,8 @@ impl Default for ControllerTelemetry {
             law_kind: 0,
             mode: CommandMode::SafeHold.as_u32(),
             rt_flags: 0,
+            active_faults: 0,
+            _pad: 0,
         }
     }
 }

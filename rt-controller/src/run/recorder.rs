@@ -12,7 +12,7 @@ use std::time::Duration;
 use shield_control::metrics::{Metrics, MetricsAccumulator, Sample};
 use shield_control::{Fault, LawKind};
 use shield_plant::PlantState;
-use shield_program::codes::{law_code, safe_reason};
+use shield_program::codes::{fault_bits, law_code, safe_reason};
 use shield_program::{CycleRecord, Rejection};
 use shield_protocol::{
     ControllerTelemetry, QOS_LATEST, SCHEMA_VERSION, SERVICE_TELEMETRY, open_pubsub,
@@ -212,6 +212,8 @@ pub fn run_recorder(shared: Arc<Shared>, s: RecorderSettings) -> Result<Recorder
             law_kind: law_code(s.law).as_u32(),
             mode: r.mode.as_u32(),
             rt_flags: s.rt_flags.load(Ordering::Relaxed),
+            active_faults: fault_bits(out.faults),
+            _pad: 0,
         };
         if publisher.send_copy(tel).is_ok() {
             sent += 1;
