@@ -32,16 +32,17 @@ pub enum ConfigError {
         reason: String,
     },
     /// TOML syntax, unknown key, missing key or wrong type.
-    #[error("{file}:{line}:{column}: {section}{message}")]
+    #[error("{file}:{line}:{column}: {}{message}", key_prefix(.key))]
     Parse {
         /// File name.
         file: String,
-        /// 1-based line.
+        /// 1-based line (0 when the parser gave no position).
         line: usize,
-        /// 1-based column.
+        /// 1-based column (0 when the parser gave no position).
         column: usize,
-        /// "[table] " the error is in, or empty.
-        section: String,
+        /// Dotted path of the offending key as serde walked it (`law.backstepping.c3`,
+        /// `law.backstepping.r[2]`); empty for a TOML syntax error, which has no key.
+        key: String,
         /// What is wrong.
         message: String,
     },
@@ -215,47 +216,63 @@ impl Config {
 
     /// Parse and validate TOML text; `file` names it in errors.
     pub fn parse(text: &str, file: &str) -> Result<Config, ConfigError> {
-        let raw: raw::RawConfig = toml::from_str(text).map_err(|e| parse_error(text, file, &e))?;
-        Validator { file }.build(raw)
+        Validator { file }.build(parse_raw(text, file)?)
     }
 }
 
-fn parse_error(text: &str, file: &str, e: &toml::de::Error) -> ConfigError {
-    let (line, column, section) = match e.span() {
+/// `"key: "` before the message of a parse error, or nothing when there is no key.
+fn key_prefix(key: &str) -> String {
+    if key.is_empty() {
+        String::new()
+    } else {
+        format!("{key}: ")
+    }
+}
+
+/// Stage one: TOML syntax, then serde into the raw tables with the path of every key
+/// tracked (`serde_path_to_error`), so an error names the key it is about instead of a
+/// table guessed from the lines above it.
+fn parse_raw(text: &str, file: &str) -> Result<raw::RawConfig, ConfigError> {
+    let de =
+        toml::Deserializer::parse(text).map_err(|e| parse_error(text, file, String::new(), &e))?;
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let mut key = e.path().to_string();
+        // serde reports a missing key at the table that lacks it; the path is the table's.
+        if let Some(field) = missing_field(e.inner().message()) {
+            key = if key == "." {
+                field.to_string()
+            } else {
+                format!("{key}.{field}")
+            };
+        }
+        if key == "." {
+            key.clear();
+        }
+        parse_error(text, file, key, e.inner())
+    })
+}
+
+/// The field name of serde's "missing field `name`" message.
+fn missing_field(message: &str) -> Option<&str> {
+    message.strip_prefix("missing field `")?.split('`').next()
+}
+
+fn parse_error(text: &str, file: &str, key: String, e: &toml::de::Error) -> ConfigError {
+    let (line, column) = match e.span() {
         Some(span) => {
             let before = &text[..span.start.min(text.len())];
             let line = before.matches('\n').count() + 1;
             let column = before.len() - before.rfind('\n').map_or(0, |i| i + 1) + 1;
-            let section = before
-                .lines()
-                .rev()
-                .map(str::trim)
-                .find(|l| l.starts_with('['))
-                .map(|l| l.split('#').next().unwrap_or(l).trim().to_string())
-                .unwrap_or_default();
-            // The key on the offending line, when it is an assignment.
-            let this_line = text.lines().nth(line - 1).unwrap_or("");
-            let key = this_line
-                .split_once('=')
-                .map(|(k, _)| k.trim())
-                .filter(|k| !k.is_empty() && !k.starts_with('['));
-            let table = section.trim_start_matches('[').trim_end_matches(']');
-            let section = match key {
-                Some(k) if !table.is_empty() => format!("{section} {table}.{k}: "),
-                Some(k) => format!("{k}: "),
-                None if section.is_empty() => String::new(),
-                None => format!("{section} "),
-            };
-            (line, column, section)
+            (line, column)
         }
-        None => (0, 0, String::new()),
+        None => (0, 0),
     };
     ConfigError::Parse {
         file: file.to_string(),
         line,
         column,
-        section,
-        message: e.message().replace('\n', " "),
+        key,
+        message: e.message().trim().replace('\n', " "),
     }
 }
 
@@ -685,13 +702,107 @@ mod tests {
         DEFAULT_TOML.replacen(key_line, replacement, 1)
     }
 
+    /// Line and column (1-based) of the first occurrence of `needle` in `text`.
+    fn position(text: &str, needle: &str) -> (usize, usize) {
+        let at = text.find(needle).unwrap_or_else(|| panic!("{needle}"));
+        let before = &text[..at];
+        let line = before.matches('\n').count() + 1;
+        (line, at - before.rfind('\n').map_or(0, |i| i + 1) + 1)
+    }
+
     #[test]
-    fn unknown_key_names_file_line_and_table() {
+    fn unknown_key_in_a_nested_table_names_its_dotted_path() {
         let text = with("kb2 = ", "kb9 = 1.0\nkb2 = ");
+        let (line, col) = position(&text, "kb9 = ");
+        let e = Config::parse(&text, "x.toml").unwrap_err();
+        let ConfigError::Parse { key, .. } = &e else {
+            panic!("{e}")
+        };
+        assert_eq!(key, "law.backstepping.kb9");
+        let e = e.to_string();
+        assert!(
+            e.starts_with(&format!(
+                "x.toml:{line}:{col}: law.backstepping.kb9: unknown field `kb9`, expected one of `kb2`"
+            )),
+            "{e}"
+        );
+        assert!(!e.contains('\n') && !e.contains('['), "{e}");
+    }
+
+    #[test]
+    fn wrong_type_in_a_nested_array_names_the_element() {
+        let text = with("r = [0.05, 0.05, 0.05,", "r = [0.05, 0.05, \"x\",");
+        let (line, col) = position(&text, "\"x\"");
         let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
-        assert!(e.starts_with("x.toml:"), "{e}");
-        assert!(e.contains("[law.backstepping]") && e.contains("kb9"), "{e}");
-        assert!(!e.contains('\n'));
+        assert_eq!(
+            e,
+            format!(
+                "x.toml:{line}:{col}: law.backstepping.r[2]: invalid type: string \"x\", expected f64"
+            )
+        );
+        // A scalar of the wrong type in a nested table, and a float for an integer key.
+        let line = DEFAULT_TOML
+            .lines()
+            .find(|l| l.starts_with("kb2 = "))
+            .unwrap();
+        let e = Config::parse(&with(line, "kb2 = \"big\""), "x.toml").unwrap_err();
+        assert!(
+            e.to_string()
+                .contains(": law.backstepping.kb2: invalid type: string \"big\", expected f64"),
+            "{e}"
+        );
+        let e = Config::parse(
+            &with("delay_samples = 1 ", "delay_samples = 1.0 "),
+            "x.toml",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains(": cycle.delay_samples: invalid type: floating point `1.0`, expected i64"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn missing_key_names_the_key_not_the_table_above() {
+        // period_s is the first key of [cycle]: the old label named [law.pi_ff].
+        let line = DEFAULT_TOML
+            .lines()
+            .find(|l| l.starts_with("period_s = "))
+            .unwrap();
+        let text = with(line, "");
+        let (line, col) = position(&text, "[cycle]");
+        let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
+        assert_eq!(
+            e,
+            format!("x.toml:{line}:{col}: cycle.period_s: missing field `period_s`")
+        );
+        // A missing table is a missing key of the root.
+        let a = DEFAULT_TOML.find("[ipc]").unwrap();
+        let b = a + DEFAULT_TOML[a..].find("[hmi]").unwrap();
+        let text = format!("{}{}", &DEFAULT_TOML[..a], &DEFAULT_TOML[b..]);
+        let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
+        assert_eq!(e, "x.toml:1:1: ipc: missing field `ipc`");
+    }
+
+    #[test]
+    fn a_syntax_error_names_no_key_it_cannot_know() {
+        let line = DEFAULT_TOML
+            .lines()
+            .find(|l| l.starts_with("c3 = "))
+            .unwrap();
+        let e = Config::parse(&with(line, "c3 = = 10.0"), "x.toml").unwrap_err();
+        let ConfigError::Parse { key, line, .. } = &e else {
+            panic!("{e}")
+        };
+        assert_eq!(key, "", "{e}");
+        let c3_line = DEFAULT_TOML
+            .lines()
+            .position(|l| l.starts_with("c3 = "))
+            .unwrap()
+            + 1;
+        assert_eq!(*line, c3_line, "{e}");
+        assert!(!e.to_string().contains('\n'), "{e}");
     }
 
     #[test]
@@ -735,20 +846,6 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("law.backstepping.c3 = NaN"), "{e}");
-    }
-
-    #[test]
-    fn wrong_type_and_missing_key_are_parse_errors() {
-        let line = DEFAULT_TOML
-            .lines()
-            .find(|l| l.starts_with("kb2 = "))
-            .unwrap();
-        let e = Config::parse(&with(line, "kb2 = \"big\""), "x.toml").unwrap_err();
-        assert!(matches!(e, ConfigError::Parse { .. }), "{e}");
-        let e = Config::parse(&with(line, ""), "x.toml")
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("kb2"), "{e}");
     }
 
     #[test]
