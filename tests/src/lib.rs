@@ -1,6 +1,10 @@
 //! Harness for tests that start the real binaries: locating (and if needed
 //! building) them, unique iceoryx2 prefixes per test, child processes that
-//! are killed when the test ends, small waiting helpers, and readers for the controller's recording and summary.
+//! are killed when the test ends, small waiting helpers, and readers for the controller's
+//! recording and summary; the fault-injection suite's harness in [`faults`] and [`hmi`].
+
+pub mod faults;
+pub mod hmi;
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};

@@ -1,6 +1,7 @@
-//! The slow half of the fault-injection suite (docs/RELIABILITY.md), run only with
-//! `SHIELD_SLOW_TESTS=1` (CI's `.ci/run` sets it); without it every test prints
-//! "skipped: set SHIELD_SLOW_TESTS=1" and returns.
+//! The slow half of the fault-injection suite (docs/RELIABILITY.md), about 5 minutes of
+//! real 1 kHz runs. Every test is `#[ignore]`d with its reason, so a plain `cargo test`
+//! reports it as ignored rather than passed; `.ci/run` runs them with
+//! `cargo test --release -p system-tests -- --ignored`.
 //!
 //! * the emulator killed with SIGKILL 20 times in a row under one controller: no leak of
 //!   iceoryx2 files or controller file descriptors;
@@ -10,33 +11,21 @@
 //! * 2000 fuzzed `POST /api/command` bodies, each paced through the rate limit so that
 //!   every one reaches the parser.
 //!
-//! Needs `stress-ng` (Debian: `apt-get install -y stress-ng`). The helpers come from
-//! `faults.rs`, compiled here as a module (its own tests do nothing in this binary).
+//! Needs `stress-ng` (Debian: `apt-get install -y stress-ng`). The helpers are the
+//! harness library's (`system_tests::{faults, hmi}`), shared with `faults.rs`.
 
 #![allow(clippy::unwrap_used)] // a panic in a test is a failed test
-
-#[path = "faults.rs"]
-mod fast;
 
 use std::path::Path;
 use std::process::Command;
 use std::time::Duration;
 
-use fast::{
-    Domain, Recording, assert_thrust_in_range, controller, emulator, finish, fuzz_commands,
-    hmi_under_attack, log_of, read_json, stop, test_config, unexplained,
+use system_tests::faults::{
+    Domain, Episodes, assert_every_deadline_accounted, assert_thrust_in_range, controller,
+    emulator, emulator_kill_rounds, finish, log_of, sigterm_while_advancing, stop, test_config,
 };
-use system_tests::{Proc, exclusive, scratch};
-
-/// Slow tests run only with SHIELD_SLOW_TESTS=1.
-fn slow_enabled() -> bool {
-    if std::env::var("SHIELD_SLOW_TESTS").as_deref() == Ok("1") {
-        true
-    } else {
-        eprintln!("skipped: set SHIELD_SLOW_TESTS=1");
-        false
-    }
-}
+use system_tests::hmi::{fuzz_commands, hmi_under_attack};
+use system_tests::{Proc, Recording, exclusive, read_json, scratch};
 
 fn require_stress_ng() {
     let ok = Command::new("stress-ng")
@@ -61,27 +50,21 @@ fn stop_stress(mut p: Proc) {
 }
 
 #[test]
+#[ignore = "slow (about 40 s of 1 kHz runs): CI runs it with --ignored"]
 fn emulator_killed_20_times_in_a_row_leaks_nothing() {
-    if !slow_enabled() {
-        return;
-    }
-    fast::emulator_kill_rounds("slow_killemu", 20);
+    emulator_kill_rounds("slow_killemu", 20);
 }
 
 #[test]
+#[ignore = "slow (loads both CPUs with stress-ng for 20 s): CI runs it with --ignored"]
 fn sigterm_under_stress_ng_stops_in_the_safe_state_with_everything_flushed() {
-    if !slow_enabled() {
-        return;
-    }
     require_stress_ng();
-    fast::sigterm_while_advancing("slow_sigterm", Some(&["--cpu", "2", "--timeout", "20s"]));
+    sigterm_while_advancing("slow_sigterm", Some(&["--cpu", "2", "--timeout", "20s"]));
 }
 
 #[test]
+#[ignore = "slow (2000 bodies paced at 105 ms: about 4 minutes): CI runs it with --ignored"]
 fn hmi_fuzz_2000_bodies_all_through_the_parser() {
-    if !slow_enabled() {
-        return;
-    }
     hmi_under_attack("slow_hmi", |port, _| {
         // 105 ms apart: under the bridge's 10 commands/s, so no 429; every body parsed.
         let (hist, skipped) =
@@ -129,14 +112,8 @@ fn thirty_seconds(test: &str, load: bool) -> serde_json::Value {
     let rec = Recording::load(&dir.join("rt-controller.csv"));
     assert_thrust_in_range(&rec);
     let cycles = s["cycles"].as_u64().unwrap();
-    let skipped = s["skipped_cycles"].as_u64().unwrap();
     let overruns = s["overruns"].as_u64().unwrap();
-    assert_eq!(
-        cycles + skipped,
-        s["elapsed_periods"].as_u64().unwrap(),
-        "every deadline ran or was counted as skipped"
-    );
-    assert_eq!(rec.rows.len() as u64, cycles, "a row per cycle");
+    assert_every_deadline_accounted(&rec, &s);
     assert_eq!(
         rec.col("overruns").last().copied(),
         Some(overruns as f64),
@@ -160,14 +137,30 @@ fn thirty_seconds(test: &str, load: bool) -> serde_json::Value {
         (None, None) => {}
         (trip, row) => panic!("overrun budget tripped at {trip:?}, safe state at row {row:?}"),
     }
-    let unexpected: Vec<_> = unexplained(&rec, 1, rec.stop_row())
+    // Under load the controller's own cycle stalls, and it may then find its sample stale:
+    // that is what this test loads the host for, so such a safe state is accepted once it is
+    // shown to be counted as an overrun or a late wake. Without load it is a failure.
+    let episodes = Episodes::of(&rec, 1, rec.stop_row(), &[]);
+    let stalls = episodes.controller_stalls.len();
+    let left = if load {
+        episodes.assert_controller_stalls_counted()
+    } else {
+        episodes.unexplained()
+    };
+    let unexpected: Vec<_> = left
         .into_iter()
-        .filter(|e| !e.1.contains("overrun budget"))
+        .filter(|e| !e.reason.contains("overrun budget"))
         .collect();
     assert!(
         unexpected.is_empty(),
-        "safe states other than plant stalls and the overrun budget: {unexpected:?}"
+        "safe states other than plant stalls, {} and the overrun budget: {unexpected:?}",
+        if load {
+            "counted controller stalls"
+        } else {
+            "(without load, no controller stall)"
+        }
     );
+    eprintln!("{test}: {stalls} safe states after a stall of the controller itself");
     eprintln!(
         "{test}: overrun budget {}",
         match trip {
@@ -179,10 +172,8 @@ fn thirty_seconds(test: &str, load: bool) -> serde_json::Value {
 }
 
 #[test]
+#[ignore = "slow (two 30 s runs, one under stress-ng on both CPUs): CI runs it with --ignored"]
 fn host_load_stress_ng_overruns_counted_no_unsafe_thrust_latency_table() {
-    if !slow_enabled() {
-        return;
-    }
     require_stress_ng();
     let quiet = thirty_seconds("slow_noload", false);
     let loaded = thirty_seconds("slow_stressng", true);

@@ -9,7 +9,15 @@ use std::path::Path;
 use std::time::Duration;
 
 use serde_json::Value;
+use system_tests::faults::{BUMPLESS_N, P_MAX, unexplained};
 use system_tests::{Proc, Recording, bin, exclusive, read_json, scratch, unique_prefix, wait_for};
+
+/// Largest thrust step in one cycle during the 2 s after the law takes over again [N]:
+/// the bound of the take-over itself ([`BUMPLESS_N`]), because a recovery that is smooth
+/// at the hand-back and steps later has only postponed the bump. The restarted emulator's
+/// plant starts from rest at the origin, so the law has a new machine to bring up to
+/// speed and its thrust does move; 5.2e4 N per cycle was measured here.
+const AFTER_RECOVERY_STEP_MAX_N: f64 = BUMPLESS_N;
 
 /// A config for tests: the default profile with a shorter metrics window.
 fn test_config(dir: &Path, after_s: f64) -> String {
@@ -101,10 +109,9 @@ fn closed_loop_over_shared_memory_meets_the_1khz_profile() {
     let s = read_json(&dir.join("summary.json"));
     print_latency(&s);
     let rec = Recording::load(&dir.join("run.csv"));
-    let p_max = 1.28e7;
     // The actuated thrust: always finite and in (0, P_max].
     for f in rec.col("f_u") {
-        assert!(f.is_finite() && f > 0.0 && f <= p_max, "thrust {f}");
+        assert!(f.is_finite() && f > 0.0 && f <= P_MAX, "thrust {f}");
     }
     assert_eq!(
         s["time_f_u_outside_s"].as_f64(),
@@ -118,7 +125,16 @@ fn closed_loop_over_shared_memory_meets_the_1khz_profile() {
     // and then stalls the plant side for more than 8 ms, the controller
     // rightly goes to "stale measurement" and re-anchors its reference, and
     // the 2 s after that are a recovery (asserted in faults.rs), not tracking.
+    // Only such plant stalls are excused: a safe state after the controller's
+    // own cycle stalled, or for any other reason, fails the test.
     let (t, safe) = (rec.col("t"), rec.col("safe"));
+    let take_over = safe.iter().position(|&x| x == 0.0).expect("the law ran");
+    let unexpected = unexplained(&rec, take_over, rec.stop_row());
+    assert!(
+        unexpected.is_empty(),
+        "safe states after the take-over that are not plant stalls: {unexpected:?}; {}",
+        dir.display()
+    );
     let (x1, x1d) = (rec.col("x1"), rec.col("x1d"));
     let mut last_safe = f64::NEG_INFINITY;
     let mut e1 = 0.0f64;
@@ -225,7 +241,7 @@ fn killed_emulator_gives_safe_state_within_10_periods_and_recovery_after_restart
     );
     // Thrust held while the plant was gone, never outside the range.
     for &x in &f {
-        assert!(x.is_finite() && x > 0.0 && x <= 1.28e7);
+        assert!(x.is_finite() && x > 0.0 && x <= P_MAX);
     }
     // Recovery: the law is active again at the end, with a continuous thrust.
     let recovered = (first_safe..safe.len())
@@ -241,13 +257,21 @@ fn killed_emulator_gives_safe_state_within_10_periods_and_recovery_after_restart
         "recovered at t = {:.3} s, thrust step at take-over {jump:.1} N",
         t[recovered]
     );
-    assert!(jump < 1e5, "bumpless recovery: thrust jumped {jump} N");
+    assert!(
+        jump < BUMPLESS_N,
+        "bumpless recovery: thrust jumped {jump} N"
+    );
     let max_step = (recovered..f.len().min(recovered + 2000))
         .map(|k| (f[k] - f[k - 1]).abs())
         .fold(0.0, f64::max);
-    // The restarted emulator's plant starts from rest at the origin: the law
-    // reacts to that new machine; printed, not bounded.
-    eprintln!("largest thrust step in the 2 s after recovery: {max_step:.0} N per cycle");
+    eprintln!(
+        "largest thrust step in the 2 s after recovery: {max_step:.0} N per cycle (bound {AFTER_RECOVERY_STEP_MAX_N:.0} N)"
+    );
+    assert!(
+        max_step <= AFTER_RECOVERY_STEP_MAX_N,
+        "thrust stepped {max_step} N in one cycle within 2 s of the recovery; {}",
+        dir.display()
+    );
     let s = read_json(&dir.join("summary.json"));
     print_latency(&s);
 }
