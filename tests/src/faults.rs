@@ -734,3 +734,156 @@ pub fn sigterm_while_advancing(test: &str, load: Option<&[&str]>) {
         before.t_s, before.x2_mps, f[first]
     );
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A recording of rows (deadline index, seq, overruns, wake latency [periods], reason);
+    /// an empty reason is the law running.
+    fn rec(rows: &[(u64, u64, u64, f64, &str)]) -> Recording {
+        Recording {
+            header: ["t", "seq", "overruns", "wake_latency_ns", "safe", "reason"]
+                .map(str::to_string)
+                .to_vec(),
+            rows: rows
+                .iter()
+                .map(|&(i, seq, ov, wake, reason)| {
+                    vec![
+                        format!("{}", i as f64 * PERIOD_S),
+                        seq.to_string(),
+                        ov.to_string(),
+                        format!("{}", wake * PERIOD_S * 1e9),
+                        if reason.is_empty() { "0" } else { "1" }.to_string(),
+                        reason.to_string(),
+                    ]
+                })
+                .collect(),
+        }
+    }
+
+    /// Rows 0..n at consecutive deadlines, each with a new sample, the law running.
+    fn running(n: u64) -> Vec<(u64, u64, u64, f64, &'static str)> {
+        (0..n).map(|i| (i, i + 1, 0, 0.05, "")).collect()
+    }
+
+    const STALE: &str = "stale measurement";
+
+    #[test]
+    fn the_harness_constants_are_the_default_profile() {
+        let cfg = shield_config::Config::parse(
+            &std::fs::read_to_string(workspace_root().join("config/default.toml")).unwrap(),
+            "default.toml",
+        )
+        .unwrap();
+        assert_eq!(cfg.cycle.period_s, PERIOD_S);
+        assert_eq!(cfg.watchdog.stale_periods as usize, STALE_PERIODS);
+        assert_eq!(cfg.controller.interlock.p_max_n, P_MAX);
+    }
+
+    #[test]
+    fn the_plant_going_quiet_while_the_controller_runs_is_a_plant_stall() {
+        let mut rows = running(10);
+        // Nine more deadlines executed, the last seq (10) repeated: stale at the ninth.
+        rows.extend((10..18).map(|i| (i, 10, 0, 0.05, "")));
+        rows.push((18, 10, 0, 0.05, STALE));
+        let r = rec(&rows);
+        assert_eq!(cause(&r, 18), Cause::PlantStall { silent_cycles: 9 });
+        let e = Episodes::of(&r, 1, 19, &[]);
+        assert_eq!(e.plant_stalls.len(), 1);
+        assert!(e.unexplained().is_empty());
+    }
+
+    #[test]
+    fn a_stall_of_the_controller_itself_is_not_excused_as_the_plant() {
+        // The controller slept through 8 deadlines (woke 8 periods late, counted as
+        // skipped) and found no new sample: 9 deadlines since the last one, so "stale". The
+        // old excuse measured time since the last sample (9 ms > 8.5 ms) and called it a
+        // plant stall.
+        let mut rows = running(10);
+        rows.push((18, 10, 0, 8.02, STALE));
+        let r = rec(&rows);
+        assert_eq!(
+            cause(&r, 10),
+            Cause::ControllerStall {
+                missed: 8,
+                counted: true
+            }
+        );
+        let unexplained = Episodes::of(&r, 1, 11, &[]).unexplained();
+        assert_eq!(unexplained.len(), 1, "a failure unless the test accepts it");
+        // A test that loads the host accepts it once it is counted.
+        assert!(
+            Episodes::of(&r, 1, 11, &[])
+                .assert_controller_stalls_counted()
+                .is_empty()
+        );
+        // Partly the plant, partly the controller: still the controller's.
+        let mut rows = running(10);
+        rows.extend((10..15).map(|i| (i, 10, 0, 0.05, "")));
+        let mut ov = rows.clone();
+        rows.push((19, 10, 0, 4.0, STALE));
+        assert!(matches!(
+            cause(&rec(&rows), 15),
+            Cause::ControllerStall {
+                missed: 4,
+                counted: true
+            }
+        ));
+        // Counted by an overrun of the cycle before the gap.
+        ov[14].2 = 1;
+        ov.push((19, 10, 1, 0.05, STALE));
+        assert!(matches!(
+            cause(&rec(&ov), 15),
+            Cause::ControllerStall { counted: true, .. }
+        ));
+    }
+
+    #[test]
+    #[should_panic(expected = "controller stalls not counted")]
+    fn an_uncounted_controller_stall_fails_even_the_load_test() {
+        // Rows 9 deadlines apart with neither an overrun nor a late wake: the schedule did
+        // not account for what the recording shows.
+        let mut rows = running(10);
+        rows.push((18, 10, 0, 0.05, STALE));
+        let r = rec(&rows);
+        assert_eq!(
+            cause(&r, 10),
+            Cause::ControllerStall {
+                missed: 8,
+                counted: false
+            }
+        );
+        Episodes::of(&r, 1, 11, &[]).assert_controller_stalls_counted();
+    }
+
+    #[test]
+    fn other_reasons_and_short_silences_are_never_stalls() {
+        let mut rows = running(10);
+        rows.push((10, 11, 0, 0.05, "non-finite measurement"));
+        rows.extend((11..14).map(|i| (i, 11, 0, 0.05, "")));
+        rows.push((14, 11, 0, 0.05, STALE));
+        let r = rec(&rows);
+        assert_eq!(cause(&r, 10), Cause::Other);
+        assert_eq!(cause(&r, 14), Cause::Other, "3 silent cycles are not stale");
+        assert_eq!(unexplained(&r, 1, r.rows.len()).len(), 2);
+    }
+
+    #[test]
+    fn deadlines_missing_from_the_recording_are_the_skipped_ones() {
+        let mut rows = running(10);
+        rows.push((13, 11, 0, 3.0, ""));
+        let r = rec(&rows);
+        let summary = |cycles: u64, skipped: u64| {
+            serde_json::json!({
+                "cycles": cycles,
+                "skipped_cycles": skipped,
+                "elapsed_periods": cycles + skipped,
+            })
+        };
+        assert_every_deadline_accounted(&r, &summary(11, 3));
+        let wrong =
+            std::panic::catch_unwind(|| assert_every_deadline_accounted(&r, &summary(11, 2)));
+        assert!(wrong.is_err(), "2 counted, 3 missing");
+    }
+}
