@@ -444,11 +444,12 @@ pub fn hmi_under_attack(test: &str, fuzz: impl FnOnce(u16, &Path)) {
     let stop_row = rec.stop_row();
     let unexpected = unexplained(&rec, start, stop_row);
     let safe_rows = safe[start..stop_row].iter().filter(|&&x| x == 1.0).count();
-    eprintln!("{test}: {safe_rows} safe rows between take-over and stop, all plant stalls");
     assert!(
         unexpected.is_empty(),
-        "safe state during the HMI attack: {unexpected:?}"
+        "safe state during the HMI attack: {unexpected:?}; {}",
+        dir.display()
     );
+    eprintln!("{test}: {safe_rows} safe rows between take-over and stop, all plant stalls");
     let x2d = rec.col("x2d");
     let settled = x2d[stop_row - 1];
     assert!(

@@ -1,4 +1,4 @@
-//! The slow half of the fault-injection suite (docs/RELIABILITY.md), about 5 minutes of
+//! The slow half of the fault-injection suite (docs/RELIABILITY.md), about 290 s of
 //! real 1 kHz runs. Every test is `#[ignore]`d with its reason, so a plain `cargo test`
 //! reports it as ignored rather than passed; `.ci/run` runs them with
 //! `cargo test --release -p system-tests -- --ignored`.
@@ -50,7 +50,7 @@ fn stop_stress(mut p: Proc) {
 }
 
 #[test]
-#[ignore = "slow (about 40 s of 1 kHz runs): CI runs it with --ignored"]
+#[ignore = "slow (20 emulator kills and restarts under one controller): CI runs it with --ignored"]
 fn emulator_killed_20_times_in_a_row_leaks_nothing() {
     emulator_kill_rounds("slow_killemu", 20);
 }
@@ -63,7 +63,7 @@ fn sigterm_under_stress_ng_stops_in_the_safe_state_with_everything_flushed() {
 }
 
 #[test]
-#[ignore = "slow (2000 bodies paced at 105 ms: about 4 minutes): CI runs it with --ignored"]
+#[ignore = "slow (2000 bodies paced at 105 ms: 3.5 minutes): CI runs it with --ignored"]
 fn hmi_fuzz_2000_bodies_all_through_the_parser() {
     hmi_under_attack("slow_hmi", |port, _| {
         // 105 ms apart: under the bridge's 10 commands/s, so no 429; every body parsed.
