@@ -6,12 +6,26 @@
 //! bristle equation exponentially, so it is A-stable and accurate at one
 //! substep per millisecond. [`Rk4`] is kept as the independent cross-check.
 
+use crate::load::LoadProfile;
 use crate::model::{PlantParams, PlantState};
 
 /// Advances the plant over `dt` seconds from time `t` with thrust `f_u` held.
 pub trait Integrator {
-    /// Step `state` from `t` to `t + dt` under constant thrust `f_u` [N].
+    /// Step `state` from `t` to `t + dt` under constant thrust `f_u` [N],
+    /// against the constant load `p.earth_pressure_n`.
     fn advance(&self, p: &PlantParams, t: f64, state: &mut PlantState, f_u: f64, dt: f64);
+
+    /// Same against the time-varying load F(t) of `load` (evaluated at the
+    /// middle of each substep; `p.earth_pressure_n` is not used).
+    fn advance_loaded(
+        &self,
+        p: &PlantParams,
+        load: &LoadProfile,
+        t: f64,
+        state: &mut PlantState,
+        f_u: f64,
+        dt: f64,
+    );
 }
 
 /// Exponential (exponential-Euler, predictor-corrector) stepping with a
@@ -62,10 +76,10 @@ fn bristle_update(p: &PlantParams, z0: f64, dx1: f64, h: f64) -> f64 {
 
 impl ExponentialStep {
     #[inline]
-    fn substep(p: &PlantParams, t: f64, s: &mut PlantState, f_u: f64, h: f64) {
+    fn substep(p: &PlantParams, t: f64, s: &mut PlantState, f_u: f64, f_load: f64, h: f64) {
         let m = p.mass(t + 0.5 * h);
         let j2 = p.j2();
-        let drive = f_u - p.earth_pressure_n;
+        let drive = f_u - f_load;
         // Predictor: friction from the start state gives the mean velocity,
         // which gives the bristle state at mid-step.
         let (dx1_p, _) = velocity_update(s.x2, drive - p.j1(s.x2) * s.z, j2, m, h);
@@ -84,7 +98,24 @@ impl Integrator for ExponentialStep {
         let n = self.substeps.max(1);
         let h = dt / f64::from(n);
         for i in 0..n {
-            Self::substep(p, t + f64::from(i) * h, state, f_u, h);
+            Self::substep(p, t + f64::from(i) * h, state, f_u, p.earth_pressure_n, h);
+        }
+    }
+
+    fn advance_loaded(
+        &self,
+        p: &PlantParams,
+        load: &LoadProfile,
+        t: f64,
+        state: &mut PlantState,
+        f_u: f64,
+        dt: f64,
+    ) {
+        let n = self.substeps.max(1);
+        let h = dt / f64::from(n);
+        for i in 0..n {
+            let ts = t + f64::from(i) * h;
+            Self::substep(p, ts, state, f_u, load.at(ts + 0.5 * h), h);
         }
     }
 }
@@ -99,16 +130,24 @@ pub struct Rk4 {
 
 impl Rk4 {
     #[inline]
-    fn substep(p: &PlantParams, t: f64, s: &mut PlantState, f_u: f64, h: f64) {
+    fn substep(
+        p: &PlantParams,
+        load: Option<&LoadProfile>,
+        t: f64,
+        s: &mut PlantState,
+        f_u: f64,
+        h: f64,
+    ) {
+        let f = |t: f64| load.map_or(p.earth_pressure_n, |l| l.at(t));
         let add = |a: &PlantState, k: &PlantState, c: f64| PlantState {
             x1: a.x1 + c * k.x1,
             x2: a.x2 + c * k.x2,
             z: a.z + c * k.z,
         };
-        let k1 = p.derivative(t, s, f_u);
-        let k2 = p.derivative(t + 0.5 * h, &add(s, &k1, 0.5 * h), f_u);
-        let k3 = p.derivative(t + 0.5 * h, &add(s, &k2, 0.5 * h), f_u);
-        let k4 = p.derivative(t + h, &add(s, &k3, h), f_u);
+        let k1 = p.derivative_loaded(t, s, f_u, f(t));
+        let k2 = p.derivative_loaded(t + 0.5 * h, &add(s, &k1, 0.5 * h), f_u, f(t + 0.5 * h));
+        let k3 = p.derivative_loaded(t + 0.5 * h, &add(s, &k2, 0.5 * h), f_u, f(t + 0.5 * h));
+        let k4 = p.derivative_loaded(t + h, &add(s, &k3, h), f_u, f(t + h));
         s.x1 += h / 6.0 * (k1.x1 + 2.0 * k2.x1 + 2.0 * k3.x1 + k4.x1);
         s.x2 += h / 6.0 * (k1.x2 + 2.0 * k2.x2 + 2.0 * k3.x2 + k4.x2);
         s.z += h / 6.0 * (k1.z + 2.0 * k2.z + 2.0 * k3.z + k4.z);
@@ -120,7 +159,23 @@ impl Integrator for Rk4 {
         let n = (dt / self.max_substep_s).ceil().max(1.0) as u64;
         let h = dt / n as f64;
         for i in 0..n {
-            Self::substep(p, t + i as f64 * h, state, f_u, h);
+            Self::substep(p, None, t + i as f64 * h, state, f_u, h);
+        }
+    }
+
+    fn advance_loaded(
+        &self,
+        p: &PlantParams,
+        load: &LoadProfile,
+        t: f64,
+        state: &mut PlantState,
+        f_u: f64,
+        dt: f64,
+    ) {
+        let n = (dt / self.max_substep_s).ceil().max(1.0) as u64;
+        let h = dt / n as f64;
+        for i in 0..n {
+            Self::substep(p, Some(load), t + i as f64 * h, state, f_u, h);
         }
     }
 }
@@ -234,6 +289,49 @@ mod tests {
             ExponentialStep::default().advance(&P, k as f64 * 1e-3, &mut s, 1.2e7, 1e-3);
             assert!(s.is_finite() && s.x2.abs() < 0.01);
         }
+    }
+
+    #[test]
+    fn loaded_stepping_matches_a_fine_reference_and_the_constant_case() {
+        use crate::load::{LoadRamp, LoadStep};
+        let load = LoadProfile::new(
+            7.0e6,
+            &[LoadStep {
+                t_s: 0.3,
+                delta_n: 1.5e6,
+            }],
+            &[LoadRamp {
+                t_s: 0.6,
+                duration_s: 0.5,
+                delta_n: -2e6,
+            }],
+            2e5,
+            3,
+        )
+        .unwrap();
+        let f = P.steady_thrust(1e-3);
+        let (mut a, mut b) = (PlantState::default(), PlantState::default());
+        let fine = Rk4 {
+            max_substep_s: 2e-6,
+        };
+        let mut worst = 0.0f64;
+        for k in 0..1500 {
+            let t = k as f64 * 1e-3;
+            ExponentialStep { substeps: 4 }.advance_loaded(&P, &load, t, &mut a, f, 1e-3);
+            fine.advance_loaded(&P, &load, t, &mut b, f, 1e-3);
+            worst = worst.max((a.x2 - b.x2).abs());
+        }
+        // The break-away at t = 0 dominates (as in the unloaded test).
+        assert!(worst < 3e-6, "{worst:.3e}");
+        // A constant profile reproduces `advance` bit for bit.
+        let c = LoadProfile::constant(P.earth_pressure_n);
+        let (mut a, mut b) = (PlantState::default(), PlantState::default());
+        for k in 0..100 {
+            let t = k as f64 * 1e-3;
+            ExponentialStep::default().advance(&P, t, &mut a, f, 1e-3);
+            ExponentialStep::default().advance_loaded(&P, &c, t, &mut b, f, 1e-3);
+        }
+        assert_eq!(a, b);
     }
 
     #[test]

@@ -5,7 +5,9 @@
 //! and `dt`, no I/O, no clock, no allocation. SI units throughout.
 
 mod integrate;
+mod load;
 mod model;
 
 pub use integrate::{ExponentialStep, Integrator, Rk4};
+pub use load::{LoadProfile, LoadProfileError, LoadRamp, LoadStep, MAX_LOAD_EVENTS, WALK_KNOT_S};
 pub use model::{PlantParams, PlantState};

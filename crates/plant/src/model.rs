@@ -93,10 +93,27 @@ impl PlantParams {
         }
     }
 
+    /// Steady thrust F_need(v) = F + g(v) + sigma2 v at the load `f_load`
+    /// (SPEC §7) [N]; a case is feasible while it lies in [f_min, 0.98 P_max].
+    pub fn thrust_needed(&self, f_load: f64, v: f64) -> f64 {
+        Self {
+            earth_pressure_n: f_load,
+            ..*self
+        }
+        .steady_thrust(v)
+    }
+
     /// Full state derivative (x1', x2', z') at time t under thrust f_u.
     #[inline]
     pub fn derivative(&self, t: f64, s: &PlantState, f_u: f64) -> PlantState {
-        let x2_dot = (f_u - self.earth_pressure_n - self.friction(s.x2, s.z)) / self.mass(t);
+        self.derivative_loaded(t, s, f_u, self.earth_pressure_n)
+    }
+
+    /// State derivative against the load `f_load` [N] instead of
+    /// `earth_pressure_n` (for a time-varying F(t)).
+    #[inline]
+    pub fn derivative_loaded(&self, t: f64, s: &PlantState, f_u: f64, f_load: f64) -> PlantState {
+        let x2_dot = (f_u - f_load - self.friction(s.x2, s.z)) / self.mass(t);
         PlantState {
             x1: s.x2,
             x2: x2_dot,
