@@ -10,10 +10,10 @@ use std::path::Path;
 use shield_control::interlock::{InterlockConfig, SafeAction, ValidationLimits};
 use shield_control::rbf::RbfLayout;
 use shield_control::{
-    BacksteppingGains, ControllerConfig, FrictionSource, LawKind, NominalModel, PiFfGains,
-    ReferenceConfig,
+    BacksteppingGains, ControllerConfig, EstimatePrior, FilterStep, FrictionSource, LawKind,
+    LoadObserverConfig, NominalModel, PiFfGains, ReferenceConfig,
 };
-use shield_plant::{PlantParams, PlantState};
+use shield_plant::{LoadProfile, PlantParams, PlantState};
 
 /// The stack's embedded default profile (the 1 kHz service profile).
 pub const DEFAULT_TOML: &str = include_str!("../../../config/default.toml");
@@ -66,6 +66,9 @@ pub struct PlantConfig {
     pub params: PlantParams,
     /// Initial state.
     pub initial: PlantState,
+    /// Earth-pressure load F(t) the plant is integrated against (constant
+    /// `plant.earth_pressure_n` unless a scenario changes it).
+    pub load: LoadProfile,
 }
 
 /// Cycle timing.
@@ -457,6 +460,56 @@ impl Validator<'_> {
                 width: self.pos("law.backstepping.rbf_width", b.rbf_width)?,
             },
             anti_windup: b.anti_windup,
+            filter_step: match b.filter_step.as_str() {
+                "euler" => FilterStep::Euler,
+                "exact" => FilterStep::Exact,
+                other => {
+                    return Err(self.err(
+                        "law.backstepping.filter_step",
+                        format!("\"{other}\""),
+                        "must be \"euler\" or \"exact\"",
+                    ));
+                }
+            },
+            theta2_max: if b.theta2_max == f64::INFINITY {
+                f64::INFINITY
+            } else {
+                self.nonneg("law.backstepping.theta2_max", b.theta2_max)?
+            },
+            estimate_prior: match b.estimate_prior.as_str() {
+                "zero" => EstimatePrior::Zero,
+                "nominal" => EstimatePrior::Nominal,
+                other => {
+                    return Err(self.err(
+                        "law.backstepping.estimate_prior",
+                        format!("\"{other}\""),
+                        "must be \"zero\" or \"nominal\"",
+                    ));
+                }
+            },
+        };
+        let load = match &r.law.observer {
+            None => LoadObserverConfig::OFF,
+            Some(o) => LoadObserverConfig {
+                enabled: o.enabled,
+                bandwidth_rad_per_s: self.range(
+                    "law.observer.bandwidth_rad_per_s",
+                    o.bandwidth_rad_per_s,
+                    1e-3,
+                    1e5,
+                )?,
+                delay_samples: self.int(
+                    "law.observer.delay_samples",
+                    o.delay_samples,
+                    0,
+                    shield_control::load_observer::MAX_OBSERVER_DELAY as i64,
+                )? as u32,
+                mass_kg: self.pos("law.observer.mass_kg", o.mass_kg)?,
+                thrust_margin: self.range("law.observer.thrust_margin", o.thrust_margin, 0.5, 1.0)?,
+                feed_law: o.feed_law,
+                capture_s: self.range("law.observer.capture_s", o.capture_s, 0.0, 10.0)?,
+                governor_tau_s: self.pos("law.observer.governor_tau_s", o.governor_tau_s)?,
+            },
         };
         let pi = PiFfGains {
             wc_rad_per_s: self.pos("law.pi_ff.wc_rad_per_s", r.law.pi_ff.wc_rad_per_s)?,
@@ -526,6 +579,7 @@ impl Validator<'_> {
             x1_0_m: initial.x1,
             z0_m: 0.0,
             recovery_blend_s: self.pos("safety.recovery_blend_s", s.recovery_blend_s)?,
+            load,
         };
 
         let sm = &r.simulate;
@@ -651,7 +705,11 @@ impl Validator<'_> {
 
         Ok(Config {
             source: self.file.to_string(),
-            plant: PlantConfig { params, initial },
+            plant: PlantConfig {
+                params,
+                initial,
+                load: LoadProfile::constant(params.earth_pressure_n),
+            },
             controller,
             cycle,
             simulate,

@@ -73,6 +73,7 @@ pub struct RawLaw {
     pub friction_state: String,
     pub backstepping: RawBackstepping,
     pub pi_ff: RawPiFf,
+    pub observer: Option<RawObserver>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -92,6 +93,39 @@ pub struct RawBackstepping {
     pub rbf_centres: Vec<f64>,
     pub rbf_width: f64,
     pub anti_windup: bool,
+    #[serde(default = "default_filter_step")]
+    pub filter_step: String,
+    #[serde(default = "default_theta2_max")]
+    pub theta2_max: f64,
+    #[serde(default = "default_estimate_prior")]
+    pub estimate_prior: String,
+}
+
+fn default_filter_step() -> String {
+    "euler".to_string()
+}
+
+fn default_theta2_max() -> f64 {
+    f64::INFINITY
+}
+
+fn default_estimate_prior() -> String {
+    "zero".to_string()
+}
+
+/// `[law.observer]`: the load observer, start capture and speed governor
+/// (absent: off, the paper's law).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawObserver {
+    pub enabled: bool,
+    pub bandwidth_rad_per_s: f64,
+    pub delay_samples: i64,
+    pub mass_kg: f64,
+    pub thrust_margin: f64,
+    pub feed_law: bool,
+    pub capture_s: f64,
+    pub governor_tau_s: f64,
 }
 
 #[derive(Debug, Deserialize)]

@@ -2,10 +2,19 @@
 //! approximators, barrier Lyapunov functions on eta2/eta3 and the auxiliary
 //! input filter, written out exactly as SPEC §2 (every sign re-derived).
 //!
-//! Discretisation: the adaptive laws and the input filter are integrated by
-//! forward Euler over the `dt` passed in; the output of a tick is the filter
-//! state at the tick (strictly proper), the unfiltered variant outputs
-//! alpha2 directly (paper Fig. 8).
+//! Discretisation: the adaptive laws are integrated by forward Euler over
+//! the `dt` passed in; the input filter by forward Euler (the paper's
+//! continuous law sampled, [`FilterStep::Euler`]) or exactly for alpha2
+//! held over the period ([`FilterStep::Exact`], stable at any c3 h). The
+//! output of a tick is the filter state at the tick (strictly proper); the
+//! unfiltered variant outputs alpha2 directly (paper Fig. 8).
+//!
+//! Sampled-data design options (docs/CONTROL.md; all off in
+//! [`BacksteppingGains::PAPER`], which reproduces the paper bit for bit):
+//! a load estimate from [`crate::load_observer`] enters eq. 26 through d_hat
+//! (`d_hat = d_hat_adaptive + P_max/2 - F_hat`), the friction estimates
+//! leak towards the nominal model instead of towards 0, and theta2 is
+//! projected onto [0, theta2_max].
 
 use nalgebra::SVector;
 
@@ -19,6 +28,26 @@ pub enum InputFilter {
     Filtered,
     /// u = alpha2 (paper Fig. 8); F_u = alpha2 + P_max/2.
     Unfiltered,
+}
+
+/// How the input filter u' = -kappa (u - alpha2) is stepped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FilterStep {
+    /// Forward Euler (the paper's law sampled; unstable for kappa h > 2).
+    Euler,
+    /// Exact for alpha2 held: u <- alpha2 + (u - alpha2) exp(-kappa h).
+    Exact,
+}
+
+/// What the leakage of the friction estimates (sigma0h, sigma1h, J2h)
+/// pulls them towards.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EstimatePrior {
+    /// "- 2 theta": towards 0 (the printed law; they then estimate nothing).
+    Zero,
+    /// "- 2 (theta - theta_nominal)": towards the nominal model, from which
+    /// they also start.
+    Nominal,
 }
 
 /// Gains and design constants (SPEC §2; the paper's values in [`Self::PAPER`]).
@@ -50,6 +79,12 @@ pub struct BacksteppingGains {
     pub rbf: RbfLayout,
     /// Clamp the filter state to the thrust range (anti-windup).
     pub anti_windup: bool,
+    /// Input-filter discretisation.
+    pub filter_step: FilterStep,
+    /// Upper bound of theta2 (projection; infinite in the printed law).
+    pub theta2_max: f64,
+    /// Leakage target of the friction estimates.
+    pub estimate_prior: EstimatePrior,
 }
 
 impl BacksteppingGains {
@@ -68,6 +103,9 @@ impl BacksteppingGains {
         md_kg_per_s: 5e4,
         rbf: RbfLayout::PAPER,
         anti_windup: false,
+        filter_step: FilterStep::Euler,
+        theta2_max: f64::INFINITY,
+        estimate_prior: EstimatePrior::Zero,
     };
 }
 
@@ -120,6 +158,10 @@ pub struct Backstepping {
     model: NominalModel,
     filter: InputFilter,
     state: BacksteppingState,
+    /// Earth-pressure estimate fed into d_hat [N]; None: the printed law.
+    load_feed_n: Option<f64>,
+    /// Leakage targets of (sigma0h, sigma1h, J2h).
+    prior: [f64; 3],
 }
 
 impl Backstepping {
@@ -130,8 +172,15 @@ impl Backstepping {
         filter: InputFilter,
         f_u0_n: f64,
     ) -> Self {
+        let prior = match gains.estimate_prior {
+            EstimatePrior::Zero => [0.0; 3],
+            EstimatePrior::Nominal => [model.sigma0_n_per_m, model.sigma1_n_s_per_m, model.j2()],
+        };
         let state = BacksteppingState {
             u: f_u0_n - 0.5 * model.p_max_n,
+            sigma0_hat: prior[0],
+            sigma1_hat: prior[1],
+            j2_hat: prior[2],
             ..BacksteppingState::default()
         };
         Self {
@@ -139,6 +188,23 @@ impl Backstepping {
             model,
             filter,
             state,
+            load_feed_n: None,
+            prior,
+        }
+    }
+
+    /// Feed an earth-pressure estimate F_hat [N] into eq. 26 from the next
+    /// tick on (d_hat = d_hat_adaptive + P_max/2 - F_hat); None or a
+    /// non-finite value: the printed law.
+    pub fn set_load_feed(&mut self, f_hat_n: Option<f64>) {
+        self.load_feed_n = f_hat_n.filter(|f| f.is_finite());
+    }
+
+    /// The d_hat that enters eq. 26 this tick [N].
+    pub fn d_hat_used(&self) -> f64 {
+        match self.load_feed_n {
+            Some(f) => self.state.d_hat + (0.5 * self.model.p_max_n - f),
+            None => self.state.d_hat,
         }
     }
 
@@ -186,6 +252,19 @@ impl Backstepping {
         x1d: f64,
         x2d: f64,
     ) -> (BacksteppingSignals, BacksteppingState) {
+        let (signals, rates, _) = self.evaluate_with_kappa(x1, x2, z, x1d, x2d);
+        (signals, rates)
+    }
+
+    /// [`Self::evaluate`] and the filter rate kappa of u' = -kappa eta3 [1/s].
+    fn evaluate_with_kappa(
+        &self,
+        x1: f64,
+        x2: f64,
+        z: f64,
+        x1d: f64,
+        x2d: f64,
+    ) -> (BacksteppingSignals, BacksteppingState, f64) {
         let g = &self.gains;
         let st = self.state;
         let two_a2 = 2.0 * g.a * g.a;
@@ -208,11 +287,12 @@ impl Backstepping {
             .energy(&SVector::<f64, 5>::from([x1, x1d, st.theta1, x2, x2d]));
         let friction_comp =
             st.sigma0_hat * z - st.sigma0_hat * st.sigma1_hat * x2.abs() * z / gx + st.j2_hat * x2;
+        let d_hat = self.d_hat_used();
         let alpha2 = -g.c2 * eta2
             - eta2 * st.theta2 * s2 / (two_a2 * d2)
             - eta2 / (two_b2 * d2)
             - g.md_kg_per_s * eta2 / 2.0
-            - st.d_hat
+            - d_hat
             + friction_comp; // (26)
 
         // Step 3 (eqs. 28-34): the input filter.
@@ -231,7 +311,7 @@ impl Backstepping {
             x2d,
             st.theta1,
             st.theta2,
-            st.d_hat,
+            d_hat,
             st.sigma0_hat,
             st.sigma1_hat,
             st.j2_hat,
@@ -239,6 +319,7 @@ impl Backstepping {
         let s3 = g.rbf.energy(&z3);
         let v =
             -g.c3 * eta3 + g.c * u - eta3 * st.theta3 * s3 / (two_a2 * d3) - eta3 / (two_b2 * d3); // (33)
+        let kappa = g.c3 + st.theta3 * s3 / (two_a2 * d3) + 1.0 / (two_b2 * d3);
 
         // Adaptive laws.
         let lk = g.leakage;
@@ -248,9 +329,10 @@ impl Backstepping {
             theta1: r[0] * eta1 * eta1 * s1 / two_a2 - lk * st.theta1, // (20)
             theta2: r[1] * eta2 * eta2 * s2 / (two_a2 * d2 * d2) - lk * st.theta2, // (27)
             d_hat: r[2] * xi - lk * st.d_hat,
-            sigma0_hat: -r[3] * xi * (z - st.sigma1_hat * z_over_g) - lk * st.sigma0_hat,
-            sigma1_hat: r[4] * xi * z_over_g - lk * st.sigma1_hat,
-            j2_hat: -r[5] * xi * x2 - lk * st.j2_hat,
+            sigma0_hat: -r[3] * xi * (z - st.sigma1_hat * z_over_g)
+                - lk * (st.sigma0_hat - self.prior[0]),
+            sigma1_hat: r[4] * xi * z_over_g - lk * (st.sigma1_hat - self.prior[1]),
+            j2_hat: -r[5] * xi * x2 - lk * (st.j2_hat - self.prior[2]),
             theta3: r[6] * eta3 * eta3 * s3 / (two_a2 * d3 * d3) - lk * st.theta3, // (34)
             u: match self.filter {
                 InputFilter::Filtered => -g.c * st.u + v, // u' = -c u + v
@@ -267,7 +349,7 @@ impl Backstepping {
             u,
             f_u: u + half_p,
         };
-        (signals, rates)
+        (signals, rates, kappa)
     }
 
     /// One tick: measured x1 [m], x2 [m/s], friction state z [m] (observer
@@ -282,10 +364,12 @@ impl Backstepping {
         x2d: f64,
         dt: f64,
     ) -> BacksteppingSignals {
-        let (signals, rate) = self.evaluate(x1, x2, z, x1d, x2d);
+        let (signals, rate, kappa) = self.evaluate_with_kappa(x1, x2, z, x1d, x2d);
         let st = &mut self.state;
         st.theta1 += dt * rate.theta1;
         st.theta2 += dt * rate.theta2;
+        // Projection (a no-op for the printed law's infinite bound).
+        st.theta2 = st.theta2.min(self.gains.theta2_max);
         st.theta3 += dt * rate.theta3;
         st.d_hat += dt * rate.d_hat;
         st.sigma0_hat += dt * rate.sigma0_hat;
@@ -293,7 +377,16 @@ impl Backstepping {
         st.j2_hat += dt * rate.j2_hat;
         match self.filter {
             InputFilter::Filtered => {
-                st.u += dt * rate.u;
+                match self.gains.filter_step {
+                    FilterStep::Euler => st.u += dt * rate.u,
+                    FilterStep::Exact => {
+                        // eta3 = u - alpha2 decays as exp(-kappa t) while
+                        // alpha2 is held (kappa < 0 only past the eta3
+                        // barrier, where the term has no meaning: hold).
+                        let decay = (-kappa.max(0.0) * dt).exp();
+                        st.u = signals.alpha2 + signals.eta3 * decay;
+                    }
+                }
                 if self.gains.anti_windup {
                     let half_p = 0.5 * self.model.p_max_n;
                     st.u = st.u.clamp(-half_p, half_p);

@@ -7,6 +7,7 @@ use crate::backstepping::{
     Backstepping, BacksteppingGains, BacksteppingSignals, BacksteppingState, InputFilter,
 };
 use crate::interlock::{Fault, Interlock, InterlockConfig, KinematicCheck, ValidationLimits};
+use crate::load_observer::{LoadObserver, LoadObserverConfig};
 use crate::model::NominalModel;
 use crate::observer::FrictionObserver;
 use crate::pi_ff::{PiFf, PiFfGains};
@@ -74,6 +75,8 @@ pub struct ControllerConfig {
     /// After recovery, any remaining thrust step is blended out over this
     /// time [s].
     pub recovery_blend_s: f64,
+    /// Load observer, start capture and speed governor (docs/CONTROL.md).
+    pub load: LoadObserverConfig,
 }
 
 /// One cycle's input.
@@ -119,6 +122,39 @@ pub struct Output {
     pub state: BacksteppingState,
     /// |eta2| / kb2 (NaN when the law has no barrier).
     pub barrier_ratio: f64,
+    /// Load estimate, governor and thrust limit.
+    pub load: LoadSignals,
+}
+
+/// What the load observer and the governor report each cycle.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LoadSignals {
+    /// Earth-pressure estimate F_hat [N] (NaN without an observer).
+    pub f_hat_n: f64,
+    /// Speed the ground allows at the planning thrust [m/s] (infinite
+    /// without an observer).
+    pub v_limit_mps: f64,
+    /// The setpoint is not reachable: the thrust is at a bound or the
+    /// governor holds the speed below the setpoint. Not a fault.
+    pub thrust_limited: bool,
+    /// The start capture holds the thrust while the observer converges.
+    pub capturing: bool,
+}
+
+impl LoadSignals {
+    /// Nothing known (placeholders, no observer).
+    pub const UNKNOWN: LoadSignals = LoadSignals {
+        f_hat_n: f64::NAN,
+        v_limit_mps: f64::INFINITY,
+        thrust_limited: false,
+        capturing: false,
+    };
+}
+
+impl Default for LoadSignals {
+    fn default() -> Self {
+        Self::UNKNOWN
+    }
 }
 
 // Both variants live inline on purpose: boxing would put the law on the heap.
@@ -142,6 +178,8 @@ pub struct Controller {
     kinematics: KinematicCheck,
     blend_offset: f64,
     blend_left_s: f64,
+    load: LoadObserver,
+    capture_left_s: f64,
 }
 
 impl Controller {
@@ -178,7 +216,18 @@ impl Controller {
             kinematics: KinematicCheck::default(),
             blend_offset: 0.0,
             blend_left_s: 0.0,
+            load: LoadObserver::new(cfg.load, cfg.model, cfg.f_u0_n),
+            capture_left_s: if cfg.load.enabled {
+                cfg.load.capture_s
+            } else {
+                0.0
+            },
         }
+    }
+
+    /// The load observer.
+    pub fn load_observer(&self) -> &LoadObserver {
+        &self.load
     }
 
     /// Configuration in use.
@@ -209,6 +258,10 @@ impl Controller {
         }
         self.prev = None;
         self.observer.restart();
+        if self.cfg.load.enabled {
+            self.load = LoadObserver::new(self.cfg.load, self.cfg.model, f);
+            self.capture_left_s = self.cfg.load.capture_s;
+        }
     }
 
     /// The service is stopping: go to the safe state (latched).
@@ -273,6 +326,14 @@ impl Controller {
                 self.observer.z_hat()
             }
         };
+        let obs_on = self.cfg.load.enabled;
+        if obs_on {
+            if rejected.is_none() {
+                self.load.update(inp.x2, z_hat, dt);
+            } else {
+                self.load.restart();
+            }
+        }
         let z = match self.cfg.friction {
             FrictionSource::Observer => z_hat,
             FrictionSource::Truth if inp.z_truth.is_finite() => inp.z_truth,
@@ -284,6 +345,19 @@ impl Controller {
             self.recover(inp, z);
         }
 
+        let capturing = self.capture_left_s > 0.0 && !self.interlock.is_safe();
+        if obs_on && rejected.is_none() {
+            if capturing {
+                // Bumpless start from the measured state: the thrust is held
+                // while the observer learns the load; the reference follows
+                // the machine and starts from where it is at release.
+                self.reference.start_at(inp.t, inp.x1, inp.x2);
+            } else {
+                let v_limit = self.load.velocity_achievable();
+                self.reference
+                    .govern(inp.t, v_limit, self.cfg.load.governor_tau_s);
+            }
+        }
         let (x1d, x2d) = self.reference.at(inp.t);
         let mut signals = BacksteppingSignals {
             eta1: inp.x1 - x1d,
@@ -293,10 +367,21 @@ impl Controller {
         };
         let mut law_active = false;
         let mut demand = self.interlock.last_output();
-        if !self.interlock.is_safe() {
+        if capturing {
+            self.capture_left_s -= dt;
+            if self.capture_left_s <= 0.0 {
+                match &mut self.law {
+                    Law::Backstepping(b) => b.reset_bumpless(demand),
+                    Law::PiFf(p) => p.reset_bumpless(demand),
+                }
+            }
+        } else if !self.interlock.is_safe() {
             law_active = true;
             demand = match &mut self.law {
                 Law::Backstepping(b) => {
+                    if obs_on && self.cfg.load.feed_law {
+                        b.set_load_feed(Some(self.load.f_hat()));
+                    }
                     let before = *b.state();
                     signals = b.step(inp.x1, inp.x2, z, x1d, x2d, dt);
                     let kb2 = b.gains().kb2;
@@ -336,6 +421,36 @@ impl Controller {
             signals.eta2 = b.eta2(inp.x1, inp.x2, x1d, x2d);
         }
         let f_u = self.interlock.output(demand, dt);
+        let p_max = self.cfg.interlock.p_max_n;
+        let f_min = self.cfg.interlock.f_min_n;
+        let at_bound = law_active
+            && (demand >= p_max * (1.0 - 1e-9) || demand <= f_min * (1.0 + 1e-9));
+        if obs_on && at_bound && rejected.is_none() {
+            // Thrust at its bound and the machine lags: the reference
+            // slips to it (no catching up of a lost distance later).
+            let lagging = if demand >= p_max * (1.0 - 1e-9) {
+                inp.x1 < x1d
+            } else {
+                inp.x1 > x1d
+            };
+            if lagging {
+                self.reference.slip_to(inp.t, inp.x1);
+            }
+        }
+        let load = if obs_on {
+            self.load.record_sent(f_u);
+            LoadSignals {
+                f_hat_n: self.load.f_hat(),
+                v_limit_mps: self.load.velocity_achievable(),
+                thrust_limited: at_bound || self.reference.is_governed(),
+                capturing,
+            }
+        } else {
+            LoadSignals {
+                thrust_limited: at_bound,
+                ..LoadSignals::UNKNOWN
+            }
+        };
         let (state, barrier_ratio) = match &self.law {
             Law::Backstepping(b) => (*b.state(), signals.eta2.abs() / b.gains().kb2),
             Law::PiFf(_) => (
@@ -358,6 +473,7 @@ impl Controller {
             signals,
             state,
             barrier_ratio,
+            load,
         }
     }
 

@@ -12,6 +12,7 @@
 pub mod backstepping;
 pub mod controller;
 pub mod interlock;
+pub mod load_observer;
 pub mod metrics;
 pub mod model;
 pub mod observer;
@@ -19,7 +20,10 @@ pub mod pi_ff;
 pub mod rbf;
 pub mod reference;
 
-pub use backstepping::{Backstepping, BacksteppingGains, BacksteppingSignals, InputFilter};
+pub use backstepping::{
+    Backstepping, BacksteppingGains, BacksteppingSignals, EstimatePrior, FilterStep, InputFilter,
+};
+pub use load_observer::{LoadObserver, LoadObserverConfig};
 pub use controller::{Controller, ControllerConfig, FrictionSource, Input, LawKind, Output};
 pub use interlock::{Fault, Interlock, InterlockConfig, SafeAction, ValidationLimits};
 pub use metrics::{Metrics, MetricsAccumulator};

@@ -1,5 +1,7 @@
 //! Displacement and velocity reference: constant advance speed with an
-//! optional first-order soft start, re-anchorable without a jump.
+//! optional first-order soft start, re-anchorable without a jump, and a
+//! governor that lowers the target speed to what the ground allows (the
+//! operator's setpoint is kept and returns when the ground softens).
 
 /// Reference shape.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -13,10 +15,19 @@ pub struct ReferenceConfig {
     pub retarget_tau_s: f64,
 }
 
+/// Smallest change of the governed target that re-anchors the reference
+/// [m/s] (keeps estimate noise out of x2d).
+pub const GOVERNOR_DEADBAND_MPS: f64 = 1e-5;
+
 /// x2d(t) = v + (v0 - v) exp(-(t - ta)/tau), x1d its integral from xa.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Reference {
     cfg: ReferenceConfig,
+    /// Operator setpoint [m/s].
+    v_set: f64,
+    /// Largest speed the governor allows [m/s].
+    v_limit: f64,
+    /// Target the reference converges to, min(v_set, v_limit) [m/s].
     v: f64,
     v0: f64,
     tau: f64,
@@ -31,6 +42,8 @@ impl Reference {
         let soft = cfg.soft_start_tau_s > 0.0;
         Self {
             cfg,
+            v_set: cfg.velocity_mps,
+            v_limit: f64::INFINITY,
             v: cfg.velocity_mps,
             v0: if soft { 0.0 } else { cfg.velocity_mps },
             tau: cfg.soft_start_tau_s,
@@ -55,20 +68,66 @@ impl Reference {
         }
     }
 
-    /// Current setpoint v [m/s].
+    /// Current operator setpoint [m/s].
     pub fn setpoint(&self) -> f64 {
+        self.v_set
+    }
+
+    /// Speed the reference is heading for, min(setpoint, governor limit) [m/s].
+    pub fn target(&self) -> f64 {
         self.v
     }
 
-    /// Change the setpoint at time t, continuing smoothly from the current
-    /// reference (no jump in x1d or x2d).
-    pub fn retarget(&mut self, t: f64, v_new: f64) {
+    /// True while the governor holds the target below the setpoint.
+    pub fn is_governed(&self) -> bool {
+        self.v < self.v_set - GOVERNOR_DEADBAND_MPS
+    }
+
+    fn move_target(&mut self, t: f64, v_new: f64, tau: f64) {
         let (x1d, x2d) = self.at(t);
         self.x1_anchor = x1d;
         self.v0 = x2d;
         self.t_anchor = t;
         self.v = v_new;
-        self.tau = self.cfg.retarget_tau_s;
+        self.tau = tau;
+    }
+
+    /// Change the setpoint at time t, continuing smoothly from the current
+    /// reference (no jump in x1d or x2d).
+    pub fn retarget(&mut self, t: f64, v_new: f64) {
+        self.v_set = v_new;
+        let target = v_new.min(self.v_limit.max(0.0));
+        self.move_target(t, target, self.cfg.retarget_tau_s);
+    }
+
+    /// Governor: the ground allows at most `v_limit` [m/s] now. The target
+    /// drops towards it with time constant `tau_down_s` (the machine is
+    /// already slower: the reference must not run away from it) and rises
+    /// back to the setpoint with the smooth retarget time constant.
+    pub fn govern(&mut self, t: f64, v_limit: f64, tau_down_s: f64) {
+        self.v_limit = if v_limit.is_nan() { f64::INFINITY } else { v_limit };
+        let target = self.v_set.min(self.v_limit.max(0.0));
+        if target < self.v - GOVERNOR_DEADBAND_MPS {
+            self.move_target(t, target, tau_down_s);
+        } else if target > self.v + GOVERNOR_DEADBAND_MPS
+            || (target > self.v && target == self.v_set)
+        {
+            self.move_target(t, target, self.cfg.retarget_tau_s);
+        }
+    }
+
+    /// The machine cannot follow (thrust at its bound): move x1d to the
+    /// measured x1 at time t, keeping x2d continuous, so the distance lost
+    /// is never caught up later.
+    pub fn slip_to(&mut self, t: f64, x1: f64) {
+        let (_, x2d) = self.at(t);
+        self.x1_anchor = x1;
+        self.t_anchor = t;
+        if self.tau > 0.0 {
+            self.v0 = x2d;
+        } else {
+            self.v0 = self.v;
+        }
     }
 
     /// Start the reference at time t from the measured displacement x1 and
@@ -77,7 +136,8 @@ impl Reference {
     pub fn start_at(&mut self, t: f64, x1: f64, x2: f64) {
         self.x1_anchor = x1;
         self.t_anchor = t;
-        self.v = self.cfg.velocity_mps;
+        self.v_set = self.cfg.velocity_mps;
+        self.v = self.v_set.min(self.v_limit.max(0.0));
         if self.cfg.soft_start_tau_s > 0.0 {
             self.v0 = x2;
             self.tau = self.cfg.soft_start_tau_s;
@@ -141,5 +201,27 @@ mod tests {
         assert!((r.at(20.0).1 - 2e-3).abs() < 1e-12);
         r.reanchor(20.0, 0.5, 1.5e-3);
         assert_eq!(r.at(20.0), (0.5, 1.5e-3));
+    }
+
+    #[test]
+    fn governor_lowers_the_target_and_gives_the_setpoint_back() {
+        let mut r = Reference::new(CFG, 0.0);
+        r.govern(10.0, 6e-4, 0.05);
+        assert!(r.is_governed());
+        assert_eq!(r.setpoint(), 1e-3);
+        let before = r.at(10.0);
+        assert_eq!(r.at(10.0), before);
+        assert!((r.at(11.0).1 - 6e-4).abs() < 1e-12);
+        // small changes inside the deadband leave it alone
+        let snapshot = r;
+        r.govern(11.0, 6e-4 + 0.5 * GOVERNOR_DEADBAND_MPS, 0.05);
+        assert_eq!(r, snapshot);
+        r.govern(11.0, f64::INFINITY, 0.05);
+        assert!(!r.is_governed());
+        assert!((r.at(30.0).1 - 1e-3).abs() < 1e-9);
+        // slip keeps x2d, moves x1d
+        let (_, v) = r.at(30.0);
+        r.slip_to(30.0, 0.25);
+        assert_eq!(r.at(30.0), (0.25, v));
     }
 }

@@ -9,7 +9,7 @@ use shield_control::interlock::{InterlockConfig, SafeAction, ValidationLimits};
 use shield_control::rbf::RbfLayout;
 use shield_control::{
     BacksteppingGains, Controller, ControllerConfig, Fault, FrictionSource, Input, LawKind,
-    NominalModel, PiFfGains, ReferenceConfig,
+    LoadObserverConfig, NominalModel, PiFfGains, ReferenceConfig,
 };
 
 fn config(law: LawKind, action: SafeAction, latch: bool) -> ControllerConfig {
@@ -51,6 +51,14 @@ fn config(law: LawKind, action: SafeAction, latch: bool) -> ControllerConfig {
         x1_0_m: 0.0,
         z0_m: 0.0,
         recovery_blend_s: 0.5,
+        // The load observer, capture and governor on: they must keep the
+        // output in range for any input too.
+        load: LoadObserverConfig {
+            enabled: true,
+            feed_law: true,
+            capture_s: 0.05,
+            ..LoadObserverConfig::OFF
+        },
     }
 }
 

@@ -112,6 +112,7 @@ fn placeholder_output(r: &CycleRecord) -> Output {
         },
         state: Default::default(),
         barrier_ratio: nan,
+        load: Default::default(),
     }
 }
 

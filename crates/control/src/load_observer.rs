@@ -1,0 +1,255 @@
+//! Load (disturbance) observer: estimates the earth-pressure load F from
+//! measured motion and the thrust that was applied, and from it the speed
+//! the ground allows at the thrust limit.
+//!
+//! With the nominal model M x2' = F_u - J2n x2 - w, everything that is not
+//! the nominal viscous term is lumped into w = F + J1 z + (J2 - J2n) x2.
+//! Over one period with the thrust held the velocity equation is linear, so
+//! w follows exactly from two velocity samples and the thrust applied in
+//! between (the exponential step of the plant solved for w):
+//!
+//!   w_raw[k] = F_app[k-1] - J2n (x2[k] - p x2[k-1]) / (1 - p),  p = exp(-J2n h / M)
+//!
+//! and w_hat is w_raw through a first-order low-pass of bandwidth
+//! `bandwidth_rad_per_s` (exact discretisation, stable at any h). The face
+//! load shown to operators is F_hat = w_hat - J1n(x2) z_hat: w_hat minus the
+//! nominal bristle force of the model-copy friction observer. With a wrong
+//! friction model F_hat carries the friction error (it is the load as the
+//! nominal model sees it), which is exactly what the thrust feed-forward
+//! needs at the operating point.
+//!
+//! The controller does not measure the applied thrust; it knows what it
+//! sent and assumes it acts `delay_samples` periods later.
+
+use crate::model::NominalModel;
+
+/// Longest assumed transport delay the observer can hold [samples].
+pub const MAX_OBSERVER_DELAY: usize = 15;
+
+/// Observer settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LoadObserverConfig {
+    /// Estimate the load at all (the paper's law runs without it).
+    pub enabled: bool,
+    /// Bandwidth of the low-pass on w_raw [rad/s].
+    pub bandwidth_rad_per_s: f64,
+    /// Transport delay assumed between a command and its action [samples].
+    pub delay_samples: u32,
+    /// Nominal shield mass for the inertia term [kg].
+    pub mass_kg: f64,
+    /// Thrust the governor plans with, as a fraction of P_max (the
+    /// feasibility bound of SPEC §7 is 0.98).
+    pub thrust_margin: f64,
+    /// Feed F_hat into the backstepping law's d_hat (eq. 26).
+    pub feed_law: bool,
+    /// Start capture: the thrust is held this long at start while the
+    /// observer converges, then the reference starts from the measured
+    /// state [s] (0: none).
+    pub capture_s: f64,
+    /// Time constant with which the governor lowers the target speed [s].
+    pub governor_tau_s: f64,
+}
+
+impl LoadObserverConfig {
+    /// No observer (the paper's law).
+    pub const OFF: LoadObserverConfig = LoadObserverConfig {
+        enabled: false,
+        bandwidth_rad_per_s: 100.0,
+        delay_samples: 1,
+        mass_kg: 4.5e5,
+        thrust_margin: 0.98,
+        feed_law: false,
+        capture_s: 0.0,
+        governor_tau_s: 0.05,
+    };
+}
+
+/// The load observer (pure, no allocation).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LoadObserver {
+    cfg: LoadObserverConfig,
+    model: NominalModel,
+    sent: [f64; MAX_OBSERVER_DELAY + 1],
+    head: usize,
+    x2_prev: Option<f64>,
+    w_hat: f64,
+    f_hat: f64,
+    started: bool,
+}
+
+impl LoadObserver {
+    /// Observer that assumes `f_u0_n` [N] has been applied so far.
+    pub fn new(cfg: LoadObserverConfig, model: NominalModel, f_u0_n: f64) -> Self {
+        Self {
+            cfg,
+            model,
+            sent: [f_u0_n; MAX_OBSERVER_DELAY + 1],
+            head: 0,
+            x2_prev: None,
+            w_hat: f64::NAN,
+            f_hat: f64::NAN,
+            started: false,
+        }
+    }
+
+    /// Settings in use.
+    pub fn config(&self) -> &LoadObserverConfig {
+        &self.cfg
+    }
+
+    /// Record the thrust sent this cycle [N].
+    pub fn record_sent(&mut self, f_u_n: f64) {
+        self.head = (self.head + 1) % self.sent.len();
+        self.sent[self.head] = f_u_n;
+    }
+
+    /// The thrust that acted over the last period (sent `delay` cycles
+    /// before the last one) [N].
+    fn applied(&self) -> f64 {
+        let d = (self.cfg.delay_samples as usize).min(MAX_OBSERVER_DELAY);
+        let n = self.sent.len();
+        self.sent[(self.head + n - d) % n]
+    }
+
+    /// Forget the previous velocity (after a rejected sample or a gap).
+    pub fn restart(&mut self) {
+        self.x2_prev = None;
+    }
+
+    /// Update with the velocity x2 [m/s] measured now, the friction
+    /// observer's z_hat [m] and the period dt [s]. Returns F_hat [N].
+    pub fn update(&mut self, x2: f64, z_hat: f64, dt: f64) -> f64 {
+        let m = &self.model;
+        let j2 = m.j2();
+        let f_app = self.applied();
+        let w_raw = match self.x2_prev {
+            Some(x2p) if dt > 0.0 => {
+                let y = j2 * dt / self.cfg.mass_kg;
+                let p = (-y).exp();
+                // (x2 - p x2p)/(1 - p), well conditioned for small y.
+                let one_minus_p = -(-y).exp_m1();
+                f_app - j2 * (x2 - p * x2p) / one_minus_p
+            }
+            // First sample: assume the machine is in balance at this speed.
+            _ => f_app - j2 * x2,
+        };
+        self.x2_prev = Some(x2);
+        if !w_raw.is_finite() {
+            return self.f_hat;
+        }
+        if self.started {
+            let beta = -(-self.cfg.bandwidth_rad_per_s * dt.max(0.0)).exp_m1();
+            self.w_hat += beta * (w_raw - self.w_hat);
+        } else {
+            self.w_hat = w_raw;
+            self.started = true;
+        }
+        let j1 = m.sigma0_n_per_m - m.sigma0_n_per_m * m.sigma1_n_s_per_m * x2.abs() / m.g(x2);
+        self.f_hat = self.w_hat - j1 * z_hat;
+        self.f_hat
+    }
+
+    /// Lumped resistance w_hat = F + J1 z + (J2 - J2n) x2 [N] (NaN before
+    /// the first sample).
+    pub fn w_hat(&self) -> f64 {
+        self.w_hat
+    }
+
+    /// Earth-pressure estimate F_hat [N] (NaN before the first sample).
+    pub fn f_hat(&self) -> f64 {
+        self.f_hat
+    }
+
+    /// Steady thrust the nominal model needs at speed v with the estimated
+    /// load, F_hat + g(v) + sigma2 v [N].
+    pub fn thrust_needed(&self, v: f64) -> f64 {
+        let m = &self.model;
+        self.f_hat + m.g(v) * v.signum() + m.sigma2_n_s_per_m * v
+    }
+
+    /// Largest speed [m/s] the estimated load allows at the planning thrust
+    /// `thrust_margin * P_max` (0 when the ground allows no steady advance
+    /// above the Stribeck region; infinite before the first estimate).
+    pub fn velocity_achievable(&self) -> f64 {
+        if !self.f_hat.is_finite() {
+            return f64::INFINITY;
+        }
+        let m = &self.model;
+        let limit = self.cfg.thrust_margin * m.p_max_n;
+        let s2 = m.sigma2_n_s_per_m;
+        let v0 = (limit - self.f_hat - m.fc_n) / s2;
+        if v0 <= 0.0 {
+            return 0.0;
+        }
+        // Fixed point v = (limit - F_hat - g(v)) / sigma2: a contraction
+        // above about 2 vs, where g is nearly Fc.
+        let mut v = v0;
+        for _ in 0..4 {
+            v = ((limit - self.f_hat - m.g(v)) / s2).clamp(0.0, v0);
+        }
+        if self.thrust_needed(v) > limit * (1.0 + 1e-4) {
+            0.0
+        } else {
+            v
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cfg() -> LoadObserverConfig {
+        LoadObserverConfig {
+            enabled: true,
+            ..LoadObserverConfig::OFF
+        }
+    }
+
+    #[test]
+    fn recovers_the_load_of_a_static_balance() {
+        let m = NominalModel::PAPER;
+        let f = 9e6;
+        let v = 5e-4;
+        let thrust = f + m.g(v) + m.sigma2_n_s_per_m * v;
+        let mut o = LoadObserver::new(cfg(), m, thrust);
+        let z = m.g(v) / m.sigma0_n_per_m;
+        for _ in 0..200 {
+            o.update(v, z, 1e-3);
+            o.record_sent(thrust);
+        }
+        // J1 z differs from g(v) by sigma1 v (0.1 N).
+        assert!((o.f_hat() - f).abs() < 1.0, "{}", o.f_hat());
+        assert!((o.thrust_needed(v) - thrust).abs() < 1.0);
+        let va = o.velocity_achievable();
+        let need = o.thrust_needed(va);
+        assert!((need - 0.98 * m.p_max_n).abs() < 1e3, "{va} {need}");
+    }
+
+    #[test]
+    fn uses_the_thrust_sent_delay_samples_ago() {
+        let m = NominalModel::PAPER;
+        let mut o = LoadObserver::new(
+            LoadObserverConfig {
+                delay_samples: 2,
+                ..cfg()
+            },
+            m,
+            1e6,
+        );
+        o.record_sent(2e6);
+        o.record_sent(3e6);
+        // sent: 1e6 (initial), 2e6, 3e6: the one two cycles before the last.
+        assert_eq!(o.applied(), 1e6);
+        o.record_sent(4e6);
+        assert_eq!(o.applied(), 2e6);
+    }
+
+    #[test]
+    fn hard_ground_allows_no_advance() {
+        let m = NominalModel::PAPER;
+        let mut o = LoadObserver::new(cfg(), m, 12.8e6);
+        o.update(0.0, 0.0, 1e-3);
+        assert_eq!(o.velocity_achievable(), 0.0);
+    }
+}
