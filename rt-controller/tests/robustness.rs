@@ -206,6 +206,12 @@ fn run(sc: &Scenario) -> Outcome {
         if estimate_settled(t) && out.load.f_hat_n.is_finite() {
             o.max_f_hat_err = o.max_f_hat_err.max((out.load.f_hat_n - load.at(t)).abs());
         }
+        if std::env::var("TRACE").is_ok() && k % 250 == 0 {
+            eprintln!(
+                "t {t:.3} x2 {:.4e} x2d {:.4e} e1 {:.3e} F {:.4e} F_hat {:.4e} v_lim {:.4e} f_u {:.4e} lim {} z {:.3e} zu {:.3e}",
+                plant.x2, out.x2d, plant.x1 - out.x1d, load.at(t), out.load.f_hat_n, out.load.v_limit_mps, out.f_u_n, out.load.thrust_limited, plant.z, out.z_used
+            );
+        }
         o.final_x2 = plant.x2;
         o.final_x1d_minus_x1 = out.x1d - plant.x1;
         integ.advance_loaded(&params, &load, t, &mut plant, f_applied, H);

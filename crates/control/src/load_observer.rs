@@ -75,6 +75,8 @@ pub struct LoadObserver {
     w_hat: f64,
     f_hat: f64,
     started: bool,
+    /// Speed of least steady thrust on the nominal friction curve [m/s].
+    v_knee: f64,
 }
 
 impl LoadObserver {
@@ -89,7 +91,14 @@ impl LoadObserver {
             w_hat: f64::NAN,
             f_hat: f64::NAN,
             started: false,
+            v_knee: knee(&model),
         }
+    }
+
+    /// Speed of least steady thrust, where g'(v) = -sigma2 on the falling
+    /// side of the Stribeck curve [m/s] (0 when the curve has no hump).
+    pub fn v_knee(&self) -> f64 {
+        self.v_knee
     }
 
     /// Settings in use.
@@ -168,8 +177,10 @@ impl LoadObserver {
     }
 
     /// Largest speed [m/s] the estimated load allows at the planning thrust
-    /// `thrust_margin * P_max` (0 when the ground allows no steady advance
-    /// above the Stribeck region; infinite before the first estimate).
+    /// `thrust_margin * P_max`; when the ground allows no steady advance,
+    /// the speed of least thrust [`Self::v_knee`] (the law then pushes at
+    /// the bound and the reference slips with the machine); infinite before
+    /// the first estimate.
     pub fn velocity_achievable(&self) -> f64 {
         if !self.f_hat.is_finite() {
             return f64::INFINITY;
@@ -179,20 +190,54 @@ impl LoadObserver {
         let s2 = m.sigma2_n_s_per_m;
         let v0 = (limit - self.f_hat - m.fc_n) / s2;
         if v0 <= 0.0 {
-            return 0.0;
+            return self.v_knee;
         }
-        // Fixed point v = (limit - F_hat - g(v)) / sigma2: a contraction
-        // above about 2 vs, where g is nearly Fc.
+        // Newton on h(v) = F_hat + g(v) + sigma2 v - limit from v0, where
+        // h(v0) = g(v0) - Fc >= 0: it walks down the increasing branch. A
+        // non-positive slope means the Stribeck branch: no steady advance.
         let mut v = v0;
-        for _ in 0..4 {
-            v = ((limit - self.f_hat - m.g(v)) / s2).clamp(0.0, v0);
+        for _ in 0..8 {
+            let h = self.thrust_needed(v) - limit;
+            let r = v / m.vs_mps;
+            let slope = s2 - (m.fs_n - m.fc_n) * 2.0 * r / m.vs_mps * (-r * r).exp();
+            if slope <= 0.0 {
+                return self.v_knee;
+            }
+            let next = (v - h / slope).clamp(0.0, v0);
+            if (next - v).abs() < 1e-12 {
+                v = next;
+                break;
+            }
+            v = next;
         }
-        if self.thrust_needed(v) > limit * (1.0 + 1e-4) {
-            0.0
+        if self.thrust_needed(v) > limit * (1.0 + 1e-6) {
+            self.v_knee
         } else {
             v
         }
     }
+}
+
+/// Where the steady-thrust curve g(v) + sigma2 v has its local minimum:
+/// g'(v) = -sigma2 with v > vs / sqrt(2) (bisection on the falling slope).
+fn knee(m: &NominalModel) -> f64 {
+    let slope_g = |v: f64| {
+        let r = v / m.vs_mps;
+        (m.fs_n - m.fc_n) * 2.0 * r / m.vs_mps * (-r * r).exp()
+    };
+    let (mut lo, mut hi) = (m.vs_mps / 2f64.sqrt(), 6.0 * m.vs_mps);
+    if slope_g(lo) <= m.sigma2_n_s_per_m {
+        return 0.0;
+    }
+    for _ in 0..60 {
+        let mid = 0.5 * (lo + hi);
+        if slope_g(mid) > m.sigma2_n_s_per_m {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    0.5 * (lo + hi)
 }
 
 #[cfg(test)]
@@ -250,6 +295,11 @@ mod tests {
         let m = NominalModel::PAPER;
         let mut o = LoadObserver::new(cfg(), m, 12.8e6);
         o.update(0.0, 0.0, 1e-3);
-        assert_eq!(o.velocity_achievable(), 0.0);
+        // Push at the bound at the cheapest speed (0.5 mm/s on the paper's curve).
+        let k = o.v_knee();
+        assert!((4e-4..6e-4).contains(&k), "{k}");
+        assert_eq!(o.velocity_achievable(), k);
+        let need = |v: f64| m.g(v) + m.sigma2_n_s_per_m * v;
+        assert!(need(k) < need(k * 0.9) && need(k) < need(k * 1.1));
     }
 }
