@@ -312,3 +312,63 @@ fn survey() {
     let o = run(&sc);
     eprintln!("{sc:?}\n{o:?}");
 }
+
+/// Random scenarios over the envelope (both laws); prints every
+/// trip and the worst settled |e1| of the feasible ones.
+#[test]
+#[ignore = "envelope sweep for docs/CONTROL.md: COUNT=200 cargo test --release --test robustness envelope -- --ignored --nocapture"]
+fn envelope_sweep() {
+    let count: u64 = std::env::var("COUNT").map_or(100, |s| s.parse().unwrap());
+    let mut rng = Noise(12345);
+    let mut u = |lo: f64, hi: f64| lo + (hi - lo) * rng.next_u();
+    let p = PlantParams::PAPER;
+    for law in LAWS {
+        let (mut trips, mut feasible_n, mut worst, mut worst_eta) = (0, 0, 0.0f64, 0.0f64);
+        for i in 0..count {
+            let f0 = u(4e6, 11e6);
+            let v = [5e-4, 1e-3, 1.5e-3][(u(0.0, 3.0) as usize).min(2)];
+            let step = u(-1.5e6, 1.5e6);
+            let ramp = u(-0.5e6, 0.5e6);
+            let mut sc = Scenario::new(law, f0, v);
+            sc.f_u0 = u(1e5, 1.28e7);
+            sc.delay = 1 + (u(0.0, 3.0) as u32).min(2);
+            for s in &mut sc.scale {
+                *s = u(0.7, 1.3);
+            }
+            sc.steps.push(LoadStep {
+                t_s: 6.0,
+                delta_n: step,
+            });
+            sc.ramps.push(LoadRamp {
+                t_s: 12.0,
+                duration_s: 2.0,
+                delta_n: 2.0 * ramp,
+            });
+            sc.seed = i;
+            sc.duration_s = 20.0;
+            if u(0.0, 1.0) < 0.5 {
+                sc = sc.with_sensor_noise();
+            }
+            let fs = [f0, f0 + step, f0 + step + 2.0 * ramp];
+            let feas = fs.iter().all(|&f| feasible(f, v));
+            let o = run(&sc);
+            if feas {
+                feasible_n += 1;
+                worst = worst.max(o.max_e1_settled);
+                worst_eta = worst_eta.max(o.max_eta2_ratio);
+            }
+            if o.trips > 0 || (feas && o.max_e1_settled >= 1e-6) {
+                trips += u64::from(o.trips > 0);
+                eprintln!(
+                    "{} feasible {feas} need {:.3e}: {sc:?}\n  {o:?}",
+                    law.name(),
+                    p.thrust_needed(fs[0], v)
+                );
+            }
+        }
+        eprintln!(
+            "{}: {count} scenarios, {feasible_n} feasible throughout, trips {trips}, worst settled |e1| {worst:.3e} m, worst eta2/kb2 {worst_eta:.3}",
+            law.name()
+        );
+    }
+}

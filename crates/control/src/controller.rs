@@ -395,6 +395,9 @@ impl Controller {
                     signals.f_u
                 }
                 Law::PiFf(p) => {
+                    if obs_on && self.cfg.load.feed_law {
+                        p.set_load_feed(Some(self.load.f_hat()), x2d);
+                    }
                     let f = p.step(inp.x1, x1d, x2d, dt);
                     signals.eta2 = inp.x2 - x2d;
                     signals.f_u = f;

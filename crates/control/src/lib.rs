@@ -9,6 +9,7 @@
 //! the controller holds its own *nominal* model of the friction, which may
 //! differ from the machine it controls.
 
+pub mod analysis;
 pub mod backstepping;
 pub mod controller;
 pub mod interlock;

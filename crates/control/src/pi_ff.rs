@@ -23,6 +23,8 @@ pub struct PiFf {
     integral: f64,
     started: bool,
     f_u0_n: f64,
+    /// Earth-pressure estimate in the feed-forward [N]; None: SPEC §5's FF.
+    load_feed_n: Option<f64>,
 }
 
 impl PiFf {
@@ -39,6 +41,34 @@ impl PiFf {
             integral: 0.0,
             started: false,
             f_u0_n,
+            load_feed_n: None,
+        }
+    }
+
+    /// Feed an earth-pressure estimate F_hat [N] into the feed-forward,
+    /// FF = F_hat + g(x2d) + sigma2 x2d (None or non-finite: SPEC §5's
+    /// FF = Fc + sigma2 x2d, the load then carried by the integral). The
+    /// integral is shifted so the output does not jump.
+    pub fn set_load_feed(&mut self, f_hat_n: Option<f64>, x2d: f64) {
+        let new = f_hat_n.filter(|f| f.is_finite());
+        if self.started {
+            let before = self.ff(x2d);
+            let old = self.load_feed_n;
+            self.load_feed_n = new;
+            let after = self.ff(x2d);
+            if old.is_none() != new.is_none() {
+                self.integral += (before - after) / self.ki;
+            }
+        } else {
+            self.load_feed_n = new;
+        }
+    }
+
+    fn ff(&self, x2d: f64) -> f64 {
+        let m = &self.model;
+        match self.load_feed_n {
+            Some(f) => f + m.g(x2d) * x2d.signum() + m.sigma2_n_s_per_m * x2d,
+            None => m.fc_n + m.sigma2_n_s_per_m * x2d,
         }
     }
 
@@ -61,7 +91,7 @@ impl PiFf {
     /// One tick; returns the thrust demand [N] (already within range).
     pub fn step(&mut self, x1: f64, x1d: f64, x2d: f64, dt: f64) -> f64 {
         let e = x1d - x1;
-        let ff = self.model.fc_n + self.model.sigma2_n_s_per_m * x2d;
+        let ff = self.ff(x2d);
         if !self.started {
             self.integral = (self.f_u0_n - ff - self.kp * e) / self.ki;
             self.started = true;
