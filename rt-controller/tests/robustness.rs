@@ -77,6 +77,11 @@ struct Outcome {
     final_x2: f64,
     final_x1d_minus_x1: f64,
     f_u_tv: f64,
+    /// Largest true x2 from 1 s after the last load event [m/s].
+    max_x2_after_last_event: f64,
+    final_f_u: f64,
+    /// Time thrust-limited before the first load event [s].
+    limited_before_events_s: f64,
 }
 
 fn config(sc: &Scenario) -> (Config, PlantParams, LoadProfile) {
@@ -161,7 +166,12 @@ fn run(sc: &Scenario) -> Outcome {
         final_x2: 0.0,
         final_x1d_minus_x1: 0.0,
         f_u_tv: 0.0,
+        max_x2_after_last_event: 0.0,
+        final_f_u: 0.0,
+        limited_before_events_s: 0.0,
     };
+    let first_event = events.iter().copied().fold(f64::INFINITY, f64::min);
+    let last_event = events.iter().copied().fold(0.0f64, f64::max);
     let mut prev_f = sc.f_u0;
     for k in 0..n {
         let t = k as f64 * H;
@@ -196,7 +206,14 @@ fn run(sc: &Scenario) -> Outcome {
         prev_f = out.f_u_n;
         if out.load.thrust_limited {
             o.limited_s += H;
+            if t < first_event {
+                o.limited_before_events_s += H;
+            }
         }
+        if t > last_event + 1.0 {
+            o.max_x2_after_last_event = o.max_x2_after_last_event.max(plant.x2);
+        }
+        o.final_f_u = out.f_u_n;
         if out.barrier_ratio.is_finite() {
             o.max_eta2_ratio = o.max_eta2_ratio.max(out.barrier_ratio);
         }
@@ -209,7 +226,16 @@ fn run(sc: &Scenario) -> Outcome {
         if std::env::var("TRACE").is_ok() && k % 250 == 0 {
             eprintln!(
                 "t {t:.3} x2 {:.4e} x2d {:.4e} e1 {:.3e} F {:.4e} F_hat {:.4e} v_lim {:.4e} f_u {:.4e} lim {} z {:.3e} zu {:.3e}",
-                plant.x2, out.x2d, plant.x1 - out.x1d, load.at(t), out.load.f_hat_n, out.load.v_limit_mps, out.f_u_n, out.load.thrust_limited, plant.z, out.z_used
+                plant.x2,
+                out.x2d,
+                plant.x1 - out.x1d,
+                load.at(t),
+                out.load.f_hat_n,
+                out.load.v_limit_mps,
+                out.f_u_n,
+                out.load.thrust_limited,
+                plant.z,
+                out.z_used
             );
         }
         o.final_x2 = plant.x2;
@@ -229,10 +255,216 @@ fn feasible(f: f64, v: f64) -> bool {
 
 fn assert_holds(sc: &Scenario, o: &Outcome) {
     assert_eq!(o.trips, 0, "{sc:?}\n{o:?}");
-    assert!(o.max_e1_settled < 1e-6, "e1 {:.3e}: {sc:?}\n{o:?}", o.max_e1_settled);
+    assert!(
+        o.max_e1_settled < 1e-6,
+        "e1 {:.3e}: {sc:?}\n{o:?}",
+        o.max_e1_settled
+    );
 }
 
 const LAWS: [LawKind; 2] = [LawKind::Backstepping, LawKind::PiFf];
+
+fn step_at(t_s: f64, delta_n: f64) -> LoadStep {
+    LoadStep { t_s, delta_n }
+}
+
+/// +1.5 MN at 5 s on 6.5 MN at 0.5 mm/s (stays feasible: 11.2 MN needed).
+fn plus_step(law: LawKind) -> Scenario {
+    Scenario {
+        steps: vec![step_at(5.0, 1.5e6)],
+        duration_s: 15.0,
+        ..Scenario::new(law, 6.5e6, 5e-4)
+    }
+}
+
+#[test]
+fn a_plus_1_5_mn_step_is_held() {
+    for law in LAWS {
+        let sc = plus_step(law);
+        let o = run(&sc);
+        eprintln!("{}: {o:?}", law.name());
+        assert_holds(&sc, &o);
+        assert_eq!(o.limited_s, 0.0, "feasible: never limited");
+        // The estimate follows the face load (2 s after the step).
+        assert!(
+            o.max_f_hat_err < 5e3,
+            "F_hat error {:.3e} N",
+            o.max_f_hat_err
+        );
+    }
+}
+
+#[test]
+fn a_minus_1_5_mn_step_is_held() {
+    for law in LAWS {
+        let sc = Scenario {
+            steps: vec![step_at(5.0, -1.5e6)],
+            duration_s: 15.0,
+            ..Scenario::new(law, 5e6, 1.5e-3)
+        };
+        let o = run(&sc);
+        assert_holds(&sc, &o);
+    }
+}
+
+#[test]
+fn a_minus_0_5_mn_per_s_ramp_is_held() {
+    for law in LAWS {
+        let sc = Scenario {
+            ramps: vec![LoadRamp {
+                t_s: 4.0,
+                duration_s: 6.0,
+                delta_n: -3e6,
+            }],
+            duration_s: 16.0,
+            ..Scenario::new(law, 9e6, 5e-4)
+        };
+        let o = run(&sc);
+        eprintln!("{}: {o:?}", law.name());
+        assert_holds(&sc, &o);
+    }
+}
+
+#[test]
+fn starts_at_f_min_and_at_p_max_are_held() {
+    for law in LAWS {
+        for f_u0 in [1e5, 1.28e7] {
+            for f in [4e6, 9e6] {
+                let sc = Scenario {
+                    f_u0,
+                    duration_s: 12.0,
+                    ..Scenario::new(law, f, 5e-4)
+                };
+                let o = run(&sc);
+                eprintln!("{} F_u(0) {f_u0:.2e} F {f:.2e}: {o:?}", law.name());
+                assert_holds(&sc, &o);
+            }
+        }
+    }
+}
+
+/// 1.5 mm/s into 7.77 MN needs 14.6 MN > P_max: the machine advances
+/// thrust-limited, never trips, and when the ground softens (-3 MN at
+/// 10 s, 11.6 MN needed) it tracks 1.5 mm/s again without catching up the
+/// distance it lost.
+#[test]
+fn an_infeasible_speed_runs_thrust_limited_and_recovers() {
+    for law in LAWS {
+        let sc = Scenario {
+            steps: vec![step_at(10.0, -3e6)],
+            duration_s: 20.0,
+            ..Scenario::new(law, 7.77e6, 1.5e-3)
+        };
+        assert!(!feasible(7.77e6, 1.5e-3) && feasible(4.77e6, 1.5e-3));
+        let o = run(&sc);
+        eprintln!("{}: {o:?}", law.name());
+        assert_eq!(o.trips, 0, "{o:?}");
+        assert!(o.limited_before_events_s > 8.0, "{o:?}");
+        assert!(o.max_e1_settled < 1e-6, "{o:?}");
+        assert!((o.final_x2 - 1.5e-3).abs() < 1e-6, "{o:?}");
+        // No catching up: the speed never overshoots the setpoint by more
+        // than 1 % after the ground softened.
+        assert!(o.max_x2_after_last_event < 1.01 * 1.5e-3, "{o:?}");
+    }
+}
+
+/// Ground too hard to move at all (11 MN + the least friction > P_max):
+/// push at the thrust bound, report it, never trip.
+#[test]
+fn ground_too_hard_to_move_pushes_at_the_bound_without_tripping() {
+    for law in LAWS {
+        let sc = Scenario {
+            duration_s: 10.0,
+            ..Scenario::new(law, 11e6, 5e-4)
+        };
+        let o = run(&sc);
+        assert_eq!(o.trips, 0, "{o:?}");
+        assert!(o.limited_s > 9.0, "{o:?}");
+        assert!(o.final_f_u > 0.99 * 1.28e7, "{o:?}");
+    }
+}
+
+#[test]
+fn model_scales_0_7_and_1_3_are_held() {
+    for law in LAWS {
+        for scale in [0.7, 1.3] {
+            let sc = Scenario {
+                scale: [scale; 6],
+                ..plus_step(law)
+            };
+            let o = run(&sc);
+            eprintln!("{} scale {scale}: {o:?}", law.name());
+            assert_holds(&sc, &o);
+        }
+    }
+}
+
+#[test]
+fn three_samples_of_delay_are_held() {
+    for law in LAWS {
+        let sc = Scenario {
+            delay: 3,
+            ..plus_step(law)
+        };
+        let o = run(&sc);
+        assert_holds(&sc, &o);
+        let sc = Scenario {
+            delay: 3,
+            f_u0: 1e5,
+            ..Scenario::new(law, 4e6, 5e-4)
+        };
+        let o = run(&sc);
+        assert_holds(&sc, &o);
+    }
+}
+
+/// Sensor noise and 1 um quantisation change the result (the harness
+/// really feeds them) and the laws still hold.
+#[test]
+fn sensor_noise_changes_the_result_and_is_held() {
+    for law in LAWS {
+        let clean = run(&plus_step(law));
+        let sc = plus_step(law).with_sensor_noise();
+        let noisy = run(&sc);
+        eprintln!(
+            "{}: thrust TV {:.3e} -> {:.3e} N, settled e1 {:.2e} -> {:.2e} m, F_hat error {:.2e} -> {:.2e} N",
+            law.name(),
+            clean.f_u_tv,
+            noisy.f_u_tv,
+            clean.max_e1_settled,
+            noisy.max_e1_settled,
+            clean.max_f_hat_err,
+            noisy.max_f_hat_err
+        );
+        assert!(noisy.f_u_tv > 2.0 * clean.f_u_tv);
+        assert_ne!(noisy.max_e1_settled, clean.max_e1_settled);
+        assert_holds(&sc, &noisy);
+    }
+}
+
+/// The problem as issue 10 measured it: the old 1 kHz profile (printed law,
+/// c3 = 10, soft start, no observer) leaves the barrier whenever F differs
+/// from the start thrust.
+#[test]
+fn the_old_profile_held_only_the_nominal_load() {
+    let mut held = vec![];
+    for f in [5e6, 6.5e6, 7.77e6, 9e6] {
+        for v in [5e-4, 1e-3, 1.5e-3] {
+            if !feasible(f, v) && !(f == 7.77e6 && v == 1e-3) {
+                continue;
+            }
+            let mut cfg = old_profile();
+            cfg.plant.params.earth_pressure_n = f;
+            cfg.controller.reference.velocity_mps = v;
+            let (ok, _, _) = sim_ok(&cfg, 1e-3, 1, 40.0);
+            if ok {
+                held.push((f, v));
+            }
+        }
+    }
+    eprintln!("old profile holds {held:?}");
+    assert!(held.iter().all(|&(f, _)| f == 7.77e6), "{held:?}");
+}
 
 /// The issue's grid: F in {5, 6.5, 7.77, 9} MN, v in {0.5, 1, 1.5} mm/s,
 /// every case feasible by SPEC §7 plus the paper's own (7.77 MN at 1 mm/s
@@ -369,6 +601,124 @@ fn envelope_sweep() {
         eprintln!(
             "{}: {count} scenarios, {feasible_n} feasible throughout, trips {trips}, worst settled |e1| {worst:.3e} m, worst eta2/kb2 {worst_eta:.3}",
             law.name()
+        );
+    }
+}
+
+/// The old 1 kHz profile: the printed law with c3 = 10 and the soft start,
+/// no observer (what issue 10 measured).
+fn old_profile() -> Config {
+    let mut cfg = Config::parse(DEFAULT_TOML, "default.toml").unwrap();
+    let g = &mut cfg.controller.gains;
+    g.c1 = 100.0;
+    g.c2 = 100.0;
+    g.c3 = 10.0;
+    g.filter_step = shield_control::FilterStep::Euler;
+    g.theta2_max = f64::INFINITY;
+    g.estimate_prior = shield_control::EstimatePrior::Zero;
+    cfg.controller.load = shield_control::LoadObserverConfig::OFF;
+    cfg
+}
+
+fn sim_ok(cfg: &Config, period: f64, delay: u32, duration: f64) -> (bool, f64, u64) {
+    use rt_controller::sim::{SimSpec, simulate};
+    let spec = SimSpec {
+        duration_s: duration,
+        period_s: period,
+        delay_samples: delay,
+        law: LawKind::Backstepping,
+        record_interval_s: 1e-2,
+    };
+    let m = simulate(cfg, &spec, |_| {}).metrics;
+    // A bounded limit cycle (the thrust chattering against the clamp)
+    // tracks too; it is not a stable loop.
+    let quiet = m.f_u_max_after_10s - m.f_u_min_after_10s < 1e-3 * m.f_u_final.abs();
+    (
+        m.safe_state_entries == 0 && m.max_abs_e1_after_10s < 1e-6 && quiet,
+        m.max_abs_e1_after_10s,
+        m.safe_state_entries,
+    )
+}
+
+/// Measured stability limits of the printed law (docs/CONTROL.md §2).
+#[test]
+#[ignore = "measurement for docs/CONTROL.md: cargo test --release --test robustness limits -- --ignored --nocapture"]
+fn measured_limits_of_the_printed_law() {
+    let paper = Config::parse(shield_config::PAPER_TOML, "paper.toml").unwrap();
+    for aw in [false, true] {
+        let mut cfg = paper.clone();
+        cfg.controller.gains.anti_windup = aw;
+        for delay in [0u32, 1] {
+            for us in [
+                20.0, 22.0, 25.0, 27.0, 28.0, 29.0, 30.0, 33.0, 40.0, 50.0, 52.0, 53.0, 55.0, 58.0,
+                60.0,
+            ] {
+                let (ok, e1, trips) = sim_ok(&cfg, us * 1e-6, delay, 20.0);
+                eprintln!(
+                    "paper anti_windup {aw} delay {delay} h {us} us: {} (e1 {e1:.2e}, safe entries {trips})",
+                    if ok { "ok" } else { "FAIL" }
+                );
+            }
+        }
+    }
+    let old = old_profile();
+    for delay in [0u32, 1, 2, 3] {
+        for c3 in [5.0, 10.0, 12.0, 15.0, 20.0, 25.0, 30.0, 40.0, 50.0] {
+            let mut cfg = old.clone();
+            cfg.controller.gains.c3 = c3;
+            let (ok, e1, trips) = sim_ok(&cfg, 1e-3, delay, 40.0);
+            eprintln!(
+                "old 1 kHz profile delay {delay} c3 {c3} (c3 h {:.3}): {} (e1 {e1:.2e}, safe entries {trips})",
+                c3 * 1e-3,
+                if ok { "ok" } else { "FAIL" }
+            );
+        }
+    }
+}
+
+#[test]
+#[ignore = "diagnostic"]
+fn loop_gain_at_equilibrium() {
+    use rt_controller::sim::{SimSpec, simulate};
+    let mut cfg = Config::parse(shield_config::PAPER_TOML, "paper.toml").unwrap();
+    cfg.controller.gains.anti_windup = true;
+    for (h, d) in [(2e-5, 0u32), (4e-5, 1)] {
+        let spec = SimSpec {
+            duration_s: 20.0,
+            period_s: h,
+            delay_samples: d,
+            law: LawKind::Backstepping,
+            record_interval_s: 1e-2,
+        };
+        let r = simulate(&cfg, &spec, |_| {});
+        let last = r.rows.last().unwrap();
+        let st = last.out.state;
+        let mut law = shield_control::Backstepping::new(
+            cfg.controller.gains,
+            cfg.controller.model,
+            shield_control::InputFilter::Filtered,
+            7.77e6,
+        );
+        law.set_state(st);
+        let (x1, x2, z) = (last.plant.x1, last.plant.x2, last.out.z_used);
+        let dx = 1e-9;
+        let a = law
+            .evaluate(x1, x2 + dx, z, last.out.x1d, last.out.x2d)
+            .0
+            .alpha2;
+        let b = law
+            .evaluate(x1, x2 - dx, z, last.out.x1d, last.out.x2d)
+            .0
+            .alpha2;
+        let l = -(a - b) / (2.0 * dx) / 4.1e9;
+        let m = r.metrics;
+        eprintln!(
+            "h {h} d {d}: theta2 {:.1} eta2 {:.3e} L {l:.2}; F_u after 10 s in [{:.4e}, {:.4e}], TV {:.3e}",
+            st.theta2,
+            last.out.signals.eta2,
+            m.f_u_min_after_10s,
+            m.f_u_max_after_10s,
+            m.total_variation_f_u
         );
     }
 }

@@ -505,7 +505,12 @@ impl Validator<'_> {
                     shield_control::load_observer::MAX_OBSERVER_DELAY as i64,
                 )? as u32,
                 mass_kg: self.pos("law.observer.mass_kg", o.mass_kg)?,
-                thrust_margin: self.range("law.observer.thrust_margin", o.thrust_margin, 0.5, 1.0)?,
+                thrust_margin: self.range(
+                    "law.observer.thrust_margin",
+                    o.thrust_margin,
+                    0.5,
+                    1.0,
+                )?,
                 feed_law: o.feed_law,
                 capture_s: self.range("law.observer.capture_s", o.capture_s, 0.0, 10.0)?,
                 governor_tau_s: self.pos("law.observer.governor_tau_s", o.governor_tau_s)?,

@@ -53,7 +53,11 @@ pub struct DesignLoop {
 }
 
 /// Growth rate of a linear recursion `step` over `n` steps from `x0`.
-fn growth<const N: usize>(mut x: [f64; N], n: usize, mut step: impl FnMut(&[f64; N]) -> [f64; N]) -> f64 {
+fn growth<const N: usize>(
+    mut x: [f64; N],
+    n: usize,
+    mut step: impl FnMut(&[f64; N]) -> [f64; N],
+) -> f64 {
     let norm = |v: &[f64; N]| v.iter().map(|a| a * a).sum::<f64>().sqrt();
     let mut log_sum = 0.0;
     let warm = n / 2;
@@ -240,7 +244,10 @@ mod predictions {
                     exact_filter: exact,
                 };
                 let hmax = printed_period_limit(l, 1e-6, 1e-2);
-                eprintln!("printed c3=500 L=39.4 {name} delay {delay}: h_max {:.1} us", hmax * 1e6);
+                eprintln!(
+                    "printed c3=500 L=39.4 {name} delay {delay}: h_max {:.1} us",
+                    hmax * 1e6
+                );
             }
         }
         for delay in 0..=3 {

@@ -396,7 +396,7 @@ impl Controller {
                 }
                 Law::PiFf(p) => {
                     if obs_on && self.cfg.load.feed_law {
-                        p.set_load_feed(Some(self.load.f_hat()), x2d);
+                        p.set_load_feed(Some(self.load.w_hat()), x2d);
                     }
                     let f = p.step(inp.x1, x1d, x2d, dt);
                     signals.eta2 = inp.x2 - x2d;
@@ -426,8 +426,8 @@ impl Controller {
         let f_u = self.interlock.output(demand, dt);
         let p_max = self.cfg.interlock.p_max_n;
         let f_min = self.cfg.interlock.f_min_n;
-        let at_bound = law_active
-            && (demand >= p_max * (1.0 - 1e-9) || demand <= f_min * (1.0 + 1e-9));
+        let at_bound =
+            law_active && (demand >= p_max * (1.0 - 1e-9) || demand <= f_min * (1.0 + 1e-9));
         if obs_on && at_bound && rejected.is_none() {
             // Thrust at its bound and the machine lags: the reference
             // slips to it (no catching up of a lost distance later).
@@ -445,7 +445,11 @@ impl Controller {
             LoadSignals {
                 f_hat_n: self.load.f_hat(),
                 v_limit_mps: self.load.velocity_achievable(),
-                thrust_limited: at_bound || self.reference.is_governed(),
+                // At a bound now, or the ground does not allow the setpoint
+                // even at full thrust (the governor's planning margin aside).
+                thrust_limited: at_bound
+                    || self.reference.is_governed()
+                    || self.load.thrust_needed(self.reference.setpoint()) > p_max,
                 capturing,
             }
         } else {

@@ -24,9 +24,9 @@ pub mod reference;
 pub use backstepping::{
     Backstepping, BacksteppingGains, BacksteppingSignals, EstimatePrior, FilterStep, InputFilter,
 };
-pub use load_observer::{LoadObserver, LoadObserverConfig};
 pub use controller::{Controller, ControllerConfig, FrictionSource, Input, LawKind, Output};
 pub use interlock::{Fault, Interlock, InterlockConfig, SafeAction, ValidationLimits};
+pub use load_observer::{LoadObserver, LoadObserverConfig};
 pub use metrics::{Metrics, MetricsAccumulator};
 pub use model::NominalModel;
 pub use observer::FrictionObserver;

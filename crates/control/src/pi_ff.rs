@@ -23,7 +23,8 @@ pub struct PiFf {
     integral: f64,
     started: bool,
     f_u0_n: f64,
-    /// Earth-pressure estimate in the feed-forward [N]; None: SPEC §5's FF.
+    /// Lumped resistance estimate w_hat in the feed-forward [N]; None:
+    /// SPEC §5's FF.
     load_feed_n: Option<f64>,
 }
 
@@ -45,11 +46,14 @@ impl PiFf {
         }
     }
 
-    /// Feed an earth-pressure estimate F_hat [N] into the feed-forward,
-    /// FF = F_hat + g(x2d) + sigma2 x2d (None or non-finite: SPEC §5's
-    /// FF = Fc + sigma2 x2d, the load then carried by the integral). The
-    /// integral is shifted so the output does not jump.
-    pub fn set_load_feed(&mut self, f_hat_n: Option<f64>, x2d: f64) {
+    /// Feed the load observer's lumped resistance w_hat = F + J1 z +
+    /// (J2 - J2n) x2 [N] into the feed-forward, FF = w_hat + J2n x2d (the
+    /// thrust that balances the machine now, at the reference speed; the
+    /// bristle force enters as it is, not at its steady value). None or
+    /// non-finite: SPEC §5's FF = Fc + sigma2 x2d, the load then carried by
+    /// the integral. The integral is shifted so the output does not jump.
+    pub fn set_load_feed(&mut self, w_hat_n: Option<f64>, x2d: f64) {
+        let f_hat_n = w_hat_n;
         let new = f_hat_n.filter(|f| f.is_finite());
         if self.started {
             let before = self.ff(x2d);
@@ -67,7 +71,7 @@ impl PiFf {
     fn ff(&self, x2d: f64) -> f64 {
         let m = &self.model;
         match self.load_feed_n {
-            Some(f) => f + m.g(x2d) * x2d.signum() + m.sigma2_n_s_per_m * x2d,
+            Some(w) => w + m.j2() * x2d,
             None => m.fc_n + m.sigma2_n_s_per_m * x2d,
         }
     }

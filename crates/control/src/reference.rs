@@ -105,7 +105,11 @@ impl Reference {
     /// already slower: the reference must not run away from it) and rises
     /// back to the setpoint with the smooth retarget time constant.
     pub fn govern(&mut self, t: f64, v_limit: f64, tau_down_s: f64) {
-        self.v_limit = if v_limit.is_nan() { f64::INFINITY } else { v_limit };
+        self.v_limit = if v_limit.is_nan() {
+            f64::INFINITY
+        } else {
+            v_limit
+        };
         let target = self.v_set.min(self.v_limit.max(0.0));
         if target < self.v - GOVERNOR_DEADBAND_MPS {
             self.move_target(t, target, tau_down_s);

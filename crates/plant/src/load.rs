@@ -95,7 +95,10 @@ impl LoadProfile {
             .iter()
             .all(|s| s.t_s.is_finite() && s.delta_n.is_finite());
         let ok_ramps = ramps.iter().all(|r| {
-            r.t_s.is_finite() && r.delta_n.is_finite() && r.duration_s.is_finite() && r.duration_s > 0.0
+            r.t_s.is_finite()
+                && r.delta_n.is_finite()
+                && r.duration_s.is_finite()
+                && r.duration_s > 0.0
         });
         if !base_n.is_finite()
             || !ok_steps
@@ -263,7 +266,10 @@ mod tests {
         let var = m2 / f64::from(n as u32);
         let var_inc = inc2 / f64::from(n as u32);
         assert!((var / t - 1.0).abs() < 0.1, "Var W(100) = {var}");
-        assert!((var_inc - 1.0).abs() < 0.1, "Var of a 1 s increment {var_inc}");
+        assert!(
+            (var_inc - 1.0).abs() < 0.1,
+            "Var of a 1 s increment {var_inc}"
+        );
     }
 
     #[test]
