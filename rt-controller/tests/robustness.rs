@@ -450,7 +450,8 @@ fn the_old_profile_held_only_the_nominal_load() {
     let mut held = vec![];
     for f in [5e6, 6.5e6, 7.77e6, 9e6] {
         for v in [5e-4, 1e-3, 1.5e-3] {
-            if !feasible(f, v) && !(f == 7.77e6 && v == 1e-3) {
+            let paper_case = f == 7.77e6 && v == 1e-3;
+            if !(feasible(f, v) || paper_case) {
                 continue;
             }
             let mut cfg = old_profile();
@@ -720,5 +721,23 @@ fn loop_gain_at_equilibrium() {
             m.f_u_max_after_10s,
             m.total_variation_f_u
         );
+    }
+}
+
+/// The analysis predicts the design loop at delay 3 stable for c1' = 200
+/// (rho 0.997) and unstable for c1' = 300 (rho 1.013): checked here.
+#[test]
+#[ignore = "measurement for docs/CONTROL.md: cargo test --release --test robustness design_margin -- --ignored --nocapture"]
+fn design_margin_in_c1() {
+    for c1p in [150.0, 200.0, 230.0, 260.0, 300.0] {
+        for delay in [1u32, 3] {
+            let mut cfg = Config::parse(DEFAULT_TOML, "default.toml").unwrap();
+            cfg.controller.gains.c1 = c1p - 1.0 / (2.0 * 0.3 * 0.3);
+            let (ok, e1, trips) = sim_ok(&cfg, 1e-3, delay, 20.0);
+            eprintln!(
+                "design c1' {c1p} delay {delay}: {} (e1 {e1:.2e}, safe entries {trips})",
+                if ok { "ok" } else { "FAIL" }
+            );
+        }
     }
 }

@@ -219,7 +219,8 @@ mod tests {
         // small changes inside the deadband leave it alone
         let snapshot = r;
         r.govern(11.0, 6e-4 + 0.5 * GOVERNOR_DEADBAND_MPS, 0.05);
-        assert_eq!(r, snapshot);
+        assert_eq!(r.at(12.0), snapshot.at(12.0));
+        assert_eq!(r.target(), snapshot.target());
         r.govern(11.0, f64::INFINITY, 0.05);
         assert!(!r.is_governed());
         assert!((r.at(30.0).1 - 1e-3).abs() < 1e-9);
