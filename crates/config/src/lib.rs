@@ -815,6 +815,43 @@ mod tests {
     }
 
     #[test]
+    fn design_keys_are_optional_and_validated() {
+        let p = Config::parse(PAPER_TOML, "paper.toml").unwrap();
+        assert_eq!(p.controller.load, LoadObserverConfig::OFF);
+        assert_eq!(p.controller.gains.filter_step, FilterStep::Euler);
+        assert!(p.plant.load.is_constant());
+        let d = Config::parse(DEFAULT_TOML, "default.toml").unwrap();
+        assert!(d.controller.load.enabled && d.controller.load.feed_law);
+        assert_eq!(d.controller.gains.filter_step, FilterStep::Exact);
+        assert_eq!(d.controller.gains.estimate_prior, EstimatePrior::Nominal);
+        assert_eq!(d.plant.load.at(100.0), d.plant.params.earth_pressure_n);
+        let e = Config::parse(
+            &with("filter_step = \"exact\"", "filter_step = \"rk4\""),
+            "x.toml",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("law.backstepping.filter_step"), "{e}");
+        let e = Config::parse(
+            &with("thrust_margin = 0.98", "thrust_margin = 1.5"),
+            "x.toml",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("law.observer.thrust_margin = 1.5"), "{e}");
+        let e = Config::parse(
+            &with(
+                "delay_samples = 1              # transport delay the observer",
+                "delay_samples = 99 # x",
+            ),
+            "x.toml",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("law.observer.delay_samples = 99"), "{e}");
+    }
+
+    #[test]
     fn missing_file_is_a_read_error() {
         let e = Config::load(Path::new("/nonexistent/shield.toml")).unwrap_err();
         assert!(matches!(e, ConfigError::Read { .. }));

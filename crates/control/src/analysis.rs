@@ -304,7 +304,9 @@ mod predictions {
                 eprintln!("design K/J2n {k} delay {delay}: rho {r:.4}");
             }
         }
-        for c1 in [20.56, 50.0, 100.0, 105.56, 150.0, 200.0, 300.0] {
+        for c1 in [
+            20.56, 50.0, 100.0, 105.56, 150.0, 200.0, 210.0, 220.0, 230.0, 240.0, 250.0, 300.0,
+        ] {
             for delay in [1, 3] {
                 let r = DesignLoop {
                     c1_eff: c1,
