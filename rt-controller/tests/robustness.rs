@@ -35,6 +35,8 @@ struct Scenario {
     noise: (f64, f64, f64),
     seed: u64,
     duration_s: f64,
+    /// A stale-measurement fault reported by the link over [t, t + 0.1 s).
+    glitch_at_s: Option<f64>,
 }
 
 impl Scenario {
@@ -52,6 +54,7 @@ impl Scenario {
             noise: (0.0, 0.0, 0.0),
             seed: 1,
             duration_s: 20.0,
+            glitch_at_s: None,
         }
     }
 
@@ -137,6 +140,7 @@ fn run(sc: &Scenario) -> Outcome {
         .steps
         .iter()
         .map(|s| s.t_s)
+        .chain(sc.glitch_at_s)
         .chain(sc.ramps.iter().map(|r| r.t_s + r.duration_s))
         .collect();
     let settled_from = |t: f64| {
@@ -190,7 +194,10 @@ fn run(sc: &Scenario) -> Outcome {
             x1: x1m,
             x2: x2m,
             z_truth: plant.z,
-            link_fault: None,
+            link_fault: sc
+                .glitch_at_s
+                .filter(|&g| (g..g + 0.1).contains(&t))
+                .map(|_| Fault::StaleMeasurement),
         });
         if let Some(f) = out.fault
             && o.first_fault.is_none()
@@ -415,6 +422,24 @@ fn three_samples_of_delay_are_held() {
         };
         let o = run(&sc);
         assert_holds(&sc, &o);
+    }
+}
+
+/// A link fault mid-advance: the interlock holds, the law takes over again
+/// bumplessly (observer running throughout), and tracks without a second trip.
+#[test]
+fn a_link_fault_mid_run_recovers_once() {
+    for law in LAWS {
+        let sc = Scenario {
+            glitch_at_s: Some(6.0),
+            duration_s: 14.0,
+            ..Scenario::new(law, 6.5e6, 1e-3)
+        };
+        let o = run(&sc);
+        eprintln!("{}: {o:?}", law.name());
+        assert_eq!(o.trips, 1, "{o:?}");
+        assert!(matches!(o.first_fault, Some((_, Fault::StaleMeasurement))));
+        assert!(o.max_e1_settled < 1e-6, "{o:?}");
     }
 }
 
