@@ -4,6 +4,7 @@
 //! between ticks. Deterministic: same config, same bits.
 
 use shield_config::Config;
+use shield_control::controller::LoadSignals;
 use shield_control::controller::Output;
 use shield_control::metrics::{Metrics, MetricsAccumulator, Sample};
 use shield_control::{BacksteppingSignals, Fault, LawKind};
@@ -122,6 +123,7 @@ pub fn placeholder_output(f_u_sent_n: f64, fault: Option<Fault>) -> Output {
         },
         state: Default::default(),
         barrier_ratio: nan,
+        load: LoadSignals::UNKNOWN,
     }
 }
 

@@ -130,9 +130,19 @@ const BUMPLESS_N: f64 = 1e5;
 fn no_fault_no_safe_state_and_the_law_takes_over_at_the_first_answer() {
     let ticks = run(&[], 8000);
     // Tick 0: nothing commanded yet. Tick 1's sample answers command 1,
-    // which (one sample of delay) acts from tick 1: the law takes over at 2.
-    assert!(!law_active(&ticks[0]) && !law_active(&ticks[1]));
-    assert!(law_active(&ticks[2]));
+    // which (one sample of delay) acts from tick 1: the program takes over
+    // at 2, holds the thrust while the load observer captures the load
+    // (`law.observer.capture_s`), and the law runs from then on.
+    let c = cfg();
+    let capture = (c.controller.load.capture_s / c.cycle.period_s).round() as usize;
+    let started = |t: &LoopTick| t.step.is_some_and(|s| s.record.out.is_some());
+    assert!(!started(&ticks[0]) && !started(&ticks[1]));
+    assert!(started(&ticks[2]));
+    let first_law = ticks.iter().position(law_active).unwrap();
+    assert!(
+        (2..=2 + capture + 1).contains(&first_law),
+        "law from tick {first_law}, capture {capture} ticks"
+    );
     assert!(ticks[2..].iter().all(|t| fault_at(t).is_none()));
     assert_thrust_in_range(&ticks);
 }

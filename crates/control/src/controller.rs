@@ -9,6 +9,7 @@ use crate::backstepping::{
 use crate::interlock::{
     Fault, FaultSet, Interlock, InterlockConfig, KinematicCheck, ValidationLimits,
 };
+use crate::load_observer::{LoadObserver, LoadObserverConfig};
 use crate::model::NominalModel;
 use crate::observer::FrictionObserver;
 use crate::pi_ff::{PiFf, PiFfGains};
@@ -76,6 +77,8 @@ pub struct ControllerConfig {
     /// After recovery, any remaining thrust step is blended out over this
     /// time [s].
     pub recovery_blend_s: f64,
+    /// Load observer, start capture and speed governor (docs/CONTROL.md).
+    pub load: LoadObserverConfig,
 }
 
 /// One cycle's input.
@@ -123,6 +126,39 @@ pub struct Output {
     pub state: BacksteppingState,
     /// |eta2| / kb2 (NaN when the law has no barrier).
     pub barrier_ratio: f64,
+    /// Load estimate, governor and thrust limit.
+    pub load: LoadSignals,
+}
+
+/// What the load observer and the governor report each cycle.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LoadSignals {
+    /// Earth-pressure estimate F_hat [N] (NaN without an observer).
+    pub f_hat_n: f64,
+    /// Speed the ground allows at the planning thrust [m/s] (infinite
+    /// without an observer).
+    pub v_limit_mps: f64,
+    /// The setpoint is not reachable: the thrust is at a bound or the
+    /// governor holds the speed below the setpoint. Not a fault.
+    pub thrust_limited: bool,
+    /// The start capture holds the thrust while the observer converges.
+    pub capturing: bool,
+}
+
+impl LoadSignals {
+    /// Nothing known (placeholders, no observer).
+    pub const UNKNOWN: LoadSignals = LoadSignals {
+        f_hat_n: f64::NAN,
+        v_limit_mps: f64::INFINITY,
+        thrust_limited: false,
+        capturing: false,
+    };
+}
+
+impl Default for LoadSignals {
+    fn default() -> Self {
+        Self::UNKNOWN
+    }
 }
 
 // Both variants live inline on purpose: boxing would put the law on the heap.
@@ -150,6 +186,8 @@ pub struct Controller {
     blend_left_s: f64,
     // The law's estimates are not to be trusted at the next recovery.
     law_suspect: bool,
+    load: LoadObserver,
+    capture_left_s: f64,
 }
 
 /// Faults after which the law's estimates restart from their initial
@@ -192,7 +230,18 @@ impl Controller {
             blend_offset: 0.0,
             blend_left_s: 0.0,
             law_suspect: false,
+            load: LoadObserver::new(cfg.load, cfg.model, cfg.f_u0_n),
+            capture_left_s: if cfg.load.enabled {
+                cfg.load.capture_s
+            } else {
+                0.0
+            },
         }
+    }
+
+    /// The load observer.
+    pub fn load_observer(&self) -> &LoadObserver {
+        &self.load
     }
 
     /// Configuration in use.
@@ -224,6 +273,10 @@ impl Controller {
         self.law_suspect = false;
         self.prev = None;
         self.observer.restart();
+        if self.cfg.load.enabled {
+            self.load = LoadObserver::new(self.cfg.load, self.cfg.model, f);
+            self.capture_left_s = self.cfg.load.capture_s;
+        }
     }
 
     /// The service is stopping: go to the safe state (latched).
@@ -329,6 +382,14 @@ impl Controller {
                 self.observer.z_hat()
             }
         };
+        let obs_on = self.cfg.load.enabled;
+        if obs_on {
+            if rejected.is_none() {
+                self.load.update(inp.x2, z_hat, dt);
+            } else {
+                self.load.restart();
+            }
+        }
         let z = match self.cfg.friction {
             FrictionSource::Observer => z_hat,
             FrictionSource::Truth if inp.z_truth.is_finite() => inp.z_truth,
@@ -340,6 +401,19 @@ impl Controller {
             self.recover(inp, z);
         }
 
+        let capturing = self.capture_left_s > 0.0 && !self.interlock.is_safe();
+        if obs_on && rejected.is_none() {
+            if capturing {
+                // Bumpless start from the measured state: the thrust is held
+                // while the observer learns the load; the reference follows
+                // the machine and starts from where it is at release.
+                self.reference.start_at(inp.t, inp.x1, inp.x2);
+            } else {
+                let v_limit = self.load.velocity_achievable();
+                self.reference
+                    .govern(inp.t, v_limit, self.cfg.load.governor_tau_s);
+            }
+        }
         let (x1d, x2d) = self.reference.at(inp.t);
         let mut signals = BacksteppingSignals {
             eta1: inp.x1 - x1d,
@@ -349,10 +423,21 @@ impl Controller {
         };
         let mut law_active = false;
         let mut demand = self.interlock.last_output();
-        if !self.interlock.is_safe() {
+        if capturing {
+            self.capture_left_s -= dt;
+            if self.capture_left_s <= 0.0 {
+                match &mut self.law {
+                    Law::Backstepping(b) => b.reset_bumpless(demand),
+                    Law::PiFf(p) => p.reset_bumpless(demand),
+                }
+            }
+        } else if !self.interlock.is_safe() {
             law_active = true;
             demand = match &mut self.law {
                 Law::Backstepping(b) => {
+                    if obs_on && self.cfg.load.feed_law {
+                        b.set_load_feed(Some(self.load.f_hat()));
+                    }
                     let before = *b.state();
                     signals = b.step(inp.x1, inp.x2, z, x1d, x2d, dt);
                     let kb2 = b.gains().kb2;
@@ -366,6 +451,9 @@ impl Controller {
                     signals.f_u
                 }
                 Law::PiFf(p) => {
+                    if obs_on && self.cfg.load.feed_law {
+                        p.set_load_feed(Some(self.load.w_hat()), x2d);
+                    }
                     let f = p.step(inp.x1, x1d, x2d, dt);
                     signals.eta2 = inp.x2 - x2d;
                     signals.f_u = f;
@@ -400,6 +488,40 @@ impl Controller {
             self.law_suspect = true;
         }
         let f_u = self.interlock.output(demand, dt);
+        let p_max = self.cfg.interlock.p_max_n;
+        let f_min = self.cfg.interlock.f_min_n;
+        let at_bound =
+            law_active && (demand >= p_max * (1.0 - 1e-9) || demand <= f_min * (1.0 + 1e-9));
+        if obs_on && at_bound && rejected.is_none() {
+            // Thrust at its bound and the machine lags: the reference
+            // slips to it (no catching up of a lost distance later).
+            let lagging = if demand >= p_max * (1.0 - 1e-9) {
+                inp.x1 < x1d
+            } else {
+                inp.x1 > x1d
+            };
+            if lagging {
+                self.reference.slip_to(inp.t, inp.x1);
+            }
+        }
+        let load = if obs_on {
+            self.load.record_sent(f_u);
+            LoadSignals {
+                f_hat_n: self.load.f_hat(),
+                v_limit_mps: self.load.velocity_achievable(),
+                // At a bound now, or the ground does not allow the setpoint
+                // even at full thrust (the governor's planning margin aside).
+                thrust_limited: at_bound
+                    || self.reference.is_governed()
+                    || self.load.thrust_needed(self.reference.setpoint()) > p_max,
+                capturing,
+            }
+        } else {
+            LoadSignals {
+                thrust_limited: at_bound,
+                ..LoadSignals::UNKNOWN
+            }
+        };
         let (state, barrier_ratio) = match &self.law {
             Law::Backstepping(b) => (*b.state(), signals.eta2.abs() / b.gains().kb2),
             Law::PiFf(_) => (
@@ -423,6 +545,7 @@ impl Controller {
             signals,
             state,
             barrier_ratio,
+            load,
         }
     }
 
@@ -507,6 +630,7 @@ mod tests {
             x1_0_m: 0.0,
             z0_m: 0.0,
             recovery_blend_s: 0.5,
+            load: LoadObserverConfig::OFF,
         }
     }
 

@@ -9,9 +9,11 @@
 //! the controller holds its own *nominal* model of the friction, which may
 //! differ from the machine it controls.
 
+pub mod analysis;
 pub mod backstepping;
 pub mod controller;
 pub mod interlock;
+pub mod load_observer;
 pub mod metrics;
 pub mod model;
 pub mod observer;
@@ -19,9 +21,12 @@ pub mod pi_ff;
 pub mod rbf;
 pub mod reference;
 
-pub use backstepping::{Backstepping, BacksteppingGains, BacksteppingSignals, InputFilter};
+pub use backstepping::{
+    Backstepping, BacksteppingGains, BacksteppingSignals, EstimatePrior, FilterStep, InputFilter,
+};
 pub use controller::{Controller, ControllerConfig, FrictionSource, Input, LawKind, Output};
 pub use interlock::{Fault, FaultSet, Interlock, InterlockConfig, SafeAction, ValidationLimits};
+pub use load_observer::{LoadObserver, LoadObserverConfig};
 pub use metrics::{Metrics, MetricsAccumulator};
 pub use model::NominalModel;
 pub use observer::FrictionObserver;

@@ -57,6 +57,7 @@ fn config(law: LawKind, rate: f64, latch: bool, recovery: u32) -> ControllerConf
         x1_0_m: 0.0,
         z0_m: 0.0,
         recovery_blend_s: 0.5,
+        load: shield_control::LoadObserverConfig::OFF,
     }
 }
 
