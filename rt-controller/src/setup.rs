@@ -3,7 +3,7 @@
 //! and the tests build the program the same way.
 
 use shield_config::{Config, period_ns};
-use shield_program::{LinkLimits, LoopbackConfig, ProgramConfig};
+use shield_program::{LinkLimits, LoopbackConfig, ProgramConfig, SensorConfig};
 
 /// The program of `cfg` at period `period_s` (the config's own period for
 /// the service; `simulate` may override it).
@@ -36,6 +36,7 @@ pub const SIM_T0_NS: u64 = 1_000_000_000;
 pub fn loopback_config(cfg: &Config, period_s: f64, delay_samples: u32) -> LoopbackConfig {
     LoopbackConfig {
         params: cfg.plant.params,
+        load: cfg.plant.load,
         initial: cfg.plant.initial,
         f_u0_n: cfg.controller.f_u0_n,
         p_max_n: cfg.controller.interlock.p_max_n,
@@ -46,5 +47,13 @@ pub fn loopback_config(cfg: &Config, period_s: f64, delay_samples: u32) -> Loopb
         measurement_delay_samples: 0,
         command_timeout_ns: (cfg.emulator.command_timeout_s * 1e9).round() as u64,
         safe_thrust_n: cfg.emulator.safe_thrust_n,
+        // The sensors of `[emulator]`: simulate, the preflight and the stack
+        // see the same noise and quantisation.
+        sensors: SensorConfig {
+            noise_x1_m: cfg.emulator.noise_x1_m,
+            noise_x2_mps: cfg.emulator.noise_x2_mps,
+            quantization_x1_m: cfg.emulator.quantization_x1_m,
+            seed: cfg.emulator.noise_seed,
+        },
     }
 }

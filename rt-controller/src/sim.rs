@@ -241,4 +241,26 @@ mod tests {
             assert_eq!(r.rows[k].f_applied, r.rows[k - 2].out.f_u_n);
         }
     }
+
+    /// `[emulator]` noise and quantisation reach the controller in
+    /// `simulate` as they do on the stack (the first release ignored them).
+    #[test]
+    fn sensor_noise_changes_the_result() {
+        let clean = Config::embedded_default();
+        let mut noisy = clean.clone();
+        noisy.emulator.noise_x1_m = 3e-7;
+        noisy.emulator.quantization_x1_m = 1e-6;
+        noisy.emulator.noise_x2_mps = 2e-5;
+        let spec = SimSpec {
+            duration_s: 2.0,
+            ..SimSpec::from_config(&clean)
+        };
+        let a = simulate(&clean, &spec, |_| {});
+        let b = simulate(&noisy, &spec, |_| {});
+        assert_ne!(
+            a.metrics.total_variation_f_u, b.metrics.total_variation_f_u,
+            "noise must reach the law"
+        );
+        assert_eq!(b.metrics.safe_state_entries, 0);
+    }
 }

@@ -21,7 +21,9 @@ pub mod loopback;
 pub mod program;
 
 pub use link::{LinkLimits, LinkMonitor, LinkView, Rejection, WindowCounter};
-pub use loopback::{ClosedLoop, Injected, Injection, LoopTick, LoopbackConfig, LoopbackLink};
+pub use loopback::{
+    ClosedLoop, Injected, Injection, LoopTick, LoopbackConfig, LoopbackLink, SensorConfig,
+};
 pub use program::{
     ControllerProgram, CycleRecord, CycleTiming, MAX_REQUESTS_PER_CYCLE, ProgramConfig, Responses,
     StepOutput, Tick,

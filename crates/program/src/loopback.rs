@@ -13,7 +13,9 @@
 
 use std::collections::VecDeque;
 
-use shield_plant::{ExponentialStep, Integrator, PlantParams, PlantState};
+use shield_plant::{
+    ExponentialStep, Integrator, LoadProfile, PlantParams, PlantState, SensorModel,
+};
 use shield_protocol::{
     CommandMode, OperatorRequest, PlantMeasurement, SCHEMA_VERSION, ThrustCommand,
     measurement_status,
@@ -94,6 +96,9 @@ impl Injection {
 pub struct LoopbackConfig {
     /// The machine (the truth; unknown to the controller).
     pub params: PlantParams,
+    /// The earth pressure F(t) it advances against (unknown to the
+    /// controller; `params.earth_pressure_n` is not used).
+    pub load: LoadProfile,
     /// Its state at t0.
     pub initial: PlantState,
     /// Thrust on the cylinders when the cycle starts [N].
@@ -114,6 +119,21 @@ pub struct LoopbackConfig {
     pub command_timeout_ns: u64,
     /// The plant's own safe thrust [N].
     pub safe_thrust_n: f64,
+    /// The sensors between the truth and the samples.
+    pub sensors: SensorConfig,
+}
+
+/// Noise and quantisation of the position and velocity sensors.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct SensorConfig {
+    /// Displacement noise standard deviation [m].
+    pub noise_x1_m: f64,
+    /// Velocity noise standard deviation [m/s].
+    pub noise_x2_mps: f64,
+    /// Displacement quantisation step [m] (0 = none).
+    pub quantization_x1_m: f64,
+    /// Noise seed.
+    pub seed: u64,
 }
 
 /// The plant's command gate as the loopback models it: a valid command is
@@ -134,6 +154,7 @@ struct Gate {
 pub struct LoopbackLink {
     cfg: LoopbackConfig,
     integrator: ExponentialStep,
+    sensor: SensorModel,
     injections: Vec<Injection>,
     plant: PlantState,
     /// Ticks the plant has been integrated up to (the plant is at D_tick).
@@ -161,6 +182,12 @@ impl LoopbackLink {
             integrator: ExponentialStep {
                 substeps: (h / cfg.max_substep_s).ceil().max(1.0) as u32,
             },
+            sensor: SensorModel::new(
+                cfg.sensors.noise_x1_m,
+                cfg.sensors.noise_x2_mps,
+                cfg.sensors.quantization_x1_m,
+                cfg.sensors.seed,
+            ),
             injections: injections.to_vec(),
             plant: cfg.initial,
             tick: 0,
@@ -199,6 +226,11 @@ impl LoopbackLink {
         self.thrust_applied_last
     }
 
+    /// The true earth pressure at tick k's deadline [N].
+    pub fn load_at(&self, k: u64) -> f64 {
+        self.cfg.load.at((k * self.cfg.period_ns) as f64 * 1e-9)
+    }
+
     /// Thrust in effect now (what acts over the next period) [N].
     pub fn thrust_in_effect_n(&self) -> f64 {
         self.gate.f_u_n
@@ -235,8 +267,14 @@ impl LoopbackLink {
             let t = (self.tick * self.cfg.period_ns) as f64 * 1e-9;
             let h = self.cfg.period_ns as f64 * 1e-9;
             self.thrust_applied_last = self.gate.f_u_n;
-            self.integrator
-                .advance(&self.cfg.params, t, &mut self.plant, self.gate.f_u_n, h);
+            self.integrator.advance_loaded(
+                &self.cfg.params,
+                &self.cfg.load,
+                t,
+                &mut self.plant,
+                self.gate.f_u_n,
+                h,
+            );
             self.tick += 1;
             self.sample(self.tick);
         }
@@ -318,12 +356,13 @@ impl LoopbackLink {
         if self.gate.rejected {
             status |= measurement_status::COMMAND_REJECTED;
         }
+        let (x1, x2) = self.sensor.measure(self.plant.x1, self.plant.x2);
         let mut m = PlantMeasurement {
             seq: self.seq,
             t_valid_ns: t_valid,
             cmd_seq_applied: self.gate.applied_seq,
-            x1_m: self.plant.x1,
-            x2_mps: self.plant.x2,
+            x1_m: x1,
+            x2_mps: x2,
             truth_z_m: self.plant.z,
             f_u_applied_n: self.gate.f_u_n,
             schema_version: SCHEMA_VERSION,

@@ -3,13 +3,12 @@
 //! time enters as explicit `dt` and `t_valid_ns` arguments.
 
 pub mod gate;
-pub mod noise;
 
 use shield_plant::{ExponentialStep, Integrator, PlantParams, PlantState};
 use shield_protocol::{PlantMeasurement, SCHEMA_VERSION, ThrustCommand, measurement_status};
 
 pub use gate::{CommandGate, GateCounts, Offer, Rejection, Verdict};
-pub use noise::{Gaussian, SensorModel, XorShift64Star, quantize};
+pub use shield_plant::{Gaussian, SensorModel, XorShift64Star, quantize};
 
 /// Everything the core needs, taken from the validated config.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -1,5 +1,7 @@
-//! Sensor model: seeded Gaussian noise (xorshift64* + Box-Muller) and displacement
-//! quantisation. Deterministic: the same seed gives the same sequence, bit for bit.
+//! Sensor model, the one definition the emulator and the loopback link
+//! share: seeded Gaussian noise (xorshift64* + Box-Muller) and displacement
+//! quantisation. Deterministic: the same seed gives the same sequence, bit
+//! for bit.
 
 /// xorshift64* pseudo-random generator (Vigna 2016): 64-bit state, period 2^64 - 1.
 ///
