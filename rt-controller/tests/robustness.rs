@@ -3,15 +3,17 @@
 //! the load unknown to the controller, and runs thrust-limited (never
 //! tripping) when the ground is too hard for the set speed. Both laws.
 //!
-//! The harness closes the loop like `simulate` (zero-order hold, N samples
-//! of transport delay, the exact plant) and adds what `simulate` does not
-//! model yet: a time-varying load F(t), sensor noise and quantisation, and
-//! a controller model that differs from the plant.
+//! Every run is the controller program the service executes, driven
+//! through the loopback link like `simulate`: zero-order hold, N samples of
+//! transport delay, the exact plant against a time-varying load F(t),
+//! sensor noise and quantisation, and a controller model that differs from
+//! the plant.
 
+use rt_controller::setup::{loopback_config, program_config};
 use shield_config::{Config, DEFAULT_TOML};
-use shield_control::controller::Input;
-use shield_control::{Controller, Fault, LawKind};
-use shield_plant::{ExponentialStep, Integrator, LoadProfile, LoadRamp, LoadStep, PlantParams};
+use shield_control::{Fault, LawKind};
+use shield_plant::{LoadProfile, LoadRamp, LoadStep, PlantParams, XorShift64Star};
+use shield_program::{ClosedLoop, ControllerProgram, Injected, Injection, LoopbackLink};
 
 const H: f64 = 1e-3;
 
@@ -107,34 +109,34 @@ fn config(sc: &Scenario) -> (Config, PlantParams, LoadProfile) {
     cfg.cycle.delay_samples = sc.delay;
     let load =
         LoadProfile::new(sc.f0, &sc.steps, &sc.ramps, sc.walk_n_per_sqrt_s, sc.seed).unwrap();
+    cfg.plant.load = load;
+    cfg.emulator.noise_x1_m = sc.noise.0;
+    cfg.emulator.quantization_x1_m = sc.noise.1;
+    cfg.emulator.noise_x2_mps = sc.noise.2;
+    cfg.emulator.noise_seed = sc.seed ^ 0xA5A5;
     (cfg, params, load)
 }
 
-/// Deterministic Gaussian noise (splitmix64 + Box-Muller).
-struct Noise(u64);
-impl Noise {
-    fn next_u(&mut self) -> f64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-    }
-    fn gauss(&mut self) -> f64 {
-        let u1 = self.next_u().max(1e-300);
-        let u2 = self.next_u();
-        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
-    }
-}
-
+/// The scenario on the controller program the service runs, through the
+/// loopback link (load profile, sensors, delay and the glitch injected
+/// there).
 fn run(sc: &Scenario) -> Outcome {
-    let (cfg, params, load) = config(sc);
-    let mut c = Controller::new(cfg.controller);
-    let integ = ExponentialStep { substeps: 4 };
-    let mut plant = cfg.plant.initial;
-    let delay = sc.delay as usize;
-    let mut line = vec![sc.f_u0; delay.max(1)];
-    let mut noise = Noise(sc.seed ^ 0xA5A5);
+    let (cfg, _params, load) = config(sc);
+    let pc = program_config(&cfg, H);
+    let lc = loopback_config(&cfg, H, sc.delay);
+    let glitch: Vec<Injection> = sc
+        .glitch_at_s
+        .map(|g| Injection {
+            from_tick: (g / H).round() as u64,
+            ticks: (0.1 / H).round() as u64,
+            what: Injected::Lost,
+        })
+        .into_iter()
+        .collect();
+    let mut cl = ClosedLoop::new(
+        ControllerProgram::new(pc, lc.t0_ns),
+        LoopbackLink::new(lc, &glitch),
+    );
     let n = (sc.duration_s / H).round() as u64;
     let events: Vec<f64> = sc
         .steps
@@ -178,37 +180,17 @@ fn run(sc: &Scenario) -> Outcome {
     let last_event = events.iter().copied().fold(0.0f64, f64::max);
     let mut prev_f = sc.f_u0;
     for k in 0..n {
-        let t = k as f64 * H;
-        let x1m = {
-            let x = plant.x1 + sc.noise.0 * noise.gauss();
-            if sc.noise.1 > 0.0 {
-                (x / sc.noise.1).round() * sc.noise.1
-            } else {
-                x
-            }
+        let lt = cl.tick(&[], false);
+        let Some(out) = lt.step.and_then(|st| st.record.out) else {
+            continue;
         };
-        let x2m = plant.x2 + sc.noise.2 * noise.gauss();
-        let out = c.step(&Input {
-            t,
-            dt: H,
-            x1: x1m,
-            x2: x2m,
-            z_truth: plant.z,
-            link_fault: sc
-                .glitch_at_s
-                .filter(|&g| (g..g + 0.1).contains(&t))
-                .map(|_| Fault::StaleMeasurement),
-        });
+        let t = k as f64 * H;
+        let plant = lt.plant;
         if let Some(f) = out.fault
             && o.first_fault.is_none()
         {
             o.first_fault = Some((t, f));
         }
-        let f_applied = if delay == 0 {
-            out.f_u_n
-        } else {
-            std::mem::replace(&mut line[(k as usize) % delay], out.f_u_n)
-        };
         o.f_u_tv += (out.f_u_n - prev_f).abs();
         prev_f = out.f_u_n;
         if out.load.thrust_limited {
@@ -247,9 +229,8 @@ fn run(sc: &Scenario) -> Outcome {
         }
         o.final_x2 = plant.x2;
         o.final_x1d_minus_x1 = out.x1d - plant.x1;
-        integ.advance_loaded(&params, &load, t, &mut plant, f_applied, H);
     }
-    o.trips = c.interlock().entries();
+    o.trips = cl.program.controller().interlock().entries();
     o
 }
 
@@ -584,8 +565,8 @@ fn survey() {
 #[ignore = "envelope sweep for docs/CONTROL.md: COUNT=200 cargo test --release --test robustness envelope -- --ignored --nocapture"]
 fn envelope_sweep() {
     let count: u64 = std::env::var("COUNT").map_or(100, |s| s.parse().unwrap());
-    let mut rng = Noise(12345);
-    let mut u = |lo: f64, hi: f64| lo + (hi - lo) * rng.next_u();
+    let mut rng = XorShift64Star::new(12345);
+    let mut u = |lo: f64, hi: f64| lo + (hi - lo) * rng.next_unit_open0();
     let p = PlantParams::PAPER;
     for law in LAWS {
         let (mut trips, mut feasible_n, mut worst, mut worst_eta) = (0, 0, 0.0f64, 0.0f64);

@@ -240,11 +240,19 @@ impl Backstepping {
         self
     }
 
-    /// Re-start from the initial estimates (all zero, SPEC §2) with the
+    /// Re-start from the initial estimates of [`Self::new`] (SPEC §2's
+    /// zeros, the friction estimates at their configured prior) with the
     /// filter at the thrust being actuated [N]: bumpless, and without the
     /// wind-up that the law may have gathered before a fault.
     pub fn reseed(&mut self, f_u_actuated_n: f64) {
-        self.state = BacksteppingState::default();
+        // The initial estimates of `new`: the friction estimates start at
+        // (and leak towards) their prior, the rest at 0.
+        self.state = BacksteppingState {
+            sigma0_hat: self.prior[0],
+            sigma1_hat: self.prior[1],
+            j2_hat: self.prior[2],
+            ..BacksteppingState::default()
+        };
         self.reset_bumpless(f_u_actuated_n);
     }
 
@@ -483,6 +491,26 @@ mod tests {
             l.state().u > 1.37e6,
             "thrust must rise when the shield lags"
         );
+    }
+
+    /// A re-seed returns to the estimates `new` starts from, including a
+    /// nominal prior of the friction estimates (re-seeding them to 0 made
+    /// the law leave its barrier after a take-over at f_min against 9 MN).
+    #[test]
+    fn reseed_restores_the_initial_estimates_of_new() {
+        let gains = BacksteppingGains {
+            estimate_prior: EstimatePrior::Nominal,
+            ..BacksteppingGains::PAPER
+        };
+        let fresh = Backstepping::new(gains, NominalModel::PAPER, InputFilter::Filtered, 7.77e6);
+        let mut l = fresh;
+        for _ in 0..50 {
+            l.step(0.0, 0.0, 0.0, 0.0, 1e-3, 1e-3);
+        }
+        assert_ne!(l.state(), fresh.state());
+        l.reseed(7.77e6);
+        assert_eq!(l.state(), fresh.state());
+        assert_eq!(l.state().sigma0_hat, NominalModel::PAPER.sigma0_n_per_m);
     }
 
     #[test]
