@@ -1,0 +1,265 @@
+// The scenario harness shared by `tests/robustness.rs` and
+// `benches/control_design.rs` (textually included by both): a scenario on
+// the controller program the service runs, through the loopback link.
+
+const H: f64 = 1e-3;
+
+/// One run's conditions.
+#[derive(Debug, Clone)]
+struct Scenario {
+    law: LawKind,
+    /// F at t = 0 [N].
+    f0: f64,
+    /// Setpoint [m/s].
+    v: f64,
+    /// Thrust when the cycle starts [N].
+    f_u0: f64,
+    steps: Vec<LoadStep>,
+    ramps: Vec<LoadRamp>,
+    walk_n_per_sqrt_s: f64,
+    /// Controller model = plant model * scale (fc, fs, sigma0, sigma1, sigma2, vs).
+    scale: [f64; 6],
+    delay: u32,
+    /// x1 noise sd [m], x1 quantisation [m], x2 noise sd [m/s].
+    noise: (f64, f64, f64),
+    seed: u64,
+    duration_s: f64,
+    /// A stale-measurement fault reported by the link over [t, t + 0.1 s).
+    glitch_at_s: Option<f64>,
+}
+
+impl Scenario {
+    fn new(law: LawKind, f0: f64, v: f64) -> Self {
+        Self {
+            law,
+            f0,
+            v,
+            f_u0: 7.77e6,
+            steps: vec![],
+            ramps: vec![],
+            walk_n_per_sqrt_s: 0.0,
+            scale: [1.0; 6],
+            delay: 1,
+            noise: (0.0, 0.0, 0.0),
+            seed: 1,
+            duration_s: 20.0,
+            glitch_at_s: None,
+        }
+    }
+
+    /// A real stroke sensor: 1 um quantisation, 0.3 um noise; a velocity
+    /// signal with 20 um/s noise.
+    fn with_sensor_noise(mut self) -> Self {
+        self.noise = (3e-7, 1e-6, 2e-5);
+        self
+    }
+}
+
+/// What a run shows.
+#[derive(Debug, Clone)]
+struct Outcome {
+    trips: u64,
+    first_fault: Option<(f64, Fault)>,
+    /// Largest true |e1| from 5 s after the start or the last load event.
+    max_e1_settled: f64,
+    max_eta2_ratio: f64,
+    limited_s: f64,
+    /// Largest |F_hat - F| over samples at least 2 s after any event [N].
+    max_f_hat_err: f64,
+    final_x2: f64,
+    final_x1d_minus_x1: f64,
+    f_u_tv: f64,
+    /// Largest true x2 from 1 s after the last load event [m/s].
+    max_x2_after_last_event: f64,
+    final_f_u: f64,
+    /// Time thrust-limited before the first load event [s].
+    limited_before_events_s: f64,
+}
+
+fn config(sc: &Scenario) -> (Config, PlantParams, LoadProfile) {
+    let mut cfg = Config::parse(DEFAULT_TOML, "default.toml").unwrap();
+    cfg.plant.params.earth_pressure_n = sc.f0;
+    let params = cfg.plant.params;
+    let m = &mut cfg.controller.model;
+    m.fc_n *= sc.scale[0];
+    m.fs_n *= sc.scale[1];
+    m.sigma0_n_per_m *= sc.scale[2];
+    m.sigma1_n_s_per_m *= sc.scale[3];
+    m.sigma2_n_s_per_m *= sc.scale[4];
+    m.vs_mps *= sc.scale[5];
+    if m.fs_n < m.fc_n {
+        m.fs_n = m.fc_n;
+    }
+    cfg.controller.reference.velocity_mps = sc.v;
+    cfg.controller.f_u0_n = sc.f_u0;
+    cfg.controller.law = sc.law;
+    cfg.cycle.delay_samples = sc.delay;
+    let load =
+        LoadProfile::new(sc.f0, &sc.steps, &sc.ramps, sc.walk_n_per_sqrt_s, sc.seed).unwrap();
+    cfg.plant.load = load;
+    cfg.emulator.noise_x1_m = sc.noise.0;
+    cfg.emulator.quantization_x1_m = sc.noise.1;
+    cfg.emulator.noise_x2_mps = sc.noise.2;
+    cfg.emulator.noise_seed = sc.seed ^ 0xA5A5;
+    (cfg, params, load)
+}
+
+/// The scenario on the controller program the service runs, through the
+/// loopback link (load profile, sensors, delay and the glitch injected
+/// there).
+fn run(sc: &Scenario) -> Outcome {
+    let (cfg, _params, load) = config(sc);
+    let pc = program_config(&cfg, H);
+    let lc = loopback_config(&cfg, H, sc.delay);
+    let glitch: Vec<Injection> = sc
+        .glitch_at_s
+        .map(|g| Injection {
+            from_tick: (g / H).round() as u64,
+            ticks: (0.1 / H).round() as u64,
+            what: Injected::Lost,
+        })
+        .into_iter()
+        .collect();
+    let mut cl = ClosedLoop::new(
+        ControllerProgram::new(pc, lc.t0_ns),
+        LoopbackLink::new(lc, &glitch),
+    );
+    let n = (sc.duration_s / H).round() as u64;
+    let events: Vec<f64> = sc
+        .steps
+        .iter()
+        .map(|s| s.t_s)
+        .chain(sc.glitch_at_s)
+        .chain(sc.ramps.iter().map(|r| r.t_s + r.duration_s))
+        .collect();
+    let settled_from = |t: f64| {
+        let last = events
+            .iter()
+            .copied()
+            .filter(|&e| e <= t)
+            .fold(0.0f64, f64::max);
+        t >= last + 5.0
+    };
+    let estimate_settled = |t: f64| {
+        let last = events
+            .iter()
+            .copied()
+            .chain(sc.ramps.iter().map(|r| r.t_s))
+            .filter(|&e| e <= t)
+            .fold(0.0f64, f64::max);
+        t >= last + 2.0
+    };
+    let mut o = Outcome {
+        trips: 0,
+        first_fault: None,
+        max_e1_settled: 0.0,
+        max_eta2_ratio: 0.0,
+        limited_s: 0.0,
+        max_f_hat_err: 0.0,
+        final_x2: 0.0,
+        final_x1d_minus_x1: 0.0,
+        f_u_tv: 0.0,
+        max_x2_after_last_event: 0.0,
+        final_f_u: 0.0,
+        limited_before_events_s: 0.0,
+    };
+    let first_event = events.iter().copied().fold(f64::INFINITY, f64::min);
+    let last_event = events.iter().copied().fold(0.0f64, f64::max);
+    let mut prev_f = sc.f_u0;
+    for k in 0..n {
+        let lt = cl.tick(&[], false);
+        let Some(out) = lt.step.and_then(|st| st.record.out) else {
+            continue;
+        };
+        let t = k as f64 * H;
+        let plant = lt.plant;
+        if let Some(f) = out.fault
+            && o.first_fault.is_none()
+        {
+            o.first_fault = Some((t, f));
+        }
+        o.f_u_tv += (out.f_u_n - prev_f).abs();
+        prev_f = out.f_u_n;
+        if out.load.thrust_limited {
+            o.limited_s += H;
+            if t < first_event {
+                o.limited_before_events_s += H;
+            }
+        }
+        if t > last_event + 1.0 {
+            o.max_x2_after_last_event = o.max_x2_after_last_event.max(plant.x2);
+        }
+        o.final_f_u = out.f_u_n;
+        if out.barrier_ratio.is_finite() {
+            o.max_eta2_ratio = o.max_eta2_ratio.max(out.barrier_ratio);
+        }
+        if settled_from(t) {
+            o.max_e1_settled = o.max_e1_settled.max((plant.x1 - out.x1d).abs());
+        }
+        if estimate_settled(t) && out.load.f_hat_n.is_finite() {
+            o.max_f_hat_err = o.max_f_hat_err.max((out.load.f_hat_n - load.at(t)).abs());
+        }
+        if std::env::var("TRACE").is_ok() && k % 250 == 0 {
+            eprintln!(
+                "t {t:.3} x2 {:.4e} x2d {:.4e} e1 {:.3e} F {:.4e} F_hat {:.4e} v_lim {:.4e} f_u {:.4e} lim {} z {:.3e} zu {:.3e}",
+                plant.x2,
+                out.x2d,
+                plant.x1 - out.x1d,
+                load.at(t),
+                out.load.f_hat_n,
+                out.load.v_limit_mps,
+                out.f_u_n,
+                out.load.thrust_limited,
+                plant.z,
+                out.z_used
+            );
+        }
+        o.final_x2 = plant.x2;
+        o.final_x1d_minus_x1 = out.x1d - plant.x1;
+    }
+    o.trips = cl.program.controller().interlock().entries();
+    o
+}
+
+/// F + g(v) + sigma2 v <= 0.98 P_max (SPEC §7), on the plant's friction.
+fn feasible(f: f64, v: f64) -> bool {
+    let p = PlantParams::PAPER;
+    let need = p.thrust_needed(f, v);
+    (1e5..=0.98 * 1.28e7).contains(&need)
+}
+
+/// The old 1 kHz profile: the printed law with c3 = 10 and the soft start,
+/// no observer (what issue 10 measured).
+fn old_profile() -> Config {
+    let mut cfg = Config::parse(DEFAULT_TOML, "default.toml").unwrap();
+    let g = &mut cfg.controller.gains;
+    g.c1 = 100.0;
+    g.c2 = 100.0;
+    g.c3 = 10.0;
+    g.filter_step = shield_control::FilterStep::Euler;
+    g.theta2_max = f64::INFINITY;
+    g.estimate_prior = shield_control::EstimatePrior::Zero;
+    cfg.controller.load = shield_control::LoadObserverConfig::OFF;
+    cfg
+}
+
+fn sim_ok(cfg: &Config, period: f64, delay: u32, duration: f64) -> (bool, f64, u64) {
+    use rt_controller::sim::{SimSpec, simulate};
+    let spec = SimSpec {
+        duration_s: duration,
+        period_s: period,
+        delay_samples: delay,
+        law: LawKind::Backstepping,
+        record_interval_s: 1e-2,
+    };
+    let m = simulate(cfg, &spec, |_| {}).metrics;
+    // A bounded limit cycle (the thrust chattering against the clamp)
+    // tracks too; it is not a stable loop.
+    let quiet = m.f_u_max_after_10s - m.f_u_min_after_10s < 1e-3 * m.f_u_final.abs();
+    (
+        m.safe_state_entries == 0 && m.max_abs_e1_after_10s < 1e-6 && quiet,
+        m.max_abs_e1_after_10s,
+        m.safe_state_entries,
+    )
+}
+
