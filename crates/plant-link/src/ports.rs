@@ -1,29 +1,30 @@
-//! The iceoryx2 edge of the emulator: the node, the measurement publisher (single writer),
-//! the "measurement ready" notifier, the "command ready" listener, the heartbeat publisher
-//! and the controller's command blackboard (opened, dropped and re-opened on demand).
+//! The iceoryx2 ports of a plant end, opened exactly as the controller expects: the node,
+//! the measurement publisher (single writer), the "measurement ready" notifier, the
+//! "command ready" listener, the heartbeat publisher of the plant's role, and the
+//! controller's command blackboard (opened, dropped and re-opened on demand).
 //!
-//! `ipc::Service` ports are not `Send`: everything here is created and used on the loop's
-//! thread.
+//! `ipc::Service` ports are not `Send`: everything here is created and used on one thread.
 
 use std::time::Duration;
 
 use iceoryx2::config::Config as IoxConfig;
-use iceoryx2::port::listener::{Listener, ListenerWaitError};
-use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::SendError;
+use iceoryx2::port::listener::{Listener, ListenerCreateError, ListenerWaitError};
+use iceoryx2::port::notifier::{Notifier, NotifierCreateError, NotifierNotifyError};
 use iceoryx2::port::publisher::{Publisher, PublisherCreateError};
-use iceoryx2::port::reader::{EntryHandle, Reader};
+use iceoryx2::port::reader::{EntryHandle, EntryHandleError, Reader, ReaderCreateError};
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 use shield_protocol::{
     Board, EVENT_COMMAND_READY, EVENT_MEASUREMENT_READY, Heartbeat, IpcError, PlantMeasurement,
-    QOS_LATEST, SERVICE_COMMAND, SERVICE_HEARTBEAT_EMULATOR, SERVICE_MEASUREMENT, ThrustCommand,
-    create_node, open_board, open_event, open_pubsub,
+    QOS_LATEST, Role, SERVICE_COMMAND, SERVICE_MEASUREMENT, ThrustCommand, create_node,
+    heartbeat_service, open_board, open_event, open_pubsub,
 };
 
-/// Setting up the link failed.
+/// Opening the fixed ports failed.
 #[derive(Debug, thiserror::Error)]
-pub enum LinkError {
+pub enum OpenError {
     /// Node or service creation failed.
     #[error("{0}")]
     Ipc(#[from] IpcError),
@@ -36,18 +37,54 @@ pub enum LinkError {
         /// The iceoryx2 prefix of the stack.
         prefix: String,
     },
-    /// A port could not be created.
-    #[error("cannot create the {what} port: {reason}")]
-    Port {
-        /// Which port.
+    /// The measurement or heartbeat publisher could not be created.
+    #[error("cannot create the {what} publisher: {source}")]
+    Publisher {
+        /// Which publisher.
         what: &'static str,
         /// iceoryx2's reason.
-        reason: String,
+        source: PublisherCreateError,
     },
+    /// The measurement-ready notifier could not be created.
+    #[error("cannot create the measurement-ready notifier: {0}")]
+    Notifier(#[source] NotifierCreateError),
+    /// The command-ready listener could not be created.
+    #[error("cannot create the command-ready listener: {0}")]
+    Listener(#[source] ListenerCreateError),
 }
 
-/// The fixed ports of the emulator.
-pub struct Link {
+/// The controller's command board cannot be opened (yet).
+#[derive(Debug, thiserror::Error)]
+pub enum BoardError {
+    /// The board does not exist (no controller yet, or it is being re-created).
+    #[error("{0}")]
+    Open(#[source] IpcError),
+    /// A reader could not be created.
+    #[error("cannot create a reader on the command board: {0}")]
+    Reader(#[source] ReaderCreateError),
+    /// The board has no `ThrustCommand` under key 0.
+    #[error("the command board has no ThrustCommand under key 0: {0}")]
+    Entry(#[source] EntryHandleError),
+}
+
+/// A measurement or heartbeat could not be sent (counted by the caller; the next follows).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum SendFailure {
+    /// The publisher refused the sample.
+    #[error("send: {0}")]
+    Send(#[source] SendError),
+    /// The "measurement ready" notification failed.
+    #[error("notify: {0}")]
+    Notify(#[source] NotifierNotifyError),
+}
+
+/// Waiting for "command ready" failed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("waiting for the command-ready event failed: {0}")]
+pub struct WaitError(#[source] pub ListenerWaitError);
+
+/// The fixed ports of a plant end.
+pub struct Ports {
     measurement_pub: Publisher<ipc::Service, PlantMeasurement, ()>,
     measurement_ready: Notifier<ipc::Service>,
     command_ready: Listener<ipc::Service>,
@@ -60,9 +97,9 @@ pub struct Link {
     node: Node<ipc::Service>,
 }
 
-impl core::fmt::Debug for Link {
+impl core::fmt::Debug for Ports {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        f.debug_struct("Link")
+        f.debug_struct("Ports")
             .field("node", &self.node.name())
             .finish_non_exhaustive()
     }
@@ -83,11 +120,12 @@ pub fn remove_stale_nodes(config: &IoxConfig) -> (usize, usize) {
     (cleaned, failed)
 }
 
-impl Link {
-    /// Create the node and the fixed ports. The measurement publisher is created first, so
-    /// a second plant source is refused before it touches anything else.
-    pub fn open(config: &IoxConfig) -> Result<Self, LinkError> {
-        let node = create_node(config, "plant-emulator")?;
+impl Ports {
+    /// Create the node `node_name` (iceoryx2 signal handling disabled: the process owns its
+    /// signals) and the fixed ports. The measurement publisher is created first, so a
+    /// second plant source is refused before it touches anything else.
+    pub fn open(config: &IoxConfig, node_name: &str, role: Role) -> Result<Self, OpenError> {
+        let node = create_node(config, node_name)?;
         let measurement_svc =
             open_pubsub::<PlantMeasurement>(&node, SERVICE_MEASUREMENT, &QOS_LATEST)?;
         let measurement_pub =
@@ -96,42 +134,33 @@ impl Link {
                 .create()
                 .map_err(|e| match e {
                     PublisherCreateError::ExceedsMaxSupportedPublishers => {
-                        LinkError::PlantSourceTaken {
+                        OpenError::PlantSourceTaken {
                             prefix: config.global.prefix.to_string(),
                         }
                     }
-                    other => LinkError::Port {
-                        what: "measurement publisher",
-                        reason: format!("{other:?}"),
+                    source => OpenError::Publisher {
+                        what: "measurement",
+                        source,
                     },
                 })?;
         let measurement_ready_svc = open_event(&node, EVENT_MEASUREMENT_READY)?;
         let measurement_ready = measurement_ready_svc
             .notifier_builder()
             .create()
-            .map_err(|e| LinkError::Port {
-                what: "measurement-ready notifier",
-                reason: format!("{e:?}"),
-            })?;
+            .map_err(OpenError::Notifier)?;
         let command_ready_svc = open_event(&node, EVENT_COMMAND_READY)?;
-        let command_ready =
-            command_ready_svc
-                .listener_builder()
-                .create()
-                .map_err(|e| LinkError::Port {
-                    what: "command-ready listener",
-                    reason: format!("{e:?}"),
-                })?;
-        let heartbeat_svc =
-            open_pubsub::<Heartbeat>(&node, SERVICE_HEARTBEAT_EMULATOR, &QOS_LATEST)?;
-        let heartbeat_pub =
-            heartbeat_svc
-                .publisher_builder()
-                .create()
-                .map_err(|e| LinkError::Port {
-                    what: "heartbeat publisher",
-                    reason: format!("{e:?}"),
-                })?;
+        let command_ready = command_ready_svc
+            .listener_builder()
+            .create()
+            .map_err(OpenError::Listener)?;
+        let heartbeat_svc = open_pubsub::<Heartbeat>(&node, heartbeat_service(role), &QOS_LATEST)?;
+        let heartbeat_pub = heartbeat_svc
+            .publisher_builder()
+            .create()
+            .map_err(|source| OpenError::Publisher {
+                what: "heartbeat",
+                source,
+            })?;
         Ok(Self {
             measurement_pub,
             measurement_ready,
@@ -145,15 +174,17 @@ impl Link {
         })
     }
 
-    /// Publish a measurement, then notify "measurement ready". Errors are returned as text
-    /// for the caller to count (a lost sample is not fatal: the next one follows).
-    pub fn publish(&self, m: PlantMeasurement) -> Result<(), String> {
+    /// Publish a measurement, then notify "measurement ready".
+    ///
+    /// `send_copy` makes one 48-byte heap allocation per call in iceoryx2 0.10.0
+    /// (docs/notes-iceoryx2.md); the plant end is not the hard real-time part.
+    pub fn publish(&self, m: PlantMeasurement) -> Result<(), SendFailure> {
         self.measurement_pub
             .send_copy(m)
-            .map_err(|e| format!("send: {e:?}"))?;
+            .map_err(SendFailure::Send)?;
         self.measurement_ready
             .notify()
-            .map_err(|e| format!("notify: {e:?}"))?;
+            .map_err(SendFailure::Notify)?;
         Ok(())
     }
 
@@ -165,20 +196,20 @@ impl Link {
     }
 
     /// Publish a heartbeat.
-    pub fn heartbeat(&self, hb: Heartbeat) -> Result<(), String> {
+    pub fn heartbeat(&self, hb: Heartbeat) -> Result<(), SendFailure> {
         self.heartbeat_pub
             .send_copy(hb)
             .map(|_| ())
-            .map_err(|e| format!("{e:?}"))
+            .map_err(SendFailure::Send)
     }
 
     /// Wait up to `timeout` for "command ready"; `Ok(true)` if notified. A signal
     /// interrupting the wait counts as a (spurious) wake-up.
-    pub fn wait_command_ready(&self, timeout: Duration) -> Result<bool, String> {
+    pub fn wait_command_ready(&self, timeout: Duration) -> Result<bool, WaitError> {
         match self.command_ready.timed_wait(|_| {}, timeout) {
             Ok(n) => Ok(n > 0),
             Err(ListenerWaitError::InterruptSignal) => Ok(false),
-            Err(e) => Err(format!("{e:?}")),
+            Err(e) => Err(WaitError(e)),
         }
     }
 
@@ -188,20 +219,26 @@ impl Link {
     }
 
     /// Try to open the controller's command board.
-    pub fn open_command_board(&self) -> Result<CommandBoard, String> {
-        let board = open_board(&self.node, SERVICE_COMMAND).map_err(|e| e.to_string())?;
+    pub fn open_command_board(&self) -> Result<CommandBoard, BoardError> {
+        let board = open_board(&self.node, SERVICE_COMMAND).map_err(BoardError::Open)?;
         let reader = board
             .reader_builder()
             .create()
-            .map_err(|e| format!("reader: {e:?}"))?;
+            .map_err(BoardError::Reader)?;
         let entry = reader
             .entry::<ThrustCommand>(&0)
-            .map_err(|e| format!("entry 0: {e:?}"))?;
+            .map_err(BoardError::Entry)?;
         Ok(CommandBoard {
             entry,
             _reader: reader,
             _board: board,
         })
+    }
+
+    /// The node's name.
+    #[must_use]
+    pub fn node_name(&self) -> &str {
+        self.node.name().as_str()
     }
 }
 
