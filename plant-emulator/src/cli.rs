@@ -7,11 +7,11 @@ use std::sync::atomic::AtomicBool;
 
 use clap::{Parser, ValueEnum};
 use shield_config::{Config, EmulatorMode};
+use shield_plant_link::SettingsError;
 use shield_protocol::{DEFAULT_PREFIX_TAG, SHIELD_IPC_PREFIX, node_config_with_prefix};
-use tracing::{error, info, warn};
+use tracing::{error, info};
 
-use crate::link::remove_stale_nodes;
-use crate::runtime::{RunOptions, mode_name, run};
+use crate::runtime::{RunOptions, mode_name, plant_end_settings, run};
 
 /// Exit code for bad configuration or usage.
 pub const EXIT_CONFIG: u8 = 2;
@@ -117,6 +117,17 @@ pub fn main() -> ExitCode {
         Err(e) => return config_error(format!("IPC prefix {tag:?} (from {tag_source}): {e}")),
     };
     let mode = cli.mode.map_or(cfg.emulator.mode, EmulatorMode::from);
+    let end_settings = match plant_end_settings(&cfg, mode) {
+        Ok(s) => s,
+        Err(e) => {
+            let key = match e {
+                SettingsError::PMax(_) => "actuator.p_max_n",
+                SettingsError::Timeout(_) => "emulator.command_timeout_s",
+                SettingsError::SafeThrust { .. } => "emulator.safe_thrust_n",
+            };
+            return config_error(format!("{}: {key}: {e}", cfg.source));
+        }
+    };
 
     init_logging();
     let stop = Arc::new(AtomicBool::new(false));
@@ -127,14 +138,6 @@ pub fn main() -> ExitCode {
         }
     }
 
-    let (cleaned, failed) = remove_stale_nodes(&iox);
-    if failed > 0 {
-        warn!(
-            "removed stale resources of {cleaned} dead iceoryx2 node(s); {failed} could not be removed"
-        );
-    } else {
-        info!("removed stale resources of {cleaned} dead iceoryx2 node(s)");
-    }
     info!(
         "plant emulator {}: mode {}, prefix tag {tag:?} (from {tag_source}), config {}, period {} s, command timeout {} s, safe thrust {} N, noise x1 {} m / x2 {} m/s, x1 quantisation {} m",
         env!("CARGO_PKG_VERSION"),
@@ -151,7 +154,7 @@ pub fn main() -> ExitCode {
         mode,
         duration_s: cli.duration,
     };
-    match run(&cfg, &iox, &opts, &stop) {
+    match run(&cfg, end_settings, &iox, &opts, &stop) {
         Ok(s) => {
             info!(
                 "stopped: {} measurements published, {} commands applied, {} rejected, {} safe-behaviour entries, {} overruns, {} skipped periods, {} send errors",
