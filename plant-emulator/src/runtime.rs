@@ -130,5 +130,7 @@ pub fn run(
         period_ns: period_ns(cfg),
         duration_ns: opts.duration_s.map(|d| (d * 1e9) as u64),
     };
-    Ok(shield_plant_link::run(&mut end, &mut emu, &link_opts, stop)?)
+    Ok(shield_plant_link::run(
+        &mut end, &mut emu, &link_opts, stop,
+    )?)
 }

@@ -178,7 +178,10 @@ mod tests {
         let mut e = Emulator::new(settings(), 8.5e6);
         let s = e.sample();
         assert_eq!((s.x1_m, s.x2_mps, s.truth_z_m), (0.0, 0.0, Some(0.0)));
-        assert_eq!((s.f_u_applied_n, s.sensor_ok, s.t_valid_ns), (8.5e6, true, None));
+        assert_eq!(
+            (s.f_u_applied_n, s.sensor_ok, s.t_valid_ns),
+            (8.5e6, true, None)
+        );
     }
 
     #[test]
@@ -192,7 +195,12 @@ mod tests {
             integ.advance(&p, k as f64 * 1e-3, &mut reference, 1.28e7, 1e-3);
             let s = e.sample();
             let rel = |a: f64, b: f64| (a - b).abs() / b.abs().max(1e-12);
-            assert!(rel(s.x1_m, reference.x1) < 1e-12, "k {k}: {} vs {}", s.x1_m, reference.x1);
+            assert!(
+                rel(s.x1_m, reference.x1) < 1e-12,
+                "k {k}: {} vs {}",
+                s.x1_m,
+                reference.x1
+            );
             assert!(rel(s.x2_mps, reference.x2) < 1e-12);
             assert!(rel(s.truth_z_m.unwrap(), reference.z) < 1e-12);
         }
@@ -218,7 +226,10 @@ mod tests {
             "{} vs {presliding}",
             s.x1_m
         );
-        assert!((s.truth_z_m.unwrap() / presliding - 1.0).abs() < 0.01, "{s:?}");
+        assert!(
+            (s.truth_z_m.unwrap() / presliding - 1.0).abs() < 0.01,
+            "{s:?}"
+        );
     }
 
     #[test]

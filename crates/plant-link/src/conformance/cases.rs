@@ -542,6 +542,29 @@ fn invalid_commands_are_rejected<P: PlantUnderTest>(
         !rejected(&last),
         "COMMAND_REJECTED not cleared by a good command"
     );
+    // A controller whose every command is rejected is not in control: rejected commands
+    // do not restart the timeout, the safe behaviour follows.
+    let last_good = ctrl.last_sent.map_or(0, |(_, at)| at);
+    let end = Instant::now() + safe_within(c);
+    let mut went_safe = None;
+    while went_safe.is_none() && Instant::now() < end {
+        let cmd = ctrl.command(f64::NAN, CommandMode::Normal);
+        ctrl.send(cmd);
+        went_safe = ctrl.obs.watch(step_wait(c), safe)?;
+    }
+    let Some(s) = went_safe else {
+        return Err(Violation(format!(
+            "commands all rejected for {:?}: no SAFE_BEHAVIOUR (a rejected command must not restart the timeout); last: {}",
+            safe_within(c),
+            show_last(&ctrl.obs)
+        )));
+    };
+    ensure!(
+        // (the newest good write may have been overwritten unread: one period earlier)
+        s.at_ns + 2 * c.period_ns >= last_good + c.command_timeout_ns,
+        "SAFE_BEHAVIOUR {:.1} ms after the last good command, before the timeout",
+        ms(s.at_ns - last_good)
+    );
     check_stream(c, &ctrl.obs.received)
 }
 
