@@ -1,34 +1,137 @@
-//! The real `plant-emulator` binary over iceoryx2, with this test playing the controller:
-//! lockstep physics against the plant crate, the missing-command safe behaviour and a
-//! restarted controller, schema refusal, bad config, a second plant source, free running.
+//! The real `plant-emulator` binary over iceoryx2, with this test playing the controller
+//! (`shield_plant_link::conformance::ControllerEnd`): its plant against an independent
+//! reference, the hold over skipped deadlines, its exit line, bad config and usage.
+//!
+//! The contract every plant end shares (timeout and safe behaviour, rejections, seq and
+//! time of validity, schema refusal, restarts, a second source) is checked by
+//! `conformance.rs` against this binary in both modes.
+//!
+//! The reference is written here from SPEC §1, not taken from `shield-plant`: the plant's
+//! right-hand side with the SPEC table's values, integrated by classical RK4 at 5 us (and
+//! at 10 us to show it has converged). The emulator integrates with its own
+//! `ExponentialStep` at `simulate.plant_max_substep_s`; SPEC §1 gives that integrator
+//! about 3e-7 m/s worst velocity error at one step per ms (2e-8 m/s at 250 us), so
+//! 3e-7 m/s is the tolerance here whatever the substep.
 
 #![allow(clippy::unwrap_used)]
 
 use std::path::{Path, PathBuf};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-use iceoryx2::port::listener::Listener;
-use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::subscriber::Subscriber;
-use iceoryx2::port::writer::{EntryHandleMut, Writer};
 use iceoryx2::prelude::*;
-use shield_plant::{ExponentialStep, Integrator, PlantState};
+use shield_plant_link::conformance::{ControllerEnd, Received, mono_ns};
 use shield_protocol::{
-    Board, CommandMode, EVENT_COMMAND_READY, EVENT_MEASUREMENT_READY, PlantMeasurement, QOS_LATEST,
-    SCHEMA_VERSION, SERVICE_COMMAND, SERVICE_MEASUREMENT, ThrustCommand, create_board, create_node,
-    measurement_status as st, node_config_with_prefix, open_event, open_pubsub,
+    CommandMode, Role, SCHEMA_VERSION, ThrustCommand, measurement_status as st,
+    node_config_with_prefix,
 };
-use system_tests::{Proc, bin, scratch, unique_prefix, wait_for};
+use system_tests::{Proc, bin, exclusive, scratch, unique_prefix, wait_for};
 
-/// CLOCK_MONOTONIC in ns (the clock of `t_valid_ns`).
-fn mono_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: clock_gettime writes into the timespec we own.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+/// SPEC §1: the plant's parameters, SI units (the reference is built from these).
+mod spec {
+    /// Coulomb friction Fc [N].
+    pub const FC: f64 = 6.99e5;
+    /// Stiction level Fs [N].
+    pub const FS: f64 = 7.77e6;
+    /// Bristle stiffness sigma0 [N/m].
+    pub const SIGMA0: f64 = 5e8;
+    /// Bristle damping sigma1 [N s/m].
+    pub const SIGMA1: f64 = 200.0;
+    /// Viscous friction sigma2 [N s/m].
+    pub const SIGMA2: f64 = 4.1e9;
+    /// Stribeck velocity vs [m/s].
+    pub const VS: f64 = 3e-4;
+    /// Earth pressure F [N].
+    pub const F: f64 = 7.77e6;
+    /// M(t) = M0 + M1 (1 - cos(W t)) [kg], [kg], [rad/s].
+    pub const M0: f64 = 4e5;
+    pub const M1: f64 = 5e4;
+    pub const W: f64 = 1.0;
+    /// The keys of config/default.toml [plant] and the values SPEC §1 prints for them.
+    pub const TABLE: [(&str, f64); 13] = [
+        ("fc_n", FC),
+        ("fs_n", FS),
+        ("sigma0_n_per_m", SIGMA0),
+        ("sigma1_n_s_per_m", SIGMA1),
+        ("sigma2_n_s_per_m", SIGMA2),
+        ("vs_mps", VS),
+        ("earth_pressure_n", F),
+        ("mass_base_kg", M0),
+        ("mass_amplitude_kg", M1),
+        ("mass_omega_rad_per_s", W),
+        ("x1_0_m", 0.0),
+        ("x2_0_mps", 0.0),
+        ("z0_m", 0.0),
+    ];
+}
+
+/// Worst velocity error the emulator may show against the reference [m/s] (SPEC §1).
+const TOL_X2_MPS: f64 = 3e-7;
+
+/// The reference plant: state (x1 [m], x2 [m/s], z [m]) at plant time t [s].
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Reference {
+    x: [f64; 3],
+    t: f64,
+    h: f64,
+}
+
+impl Reference {
+    fn new(h: f64) -> Self {
+        Self {
+            x: [0.0; 3],
+            t: 0.0,
+            h,
+        }
+    }
+
+    /// SPEC §1, written out: x1' = x2; x2' = (F_u - F - J1 z - J2 x2) / M(t);
+    /// z' = x2 - sigma0 |x2| z / g(x2).
+    fn rhs(t: f64, x: [f64; 3], f_u: f64) -> [f64; 3] {
+        use spec::*;
+        let [_, v, z] = x;
+        let g = FC + (FS - FC) * (-(v / VS).powi(2)).exp();
+        let j1 = SIGMA0 - SIGMA0 * SIGMA1 * v.abs() / g;
+        let j2 = SIGMA1 + SIGMA2;
+        let m = M0 + M1 * (1.0 - (W * t).cos());
+        [
+            v,
+            (f_u - F - j1 * z - j2 * v) / m,
+            v - SIGMA0 * v.abs() * z / g,
+        ]
+    }
+
+    /// Classical RK4 over `dt` [s] with thrust `f_u` held, steps of at most `h`.
+    fn advance(&mut self, f_u: f64, dt: f64) {
+        let n = (dt / self.h).round().max(1.0) as u64;
+        let h = dt / n as f64;
+        for _ in 0..n {
+            let (t, x) = (self.t, self.x);
+            let add = |a: [f64; 3], k: [f64; 3], s: f64| {
+                [a[0] + s * k[0], a[1] + s * k[1], a[2] + s * k[2]]
+            };
+            let k1 = Self::rhs(t, x, f_u);
+            let k2 = Self::rhs(t + h / 2.0, add(x, k1, h / 2.0), f_u);
+            let k3 = Self::rhs(t + h / 2.0, add(x, k2, h / 2.0), f_u);
+            let k4 = Self::rhs(t + h, add(x, k3, h), f_u);
+            for i in 0..3 {
+                self.x[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
+            }
+            self.t += h;
+        }
+    }
+}
+
+/// A number from config/default.toml: `key = value  # comment`, the first such line.
+fn default_toml_value(key: &str) -> f64 {
+    let text = std::fs::read_to_string(system_tests::workspace_root().join("config/default.toml"))
+        .unwrap();
+    let line = text
+        .lines()
+        .find(|l| l.starts_with(&format!("{key} = ")))
+        .unwrap_or_else(|| panic!("{key} missing in default.toml"));
+    let v = line[key.len() + 3..].split('#').next().unwrap().trim();
+    v.parse()
+        .unwrap_or_else(|_| panic!("{key} = {v:?} is not a number"))
 }
 
 /// Removes the domain's persistent node counter when the test ends (after the ports).
@@ -50,115 +153,6 @@ impl Drop for Domain {
         // SAFETY: the prefix is unique to this test and process; all nodes are gone by now.
         let _ =
             unsafe { iceoryx2::testing::remove_global_mgmt_segment::<ipc::Service>(&self.config) };
-    }
-}
-
-/// The controller's side of the link, as the test plays it.
-struct FakeController {
-    entry: EntryHandleMut<ipc::Service, u64, ThrustCommand>,
-    _writer: Writer<ipc::Service, u64>,
-    _board: Board,
-    subscriber: Subscriber<ipc::Service, PlantMeasurement, ()>,
-    measurement_ready: Listener<ipc::Service>,
-    command_ready: Notifier<ipc::Service>,
-    _node: Node<ipc::Service>,
-    seq: u64,
-    last_seen: u64,
-}
-
-impl FakeController {
-    /// Create the board; `Err` while the old one still exists.
-    fn try_new(domain: &Domain) -> Result<Self, String> {
-        let node = create_node(&domain.config, "fake-controller").map_err(|e| e.to_string())?;
-        let board = create_board(&node, SERVICE_COMMAND, ThrustCommand::default())
-            .map_err(|e| e.to_string())?;
-        let writer = board
-            .writer_builder()
-            .create()
-            .map_err(|e| format!("{e:?}"))?;
-        let entry = writer
-            .entry::<ThrustCommand>(&0)
-            .map_err(|e| format!("{e:?}"))?;
-        let svc = open_pubsub::<PlantMeasurement>(&node, SERVICE_MEASUREMENT, &QOS_LATEST)
-            .map_err(|e| e.to_string())?;
-        let subscriber = svc
-            .subscriber_builder()
-            .create()
-            .map_err(|e| format!("{e:?}"))?;
-        let measurement_ready = open_event(&node, EVENT_MEASUREMENT_READY)
-            .map_err(|e| e.to_string())?
-            .listener_builder()
-            .create()
-            .map_err(|e| format!("{e:?}"))?;
-        let command_ready = open_event(&node, EVENT_COMMAND_READY)
-            .map_err(|e| e.to_string())?
-            .notifier_builder()
-            .create()
-            .map_err(|e| format!("{e:?}"))?;
-        Ok(Self {
-            entry,
-            _writer: writer,
-            _board: board,
-            subscriber,
-            measurement_ready,
-            command_ready,
-            _node: node,
-            seq: 0,
-            last_seen: 0,
-        })
-    }
-
-    fn new(domain: &Domain) -> Self {
-        Self::try_new(domain).unwrap()
-    }
-
-    fn send_raw(&mut self, cmd: ThrustCommand) {
-        self.entry.update_with_copy(cmd);
-        self.command_ready.notify().unwrap();
-    }
-
-    /// Write the next command with thrust `f_u_n`; returns its seq.
-    fn send(&mut self, f_u_n: f64) -> u64 {
-        self.send_at(f_u_n, mono_ns())
-    }
-
-    /// Write the next command, valid from `t_valid_ns`; returns its seq.
-    fn send_at(&mut self, f_u_n: f64, t_valid_ns: u64) -> u64 {
-        self.seq += 1;
-        let cmd = ThrustCommand {
-            seq: self.seq,
-            t_valid_ns,
-            answers_measurement_seq: self.last_seen,
-            f_u_n,
-            schema_version: SCHEMA_VERSION,
-            mode: CommandMode::Normal.as_u32(),
-        };
-        self.send_raw(cmd);
-        self.seq
-    }
-
-    /// The next measurement newer than the last one seen (the newest if several arrived).
-    fn next_measurement(&mut self, timeout: Duration) -> Option<PlantMeasurement> {
-        let end = Instant::now() + timeout;
-        loop {
-            let mut newest = None;
-            while let Some(s) = self.subscriber.receive().unwrap() {
-                let m = *s.payload();
-                if m.seq > self.last_seen {
-                    newest = Some(m);
-                }
-            }
-            if let Some(m) = newest {
-                self.last_seen = m.seq;
-                return Some(m);
-            }
-            if Instant::now() > end {
-                return None;
-            }
-            let _ = self
-                .measurement_ready
-                .timed_wait(|_| {}, Duration::from_millis(2));
-        }
     }
 }
 
@@ -251,15 +245,67 @@ fn stop(p: &mut Proc, dir: &Path) -> String {
     log
 }
 
+/// Write command `seq`-next with thrust `f` valid at `t_valid_ns` (waiting until then: a
+/// command from the future is rejected) and return the lockstep answer.
+fn exchange(c: &mut ControllerEnd, f: f64, t_valid_ns: u64) -> Received {
+    while mono_ns() < t_valid_ns {
+        std::thread::sleep(Duration::from_nanos((t_valid_ns - mono_ns()).min(200_000)));
+    }
+    let mut cmd = c.command(f, CommandMode::Normal);
+    cmd.t_valid_ns = t_valid_ns;
+    c.send(cmd);
+    let a = c
+        .obs
+        .watch(Duration::from_secs(2), |_| true)
+        .unwrap()
+        .unwrap_or_else(|| panic!("no answer to command {}", cmd.seq));
+    assert_eq!(
+        (a.m.cmd_seq_applied, a.m.f_u_applied_n),
+        (cmd.seq, f),
+        "one command, one measurement applying it"
+    );
+    a
+}
+
 const BASE: u32 = st::SENSOR_OK | st::EMULATED;
 
 #[test]
-fn lockstep_physics_matches_the_plant_crate() {
+fn the_default_plant_is_the_spec_plant() {
+    for (key, v) in spec::TABLE {
+        assert_eq!(
+            default_toml_value(key),
+            v,
+            "[plant] {key} differs from SPEC §1"
+        );
+    }
+}
+
+#[test]
+fn the_reference_has_converged() {
+    // RK4 at 5 us against 10 us over a thrust step from rest: the reference's own error is
+    // far below the tolerance it checks the emulator to.
+    let (mut a, mut b) = (Reference::new(5e-6), Reference::new(1e-5));
+    let mut worst = 0.0f64;
+    for k in 0..400 {
+        let f = if k < 200 { 1.28e7 } else { 8.0e6 };
+        a.advance(f, 1e-3);
+        b.advance(f, 1e-3);
+        worst = worst.max((a.x[1] - b.x[1]).abs());
+    }
+    eprintln!("reference: RK4 5 us vs 10 us, worst velocity difference {worst:.2e} m/s");
+    assert!(worst < TOL_X2_MPS / 100.0, "{worst:e}");
+    assert!(a.x[1] > 0.0 && a.x[0] > 1e-4, "{:?}", a.x);
+}
+
+#[test]
+fn lockstep_plant_matches_an_independent_rk4_reference() {
+    let _x = exclusive();
     let domain = Domain::new("lockstep-physics");
     let dir = scratch("emulator-lockstep-physics");
     // A long timeout: a descheduled test must not push the plant into its safe behaviour.
     let cfg_path = config_with(&dir, "emu.toml", &[("command_timeout_s", "5.0")]);
-    let cfg = shield_config::Config::load(&cfg_path).unwrap();
+    let period_s = default_toml_value("period_s");
+    let period_ns = (period_s * 1e9).round() as u64;
     let mut emu = start_emulator(
         &domain,
         &dir,
@@ -277,103 +323,95 @@ fn lockstep_physics_matches_the_plant_crate() {
         "{}",
         stderr_of(&dir, "emu")
     );
-    let mut c = FakeController::new(&domain);
-    let m = c
-        .next_measurement(Duration::from_secs(2))
+    let mut c =
+        ControllerEnd::open(&domain.config, Role::Emulator, Duration::from_secs(2)).unwrap();
+    let first = c
+        .obs
+        .watch(Duration::from_secs(2), |_| true)
+        .unwrap()
         .expect("initial measurement (history) for a late controller");
+    let m = first.m;
     assert_eq!(
         (m.seq, m.cmd_seq_applied, m.schema_version, m.truth_valid),
         (1, 0, SCHEMA_VERSION, 1)
     );
     assert_eq!(m.status, BASE | st::LOCKSTEP);
-    assert_eq!(
-        (m.x1_m, m.x2_mps, m.truth_z_m),
-        (
-            cfg.plant.initial.x1,
-            cfg.plant.initial.x2,
-            cfg.plant.initial.z
-        )
-    );
+    assert_eq!((m.x1_m, m.x2_mps, m.truth_z_m), (0.0, 0.0, 0.0));
 
-    let p = cfg.plant.params;
-    let period = cfg.cycle.period_s;
-    let integ = ExponentialStep {
-        substeps: (period / cfg.simulate.plant_max_substep_s).ceil() as u32,
-    };
-    let mut truth: PlantState = cfg.plant.initial;
-    let f = 1.28e7;
-    let n = 3000u64;
-    let rel = |a: f64, b: f64| (a - b).abs() / b.abs().max(1e-15);
-    let mut max_rel = 0.0f64;
-    let started = Instant::now();
-    // Deadlines exactly one period apart: one period of plant time each.
-    let t0 = mono_ns();
-    let period_ns = (period * 1e9).round() as u64;
+    // Deadlines exactly one period apart from the initial measurement on: one period of
+    // plant time each; the thrust steps every 200 ms through advance, coast, stick and
+    // break-away.
+    let profile = [
+        1.28e7, 1.0e7, 8.0e6, 1.2569e7, 9.5e6, 1.28e7, 7.0e6, 1.1e7, 1.28e7, 1.0e7,
+    ];
+    let n = 200 * profile.len() as u64;
+    let t0 = m.t_valid_ns;
+    let mut reference = Reference::new(5e-6);
+    let (mut worst_x2, mut worst_x1, mut worst_z) = (0.0f64, 0.0f64, 0.0f64);
+    let mut worst_at = 0;
     for k in 1..=n {
-        let seq = c.send_at(f, t0 + k * period_ns);
-        let m = c
-            .next_measurement(Duration::from_secs(2))
-            .unwrap_or_else(|| panic!("no measurement for command {k}"));
-        integ.advance(&p, (k - 1) as f64 * period, &mut truth, f, period);
+        let f = profile[((k - 1) / 200) as usize];
+        let a = exchange(&mut c, f, t0 + k * period_ns);
+        reference.advance(f, period_s);
+        assert_eq!(a.m.status, BASE | st::LOCKSTEP);
         assert_eq!(
-            (m.seq, m.cmd_seq_applied),
-            (seq + 1, seq),
-            "one command, one measurement"
+            a.m.t_valid_ns,
+            t0 + (k + 1) * period_ns,
+            "valid at the next deadline"
         );
-        assert_eq!((m.status, m.f_u_applied_n), (BASE | st::LOCKSTEP, f));
-        for (a, b) in [
-            (m.x1_m, truth.x1),
-            (m.x2_mps, truth.x2),
-            (m.truth_z_m, truth.z),
-        ] {
-            max_rel = max_rel.max(rel(a, b));
+        let e2 = (a.m.x2_mps - reference.x[1]).abs();
+        if e2 > worst_x2 {
+            (worst_x2, worst_at) = (e2, k);
         }
+        worst_x1 = worst_x1.max((a.m.x1_m - reference.x[0]).abs());
+        worst_z = worst_z.max((a.m.truth_z_m - reference.x[2]).abs());
     }
-    let round_trip_us = started.elapsed().as_secs_f64() / n as f64 * 1e6;
+    let t_end = n as f64 * period_s;
     eprintln!(
-        "lockstep: {n} commands, mean round trip {round_trip_us:.1} us, final x1 {:.6e} m x2 {:.6e} m/s z {:.6e} m, max relative deviation from shield_plant {max_rel:.2e}",
-        truth.x1, truth.x2, truth.z
+        "lockstep vs RK4 at 5 us over {t_end} s: worst |x2 error| {worst_x2:.2e} m/s (at {worst_at} ms; tolerance {TOL_X2_MPS:e}), |x1 error| {worst_x1:.2e} m, |z error| {worst_z:.2e} m; final x1 {:.6e} m, x2 {:.6e} m/s",
+        reference.x[0], reference.x[1]
     );
-    assert!(max_rel < 1e-12, "{max_rel:e}");
-    // The controller skipped three deadlines: the plant holds the previous
-    // thrust over them, then applies the new command for one period.
-    let f2 = 1.0e7;
-    let seq = c.send_at(f2, t0 + (n + 4) * period_ns);
-    let m = c.next_measurement(Duration::from_secs(2)).unwrap();
-    assert_eq!(m.cmd_seq_applied, seq);
+    assert!(worst_x2 <= TOL_X2_MPS, "{worst_x2:e} m/s");
+    // x1 and z integrate the velocity error at most over the run.
+    assert!(worst_x1 <= TOL_X2_MPS * t_end, "{worst_x1:e} m");
+    assert!(worst_z <= TOL_X2_MPS * t_end, "{worst_z:e} m");
+    assert!(reference.x[0] > 1e-4, "the shield moved: {:?}", reference.x);
+
+    // The controller skipped three deadlines: the plant holds the previous thrust over
+    // them, then applies the new command for one period.
+    let (f1, f2) = (profile[profile.len() - 1], 1.2e7);
+    let a = exchange(&mut c, f2, t0 + (n + 4) * period_ns);
     assert_eq!(
-        m.t_valid_ns,
+        a.m.t_valid_ns,
         t0 + (n + 5) * period_ns,
         "valid at the next deadline"
     );
-    let gap = 3.0 * period;
-    ExponentialStep {
-        substeps: (gap / cfg.simulate.plant_max_substep_s).ceil() as u32,
-    }
-    .advance(&p, n as f64 * period, &mut truth, f, gap);
-    integ.advance(&p, n as f64 * period + gap, &mut truth, f2, period);
-    assert!(
-        rel(m.x1_m, truth.x1) < 1e-12 && rel(m.x2_mps, truth.x2) < 1e-12,
-        "{} vs {}",
-        m.x1_m,
-        truth.x1
-    );
-    assert!(truth.x2 > 0.0 && truth.x1 > 0.0);
+    reference.advance(f1, 3.0 * period_s);
+    reference.advance(f2, period_s);
+    let e2 = (a.m.x2_mps - reference.x[1]).abs();
+    assert!(e2 <= TOL_X2_MPS, "after skipped deadlines: {e2:e} m/s");
     // No extra measurement without a command.
-    assert!(c.next_measurement(Duration::from_millis(30)).is_none());
-
-    // A non-finite command is rejected: the previous thrust stays, the status says so.
-    let bad = c.send(f64::NAN);
-    let m = c.next_measurement(Duration::from_secs(2)).unwrap();
-    assert_eq!((m.cmd_seq_applied, m.f_u_applied_n), (bad - 1, f2));
-    assert_eq!(m.status, BASE | st::LOCKSTEP | st::COMMAND_REJECTED);
-    let good = c.send(1.0e7);
-    let m = c.next_measurement(Duration::from_secs(2)).unwrap();
-    assert_eq!(
-        (m.cmd_seq_applied, m.f_u_applied_n, m.status),
-        (good, 1.0e7, BASE | st::LOCKSTEP)
+    assert!(
+        c.obs
+            .watch(Duration::from_millis(30), |_| true)
+            .unwrap()
+            .is_none()
     );
 
+    // One rejected command (answered, counted), then a good one.
+    let mut bad = c.command(f64::NAN, CommandMode::Normal);
+    bad.t_valid_ns = mono_ns();
+    c.send(bad);
+    let a = c
+        .obs
+        .watch(Duration::from_secs(2), |_| true)
+        .unwrap()
+        .unwrap();
+    assert_eq!(a.m.status, BASE | st::LOCKSTEP | st::COMMAND_REJECTED);
+    let good = exchange(&mut c, 1.0e7, mono_ns());
+    assert_eq!(good.m.status, BASE | st::LOCKSTEP);
+
+    drop(c);
     let log = stop(&mut emu, &dir);
     assert!(
         log.contains(&format!(
@@ -383,165 +421,28 @@ fn lockstep_physics_matches_the_plant_crate() {
         )),
         "{log}"
     );
-}
-
-#[test]
-fn missing_commands_give_safe_behaviour_and_a_restarted_controller_is_taken_back() {
-    let domain = Domain::new("timeout");
-    let dir = scratch("emulator-timeout");
-    let cfg = shield_config::Config::embedded_default();
-    let timeout_ns = (cfg.emulator.command_timeout_s * 1e9) as u64;
-    let safe = cfg.emulator.safe_thrust_n;
-    // The controller exists first this time.
-    let mut c = FakeController::new(&domain);
-    let mut emu = start_emulator(&domain, &dir, "emu", &["--mode", "lockstep"]);
-    c.next_measurement(Duration::from_secs(10))
-        .expect("initial measurement");
-    for _ in 0..100 {
-        c.send(1.0e7);
-        assert_eq!(
-            c.next_measurement(Duration::from_secs(2)).unwrap().status & st::SAFE_BEHAVIOUR,
-            0
-        );
-    }
-    let last_cmd_ns = mono_ns();
-
-    // Silence: the emulator must fall back to its holding thrust, publishing on its own.
-    let m = wait_for(Duration::from_secs(2), || {
-        c.next_measurement(Duration::from_millis(10))
-            .filter(|m| m.status & st::SAFE_BEHAVIOUR != 0)
-    })
-    .expect("SAFE_BEHAVIOUR after the command timeout");
-    let detect_ms = (m.t_valid_ns.saturating_sub(last_cmd_ns)) as f64 * 1e-6;
-    eprintln!(
-        "timeout {} ms: first SAFE_BEHAVIOUR measurement {detect_ms:.1} ms after the last command",
-        timeout_ns as f64 * 1e-6
-    );
-    assert!(m.t_valid_ns >= last_cmd_ns + timeout_ns, "{detect_ms} ms");
-    assert!(
-        detect_ms < timeout_ns as f64 * 1e-6 + 150.0,
-        "{detect_ms} ms"
-    );
-    assert_eq!(m.f_u_applied_n, safe);
-    assert_eq!(
-        m.status & st::LOCKSTEP,
-        0,
-        "not paced by commands in the safe behaviour"
-    );
-    let seq0 = m.seq;
-    std::thread::sleep(Duration::from_millis(200));
-    let m = c.next_measurement(Duration::from_secs(1)).unwrap();
-    let rate = (m.seq - seq0) as f64 / 0.2;
-    eprintln!(
-        "safe behaviour: {rate:.0} measurements/s, x2 {:.3e} m/s, f_u {} N",
-        m.x2_mps, m.f_u_applied_n
-    );
-    assert!(rate > 200.0, "keeps publishing in real time: {rate}/s");
-    assert_eq!(
-        (m.status & st::SAFE_BEHAVIOUR, m.f_u_applied_n),
-        (st::SAFE_BEHAVIOUR, safe)
-    );
-    assert!(
-        stderr_of(&dir, "emu").contains("controller lost"),
-        "{}",
-        stderr_of(&dir, "emu")
-    );
-
-    // The controller restarts: the old board goes with it, the new one can be created only
-    // once the emulator has released its handles.
-    drop(c);
-    let t0 = Instant::now();
-    let mut c = wait_for(Duration::from_secs(3), || {
-        FakeController::try_new(&domain).ok()
-    })
-    .expect("new board created");
-    eprintln!(
-        "restarted controller created its board after {:.0} ms",
-        t0.elapsed().as_secs_f64() * 1e3
-    );
-    let t0 = Instant::now();
-    let back = wait_for(Duration::from_secs(3), || {
-        let seq = c.send(9.0e6);
-        // Safe-behaviour measurements keep coming: look for the one that applied `seq`.
-        let end = Instant::now() + Duration::from_millis(20);
-        while let Some(m) = c.next_measurement(end.saturating_duration_since(Instant::now())) {
-            if m.cmd_seq_applied == seq && m.status & st::SAFE_BEHAVIOUR == 0 {
-                return Some(m);
-            }
-        }
-        None
-    })
-    .expect("commands resume: SAFE_BEHAVIOUR clears");
-    eprintln!(
-        "commands of the restarted controller taken after {:.0} ms",
-        t0.elapsed().as_secs_f64() * 1e3
-    );
-    assert_eq!(
-        (back.f_u_applied_n, back.status),
-        (9.0e6, BASE | st::LOCKSTEP)
-    );
-    // Lockstep again: one command, one measurement. (Quiet periods here stay
-    // well below the 50 ms command timeout, or the emulator rightly declares
-    // the controller lost a second time.)
-    while c.next_measurement(Duration::from_millis(5)).is_some() {}
-    let seq = c.send(9.0e6);
-    let m = c.next_measurement(Duration::from_secs(2)).unwrap();
-    assert_eq!(
-        (m.seq, m.cmd_seq_applied, m.status),
-        (c.last_seen, seq, BASE | st::LOCKSTEP)
-    );
-    assert!(c.next_measurement(Duration::from_millis(15)).is_none());
-
-    let log = stop(&mut emu, &dir);
-    assert!(
-        log.contains("controller back") && log.contains("1 safe-behaviour entries"),
-        "{log}"
-    );
-}
-
-#[test]
-fn schema_mismatch_is_refused() {
-    let domain = Domain::new("schema");
-    let dir = scratch("emulator-schema");
-    let mut c = FakeController::new(&domain);
-    let mut emu = start_emulator(&domain, &dir, "emu", &[]);
-    c.next_measurement(Duration::from_secs(10))
-        .expect("initial measurement");
-    c.send_raw(ThrustCommand {
-        seq: 1,
-        t_valid_ns: mono_ns(),
-        f_u_n: 1.0e7,
-        schema_version: 99,
-        mode: CommandMode::Normal.as_u32(),
-        ..ThrustCommand::default()
-    });
-    let status = emu
-        .wait_timeout(Duration::from_secs(5))
-        .expect("emulator exits on a schema mismatch");
-    let log = stderr_of(&dir, "emu");
-    assert_eq!(status.code(), Some(1), "{log}");
-    let needle = format!("peer speaks version 99, this build speaks version {SCHEMA_VERSION}");
-    assert!(log.contains(&needle), "{log}");
-    assert!(
-        c.next_measurement(Duration::from_millis(50)).is_none(),
-        "nothing applied"
-    );
+    assert!(log.contains("SCHED_FIFO"), "{log}");
 }
 
 #[test]
 fn bad_config_and_usage_exit_2_with_one_line() {
     let domain = Domain::new("badcfg");
     let dir = scratch("emulator-badcfg");
-    let path = config_with(&dir, "bad.toml", &[("command_timeout_s", "-1.0")]);
-    let mut emu = start_emulator(&domain, &dir, "emu", &["--config", path.to_str().unwrap()]);
-    let status = emu.wait_timeout(Duration::from_secs(5)).expect("exits");
-    let log = stderr_of(&dir, "emu");
-    assert_eq!(status.code(), Some(2), "{log}");
-    assert_eq!(log.trim_end().lines().count(), 1, "{log}");
-    assert!(
-        log.contains("emulator.command_timeout_s") && log.contains("bad.toml"),
-        "{log}"
-    );
+    for (name, key, value) in [
+        ("bad-timeout", "command_timeout_s", "-1.0"),
+        ("bad-safe", "safe_thrust_n", "0.0"),
+    ] {
+        let path = config_with(&dir, &format!("{name}.toml"), &[(key, value)]);
+        let mut emu = start_emulator(&domain, &dir, name, &["--config", path.to_str().unwrap()]);
+        let status = emu.wait_timeout(Duration::from_secs(5)).expect("exits");
+        let log = stderr_of(&dir, name);
+        assert_eq!(status.code(), Some(2), "{log}");
+        assert_eq!(log.trim_end().lines().count(), 1, "{log}");
+        assert!(
+            log.contains(&format!("emulator.{key}")) && log.contains(&format!("{name}.toml")),
+            "{log}"
+        );
+    }
 
     let mut emu = start_emulator(&domain, &dir, "usage", &["--mode", "turbo"]);
     let status = emu.wait_timeout(Duration::from_secs(5)).expect("exits");
@@ -557,65 +458,30 @@ fn bad_config_and_usage_exit_2_with_one_line() {
 }
 
 #[test]
-fn a_second_plant_source_is_refused() {
-    let domain = Domain::new("second");
-    let dir = scratch("emulator-second");
-    let mut first = start_emulator(&domain, &dir, "first", &[]);
-    assert!(wait_for_log(
-        &dir,
-        "first",
-        "waiting for the controller's command board",
-        Duration::from_secs(10)
-    ));
-    let mut second = start_emulator(&domain, &dir, "second", &[]);
-    let status = second
+fn a_schema_99_controller_ends_the_run_with_exit_1_naming_both_versions() {
+    let _x = exclusive();
+    let domain = Domain::new("schema");
+    let dir = scratch("emulator-schema");
+    let mut c =
+        ControllerEnd::open(&domain.config, Role::Emulator, Duration::from_secs(2)).unwrap();
+    let mut emu = start_emulator(&domain, &dir, "emu", &[]);
+    c.obs
+        .watch(Duration::from_secs(10), |_| true)
+        .unwrap()
+        .expect("initial measurement");
+    c.send(ThrustCommand {
+        seq: 1,
+        t_valid_ns: mono_ns(),
+        f_u_n: 1.0e7,
+        schema_version: 99,
+        mode: CommandMode::Normal.as_u32(),
+        ..ThrustCommand::default()
+    });
+    let status = emu
         .wait_timeout(Duration::from_secs(5))
-        .expect("second emulator exits");
-    let log = stderr_of(&dir, "second");
+        .expect("emulator exits on a schema mismatch");
+    let log = stderr_of(&dir, "emu");
     assert_eq!(status.code(), Some(1), "{log}");
-    assert!(log.contains("only one plant source"), "{log}");
-    stop(&mut first, &dir);
-}
-
-#[test]
-fn free_running_publishes_at_the_period_and_applies_the_newest_command() {
-    let domain = Domain::new("free");
-    let dir = scratch("emulator-free");
-    let mut c = FakeController::new(&domain);
-    let mut emu = start_emulator(
-        &domain,
-        &dir,
-        "emu",
-        &["--mode", "free-running", "--duration", "30"],
-    );
-    let first = c
-        .next_measurement(Duration::from_secs(10))
-        .expect("measurements");
-    let t0 = Instant::now();
-    let mut last = first;
-    let mut applied = 0;
-    while t0.elapsed() < Duration::from_millis(500) {
-        let seq = c.send(1.0e7);
-        if let Some(m) = c.next_measurement(Duration::from_millis(20)) {
-            assert_eq!(m.status & st::LOCKSTEP, 0);
-            if m.cmd_seq_applied + 1 >= seq && m.status & st::SAFE_BEHAVIOUR == 0 {
-                applied += 1;
-            }
-            last = m;
-        }
-    }
-    let secs = (last.t_valid_ns - first.t_valid_ns) as f64 * 1e-9;
-    let rate = (last.seq - first.seq) as f64 / secs;
-    eprintln!(
-        "free running: {rate:.0} measurements/s over {secs:.3} s, {applied} fresh, final f_u {} N",
-        last.f_u_applied_n
-    );
-    assert!(rate > 800.0 && rate < 1000.5, "{rate}");
-    assert!(applied > 100, "{applied}");
-    assert_eq!(
-        (last.f_u_applied_n, last.status & st::SAFE_BEHAVIOUR),
-        (1.0e7, 0)
-    );
-    let log = stop(&mut emu, &dir);
-    assert!(log.contains("SCHED_FIFO"), "{log}");
+    let needle = format!("peer speaks version 99, this build speaks version {SCHEMA_VERSION}");
+    assert!(log.contains(&needle), "{log}");
 }
