@@ -18,7 +18,9 @@
 //!   sample from the measurement subscriber. The emulator integrates one
 //!   1 ms plant period per command (about 0.4 us, see the `step` bench).
 //! * `iceoryx2 -> echo process`: the same services and calls, answered by a
-//!   child process (this bench re-executed) that only copies the seq back.
+//!   child process (this bench re-executed) running the plant end every plant
+//!   uses (`shield-plant-link`, lockstep) around a plant that does nothing: the
+//!   difference to the emulator row is the emulator's physics.
 //! * `UDP loopback -> echo process`: a connected 127.0.0.1 UDP socket pair,
 //!   the client sends the 40 bytes of a `ThrustCommand`, the echo child
 //!   answers with the 72 bytes of a `PlantMeasurement` (the same sizes).
@@ -38,16 +40,18 @@ use std::net::UdpSocket;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::*;
 use shield_config::Config;
+use shield_plant_link::{
+    GateSettings, Pacing, PlantEndSettings, PlantIo, RunOptions, Sample, remove_stale_nodes, serve,
+};
 use shield_protocol::{
     CommandMode, EVENT_COMMAND_READY, EVENT_MEASUREMENT_READY, IsolatedDomain, PlantMeasurement,
-    QOS_LATEST, SCHEMA_VERSION, SERVICE_COMMAND, SERVICE_MEASUREMENT, SHIELD_IPC_PREFIX,
-    ThrustCommand, create_board, create_node, node_config_with_prefix, open_board, open_event,
-    open_pubsub,
+    QOS_LATEST, Role, SCHEMA_VERSION, SERVICE_COMMAND, SERVICE_MEASUREMENT, SHIELD_IPC_PREFIX,
+    ThrustCommand, create_board, create_node, node_config_with_prefix, open_event, open_pubsub,
 };
 use shield_rt::{
     Clock, LatencyHistogram, MonotonicClock, RtRequest, apply_process_wide, sleep_until_ns,
@@ -155,71 +159,49 @@ fn from_bytes<T: Copy + Default>(b: &[u8]) -> T {
 
 // ---------------------------------------------------------------- echo roles
 
-/// iceoryx2 echo: the emulator's ports, no plant.
+/// iceoryx2 echo: the plant end every plant uses (`shield-plant-link`, lockstep, as
+/// `plant-emulator --mode lockstep`) around a plant that does nothing: its actuator
+/// applies the command and its sensors read zero. Stops on SIGTERM (the client's stop
+/// command is a mode no plant end accepts: rejected and counted).
 fn echo_iceoryx2() -> Result<(), String> {
+    struct Echo(f64);
+    impl PlantIo for Echo {
+        type Error = std::convert::Infallible;
+        fn write_thrust(&mut self, f_u_n: f64) -> Result<(), Self::Error> {
+            self.0 = f_u_n;
+            Ok(())
+        }
+        fn read_sensors(&mut self) -> Result<Sample, Self::Error> {
+            Ok(Sample::new(0.0, 0.0, self.0))
+        }
+    }
     let term = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         let _ = signal_hook::flag::register(sig, Arc::clone(&term));
     }
     let tag = std::env::var(SHIELD_IPC_PREFIX).map_err(|_| "no SHIELD_IPC_PREFIX")?;
-    let cfg = node_config_with_prefix(&tag).map_err(|e| e.to_string())?;
-    let node = create_node(&cfg, "bench-echo").map_err(|e| e.to_string())?;
-    let ms = open_pubsub::<PlantMeasurement>(&node, SERVICE_MEASUREMENT, &QOS_LATEST)
-        .map_err(|e| e.to_string())?;
-    let publisher = ms
-        .publisher_builder()
-        .create()
-        .map_err(|e| format!("{e:?}"))?;
-    let ready = open_event(&node, EVENT_MEASUREMENT_READY).map_err(|e| e.to_string())?;
-    let notifier = ready
-        .notifier_builder()
-        .create()
-        .map_err(|e| format!("{e:?}"))?;
-    let cmd_ready = open_event(&node, EVENT_COMMAND_READY).map_err(|e| e.to_string())?;
-    let listener = cmd_ready
-        .listener_builder()
-        .create()
-        .map_err(|e| format!("{e:?}"))?;
-    let end = Instant::now() + Duration::from_secs(10);
-    let board = loop {
-        match open_board(&node, SERVICE_COMMAND) {
-            Ok(b) => break b,
-            Err(e) if Instant::now() > end => return Err(e.to_string()),
-            Err(_) => std::thread::sleep(Duration::from_millis(10)),
-        }
+    let iox = node_config_with_prefix(&tag).map_err(|e| e.to_string())?;
+    let cfg = Config::embedded_default();
+    let settings = PlantEndSettings {
+        node_name: "bench-echo".into(),
+        role: Role::Emulator,
+        // A long timeout: the client pauses between cases.
+        gate: GateSettings::new(
+            cfg.controller.interlock.p_max_n,
+            10.0,
+            cfg.emulator.safe_thrust_n,
+        )
+        .map_err(|e| e.to_string())?,
+        pacing: Pacing::Lockstep,
+        emulated: true,
     };
-    let reader = board
-        .reader_builder()
-        .create()
-        .map_err(|e| format!("{e:?}"))?;
-    let entry = reader
-        .entry::<ThrustCommand>(&0)
-        .map_err(|e| format!("{e:?}"))?;
-    let mut seen = 0u64;
-    let mut seq = 0u64;
-    while !term.load(Ordering::Relaxed) {
-        // Same wait as the emulator's lockstep loop.
-        let _ = listener.timed_wait(|_| {}, Duration::from_millis(100));
-        let cmd = *entry.get();
-        if cmd.seq <= seen {
-            continue;
-        }
-        seen = cmd.seq;
-        if cmd.mode == STOP_MODE {
-            break;
-        }
-        seq += 1;
-        let m = PlantMeasurement {
-            seq,
-            t_valid_ns: MonotonicClock.now_ns(),
-            cmd_seq_applied: cmd.seq,
-            f_u_applied_n: cmd.f_u_n,
-            ..PlantMeasurement::default()
-        };
-        let _ = publisher.send_copy(m);
-        let _ = notifier.notify();
-    }
-    Ok(())
+    let opts = RunOptions {
+        period_ns: (cfg.cycle.period_s * 1e9).round() as u64,
+        duration_ns: None,
+    };
+    serve(&iox, settings, &mut Echo(0.0), &opts, &term)
+        .map(|_| ())
+        .map_err(|e| e.to_string())
 }
 
 /// UDP echo: prints its port, answers each command with a measurement.
@@ -666,7 +648,7 @@ fn iceoryx2_vs(
         r
     });
     child.stop(Duration::from_millis(500));
-    rt_controller::run::ipc::clean_stale_nodes(domain.config());
+    remove_stale_nodes(domain.config());
     drop(domain);
     res
 }

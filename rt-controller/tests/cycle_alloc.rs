@@ -11,8 +11,9 @@
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
+use std::convert::Infallible;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::time::Duration;
 
 use rt_controller::run::cycle::{Cycle, CycleSettings, Probe, Shared, run_loop};
@@ -21,11 +22,10 @@ use rt_controller::run::link::{LinkLimits, LinkMonitor};
 use shield_config::Config;
 use shield_control::Controller;
 use shield_plant::{ExponentialStep, Integrator};
-use shield_protocol::{
-    EVENT_COMMAND_READY, IsolatedDomain, PlantMeasurement, QOS_LATEST, SCHEMA_VERSION,
-    SERVICE_COMMAND, SERVICE_MEASUREMENT, ThrustCommand, create_node, open_board, open_event,
-    open_pubsub,
+use shield_plant_link::{
+    GateSettings, Pacing, PlantEndSettings, PlantIo, RunOptions, Sample, serve,
 };
+use shield_protocol::{IsolatedDomain, Role, create_node};
 use shield_rt::{Clock, MonotonicClock, Schedule};
 
 struct Counting;
@@ -91,64 +91,80 @@ impl Probe for AllocProbe {
     }
 }
 
-/// A lockstep plant in a thread: waits for each command, integrates the
-/// commanded interval, publishes the measurement.
+/// A lockstep plant in a thread, built on shield-plant-link like the emulator: waits for
+/// each command, integrates the commanded interval (`ExponentialStep`), publishes the
+/// measurement. The missing-command timeout is long (1 s): this test is about the
+/// controller's allocations, a stalled VM must not send the plant into its safe behaviour.
 fn plant_thread(ipc: iceoryx2::config::Config, cfg: Config, stop: Arc<AtomicU64>) {
-    let node = create_node(&ipc, "fake-plant").unwrap();
-    let publisher = open_pubsub::<PlantMeasurement>(&node, SERVICE_MEASUREMENT, &QOS_LATEST)
-        .unwrap()
-        .publisher_builder()
-        .create()
-        .unwrap();
-    let board = loop {
-        match open_board(&node, SERVICE_COMMAND) {
-            Ok(b) => break b,
-            Err(_) => std::thread::sleep(Duration::from_millis(5)),
-        }
-    };
-    let reader = board.reader_builder().create().unwrap();
-    let entry = reader.entry::<ThrustCommand>(&0).unwrap();
-    let listener = open_event(&node, EVENT_COMMAND_READY)
-        .unwrap()
-        .listener_builder()
-        .create()
-        .unwrap();
-    let mut state = cfg.plant.initial;
-    let integ = ExponentialStep { substeps: 4 };
-    let (mut last_seq, mut last_t, mut seq, mut t_s) = (0u64, 0u64, 0u64, 0.0f64);
-    let period_ns = (cfg.cycle.period_s * 1e9) as u64;
-    while stop.load(Ordering::Relaxed) == 0 {
-        let _ = listener.timed_wait(|_| {}, Duration::from_millis(10));
-        let cmd: ThrustCommand = *entry.get();
-        if cmd.seq == 0 || cmd.seq == last_seq {
-            continue;
-        }
-        let dt_ns = if last_t == 0 {
-            period_ns
-        } else {
-            cmd.t_valid_ns - last_t
-        };
-        last_seq = cmd.seq;
-        last_t = cmd.t_valid_ns;
-        let dt = dt_ns as f64 * 1e-9;
-        integ.advance(&cfg.plant.params, t_s, &mut state, cmd.f_u_n, dt);
-        t_s += dt;
-        seq += 1;
-        publisher
-            .send_copy(PlantMeasurement {
-                seq,
-                t_valid_ns: cmd.t_valid_ns + dt_ns,
-                schema_version: SCHEMA_VERSION,
-                x1_m: state.x1,
-                x2_mps: state.x2,
-                truth_z_m: state.z,
-                truth_valid: 1,
-                cmd_seq_applied: cmd.seq,
-                f_u_applied_n: cmd.f_u_n,
-                ..PlantMeasurement::default()
-            })
-            .unwrap();
+    struct Shield {
+        params: shield_plant::PlantParams,
+        state: shield_plant::PlantState,
+        t_s: f64,
+        f_u_n: f64,
+        max_substep_s: f64,
     }
+    impl PlantIo for Shield {
+        type Error = Infallible;
+        fn write_thrust(&mut self, f_u_n: f64) -> Result<(), Infallible> {
+            self.f_u_n = f_u_n;
+            Ok(())
+        }
+        fn advance(&mut self, dt_ns: u64) -> Result<(), Infallible> {
+            let dt = dt_ns as f64 * 1e-9;
+            let substeps = (dt / self.max_substep_s).ceil().max(1.0) as u32;
+            ExponentialStep { substeps }.advance(
+                &self.params,
+                self.t_s,
+                &mut self.state,
+                self.f_u_n,
+                dt,
+            );
+            self.t_s += dt;
+            Ok(())
+        }
+        fn read_sensors(&mut self) -> Result<Sample, Infallible> {
+            Ok(Sample {
+                truth_z_m: Some(self.state.z),
+                ..Sample::new(self.state.x1, self.state.x2, self.f_u_n)
+            })
+        }
+    }
+    let settings = PlantEndSettings {
+        node_name: "fake-plant".into(),
+        role: Role::Emulator,
+        gate: GateSettings::new(
+            cfg.controller.interlock.p_max_n,
+            1.0,
+            cfg.emulator.safe_thrust_n,
+        )
+        .unwrap(),
+        pacing: Pacing::Lockstep,
+        emulated: true,
+    };
+    let mut shield = Shield {
+        params: cfg.plant.params,
+        state: cfg.plant.initial,
+        t_s: 0.0,
+        f_u_n: cfg.emulator.safe_thrust_n,
+        max_substep_s: cfg.simulate.plant_max_substep_s,
+    };
+    let opts = RunOptions {
+        period_ns: (cfg.cycle.period_s * 1e9).round() as u64,
+        duration_ns: None,
+    };
+    // The driver stops on a flag of its own; the test's stop word is bridged to it.
+    let done = Arc::new(AtomicBool::new(false));
+    let bridge = {
+        let done = Arc::clone(&done);
+        std::thread::spawn(move || {
+            while stop.load(Ordering::Relaxed) == 0 {
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            done.store(true, Ordering::Relaxed);
+        })
+    };
+    serve(&ipc, settings, &mut shield, &opts, &done).unwrap();
+    bridge.join().unwrap();
 }
 
 #[test]
