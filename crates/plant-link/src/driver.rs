@@ -153,8 +153,8 @@ pub fn run<P: PlantIo>(
             schedule = None;
             end.wait_command_ready(period)?;
             let held = end.thrust_n();
+            let polled = end.poll(&clock).map_err(RunError::Schema)?;
             let now = clock.now_ns();
-            let polled = end.poll(now).map_err(RunError::Schema)?;
             if polled.offer.verdict.is_new() {
                 // The command's deadline (never after now: the gate rejects commands from
                 // the future, but a rejected one is answered too).
@@ -195,7 +195,7 @@ pub fn run<P: PlantIo>(
             summary.skipped_periods += tick.skipped;
             plant.advance(tick.elapsed_ns).map_err(RunError::Plant)?;
             end.drain_command_ready();
-            end.poll(clock.now_ns()).map_err(RunError::Schema)?;
+            end.poll(&clock).map_err(RunError::Schema)?;
             plant
                 .write_thrust(end.thrust_n())
                 .map_err(RunError::Plant)?;

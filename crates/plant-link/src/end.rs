@@ -3,7 +3,9 @@
 //! loss, periodic re-open for a restarted controller) and the heartbeat. It logs the link's
 //! transitions (once each, never per cycle) with `tracing`.
 //!
-//! Time enters as `now_ns` arguments; the drivers in [`crate::driver`] own the clock.
+//! Time enters as `now_ns` arguments or, where the order of reading matters, as a
+//! [`Clock`] (tests pass a `shield_rt::ManualClock`); the drivers in [`crate::driver`]
+//! own the real one.
 
 use std::time::Duration;
 
@@ -12,6 +14,7 @@ use shield_protocol::{
     Heartbeat, PlantMeasurement, ProcessState, Role, SCHEMA_VERSION, SERVICE_COMMAND,
     SchemaMismatch, ThrustCommand,
 };
+use shield_rt::Clock;
 use tracing::{debug, info, warn};
 
 use crate::gate::{CommandGate, GateCounts, GateSettings, Offer, Verdict};
@@ -202,8 +205,13 @@ impl PlantEnd {
 
     /// Manage the board, offer its value to the gate, check the missing-command timeout.
     /// `Err` when the controller speaks another schema: the link must be refused.
-    pub fn poll(&mut self, now_ns: u64) -> Result<Polled, SchemaMismatch> {
-        self.manage_board(now_ns);
+    ///
+    /// The gate is given the time *after* the board was read: a command written while the
+    /// board was being opened or read is valid no later than that (same host, same clock),
+    /// so a correct controller is never "from the future".
+    pub fn poll(&mut self, clock: &impl Clock) -> Result<Polled, SchemaMismatch> {
+        self.manage_board(clock.now_ns());
+        let mut now_ns = clock.now_ns();
         let (offer, command) = match &self.board {
             None => (
                 Offer {
@@ -214,6 +222,7 @@ impl PlantEnd {
             ),
             Some(board) => {
                 let cmd = board.read();
+                now_ns = clock.now_ns();
                 let first = !self.gate.ever_commanded();
                 let offer = self.gate.offer(&cmd, now_ns);
                 self.log_offer(&offer, &cmd, first)?;
@@ -228,7 +237,7 @@ impl PlantEnd {
                 "no controller yet: no command since start"
             };
             warn!(
-                "{who} accepted for {:.1} ms (timeout {:.1} ms); safe behaviour: applying {} N, releasing the command board",
+                "{who} for {:.1} ms (timeout {:.1} ms; rejected commands do not count); safe behaviour: applying {} N, releasing the command board",
                 silent_ns as f64 * 1e-6,
                 self.gate.timeout_ns() as f64 * 1e-6,
                 self.gate.f_u_n(),

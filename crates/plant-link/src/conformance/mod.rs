@@ -11,8 +11,43 @@
 //!
 //! Then one `#[test]` per case with [`plant_conformance_tests!`](crate::plant_conformance_tests):
 //!
-//! ```ignore
-//! shield_plant_link::plant_conformance_tests!(my_adapter, my_adapter_under_test());
+//! ```no_run
+//! use shield_plant_link::conformance::ThreadPlant;
+//! use shield_plant_link::{GateSettings, Pacing, PlantEndSettings, PlantIo, RunOptions, Sample};
+//!
+//! /// The adapter's I/O against a simulated fieldbus.
+//! #[derive(Default)]
+//! struct Rig(f64);
+//! impl PlantIo for Rig {
+//!     type Error = std::convert::Infallible;
+//!     fn write_thrust(&mut self, f_u_n: f64) -> Result<(), Self::Error> {
+//!         self.0 = f_u_n;
+//!         Ok(())
+//!     }
+//!     fn read_sensors(&mut self) -> Result<Sample, Self::Error> {
+//!         Ok(Sample::new(0.0, 0.0, self.0))
+//!     }
+//! }
+//!
+//! fn rig() -> ThreadPlant<fn() -> Rig> {
+//!     let settings = PlantEndSettings {
+//!         node_name: "rig".into(),
+//!         role: shield_protocol::Role::Adapter,
+//!         gate: GateSettings::new(1.28e7, 0.1, 8.5e6).expect("valid"),
+//!         pacing: Pacing::Periodic,
+//!         emulated: false,
+//!     };
+//!     let options = RunOptions { period_ns: 1_000_000, duration_ns: None };
+//!     ThreadPlant::new("rig", settings, options, Rig::default as fn() -> Rig)
+//! }
+//!
+//! static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+//! shield_plant_link::plant_conformance_tests!(
+//!     rig_conformance,
+//!     rig(),
+//!     ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner())
+//! );
+//! # fn main() {}
 //! ```
 //!
 //! or all cases in one test with [`run_all`]. Cases start real processes or threads and
@@ -306,12 +341,9 @@ pub fn run_all<P: PlantUnderTest>(plant: &P) -> Vec<(Case, Result<Duration, Case
 }
 
 /// One `#[test]` per [`Case`] for an implementation, in a module of its own:
-///
-/// ```ignore
-/// shield_plant_link::plant_conformance_tests!(emulator_lockstep, emulator(Pacing::Lockstep));
-/// // with a guard held while each case runs (cases measure time: one at a time):
-/// shield_plant_link::plant_conformance_tests!(emulator_lockstep, emulator(..), exclusive());
-/// ```
+/// `plant_conformance_tests!(module, plant)` or, with a guard held while each case runs
+/// (cases measure time: one at a time), `plant_conformance_tests!(module, plant, guard)`.
+/// See the [module doc](crate::conformance) for an example.
 ///
 /// `$plant` (a [`PlantUnderTest`]) and `$guard` are evaluated inside the generated module,
 /// which imports `super::*`.
