@@ -21,7 +21,10 @@ include!("../tests/support/scenarios.rs");
 const LAWS: [LawKind; 2] = [LawKind::Backstepping, LawKind::PiFf];
 
 fn main() {
-    let args: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect();
+    let args: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| !a.starts_with('-'))
+        .collect();
     let want = |n: &str| args.is_empty() || args.iter().any(|a| a == n);
     if want("survey") {
         survey();

@@ -295,8 +295,3 @@ fn feasible_grid_holds_for_both_laws() {
         assert_eq!(held, 8);
     }
 }
-
-
-
-
-
