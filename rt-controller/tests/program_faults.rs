@@ -408,3 +408,79 @@ fn the_overrun_budget_is_not_lost_when_a_link_fault_happens_in_the_same_cycle() 
     }
     assert!(cl.program.controller().interlock().is_latched());
 }
+
+fn faults_at(t: &LoopTick) -> shield_control::FaultSet {
+    t.step
+        .and_then(|s| s.record.out)
+        .map(|o| o.faults)
+        .unwrap_or_default()
+}
+
+#[test]
+fn a_sensor_frozen_bit_for_bit_latches_until_acknowledged() {
+    // Both readings repeat bit for bit while x2 says the machine moves: the
+    // fifth repeat (`interlock::FROZEN_REPEATS`) is a frozen sensor, which
+    // latches; it is acknowledged at AT + 100, after the sensor is back.
+    let ack = AT + 100;
+    let ticks = run_with(&[window(AT, 50, Injected::FrozenBoth)], AT + 400, |k| {
+        if k == ack {
+            vec![request(OperatorAction::Acknowledge, 3)]
+        } else {
+            Vec::new()
+        }
+    });
+    let (entry, reason, back) = entry_and_recovery(&ticks, AT - 10);
+    let repeats = u64::from(shield_control::interlock::FROZEN_REPEATS);
+    assert_eq!(
+        (entry, reason),
+        (AT + repeats, Fault::InconsistentMeasurement)
+    );
+    assert!(
+        ticks[(AT + 50) as usize..ack as usize]
+            .iter()
+            .all(|t| faults_at(t).contains(Fault::InconsistentMeasurement)),
+        "latched: good data alone does not clear it"
+    );
+    // The acknowledge is the first of the recovery count's good samples.
+    assert_eq!(back, Some(ack + RECOVERY - 1));
+    assert_thrust_in_range(&ticks);
+}
+
+#[test]
+fn a_frozen_displacement_with_a_live_velocity_is_caught_by_the_kinematic_residual() {
+    // x1 stops changing while x2 still reads the advance (a stuck stroke
+    // sensor): no bit-identical repeat, so only the residual between the
+    // change of x1 and the integral of x2 can see it. At 1 mm/s it grows by
+    // 1 um per ms against `safety.consistency_limit_m` = 0.5 mm with a 2 s
+    // forgetting time: 2000 ln(1 / (1 - 0.25)) = 575.4 ms.
+    let c = cfg();
+    assert_eq!(c.controller.limits.consistency_limit_m, 5e-4);
+    assert_eq!(c.controller.limits.consistency_tau_s, 2.0);
+    let ticks = run(&[window(AT, 2000, Injected::FrozenX1)], AT + 2000);
+    let caught = ticks[AT as usize..]
+        .iter()
+        .find(|t| faults_at(t).contains(Fault::InconsistentMeasurement))
+        .map(|t| t.index - AT)
+        .expect("the frozen displacement is caught");
+    // The law sees the machine fall behind and pushes: the true speed rises
+    // above 1 mm/s and the residual grows faster than at constant speed, so
+    // 576 ms is the latest the residual may take.
+    let mean_x2 = ticks[AT as usize..(AT + caught) as usize]
+        .iter()
+        .map(|t| t.plant.x2)
+        .sum::<f64>()
+        / caught as f64;
+    let at_constant_speed = 2000.0 * (1.0f64 / (1.0 - 5e-4 / (2.0 * mean_x2))).ln();
+    eprintln!(
+        "caught after {caught} ms, mean true x2 {mean_x2:.4e} m/s, constant-speed prediction {at_constant_speed:.1} ms"
+    );
+    assert!(mean_x2 > 1e-3, "the law pushed the machine: {mean_x2}");
+    assert!(
+        caught <= 576 && (caught as f64 - at_constant_speed).abs() < 20.0,
+        "caught {caught} ms after the freeze, predicted {at_constant_speed:.1} ms at the mean speed"
+    );
+    // Whatever else the frozen reading made the law do, the output stayed
+    // in range and the sensor fault latched.
+    assert!(faults_at(ticks.last().unwrap()).contains(Fault::InconsistentMeasurement));
+    assert_thrust_in_range(&ticks);
+}
