@@ -125,7 +125,7 @@ pub fn reproduce(out: &Path, duration: Option<f64>) -> Result<(), String> {
         },
         Case {
             id: "profile-1khz",
-            what: "the 1 kHz profile (config/default.toml: c3 = 10 1/s, soft start tau = 1 s) at 1 ms with one sample of delay",
+            what: "the 1 kHz profile (config/default.toml: load observer, derived gains, exact filter step; docs/CONTROL.md) at 1 ms with one sample of delay",
             cfg: d.clone(),
             spec: spec(&d, long(300.0), 1e-3, 1, LawKind::Backstepping),
         },

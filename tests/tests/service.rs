@@ -43,11 +43,11 @@ fn malformed_configurations_are_refused_naming_the_key() {
             "kb2 = 0.0012\nkb7 = 1.0",
             "kb7",
         ),
-        ("wrong type", "c1 = 100.0", "c1 = \"fast\"", "c1"),
+        ("wrong type", "c1 = 15.0", "c1 = \"fast\"", "c1"),
         (
             "negative gain",
-            "c2 = 100.0",
-            "c2 = -100.0",
+            "c2 = 4.1e9",
+            "c2 = -4.1e9",
             "law.backstepping.c2",
         ),
         (
@@ -56,7 +56,7 @@ fn malformed_configurations_are_refused_naming_the_key() {
             "kb2 = 0.0",
             "law.backstepping.kb2",
         ),
-        ("NaN", "c3 = 10.0", "c3 = nan", "law.backstepping.c3"),
+        ("NaN", "c3 = 100.0", "c3 = nan", "law.backstepping.c3"),
         (
             "P_max <= 0",
             "p_max_n = 1.28e7",
