@@ -81,6 +81,58 @@ pub struct ControllerConfig {
     pub load: LoadObserverConfig,
 }
 
+impl ControllerConfig {
+    /// A complete configuration for tests and examples: the paper's model
+    /// and printed gains with the first release's 1 kHz filter gain
+    /// (c3 = 10), a 1 mm/s reference without soft start, a hold at 1e6 N/s,
+    /// 3 good samples to recover, latching law faults, the load observer
+    /// off. Callers change what they test with struct update syntax.
+    pub fn example(law: LawKind) -> Self {
+        use crate::interlock::SafeAction;
+        use crate::rbf::RbfLayout;
+        Self {
+            law,
+            friction: FrictionSource::Observer,
+            model: NominalModel::PAPER,
+            gains: BacksteppingGains {
+                c3: 10.0,
+                anti_windup: true,
+                rbf: RbfLayout::PAPER,
+                ..BacksteppingGains::PAPER
+            },
+            pi: PiFfGains {
+                wc_rad_per_s: 20.0,
+                ki_ratio: 5.0,
+            },
+            reference: ReferenceConfig {
+                velocity_mps: 1e-3,
+                soft_start_tau_s: 0.0,
+                retarget_tau_s: 1.0,
+            },
+            interlock: InterlockConfig {
+                f_min_n: 1e5,
+                p_max_n: 1.28e7,
+                action: SafeAction::Hold { rate_n_per_s: 1e6 },
+                recovery_samples: 3,
+                latch_law_faults: true,
+            },
+            limits: ValidationLimits {
+                x1_min_m: -1.0,
+                x1_max_m: 1e4,
+                x2_max_abs_mps: 0.05,
+                max_jump_m: 5e-3,
+                consistency_limit_m: 5e-4,
+                consistency_tau_s: 2.0,
+            },
+            f_u0_n: 7.77e6,
+            x1_0_m: 0.0,
+            z0_m: 0.0,
+            recovery_blend_s: 0.5,
+            load: LoadObserverConfig::OFF,
+        }
+    }
+}
+
 /// One cycle's input.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Input {
@@ -585,53 +637,12 @@ impl Controller {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::interlock::SafeAction;
-    use crate::rbf::RbfLayout;
 
     const V: f64 = 1e-3;
     const MS: f64 = 1e-3;
 
     fn config(law: LawKind) -> ControllerConfig {
-        ControllerConfig {
-            law,
-            friction: FrictionSource::Observer,
-            model: NominalModel::PAPER,
-            gains: BacksteppingGains {
-                c3: 10.0,
-                anti_windup: true,
-                rbf: RbfLayout::PAPER,
-                ..BacksteppingGains::PAPER
-            },
-            pi: PiFfGains {
-                wc_rad_per_s: 20.0,
-                ki_ratio: 5.0,
-            },
-            reference: ReferenceConfig {
-                velocity_mps: V,
-                soft_start_tau_s: 0.0,
-                retarget_tau_s: 1.0,
-            },
-            interlock: InterlockConfig {
-                f_min_n: 1e5,
-                p_max_n: 1.28e7,
-                action: SafeAction::Hold { rate_n_per_s: 1e6 },
-                recovery_samples: 3,
-                latch_law_faults: true,
-            },
-            limits: ValidationLimits {
-                x1_min_m: -1.0,
-                x1_max_m: 1e4,
-                x2_max_abs_mps: 0.05,
-                max_jump_m: 5e-3,
-                consistency_limit_m: 5e-4,
-                consistency_tau_s: 2.0,
-            },
-            f_u0_n: 7.77e6,
-            x1_0_m: 0.0,
-            z0_m: 0.0,
-            recovery_blend_s: 0.5,
-            load: LoadObserverConfig::OFF,
-        }
+        ControllerConfig::example(law)
     }
 
     fn sample(k: u32, x2: f64) -> Input {

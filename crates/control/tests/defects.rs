@@ -4,12 +4,7 @@
 
 #![allow(clippy::unwrap_used)] // a panic in a test is a failed test
 
-use shield_control::interlock::{InterlockConfig, SafeAction, ValidationLimits};
-use shield_control::rbf::RbfLayout;
-use shield_control::{
-    BacksteppingGains, Controller, ControllerConfig, Fault, FaultSet, FrictionSource, Input,
-    LawKind, NominalModel, Output, PiFfGains, ReferenceConfig,
-};
+use shield_control::{Controller, ControllerConfig, Fault, FaultSet, Input, LawKind, Output};
 
 const V: f64 = 1e-3;
 const MS: f64 = 1e-3;
@@ -17,48 +12,15 @@ const F_MIN: f64 = 1e5;
 const P_MAX: f64 = 1.28e7;
 
 fn config(law: LawKind) -> ControllerConfig {
-    ControllerConfig {
-        law,
-        friction: FrictionSource::Observer,
-        model: NominalModel::PAPER,
-        gains: BacksteppingGains {
-            c3: 10.0,
-            anti_windup: true,
-            rbf: RbfLayout::PAPER,
-            ..BacksteppingGains::PAPER
-        },
-        pi: PiFfGains {
-            wc_rad_per_s: 20.0,
-            ki_ratio: 5.0,
-        },
-        // No soft start: x1d = V t, x2d = V, so a machine "on the reference"
-        // is easy to write down.
-        reference: ReferenceConfig {
-            velocity_mps: V,
-            soft_start_tau_s: 0.0,
-            retarget_tau_s: 1.0,
-        },
-        interlock: InterlockConfig {
-            f_min_n: F_MIN,
-            p_max_n: P_MAX,
-            action: SafeAction::Hold { rate_n_per_s: 1e6 },
-            recovery_samples: 3,
-            latch_law_faults: true,
-        },
-        limits: ValidationLimits {
-            x1_min_m: -1.0,
-            x1_max_m: 1e4,
-            x2_max_abs_mps: 0.05,
-            max_jump_m: 5e-3,
-            consistency_limit_m: 5e-4,
-            consistency_tau_s: 2.0,
-        },
-        f_u0_n: 7.77e6,
-        x1_0_m: 0.0,
-        z0_m: 0.0,
-        recovery_blend_s: 0.5,
-        load: shield_control::LoadObserverConfig::OFF,
-    }
+    // No soft start: x1d = V t, x2d = V, so a machine "on the reference" is
+    // easy to write down.
+    let c = ControllerConfig::example(law);
+    assert_eq!(
+        (c.reference.velocity_mps, c.reference.soft_start_tau_s),
+        (V, 0.0)
+    );
+    assert_eq!((c.interlock.f_min_n, c.interlock.p_max_n), (F_MIN, P_MAX));
+    c
 }
 
 /// A machine exactly on the reference at cycle k (t = k ms).

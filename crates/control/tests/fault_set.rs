@@ -7,11 +7,9 @@
 #![allow(clippy::unwrap_used)] // a panic in a test is a failed test
 
 use proptest::prelude::*;
-use shield_control::interlock::{InterlockConfig, SafeAction, ValidationLimits};
-use shield_control::rbf::RbfLayout;
+use shield_control::interlock::{InterlockConfig, SafeAction};
 use shield_control::{
-    BacksteppingGains, Controller, ControllerConfig, Fault, FaultSet, FrictionSource, Input,
-    LawKind, NominalModel, PiFfGains, ReferenceConfig,
+    Controller, ControllerConfig, Fault, FaultSet, Input, LawKind, ReferenceConfig,
 };
 
 const F_MIN: f64 = 1e5;
@@ -19,45 +17,19 @@ const P_MAX: f64 = 1.28e7;
 const PERIOD: f64 = 1e-3;
 
 fn config(law: LawKind, rate: f64, latch: bool, recovery: u32) -> ControllerConfig {
+    let c = ControllerConfig::example(law);
     ControllerConfig {
-        law,
-        friction: FrictionSource::Observer,
-        model: NominalModel::PAPER,
-        gains: BacksteppingGains {
-            c3: 10.0,
-            anti_windup: true,
-            rbf: RbfLayout::PAPER,
-            ..BacksteppingGains::PAPER
-        },
-        pi: PiFfGains {
-            wc_rad_per_s: 20.0,
-            ki_ratio: 5.0,
-        },
         reference: ReferenceConfig {
-            velocity_mps: 1e-3,
             soft_start_tau_s: 1.0,
-            retarget_tau_s: 1.0,
+            ..c.reference
         },
         interlock: InterlockConfig {
-            f_min_n: F_MIN,
-            p_max_n: P_MAX,
             action: SafeAction::Hold { rate_n_per_s: rate },
             recovery_samples: recovery,
             latch_law_faults: latch,
+            ..c.interlock
         },
-        limits: ValidationLimits {
-            x1_min_m: -1.0,
-            x1_max_m: 1e4,
-            x2_max_abs_mps: 0.05,
-            max_jump_m: 5e-3,
-            consistency_limit_m: 5e-4,
-            consistency_tau_s: 2.0,
-        },
-        f_u0_n: 7.77e6,
-        x1_0_m: 0.0,
-        z0_m: 0.0,
-        recovery_blend_s: 0.5,
-        load: shield_control::LoadObserverConfig::OFF,
+        ..c
     }
 }
 

@@ -5,52 +5,23 @@
 #![allow(clippy::unwrap_used)] // a panic in a test is a failed test
 
 use proptest::prelude::*;
-use shield_control::interlock::{InterlockConfig, SafeAction, ValidationLimits};
-use shield_control::rbf::RbfLayout;
+use shield_control::interlock::{InterlockConfig, SafeAction};
 use shield_control::{
-    BacksteppingGains, Controller, ControllerConfig, Fault, FrictionSource, Input, LawKind,
-    LoadObserverConfig, NominalModel, PiFfGains, ReferenceConfig,
+    Controller, ControllerConfig, Fault, Input, LawKind, LoadObserverConfig, ReferenceConfig,
 };
 
 fn config(law: LawKind, action: SafeAction, latch: bool) -> ControllerConfig {
+    let c = ControllerConfig::example(law);
     ControllerConfig {
-        law,
-        friction: FrictionSource::Observer,
-        model: NominalModel::PAPER,
-        gains: BacksteppingGains {
-            c3: 10.0,
-            anti_windup: true,
-            rbf: RbfLayout::PAPER,
-            ..BacksteppingGains::PAPER
-        },
-        pi: PiFfGains {
-            wc_rad_per_s: 20.0,
-            ki_ratio: 5.0,
-        },
         reference: ReferenceConfig {
-            velocity_mps: 1e-3,
             soft_start_tau_s: 1.0,
-            retarget_tau_s: 1.0,
+            ..c.reference
         },
         interlock: InterlockConfig {
-            f_min_n: 1e5,
-            p_max_n: 1.28e7,
             action,
-            recovery_samples: 3,
             latch_law_faults: latch,
+            ..c.interlock
         },
-        limits: ValidationLimits {
-            x1_min_m: -1.0,
-            x1_max_m: 1e4,
-            x2_max_abs_mps: 0.05,
-            max_jump_m: 5e-3,
-            consistency_limit_m: 5e-4,
-            consistency_tau_s: 2.0,
-        },
-        f_u0_n: 7.77e6,
-        x1_0_m: 0.0,
-        z0_m: 0.0,
-        recovery_blend_s: 0.5,
         // The load observer, capture and governor on: they must keep the
         // output in range for any input too.
         load: LoadObserverConfig {
@@ -59,6 +30,7 @@ fn config(law: LawKind, action: SafeAction, latch: bool) -> ControllerConfig {
             capture_s: 0.05,
             ..LoadObserverConfig::OFF
         },
+        ..c
     }
 }
 
