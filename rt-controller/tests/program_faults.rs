@@ -484,3 +484,40 @@ fn a_frozen_displacement_with_a_live_velocity_is_caught_by_the_kinematic_residua
     assert!(faults_at(ticks.last().unwrap()).contains(Fault::InconsistentMeasurement));
     assert_thrust_in_range(&ticks);
 }
+
+/// A plant that answers only every `every`-th cycle for `len` ticks from AT
+/// (the rest of its samples lost): each gap stays under the stale limit,
+/// so no link fault is reported, and the law must ride it out on sparse
+/// samples at their own times of validity.
+fn sparse(every: u64, len: u64) -> Vec<Injection> {
+    (AT..AT + len)
+        .filter(|k| (k - AT) % every != 0)
+        .map(|k| window(k, 1, Injected::Lost))
+        .collect()
+}
+
+#[test]
+fn a_trickle_of_samples_under_the_stale_limit_is_ridden_out_without_a_trip() {
+    // Seen on the stack under load: an emulator answering every 6-7 cycles
+    // for 0.4 s. The gap storm counter (20 gaps in 1000 cycles) trips
+    // first; whatever trips, the law itself must not leave its barrier.
+    for every in [2, 4, 6, 7, 8] {
+        let ticks = run(&sparse(every, 400), AT + 3000);
+        assert_thrust_in_range(&ticks);
+        let law_faults = ticks
+            .iter()
+            .filter(|t| {
+                let f = faults_at(t);
+                f.contains(Fault::BarrierEscape) || f.contains(Fault::NonFiniteLawOutput)
+            })
+            .count();
+        assert_eq!(law_faults, 0, "every {every}: the law left its barrier");
+        let last = ticks.last().unwrap();
+        assert!(law_active(last), "every {every}: the law is back");
+        let max_e1 = ticks[(AT + 1500) as usize..]
+            .iter()
+            .filter_map(|t| t.step.and_then(|s| s.record.out).map(|o| (t.plant.x1 - o.x1d).abs()))
+            .fold(0.0, f64::max);
+        assert!(max_e1 < 1e-6, "every {every}: |e1| {max_e1:.3e} m after recovery");
+    }
+}
