@@ -104,6 +104,11 @@ function applyStatus(s) {
   setText('f_u', fmt(t.f_u_n, 3, 1e-6));
   setText('f_u_law', fmt(t.f_u_law_n, 3, 1e-6));
   setText('p_max', fmt(t.p_max_n, 3, 1e-6));
+  // The earth-pressure estimate and what the ground allows (not a fault).
+  setText('f_hat', fmt(t.f_hat_n, 3, 1e-6));
+  setText('v_limit', fmt(t.v_limit_mps, 3, 1000));
+  setText('limited', t.thrust_limited ? 'THRUST-LIMITED' : '');
+  $('limited').style.color = t.thrust_limited ? 'var(--bad)' : '';
   // Far outside the barrier (a latched escape) the ratio grows large: fewer decimals.
   const br = Math.abs(num(t.barrier_ratio));
   setText('barrier', fmt(t.barrier_ratio, br >= 1000 ? 0 : br >= 100 ? 1 : br >= 10 ? 2 : 3));

@@ -92,6 +92,12 @@ pub struct TelemetryView {
     safe_reason_name: Cow<'static, str>,
     /// Every active fault, the primary reason first.
     active_faults: Vec<Cow<'static, str>>,
+    /// Earth-pressure estimate [N] (null while unknown).
+    f_hat_n: f64,
+    /// Highest speed the ground allows within the thrust range [m/s].
+    v_limit_mps: f64,
+    /// Advancing thrust-limited (reported, not a fault).
+    thrust_limited: bool,
     mode: u32,
     mode_name: Cow<'static, str>,
     law_kind: u32,
@@ -162,6 +168,9 @@ impl TelemetryView {
             safe_reason: t.safe_reason,
             safe_reason_name: code_name::<SafeReason>(t.safe_reason),
             active_faults: active_fault_names(t),
+            f_hat_n: t.f_hat_n,
+            v_limit_mps: t.v_limit_mps,
+            thrust_limited: t.thrust_limited != 0,
             mode: t.mode,
             mode_name: code_name::<CommandMode>(t.mode),
             law_kind: t.law_kind,
@@ -396,6 +405,24 @@ pub fn metrics_text(s: &Snapshot, commands: &[u64]) -> String {
         "shield_velocity_setpoint_meters_per_second",
         "Operator velocity setpoint (m/s).",
         g(|t| t.v_set_mps),
+    );
+    gauge(
+        &mut o,
+        "shield_load_estimate_newtons",
+        "Estimate of the earth-pressure load F from measured motion and thrust (N).",
+        g(|t| t.f_hat_n),
+    );
+    gauge(
+        &mut o,
+        "shield_velocity_limit_meters_per_second",
+        "Highest speed the ground allows within the thrust range at the estimated load (m/s).",
+        g(|t| t.v_limit_mps),
+    );
+    gauge(
+        &mut o,
+        "shield_thrust_limited",
+        "1 while the advance is thrust-limited (the ground is too hard for the setpoint), else 0.",
+        g(|t| f64::from(u32::from(t.thrust_limited != 0))),
     );
     gauge(
         &mut o,
@@ -713,5 +740,23 @@ mod fault_list_tests {
             on.iter()
                 .any(|l| l.contains(SafeReason::OverrunBudget.name()))
         );
+    }
+
+    #[test]
+    fn load_estimate_and_thrust_limited_are_exposed() {
+        let t = ControllerTelemetry {
+            f_hat_n: 9.5e6,
+            v_limit_mps: 4e-4,
+            thrust_limited: 1,
+            ..Default::default()
+        };
+        let counts = [0u64; CommandResult::ALL.len()];
+        let m = metrics_text(&tests::snap(Some(t)), &counts);
+        tests::check_exposition(&m);
+        assert!(m.contains("shield_load_estimate_newtons 9500000"), "{m}");
+        assert!(m.contains("shield_thrust_limited 1"));
+        let v = serde_json::to_value(TelemetryView::new(&t, 0.0)).unwrap();
+        assert_eq!(v["thrust_limited"], true);
+        assert_eq!(v["f_hat_n"], 9.5e6);
     }
 }

@@ -180,6 +180,8 @@ pub fn simulate_with(
                     f_u: out.f_u_n,
                     barrier_ratio: out.barrier_ratio,
                     p_max,
+                    thrust_limited: out.load.thrust_limited,
+                    load_estimate_error_n: out.load.f_hat_n - cl.link.load_at(k),
                 });
             }
             if k % decimate == 0 {

@@ -516,8 +516,15 @@ fn a_trickle_of_samples_under_the_stale_limit_is_ridden_out_without_a_trip() {
         assert!(law_active(last), "every {every}: the law is back");
         let max_e1 = ticks[(AT + 1500) as usize..]
             .iter()
-            .filter_map(|t| t.step.and_then(|s| s.record.out).map(|o| (t.plant.x1 - o.x1d).abs()))
+            .filter_map(|t| {
+                t.step
+                    .and_then(|s| s.record.out)
+                    .map(|o| (t.plant.x1 - o.x1d).abs())
+            })
             .fold(0.0, f64::max);
-        assert!(max_e1 < 1e-6, "every {every}: |e1| {max_e1:.3e} m after recovery");
+        assert!(
+            max_e1 < 1e-6,
+            "every {every}: |e1| {max_e1:.3e} m after recovery"
+        );
     }
 }

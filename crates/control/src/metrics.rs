@@ -24,6 +24,12 @@ pub struct Sample {
     pub barrier_ratio: f64,
     /// Upper end of the thrust range, P_max [N].
     pub p_max: f64,
+    /// The controller ran thrust-limited this cycle (ground too hard for
+    /// the set speed, or at a thrust bound).
+    pub thrust_limited: bool,
+    /// Earth-pressure estimate minus the true load [N] (NaN when either is
+    /// unknown, as on a machine).
+    pub load_estimate_error_n: f64,
 }
 
 /// Accumulates samples; keeps a 1 ms-decimated thrust history for the
@@ -78,11 +84,15 @@ pub struct Metrics {
     pub samples: u64,
     /// Simulated / run time covered [s].
     pub duration_s: f64,
+    /// Time spent thrust-limited [s].
+    pub time_thrust_limited_s: f64,
+    /// Largest |F_hat - F| where both are known [N].
+    pub max_abs_load_estimate_error_n: f64,
 }
 
 impl Metrics {
     /// (key, value) pairs in a fixed order: the keys of `summary.json`.
-    pub fn fields(&self) -> [(&'static str, f64); 19] {
+    pub fn fields(&self) -> [(&'static str, f64); 21] {
         [
             ("iae_e1", self.iae_e1),
             ("max_abs_e1_after_10s", self.max_abs_e1_after_10s),
@@ -103,6 +113,11 @@ impl Metrics {
             ("safe_state_entries", self.safe_state_entries as f64),
             ("samples", self.samples as f64),
             ("duration_s", self.duration_s),
+            ("time_thrust_limited_s", self.time_thrust_limited_s),
+            (
+                "max_abs_load_estimate_error_n",
+                self.max_abs_load_estimate_error_n,
+            ),
         ]
     }
 }
@@ -153,6 +168,8 @@ impl MetricsAccumulator {
                 safe_state_entries: 0,
                 samples: 0,
                 duration_s: 0.0,
+                time_thrust_limited_s: 0.0,
+                max_abs_load_estimate_error_n: nan,
             },
             history: Vec::new(),
             last_hist_t: f64::NEG_INFINITY,
@@ -189,6 +206,13 @@ impl MetricsAccumulator {
             m.time_eta2_outside_s += s.dt;
         }
         m.max_abs_eta2_over_kb2 = nan_max(m.max_abs_eta2_over_kb2, s.barrier_ratio);
+        if s.thrust_limited {
+            m.time_thrust_limited_s += s.dt;
+        }
+        m.max_abs_load_estimate_error_n = nan_max(
+            m.max_abs_load_estimate_error_n,
+            s.load_estimate_error_n.abs(),
+        );
         if s.t - self.last_hist_t >= 1e-3 - 1e-12 {
             self.history.push((s.t, s.f_u_law));
             self.last_hist_t = s.t;
@@ -228,6 +252,8 @@ mod tests {
 
     fn sample(t: f64, e1: f64, f: f64) -> Sample {
         Sample {
+            thrust_limited: false,
+            load_estimate_error_n: f64::NAN,
             t,
             dt: 1e-3,
             e1,

@@ -205,6 +205,12 @@ message! {
         pub p_max_n: f64,
         /// Reference advance velocity setpoint (m/s).
         pub v_set_mps: f64,
+        /// Estimate of the earth-pressure load F from measured motion and thrust (N); NaN
+        /// while unknown (or with the load observer off).
+        pub f_hat_n: f64,
+        /// Highest speed the ground allows within the thrust range at that load (m/s); NaN
+        /// while unknown.
+        pub v_limit_mps: f64,
         /// Schema version the writer speaks.
         pub schema_version: u32,
         /// 1 while the controller is in a safe state, 0 otherwise.
@@ -220,8 +226,9 @@ message! {
         /// Every active fault: bit `c` set for [`SafeReason`](crate::SafeReason) code `c`
         /// (`safe_reason` is the first of them, the primary reason).
         pub active_faults: u32,
-        /// Explicit padding, always 0.
-        pub _pad: u32,
+        /// 1 while the advance is thrust-limited (the ground is too hard for the setpoint, or
+        /// the thrust is at a bound): reported, not a fault.
+        pub thrust_limited: u32,
     }
 }
 
@@ -263,6 +270,8 @@ impl Default for ControllerTelemetry {
             kb2: 0.0,
             p_max_n: 0.0,
             v_set_mps: 0.0,
+            f_hat_n: f64::NAN,
+            v_limit_mps: f64::NAN,
             schema_version: SCHEMA_VERSION,
             safe: 0,
             safe_reason: 0,
@@ -270,7 +279,7 @@ impl Default for ControllerTelemetry {
             mode: CommandMode::SafeHold.as_u32(),
             rt_flags: 0,
             active_faults: 0,
-            _pad: 0,
+            thrust_limited: 0,
         }
     }
 }

@@ -144,6 +144,9 @@ pub fn run_recorder(shared: Arc<Shared>, s: RecorderSettings) -> Result<Recorder
                 f_u: o.f_u_n,
                 barrier_ratio: o.barrier_ratio,
                 p_max: s.p_max_n,
+                thrust_limited: o.load.thrust_limited,
+                // The true load is unknown on a machine.
+                load_estimate_error_n: f64::NAN,
             });
         }
         if let Some((w, _)) = csv.as_mut() {
@@ -212,8 +215,10 @@ pub fn run_recorder(shared: Arc<Shared>, s: RecorderSettings) -> Result<Recorder
             law_kind: law_code(s.law).as_u32(),
             mode: r.mode.as_u32(),
             rt_flags: s.rt_flags.load(Ordering::Relaxed),
+            f_hat_n: out.load.f_hat_n,
+            v_limit_mps: out.load.v_limit_mps,
             active_faults: fault_bits(out.faults),
-            _pad: 0,
+            thrust_limited: u32::from(out.load.thrust_limited),
         };
         if publisher.send_copy(tel).is_ok() {
             sent += 1;
