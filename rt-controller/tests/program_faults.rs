@@ -491,7 +491,7 @@ fn a_frozen_displacement_with_a_live_velocity_is_caught_by_the_kinematic_residua
 /// samples at their own times of validity.
 fn sparse(every: u64, len: u64) -> Vec<Injection> {
     (AT..AT + len)
-        .filter(|k| (k - AT) % every != 0)
+        .filter(|k| !(k - AT).is_multiple_of(every))
         .map(|k| window(k, 1, Injected::Lost))
         .collect()
 }

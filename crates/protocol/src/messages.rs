@@ -415,7 +415,8 @@ mod tests {
         // Changing a size is a wire change: bump SCHEMA_VERSION and update these.
         assert_eq!(size_of::<PlantMeasurement>(), 72);
         assert_eq!(size_of::<ThrustCommand>(), 40);
-        assert_eq!(size_of::<ControllerTelemetry>(), 12 * 8 + 22 * 8 + 6 * 4);
+        // Schema 2: + f_hat_n, v_limit_mps, active_faults, thrust_limited.
+        assert_eq!(size_of::<ControllerTelemetry>(), 12 * 8 + 24 * 8 + 8 * 4);
         assert_eq!(size_of::<Heartbeat>(), 32);
         assert_eq!(size_of::<OperatorRequest>(), 32);
         assert_eq!(size_of::<OperatorResponse>(), 40);
