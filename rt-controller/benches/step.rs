@@ -1,12 +1,13 @@
 //! `cargo bench -p rt-controller --bench step`: the cost of the pure core.
 //!
-//! * `step/<law>`: one `Controller::step` (validation, observer, law,
-//!   interlock) of a *warm* controller: the closed loop (embedded 1 kHz
-//!   profile, ExponentialStep plant, one sample of delay) is simulated for
-//!   3 s, the controller is snapshotted and the next 1000 inputs the loop fed
-//!   it are recorded. The bench replays those inputs from the snapshot
-//!   (restoring it every 1000 steps), so every timed step sees the state and
-//!   inputs of a real run at t = 3..4 s.
+//! * `step/<law>`: one `ControllerProgram::step` (link supervision,
+//!   validation, observers, law, interlock: the whole decision of a cycle)
+//!   of a *warm* program: the closed loop of `simulate` (embedded 1 kHz
+//!   profile, the loopback link, one sample of delay) runs for 3 s, the
+//!   program is snapshotted and the next 1000 ticks and measurements it is
+//!   fed are recorded. The bench replays those from the snapshot (restoring
+//!   it every 1000 steps), so every timed step sees the state and inputs of
+//!   a real run at t = 3..4 s.
 //! * `plant/advance_1ms`: one 1 ms plant interval (the other half of a
 //!   simulated tick), for context.
 //! * `simulate/<law>/<duration>@<period>`: `rt_controller::sim::simulate`
@@ -21,77 +22,66 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use criterion::{Criterion, SamplingMode};
+use rt_controller::setup::{loopback_config, program_config};
 use rt_controller::sim::{SimSpec, simulate};
 use shield_config::Config;
-use shield_control::controller::Input;
-use shield_control::{Controller, LawKind};
+use shield_control::LawKind;
 use shield_plant::{ExponentialStep, Integrator};
+use shield_program::{ClosedLoop, ControllerProgram, LoopbackLink, Tick};
+use shield_protocol::PlantMeasurement;
 
 /// Simulated time before the snapshot [s].
 const WARM_S: f64 = 3.0;
 /// Recorded inputs replayed from the snapshot.
 const REPLAY: usize = 1000;
 
-/// A controller a few seconds into a closed-loop run and the inputs it got next.
+/// A controller program a few seconds into a closed-loop run and the
+/// ticks and measurements it got next.
 struct Warm {
-    controller: Controller,
-    inputs: Vec<Input>,
+    program: ControllerProgram,
+    inputs: Vec<(Tick, Option<PlantMeasurement>)>,
 }
 
-/// The closed loop of `sim::simulate` (same plant, delay line and inputs),
-/// stopped at `WARM_S` to snapshot the controller and record what follows.
+/// The closed loop of `sim::simulate` (the program through the loopback
+/// link), stopped at `WARM_S` to snapshot the program and record what it is
+/// fed next.
 fn warm(cfg: &Config, law: LawKind) -> Warm {
     let h = cfg.cycle.period_s;
-    let mut ccfg = cfg.controller;
-    ccfg.law = law;
-    let mut controller = Controller::new(ccfg);
-    let params = cfg.plant.params;
-    let integrator = ExponentialStep {
-        substeps: (h / cfg.simulate.plant_max_substep_s).ceil().max(1.0) as u32,
-    };
-    let mut plant = cfg.plant.initial;
-    let delay = cfg.cycle.delay_samples as usize;
-    let mut line = vec![ccfg.f_u0_n; delay];
-    let warm_ticks = (WARM_S / h).round() as usize;
-    let mut snapshot = None;
+    let mut pc = program_config(cfg, h);
+    pc.controller.law = law;
+    let lc = loopback_config(cfg, h, cfg.cycle.delay_samples);
+    let mut cl = ClosedLoop::new(
+        ControllerProgram::new(pc, lc.t0_ns),
+        LoopbackLink::new(lc, &[]),
+    );
+    let warm_ticks = (WARM_S / h).round() as u64;
+    for _ in 0..warm_ticks {
+        cl.tick(&[], false);
+    }
+    let program = cl.program.clone();
+    let period = cl.link.config().period_ns;
     let mut inputs = Vec::with_capacity(REPLAY);
-    for k in 0..warm_ticks + REPLAY {
-        let t = k as f64 * h;
-        let input = Input {
-            t,
-            dt: h,
-            x1: plant.x1,
-            x2: plant.x2,
-            z_truth: plant.z,
-            link_fault: None,
+    for k in warm_ticks..warm_ticks + REPLAY as u64 {
+        cl.link.advance_to(k);
+        let m = cl.link.receive(k);
+        let d = cl.link.deadline_ns(k);
+        let tick = Tick {
+            index: k,
+            deadline_ns: d,
+            now_ns: d,
+            elapsed_ns: period,
         };
-        if k == warm_ticks {
-            snapshot = Some(controller);
-        }
-        if k >= warm_ticks {
-            inputs.push(input);
-        }
-        let out = controller.step(&input);
-        let f = if delay == 0 {
-            out.f_u_n
-        } else {
-            std::mem::replace(&mut line[k % delay], out.f_u_n)
-        };
-        integrator.advance(&params, t, &mut plant, f, h);
-    }
-    let controller = snapshot.expect("warm_ticks < warm_ticks + REPLAY");
-    // The run must be a normal one: law active, no safe state.
-    let mut check = controller;
-    for inp in &inputs {
-        let out = check.step(inp);
+        let out = cl.program.step(&tick, m, &[], false);
+        cl.link.send(k, &out.command);
+        let o = out.record.out.expect("started");
         assert!(
-            out.law_active && out.fault.is_none(),
-            "{}: warm run is not in normal operation at t = {} s",
-            law.name(),
-            inp.t
+            o.law_active && o.fault.is_none(),
+            "{}: warm run is not in normal operation at tick {k}",
+            law.name()
         );
+        inputs.push((tick, m));
     }
-    Warm { controller, inputs }
+    Warm { program, inputs }
 }
 
 fn bench_step(c: &mut Criterion, cfg: &Config) {
@@ -100,16 +90,17 @@ fn bench_step(c: &mut Criterion, cfg: &Config) {
         let w = warm(cfg, law);
         group.bench_function(law.name(), |b| {
             b.iter_custom(|iters| {
-                let mut ctl = w.controller;
+                let mut p = w.program.clone();
                 let mut i = 0;
                 let start = Instant::now();
                 for _ in 0..iters {
                     if i == w.inputs.len() {
-                        // Back to the snapshot: a memcpy per 1000 steps.
-                        ctl = w.controller;
+                        // Back to the snapshot once per 1000 steps.
+                        p = w.program.clone();
                         i = 0;
                     }
-                    black_box(ctl.step(black_box(&w.inputs[i])));
+                    let (tick, m) = &w.inputs[i];
+                    black_box(p.step(black_box(tick), *m, &[], false));
                     i += 1;
                 }
                 start.elapsed()
