@@ -13,14 +13,17 @@ pub mod views;
 pub mod web;
 
 use std::net::SocketAddr;
+use std::path::Path;
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, PoisonError};
 use std::time::Duration;
 
 use clap::Parser;
-use shield_config::Config;
+use shield_config::{ConfigError, ConfigFile, HmiConfig, LinkKeys};
+use shield_protocol::{LinkEvent, LinkMismatch, LinkParams, watch_link_params};
+pub use shield_rt::{EXIT_CONFIG, EXIT_RUNTIME};
 
 use crate::state::{Settings, Shared};
 use crate::web::{App, Token};
@@ -41,22 +44,75 @@ pub struct Cli {
     pub listen: Option<SocketAddr>,
 }
 
-/// The prefix rule shared by all processes: env, then config, then the default tag.
-#[must_use]
-pub fn prefix_tag(env: Option<String>, cfg_prefix: &str) -> String {
-    match env {
-        Some(v) if !v.is_empty() => v,
-        _ if !cfg_prefix.is_empty() => cfg_prefix.to_owned(),
-        _ => shield_protocol::DEFAULT_PREFIX_TAG.to_owned(),
+/// The HMI's view of a configuration file: `[hmi]`, `ipc.prefix` and the
+/// link keys it must share with the controller; no controller or plant
+/// section (a bad `[law]` stops the controller, not the operator's view).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Config {
+    /// Where it came from (file name or "<embedded default>").
+    pub source: String,
+    /// HMI settings.
+    pub hmi: HmiConfig,
+    /// Period, P_max and V_max: must equal the controller's (checked on connect).
+    pub link: LinkKeys,
+    /// iceoryx2 prefix ("" = the default, overridable by SHIELD_IPC_PREFIX).
+    pub ipc_prefix: String,
+}
+
+impl Config {
+    /// Load and validate a file.
+    pub fn load(path: &Path) -> Result<Config, ConfigError> {
+        Self::from_file(&ConfigFile::load(path)?)
     }
+
+    /// The embedded default profile.
+    pub fn embedded_default() -> Config {
+        // The shipped file is validated by a unit test; failing here is a build defect.
+        Self::from_file(&ConfigFile::embedded_default()).expect("embedded default.toml is valid")
+    }
+
+    /// Validate the sections the HMI reads.
+    pub fn from_file(f: &ConfigFile) -> Result<Config, ConfigError> {
+        Ok(Config {
+            source: f.source.clone(),
+            hmi: f.hmi()?,
+            link: f.link()?,
+            ipc_prefix: f.ipc_prefix()?,
+        })
+    }
+
+    /// The link parameters the controller must publish.
+    pub fn link_params(&self) -> LinkParams {
+        LinkParams::ours(
+            self.link.period_ns(),
+            self.link.p_max_n,
+            self.link.velocity_max_mps,
+        )
+    }
+}
+
+/// Why the server stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    /// The listen address could not be bound.
+    #[error("cannot listen on {addr}: {source}")]
+    Listen {
+        /// The address.
+        addr: SocketAddr,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// The bound socket has no local address.
+    #[error("cannot read the listening address: {0}")]
+    LocalAddr(std::io::Error),
+    /// The HTTP server failed.
+    #[error("HTTP server failed: {0}")]
+    Http(std::io::Error),
 }
 
 /// The operator token and a description of where it came from (never the token itself).
 #[must_use]
-pub fn resolve_token(
-    cfg: &shield_config::HmiConfig,
-    env: Option<String>,
-) -> (Option<Token>, String) {
+pub fn resolve_token(cfg: &HmiConfig, env: Option<String>) -> (Option<Token>, String) {
     if !cfg.token_env.is_empty()
         && let Some(v) = env.filter(|v| !v.is_empty())
     {
@@ -76,20 +132,6 @@ pub fn resolve_token(
     (None, format!("{var} or hmi.token"))
 }
 
-fn init_logging() {
-    use tracing_subscriber::EnvFilter;
-    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
-    let builder = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr);
-    // journald sets JOURNAL_STREAM for services whose output it captures.
-    if std::env::var_os("JOURNAL_STREAM").is_some() {
-        builder.json().init();
-    } else {
-        builder.init();
-    }
-}
-
 /// The process: parse, load, serve until SIGINT/SIGTERM.
 #[must_use]
 pub fn main_entry() -> ExitCode {
@@ -98,7 +140,7 @@ pub fn main_entry() -> ExitCode {
         Err(e) => {
             // --help / --version go to stdout with exit 0; usage errors exit 2.
             let _ = e.print();
-            return ExitCode::from(if e.use_stderr() { 2 } else { 0 });
+            return ExitCode::from(if e.use_stderr() { EXIT_CONFIG } else { 0 });
         }
     };
     let cfg = match &cli.config {
@@ -106,7 +148,7 @@ pub fn main_entry() -> ExitCode {
             Ok(c) => c,
             Err(e) => {
                 eprintln!("hmi-bridge: {e}");
-                return ExitCode::from(2);
+                return ExitCode::from(EXIT_CONFIG);
             }
         },
         None => Config::embedded_default(),
@@ -120,22 +162,19 @@ pub fn main_entry() -> ExitCode {
                     "hmi-bridge: {}: hmi.listen = {:?}: must be an address:port such as 127.0.0.1:8080",
                     cfg.source, cfg.hmi.listen
                 );
-                return ExitCode::from(2);
+                return ExitCode::from(EXIT_CONFIG);
             }
         },
     };
-    let tag = prefix_tag(
-        std::env::var(shield_protocol::SHIELD_IPC_PREFIX).ok(),
-        &cfg.ipc_prefix,
-    );
+    let (tag, tag_source) = shield_protocol::prefix_tag_for(&cfg.ipc_prefix);
     let ipc_config = match shield_protocol::node_config_with_prefix(&tag) {
         Ok(c) => c,
         Err(e) => {
-            eprintln!("hmi-bridge: IPC prefix {tag:?}: {e}");
-            return ExitCode::from(2);
+            eprintln!("hmi-bridge: IPC prefix {tag:?} (from {tag_source}): {e}");
+            return ExitCode::from(EXIT_CONFIG);
         }
     };
-    init_logging();
+    shield_rt::init_logging();
 
     let token_env = if cfg.hmi.token_env.is_empty() {
         None
@@ -146,7 +185,7 @@ pub fn main_entry() -> ExitCode {
     let settings = Settings {
         history_s: cfg.hmi.history_s,
         history_rate_hz: cfg.hmi.history_rate_hz,
-        velocity_max_mps: cfg.velocity_max_mps,
+        velocity_max_mps: cfg.link.velocity_max_mps,
         writes_enabled: token.is_some(),
         ipc_prefix: tag.clone(),
     };
@@ -176,28 +215,72 @@ pub fn main_entry() -> ExitCode {
         Ok(rt) => rt,
         Err(e) => {
             eprintln!("hmi-bridge: cannot start the async runtime: {e}");
-            return ExitCode::from(1);
+            return ExitCode::from(EXIT_RUNTIME);
         }
     };
 
     let stop = Arc::new(AtomicBool::new(false));
     let (jobs_tx, jobs_rx) = std::sync::mpsc::channel();
-    let ipc_thread = match ipc::spawn(shared.clone(), ipc_config, jobs_rx, stop.clone()) {
+    let ipc_thread = match ipc::spawn(shared.clone(), ipc_config.clone(), jobs_rx, stop.clone()) {
         Ok(h) => h,
         Err(e) => {
             eprintln!("hmi-bridge: cannot start the iceoryx2 thread: {e}");
-            return ExitCode::from(1);
+            return ExitCode::from(EXIT_RUNTIME);
         }
     };
     let (shutdown_tx, shutdown_rx) = tokio::sync::watch::channel(false);
     let app = Arc::new(App::new(shared, jobs_tx, token, token_source, shutdown_rx));
 
-    let served = rt.block_on(serve(listen, app, shutdown_tx, &cfg.source, &tag));
+    // The connect check: a controller whose period, P_max, V_max or schema
+    // differ from ours is refused (the server stops, the process exits 2).
+    let refused = Arc::new(Mutex::new(None::<LinkMismatch>));
+    let refused_now = Arc::new(tokio::sync::Notify::new());
+    let link_check = {
+        let (refused, refused_now) = (Arc::clone(&refused), Arc::clone(&refused_now));
+        watch_link_params(
+            ipc_config.clone(),
+            "hmi-bridge-link-check",
+            cfg.link_params(),
+            Arc::clone(&stop),
+            move |event| match event {
+                LinkEvent::Agreed(pid) => {
+                    tracing::info!("controller pid {pid}: link parameters agree");
+                }
+                LinkEvent::Unavailable(e) => {
+                    tracing::warn!("cannot watch the controller's link parameters: {e}");
+                }
+                LinkEvent::Refused(m) => {
+                    tracing::error!("{m}");
+                    *refused.lock().unwrap_or_else(PoisonError::into_inner) = Some(m);
+                    refused_now.notify_one();
+                }
+            },
+        )
+    };
+    let served = rt.block_on(serve(
+        listen,
+        app,
+        shutdown_tx,
+        refused_now,
+        &cfg.source,
+        &tag,
+    ));
     stop.store(true, Ordering::Relaxed);
+    if let Ok(h) = link_check {
+        let _ = h.join();
+    }
     // Dropping the runtime ends any connection still open after the grace period.
     rt.shutdown_timeout(Duration::from_millis(200));
     if ipc_thread.join().is_err() {
         tracing::error!("iceoryx2 thread panicked");
+    }
+    if let Some(m) = refused
+        .lock()
+        .unwrap_or_else(PoisonError::into_inner)
+        .take()
+    {
+        eprintln!("hmi-bridge: {}: {m}", cfg.source);
+        return ExitCode::from(EXIT_CONFIG);
     }
     match served {
         Ok(()) => {
@@ -207,12 +290,12 @@ pub fn main_entry() -> ExitCode {
         Err(e) => {
             tracing::error!("{e}");
             eprintln!("hmi-bridge: {e}");
-            ExitCode::from(1)
+            ExitCode::from(EXIT_RUNTIME)
         }
     }
 }
 
-async fn shutdown_signal() -> &'static str {
+async fn shutdown_signal(refused: Arc<tokio::sync::Notify>) -> &'static str {
     use tokio::signal::unix::{SignalKind, signal};
     let term = signal(SignalKind::terminate());
     let int = signal(SignalKind::interrupt());
@@ -220,6 +303,7 @@ async fn shutdown_signal() -> &'static str {
         (Ok(mut term), Ok(mut int)) => tokio::select! {
             _ = term.recv() => "SIGTERM",
             _ = int.recv() => "SIGINT",
+            _ = refused.notified() => "controller refused",
         },
         _ => {
             tracing::warn!("cannot install signal handlers; stop with SIGKILL");
@@ -232,15 +316,19 @@ async fn serve(
     listen: SocketAddr,
     app: Arc<App>,
     shutdown_tx: tokio::sync::watch::Sender<bool>,
+    refused: Arc<tokio::sync::Notify>,
     source: &str,
     tag: &str,
-) -> Result<(), String> {
+) -> Result<(), ServeError> {
     // Handlers first, so a signal during start-up is not lost.
-    let signal = tokio::spawn(shutdown_signal());
+    let signal = tokio::spawn(shutdown_signal(refused));
     let listener = tokio::net::TcpListener::bind(listen)
         .await
-        .map_err(|e| format!("cannot listen on {listen}: {e}"))?;
-    let local = listener.local_addr().map_err(|e| e.to_string())?;
+        .map_err(|source| ServeError::Listen {
+            addr: listen,
+            source,
+        })?;
+    let local = listener.local_addr().map_err(ServeError::LocalAddr)?;
     tracing::info!("listening on http://{local} (config {source}, IPC prefix tag {tag:?})");
     let (grace_tx, grace_rx) = tokio::sync::oneshot::channel::<()>();
     let server = axum::serve(listener, web::router(app)).with_graceful_shutdown(async move {
@@ -253,12 +341,12 @@ async fn serve(
     let server = server.into_future();
     tokio::pin!(server);
     tokio::select! {
-        r = &mut server => return r.map_err(|e| format!("HTTP server failed: {e}")),
+        r = &mut server => return r.map_err(ServeError::Http),
         _ = grace_rx => {}
     }
     // Open requests get a short grace period, then the runtime is dropped.
     match tokio::time::timeout(Duration::from_secs(2), server).await {
-        Ok(r) => r.map_err(|e| format!("HTTP server failed: {e}")),
+        Ok(r) => r.map_err(ServeError::Http),
         Err(_) => {
             tracing::warn!("connections still open after 2 s; closing them");
             Ok(())
@@ -271,10 +359,21 @@ mod tests {
     use super::*;
 
     #[test]
-    fn prefix_rule() {
-        assert_eq!(prefix_tag(Some("env".into()), "cfg"), "env");
-        assert_eq!(prefix_tag(Some(String::new()), "cfg"), "cfg");
-        assert_eq!(prefix_tag(None, ""), shield_protocol::DEFAULT_PREFIX_TAG);
+    fn shipped_files_are_valid() {
+        for t in [shield_config::DEFAULT_TOML, shield_config::PAPER_TOML] {
+            Config::from_file(&ConfigFile::parse(t, "x.toml").unwrap()).unwrap();
+        }
+    }
+
+    /// The HMI does not read the controller's or the plant's sections.
+    #[test]
+    fn a_bad_law_section_does_not_stop_the_hmi() {
+        let line = shield_config::DEFAULT_TOML
+            .lines()
+            .find(|l| l.starts_with("kb2 = "))
+            .unwrap();
+        let text = shield_config::DEFAULT_TOML.replacen(line, "kb2 = -1.0", 1);
+        Config::from_file(&ConfigFile::parse(&text, "x.toml").unwrap()).unwrap();
     }
 
     #[test]

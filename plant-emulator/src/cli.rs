@@ -3,20 +3,20 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
-use std::sync::atomic::AtomicBool;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Mutex, PoisonError};
 
 use clap::{Parser, ValueEnum};
-use shield_config::{Config, EmulatorMode};
-use shield_protocol::{DEFAULT_PREFIX_TAG, SHIELD_IPC_PREFIX, node_config_with_prefix};
+use shield_config::EmulatorMode;
+use shield_protocol::{LinkEvent, node_config_with_prefix, watch_link_params};
 use tracing::{error, info, warn};
+
+use crate::config::Config;
 
 use crate::link::remove_stale_nodes;
 use crate::runtime::{RunOptions, mode_name, run};
 
-/// Exit code for bad configuration or usage.
-pub const EXIT_CONFIG: u8 = 2;
-/// Exit code for a runtime failure.
-pub const EXIT_RUNTIME: u8 = 1;
+pub use shield_rt::{EXIT_CONFIG, EXIT_RUNTIME};
 
 /// Pacing modes as on the command line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -54,33 +54,6 @@ struct Cli {
     duration: Option<f64>,
 }
 
-/// The IPC prefix tag and where it came from: a non-empty `SHIELD_IPC_PREFIX`, else a
-/// non-empty `ipc.prefix` of the config, else the protocol's default tag.
-#[must_use]
-pub fn resolve_prefix_tag(env: Option<&str>, config_prefix: &str) -> (String, &'static str) {
-    match env {
-        Some(v) if !v.is_empty() => (v.to_owned(), SHIELD_IPC_PREFIX),
-        _ if !config_prefix.is_empty() => (config_prefix.to_owned(), "ipc.prefix"),
-        _ => (DEFAULT_PREFIX_TAG.to_owned(), "default"),
-    }
-}
-
-/// tracing to stderr with an env filter (default `info`); JSON lines under systemd.
-fn init_logging() {
-    use tracing_subscriber::EnvFilter;
-    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
-    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    let builder = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_ansi(ansi);
-    if std::env::var_os("JOURNAL_STREAM").is_some() {
-        builder.json().init();
-    } else {
-        builder.init();
-    }
-}
-
 fn config_error(msg: impl std::fmt::Display) -> ExitCode {
     eprintln!("error: {msg}");
     ExitCode::from(EXIT_CONFIG)
@@ -110,15 +83,14 @@ pub fn main() -> ExitCode {
             "--duration {d}: must be a finite number of seconds > 0"
         ));
     }
-    let env = std::env::var(SHIELD_IPC_PREFIX).ok();
-    let (tag, tag_source) = resolve_prefix_tag(env.as_deref(), &cfg.ipc_prefix);
+    let (tag, tag_source) = shield_protocol::prefix_tag_for(&cfg.ipc_prefix);
     let iox = match node_config_with_prefix(&tag) {
         Ok(c) => c,
         Err(e) => return config_error(format!("IPC prefix {tag:?} (from {tag_source}): {e}")),
     };
     let mode = cli.mode.map_or(cfg.emulator.mode, EmulatorMode::from);
 
-    init_logging();
+    shield_rt::init_logging();
     let stop = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         if let Err(e) = signal_hook::flag::register(sig, Arc::clone(&stop)) {
@@ -140,7 +112,7 @@ pub fn main() -> ExitCode {
         env!("CARGO_PKG_VERSION"),
         mode_name(mode),
         cfg.source,
-        cfg.cycle.period_s,
+        cfg.link.period_s,
         cfg.emulator.command_timeout_s,
         cfg.emulator.safe_thrust_n,
         cfg.emulator.noise_x1_m,
@@ -151,7 +123,43 @@ pub fn main() -> ExitCode {
         mode,
         duration_s: cli.duration,
     };
-    match run(&cfg, &iox, &opts, &stop) {
+    // The connect check: a controller whose period, P_max, V_max or schema
+    // differ from ours is refused (the run stops, the process exits 2).
+    let refused = Arc::new(Mutex::new(None));
+    let link_check = {
+        let (stop, refused) = (Arc::clone(&stop), Arc::clone(&refused));
+        watch_link_params(
+            iox.clone(),
+            "plant-emulator-link-check",
+            cfg.link_params(),
+            Arc::clone(&stop),
+            move |event| match event {
+                LinkEvent::Agreed(pid) => info!("controller pid {pid}: link parameters agree"),
+                LinkEvent::Unavailable(e) => {
+                    warn!("cannot watch the controller's link parameters: {e}");
+                }
+                LinkEvent::Refused(m) => {
+                    error!("{m}");
+                    *refused.lock().unwrap_or_else(PoisonError::into_inner) = Some(m);
+                    stop.store(true, Ordering::Release);
+                }
+            },
+        )
+    };
+    let result = run(&cfg, &iox, &opts, &stop);
+    stop.store(true, Ordering::Release);
+    if let Ok(h) = link_check {
+        let _ = h.join();
+    }
+    if let Some(m) = refused
+        .lock()
+        .unwrap_or_else(PoisonError::into_inner)
+        .take()
+    {
+        eprintln!("error: {}: {m}", cfg.source);
+        return ExitCode::from(EXIT_CONFIG);
+    }
+    match result {
         Ok(s) => {
             info!(
                 "stopped: {} measurements published, {} commands applied, {} rejected, {} safe-behaviour entries, {} overruns, {} skipped periods, {} send errors",
@@ -175,23 +183,6 @@ pub fn main() -> ExitCode {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn prefix_tag_precedence() {
-        assert_eq!(
-            resolve_prefix_tag(Some("a"), "b"),
-            ("a".into(), SHIELD_IPC_PREFIX)
-        );
-        assert_eq!(
-            resolve_prefix_tag(Some(""), "b"),
-            ("b".into(), "ipc.prefix")
-        );
-        assert_eq!(resolve_prefix_tag(None, "b"), ("b".into(), "ipc.prefix"));
-        assert_eq!(
-            resolve_prefix_tag(None, ""),
-            (DEFAULT_PREFIX_TAG.into(), "default")
-        );
-    }
 
     #[test]
     fn cli_parses() {

@@ -4,7 +4,8 @@
 //!   validation and the missing-command timeout), no I/O.
 //! * [`link`]: the iceoryx2 ports (measurement publisher, events, heartbeat, command board).
 //! * [`runtime`]: the loop (lockstep or free-running, safe behaviour, board re-opening).
-//! * [`cli`]: arguments, config, logging, signals, exit codes.
+//! * [`config`]: the sections of the configuration file the emulator reads.
+//! * [`cli`]: arguments, logging, signals, exit codes, the link-parameter check.
 //!
 //! It deliberately does not depend on the controller crate: it speaks only the protocol,
 //! like the hardware adapter that replaces it on a real machine.
@@ -13,6 +14,7 @@
 #![cfg_attr(test, allow(clippy::unwrap_used))]
 
 pub mod cli;
+pub mod config;
 pub mod engine;
 pub mod link;
 pub mod runtime;

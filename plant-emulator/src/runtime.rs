@@ -6,7 +6,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use iceoryx2::config::Config as IoxConfig;
-use shield_config::{Config, EmulatorMode};
+use shield_config::EmulatorMode;
 use shield_protocol::{
     Heartbeat, ProcessState, Role, SCHEMA_VERSION, SERVICE_COMMAND, SchemaMismatch, ThrustCommand,
 };
@@ -16,6 +16,7 @@ use shield_rt::{
 };
 use tracing::{debug, info, warn};
 
+use crate::config::Config;
 use crate::engine::{Emulator, EmulatorSettings, Offer, Verdict};
 use crate::link::{CommandBoard, Link, LinkError, remove_stale_nodes};
 
@@ -78,8 +79,8 @@ pub fn settings_from(cfg: &Config, mode: EmulatorMode) -> EmulatorSettings {
     EmulatorSettings {
         params: cfg.plant.params,
         initial: cfg.plant.initial,
-        max_substep_s: cfg.simulate.plant_max_substep_s,
-        p_max_n: cfg.controller.interlock.p_max_n,
+        max_substep_s: cfg.plant_max_substep_s,
+        p_max_n: cfg.link.p_max_n,
         command_timeout_s: cfg.emulator.command_timeout_s,
         safe_thrust_n: cfg.emulator.safe_thrust_n,
         noise_x1_m: cfg.emulator.noise_x1_m,
@@ -90,13 +91,10 @@ pub fn settings_from(cfg: &Config, mode: EmulatorMode) -> EmulatorSettings {
     }
 }
 
-/// Name of a mode as on the command line.
+/// Name of a mode as on the command line (`emulator.mode`).
 #[must_use]
 pub fn mode_name(mode: EmulatorMode) -> &'static str {
-    match mode {
-        EmulatorMode::Lockstep => "lockstep",
-        EmulatorMode::FreeRunning => "free-running",
-    }
+    mode.name()
 }
 
 /// Ask for SCHED_FIFO below the controller (rt.fifo_priority - 10, at least 1), no pinning.
@@ -297,8 +295,8 @@ pub fn run(
     // controller's next deadline, so the emulator must not wait behind
     // ordinary tasks either.
     request_realtime(cfg);
-    let period_s = cfg.cycle.period_s;
-    let period_ns = (period_s * 1e9).round().max(1.0) as u64;
+    let period_s = cfg.link.period_s;
+    let period_ns = cfg.link.period_ns();
     let period = Duration::from_nanos(period_ns);
     let clock = MonotonicClock;
     let mut l = Loop {

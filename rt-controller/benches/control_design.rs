@@ -10,10 +10,11 @@
 
 #![allow(clippy::unwrap_used, dead_code)] // a measurement tool; the harness is shared
 
+use rt_controller::config::{Config, DEFAULT_TOML};
 use rt_controller::setup::{loopback_config, program_config};
-use shield_config::{Config, DEFAULT_TOML};
 use shield_control::{Fault, LawKind};
 use shield_plant::{LoadProfile, LoadRamp, LoadStep, PlantParams, XorShift64Star};
+use shield_program::codes::LawName;
 use shield_program::{ClosedLoop, ControllerProgram, Injected, Injection, LoopbackLink};
 
 include!("../tests/support/scenarios.rs");
@@ -21,7 +22,10 @@ include!("../tests/support/scenarios.rs");
 const LAWS: [LawKind; 2] = [LawKind::Backstepping, LawKind::PiFf];
 
 fn main() {
-    let args: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect();
+    let args: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| !a.starts_with('-'))
+        .collect();
     let want = |n: &str| args.is_empty() || args.iter().any(|a| a == n);
     if want("survey") {
         survey();
@@ -41,10 +45,9 @@ fn main() {
 }
 
 fn survey() {
-    let law = match std::env::var("LAW").as_deref() {
-        Ok("pi-ff") => LawKind::PiFf,
-        _ => LawKind::Backstepping,
-    };
+    let law = std::env::var("LAW").map_or(LawKind::Backstepping, |s| {
+        shield_program::codes::law_from_name(&s).unwrap()
+    });
     let f0: f64 = std::env::var("F0").map_or(7.77e6, |s| s.parse().unwrap());
     let v: f64 = std::env::var("V").map_or(1e-3, |s| s.parse().unwrap());
     let fu0: f64 = std::env::var("FU0").map_or(7.77e6, |s| s.parse().unwrap());

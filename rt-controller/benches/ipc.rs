@@ -42,7 +42,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::*;
-use shield_config::Config;
+use rt_controller::config::Config;
 use shield_protocol::{
     CommandMode, EVENT_COMMAND_READY, EVENT_MEASUREMENT_READY, IsolatedDomain, PlantMeasurement,
     QOS_LATEST, SCHEMA_VERSION, SERVICE_COMMAND, SERVICE_MEASUREMENT, SHIELD_IPC_PREFIX,

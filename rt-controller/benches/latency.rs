@@ -44,7 +44,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
-use shield_config::Config;
+use rt_controller::config::Config;
 use shield_protocol::{IsolatedDomain, SHIELD_IPC_PREFIX};
 use shield_rt::{
     Clock, LatencyHistogram, MonotonicClock, RtRequest, Schedule, apply_process_wide,

@@ -16,13 +16,14 @@
 //! interval and the goal is printed (read back from criterion's
 //! `estimates.json`).
 
+use shield_program::codes::LawName;
 use std::hint::black_box;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use criterion::{Criterion, SamplingMode};
+use rt_controller::config::Config;
 use rt_controller::sim::{SimSpec, simulate};
-use shield_config::Config;
 use shield_control::controller::Input;
 use shield_control::{Controller, LawKind};
 use shield_plant::{ExponentialStep, Integrator};

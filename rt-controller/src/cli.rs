@@ -1,21 +1,21 @@
 //! Command line: `run`, `simulate`, `reproduce`, `check-config`.
 
+use shield_program::codes::LawName;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
-use clap::{Parser, Subcommand, ValueEnum};
-use shield_config::Config;
+use clap::{Parser, Subcommand};
+use shield_config::ConfigFile;
+
+use crate::config::{Config, check_whole_file};
 use shield_control::LawKind;
 
 use crate::output::write_run;
 use crate::preflight::preflight;
 use crate::sim::{SimSpec, simulate};
 
-/// Exit code for bad configuration or usage.
-pub const EXIT_CONFIG: u8 = 2;
-/// Exit code for a runtime failure.
-pub const EXIT_RUNTIME: u8 = 1;
+pub use shield_rt::{EXIT_CONFIG, EXIT_RUNTIME};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -28,22 +28,9 @@ struct Cli {
     cmd: Command,
 }
 
-/// Law names as on the command line.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-enum LawArg {
-    Backstepping,
-    BacksteppingUnfiltered,
-    PiFf,
-}
-
-impl From<LawArg> for LawKind {
-    fn from(l: LawArg) -> Self {
-        match l {
-            LawArg::Backstepping => LawKind::Backstepping,
-            LawArg::BacksteppingUnfiltered => LawKind::BacksteppingUnfiltered,
-            LawArg::PiFf => LawKind::PiFf,
-        }
-    }
+/// `--law NAME`: the names of `law.kind` (one table, `shield_program::codes`).
+fn law_arg(name: &str) -> Result<LawKind, shield_program::codes::UnknownLaw> {
+    shield_program::codes::law_from_name(name)
 }
 
 #[derive(Debug, Subcommand)]
@@ -65,9 +52,9 @@ enum Command {
         /// Transport delay [samples] (default: cycle.delay_samples).
         #[arg(long)]
         delay: Option<u32>,
-        /// Law (default: law.kind).
-        #[arg(long, value_enum)]
-        law: Option<LawArg>,
+        /// Law: backstepping, backstepping-unfiltered or pi-ff (default: law.kind).
+        #[arg(long, value_parser = law_arg)]
+        law: Option<LawKind>,
     },
     /// Run the paper's cases and write their figures and a markdown table.
     Reproduce {
@@ -143,21 +130,6 @@ pub fn progress_printer(what: &str) -> impl FnMut(f64) + '_ {
     }
 }
 
-/// tracing to stderr: JSON lines under systemd (journald), readable text in
-/// a terminal; the filter comes from RUST_LOG (default `info`).
-pub fn init_logging() {
-    use tracing_subscriber::EnvFilter;
-    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
-    let builder = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr);
-    let _ = if std::env::var_os("JOURNAL_STREAM").is_some() {
-        builder.json().with_current_span(false).try_init()
-    } else {
-        builder.try_init()
-    };
-}
-
 /// Entry point of the binary.
 pub fn main() -> ExitCode {
     let cli = match Cli::try_parse() {
@@ -203,7 +175,7 @@ pub fn main() -> ExitCode {
                 spec.delay_samples = n;
             }
             if let Some(l) = law {
-                spec.law = l.into();
+                spec.law = l;
             }
             let started = Instant::now();
             let r = simulate(&cfg, &spec, progress_printer("simulate"));
@@ -257,7 +229,7 @@ pub fn main() -> ExitCode {
             skip_preflight,
             debug_stall,
         } => {
-            init_logging();
+            shield_rt::init_logging();
             let cfg = match load(config.as_deref()) {
                 Ok(c) => c,
                 Err(code) => return code,
@@ -304,9 +276,15 @@ pub fn main() -> ExitCode {
             period,
             delay,
         } => {
-            let mut cfg = match load(Some(&file)) {
-                Ok(c) => c,
-                Err(code) => return code,
+            // The whole file, for every process of the stack: `run` reads
+            // only the controller's sections, but a file is checked before
+            // it is deployed to all three.
+            let mut cfg = match ConfigFile::load(&file).and_then(|f| check_whole_file(&f)) {
+                Ok((c, _hmi)) => c,
+                Err(e) => {
+                    eprintln!("error: {e}");
+                    return ExitCode::from(EXIT_CONFIG);
+                }
             };
             if let Some(p) = period {
                 if !(p.is_finite() && (1e-6..=1.0).contains(&p)) {

@@ -2,6 +2,7 @@
 //! software-in-the-loop simulator, the paper reproduction and the preflight.
 
 pub mod cli;
+pub mod config;
 pub mod ode45;
 pub mod output;
 pub mod plot;

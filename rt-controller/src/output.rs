@@ -1,5 +1,6 @@
 //! Files a run leaves behind: `run.csv`, `summary.json` and the figures.
 
+use shield_program::codes::LawName;
 use std::fs;
 use std::path::Path;
 

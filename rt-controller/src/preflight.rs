@@ -3,7 +3,7 @@
 //! delay; a closed loop that leaves the barrier, the thrust range or the
 //! tracking bound is refused.
 
-use shield_config::Config;
+use crate::config::Config;
 use shield_control::metrics::Metrics;
 
 use crate::sim::{SimSpec, simulate};

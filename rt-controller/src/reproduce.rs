@@ -1,12 +1,13 @@
 //! `reproduce`: the paper's cases side by side with what a sampled
 //! implementation does, as figures and one markdown table.
 
+use shield_program::codes::LawName;
 use std::fmt::Write as _;
 use std::fs;
 use std::path::Path;
 use std::time::Instant;
 
-use shield_config::{Config, PAPER_TOML};
+use crate::config::{Config, PAPER_TOML};
 use shield_control::{FrictionSource, LawKind};
 
 use crate::cli::progress_printer;

@@ -2,7 +2,8 @@
 //! and the loopback plant's settings, so `run`, `simulate`, the preflight
 //! and the tests build the program the same way.
 
-use shield_config::{Config, period_ns};
+use crate::config::Config;
+use shield_config::period_ns;
 use shield_program::{LinkLimits, LoopbackConfig, ProgramConfig, SensorConfig};
 
 /// The program of `cfg` at period `period_s` (the config's own period for

@@ -3,7 +3,7 @@
 //! and N samples of transport delay; the plant is integrated accurately
 //! between ticks. Deterministic: same config, same bits.
 
-use shield_config::Config;
+use crate::config::Config;
 use shield_control::controller::LoadSignals;
 use shield_control::controller::Output;
 use shield_control::metrics::{Metrics, MetricsAccumulator, Sample};

@@ -15,10 +15,10 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::time::Duration;
 
+use rt_controller::config::Config;
 use rt_controller::run::cycle::{Probe, Shared, run_loop};
 use rt_controller::run::ipc::IceoryxLink;
 use rt_controller::setup::program_config;
-use shield_config::Config;
 use shield_plant::{ExponentialStep, Integrator};
 use shield_program::ControllerProgram;
 use shield_protocol::{

@@ -8,8 +8,8 @@
 
 #![allow(clippy::unwrap_used)] // a panic in a test is a failed test
 
+use rt_controller::config::Config;
 use rt_controller::setup::{loopback_config, program_config};
-use shield_config::Config;
 use shield_control::Fault;
 use shield_program::{ClosedLoop, ControllerProgram, Injected, Injection, LoopTick, LoopbackLink};
 use shield_protocol::{OperatorAction, OperatorRequest, ResponseCode, SCHEMA_VERSION};

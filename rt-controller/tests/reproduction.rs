@@ -2,8 +2,8 @@
 //! The checks of the paper reproduction (SPEC §3-5), run through the same
 //! `simulate` code path the command line uses.
 
+use rt_controller::config::{Config, PAPER_TOML};
 use rt_controller::sim::{SimSpec, simulate};
-use shield_config::{Config, PAPER_TOML};
 use shield_control::LawKind;
 
 fn paper() -> Config {

@@ -9,10 +9,11 @@
 //! sensor noise and quantisation, and a controller model that differs from
 //! the plant.
 
+use rt_controller::config::{Config, DEFAULT_TOML};
 use rt_controller::setup::{loopback_config, program_config};
-use shield_config::{Config, DEFAULT_TOML};
 use shield_control::{Fault, LawKind};
 use shield_plant::{LoadProfile, LoadRamp, LoadStep, PlantParams};
+use shield_program::codes::LawName;
 use shield_program::{ClosedLoop, ControllerProgram, Injected, Injection, LoopbackLink};
 
 fn assert_holds(sc: &Scenario, o: &Outcome) {
@@ -295,8 +296,3 @@ fn feasible_grid_holds_for_both_laws() {
         assert_eq!(held, 8);
     }
 }
-
-
-
-
-

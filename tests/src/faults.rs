@@ -771,7 +771,7 @@ mod tests {
 
     #[test]
     fn the_harness_constants_are_the_default_profile() {
-        let cfg = shield_config::Config::parse(
+        let cfg = rt_controller::config::Config::parse(
             &std::fs::read_to_string(workspace_root().join("config/default.toml")).unwrap(),
             "default.toml",
         )

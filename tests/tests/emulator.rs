@@ -259,7 +259,7 @@ fn lockstep_physics_matches_the_plant_crate() {
     let dir = scratch("emulator-lockstep-physics");
     // A long timeout: a descheduled test must not push the plant into its safe behaviour.
     let cfg_path = config_with(&dir, "emu.toml", &[("command_timeout_s", "5.0")]);
-    let cfg = shield_config::Config::load(&cfg_path).unwrap();
+    let cfg = rt_controller::config::Config::load(&cfg_path).unwrap();
     let mut emu = start_emulator(
         &domain,
         &dir,
@@ -389,7 +389,7 @@ fn lockstep_physics_matches_the_plant_crate() {
 fn missing_commands_give_safe_behaviour_and_a_restarted_controller_is_taken_back() {
     let domain = Domain::new("timeout");
     let dir = scratch("emulator-timeout");
-    let cfg = shield_config::Config::embedded_default();
+    let cfg = rt_controller::config::Config::embedded_default();
     let timeout_ns = (cfg.emulator.command_timeout_s * 1e9) as u64;
     let safe = cfg.emulator.safe_thrust_n;
     // The controller exists first this time.

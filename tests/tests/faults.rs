@@ -116,7 +116,7 @@ pub type Script = Box<dyn Fn(u64) -> Inject + Send>;
 /// `script` had its way with it.
 fn fake_plant(
     ipc: iceoryx2::config::Config,
-    cfg: shield_config::Config,
+    cfg: rt_controller::config::Config,
     stop: Arc<AtomicBool>,
     progress: Arc<AtomicU64>,
     script: Script,
@@ -306,7 +306,7 @@ pub fn run_fake_plant(
     let domain = Domain::new(test);
     let dir = scratch(test);
     let cfg_path = test_config(&dir, replace);
-    let cfg = shield_config::Config::load(Path::new(&cfg_path)).unwrap();
+    let cfg = rt_controller::config::Config::load(Path::new(&cfg_path)).unwrap();
     let stop = Arc::new(AtomicBool::new(false));
     let progress = Arc::new(AtomicU64::new(0));
     let _stop_plant = SetOnDrop(Arc::clone(&stop));
@@ -858,7 +858,7 @@ fn killed_controller_gives_emulator_safe_thrust_and_a_restarted_controller_recon
     let domain = Domain::new("fault_killctl");
     let dir = scratch("fault_killctl");
     let cfg_path = test_config(&dir, &[]);
-    let cfg = shield_config::Config::load(Path::new(&cfg_path)).unwrap();
+    let cfg = rt_controller::config::Config::load(Path::new(&cfg_path)).unwrap();
     let timeout_ms = cfg.emulator.command_timeout_s * 1e3;
     let mut emu = emulator(&dir, &domain, &cfg_path, "plant-emulator");
     let mut ctl = controller(&dir, &domain, &cfg_path, 60.0, "rt-controller-1", &[]);

@@ -1,19 +1,20 @@
-//! Configuration: TOML files parsed in two stages, raw serde tables closed
-//! to unknown keys, then a typed [`Config`] that is valid by construction.
-//! Every error names the file, the key, the value and the allowed range.
+//! Configuration: loading TOML files in two stages, and the validated
+//! plain-data sections every process may read. Stage one ([`ConfigFile`]):
+//! TOML syntax and the raw schema ([`raw`]), every table closed to unknown
+//! keys, errors naming the dotted key path. Stage two: each process
+//! validates the sections it reads ([`ConfigFile::link`], `cycle`, `rt`,
+//! `emulator`, `hmi`, ...), with a [`Validator`] whose errors name the file,
+//! the key, the value and the allowed range.
+//!
+//! Deliberately lacks any dependency on the pure cores (control, plant):
+//! the controller's `ControllerConfig` is built in rt-controller, the
+//! plant's `PlantParams` in `shield-plant-config`, so the emulator and the
+//! HMI do not link the control law (docs/ARCHITECTURE.md, "Config").
 
-mod raw;
+pub mod raw;
 
 use std::fmt;
 use std::path::Path;
-
-use shield_control::interlock::{InterlockConfig, SafeAction, ValidationLimits};
-use shield_control::rbf::RbfLayout;
-use shield_control::{
-    BacksteppingGains, ControllerConfig, EstimatePrior, FilterStep, FrictionSource, LawKind,
-    LoadObserverConfig, NominalModel, PiFfGains, ReferenceConfig,
-};
-use shield_plant::{LoadProfile, PlantParams, PlantState};
 
 /// The stack's embedded default profile (the 1 kHz service profile).
 pub const DEFAULT_TOML: &str = include_str!("../../../config/default.toml");
@@ -60,16 +61,34 @@ pub enum ConfigError {
     },
 }
 
-/// Plant (emulator truth) and its initial state.
+/// A period in seconds as whole nanoseconds (at least 1): the one rule
+/// every process uses to put a period on the monotonic clock.
+pub fn period_ns(period_s: f64) -> u64 {
+    (period_s * 1e9).round().max(1.0) as u64
+}
+
+/// A duration in seconds as whole nanoseconds (timeouts, lost-plant limits).
+pub fn duration_ns(s: f64) -> u64 {
+    (s * 1e9).round().max(0.0) as u64
+}
+
+/// The keys every process of a stack must agree on (checked when they
+/// connect, `shield_protocol::LinkParams`): the period, P_max and V_max.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct PlantConfig {
-    /// Physical parameters.
-    pub params: PlantParams,
-    /// Initial state.
-    pub initial: PlantState,
-    /// Earth-pressure load F(t) the plant is integrated against (constant
-    /// `plant.earth_pressure_n` unless a scenario changes it).
-    pub load: LoadProfile,
+pub struct LinkKeys {
+    /// Control period `cycle.period_s` [s].
+    pub period_s: f64,
+    /// Largest thrust `actuator.p_max_n` [N]; the thrust range is (0, P_max].
+    pub p_max_n: f64,
+    /// Largest operator speed `reference.velocity_max_mps` (V_max) [m/s].
+    pub velocity_max_mps: f64,
+}
+
+impl LinkKeys {
+    /// The period in whole nanoseconds.
+    pub fn period_ns(&self) -> u64 {
+        period_ns(self.period_s)
+    }
 }
 
 /// Cycle timing.
@@ -81,17 +100,44 @@ pub struct CycleConfig {
     pub delay_samples: u32,
 }
 
-/// A period in seconds as whole nanoseconds (at least 1): the one rule
-/// every process uses to put a period on the monotonic clock.
-pub fn period_ns(period_s: f64) -> u64 {
-    (period_s * 1e9).round().max(1.0) as u64
-}
-
 impl CycleConfig {
     /// The period in whole nanoseconds.
     pub fn period_ns(&self) -> u64 {
         period_ns(self.period_s)
     }
+}
+
+/// `[plant]`, validated: the machine the emulator (and the controller's
+/// loopback) integrates, and the default of the controller's nominal model.
+/// Plain data; `shield-plant-config` turns it into `shield_plant` types.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PlantSection {
+    /// Coulomb friction Fc [N].
+    pub fc_n: f64,
+    /// Stiction level Fs [N] (>= Fc).
+    pub fs_n: f64,
+    /// Bristle stiffness sigma0 [N/m].
+    pub sigma0_n_per_m: f64,
+    /// Bristle damping sigma1 [N s/m].
+    pub sigma1_n_s_per_m: f64,
+    /// Viscous friction sigma2 [N s/m].
+    pub sigma2_n_s_per_m: f64,
+    /// Stribeck velocity vs [m/s].
+    pub vs_mps: f64,
+    /// Earth-pressure load F [N].
+    pub earth_pressure_n: f64,
+    /// M(t) = mass_base + mass_amplitude (1 - cos(omega t)): base [kg].
+    pub mass_base_kg: f64,
+    /// ... amplitude [kg].
+    pub mass_amplitude_kg: f64,
+    /// ... omega [rad/s].
+    pub mass_omega_rad_per_s: f64,
+    /// Initial displacement x1(0) [m].
+    pub x1_0_m: f64,
+    /// Initial velocity x2(0) [m/s].
+    pub x2_0_mps: f64,
+    /// Initial bristle deflection z(0) [m].
+    pub z0_m: f64,
 }
 
 /// Software-in-the-loop settings.
@@ -152,6 +198,19 @@ pub enum EmulatorMode {
     FreeRunning,
 }
 
+impl EmulatorMode {
+    /// Every mode.
+    pub const ALL: [EmulatorMode; 2] = [EmulatorMode::Lockstep, EmulatorMode::FreeRunning];
+
+    /// The name in `emulator.mode` and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            EmulatorMode::Lockstep => "lockstep",
+            EmulatorMode::FreeRunning => "free-running",
+        }
+    }
+}
+
 /// Plant emulator settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EmulatorConfig {
@@ -186,36 +245,21 @@ pub struct HmiConfig {
     pub token: String,
 }
 
-/// A complete, validated configuration.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Config {
+/// A configuration file after stage one: syntax and schema checked (every
+/// table present, no unknown key anywhere, every value of its type), values
+/// not yet validated. One file serves the whole stack, so every process
+/// refuses a file with a misspelt key, even in a section it does not read.
+#[derive(Debug)]
+pub struct ConfigFile {
     /// Where it came from (file name or "<embedded default>").
     pub source: String,
-    /// The plant the emulator integrates.
-    pub plant: PlantConfig,
-    /// The controller program.
-    pub controller: ControllerConfig,
-    /// Cycle timing.
-    pub cycle: CycleConfig,
-    /// Simulation settings.
-    pub simulate: SimulateConfig,
-    /// Real-time settings.
-    pub rt: RtConfig,
-    /// Watchdog settings.
-    pub watchdog: WatchdogConfig,
-    /// Emulator settings.
-    pub emulator: EmulatorConfig,
-    /// iceoryx2 prefix ("" = the default, overridable by SHIELD_IPC_PREFIX).
-    pub ipc_prefix: String,
-    /// Operator command limit V_max [m/s].
-    pub velocity_max_mps: f64,
-    /// HMI settings.
-    pub hmi: HmiConfig,
+    /// The tables as written.
+    pub raw: raw::RawConfig,
 }
 
-impl Config {
-    /// Load and validate a file.
-    pub fn load(path: &Path) -> Result<Config, ConfigError> {
+impl ConfigFile {
+    /// Read and parse a file.
+    pub fn load(path: &Path) -> Result<ConfigFile, ConfigError> {
         let file = path.display().to_string();
         let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Read {
             file: file.clone(),
@@ -225,14 +269,226 @@ impl Config {
     }
 
     /// The embedded default profile.
-    pub fn embedded_default() -> Config {
-        // The shipped file is validated by a unit test; failing here is a build defect.
+    pub fn embedded_default() -> ConfigFile {
+        // The shipped file is validated by unit tests; failing here is a build defect.
         Self::parse(DEFAULT_TOML, "<embedded default>").expect("embedded default.toml is valid")
     }
 
-    /// Parse and validate TOML text; `file` names it in errors.
-    pub fn parse(text: &str, file: &str) -> Result<Config, ConfigError> {
-        Validator { file }.build(parse_raw(text, file)?)
+    /// Parse TOML text; `file` names it in errors.
+    pub fn parse(text: &str, file: &str) -> Result<ConfigFile, ConfigError> {
+        Ok(ConfigFile {
+            source: file.to_string(),
+            raw: parse_raw(text, file)?,
+        })
+    }
+
+    /// The validator whose errors name this file.
+    pub fn validator(&self) -> Validator<'_> {
+        Validator { file: &self.source }
+    }
+
+    /// The keys every process must agree on.
+    pub fn link(&self) -> Result<LinkKeys, ConfigError> {
+        let v = self.validator();
+        Ok(LinkKeys {
+            period_s: v.range("cycle.period_s", self.raw.cycle.period_s, 1e-6, 1.0)?,
+            p_max_n: v.pos("actuator.p_max_n", self.raw.actuator.p_max_n)?,
+            velocity_max_mps: v.pos(
+                "reference.velocity_max_mps",
+                self.raw.reference.velocity_max_mps,
+            )?,
+        })
+    }
+
+    /// `[cycle]`.
+    pub fn cycle(&self) -> Result<CycleConfig, ConfigError> {
+        let v = self.validator();
+        let c = &self.raw.cycle;
+        Ok(CycleConfig {
+            period_s: v.range("cycle.period_s", c.period_s, 1e-6, 1.0)?,
+            delay_samples: v.int("cycle.delay_samples", c.delay_samples, 0, 100)? as u32,
+        })
+    }
+
+    /// `[plant]`.
+    pub fn plant(&self) -> Result<PlantSection, ConfigError> {
+        let v = self.validator();
+        let p = &self.raw.plant;
+        let s = PlantSection {
+            fc_n: v.pos("plant.fc_n", p.fc_n)?,
+            fs_n: v.pos("plant.fs_n", p.fs_n)?,
+            sigma0_n_per_m: v.pos("plant.sigma0_n_per_m", p.sigma0_n_per_m)?,
+            sigma1_n_s_per_m: v.nonneg("plant.sigma1_n_s_per_m", p.sigma1_n_s_per_m)?,
+            sigma2_n_s_per_m: v.pos("plant.sigma2_n_s_per_m", p.sigma2_n_s_per_m)?,
+            vs_mps: v.pos("plant.vs_mps", p.vs_mps)?,
+            earth_pressure_n: v.nonneg("plant.earth_pressure_n", p.earth_pressure_n)?,
+            mass_base_kg: v.pos("plant.mass_base_kg", p.mass_base_kg)?,
+            mass_amplitude_kg: v.nonneg("plant.mass_amplitude_kg", p.mass_amplitude_kg)?,
+            mass_omega_rad_per_s: v.nonneg("plant.mass_omega_rad_per_s", p.mass_omega_rad_per_s)?,
+            x1_0_m: v.finite("plant.x1_0_m", p.x1_0_m)?,
+            x2_0_mps: v.finite("plant.x2_0_mps", p.x2_0_mps)?,
+            z0_m: v.finite("plant.z0_m", p.z0_m)?,
+        };
+        if s.fs_n < s.fc_n {
+            return Err(v.err(
+                "plant.fs_n",
+                s.fs_n,
+                &format!("must be >= plant.fc_n = {}", s.fc_n),
+            ));
+        }
+        Ok(s)
+    }
+
+    /// `[simulate]` (the controller's software in the loop and preflight;
+    /// the emulator reads `plant_max_substep_s`).
+    pub fn simulate(&self) -> Result<SimulateConfig, ConfigError> {
+        let v = self.validator();
+        let sm = &self.raw.simulate;
+        let simulate = SimulateConfig {
+            duration_s: v.pos("simulate.duration_s", sm.duration_s)?,
+            plant_max_substep_s: self.plant_max_substep_s()?,
+            metrics_after_s: v.nonneg("simulate.metrics_after_s", sm.metrics_after_s)?,
+            preflight_duration_s: v
+                .pos("simulate.preflight_duration_s", sm.preflight_duration_s)?,
+            preflight_max_abs_e1_m: v
+                .pos("simulate.preflight_max_abs_e1_m", sm.preflight_max_abs_e1_m)?,
+        };
+        if simulate.preflight_duration_s <= simulate.metrics_after_s {
+            return Err(v.err(
+                "simulate.preflight_duration_s",
+                simulate.preflight_duration_s,
+                &format!(
+                    "must be > simulate.metrics_after_s = {}",
+                    simulate.metrics_after_s
+                ),
+            ));
+        }
+        Ok(simulate)
+    }
+
+    /// `simulate.plant_max_substep_s` alone: the one `[simulate]` key the
+    /// emulator reads (its integration substep).
+    pub fn plant_max_substep_s(&self) -> Result<f64, ConfigError> {
+        self.validator().range(
+            "simulate.plant_max_substep_s",
+            self.raw.simulate.plant_max_substep_s,
+            1e-7,
+            1e-3,
+        )
+    }
+
+    /// `[rt]`.
+    pub fn rt(&self) -> Result<RtConfig, ConfigError> {
+        let v = self.validator();
+        let rt = &self.raw.rt;
+        Ok(RtConfig {
+            cpu: (rt.cpu >= 0).then_some(v.int("rt.cpu", rt.cpu, -1, 1023)? as usize),
+            fifo_priority: (rt.fifo_priority > 0).then_some(v.int(
+                "rt.fifo_priority",
+                rt.fifo_priority,
+                0,
+                99,
+            )? as i32),
+            lock_memory: rt.lock_memory,
+            hold_cpu_dma_latency: rt.hold_cpu_dma_latency,
+            timer_slack_ns: (rt.timer_slack_ns > 0).then_some(v.int(
+                "rt.timer_slack_ns",
+                rt.timer_slack_ns,
+                0,
+                1_000_000_000,
+            )? as u64),
+            prefault_stack_bytes: v.int(
+                "rt.prefault_stack_bytes",
+                rt.prefault_stack_bytes,
+                0,
+                64 << 20,
+            )? as usize,
+        })
+    }
+
+    /// `[watchdog]`.
+    pub fn watchdog(&self) -> Result<WatchdogConfig, ConfigError> {
+        let v = self.validator();
+        let w = &self.raw.watchdog;
+        Ok(WatchdogConfig {
+            stale_periods: v.int("watchdog.stale_periods", w.stale_periods, 1, 100_000)? as u32,
+            gap_storm_gaps: v.int("watchdog.gap_storm_gaps", w.gap_storm_gaps, 1, 100_000)? as u32,
+            gap_storm_window_periods: v.int(
+                "watchdog.gap_storm_window_periods",
+                w.gap_storm_window_periods,
+                1,
+                1_000_000,
+            )? as u32,
+            plant_lost_s: v.pos("watchdog.plant_lost_s", w.plant_lost_s)?,
+            overrun_budget: v.int("watchdog.overrun_budget", w.overrun_budget, 1, 1_000_000)?
+                as u32,
+            overrun_window_periods: v.int(
+                "watchdog.overrun_window_periods",
+                w.overrun_window_periods,
+                1,
+                10_000_000,
+            )? as u32,
+        })
+    }
+
+    /// `[emulator]` (its safe thrust is checked against `actuator.p_max_n`).
+    pub fn emulator(&self) -> Result<EmulatorConfig, ConfigError> {
+        let v = self.validator();
+        let p_max = self.link()?.p_max_n;
+        let e = &self.raw.emulator;
+        let Some(mode) = EmulatorMode::ALL.into_iter().find(|m| m.name() == e.mode) else {
+            return Err(v.err(
+                "emulator.mode",
+                format!("\"{}\"", e.mode),
+                "must be \"lockstep\" or \"free-running\"",
+            ));
+        };
+        Ok(EmulatorConfig {
+            mode,
+            noise_x1_m: v.nonneg("emulator.noise_x1_m", e.noise_x1_m)?,
+            noise_x2_mps: v.nonneg("emulator.noise_x2_mps", e.noise_x2_mps)?,
+            quantization_x1_m: v.nonneg("emulator.quantization_x1_m", e.quantization_x1_m)?,
+            noise_seed: v.int("emulator.noise_seed", e.noise_seed, 0, i64::MAX)? as u64,
+            command_timeout_s: v.pos("emulator.command_timeout_s", e.command_timeout_s)?,
+            safe_thrust_n: v.thrust("emulator.safe_thrust_n", e.safe_thrust_n, p_max)?,
+        })
+    }
+
+    /// `ipc.prefix` ("" = the default; `shield_protocol::resolve_prefix_tag` applies the rule).
+    pub fn ipc_prefix(&self) -> Result<String, ConfigError> {
+        let prefix = &self.raw.ipc.prefix;
+        if !prefix
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '-')
+            || prefix.len() > 48
+        {
+            return Err(self.validator().err(
+                "ipc.prefix",
+                format!("\"{prefix}\""),
+                "must be at most 48 characters of [A-Za-z0-9-]",
+            ));
+        }
+        Ok(prefix.clone())
+    }
+
+    /// `[hmi]`.
+    pub fn hmi(&self) -> Result<HmiConfig, ConfigError> {
+        let v = self.validator();
+        let h = &self.raw.hmi;
+        if h.listen.parse::<std::net::SocketAddr>().is_err() {
+            return Err(v.err(
+                "hmi.listen",
+                format!("\"{}\"", h.listen),
+                "must be an address:port such as 127.0.0.1:8080",
+            ));
+        }
+        Ok(HmiConfig {
+            listen: h.listen.clone(),
+            history_s: v.range("hmi.history_s", h.history_s, 10.0, 86_400.0)?,
+            history_rate_hz: v.range("hmi.history_rate_hz", h.history_rate_hz, 1.0, 1000.0)?,
+            token_env: h.token_env.clone(),
+            token: h.token.clone(),
+        })
     }
 }
 
@@ -292,12 +548,17 @@ fn parse_error(text: &str, file: &str, key: String, e: &toml::de::Error) -> Conf
     }
 }
 
-struct Validator<'a> {
+/// Stage-two checks with errors naming this file: one line with the key,
+/// the value as read and what is allowed. Each process builds its own
+/// typed sections with it.
+#[derive(Debug, Clone, Copy)]
+pub struct Validator<'a> {
     file: &'a str,
 }
 
 impl Validator<'_> {
-    fn err(&self, key: &str, value: impl fmt::Display, allowed: &str) -> ConfigError {
+    /// The error for `key = value`, with what is allowed.
+    pub fn err(&self, key: &str, value: impl fmt::Display, allowed: &str) -> ConfigError {
         ConfigError::Invalid {
             file: self.file.to_string(),
             key: key.to_string(),
@@ -307,7 +568,7 @@ impl Validator<'_> {
     }
 
     /// Finite and strictly positive.
-    fn pos(&self, key: &str, v: f64) -> Result<f64, ConfigError> {
+    pub fn pos(&self, key: &str, v: f64) -> Result<f64, ConfigError> {
         if v.is_finite() && v > 0.0 {
             Ok(v)
         } else {
@@ -316,7 +577,7 @@ impl Validator<'_> {
     }
 
     /// Finite and >= 0.
-    fn nonneg(&self, key: &str, v: f64) -> Result<f64, ConfigError> {
+    pub fn nonneg(&self, key: &str, v: f64) -> Result<f64, ConfigError> {
         if v.is_finite() && v >= 0.0 {
             Ok(v)
         } else {
@@ -325,7 +586,7 @@ impl Validator<'_> {
     }
 
     /// Finite.
-    fn finite(&self, key: &str, v: f64) -> Result<f64, ConfigError> {
+    pub fn finite(&self, key: &str, v: f64) -> Result<f64, ConfigError> {
         if v.is_finite() {
             Ok(v)
         } else {
@@ -334,7 +595,7 @@ impl Validator<'_> {
     }
 
     /// Finite and in [lo, hi].
-    fn range(&self, key: &str, v: f64, lo: f64, hi: f64) -> Result<f64, ConfigError> {
+    pub fn range(&self, key: &str, v: f64, lo: f64, hi: f64) -> Result<f64, ConfigError> {
         if v.is_finite() && v >= lo && v <= hi {
             Ok(v)
         } else {
@@ -344,7 +605,7 @@ impl Validator<'_> {
 
     /// A thrust: finite and in (0, p_max] (zero thrust lets the earth
     /// pressure push the shield back off the face).
-    fn thrust(&self, key: &str, v: f64, p_max: f64) -> Result<f64, ConfigError> {
+    pub fn thrust(&self, key: &str, v: f64, p_max: f64) -> Result<f64, ConfigError> {
         if v.is_finite() && v > 0.0 && v <= p_max {
             Ok(v)
         } else {
@@ -357,418 +618,12 @@ impl Validator<'_> {
     }
 
     /// Integer in [lo, hi].
-    fn int(&self, key: &str, v: i64, lo: i64, hi: i64) -> Result<i64, ConfigError> {
+    pub fn int(&self, key: &str, v: i64, lo: i64, hi: i64) -> Result<i64, ConfigError> {
         if (lo..=hi).contains(&v) {
             Ok(v)
         } else {
             Err(self.err(key, v, &format!("must be an integer in [{lo}, {hi}]")))
         }
-    }
-
-    fn build(&self, r: raw::RawConfig) -> Result<Config, ConfigError> {
-        let p = &r.plant;
-        let params = PlantParams {
-            fc_n: self.pos("plant.fc_n", p.fc_n)?,
-            fs_n: self.pos("plant.fs_n", p.fs_n)?,
-            sigma0_n_per_m: self.pos("plant.sigma0_n_per_m", p.sigma0_n_per_m)?,
-            sigma1_n_s_per_m: self.nonneg("plant.sigma1_n_s_per_m", p.sigma1_n_s_per_m)?,
-            sigma2_n_s_per_m: self.pos("plant.sigma2_n_s_per_m", p.sigma2_n_s_per_m)?,
-            vs_mps: self.pos("plant.vs_mps", p.vs_mps)?,
-            earth_pressure_n: self.nonneg("plant.earth_pressure_n", p.earth_pressure_n)?,
-            mass_base_kg: self.pos("plant.mass_base_kg", p.mass_base_kg)?,
-            mass_amplitude_kg: self.nonneg("plant.mass_amplitude_kg", p.mass_amplitude_kg)?,
-            mass_omega_rad_per_s: self
-                .nonneg("plant.mass_omega_rad_per_s", p.mass_omega_rad_per_s)?,
-        };
-        if params.fs_n < params.fc_n {
-            return Err(self.err(
-                "plant.fs_n",
-                params.fs_n,
-                &format!("must be >= plant.fc_n = {}", params.fc_n),
-            ));
-        }
-        let initial = PlantState {
-            x1: self.finite("plant.x1_0_m", p.x1_0_m)?,
-            x2: self.finite("plant.x2_0_mps", p.x2_0_mps)?,
-            z: self.finite("plant.z0_m", p.z0_m)?,
-        };
-
-        let a = &r.actuator;
-        let p_max = self.pos("actuator.p_max_n", a.p_max_n)?;
-        let f_min = self.pos("actuator.f_min_n", a.f_min_n)?;
-        if f_min >= p_max {
-            return Err(self.err(
-                "actuator.f_min_n",
-                f_min,
-                &format!("must be in (0, actuator.p_max_n = {p_max})"),
-            ));
-        }
-        let f_u0 = self.range("actuator.f_u0_n", a.f_u0_n, f_min, p_max)?;
-
-        let model = match &r.model {
-            None => NominalModel {
-                fc_n: params.fc_n,
-                fs_n: params.fs_n,
-                sigma0_n_per_m: params.sigma0_n_per_m,
-                sigma1_n_s_per_m: params.sigma1_n_s_per_m,
-                sigma2_n_s_per_m: params.sigma2_n_s_per_m,
-                vs_mps: params.vs_mps,
-                p_max_n: p_max,
-            },
-            Some(m) => NominalModel {
-                fc_n: self.pos("model.fc_n", m.fc_n)?,
-                fs_n: self.pos("model.fs_n", m.fs_n)?,
-                sigma0_n_per_m: self.pos("model.sigma0_n_per_m", m.sigma0_n_per_m)?,
-                sigma1_n_s_per_m: self.nonneg("model.sigma1_n_s_per_m", m.sigma1_n_s_per_m)?,
-                sigma2_n_s_per_m: self.pos("model.sigma2_n_s_per_m", m.sigma2_n_s_per_m)?,
-                vs_mps: self.pos("model.vs_mps", m.vs_mps)?,
-                p_max_n: p_max,
-            },
-        };
-
-        if model.fs_n < model.fc_n {
-            return Err(self.err(
-                "model.fs_n",
-                model.fs_n,
-                &format!("must be >= model.fc_n = {}", model.fc_n),
-            ));
-        }
-
-        let rf = &r.reference;
-        let v_max = self.pos("reference.velocity_max_mps", rf.velocity_max_mps)?;
-        let reference = ReferenceConfig {
-            velocity_mps: self.range("reference.velocity_mps", rf.velocity_mps, 0.0, v_max)?,
-            soft_start_tau_s: self.nonneg("reference.soft_start_tau_s", rf.soft_start_tau_s)?,
-            retarget_tau_s: self.pos("reference.retarget_tau_s", rf.retarget_tau_s)?,
-        };
-
-        let law = match r.law.kind.as_str() {
-            "backstepping" => LawKind::Backstepping,
-            "backstepping-unfiltered" => LawKind::BacksteppingUnfiltered,
-            "pi-ff" => LawKind::PiFf,
-            other => {
-                return Err(self.err(
-                    "law.kind",
-                    format!("\"{other}\""),
-                    "must be one of \"backstepping\", \"backstepping-unfiltered\", \"pi-ff\"",
-                ));
-            }
-        };
-        let friction = match r.law.friction_state.as_str() {
-            "observer" => FrictionSource::Observer,
-            "truth" => FrictionSource::Truth,
-            "zero" => FrictionSource::Zero,
-            other => {
-                return Err(self.err(
-                    "law.friction_state",
-                    format!("\"{other}\""),
-                    "must be one of \"observer\", \"truth\", \"zero\"",
-                ));
-            }
-        };
-        let b = &r.law.backstepping;
-        let rates: [f64; 7] = b.r.as_slice().try_into().map_err(|_| {
-            self.err(
-                "law.backstepping.r",
-                format!("{:?}", b.r),
-                "must be an array of 7 adaptation rates r1..r7",
-            )
-        })?;
-        for (i, &ri) in rates.iter().enumerate() {
-            self.pos(&format!("law.backstepping.r[{i}]"), ri)?;
-        }
-        let centres: [f64; 7] = b.rbf_centres.as_slice().try_into().map_err(|_| {
-            self.err(
-                "law.backstepping.rbf_centres",
-                format!("{:?}", b.rbf_centres),
-                "must be an array of 7 centres",
-            )
-        })?;
-        for (i, &ci) in centres.iter().enumerate() {
-            self.finite(&format!("law.backstepping.rbf_centres[{i}]"), ci)?;
-        }
-        let gains = BacksteppingGains {
-            kb2: self.pos("law.backstepping.kb2", b.kb2)?,
-            kb3: self.pos("law.backstepping.kb3", b.kb3)?,
-            a: self.pos("law.backstepping.a", b.a)?,
-            b: self.pos("law.backstepping.b", b.b)?,
-            c: self.nonneg("law.backstepping.c", b.c)?,
-            c1: self.pos("law.backstepping.c1", b.c1)?,
-            c2: self.pos("law.backstepping.c2", b.c2)?,
-            c3: self.pos("law.backstepping.c3", b.c3)?,
-            r: rates,
-            leakage: self.pos("law.backstepping.leakage", b.leakage)?,
-            md_kg_per_s: self.nonneg("law.backstepping.md_kg_per_s", b.md_kg_per_s)?,
-            rbf: RbfLayout {
-                centres,
-                width: self.pos("law.backstepping.rbf_width", b.rbf_width)?,
-            },
-            anti_windup: b.anti_windup,
-            filter_step: match b.filter_step.as_str() {
-                "euler" => FilterStep::Euler,
-                "exact" => FilterStep::Exact,
-                other => {
-                    return Err(self.err(
-                        "law.backstepping.filter_step",
-                        format!("\"{other}\""),
-                        "must be \"euler\" or \"exact\"",
-                    ));
-                }
-            },
-            theta2_max: if b.theta2_max == f64::INFINITY {
-                f64::INFINITY
-            } else {
-                self.nonneg("law.backstepping.theta2_max", b.theta2_max)?
-            },
-            estimate_prior: match b.estimate_prior.as_str() {
-                "zero" => EstimatePrior::Zero,
-                "nominal" => EstimatePrior::Nominal,
-                other => {
-                    return Err(self.err(
-                        "law.backstepping.estimate_prior",
-                        format!("\"{other}\""),
-                        "must be \"zero\" or \"nominal\"",
-                    ));
-                }
-            },
-        };
-        let load = match &r.law.observer {
-            None => LoadObserverConfig::OFF,
-            Some(o) => LoadObserverConfig {
-                enabled: o.enabled,
-                bandwidth_rad_per_s: self.range(
-                    "law.observer.bandwidth_rad_per_s",
-                    o.bandwidth_rad_per_s,
-                    1e-3,
-                    1e5,
-                )?,
-                delay_samples: self.int(
-                    "law.observer.delay_samples",
-                    o.delay_samples,
-                    0,
-                    shield_control::load_observer::MAX_OBSERVER_DELAY as i64,
-                )? as u32,
-                mass_kg: self.pos("law.observer.mass_kg", o.mass_kg)?,
-                thrust_margin: self.range(
-                    "law.observer.thrust_margin",
-                    o.thrust_margin,
-                    0.5,
-                    1.0,
-                )?,
-                feed_law: o.feed_law,
-                capture_s: self.range("law.observer.capture_s", o.capture_s, 0.0, 10.0)?,
-                governor_tau_s: self.pos("law.observer.governor_tau_s", o.governor_tau_s)?,
-            },
-        };
-        let pi = PiFfGains {
-            wc_rad_per_s: self.pos("law.pi_ff.wc_rad_per_s", r.law.pi_ff.wc_rad_per_s)?,
-            ki_ratio: self.pos("law.pi_ff.ki_ratio", r.law.pi_ff.ki_ratio)?,
-        };
-
-        let cycle = CycleConfig {
-            period_s: self.range("cycle.period_s", r.cycle.period_s, 1e-6, 1.0)?,
-            delay_samples: self.int("cycle.delay_samples", r.cycle.delay_samples, 0, 100)? as u32,
-        };
-
-        let s = &r.safety;
-        let rate_n_per_s = self.pos("safety.ramp_rate_n_per_s", s.ramp_rate_n_per_s)?;
-        let action = match s.action.as_str() {
-            "hold" => SafeAction::Hold { rate_n_per_s },
-            "ramp" => SafeAction::Ramp {
-                target_n: self.range("safety.ramp_target_n", s.ramp_target_n, f_min, p_max)?,
-                rate_n_per_s,
-            },
-            other => {
-                return Err(self.err(
-                    "safety.action",
-                    format!("\"{other}\""),
-                    "must be \"hold\" or \"ramp\"",
-                ));
-            }
-        };
-        let interlock = InterlockConfig {
-            f_min_n: f_min,
-            p_max_n: p_max,
-            action,
-            recovery_samples: self.int(
-                "safety.recovery_samples",
-                s.recovery_samples,
-                1,
-                1_000_000,
-            )? as u32,
-            latch_law_faults: s.latch_law_faults,
-        };
-        let x1_min = self.finite("safety.x1_min_m", s.x1_min_m)?;
-        let x1_max = self.finite("safety.x1_max_m", s.x1_max_m)?;
-        if x1_max <= x1_min {
-            return Err(self.err(
-                "safety.x1_max_m",
-                x1_max,
-                &format!("must be > safety.x1_min_m = {x1_min}"),
-            ));
-        }
-        let limits = ValidationLimits {
-            x1_min_m: x1_min,
-            x1_max_m: x1_max,
-            x2_max_abs_mps: self.pos("safety.x2_max_abs_mps", s.x2_max_abs_mps)?,
-            max_jump_m: self.pos("safety.max_jump_m", s.max_jump_m)?,
-            consistency_limit_m: self.pos("safety.consistency_limit_m", s.consistency_limit_m)?,
-            consistency_tau_s: self.pos("safety.consistency_tau_s", s.consistency_tau_s)?,
-        };
-        let controller = ControllerConfig {
-            law,
-            friction,
-            model,
-            gains,
-            pi,
-            reference,
-            interlock,
-            limits,
-            f_u0_n: f_u0,
-            x1_0_m: initial.x1,
-            z0_m: 0.0,
-            recovery_blend_s: self.pos("safety.recovery_blend_s", s.recovery_blend_s)?,
-            load,
-        };
-
-        let sm = &r.simulate;
-        let simulate = SimulateConfig {
-            duration_s: self.pos("simulate.duration_s", sm.duration_s)?,
-            plant_max_substep_s: self.range(
-                "simulate.plant_max_substep_s",
-                sm.plant_max_substep_s,
-                1e-7,
-                1e-3,
-            )?,
-            metrics_after_s: self.nonneg("simulate.metrics_after_s", sm.metrics_after_s)?,
-            preflight_duration_s: self
-                .pos("simulate.preflight_duration_s", sm.preflight_duration_s)?,
-            preflight_max_abs_e1_m: self
-                .pos("simulate.preflight_max_abs_e1_m", sm.preflight_max_abs_e1_m)?,
-        };
-
-        if simulate.preflight_duration_s <= simulate.metrics_after_s {
-            return Err(self.err(
-                "simulate.preflight_duration_s",
-                simulate.preflight_duration_s,
-                &format!(
-                    "must be > simulate.metrics_after_s = {}",
-                    simulate.metrics_after_s
-                ),
-            ));
-        }
-
-        let rt = &r.rt;
-        let rt = RtConfig {
-            cpu: (rt.cpu >= 0).then_some(self.int("rt.cpu", rt.cpu, -1, 1023)? as usize),
-            fifo_priority: (rt.fifo_priority > 0).then_some(self.int(
-                "rt.fifo_priority",
-                rt.fifo_priority,
-                0,
-                99,
-            )? as i32),
-            lock_memory: rt.lock_memory,
-            hold_cpu_dma_latency: rt.hold_cpu_dma_latency,
-            timer_slack_ns: (rt.timer_slack_ns > 0).then_some(self.int(
-                "rt.timer_slack_ns",
-                rt.timer_slack_ns,
-                0,
-                1_000_000_000,
-            )? as u64),
-            prefault_stack_bytes: self.int(
-                "rt.prefault_stack_bytes",
-                rt.prefault_stack_bytes,
-                0,
-                64 << 20,
-            )? as usize,
-        };
-        let w = &r.watchdog;
-        let watchdog = WatchdogConfig {
-            stale_periods: self.int("watchdog.stale_periods", w.stale_periods, 1, 100_000)? as u32,
-            gap_storm_gaps: self.int("watchdog.gap_storm_gaps", w.gap_storm_gaps, 1, 100_000)?
-                as u32,
-            gap_storm_window_periods: self.int(
-                "watchdog.gap_storm_window_periods",
-                w.gap_storm_window_periods,
-                1,
-                1_000_000,
-            )? as u32,
-            plant_lost_s: self.pos("watchdog.plant_lost_s", w.plant_lost_s)?,
-            overrun_budget: self.int("watchdog.overrun_budget", w.overrun_budget, 1, 1_000_000)?
-                as u32,
-            overrun_window_periods: self.int(
-                "watchdog.overrun_window_periods",
-                w.overrun_window_periods,
-                1,
-                10_000_000,
-            )? as u32,
-        };
-        let e = &r.emulator;
-        let emulator = EmulatorConfig {
-            mode: match e.mode.as_str() {
-                "lockstep" => EmulatorMode::Lockstep,
-                "free-running" => EmulatorMode::FreeRunning,
-                other => {
-                    return Err(self.err(
-                        "emulator.mode",
-                        format!("\"{other}\""),
-                        "must be \"lockstep\" or \"free-running\"",
-                    ));
-                }
-            },
-            noise_x1_m: self.nonneg("emulator.noise_x1_m", e.noise_x1_m)?,
-            noise_x2_mps: self.nonneg("emulator.noise_x2_mps", e.noise_x2_mps)?,
-            quantization_x1_m: self.nonneg("emulator.quantization_x1_m", e.quantization_x1_m)?,
-            noise_seed: self.int("emulator.noise_seed", e.noise_seed, 0, i64::MAX)? as u64,
-            command_timeout_s: self.pos("emulator.command_timeout_s", e.command_timeout_s)?,
-            safe_thrust_n: self.thrust("emulator.safe_thrust_n", e.safe_thrust_n, p_max)?,
-        };
-        if !r
-            .ipc
-            .prefix
-            .chars()
-            .all(|c| c.is_ascii_alphanumeric() || c == '-')
-            || r.ipc.prefix.len() > 48
-        {
-            return Err(self.err(
-                "ipc.prefix",
-                format!("\"{}\"", r.ipc.prefix),
-                "must be at most 48 characters of [A-Za-z0-9-]",
-            ));
-        }
-        let h = &r.hmi;
-        if h.listen.parse::<std::net::SocketAddr>().is_err() {
-            return Err(self.err(
-                "hmi.listen",
-                format!("\"{}\"", h.listen),
-                "must be an address:port such as 127.0.0.1:8080",
-            ));
-        }
-        let hmi = HmiConfig {
-            listen: h.listen.clone(),
-            history_s: self.range("hmi.history_s", h.history_s, 10.0, 86_400.0)?,
-            history_rate_hz: self.range("hmi.history_rate_hz", h.history_rate_hz, 1.0, 1000.0)?,
-            token_env: h.token_env.clone(),
-            token: h.token.clone(),
-        };
-
-        Ok(Config {
-            source: self.file.to_string(),
-            plant: PlantConfig {
-                params,
-                initial,
-                load: LoadProfile::constant(params.earth_pressure_n),
-            },
-            controller,
-            cycle,
-            simulate,
-            rt,
-            watchdog,
-            emulator,
-            ipc_prefix: r.ipc.prefix.clone(),
-            velocity_max_mps: v_max,
-            hmi,
-        })
     }
 }
 
@@ -776,15 +631,44 @@ impl Validator<'_> {
 mod tests {
     use super::*;
 
+    /// Every section this crate validates, as a process would read it.
+    fn all_sections(f: &ConfigFile) -> Result<(), ConfigError> {
+        f.link()?;
+        f.cycle()?;
+        f.plant()?;
+        f.simulate()?;
+        f.rt()?;
+        f.watchdog()?;
+        f.emulator()?;
+        f.ipc_prefix()?;
+        f.hmi()?;
+        Ok(())
+    }
+
     #[test]
     fn shipped_files_are_valid() {
-        let d = Config::parse(DEFAULT_TOML, "default.toml").unwrap();
-        assert_eq!(d.cycle.period_s, 1e-3);
-        let p = Config::parse(PAPER_TOML, "paper.toml").unwrap();
-        assert_eq!(p.controller.gains, BacksteppingGains::PAPER);
-        assert_eq!(p.plant.params, PlantParams::PAPER);
-        assert_eq!(p.controller.model, NominalModel::PAPER);
-        assert_eq!(p.controller.reference.soft_start_tau_s, 0.0);
+        let d = ConfigFile::parse(DEFAULT_TOML, "default.toml").unwrap();
+        all_sections(&d).unwrap();
+        assert_eq!(d.cycle().unwrap().period_s, 1e-3);
+        assert_eq!(d.link().unwrap().period_ns(), 1_000_000);
+        let p = ConfigFile::parse(PAPER_TOML, "paper.toml").unwrap();
+        all_sections(&p).unwrap();
+        assert_eq!(p.plant().unwrap().fc_n, 6.99e5);
+    }
+
+    /// Each process validates what it reads: an error in [hmi] is an error
+    /// of `hmi()` only, never of the sections the controller or the
+    /// emulator read.
+    #[test]
+    fn a_bad_section_fails_only_its_reader() {
+        let f = ConfigFile::parse(&with("history_s = 600.0", "history_s = 1.0"), "x.toml").unwrap();
+        assert_eq!(
+            f.hmi().unwrap_err().to_string(),
+            "x.toml: hmi.history_s = 1: must be in [10, 86400]"
+        );
+        f.link().unwrap();
+        f.emulator().unwrap();
+        f.cycle().unwrap();
     }
 
     fn with(key_line: &str, replacement: &str) -> String {
@@ -804,7 +688,7 @@ mod tests {
     fn unknown_key_in_a_nested_table_names_its_dotted_path() {
         let text = with("kb2 = ", "kb9 = 1.0\nkb2 = ");
         let (line, col) = position(&text, "kb9 = ");
-        let e = Config::parse(&text, "x.toml").unwrap_err();
+        let e = ConfigFile::parse(&text, "x.toml").unwrap_err();
         let ConfigError::Parse { key, .. } = &e else {
             panic!("{e}")
         };
@@ -823,7 +707,7 @@ mod tests {
     fn wrong_type_in_a_nested_array_names_the_element() {
         let text = with("r = [0.05, 0.05, 0.05,", "r = [0.05, 0.05, \"x\",");
         let (line, col) = position(&text, "\"x\"");
-        let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
+        let e = ConfigFile::parse(&text, "x.toml").unwrap_err().to_string();
         assert_eq!(
             e,
             format!(
@@ -835,14 +719,17 @@ mod tests {
             .lines()
             .find(|l| l.starts_with("kb2 = "))
             .unwrap();
-        let e = Config::parse(&with(line, "kb2 = \"big\""), "x.toml").unwrap_err();
+        let e = ConfigFile::parse(&with(line, "kb2 = \"big\""), "x.toml").unwrap_err();
         assert!(
             e.to_string()
                 .contains(": law.backstepping.kb2: invalid type: string \"big\", expected f64"),
             "{e}"
         );
-        let e = Config::parse(
-            &with("delay_samples = 1 ", "delay_samples = 1.0 "),
+        let e = ConfigFile::parse(
+            &with(
+                "delay_samples = 1              # transport delay [samples]",
+                "delay_samples = 1.0            # transport delay [samples]",
+            ),
             "x.toml",
         )
         .unwrap_err()
@@ -862,7 +749,7 @@ mod tests {
             .unwrap();
         let text = with(line, "");
         let (line, col) = position(&text, "[cycle]");
-        let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
+        let e = ConfigFile::parse(&text, "x.toml").unwrap_err().to_string();
         assert_eq!(
             e,
             format!("x.toml:{line}:{col}: cycle.period_s: missing field `period_s`")
@@ -871,7 +758,7 @@ mod tests {
         let a = DEFAULT_TOML.find("[ipc]").unwrap();
         let b = a + DEFAULT_TOML[a..].find("[hmi]").unwrap();
         let text = format!("{}{}", &DEFAULT_TOML[..a], &DEFAULT_TOML[b..]);
-        let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
+        let e = ConfigFile::parse(&text, "x.toml").unwrap_err().to_string();
         assert_eq!(e, "x.toml:1:1: ipc: missing field `ipc`");
     }
 
@@ -881,7 +768,7 @@ mod tests {
             .lines()
             .find(|l| l.starts_with("c3 = "))
             .unwrap();
-        let e = Config::parse(&with(line, "c3 = = 10.0"), "x.toml").unwrap_err();
+        let e = ConfigFile::parse(&with(line, "c3 = = 10.0"), "x.toml").unwrap_err();
         let ConfigError::Parse { key, line, .. } = &e else {
             panic!("{e}")
         };
@@ -899,43 +786,31 @@ mod tests {
     fn range_errors_name_key_value_and_range() {
         let line = DEFAULT_TOML
             .lines()
-            .find(|l| l.starts_with("kb2 = "))
-            .unwrap();
-        let e = Config::parse(&with(line, "kb2 = 0.0"), "x.toml")
-            .unwrap_err()
-            .to_string();
-        assert_eq!(
-            e,
-            "x.toml: law.backstepping.kb2 = 0: must be finite and > 0"
-        );
-        let line = DEFAULT_TOML
-            .lines()
             .find(|l| l.starts_with("period_s = "))
             .unwrap();
-        let e = Config::parse(&with(line, "period_s = 0.0"), "x.toml")
-            .unwrap_err()
-            .to_string();
-        assert!(
-            e.contains("cycle.period_s = 0") && e.contains("[1e-6, 1]")
-                || e.contains("[0.000001, 1]"),
-            "{e}"
-        );
+        let f = ConfigFile::parse(&with(line, "period_s = 0.0"), "x.toml").unwrap();
+        let e = f.cycle().unwrap_err().to_string();
+        assert_eq!(e, "x.toml: cycle.period_s = 0: must be in [0.000001, 1]");
+        assert_eq!(f.link().unwrap_err().to_string(), e);
         let line = DEFAULT_TOML
             .lines()
             .find(|l| l.starts_with("p_max_n = "))
             .unwrap();
-        let e = Config::parse(&with(line, "p_max_n = -1.0"), "x.toml")
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("actuator.p_max_n = -1"), "{e}");
-        let line = DEFAULT_TOML
-            .lines()
-            .find(|l| l.starts_with("c3 = "))
-            .unwrap();
-        let e = Config::parse(&with(line, "c3 = nan"), "x.toml")
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("law.backstepping.c3 = NaN"), "{e}");
+        let f = ConfigFile::parse(&with(line, "p_max_n = -1.0"), "x.toml").unwrap();
+        let e = f.link().unwrap_err().to_string();
+        assert_eq!(e, "x.toml: actuator.p_max_n = -1: must be finite and > 0");
+        let f = ConfigFile::parse(&with("fs_n = 7.77e6 ", "fs_n = 1.0 "), "x.toml").unwrap();
+        assert_eq!(
+            f.plant().unwrap_err().to_string(),
+            "x.toml: plant.fs_n = 1: must be >= plant.fc_n = 699000"
+        );
+        let f = ConfigFile::parse(&with("prefix = \"\"", "prefix = \"a_b\""), "x.toml").unwrap();
+        assert!(
+            f.ipc_prefix()
+                .unwrap_err()
+                .to_string()
+                .starts_with("x.toml: ipc.prefix = \"a_b\"")
+        );
     }
 
     /// Defect 7 of issue 9: a safe thrust of 0 N was accepted, so the
@@ -948,7 +823,9 @@ mod tests {
             .find(|l| l.starts_with("safe_thrust_n = "))
             .unwrap();
         for bad in ["0.0", "-1.0", "1.3e7", "nan"] {
-            let e = Config::parse(&with(line, &format!("safe_thrust_n = {bad}")), "x.toml")
+            let e = ConfigFile::parse(&with(line, &format!("safe_thrust_n = {bad}")), "x.toml")
+                .unwrap()
+                .emulator()
                 .unwrap_err()
                 .to_string();
             assert!(
@@ -957,51 +834,14 @@ mod tests {
                 "{e}"
             );
         }
-        let p_max = Config::embedded_default().controller.interlock.p_max_n;
-        let ok = Config::parse(&with(line, &format!("safe_thrust_n = {p_max:e}")), "x.toml");
-        assert_eq!(ok.unwrap().emulator.safe_thrust_n, p_max);
-    }
-
-    #[test]
-    fn design_keys_are_optional_and_validated() {
-        let p = Config::parse(PAPER_TOML, "paper.toml").unwrap();
-        assert_eq!(p.controller.load, LoadObserverConfig::OFF);
-        assert_eq!(p.controller.gains.filter_step, FilterStep::Euler);
-        assert!(p.plant.load.is_constant());
-        let d = Config::parse(DEFAULT_TOML, "default.toml").unwrap();
-        assert!(d.controller.load.enabled && d.controller.load.feed_law);
-        assert_eq!(d.controller.gains.filter_step, FilterStep::Exact);
-        assert_eq!(d.controller.gains.estimate_prior, EstimatePrior::Nominal);
-        assert_eq!(d.plant.load.at(100.0), d.plant.params.earth_pressure_n);
-        let e = Config::parse(
-            &with("filter_step = \"exact\"", "filter_step = \"rk4\""),
-            "x.toml",
-        )
-        .unwrap_err()
-        .to_string();
-        assert!(e.contains("law.backstepping.filter_step"), "{e}");
-        let e = Config::parse(
-            &with("thrust_margin = 0.98", "thrust_margin = 1.5"),
-            "x.toml",
-        )
-        .unwrap_err()
-        .to_string();
-        assert!(e.contains("law.observer.thrust_margin = 1.5"), "{e}");
-        let e = Config::parse(
-            &with(
-                "delay_samples = 1              # transport delay the observer",
-                "delay_samples = 99 # x",
-            ),
-            "x.toml",
-        )
-        .unwrap_err()
-        .to_string();
-        assert!(e.contains("law.observer.delay_samples = 99"), "{e}");
+        let p_max = ConfigFile::embedded_default().link().unwrap().p_max_n;
+        let ok = ConfigFile::parse(&with(line, &format!("safe_thrust_n = {p_max:e}")), "x.toml");
+        assert_eq!(ok.unwrap().emulator().unwrap().safe_thrust_n, p_max);
     }
 
     #[test]
     fn missing_file_is_a_read_error() {
-        let e = Config::load(Path::new("/nonexistent/shield.toml")).unwrap_err();
+        let e = ConfigFile::load(Path::new("/nonexistent/shield.toml")).unwrap_err();
         assert!(matches!(e, ConfigError::Read { .. }));
         assert!(
             e.to_string()

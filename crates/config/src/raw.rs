@@ -1,9 +1,12 @@
 //! Stage one: the TOML file as written, every table closed to unknown keys.
+//! Field names are the keys; their meaning and units are documented in
+//! `config/README.md` and the shipped `config/*.toml`.
 
 use serde::Deserialize;
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
+#[allow(missing_docs)]
 pub struct RawConfig {
     pub plant: RawPlant,
     pub actuator: RawActuator,
@@ -22,6 +25,7 @@ pub struct RawConfig {
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
+#[allow(missing_docs)]
 pub struct RawPlant {
     pub fc_n: f64,
     pub fs_n: f64,
@@ -40,6 +44,7 @@ pub struct RawPlant {
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
+#[allow(missing_docs)]
 pub struct RawActuator {
     pub p_max_n: f64,
     pub f_min_n: f64,
@@ -48,6 +53,7 @@ pub struct RawActuator {
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
+#[allow(missing_docs)]
 pub struct RawModel {
     pub fc_n: f64,
     pub fs_n: f64,
@@ -59,6 +65,7 @@ pub struct RawModel {
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
+#[allow(missing_docs)]
 pub struct RawReference {
     pub velocity_mps: f64,
     pub soft_start_tau_s: f64,
@@ -68,6 +75,7 @@ pub struct RawReference {
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
+#[allow(missing_docs)]
 pub struct RawLaw {
     pub kind: String,
     pub friction_state: String,
@@ -78,6 +86,7 @@ pub struct RawLaw {
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
+#[allow(missing_docs)]
 pub struct RawBackstepping {
     pub kb2: f64,
     pub kb3: f64,
@@ -117,6 +126,7 @@ fn default_estimate_prior() -> String {
 /// (absent: off, the paper's law).
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
+#[allow(missing_docs)]
 pub struct RawObserver {
     pub enabled: bool,
     pub bandwidth_rad_per_s: f64,
@@ -130,6 +140,7 @@ pub struct RawObserver {
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
+#[allow(missing_docs)]
 pub struct RawPiFf {
     pub wc_rad_per_s: f64,
     pub ki_ratio: f64,
@@ -137,6 +148,7 @@ pub struct RawPiFf {
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
+#[allow(missing_docs)]
 pub struct RawCycle {
     pub period_s: f64,
     pub delay_samples: i64,
@@ -144,6 +156,7 @@ pub struct RawCycle {
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
+#[allow(missing_docs)]
 pub struct RawSafety {
     pub action: String,
     pub ramp_target_n: f64,
@@ -161,6 +174,7 @@ pub struct RawSafety {
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
+#[allow(missing_docs)]
 pub struct RawSimulate {
     pub duration_s: f64,
     pub plant_max_substep_s: f64,
@@ -171,6 +185,7 @@ pub struct RawSimulate {
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
+#[allow(missing_docs)]
 pub struct RawRt {
     pub cpu: i64,
     pub fifo_priority: i64,
@@ -182,6 +197,7 @@ pub struct RawRt {
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
+#[allow(missing_docs)]
 pub struct RawWatchdog {
     pub stale_periods: i64,
     pub gap_storm_gaps: i64,
@@ -193,6 +209,7 @@ pub struct RawWatchdog {
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
+#[allow(missing_docs)]
 pub struct RawEmulator {
     pub mode: String,
     pub noise_x1_m: f64,
@@ -205,12 +222,14 @@ pub struct RawEmulator {
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
+#[allow(missing_docs)]
 pub struct RawIpc {
     pub prefix: String,
 }
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
+#[allow(missing_docs)]
 pub struct RawHmi {
     pub listen: String,
     pub history_s: f64,

@@ -27,14 +27,14 @@ pub enum LawKind {
 }
 
 impl LawKind {
-    /// Name as used in config files and on the command line.
-    pub fn name(self) -> &'static str {
-        match self {
-            LawKind::Backstepping => "backstepping",
-            LawKind::BacksteppingUnfiltered => "backstepping-unfiltered",
-            LawKind::PiFf => "pi-ff",
-        }
-    }
+    /// Every law. Names (config files, command line, telemetry) are not the
+    /// core's business: they are the protocol's `LawKind` codes, mapped in
+    /// `shield_program::codes` (one table for every process).
+    pub const ALL: [LawKind; 3] = [
+        LawKind::Backstepping,
+        LawKind::BacksteppingUnfiltered,
+        LawKind::PiFf,
+    ];
 }
 
 /// Where the law takes the (unmeasurable) friction state z from.

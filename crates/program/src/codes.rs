@@ -33,13 +33,58 @@ pub fn fault_bits(faults: FaultSet) -> u32 {
         .fold(0, |bits, f| bits | 1 << safe_reason(Some(f)).as_u32())
 }
 
-/// The wire code of a law.
+/// The wire code of a law: the one mapping between the core's law and the
+/// protocol's code, whose name is the law's name everywhere (config files,
+/// the command line, logs, summaries, telemetry, the HMI).
 pub fn law_code(l: LawKind) -> shield_protocol::LawKind {
     match l {
         LawKind::Backstepping => shield_protocol::LawKind::Backstepping,
         LawKind::BacksteppingUnfiltered => shield_protocol::LawKind::BacksteppingUnfiltered,
         LawKind::PiFf => shield_protocol::LawKind::PiFf,
     }
+}
+
+/// The name of a law (`law.kind`, `--law`, `summary.json`, the HMI).
+pub trait LawName {
+    /// The protocol code's name of this law.
+    fn name(self) -> &'static str;
+}
+
+impl LawName for LawKind {
+    fn name(self) -> &'static str {
+        law_code(self).name()
+    }
+}
+
+/// A law name that is not one of [`law_names`].
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown law {name:?}: must be one of {}", law_names_quoted())]
+pub struct UnknownLaw {
+    /// The name as given.
+    pub name: String,
+}
+
+/// Every law's name, in code order.
+pub fn law_names() -> impl Iterator<Item = &'static str> {
+    LawKind::ALL.into_iter().map(LawName::name)
+}
+
+/// `"a", "b", "c"`: the allowed names for error messages.
+pub fn law_names_quoted() -> String {
+    law_names()
+        .map(|n| format!("\"{n}\""))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// The law of a name (the inverse of [`LawName::name`]).
+pub fn law_from_name(name: &str) -> Result<LawKind, UnknownLaw> {
+    LawKind::ALL
+        .into_iter()
+        .find(|l| l.name() == name)
+        .ok_or_else(|| UnknownLaw {
+            name: name.to_string(),
+        })
 }
 
 /// The command mode of a cycle in the safe state with `action`.
@@ -53,6 +98,22 @@ pub fn safe_mode(action: SafeAction) -> CommandMode {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn law_names_are_the_protocol_codes_and_round_trip() {
+        let names: Vec<_> = law_names().collect();
+        assert_eq!(names, ["backstepping", "backstepping-unfiltered", "pi-ff"]);
+        for l in LawKind::ALL {
+            assert_eq!(law_from_name(l.name()), Ok(l));
+            assert_ne!(law_code(l), shield_protocol::LawKind::Unspecified);
+        }
+        // Every law code but "unspecified" is a law of the core.
+        assert_eq!(shield_protocol::LawKind::ALL.len(), LawKind::ALL.len() + 1);
+        assert_eq!(
+            law_from_name("rk4").unwrap_err().to_string(),
+            "unknown law \"rk4\": must be one of \"backstepping\", \"backstepping-unfiltered\", \"pi-ff\""
+        );
+    }
 
     #[test]
     fn every_fault_has_its_own_code() {

@@ -34,6 +34,8 @@ pub const SERVICE_HEARTBEAT_HMI: &str = "shield/heartbeat/hmi";
 pub const SERVICE_HEARTBEAT_ADAPTER: &str = "shield/heartbeat/adapter";
 /// Operator requests (request-response; HMI = client, controller = server).
 pub const SERVICE_OPERATOR_REQUEST: &str = "shield/operator/request";
+/// The controller's [`LinkParams`](crate::LinkParams) (latest value).
+pub const SERVICE_LINK_PARAMS: &str = "shield/controller/link-params";
 /// Event: a new measurement was published (lockstep; plant side notifies).
 pub const EVENT_MEASUREMENT_READY: &str = "shield/plant/measurement-ready";
 /// Event: a new command was published (lockstep; controller notifies).
@@ -130,10 +132,49 @@ pub fn node_config_with_prefix(tag: &str) -> Result<Config, PrefixError> {
 /// The prefix tag from [`SHIELD_IPC_PREFIX`], or [`DEFAULT_PREFIX_TAG`] when unset/empty.
 #[must_use]
 pub fn prefix_tag_from_env() -> String {
-    match std::env::var(SHIELD_IPC_PREFIX) {
-        Ok(v) if !v.is_empty() => v,
-        _ => DEFAULT_PREFIX_TAG.to_owned(),
+    prefix_tag(std::env::var(SHIELD_IPC_PREFIX).ok().as_deref(), "").0
+}
+
+/// Where the prefix tag of a process came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PrefixSource {
+    /// The [`SHIELD_IPC_PREFIX`] environment variable.
+    Env,
+    /// `ipc.prefix` of the configuration.
+    Config,
+    /// Neither: [`DEFAULT_PREFIX_TAG`].
+    Default,
+}
+
+impl fmt::Display for PrefixSource {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            PrefixSource::Env => SHIELD_IPC_PREFIX,
+            PrefixSource::Config => "ipc.prefix",
+            PrefixSource::Default => "default",
+        })
     }
+}
+
+/// The one prefix rule of every process: a non-empty [`SHIELD_IPC_PREFIX`]
+/// (`env`), else a non-empty `ipc.prefix` of the config, else
+/// [`DEFAULT_PREFIX_TAG`]. Pure, so it is tested without the environment.
+#[must_use]
+pub fn prefix_tag(env: Option<&str>, config_prefix: &str) -> (String, PrefixSource) {
+    match env {
+        Some(v) if !v.is_empty() => (v.to_owned(), PrefixSource::Env),
+        _ if !config_prefix.is_empty() => (config_prefix.to_owned(), PrefixSource::Config),
+        _ => (DEFAULT_PREFIX_TAG.to_owned(), PrefixSource::Default),
+    }
+}
+
+/// [`prefix_tag`] with [`SHIELD_IPC_PREFIX`] read from the environment.
+#[must_use]
+pub fn prefix_tag_for(config_prefix: &str) -> (String, PrefixSource) {
+    prefix_tag(
+        std::env::var(SHIELD_IPC_PREFIX).ok().as_deref(),
+        config_prefix,
+    )
 }
 
 /// A throw-away iceoryx2 domain for tests: a config under a prefix unique to this process,
@@ -209,6 +250,8 @@ pub enum IpcError {
     RequestResponse(&'static str, RequestResponseOpenOrCreateError),
     /// A blackboard could not be created or opened.
     Blackboard(&'static str, String),
+    /// A publisher or subscriber of the named service could not be created.
+    Port(&'static str, String),
 }
 
 impl fmt::Display for IpcError {
@@ -225,6 +268,7 @@ impl fmt::Display for IpcError {
                 write!(f, "cannot open request-response service {n:?}: {e:?}")
             }
             IpcError::Blackboard(n, e) => write!(f, "cannot open blackboard {n:?}: {e}"),
+            IpcError::Port(n, e) => write!(f, "cannot create a port of {n:?}: {e}"),
         }
     }
 }
@@ -380,9 +424,152 @@ pub fn open_board(node: &Node<ipc::Service>, name: &'static str) -> Result<Board
         .map_err(|e| IpcError::Blackboard(name, format!("{e:?}")))
 }
 
+/// The controller's published [`LinkParams`](crate::LinkParams) and their
+/// publisher: created before the plant link is opened, re-sent with every
+/// heartbeat so a late peer sees them at once (history 1).
+#[derive(Debug)]
+pub struct LinkParamsPublisher {
+    _service: publish_subscribe::PortFactory<ipc::Service, crate::LinkParams, ()>,
+    publisher: iceoryx2::port::publisher::Publisher<ipc::Service, crate::LinkParams, ()>,
+    params: crate::LinkParams,
+}
+
+impl LinkParamsPublisher {
+    /// Open the service and publish `params` once.
+    pub fn open(node: &Node<ipc::Service>, params: crate::LinkParams) -> Result<Self, IpcError> {
+        let service = open_pubsub::<crate::LinkParams>(node, SERVICE_LINK_PARAMS, &QOS_LATEST)?;
+        let publisher = service
+            .publisher_builder()
+            .create()
+            .map_err(|e| IpcError::Port(SERVICE_LINK_PARAMS, format!("{e:?}")))?;
+        let mut p = Self {
+            _service: service,
+            publisher,
+            params,
+        };
+        p.publish(0);
+        Ok(p)
+    }
+
+    /// Publish again, stamped `now_ns` (lost sends are re-sent next time).
+    pub fn publish(&mut self, now_ns: u64) {
+        self.params.seq += 1;
+        self.params.t_valid_ns = now_ns;
+        let _ = self.publisher.send_copy(self.params);
+    }
+}
+
+/// The peer side: the emulator (an adapter) and the HMI watch the
+/// controller's [`LinkParams`](crate::LinkParams) and compare them with
+/// their own each time a new controller appears.
+#[derive(Debug)]
+pub struct LinkParamsWatch {
+    _service: publish_subscribe::PortFactory<ipc::Service, crate::LinkParams, ()>,
+    subscriber: iceoryx2::port::subscriber::Subscriber<ipc::Service, crate::LinkParams, ()>,
+    ours: crate::LinkParams,
+    checked_pid: Option<u32>,
+}
+
+impl LinkParamsWatch {
+    /// Subscribe (creating the service if no controller runs yet).
+    pub fn open(node: &Node<ipc::Service>, ours: crate::LinkParams) -> Result<Self, IpcError> {
+        let service = open_pubsub::<crate::LinkParams>(node, SERVICE_LINK_PARAMS, &QOS_LATEST)?;
+        let subscriber = service
+            .subscriber_builder()
+            .buffer_size(1)
+            .create()
+            .map_err(|e| IpcError::Port(SERVICE_LINK_PARAMS, format!("{e:?}")))?;
+        Ok(Self {
+            _service: service,
+            subscriber,
+            ours,
+            checked_pid: None,
+        })
+    }
+
+    /// Check the newest parameters, if any arrived: `Ok(Some(pid))` when a
+    /// new controller was seen and agrees, `Err` when it differs (refuse
+    /// it), `Ok(None)` otherwise.
+    pub fn poll(&mut self) -> Result<Option<u32>, crate::LinkMismatch> {
+        let mut newest = None;
+        while let Ok(Some(sample)) = self.subscriber.receive() {
+            newest = Some(*sample.payload());
+        }
+        let Some(peer) = newest else {
+            return Ok(None);
+        };
+        self.ours.check_peer(&peer, "controller")?;
+        if self.checked_pid == Some(peer.pid) {
+            return Ok(None);
+        }
+        self.checked_pid = Some(peer.pid);
+        Ok(Some(peer.pid))
+    }
+}
+
+/// What the link-parameter watch saw.
+#[derive(Debug)]
+pub enum LinkEvent {
+    /// A (new) controller of this pid publishes parameters equal to ours.
+    Agreed(u32),
+    /// A controller publishes other parameters: refuse it (the watch ends).
+    Refused(crate::LinkMismatch),
+    /// The watch could not be set up (the watch ends; nothing is checked).
+    Unavailable(IpcError),
+}
+
+/// How often [`watch_link_params`] looks for a (new) controller.
+pub const LINK_CHECK_INTERVAL: std::time::Duration = std::time::Duration::from_millis(5);
+
+/// Watch the controller's [`LinkParams`](crate::LinkParams) on a thread of
+/// its own (node `node_name`) until `stop` is set, telling `on_event` what
+/// it sees. The one connect check of the emulator, adapters and the HMI.
+pub fn watch_link_params(
+    config: Config,
+    node_name: &'static str,
+    ours: crate::LinkParams,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    mut on_event: impl FnMut(LinkEvent) + Send + 'static,
+) -> std::io::Result<std::thread::JoinHandle<()>> {
+    use std::sync::atomic::Ordering;
+    std::thread::Builder::new()
+        .name("link-check".into())
+        .spawn(move || {
+            let watch = create_node(&config, node_name)
+                .and_then(|node| LinkParamsWatch::open(&node, ours).map(|w| (node, w)));
+            let (_node, mut watch) = match watch {
+                Ok(w) => w,
+                Err(e) => return on_event(LinkEvent::Unavailable(e)),
+            };
+            while !stop.load(Ordering::Acquire) {
+                match watch.poll() {
+                    Ok(Some(pid)) => on_event(LinkEvent::Agreed(pid)),
+                    Ok(None) => {}
+                    Err(m) => return on_event(LinkEvent::Refused(m)),
+                }
+                std::thread::sleep(LINK_CHECK_INTERVAL);
+            }
+        })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn prefix_rule_env_then_config_then_default() {
+        assert_eq!(prefix_tag(Some("a"), "b"), ("a".into(), PrefixSource::Env));
+        assert_eq!(
+            prefix_tag(Some(""), "b"),
+            ("b".into(), PrefixSource::Config)
+        );
+        assert_eq!(prefix_tag(None, "b"), ("b".into(), PrefixSource::Config));
+        assert_eq!(
+            prefix_tag(None, ""),
+            (DEFAULT_PREFIX_TAG.into(), PrefixSource::Default)
+        );
+        assert_eq!(PrefixSource::Env.to_string(), SHIELD_IPC_PREFIX);
+    }
 
     #[test]
     fn prefix_validation() {
@@ -414,6 +601,7 @@ mod tests {
             SERVICE_HEARTBEAT_HMI,
             SERVICE_HEARTBEAT_ADAPTER,
             SERVICE_OPERATOR_REQUEST,
+            SERVICE_LINK_PARAMS,
             EVENT_MEASUREMENT_READY,
             EVENT_COMMAND_READY,
         ] {

@@ -21,12 +21,15 @@ pub use codes::{
 };
 pub use ipc::*;
 pub use messages::{
-    ControllerTelemetry, Heartbeat, Message, OperatorRequest, OperatorResponse, PlantMeasurement,
-    ThrustCommand,
+    ControllerTelemetry, Heartbeat, LinkDifference, LinkMismatch, LinkParams, Message,
+    OperatorRequest, OperatorResponse, PlantMeasurement, ThrustCommand,
 };
 
 /// Version of the wire schema. Bump on any change of a message layout or code meaning.
-pub const SCHEMA_VERSION: u32 = 2;
+///
+/// 3: `LinkParams` on [`SERVICE_LINK_PARAMS`] (peers of version 2 would not
+/// check the link parameters).
+pub const SCHEMA_VERSION: u32 = 3;
 
 /// A peer speaks a different [`SCHEMA_VERSION`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

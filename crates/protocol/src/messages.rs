@@ -308,6 +308,155 @@ impl Default for Heartbeat {
 }
 
 message! {
+    /// The keys every process of a stack must agree on, published by the
+    /// controller (latest value, re-sent with its heartbeat) before it opens
+    /// the plant link. The emulator (or an adapter) and the HMI compare
+    /// their own on connect and refuse a controller that differs
+    /// ([`LinkParams::check_peer`]).
+    pub struct LinkParams: "shield::LinkParams" {
+        /// Sequence number, incremented by one per publication.
+        pub seq: u64,
+        /// Monotonic time (ns) at which the parameters were published.
+        pub t_valid_ns: u64,
+        /// Control period `cycle.period_s` in whole nanoseconds.
+        pub period_ns: u64,
+        /// Largest thrust `actuator.p_max_n` [N].
+        pub p_max_n: f64,
+        /// Largest operator speed `reference.velocity_max_mps` (V_max) [m/s].
+        pub velocity_max_mps: f64,
+        /// Schema version the writer speaks.
+        pub schema_version: u32,
+        /// Process id of the writer.
+        pub pid: u32,
+    }
+}
+
+impl Default for LinkParams {
+    /// All zero except the schema version.
+    fn default() -> Self {
+        Self {
+            seq: 0,
+            t_valid_ns: 0,
+            period_ns: 0,
+            p_max_n: 0.0,
+            velocity_max_mps: 0.0,
+            schema_version: SCHEMA_VERSION,
+            pid: 0,
+        }
+    }
+}
+
+impl LinkParams {
+    /// This process's parameters (this build's schema, this pid).
+    #[must_use]
+    pub fn ours(period_ns: u64, p_max_n: f64, velocity_max_mps: f64) -> Self {
+        Self {
+            period_ns,
+            p_max_n,
+            velocity_max_mps,
+            pid: std::process::id(),
+            ..Self::default()
+        }
+    }
+
+    /// Compare a peer's parameters (`peer`, published by `peer_role`) with
+    /// ours (`self`): every key must be equal, exactly (both sides read the
+    /// same decimal text; a difference is a different file).
+    pub fn check_peer(
+        &self,
+        peer: &LinkParams,
+        peer_role: &'static str,
+    ) -> Result<(), LinkMismatch> {
+        let mut differences = Vec::new();
+        let mut differ = |key: &'static str, theirs: String, ours: String| {
+            differences.push(LinkDifference { key, theirs, ours });
+        };
+        if peer.schema_version != self.schema_version {
+            differ(
+                "schema version",
+                peer.schema_version.to_string(),
+                self.schema_version.to_string(),
+            );
+        }
+        if peer.period_ns != self.period_ns {
+            differ(
+                "cycle.period_s",
+                format!("{} s", peer.period_ns as f64 * 1e-9),
+                format!("{} s", self.period_ns as f64 * 1e-9),
+            );
+        }
+        if peer.p_max_n.to_bits() != self.p_max_n.to_bits() {
+            differ(
+                "actuator.p_max_n",
+                format!("{} N", peer.p_max_n),
+                format!("{} N", self.p_max_n),
+            );
+        }
+        if peer.velocity_max_mps.to_bits() != self.velocity_max_mps.to_bits() {
+            differ(
+                "reference.velocity_max_mps",
+                format!("{} m/s", peer.velocity_max_mps),
+                format!("{} m/s", self.velocity_max_mps),
+            );
+        }
+        if differences.is_empty() {
+            Ok(())
+        } else {
+            Err(LinkMismatch {
+                peer_role,
+                peer_pid: peer.pid,
+                differences,
+            })
+        }
+    }
+}
+
+/// One key on which two processes disagree.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LinkDifference {
+    /// The config key (or "schema version").
+    pub key: &'static str,
+    /// The peer's value, with its unit.
+    pub theirs: String,
+    /// Ours, with its unit.
+    pub ours: String,
+}
+
+/// A peer's [`LinkParams`] differ from ours: the connection is refused.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LinkMismatch {
+    /// Who published them ("controller").
+    pub peer_role: &'static str,
+    /// The peer's process id.
+    pub peer_pid: u32,
+    /// Every key that differs.
+    pub differences: Vec<LinkDifference>,
+}
+
+impl core::fmt::Display for LinkMismatch {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(
+            f,
+            "refusing the {} (pid {}): its link parameters differ from ours: ",
+            self.peer_role, self.peer_pid
+        )?;
+        for (i, d) in self.differences.iter().enumerate() {
+            if i > 0 {
+                f.write_str("; ")?;
+            }
+            write!(
+                f,
+                "{}: {} {}, ours {}",
+                d.key, self.peer_role, d.theirs, d.ours
+            )?;
+        }
+        Ok(())
+    }
+}
+
+impl std::error::Error for LinkMismatch {}
+
+message! {
     /// Operator request (iceoryx2 request-response, client = HMI, server = controller).
     pub struct OperatorRequest: "shield::OperatorRequest" {
         /// Client-chosen id, echoed in the response; unique per client session.
@@ -393,6 +542,7 @@ impl_message!(PlantMeasurement, seq);
 impl_message!(ThrustCommand, seq);
 impl_message!(ControllerTelemetry, seq);
 impl_message!(Heartbeat, seq);
+impl_message!(LinkParams, seq);
 impl_message!(OperatorRequest, request_id);
 impl_message!(OperatorResponse, request_id);
 
@@ -406,8 +556,9 @@ mod tests {
         // Changing a size is a wire change: bump SCHEMA_VERSION and update these.
         assert_eq!(size_of::<PlantMeasurement>(), 72);
         assert_eq!(size_of::<ThrustCommand>(), 40);
-        assert_eq!(size_of::<ControllerTelemetry>(), 12 * 8 + 22 * 8 + 6 * 4);
+        assert_eq!(size_of::<ControllerTelemetry>(), 34 * 8 + 8 * 4);
         assert_eq!(size_of::<Heartbeat>(), 32);
+        assert_eq!(size_of::<LinkParams>(), 48);
         assert_eq!(size_of::<OperatorRequest>(), 32);
         assert_eq!(size_of::<OperatorResponse>(), 40);
     }
@@ -431,6 +582,10 @@ mod tests {
             assert_eq!(
                 <Heartbeat as ZeroCopySend>::type_name(),
                 Heartbeat::TYPE_NAME
+            );
+            assert_eq!(
+                <LinkParams as ZeroCopySend>::type_name(),
+                LinkParams::TYPE_NAME
             );
             assert_eq!(
                 <OperatorRequest as ZeroCopySend>::type_name(),
@@ -460,5 +615,48 @@ mod tests {
         assert_eq!(OperatorRequest::default().schema_version, SCHEMA_VERSION);
         assert_eq!(OperatorResponse::default().schema_version, SCHEMA_VERSION);
         assert_eq!(OperatorRequest::default().seq(), 0);
+        assert_eq!(LinkParams::default().schema_version, SCHEMA_VERSION);
+    }
+
+    #[test]
+    fn link_params_agree_or_name_both_values() {
+        let ours = LinkParams::ours(1_000_000, 1.28e7, 0.005);
+        let mut peer = LinkParams {
+            pid: 4242,
+            seq: 9,
+            t_valid_ns: 123,
+            ..ours
+        };
+        // seq, time and pid are not parameters.
+        assert_eq!(ours.check_peer(&peer, "controller"), Ok(()));
+        peer.period_ns = 2_000_000;
+        let e = ours.check_peer(&peer, "controller").unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "refusing the controller (pid 4242): its link parameters differ from ours: \
+             cycle.period_s: controller 0.002 s, ours 0.001 s"
+        );
+        peer.p_max_n = 1.2e7;
+        peer.velocity_max_mps = 0.004;
+        peer.schema_version = SCHEMA_VERSION + 1;
+        let e = ours.check_peer(&peer, "controller").unwrap_err();
+        let keys: Vec<_> = e.differences.iter().map(|d| d.key).collect();
+        assert_eq!(
+            keys,
+            [
+                "schema version",
+                "cycle.period_s",
+                "actuator.p_max_n",
+                "reference.velocity_max_mps"
+            ]
+        );
+        let line = e.to_string();
+        assert!(!line.contains('\n'), "{line}");
+        assert!(
+            line.contains("actuator.p_max_n: controller 12000000 N, ours 12800000 N")
+                && line
+                    .contains("reference.velocity_max_mps: controller 0.004 m/s, ours 0.005 m/s"),
+            "{line}"
+        );
     }
 }

@@ -1,6 +1,7 @@
 //! Cycle machinery shared by the controller and the plant emulator: clocks,
 //! absolute-deadline scheduling, latency statistics, real-time thread setup
-//! and heartbeat supervision.
+//! and heartbeat supervision; and the process conventions (exit codes,
+//! logging set-up) every binary shares.
 //!
 //! The pure parts ([`schedule`], [`stats`], [`watchdog`], [`clock::ManualClock`])
 //! do no OS calls so they can be tested deterministically; the OS-facing parts
@@ -32,6 +33,7 @@
 
 pub mod clock;
 pub mod notify;
+pub mod process;
 pub mod schedule;
 pub mod stats;
 mod sys;
@@ -40,6 +42,7 @@ pub mod watchdog;
 
 pub use clock::{Clock, ManualClock, MonotonicClock, sleep_until_ns};
 pub use notify::SdNotify;
+pub use process::{EXIT_CONFIG, EXIT_RUNTIME, init_logging};
 pub use schedule::{Completion, Schedule, ScheduleError, Tick};
 pub use stats::LatencyHistogram;
 pub use thread::{

@@ -7,25 +7,26 @@ pub mod cycle;
 pub mod ipc;
 pub mod recorder;
 
+use shield_program::codes::LawName;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
+use crate::config::Config;
 use serde_json::{Value, json};
-use shield_config::Config;
 use shield_program::ControllerProgram;
 use shield_protocol::{
-    Heartbeat as HeartbeatMsg, ProcessState, QOS_LATEST, Role, SCHEMA_VERSION,
-    SERVICE_HEARTBEAT_CONTROLLER, create_node, node_config_with_prefix, open_operator_service,
-    open_pubsub, rt_flags,
+    Heartbeat as HeartbeatMsg, IpcError, LinkParams, LinkParamsPublisher, ProcessState, QOS_LATEST,
+    Role, SCHEMA_VERSION, SERVICE_HEARTBEAT_CONTROLLER, SERVICE_OPERATOR_REQUEST, create_node,
+    node_config_with_prefix, open_operator_service, open_pubsub, prefix_tag_for, rt_flags,
 };
 use shield_rt::{Clock, HeartbeatMonitor, Liveness, MonotonicClock, RtRequest, Schedule, SdNotify};
 
 use crate::output::{metrics_json, num};
 use crate::setup::program_config;
 use cycle::{NoProbe, Shared};
-use recorder::{RecorderSettings, run_recorder};
+use recorder::{RecorderError, RecorderSettings, run_recorder};
 
 /// Options of `run`.
 #[derive(Debug, Clone)]
@@ -41,13 +42,21 @@ pub struct RunOptions {
     pub debug_stall: Option<(f64, f64)>,
 }
 
-/// The iceoryx2 prefix tag: SHIELD_IPC_PREFIX, else the config's, else the default.
-pub fn prefix_tag(cfg: &Config) -> String {
-    match std::env::var(shield_protocol::SHIELD_IPC_PREFIX) {
-        Ok(v) if !v.is_empty() => v,
-        _ if !cfg.ipc_prefix.is_empty() => cfg.ipc_prefix.clone(),
-        _ => shield_protocol::ipc::DEFAULT_PREFIX_TAG.to_string(),
-    }
+/// Why a helper thread of `run` failed.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    /// An iceoryx2 node, service or port could not be set up.
+    #[error(transparent)]
+    Ipc(#[from] IpcError),
+    /// The recorder stopped early.
+    #[error("recorder: {0}")]
+    Recorder(#[from] RecorderError),
+    /// A helper thread could not be started.
+    #[error("cannot start the {0} thread: {1}")]
+    Spawn(&'static str, std::io::Error),
+    /// A helper thread panicked.
+    #[error("the {0} thread panicked")]
+    Panicked(&'static str),
 }
 
 fn rt_request(cfg: &Config) -> RtRequest {
@@ -87,13 +96,13 @@ fn operator_server(
     shared: Arc<Shared>,
     ipc: iceoryx2::config::Config,
     done: Arc<AtomicBool>,
-) -> Result<(), String> {
-    let node = create_node(&ipc, "rt-controller-operator").map_err(|e| e.to_string())?;
-    let service = open_operator_service(&node).map_err(|e| e.to_string())?;
+) -> Result<(), RunError> {
+    let node = create_node(&ipc, "rt-controller-operator")?;
+    let service = open_operator_service(&node)?;
     let server = service
         .server_builder()
         .create()
-        .map_err(|e| format!("operator server: {e:?}"))?;
+        .map_err(|e| IpcError::Port(SERVICE_OPERATOR_REQUEST, format!("{e:?}")))?;
     while !done.load(Ordering::Acquire) {
         match server.receive() {
             Ok(Some(active)) => {
@@ -135,11 +144,11 @@ fn operator_server(
 
 /// Run the service; returns the process exit code.
 pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
-    let tag = prefix_tag(cfg);
+    let (tag, tag_source) = prefix_tag_for(&cfg.ipc_prefix);
     let ipc = match node_config_with_prefix(&tag) {
         Ok(c) => c,
         Err(e) => {
-            tracing::error!("iceoryx2 prefix {tag:?}: {e}");
+            tracing::error!("iceoryx2 prefix {tag:?} (from {tag_source}): {e}");
             return crate::cli::EXIT_CONFIG;
         }
     };
@@ -161,7 +170,19 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
     let capacity = (16.0 / cfg.cycle.period_s).clamp(1024.0, 65536.0) as usize;
     let shared = Shared::new(capacity);
     let rt_flags_atomic = Arc::new(AtomicU32::new(0));
-    let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<shield_rt::RtReport, String>>();
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<shield_rt::RtReport, IpcError>>();
+
+    // The keys the emulator (an adapter) and the HMI must share, published
+    // before the cycle opens the plant link, so a peer with another period,
+    // P_max, V_max or schema refuses us before our first command.
+    let node = create_node(&ipc, "rt-controller-supervisor").ok();
+    let keys = cfg.link_keys();
+    let ours = LinkParams::ours(keys.period_ns(), keys.p_max_n, keys.velocity_max_mps);
+    let mut link_params = node.as_ref().and_then(|n| {
+        LinkParamsPublisher::open(n, ours)
+            .map_err(|e| tracing::warn!("link parameters not published: {e}"))
+            .ok()
+    });
 
     let program_cfg = program_config(cfg, cfg.cycle.period_s);
     let stop_cycles = (0.2 / cfg.cycle.period_s).ceil() as u64;
@@ -172,14 +193,14 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
         let node = match create_node(&cycle_ipc, "rt-controller") {
             Ok(n) => n,
             Err(e) => {
-                let _ = ready_tx.send(Err(e.to_string()));
+                let _ = ready_tx.send(Err(e));
                 return None;
             }
         };
         let mut link = match ipc::IceoryxLink::open(&node, Duration::from_secs(5)) {
             Ok(l) => l,
             Err(e) => {
-                let _ = ready_tx.send(Err(e.to_string()));
+                let _ = ready_tx.send(Err(e));
                 return None;
             }
         };
@@ -272,7 +293,6 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
     }
     let notify = SdNotify::from_env();
     let ping = SdNotify::watchdog_ping_interval();
-    let node = create_node(&ipc, "rt-controller-supervisor").ok();
     let hb_service = node.as_ref().and_then(|n| {
         open_pubsub::<HeartbeatMsg>(n, SERVICE_HEARTBEAT_CONTROLLER, &QOS_LATEST).ok()
     });
@@ -333,6 +353,9 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
                 stopping_sent = true;
             }
         }
+        if let Some(p) = link_params.as_mut() {
+            p.publish(clock.now_ns());
+        }
         if let Some(p) = &hb_pub {
             hb_seq += 1;
             let _ = p.send_copy(HeartbeatMsg {
@@ -354,14 +377,15 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
     let cycle_result = cycle.join().ok().flatten();
     op_done.store(true, Ordering::Release);
     let recorder = recorder
-        .map_err(|e| e.to_string())
-        .and_then(|h| h.join().map_err(|_| "recorder panicked".to_string()));
+        .map_err(|e| RunError::Spawn("recorder", e))
+        .and_then(|h| h.join().map_err(|_| RunError::Panicked("recorder")))
+        .and_then(|r| r.map_err(RunError::from));
     let _ = operator.map(|h| h.join());
     drop(dma_guard);
     let rec = match recorder {
-        Ok(Ok(r)) => r,
-        Ok(Err(e)) | Err(e) => {
-            tracing::error!("recorder: {e}");
+        Ok(r) => r,
+        Err(e) => {
+            tracing::error!("{e}");
             return crate::cli::EXIT_RUNTIME;
         }
     };

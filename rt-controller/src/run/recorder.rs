@@ -15,7 +15,7 @@ use shield_plant::PlantState;
 use shield_program::codes::{fault_bits, law_code, safe_reason};
 use shield_program::{CycleRecord, Rejection};
 use shield_protocol::{
-    ControllerTelemetry, QOS_LATEST, SCHEMA_VERSION, SERVICE_TELEMETRY, open_pubsub,
+    ControllerTelemetry, IpcError, QOS_LATEST, SCHEMA_VERSION, SERVICE_TELEMETRY, open_pubsub,
 };
 use shield_rt::LatencyHistogram;
 
@@ -60,23 +60,43 @@ pub struct RecorderSettings {
     pub rt_flags: Arc<AtomicU32>,
 }
 
+/// Why the recorder stopped early.
+#[derive(Debug, thiserror::Error)]
+pub enum RecorderError {
+    /// The telemetry service or its publisher could not be set up.
+    #[error("telemetry: {0}")]
+    Ipc(#[from] IpcError),
+    /// The recording file could not be created or written.
+    #[error("{}: {source}", path.display())]
+    Record {
+        /// The CSV file.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+}
+
 /// Consume records until the cycle has finished and the queue is empty.
-pub fn run_recorder(shared: Arc<Shared>, s: RecorderSettings) -> Result<RecorderReport, String> {
-    let node = shield_protocol::create_node(&s.ipc, "rt-controller-telemetry")
-        .map_err(|e| e.to_string())?;
-    let telemetry = open_pubsub::<ControllerTelemetry>(&node, SERVICE_TELEMETRY, &QOS_LATEST)
-        .map_err(|e| e.to_string())?;
+pub fn run_recorder(
+    shared: Arc<Shared>,
+    s: RecorderSettings,
+) -> Result<RecorderReport, RecorderError> {
+    let node = shield_protocol::create_node(&s.ipc, "rt-controller-telemetry")?;
+    let telemetry = open_pubsub::<ControllerTelemetry>(&node, SERVICE_TELEMETRY, &QOS_LATEST)?;
     let publisher = telemetry
         .publisher_builder()
         .create()
-        .map_err(|e| format!("telemetry publisher: {e:?}"))?;
+        .map_err(|e| IpcError::Port(SERVICE_TELEMETRY, format!("{e:?}")))?;
+    let record_error = |path: &PathBuf| {
+        let path = path.clone();
+        move |source| RecorderError::Record { path, source }
+    };
     let mut csv = match &s.record {
         Some(path) => {
-            let f = File::create(path)
-                .map_err(|e| format!("{}: cannot create: {e}", path.display()))?;
+            let f = File::create(path).map_err(record_error(path))?;
             let mut w = BufWriter::with_capacity(1 << 20, f);
             writeln!(w, "{CSV_HEADER},seq,wake_latency_ns,compute_ns,overruns")
-                .map_err(|e| e.to_string())?;
+                .map_err(record_error(path))?;
             Some((w, path.clone()))
         }
         None => None,
@@ -146,7 +166,7 @@ pub fn run_recorder(shared: Arc<Shared>, s: RecorderSettings) -> Result<Recorder
                 p_max: s.p_max_n,
             });
         }
-        if let Some((w, _)) = csv.as_mut() {
+        if let Some((w, path)) = csv.as_mut() {
             line.clear();
             let m = &r.measurement;
             Row {
@@ -166,7 +186,7 @@ pub fn run_recorder(shared: Arc<Shared>, s: RecorderSettings) -> Result<Recorder
                 ",{},{},{},{}",
                 m.seq, r.timing.wake_latency_ns, r.timing.compute_ns, r.timing.overruns
             );
-            w.write_all(line.as_bytes()).map_err(|e| e.to_string())?;
+            w.write_all(line.as_bytes()).map_err(record_error(path))?;
             rows += 1;
         }
         let st = &out.state;
@@ -221,7 +241,7 @@ pub fn run_recorder(shared: Arc<Shared>, s: RecorderSettings) -> Result<Recorder
         report_last = Some(r);
     }
     if let Some((mut w, path)) = csv {
-        w.flush().map_err(|e| format!("{}: {e}", path.display()))?;
+        w.flush().map_err(record_error(&path))?;
     }
     Ok(RecorderReport {
         metrics: acc.finish(entries),
