@@ -16,7 +16,6 @@
 //! interval and the goal is printed (read back from criterion's
 //! `estimates.json`).
 
-use shield_program::codes::LawName;
 use std::hint::black_box;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -27,6 +26,7 @@ use rt_controller::sim::{SimSpec, simulate};
 use shield_control::controller::Input;
 use shield_control::{Controller, LawKind};
 use shield_plant::{ExponentialStep, Integrator};
+use shield_program::codes::LawName;
 
 /// Simulated time before the snapshot [s].
 const WARM_S: f64 = 3.0;

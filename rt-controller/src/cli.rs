@@ -1,6 +1,5 @@
 //! Command line: `run`, `simulate`, `reproduce`, `check-config`.
 
-use shield_program::codes::LawName;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
@@ -10,6 +9,7 @@ use shield_config::ConfigFile;
 
 use crate::config::{Config, check_whole_file};
 use shield_control::LawKind;
+use shield_program::codes::LawName;
 
 use crate::output::write_run;
 use crate::preflight::preflight;

@@ -1,11 +1,11 @@
 //! Files a run leaves behind: `run.csv`, `summary.json` and the figures.
 
-use shield_program::codes::LawName;
 use std::fs;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use serde_json::{Map, Value, json};
 use shield_control::metrics::Metrics;
+use shield_program::codes::LawName;
 
 use crate::plot::{Chart, Series, colors, render};
 use crate::sim::{CSV_HEADER, Row, SimResult, SimSpec};
@@ -50,6 +50,47 @@ pub fn write_csv(path: &Path, rows: &[Row]) -> std::io::Result<()> {
     fs::write(path, s)
 }
 
+/// A run's files could not be written.
+#[derive(Debug, thiserror::Error)]
+pub enum OutputError {
+    /// Creating or writing a file or directory failed.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file or directory.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// A figure could not be drawn.
+    #[error("{}: cannot render: {message}", path.display())]
+    Plot {
+        /// The PNG file.
+        path: PathBuf,
+        /// What plotters said.
+        message: String,
+    },
+    /// A summary could not be encoded.
+    #[error("cannot encode JSON: {0}")]
+    Json(#[from] serde_json::Error),
+}
+
+impl OutputError {
+    /// The error for an I/O failure on `path`.
+    pub fn io(path: &Path) -> impl FnOnce(std::io::Error) -> OutputError + use<> {
+        let path = path.to_path_buf();
+        move |source| OutputError::Io { path, source }
+    }
+
+    /// The error for a drawing failure on `path`.
+    pub fn plot<E: std::fmt::Display>(path: &Path) -> impl FnOnce(E) -> OutputError + use<E> {
+        let path = path.to_path_buf();
+        move |e| OutputError::Plot {
+            path,
+            message: e.to_string(),
+        }
+    }
+}
+
 /// Write `run.csv`, `summary.json` and the PNG figures into `dir`.
 pub fn write_run(
     dir: &Path,
@@ -57,14 +98,13 @@ pub fn write_run(
     spec: &SimSpec,
     config_source: &str,
     p_max: f64,
-) -> Result<(), String> {
-    fs::create_dir_all(dir).map_err(|e| format!("{}: cannot create: {e}", dir.display()))?;
-    write_csv(&dir.join("run.csv"), &r.rows)
-        .map_err(|e| format!("{}: {e}", dir.join("run.csv").display()))?;
-    let summary = serde_json::to_string_pretty(&summary_json(r, spec, config_source))
-        .map_err(|e| e.to_string())?;
-    fs::write(dir.join("summary.json"), summary + "\n")
-        .map_err(|e| format!("{}: {e}", dir.join("summary.json").display()))?;
+) -> Result<(), OutputError> {
+    fs::create_dir_all(dir).map_err(OutputError::io(dir))?;
+    let csv = dir.join("run.csv");
+    write_csv(&csv, &r.rows).map_err(OutputError::io(&csv))?;
+    let summary = serde_json::to_string_pretty(&summary_json(r, spec, config_source))?;
+    let json = dir.join("summary.json");
+    fs::write(&json, summary + "\n").map_err(OutputError::io(&json))?;
     write_figures(
         dir,
         &r.rows,
@@ -74,7 +114,7 @@ pub fn write_run(
 }
 
 /// Displacement, tracking error, velocity and thrust figures.
-pub fn write_figures(dir: &Path, rows: &[Row], what: &str, p_max: f64) -> Result<(), String> {
+pub fn write_figures(dir: &Path, rows: &[Row], what: &str, p_max: f64) -> Result<(), OutputError> {
     let pts = |f: &dyn Fn(&Row) -> f64| rows.iter().map(|r| (r.t, f(r))).collect::<Vec<_>>();
     let line = |label: &str, color, points| Series {
         label: label.to_string(),
@@ -141,7 +181,7 @@ pub fn write_figures(dir: &Path, rows: &[Row], what: &str, p_max: f64) -> Result
         ),
     ];
     for (name, chart) in &charts {
-        render(&dir.join(name), chart).map_err(|e| format!("{}: {e}", dir.join(name).display()))?;
+        render(&dir.join(name), chart)?;
     }
     Ok(())
 }

@@ -4,6 +4,8 @@
 use std::path::Path;
 use std::sync::Once;
 
+use crate::output::OutputError;
+
 use plotters::prelude::*;
 use plotters::style::FontStyle;
 
@@ -81,14 +83,14 @@ fn fit(series: &[Series]) -> (f64, f64, f64, f64) {
 }
 
 /// Render `chart` to a PNG at `path` (1200 x 500 px).
-pub fn render(path: &Path, chart: &Chart<'_>) -> Result<(), String> {
+pub fn render(path: &Path, chart: &Chart<'_>) -> Result<(), OutputError> {
     REGISTER.call_once(|| {
         // The font is compiled in; failure would be a build defect, and the
         // chart then renders without text rather than not at all.
         let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
     });
     let root = BitMapBackend::new(path, (1200, 500)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| e.to_string())?;
+    root.fill(&WHITE).map_err(OutputError::plot(path))?;
     let (x0, x1, mut y0, mut y1) = fit(&chart.series);
     if let Some((lo, hi, _)) = chart.band {
         y0 = y0.min(lo - 0.05 * (hi - lo));
@@ -104,20 +106,20 @@ pub fn render(path: &Path, chart: &Chart<'_>) -> Result<(), String> {
         .x_label_area_size(45)
         .y_label_area_size(95)
         .build_cartesian_2d(x0..x1, y0..y1)
-        .map_err(|e| e.to_string())?;
+        .map_err(OutputError::plot(path))?;
     c.configure_mesh()
         .x_desc(chart.x_label)
         .y_desc(chart.y_label)
         .label_style(("sans-serif", 15))
         .y_label_formatter(&|v| format!("{v:.3e}"))
         .draw()
-        .map_err(|e| e.to_string())?;
+        .map_err(OutputError::plot(path))?;
     if let Some((lo, hi, label)) = chart.band {
         c.draw_series(std::iter::once(Rectangle::new(
             [(x0, lo), (x1, hi)],
             colors::BAND.mix(0.25).filled(),
         )))
-        .map_err(|e| e.to_string())?
+        .map_err(OutputError::plot(path))?
         .label(label)
         .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 20, y + 5)], colors::BAND.filled()));
     }
@@ -129,7 +131,7 @@ pub fn render(path: &Path, chart: &Chart<'_>) -> Result<(), String> {
             .copied()
             .filter(|(x, y)| x.is_finite() && y.is_finite());
         c.draw_series(LineSeries::new(pts, color.stroke_width(2)))
-            .map_err(|e| e.to_string())?
+            .map_err(OutputError::plot(path))?
             .label(s.label.as_str())
             .legend(move |(x, y)| {
                 PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(3))
@@ -141,6 +143,6 @@ pub fn render(path: &Path, chart: &Chart<'_>) -> Result<(), String> {
         .label_font(("sans-serif", 16))
         .position(SeriesLabelPosition::LowerRight)
         .draw()
-        .map_err(|e| e.to_string())?;
-    root.present().map_err(|e| e.to_string())
+        .map_err(OutputError::plot(path))?;
+    root.present().map_err(OutputError::plot(path))
 }

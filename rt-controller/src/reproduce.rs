@@ -1,7 +1,6 @@
 //! `reproduce`: the paper's cases side by side with what a sampled
 //! implementation does, as figures and one markdown table.
 
-use shield_program::codes::LawName;
 use std::fmt::Write as _;
 use std::fs;
 use std::path::Path;
@@ -9,10 +8,11 @@ use std::time::Instant;
 
 use crate::config::{Config, PAPER_TOML};
 use shield_control::{FrictionSource, LawKind};
+use shield_program::codes::LawName;
 
 use crate::cli::progress_printer;
 use crate::ode45::{Tolerances, solve_unfiltered};
-use crate::output::{summary_json, write_figures};
+use crate::output::{OutputError, summary_json, write_figures};
 use crate::plot::{Chart, Series, colors, render};
 use crate::sim::{SimResult, SimSpec, simulate};
 
@@ -82,14 +82,14 @@ fn table_row(id: &str, spec: &SimSpec, r: &SimResult) -> String {
     )
 }
 
-fn write_json(path: &Path, v: &serde_json::Value) -> Result<(), String> {
-    let s = serde_json::to_string_pretty(v).map_err(|e| e.to_string())?;
-    fs::write(path, s + "\n").map_err(|e| format!("{}: {e}", path.display()))
+fn write_json(path: &Path, v: &serde_json::Value) -> Result<(), OutputError> {
+    let s = serde_json::to_string_pretty(v)?;
+    fs::write(path, s + "\n").map_err(OutputError::io(path))
 }
 
 /// Run every case into `out`; `duration` shortens the long cases.
-pub fn reproduce(out: &Path, duration: Option<f64>) -> Result<(), String> {
-    fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
+pub fn reproduce(out: &Path, duration: Option<f64>) -> Result<(), OutputError> {
+    fs::create_dir_all(out).map_err(OutputError::io(out))?;
     let long = |d: f64| duration.map_or(d, |x| x.min(d));
     let p = paper();
     let d = default_cfg();
@@ -153,7 +153,7 @@ pub fn reproduce(out: &Path, duration: Option<f64>) -> Result<(), String> {
         let started = Instant::now();
         let r = simulate(&c.cfg, &c.spec, progress_printer(c.id));
         let dir = out.join(c.id);
-        fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+        fs::create_dir_all(&dir).map_err(OutputError::io(&dir))?;
         write_json(
             &dir.join("summary.json"),
             &summary_json(&r, &c.spec, &c.cfg.source),
@@ -184,12 +184,12 @@ pub fn reproduce(out: &Path, duration: Option<f64>) -> Result<(), String> {
     md.push_str(&friction_source_table(&p, long(20.0)));
     md.push_str(&gain_sweep(&p, long(20.0)));
     let path = out.join("README.md");
-    fs::write(&path, md).map_err(|e| format!("{}: {e}", path.display()))?;
+    fs::write(&path, md).map_err(OutputError::io(&path))?;
     println!("wrote {}", path.display());
     Ok(())
 }
 
-fn ode45_case(out: &Path, p: &Config, t_end: f64) -> Result<String, String> {
+fn ode45_case(out: &Path, p: &Config, t_end: f64) -> Result<String, OutputError> {
     let started = Instant::now();
     let loose = solve_unfiltered(
         p,
@@ -224,7 +224,7 @@ fn ode45_case(out: &Path, p: &Config, t_end: f64) -> Result<String, String> {
     let (lo, hi, tv) = window(&loose.thrust);
     let (tlo, thi, ttv) = window(&tight.thrust);
     let dir = out.join("paper-unfiltered-ode45");
-    fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    fs::create_dir_all(&dir).map_err(OutputError::io(&dir))?;
     let pmax = p.controller.interlock.p_max_n;
     render(
         &dir.join("thrust.png"),

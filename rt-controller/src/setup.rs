@@ -3,7 +3,7 @@
 //! and the tests build the program the same way.
 
 use crate::config::Config;
-use shield_config::period_ns;
+use shield_config::{duration_ns, period_ns};
 use shield_program::{LinkLimits, LoopbackConfig, ProgramConfig, SensorConfig};
 
 /// The program of `cfg` at period `period_s` (the config's own period for
@@ -16,7 +16,7 @@ pub fn program_config(cfg: &Config, period_s: f64) -> ProgramConfig {
         limits: LinkLimits {
             stale_periods: u64::from(w.stale_periods),
             stale_ns: u64::from(w.stale_periods) * p_ns,
-            lost_ns: (w.plant_lost_s * 1e9) as u64,
+            lost_ns: duration_ns(w.plant_lost_s),
             future_tolerance_ns: p_ns,
             gap_storm_gaps: w.gap_storm_gaps,
             gap_storm_window: w.gap_storm_window_periods,
@@ -46,7 +46,7 @@ pub fn loopback_config(cfg: &Config, period_s: f64, delay_samples: u32) -> Loopb
         max_substep_s: cfg.simulate.plant_max_substep_s,
         command_delay_samples: delay_samples,
         measurement_delay_samples: 0,
-        command_timeout_ns: (cfg.emulator.command_timeout_s * 1e9).round() as u64,
+        command_timeout_ns: duration_ns(cfg.emulator.command_timeout_s),
         safe_thrust_n: cfg.emulator.safe_thrust_n,
         // The sensors of `[emulator]`: simulate, the preflight and the stack
         // see the same noise and quantisation.

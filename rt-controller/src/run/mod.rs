@@ -7,7 +7,6 @@ pub mod cycle;
 pub mod ipc;
 pub mod recorder;
 
-use shield_program::codes::LawName;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
@@ -16,6 +15,7 @@ use std::time::{Duration, Instant};
 use crate::config::Config;
 use serde_json::{Value, json};
 use shield_program::ControllerProgram;
+use shield_program::codes::LawName;
 use shield_protocol::{
     Heartbeat as HeartbeatMsg, IpcError, LinkParams, LinkParamsPublisher, ProcessState, QOS_LATEST,
     Role, SCHEMA_VERSION, SERVICE_HEARTBEAT_CONTROLLER, SERVICE_OPERATOR_REQUEST, create_node,
