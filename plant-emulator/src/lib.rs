@@ -3,7 +3,8 @@
 //! * [`engine`]: the pure core (plant stepping, sensor noise and quantisation): the
 //!   emulator's `PlantIo`, no I/O.
 //! * [`runtime`]: config -> plant-end settings, SCHED_FIFO, the `shield-plant-link` driver.
-//! * [`cli`]: arguments, config, logging, signals, exit codes.
+//! * [`config`]: the sections of the configuration file the emulator reads.
+//! * [`cli`]: arguments, logging, signals, exit codes, the link-parameter check.
 //!
 //! The plant end of the link (ports, command gate, missing-command timeout, safe
 //! behaviour, stamping, heartbeat, pacing) is `shield-plant-link`'s, exactly as for the
@@ -14,5 +15,6 @@
 #![cfg_attr(test, allow(clippy::unwrap_used))]
 
 pub mod cli;
+pub mod config;
 pub mod engine;
 pub mod runtime;

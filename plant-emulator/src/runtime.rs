@@ -5,7 +5,7 @@
 use std::sync::atomic::AtomicBool;
 
 use iceoryx2::config::Config as IoxConfig;
-use shield_config::{Config, EmulatorMode};
+use shield_config::EmulatorMode;
 use shield_plant_link::{
     GateSettings, OpenError, Pacing, PlantEnd, PlantEndSettings, RunError as LinkRunError,
     RunOptions as LinkRunOptions, SettingsError, Summary,
@@ -14,6 +14,7 @@ use shield_protocol::Role;
 use shield_rt::{Clock, MonotonicClock, Outcome, RtRequest, apply_current_thread};
 use tracing::{info, warn};
 
+use crate::config::Config;
 use crate::engine::{Emulator, EmulatorSettings};
 
 /// How this run is paced and how long it lasts.
@@ -42,7 +43,7 @@ pub fn settings_from(cfg: &Config) -> EmulatorSettings {
     EmulatorSettings {
         params: cfg.plant.params,
         initial: cfg.plant.initial,
-        max_substep_s: cfg.simulate.plant_max_substep_s,
+        max_substep_s: cfg.plant_max_substep_s,
         noise_x1_m: cfg.emulator.noise_x1_m,
         noise_x2_mps: cfg.emulator.noise_x2_mps,
         quantization_x1_m: cfg.emulator.quantization_x1_m,
@@ -60,7 +61,7 @@ pub fn plant_end_settings(
         node_name: "plant-emulator".to_owned(),
         role: Role::Emulator,
         gate: GateSettings::new(
-            cfg.controller.interlock.p_max_n,
+            cfg.link.p_max_n,
             cfg.emulator.command_timeout_s,
             cfg.emulator.safe_thrust_n,
         )?,
@@ -72,19 +73,16 @@ pub fn plant_end_settings(
     })
 }
 
-/// The cycle period of a config [ns].
+/// The cycle period of a config [ns] (the one rule, `shield_config::period_ns`).
 #[must_use]
 pub fn period_ns(cfg: &Config) -> u64 {
-    (cfg.cycle.period_s * 1e9).round().max(1.0) as u64
+    cfg.link.period_ns()
 }
 
 /// Name of a mode as on the command line.
 #[must_use]
 pub fn mode_name(mode: EmulatorMode) -> &'static str {
-    match mode {
-        EmulatorMode::Lockstep => "lockstep",
-        EmulatorMode::FreeRunning => "free-running",
-    }
+    mode.name()
 }
 
 /// Ask for SCHED_FIFO below the controller (rt.fifo_priority - 10, at least 1), no pinning.

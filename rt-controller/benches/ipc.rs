@@ -44,7 +44,7 @@ use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::*;
-use shield_config::Config;
+use rt_controller::config::Config;
 use shield_plant_link::{
     GateSettings, Pacing, PlantEndSettings, PlantIo, RunOptions, Sample, remove_stale_nodes, serve,
 };

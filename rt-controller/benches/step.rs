@@ -22,11 +22,12 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use criterion::{Criterion, SamplingMode};
+use rt_controller::config::Config;
 use rt_controller::setup::{loopback_config, program_config};
 use rt_controller::sim::{SimSpec, simulate};
-use shield_config::Config;
 use shield_control::LawKind;
 use shield_plant::{ExponentialStep, Integrator};
+use shield_program::codes::LawName;
 use shield_program::{ClosedLoop, ControllerProgram, LoopbackLink, Tick};
 use shield_protocol::PlantMeasurement;
 

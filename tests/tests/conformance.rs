@@ -45,7 +45,7 @@ fn emulator_config(tag: &str) -> PathBuf {
         })
         .collect();
     assert_eq!(n, 1, "command_timeout_s must occur once in default.toml");
-    let cfg = shield_config::Config::parse(&out, "conformance.toml").unwrap();
+    let cfg = rt_controller::config::Config::parse(&out, "conformance.toml").unwrap();
     // The contract below is what this config says.
     assert_eq!(
         (

@@ -73,7 +73,7 @@ fn killed_controller_gives_emulator_safe_thrust_and_a_restarted_controller_recon
     let domain = Domain::new("fault_killctl");
     let dir = scratch("fault_killctl");
     let cfg_path = test_config(&dir, &[]);
-    let cfg = shield_config::Config::load(Path::new(&cfg_path)).unwrap();
+    let cfg = rt_controller::config::Config::load(Path::new(&cfg_path)).unwrap();
     let timeout_ms = cfg.emulator.command_timeout_s * 1e3;
     let mut emu = emulator(&dir, &domain, &cfg_path, "plant-emulator");
     let mut ctl = controller(&dir, &domain, &cfg_path, 60.0, "rt-controller-1", &[]);
