@@ -528,3 +528,42 @@ fn a_trickle_of_samples_under_the_stale_limit_is_ridden_out_without_a_trip() {
         );
     }
 }
+
+#[test]
+fn a_controller_stall_against_a_lockstep_plant_is_not_a_stale_plant() {
+    // A lockstep plant answers commands: while the controller's own thread
+    // stalls for 13 deadlines nothing is sent, so nothing new arrives, and
+    // the first cycle after the stall finds no new sample either. Counted
+    // in deadline indices that was "stale" (more than 8 deadlines since the
+    // last sample), a safe state caused by the controller itself.
+    let c = cfg();
+    let mut cl = closed_loop(&c, &[]);
+    for _ in 0..AT {
+        cl.tick(&[], false);
+    }
+    let period = cl.link.config().period_ns;
+    let stall = 13;
+    let mut step_at = |cl: &mut ClosedLoop, k: u64, elapsed: u64, fresh: bool| {
+        cl.link.advance_to(k);
+        let m = cl.link.receive(k);
+        let d = cl.link.deadline_ns(k);
+        let tick = shield_program::Tick {
+            index: k,
+            deadline_ns: d,
+            now_ns: d,
+            elapsed_ns: elapsed * period,
+        };
+        let out = cl.program.step(&tick, m.filter(|_| fresh), &[], false);
+        cl.link.send(k, &out.command);
+        out
+    };
+    // The first cycle after the stall: no answer yet.
+    let after = step_at(&mut cl, AT + stall, stall + 1, false);
+    assert_eq!(after.record.link_fault, None, "{:?}", after.record);
+    assert_eq!(after.record.out.unwrap().fault, None);
+    // The next one gets the plant's answer and carries on.
+    let next = step_at(&mut cl, AT + stall + 1, 1, true);
+    assert!(next.record.fresh);
+    assert_eq!(next.record.out.unwrap().fault, None);
+    assert!(next.record.out.unwrap().law_active);
+}

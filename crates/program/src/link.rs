@@ -50,7 +50,7 @@ impl WindowCounter {
 /// Settings of the link supervision, in nanoseconds and counts.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LinkLimits {
-    /// No new measurement for this many cycles (deadlines): stale.
+    /// No new measurement for this many executed cycles: stale.
     pub stale_periods: u64,
     /// A new measurement already older than this at the previous cycle is
     /// stale (a frozen clock upstream) [ns].
@@ -139,7 +139,9 @@ impl LinkMonitor {
         self.last = None;
     }
 
-    /// Take this cycle's receive result at cycle `index`, time `now_ns`.
+    /// Take this cycle's receive result at cycle `index` (counted in
+    /// executed cycles: staleness and the gap-storm window are measured in
+    /// cycles the controller ran), time `now_ns`.
     pub fn update(
         &mut self,
         index: u64,

@@ -161,6 +161,8 @@ pub struct ControllerProgram {
     overrun_tripped: bool,
     started: bool,
     ran_on_good_sample: bool,
+    /// Cycles executed so far (the link supervision's clock).
+    cycles: u64,
     cmd_seq: u64,
     /// Time of validity of the last sample the law ran on [ns] (0 = none).
     last_used_t_valid_ns: u64,
@@ -182,6 +184,7 @@ impl ControllerProgram {
             overrun_tripped: false,
             started: false,
             ran_on_good_sample: false,
+            cycles: 0,
             cmd_seq: 0,
             last_used_t_valid_ns: 0,
             last_out: None,
@@ -314,7 +317,12 @@ impl ControllerProgram {
             self.overrun_tripped = false;
             self.controller.engage(Fault::OverrunBudget);
         }
-        let mut view = self.link.update(tick.index, tick.now_ns, received);
+        // The link is supervised in executed cycles, not deadline indices:
+        // deadlines the controller itself skipped (a stall of its own
+        // thread) are not deadlines the plant failed to answer. A lockstep
+        // plant answers commands, and none were sent while we stalled.
+        self.cycles += 1;
+        let mut view = self.link.update(self.cycles, tick.now_ns, received);
         let plant_in_own_safe_behaviour = view
             .measurement
             .is_some_and(|m| m.status & measurement_status::SAFE_BEHAVIOUR != 0);
