@@ -543,7 +543,7 @@ fn a_controller_stall_against_a_lockstep_plant_is_not_a_stale_plant() {
     }
     let period = cl.link.config().period_ns;
     let stall = 13;
-    let mut step_at = |cl: &mut ClosedLoop, k: u64, elapsed: u64, fresh: bool| {
+    let step_at = |cl: &mut ClosedLoop, k: u64, elapsed: u64, fresh: bool| {
         cl.link.advance_to(k);
         let m = cl.link.receive(k);
         let d = cl.link.deadline_ns(k);
