@@ -118,22 +118,8 @@ mod tests {
     #[test]
     fn every_fault_has_its_own_code() {
         use std::collections::HashSet;
-        let all = [
-            Fault::NonFiniteMeasurement,
-            Fault::OutOfRangeMeasurement,
-            Fault::MeasurementJump,
-            Fault::StaleMeasurement,
-            Fault::SequenceGapStorm,
-            Fault::PlantLost,
-            Fault::BarrierEscape,
-            Fault::NonFiniteLawOutput,
-            Fault::OverrunBudget,
-            Fault::OperatorHold,
-            Fault::Shutdown,
-            Fault::InconsistentMeasurement,
-            Fault::OutOfOrderSample,
-            Fault::SchemaMismatch,
-        ];
+        // Fault::ALL is exhaustive: `Fault::index` is a match over every variant.
+        let all = Fault::ALL;
         let codes: HashSet<u32> = all.iter().map(|&f| safe_reason(Some(f)).as_u32()).collect();
         assert_eq!(codes.len(), all.len());
         assert!(!codes.contains(&SafeReason::None.as_u32()));
