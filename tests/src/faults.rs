@@ -335,11 +335,12 @@ pub struct Episode {
 /// What preceded a safe state, read from the recording.
 ///
 /// The controller calls its sample stale when no new one came for more than
-/// `watchdog.stale_periods` *deadlines*, and the deadlines it skipped itself count. So a
-/// "stale" or "lost" plant is either the plant side going quiet while the controller ran
-/// every deadline (on this shared VM the emulator is sometimes descheduled that long, and
-/// the controller is right to hold the thrust), or the controller's own cycle stalling.
-/// Only the first is the plant's doing.
+/// `watchdog.stale_periods` *executed cycles*, or when a new one was already older than
+/// `stale_periods` periods at the previous cycle's deadline; the deadlines it skipped itself
+/// do not count. So a "stale" or "lost" plant should be the plant side going quiet while
+/// the controller ran (on this shared VM the emulator is sometimes descheduled that long,
+/// and the controller is right to hold the thrust). One that follows deadlines the
+/// controller missed itself is a controller stall mistaken for a plant fault: a defect.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Cause {
     /// "stale" or "lost" after the controller executed every deadline since the last new

@@ -96,7 +96,7 @@ pub struct LinkMonitor {
     last: Option<PlantMeasurement>,
     last_arrival_ns: u64,
     last_fresh_index: u64,
-    prev_now_ns: u64,
+    prev_deadline_ns: u64,
     gaps: WindowCounter,
     rejected: u64,
     gap_total: u64,
@@ -111,7 +111,7 @@ impl LinkMonitor {
             last: None,
             last_arrival_ns: now_ns,
             last_fresh_index: 0,
-            prev_now_ns: now_ns,
+            prev_deadline_ns: now_ns,
             gaps: WindowCounter::new(limits.gap_storm_gaps, limits.gap_storm_window),
             rejected: 0,
             gap_total: 0,
@@ -141,10 +141,12 @@ impl LinkMonitor {
 
     /// Take this cycle's receive result at cycle `index` (counted in
     /// executed cycles: staleness and the gap-storm window are measured in
-    /// cycles the controller ran), time `now_ns`.
+    /// cycles the controller ran), for the deadline `deadline_ns`, executed
+    /// at time `now_ns`.
     pub fn update(
         &mut self,
         index: u64,
+        deadline_ns: u64,
         now_ns: u64,
         received: Option<PlantMeasurement>,
     ) -> LinkView {
@@ -183,15 +185,19 @@ impl LinkMonitor {
             }
         }
         let age_ns = self.last.map_or(0, |m| now_ns.saturating_sub(m.t_valid_ns));
-        // Stale: no new sample for too many deadlines, or a new sample that
-        // was already too old when the previous cycle ran. Measured this way
-        // a stall of the controller itself (the sample waiting for it is old
-        // only because we are late) is not mistaken for a stale plant.
+        // Stale: no new sample for too many executed cycles, or a new sample
+        // that was already too old at the previous cycle's deadline. Measured
+        // this way a stall of the controller itself is not mistaken for a
+        // stale plant: neither the sample waiting for it (old only because
+        // we are late) nor a lockstep plant's answer to a command sent late
+        // (valid one period after that command's deadline, however late the
+        // cycle that sent it woke).
         let stale = self.last.is_some_and(|m| {
             index.saturating_sub(self.last_fresh_index) > self.limits.stale_periods
-                || (fresh && self.prev_now_ns.saturating_sub(m.t_valid_ns) > self.limits.stale_ns)
+                || (fresh
+                    && self.prev_deadline_ns.saturating_sub(m.t_valid_ns) > self.limits.stale_ns)
         });
-        self.prev_now_ns = now_ns;
+        self.prev_deadline_ns = deadline_ns;
         if fault.is_none() {
             fault = if now_ns.saturating_sub(self.last_arrival_ns) > self.limits.lost_ns {
                 Some(Fault::PlantLost)
@@ -253,41 +259,44 @@ mod tests {
     fn fresh_data_has_no_fault_and_staleness_is_detected() {
         let mut l = LinkMonitor::new(L, 0);
         assert_eq!(
-            l.update(0, 0, None).fault,
+            l.update(0, 0, 0, None).fault,
             Some(Fault::PlantLost),
             "no data yet"
         );
-        let v = l.update(1, MS, Some(m(1, MS)));
+        let v = l.update(1, MS, MS, Some(m(1, MS)));
         assert!(v.fresh && v.fault.is_none());
-        assert_eq!(l.update(2, 3 * MS, None).fault, None);
+        assert_eq!(l.update(2, 3 * MS, 3 * MS, None).fault, None);
         assert_eq!(
-            l.update(7, 7 * MS, None).fault,
+            l.update(7, 7 * MS, 7 * MS, None).fault,
             Some(Fault::StaleMeasurement)
         );
-        assert_eq!(l.update(60, 60 * MS, None).fault, Some(Fault::PlantLost));
+        assert_eq!(
+            l.update(60, 60 * MS, 60 * MS, None).fault,
+            Some(Fault::PlantLost)
+        );
     }
 
     #[test]
     fn out_of_order_future_and_schema_are_rejected() {
         let mut l = LinkMonitor::new(L, 0);
-        l.update(1, MS, Some(m(5, MS)));
+        l.update(1, MS, MS, Some(m(5, MS)));
         assert_eq!(
-            l.update(2, 2 * MS, Some(m(4, 2 * MS))).fault,
+            l.update(2, 2 * MS, 2 * MS, Some(m(4, 2 * MS))).fault,
             Some(Fault::OutOfOrderSample)
         );
         assert_eq!(l.last_rejection(), Some(Rejection::OutOfOrder));
         assert_eq!(
-            l.update(3, 3 * MS, Some(m(6, 10 * MS))).fault,
+            l.update(3, 3 * MS, 3 * MS, Some(m(6, 10 * MS))).fault,
             Some(Fault::OutOfOrderSample)
         );
         assert_eq!(l.last_rejection(), Some(Rejection::FromTheFuture));
         let mut bad = m(7, 4 * MS);
         bad.schema_version = 99;
-        l.update(4, 4 * MS, Some(bad));
+        l.update(4, 4 * MS, 4 * MS, Some(bad));
         assert_eq!(l.last_rejection(), Some(Rejection::Schema(99)));
         assert_eq!(l.rejected(), 3);
         assert_eq!(
-            l.update(5, 5 * MS, None).measurement.map(|x| x.seq),
+            l.update(5, 5 * MS, 5 * MS, None).measurement.map(|x| x.seq),
             Some(5)
         );
     }
@@ -295,25 +304,25 @@ mod tests {
     #[test]
     fn a_controller_stall_is_not_a_stale_plant_but_a_frozen_clock_is() {
         let mut l = LinkMonitor::new(L, 0);
-        l.update(0, 0, Some(m(1, 0)));
+        l.update(0, 0, 0, Some(m(1, 0)));
         assert_eq!(
-            l.update(5, 5 * MS, None).fault,
+            l.update(5, 5 * MS, 5 * MS, None).fault,
             None,
             "5 deadlines without data"
         );
         assert_eq!(
-            l.update(6, 6 * MS, None).fault,
+            l.update(6, 6 * MS, 6 * MS, None).fault,
             Some(Fault::StaleMeasurement)
         );
         let mut l = LinkMonitor::new(L, 0);
-        l.update(0, 0, Some(m(1, 0)));
+        l.update(0, 0, 0, Some(m(1, 0)));
         // We slept 9 ms; the sample waiting for us was made right after our
         // last cycle: new, old only because we are late.
-        let v = l.update(9, 9 * MS + 100, Some(m(2, 100_000)));
+        let v = l.update(9, 9 * MS, 9 * MS + 100, Some(m(2, 100_000)));
         assert_eq!(v.fault, None, "{v:?}");
         // Upstream clock frozen: new samples keep an old timestamp.
         for k in 10..20u64 {
-            let v = l.update(k, k * MS, Some(m(k, 100_000)));
+            let v = l.update(k, k * MS, k * MS, Some(m(k, 100_000)));
             if k >= 16 {
                 assert_eq!(v.fault, Some(Fault::StaleMeasurement), "cycle {k}");
             }
@@ -321,32 +330,64 @@ mod tests {
     }
 
     #[test]
+    fn a_lockstep_answer_to_a_command_sent_late_is_not_stale() {
+        // A lockstep plant stamps its answer one period after the deadline of
+        // the command it answers. Cycle 1 (deadline 1 ms) woke 6.5 ms late,
+        // sent its command, and the schedule skipped to deadline 8 ms; the
+        // answer waiting there is valid at 2 ms, 5.5 ms before the late
+        // wake, but after the deadline of the cycle that asked for it.
+        let mut l = LinkMonitor::new(L, 0);
+        assert_eq!(l.update(1, 0, 0, Some(m(1, 0))).fault, None);
+        let late = l.update(2, MS, MS + 6_500_000, Some(m(2, MS)));
+        assert_eq!(late.fault, None, "{late:?}");
+        let v = l.update(3, 8 * MS, 8 * MS + 20_000, Some(m(3, 2 * MS)));
+        assert!(v.fresh, "{v:?}");
+        assert_eq!(v.fault, None, "{v:?}");
+        // The next answer is back on the clock.
+        let v = l.update(4, 9 * MS, 9 * MS, Some(m(4, 9 * MS)));
+        assert_eq!(v.fault, None, "{v:?}");
+        // But a sample already older than stale_ns at the previous deadline
+        // is stale, late wake or not.
+        let v = l.update(5, 10 * MS, 16 * MS, Some(m(5, 3 * MS)));
+        assert_eq!(v.fault, Some(Fault::StaleMeasurement), "{v:?}");
+    }
+
+    #[test]
     fn a_restarted_peer_is_accepted_after_the_plant_was_lost() {
         let mut l = LinkMonitor::new(L, 0);
-        l.update(0, 0, Some(m(500, 0)));
+        l.update(0, 0, 0, Some(m(500, 0)));
         assert_eq!(
-            l.update(1, MS, Some(m(1, MS))).fault,
+            l.update(1, MS, MS, Some(m(1, MS))).fault,
             Some(Fault::OutOfOrderSample),
             "while alive: out of order"
         );
-        assert_eq!(l.update(60, 60 * MS, None).fault, Some(Fault::PlantLost));
-        let v = l.update(61, 61 * MS, Some(m(1, 61 * MS)));
+        assert_eq!(
+            l.update(60, 60 * MS, 60 * MS, None).fault,
+            Some(Fault::PlantLost)
+        );
+        let v = l.update(61, 61 * MS, 61 * MS, Some(m(1, 61 * MS)));
         assert!(v.fresh && v.fault.is_none(), "{v:?}");
-        assert_eq!(l.update(62, 62 * MS, Some(m(2, 62 * MS))).fault, None);
+        assert_eq!(
+            l.update(62, 62 * MS, 62 * MS, Some(m(2, 62 * MS))).fault,
+            None
+        );
     }
 
     #[test]
     fn gap_storm_needs_n_gaps_in_the_window() {
         let mut l = LinkMonitor::new(L, 0);
         let mut seq = 1;
-        l.update(0, 0, Some(m(seq, 0)));
+        l.update(0, 0, 0, Some(m(seq, 0)));
         for k in 1..=2 {
             seq += 2;
-            assert_eq!(l.update(k, k * MS, Some(m(seq, k * MS))).fault, None);
+            assert_eq!(
+                l.update(k, k * MS, k * MS, Some(m(seq, k * MS))).fault,
+                None
+            );
         }
         seq += 2;
         assert_eq!(
-            l.update(3, 3 * MS, Some(m(seq, 3 * MS))).fault,
+            l.update(3, 3 * MS, 3 * MS, Some(m(seq, 3 * MS))).fault,
             Some(Fault::SequenceGapStorm)
         );
         assert_eq!(l.gaps(), 3);

@@ -322,7 +322,9 @@ impl ControllerProgram {
         // thread) are not deadlines the plant failed to answer. A lockstep
         // plant answers commands, and none were sent while we stalled.
         self.cycles += 1;
-        let mut view = self.link.update(self.cycles, tick.now_ns, received);
+        let mut view = self
+            .link
+            .update(self.cycles, tick.deadline_ns, tick.now_ns, received);
         let plant_in_own_safe_behaviour = view
             .measurement
             .is_some_and(|m| m.status & measurement_status::SAFE_BEHAVIOUR != 0);
