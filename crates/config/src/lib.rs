@@ -505,6 +505,15 @@ fn key_prefix(key: &str) -> String {
 /// tracked (`serde_path_to_error`), so an error names the key it is about instead of a
 /// table guessed from the lines above it.
 fn parse_raw(text: &str, file: &str) -> Result<raw::RawConfig, ConfigError> {
+    parse_toml(text, file)
+}
+
+/// Stage one for any file of the product (a configuration, a scenario, an envelope): TOML
+/// syntax, then serde into `T` with the dotted key path of every error.
+pub fn parse_toml<T: serde::de::DeserializeOwned>(
+    text: &str,
+    file: &str,
+) -> Result<T, ConfigError> {
     let de =
         toml::Deserializer::parse(text).map_err(|e| parse_error(text, file, String::new(), &e))?;
     serde_path_to_error::deserialize(de).map_err(|e| {
@@ -556,7 +565,12 @@ pub struct Validator<'a> {
     file: &'a str,
 }
 
-impl Validator<'_> {
+impl<'a> Validator<'a> {
+    /// A validator whose errors name `file`.
+    pub fn new(file: &'a str) -> Self {
+        Self { file }
+    }
+
     /// The error for `key = value`, with what is allowed.
     pub fn err(&self, key: &str, value: impl fmt::Display, allowed: &str) -> ConfigError {
         ConfigError::Invalid {
