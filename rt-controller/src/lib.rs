@@ -9,5 +9,6 @@ pub mod plot;
 pub mod preflight;
 pub mod reproduce;
 pub mod run;
+pub mod scenario;
 pub mod setup;
 pub mod sim;

@@ -10,6 +10,7 @@ use shield_control::metrics::{Metrics, MetricsAccumulator, Sample};
 use shield_control::{BacksteppingSignals, Fault, LawKind};
 use shield_plant::PlantState;
 use shield_program::{ClosedLoop, ControllerProgram, Injection, LoopbackLink};
+use shield_protocol::{OperatorAction, OperatorRequest};
 
 use crate::setup::{loopback_config, program_config};
 
@@ -136,45 +137,129 @@ pub struct SimResult {
     pub metrics: Metrics,
     /// Ticks executed.
     pub ticks: u64,
+    /// Largest |e1| [m] at least [`SETTLE_S`] after the start and after
+    /// every event of the run (load step or ramp end, setpoint change, link
+    /// event); NaN when no such tick ran.
+    pub max_abs_e1_settled: f64,
+    /// The first fault the law reported, with its time [s].
+    pub first_fault: Option<(f64, Fault)>,
+    /// Setpoint changes the program refused (none for a validated scenario).
+    pub refused_setpoints: u64,
+}
+
+/// Time after the start and after each event within which |e1| must have
+/// settled (issue: "returns below 1e-6 m within 5 s") [s].
+pub const SETTLE_S: f64 = 5.0;
+
+/// What happens during a run besides its configuration (a scenario's
+/// events, on the tick clock).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct RunEvents {
+    /// Link faults and stalls injected by the loopback.
+    pub injections: Vec<Injection>,
+    /// Setpoint changes (tick, v [m/s]), sorted by tick, sent as an
+    /// operator's SetVelocity requests through the program.
+    pub setpoints: Vec<(u64, f64)>,
+    /// Samples between the plant's state and the controller seeing it.
+    pub measurement_delay_samples: u32,
+    /// Sorted times [s] of events after which the run settles anew.
+    pub event_times_s: Vec<f64>,
 }
 
 /// Run the closed loop. `progress(fraction)` is called now and then.
 pub fn simulate(cfg: &Config, spec: &SimSpec, progress: impl FnMut(f64)) -> SimResult {
-    simulate_with(cfg, spec, &[], progress)
+    simulate_with(cfg, spec, &RunEvents::default(), progress)
+}
+
+/// A scenario applied to a configuration, run as `spec` says (its period,
+/// delay and law; [`crate::scenario::Applied::spec`] is the default).
+pub fn simulate_scenario(
+    applied: &crate::scenario::Applied,
+    spec: &SimSpec,
+    progress: impl FnMut(f64),
+) -> SimResult {
+    simulate_with(
+        &applied.cfg,
+        spec,
+        &applied.run_events(spec.period_s),
+        progress,
+    )
 }
 
 /// The closed loop of `cfg` as `spec` says: the controller program the
-/// service runs, stepped through the loopback link with `injections`.
+/// service runs, stepped through the loopback link with `events`.
 pub fn simulate_with(
     cfg: &Config,
     spec: &SimSpec,
-    injections: &[Injection],
+    events: &RunEvents,
     mut progress: impl FnMut(f64),
 ) -> SimResult {
     let h = spec.period_s;
     let n = (spec.duration_s / h).round() as u64;
     let mut pc = program_config(cfg, h);
     pc.controller.law = spec.law;
-    let lc = loopback_config(cfg, h, spec.delay_samples);
+    let mut lc = loopback_config(cfg, h, spec.delay_samples);
+    lc.measurement_delay_samples = events.measurement_delay_samples;
+    let t0_ns = lc.t0_ns;
     let mut cl = ClosedLoop::new(
-        ControllerProgram::new(pc, lc.t0_ns),
-        LoopbackLink::new(lc, injections),
+        ControllerProgram::new(pc, t0_ns),
+        LoopbackLink::new(lc, &events.injections),
     );
     let decimate = ((spec.record_interval_s / h).round() as u64).max(1);
     let mut rows = Vec::with_capacity((n / decimate + 1) as usize);
     let mut acc = MetricsAccumulator::new(cfg.simulate.metrics_after_s);
     let p_max = pc.controller.interlock.p_max_n;
     let progress_every = (n / 20).max(1);
+    let mut max_e1_settled = f64::NAN;
+    let mut first_fault = None;
+    let mut refused_setpoints = 0;
+    // The next setpoint change and the next event time not yet passed.
+    let mut next_setpoint = 0;
+    let mut next_event = 0;
+    let mut settled_from = SETTLE_S;
+    let mut pending: Option<OperatorRequest> = None;
 
     for k in 0..n {
-        let lt = cl.tick(&[], false);
+        let t_k = k as f64 * h;
+        while next_event < events.event_times_s.len() && events.event_times_s[next_event] <= t_k {
+            settled_from = settled_from.max(events.event_times_s[next_event] + SETTLE_S);
+            next_event += 1;
+        }
+        if let Some(&(at, v)) = events.setpoints.get(next_setpoint)
+            && at <= k
+        {
+            next_setpoint += 1;
+            pending = Some(OperatorRequest {
+                request_id: next_setpoint as u64,
+                t_valid_ns: t0_ns + k * cl.link.config().period_ns,
+                value_mps: v,
+                action: OperatorAction::SetVelocity.as_u32(),
+                ..OperatorRequest::default()
+            });
+        }
+        // A request waits for a tick the controller executes (not a stall).
+        let requests = pending.as_slice();
+        let lt = cl.tick(requests, false);
         if let Some(step) = &lt.step {
+            if pending.take().is_some() && step.responses.as_slice().iter().any(|r| r.accepted == 0)
+            {
+                refused_setpoints += 1;
+            }
             let r = &step.record;
             if let Some(out) = &r.out {
+                let e1 = lt.plant.x1 - out.x1d;
+                if t_k >= settled_from {
+                    max_e1_settled = max_e1_settled.max(e1.abs());
+                }
+                if first_fault.is_none()
+                    && let Some(f) = out.fault
+                {
+                    first_fault = Some((r.t, f));
+                }
                 acc.push(&Sample {
                     t: r.t,
                     dt: r.dt,
-                    e1: lt.plant.x1 - out.x1d,
+                    e1,
                     e2: lt.plant.x2 - out.x2d,
                     f_u_law: out.f_u_law_n,
                     f_u: out.f_u_n,
@@ -204,6 +289,9 @@ pub fn simulate_with(
         rows,
         metrics: acc.finish(cl.program.controller().interlock().entries()),
         ticks: n,
+        max_abs_e1_settled: max_e1_settled,
+        first_fault,
+        refused_setpoints,
     }
 }
 
