@@ -12,8 +12,10 @@ use shield_control::LawKind;
 use shield_program::codes::LawName;
 
 use crate::output::write_run;
-use crate::preflight::preflight;
-use crate::sim::{SimSpec, simulate};
+use crate::preflight::{Verdict, preflight, preflight_scenario};
+use crate::scenario::{Applied, apply};
+use crate::sim::simulate_scenario;
+use shield_scenario::Scenario;
 
 pub use shield_rt::{EXIT_CONFIG, EXIT_RUNTIME};
 
@@ -55,6 +57,10 @@ enum Command {
         /// Law: backstepping, backstepping-unfiltered or pi-ff (default: law.kind).
         #[arg(long, value_parser = law_arg)]
         law: Option<LawKind>,
+        /// Scenario file overlaid on the configuration (ground, start, setpoint changes,
+        /// model, mass, sensors, timing); its duration_s is the default duration.
+        #[arg(long)]
+        scenario: Option<PathBuf>,
     },
     /// Run the paper's cases and write their figures and a markdown table.
     Reproduce {
@@ -96,7 +102,21 @@ enum Command {
         /// Check with this transport delay [samples] instead of cycle.delay_samples.
         #[arg(long)]
         delay: Option<u32>,
+        /// Also check the configuration against this scenario.
+        #[arg(long)]
+        scenario: Option<PathBuf>,
     },
+}
+
+/// A scenario file overlaid on `cfg`, or the exit code after printing why not.
+fn load_scenario(cfg: &Config, path: &Path) -> Result<Applied, ExitCode> {
+    let file = path.display().to_string();
+    Scenario::load(path)
+        .and_then(|s| apply(cfg, &s, &file))
+        .map_err(|e| {
+            eprintln!("error: {e}");
+            ExitCode::from(EXIT_CONFIG)
+        })
 }
 
 fn load(path: Option<&Path>) -> Result<Config, ExitCode> {
@@ -148,12 +168,21 @@ pub fn main() -> ExitCode {
             period,
             delay,
             law,
+            scenario,
         } => {
-            let cfg = match load(config.as_deref()) {
+            let base = match load(config.as_deref()) {
                 Ok(c) => c,
                 Err(code) => return code,
             };
-            let mut spec = SimSpec::from_config(&cfg);
+            let applied = match &scenario {
+                Some(p) => match load_scenario(&base, p) {
+                    Ok(a) => a,
+                    Err(code) => return code,
+                },
+                None => Applied::none(base),
+            };
+            let cfg = &applied.cfg;
+            let mut spec = applied.spec();
             if let Some(d) = duration {
                 if !(d.is_finite() && d > 0.0) {
                     return usage_error(&format!(
@@ -178,7 +207,7 @@ pub fn main() -> ExitCode {
                 spec.law = l;
             }
             let started = Instant::now();
-            let r = simulate(&cfg, &spec, progress_printer("simulate"));
+            let r = simulate_scenario(&applied, &spec, progress_printer("simulate"));
             let wall = started.elapsed().as_secs_f64();
             if let Err(e) = write_run(
                 &out,
@@ -209,8 +238,30 @@ pub fn main() -> ExitCode {
                 m.safe_state_entries
             );
             println!(
-                "wrote {}/run.csv, summary.json, displacement.png, tracking_error.png, velocity.png, thrust.png",
-                out.display()
+                "max |e1| settled ({} s after the start and every event) = {:.3e} m, thrust-limited for {:.3} s, first fault: {}",
+                crate::sim::SETTLE_S,
+                r.max_abs_e1_settled,
+                m.time_thrust_limited_s,
+                r.first_fault.map_or("none".to_string(), |(t, f)| format!(
+                    "{} at {t:.3} s",
+                    f.describe()
+                ))
+            );
+            if scenario.is_some()
+                && let Err(e) =
+                    std::fs::write(out.join("scenario.toml"), applied.scenario.to_toml())
+            {
+                eprintln!("error: {}: {e}", out.join("scenario.toml").display());
+                return ExitCode::from(EXIT_RUNTIME);
+            }
+            println!(
+                "wrote {}/run.csv, summary.json, displacement.png, tracking_error.png, velocity.png, thrust.png{}",
+                out.display(),
+                if scenario.is_some() {
+                    ", scenario.toml"
+                } else {
+                    ""
+                }
             );
             ExitCode::SUCCESS
         }
@@ -275,6 +326,7 @@ pub fn main() -> ExitCode {
             file,
             period,
             delay,
+            scenario,
         } => {
             // The whole file, for every process of the stack: `run` reads
             // only the controller's sections, but a file is checked before
@@ -298,17 +350,39 @@ pub fn main() -> ExitCode {
                 }
                 cfg.cycle.delay_samples = n;
             }
-            check_config(&cfg)
+            let applied = match &scenario {
+                Some(p) => match load_scenario(&cfg, p) {
+                    Ok(a) => Some(a),
+                    Err(code) => return code,
+                },
+                None => None,
+            };
+            check_config(&cfg, applied.as_ref())
         }
     }
 }
 
-/// Print the preflight verdict; exit 2 when refused.
-pub fn check_config(cfg: &Config) -> ExitCode {
-    let v = preflight(cfg);
+/// Print the preflight verdict (and the scenario's, if any); exit 2 when
+/// refused.
+pub fn check_config(cfg: &Config, scenario: Option<&Applied>) -> ExitCode {
+    let nominal = print_verdict(cfg, &preflight(cfg), "nominal");
+    let scenario_ok = scenario.is_none_or(|a| {
+        let v = preflight_scenario(a);
+        print_verdict(&a.cfg, &v, "scenario")
+    });
+    if nominal && scenario_ok {
+        println!("accepted");
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(EXIT_CONFIG)
+    }
+}
+
+/// Print one preflight verdict; true when accepted.
+fn print_verdict(cfg: &Config, v: &Verdict, what: &str) -> bool {
     let m = &v.metrics;
     println!(
-        "{}: valid; preflight of {} at period {} s, delay {} samples, {} s simulated",
+        "{}: valid; {what} preflight of {} at period {} s, delay {} samples, {} s simulated",
         cfg.source,
         v.spec.law.name(),
         v.spec.period_s,
@@ -323,13 +397,8 @@ pub fn check_config(cfg: &Config) -> ExitCode {
         cfg.simulate.metrics_after_s,
         m.max_abs_e1_after_10s
     );
-    if v.accepted() {
-        println!("accepted");
-        ExitCode::SUCCESS
-    } else {
-        for r in &v.reasons {
-            eprintln!("refused: {r}");
-        }
-        ExitCode::from(EXIT_CONFIG)
+    for r in &v.reasons {
+        eprintln!("refused ({what}): {r}");
     }
+    v.accepted()
 }

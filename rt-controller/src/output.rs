@@ -35,6 +35,15 @@ pub fn summary_json(r: &SimResult, spec: &SimSpec, config_source: &str) -> Value
     o.insert("delay_samples".into(), json!(spec.delay_samples));
     o.insert("duration_s".into(), num(spec.duration_s));
     o.insert("ticks".into(), json!(r.ticks));
+    o.insert("max_abs_e1_settled".into(), num(r.max_abs_e1_settled));
+    o.insert(
+        "first_fault".into(),
+        r.first_fault.map_or(
+            Value::Null,
+            |(t, f)| json!({ "t_s": num(t), "reason": f.describe() }),
+        ),
+    );
+    o.insert("refused_setpoints".into(), json!(r.refused_setpoints));
     Value::Object(o)
 }
 

@@ -6,7 +6,8 @@
 use crate::config::Config;
 use shield_control::metrics::Metrics;
 
-use crate::sim::{SimSpec, simulate};
+use crate::scenario::Applied;
+use crate::sim::{SimResult, SimSpec, simulate, simulate_scenario};
 
 /// Preflight verdict.
 #[derive(Debug, Clone)]
@@ -33,6 +34,29 @@ pub fn preflight(cfg: &Config) -> Verdict {
         ..SimSpec::from_config(cfg)
     };
     let r = simulate(cfg, &spec, |_| {});
+    judge(cfg, spec, &r, r.metrics.max_abs_e1_after_10s, "after")
+}
+
+/// The preflight of a scenario applied to a configuration: its period,
+/// delay and law, its duration (default `simulate.preflight_duration_s`),
+/// judged as the nominal run is, the tracking bound applying once the run
+/// has settled after each of the scenario's events.
+pub fn preflight_scenario(applied: &Applied) -> Verdict {
+    let cfg = &applied.cfg;
+    let spec = SimSpec {
+        duration_s: applied
+            .scenario
+            .duration_s
+            .unwrap_or(cfg.simulate.preflight_duration_s),
+        ..applied.spec()
+    };
+    let r = simulate_scenario(applied, &spec, |_| {});
+    judge(cfg, spec, &r, r.max_abs_e1_settled, "settled")
+}
+
+/// The verdict on a run; `e1` is the tracking figure checked against
+/// `simulate.preflight_max_abs_e1_m` (`window` names it).
+fn judge(cfg: &Config, spec: SimSpec, r: &SimResult, e1: f64, window: &str) -> Verdict {
     let m = r.metrics;
     let mut reasons = Vec::new();
     if m.time_eta2_outside_s > 0.0 || m.max_abs_eta2_over_kb2 >= 1.0 {
@@ -48,16 +72,26 @@ pub fn preflight(cfg: &Config) -> Verdict {
         ));
     }
     if m.safe_state_entries > 0 {
+        let first = r.first_fault.map_or(String::new(), |(t, f)| {
+            format!(", first at t = {t:.3} s: {}", f.describe())
+        });
         reasons.push(format!(
-            "safety: the interlock entered the safe state {} times",
+            "safety: the interlock entered the safe state {} times{first}",
             m.safe_state_entries
         ));
     }
     let bound = cfg.simulate.preflight_max_abs_e1_m;
-    if m.max_abs_e1_after_10s.is_nan() || m.max_abs_e1_after_10s > bound {
+    if e1.is_nan() || e1 > bound {
+        let when = if window == "after" {
+            format!("after {} s", cfg.simulate.metrics_after_s)
+        } else {
+            format!(
+                "settled ({} s after the start and each event)",
+                crate::sim::SETTLE_S
+            )
+        };
         reasons.push(format!(
-            "tracking: max |e1| after {} s is {:.3e} m, bound simulate.preflight_max_abs_e1_m = {:.1e} m",
-            cfg.simulate.metrics_after_s, m.max_abs_e1_after_10s, bound
+            "tracking: max |e1| {when} is {e1:.3e} m, bound simulate.preflight_max_abs_e1_m = {bound:.1e} m"
         ));
     }
     Verdict {

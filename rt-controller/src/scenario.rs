@@ -108,6 +108,15 @@ pub fn apply(base: &Config, s: &Scenario, file: &str) -> Result<Applied, ConfigE
 }
 
 impl Applied {
+    /// The configuration as it is (no scenario).
+    pub fn none(cfg: Config) -> Applied {
+        Applied {
+            cfg,
+            scenario: Scenario::default(),
+            measurement_delay_samples: 0,
+        }
+    }
+
     /// The run `simulate` makes of it by default: the configuration's
     /// period, delay and law, the scenario's duration.
     pub fn spec(&self) -> SimSpec {
@@ -121,7 +130,7 @@ impl Applied {
         let tick = |t: f64| (t / period_s).round() as u64;
         let mut ev = RunEvents {
             measurement_delay_samples: self.measurement_delay_samples,
-            event_times_s: self.scenario.event_times(),
+            event_windows_s: self.scenario.event_windows(),
             ..RunEvents::default()
         };
         if let Some(r) = &self.scenario.reference {
@@ -172,13 +181,7 @@ mod tests {
         assert_eq!(a.cfg.emulator, base.emulator);
         assert_eq!(a.cfg.cycle, base.cycle);
         assert_eq!(a.measurement_delay_samples, 0);
-        assert_eq!(
-            a.run_events(1e-3),
-            RunEvents {
-                event_times_s: vec![],
-                ..RunEvents::default()
-            }
-        );
+        assert_eq!(a.run_events(1e-3), RunEvents::default());
     }
 
     #[test]
@@ -237,7 +240,10 @@ events = [ { t_s = 2.0, duration_s = 0.01, kind = "stall" } ]
                 what: Injected::ControllerStall
             }]
         );
-        assert_eq!(ev.event_times_s, vec![2.01, 5.0, 8.0]);
+        assert_eq!(
+            ev.event_windows_s,
+            vec![(2.0, 2.01), (5.0, 5.0), (8.0, 8.0)]
+        );
     }
 
     #[test]

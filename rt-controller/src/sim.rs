@@ -162,8 +162,10 @@ pub struct RunEvents {
     pub setpoints: Vec<(u64, f64)>,
     /// Samples between the plant's state and the controller seeing it.
     pub measurement_delay_samples: u32,
-    /// Sorted times [s] of events after which the run settles anew.
-    pub event_times_s: Vec<f64>,
+    /// Windows [start, end] [s] of events, sorted by start: the run is
+    /// not judged settled from a window's start to [`SETTLE_S`] after its
+    /// end.
+    pub event_windows_s: Vec<(f64, f64)>,
 }
 
 /// Run the closed loop. `progress(fraction)` is called now and then.
@@ -213,16 +215,19 @@ pub fn simulate_with(
     let mut max_e1_settled = f64::NAN;
     let mut first_fault = None;
     let mut refused_setpoints = 0;
-    // The next setpoint change and the next event time not yet passed.
+    // The next setpoint change and the next event window not yet begun.
     let mut next_setpoint = 0;
     let mut next_event = 0;
     let mut settled_from = SETTLE_S;
+    let windows = &events.event_windows_s;
     let mut pending: Option<OperatorRequest> = None;
 
     for k in 0..n {
         let t_k = k as f64 * h;
-        while next_event < events.event_times_s.len() && events.event_times_s[next_event] <= t_k {
-            settled_from = settled_from.max(events.event_times_s[next_event] + SETTLE_S);
+        while let Some(&(start, end)) = windows.get(next_event)
+            && start <= t_k
+        {
+            settled_from = settled_from.max(end + SETTLE_S);
             next_event += 1;
         }
         if let Some(&(at, v)) = events.setpoints.get(next_setpoint)

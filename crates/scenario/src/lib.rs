@@ -500,23 +500,23 @@ impl Scenario {
         .expect("a validated [load] builds its profile")
     }
 
-    /// Times [s] at which something happens to the machine (load steps,
-    /// ramp ends, setpoint changes, timing events' ends): a run is judged
-    /// settled some time after the last of them.
-    pub fn event_times(&self) -> Vec<f64> {
-        let mut t = Vec::new();
+    /// Windows [start, end] [s] in which something happens to the machine
+    /// (a load step, a ramp, a setpoint change, a link event), sorted by
+    /// start: a run is judged settled some time after the end of each.
+    pub fn event_windows(&self) -> Vec<(f64, f64)> {
+        let mut w = Vec::new();
         if let Some(l) = &self.load {
-            t.extend(l.steps.iter().map(|s| s.t_s));
-            t.extend(l.ramps.iter().map(|r| r.t_s + r.duration_s));
+            w.extend(l.steps.iter().map(|s| (s.t_s, s.t_s)));
+            w.extend(l.ramps.iter().map(|r| (r.t_s, r.t_s + r.duration_s)));
         }
         if let Some(r) = &self.reference {
-            t.extend(r.velocity_changes.iter().map(|c| c.t_s));
+            w.extend(r.velocity_changes.iter().map(|c| (c.t_s, c.t_s)));
         }
         if let Some(tm) = &self.timing {
-            t.extend(tm.events.iter().map(|e| e.t_s + e.duration_s));
+            w.extend(tm.events.iter().map(|e| (e.t_s, e.t_s + e.duration_s)));
         }
-        t.sort_by(f64::total_cmp);
-        t
+        w.sort_by(|a, b| a.0.total_cmp(&b.0));
+        w
     }
 }
 
@@ -585,7 +585,16 @@ events = [ { t_s = 12.0, duration_s = 0.05, kind = "late", late_samples = 3 },
         assert_eq!(p.at(0.0), 9.0e6);
         assert_eq!(p.at(21.0), 10.5e6);
         assert_eq!(p.at(55.0), 8.5e6);
-        assert_eq!(s.event_times(), vec![12.05, 15.004, 20.0, 30.0, 50.0]);
+        assert_eq!(
+            s.event_windows(),
+            vec![
+                (12.0, 12.05),
+                (15.0, 15.004),
+                (20.0, 20.0),
+                (30.0, 30.0),
+                (40.0, 50.0)
+            ]
+        );
     }
 
     #[test]
