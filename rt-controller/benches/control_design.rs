@@ -15,7 +15,7 @@ use rt_controller::setup::{loopback_config, program_config};
 use shield_control::{Fault, LawKind};
 use shield_plant::{LoadProfile, LoadRamp, LoadStep, PlantParams, XorShift64Star};
 use shield_program::codes::LawName;
-use shield_program::{ClosedLoop, ControllerProgram, Injected, Injection, LoopbackLink};
+use shield_program::{ClosedLoop, ControllerProgram, LoopbackLink};
 
 include!("../tests/support/scenarios.rs");
 

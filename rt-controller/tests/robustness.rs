@@ -14,7 +14,7 @@ use rt_controller::setup::{loopback_config, program_config};
 use shield_control::{Fault, LawKind};
 use shield_plant::{LoadProfile, LoadRamp, LoadStep, PlantParams};
 use shield_program::codes::LawName;
-use shield_program::{ClosedLoop, ControllerProgram, Injected, Injection, LoopbackLink};
+use shield_program::{ClosedLoop, ControllerProgram, LoopbackLink};
 
 fn assert_holds(sc: &Scenario, o: &Outcome) {
     assert_eq!(o.trips, 0, "{sc:?}\n{o:?}");

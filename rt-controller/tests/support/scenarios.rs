@@ -76,53 +76,94 @@ struct Outcome {
     limited_before_events_s: f64,
 }
 
-fn config(sc: &Scenario) -> (Config, PlantParams, LoadProfile) {
-    let mut cfg = Config::parse(DEFAULT_TOML, "default.toml").unwrap();
-    cfg.plant.params.earth_pressure_n = sc.f0;
-    let params = cfg.plant.params;
-    let m = &mut cfg.controller.model;
-    m.fc_n *= sc.scale[0];
-    m.fs_n *= sc.scale[1];
-    m.sigma0_n_per_m *= sc.scale[2];
-    m.sigma1_n_s_per_m *= sc.scale[3];
-    m.sigma2_n_s_per_m *= sc.scale[4];
-    m.vs_mps *= sc.scale[5];
-    if m.fs_n < m.fc_n {
-        m.fs_n = m.fc_n;
-    }
-    cfg.controller.reference.velocity_mps = sc.v;
-    cfg.controller.f_u0_n = sc.f_u0;
-    cfg.controller.law = sc.law;
-    cfg.cycle.delay_samples = sc.delay;
-    let load =
-        LoadProfile::new(sc.f0, &sc.steps, &sc.ramps, sc.walk_n_per_sqrt_s, sc.seed).unwrap();
-    cfg.plant.load = load;
-    cfg.emulator.noise_x1_m = sc.noise.0;
-    cfg.emulator.quantization_x1_m = sc.noise.1;
-    cfg.emulator.noise_x2_mps = sc.noise.2;
-    cfg.emulator.noise_seed = sc.seed ^ 0xA5A5;
-    (cfg, params, load)
+/// The case as a scenario file would state it, overlaid on the shipped
+/// 1 kHz profile by the product's own `scenario::apply`.
+fn config(sc: &Scenario) -> (rt_controller::scenario::Applied, LoadProfile) {
+    use shield_scenario as s;
+    let file = s::Scenario {
+        load: Some(s::LoadSection {
+            earth_pressure_n: Some(sc.f0),
+            steps: sc
+                .steps
+                .iter()
+                .map(|x| s::StepSpec {
+                    t_s: x.t_s,
+                    delta_n: x.delta_n,
+                })
+                .collect(),
+            ramps: sc
+                .ramps
+                .iter()
+                .map(|r| s::RampSpec {
+                    t_s: r.t_s,
+                    duration_s: r.duration_s,
+                    delta_n: r.delta_n,
+                })
+                .collect(),
+            random_walk_n_per_sqrt_s: sc.walk_n_per_sqrt_s,
+            seed: sc.seed,
+        }),
+        start: Some(s::StartSection {
+            f_u0_n: Some(sc.f_u0),
+        }),
+        reference: Some(s::ReferenceSection {
+            velocity_mps: Some(sc.v),
+            velocity_changes: vec![],
+        }),
+        model: Some(s::ModelSection {
+            scale: s::ModelScale {
+                fc: sc.scale[0],
+                fs: sc.scale[1],
+                sigma0: sc.scale[2],
+                sigma1: sc.scale[3],
+                sigma2: sc.scale[4],
+                vs: sc.scale[5],
+            },
+        }),
+        sensors: Some(s::SensorSection {
+            noise_x1_m: Some(sc.noise.0),
+            quantization_x1_m: Some(sc.noise.1),
+            noise_x2_mps: Some(sc.noise.2),
+            seed: Some(sc.seed ^ 0xA5A5),
+            ..s::SensorSection::default()
+        }),
+        timing: Some(s::TimingSection {
+            command_delay_samples: Some(sc.delay),
+            // A stale-measurement fault over 0.1 s: the samples are lost.
+            events: sc
+                .glitch_at_s
+                .map(|t_s| s::TimingEvent {
+                    t_s,
+                    duration_s: 0.1,
+                    kind: s::TimingKind::Lost,
+                    late_samples: None,
+                })
+                .into_iter()
+                .collect(),
+        }),
+        ..s::Scenario::default()
+    };
+    file.validate("case").unwrap();
+    let base = Config::parse(DEFAULT_TOML, "default.toml").unwrap();
+    let mut applied = rt_controller::scenario::apply(&base, &file, "case").unwrap();
+    applied.cfg.controller.law = sc.law;
+    let load = applied.cfg.plant.load;
+    (applied, load)
 }
 
 /// The scenario on the controller program the service runs, through the
 /// loopback link (load profile, sensors, delay and the glitch injected
 /// there).
 fn run(sc: &Scenario) -> Outcome {
-    let (cfg, _params, load) = config(sc);
-    let pc = program_config(&cfg, H);
-    let lc = loopback_config(&cfg, H, sc.delay);
-    let glitch: Vec<Injection> = sc
-        .glitch_at_s
-        .map(|g| Injection {
-            from_tick: (g / H).round() as u64,
-            ticks: (0.1 / H).round() as u64,
-            what: Injected::Lost,
-        })
-        .into_iter()
-        .collect();
+    let (applied, load) = config(sc);
+    let cfg = &applied.cfg;
+    let events = applied.run_events(H);
+    let pc = program_config(cfg, H);
+    let mut lc = loopback_config(cfg, H, cfg.cycle.delay_samples);
+    lc.measurement_delay_samples = events.measurement_delay_samples;
     let mut cl = ClosedLoop::new(
         ControllerProgram::new(pc, lc.t0_ns),
-        LoopbackLink::new(lc, &glitch),
+        LoopbackLink::new(lc, &events.injections),
     );
     let n = (sc.duration_s / H).round() as u64;
     let events: Vec<f64> = sc
