@@ -10,9 +10,10 @@ use clap::{Parser, ValueEnum};
 use shield_config::EmulatorMode;
 use shield_plant_link::SettingsError;
 use shield_protocol::{LinkEvent, node_config_with_prefix, watch_link_params};
+use shield_scenario::Scenario;
 use tracing::{error, info, warn};
 
-use crate::config::Config;
+use crate::config::{Config, apply_scenario};
 use crate::runtime::{RunOptions, mode_name, plant_end_settings, run};
 
 pub use shield_rt::{EXIT_CONFIG, EXIT_RUNTIME};
@@ -39,12 +40,21 @@ impl From<ModeArg> for EmulatorMode {
 #[command(
     name = "plant-emulator",
     version,
-    about = "The shield thrust plant behind the shield-protocol link (lockstep or free-running)"
+    about = "The shield thrust plant behind the shield-protocol link (lockstep or free-running)",
+    after_help = "A scenario (--scenario) drives the plant's part of a scenario file live: \
+[load] (the earth pressure F(t), on plant time: t = 0 at the first published sample; in \
+lockstep the controller's deadline clock from its first command), [mass] and [sensors] \
+(noise, quantisation, seed; delay_samples > 0 is refused). [start], [reference], [model], \
+[timing] and duration_s are the controller's (rt-controller simulate / check-config \
+--scenario) and are logged as ignored."
 )]
 struct Cli {
     /// Configuration file (default: the embedded 1 kHz profile).
     #[arg(long)]
     config: Option<PathBuf>,
+    /// Scenario file overlaid on the configuration: its [load], [mass] and [sensors].
+    #[arg(long, value_name = "PATH")]
+    scenario: Option<PathBuf>,
     /// Pacing mode (default: emulator.mode of the configuration).
     #[arg(long, value_enum)]
     mode: Option<ModeArg>,
@@ -71,6 +81,15 @@ pub fn main() -> ExitCode {
     let cfg = match &cli.config {
         None => Config::embedded_default(),
         Some(p) => match Config::load(p) {
+            Ok(c) => c,
+            Err(e) => return config_error(e),
+        },
+    };
+    let cfg = match &cli.scenario {
+        None => cfg,
+        Some(p) => match Scenario::load(p)
+            .and_then(|s| apply_scenario(&cfg, &s, &p.display().to_string()))
+        {
             Ok(c) => c,
             Err(e) => return config_error(e),
         },
@@ -110,17 +129,25 @@ pub fn main() -> ExitCode {
     }
 
     info!(
-        "plant emulator {}: mode {}, prefix tag {tag:?} (from {tag_source}), config {}, period {} s, command timeout {} s, safe thrust {} N, noise x1 {} m / x2 {} m/s, x1 quantisation {} m",
+        "plant emulator {}: mode {}, prefix tag {tag:?} (from {tag_source}), config {}, period {} s, command timeout {} s, safe thrust {} N, sensors ({}): noise x1 {} m / x2 {} m/s, x1 quantisation {} m, noise seed {}; {}",
         env!("CARGO_PKG_VERSION"),
         mode_name(mode),
         cfg.source,
         cfg.link.period_s,
         cfg.emulator.command_timeout_s,
         cfg.emulator.safe_thrust_n,
+        cfg.sensor_source(),
         cfg.emulator.noise_x1_m,
         cfg.emulator.noise_x2_mps,
         cfg.emulator.quantization_x1_m,
+        cfg.emulator.noise_seed,
+        cfg.load_description(),
     );
+    if let Some(sc) = &cfg.scenario {
+        for note in &sc.ignored {
+            info!("scenario {}: ignored by the emulator: {note}", sc.file);
+        }
+    }
     let opts = RunOptions {
         mode,
         duration_s: cli.duration,
@@ -199,5 +226,15 @@ mod tests {
         assert_eq!(c.mode, Some(ModeArg::FreeRunning));
         assert_eq!(c.duration, Some(2.5));
         assert!(Cli::try_parse_from(["plant-emulator", "--mode", "fast"]).is_err());
+        let c = Cli::try_parse_from([
+            "plant-emulator",
+            "--config",
+            "c.toml",
+            "--scenario",
+            "s.toml",
+        ])
+        .unwrap();
+        assert_eq!(c.scenario, Some(PathBuf::from("s.toml")));
+        assert_eq!(c.config, Some(PathBuf::from("c.toml")));
     }
 }

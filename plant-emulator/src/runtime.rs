@@ -42,6 +42,7 @@ pub enum RunError {
 pub fn settings_from(cfg: &Config) -> EmulatorSettings {
     EmulatorSettings {
         params: cfg.plant.params,
+        load: cfg.plant.load,
         initial: cfg.plant.initial,
         max_substep_s: cfg.plant_max_substep_s,
         noise_x1_m: cfg.emulator.noise_x1_m,

@@ -457,6 +457,69 @@ fn bad_config_and_usage_exit_2_with_one_line() {
     );
 }
 
+/// `--scenario`: the start-up line states the scenario's ground and the sensors in effect,
+/// the controller's sections are logged as ignored (not an error), and a measurement delay
+/// the plant end cannot honour is refused with exit 2 naming the file and the key. No
+/// controller joins: the lockstep plant waits frozen, nothing here is timed.
+#[test]
+fn a_scenario_is_stated_at_start_and_a_measurement_delay_is_refused() {
+    let domain = Domain::new("scenario");
+    let dir = scratch("emulator-scenario");
+    let scenario = dir.join("harder.toml");
+    std::fs::write(
+        &scenario,
+        "duration_s = 60.0\n\
+         [load]\nearth_pressure_n = 9.0e6\nsteps = [ { t_s = 20.0, delta_n = 1.5e6 } ]\n\
+         ramps = [ { t_s = 40.0, duration_s = 10.0, delta_n = -2.0e6 } ]\n\
+         [start]\nf_u0_n = 7.77e6\n[model]\nscale = { fc = 1.1 }\n\
+         [sensors]\nnoise_x1_m = 3e-7\nseed = 5\n",
+    )
+    .unwrap();
+    let sc = scenario.to_str().unwrap();
+    let mut emu = start_emulator(
+        &domain,
+        &dir,
+        "emu",
+        &["--scenario", sc, "--duration", "0.3"],
+    );
+    let status = emu.wait_timeout(Duration::from_secs(10)).expect("exits");
+    let log = stderr_of(&dir, "emu");
+    assert_eq!(status.code(), Some(0), "{log}");
+    let start = log
+        .lines()
+        .find(|l| l.contains("plant emulator "))
+        .unwrap_or_else(|| panic!("no start-up line: {log}"));
+    for needle in [
+        &format!("scenario {sc}: F(0) = 9000000 N"),
+        "1 step(s), 1 ramp(s), no random walk",
+        &format!("sensors ([emulator] + [sensors] of {sc}): noise x1 0.0000003 m"),
+        "noise seed 5",
+    ] {
+        assert!(start.contains(needle), "{needle:?} not in {start}");
+    }
+    for section in ["duration_s = 60", "[start] f_u0_n", "[model]"] {
+        assert!(
+            log.lines()
+                .any(|l| l.contains("ignored by the emulator") && l.contains(section)),
+            "{section}: {log}"
+        );
+    }
+
+    std::fs::write(&scenario, "[sensors]\ndelay_samples = 2\n").unwrap();
+    let mut emu = start_emulator(&domain, &dir, "delay", &["--scenario", sc]);
+    let status = emu.wait_timeout(Duration::from_secs(5)).expect("exits");
+    let log = stderr_of(&dir, "delay");
+    assert_eq!(
+        (status.code(), log.trim_end().lines().count()),
+        (Some(2), 1),
+        "{log}"
+    );
+    assert!(
+        log.contains(&format!("{sc}: sensors.delay_samples = 2")),
+        "{log}"
+    );
+}
+
 #[test]
 fn a_schema_99_controller_ends_the_run_with_exit_1_naming_both_versions() {
     let _x = exclusive();

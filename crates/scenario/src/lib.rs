@@ -14,8 +14,9 @@
 //! parts.
 
 use serde::{Deserialize, Serialize};
-use shield_config::{ConfigError, Validator, parse_toml};
+use shield_config::{ConfigError, EmulatorConfig, Validator, parse_toml};
 use shield_plant::{LoadProfile, LoadRamp, LoadStep, MAX_LOAD_EVENTS};
+use shield_plant_config::PlantConfig;
 
 /// Most setpoint changes and timing events a scenario holds.
 pub const MAX_SCENARIO_EVENTS: usize = 64;
@@ -500,6 +501,52 @@ impl Scenario {
         .expect("a validated [load] builds its profile")
     }
 
+    /// Overlay the machine's sections, `[load]` and `[mass]`, on the plant
+    /// `plant` (the truth: the emulator's plant, the controller's loopback
+    /// plant). `[load]` replaces the constant `plant.earth_pressure_n` by
+    /// F(t) (and `params.earth_pressure_n` by F(0)); `[mass]` replaces the
+    /// keys it gives. Errors name `file` and the key (an amplitude not below
+    /// the base mass, with either taken from the configuration).
+    pub fn apply_to_plant(&self, plant: &mut PlantConfig, file: &str) -> Result<(), ConfigError> {
+        if self.load.is_some() {
+            plant.load = self.load_profile(plant.params.earth_pressure_n);
+            plant.params.earth_pressure_n = plant.load.at(0.0);
+        }
+        if let Some(m) = self.mass {
+            let p = &mut plant.params;
+            if let Some(b) = m.base_kg {
+                p.mass_base_kg = b;
+            }
+            if let Some(a) = m.amplitude_kg {
+                p.mass_amplitude_kg = a;
+            }
+            if let Some(w) = m.omega_rad_per_s {
+                p.mass_omega_rad_per_s = w;
+            }
+            if p.mass_amplitude_kg >= p.mass_base_kg {
+                return Err(Validator::new(file).err(
+                    "mass.amplitude_kg",
+                    p.mass_amplitude_kg,
+                    &format!("must be below the base mass ({} kg)", p.mass_base_kg),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Overlay the noise, quantisation and seed of `[sensors]` on the
+    /// sensor keys of `[emulator]` (absent keys keep the configuration's).
+    /// The measurement delay is not a key of `[emulator]`: each reader of
+    /// `sensors.delay_samples` decides what it can do with it.
+    pub fn apply_to_sensors(&self, e: &mut EmulatorConfig) {
+        if let Some(s) = self.sensors {
+            e.noise_x1_m = s.noise_x1_m.unwrap_or(e.noise_x1_m);
+            e.noise_x2_mps = s.noise_x2_mps.unwrap_or(e.noise_x2_mps);
+            e.quantization_x1_m = s.quantization_x1_m.unwrap_or(e.quantization_x1_m);
+            e.noise_seed = s.seed.unwrap_or(e.noise_seed);
+        }
+    }
+
     /// Times [s] at which something happens to the machine (load steps,
     /// ramp ends, setpoint changes, timing events' ends): a run is judged
     /// settled some time after the last of them.
@@ -593,6 +640,54 @@ events = [ { t_s = 12.0, duration_s = 0.05, kind = "late", late_samples = 3 },
         let s = Scenario::parse("", "empty.toml").expect("valid");
         assert_eq!(s, Scenario::default());
         assert!(s.load_profile(7.77e6).is_constant());
+    }
+
+    fn default_file() -> shield_config::ConfigFile {
+        shield_config::ConfigFile::embedded_default()
+    }
+
+    #[test]
+    fn the_machine_sections_land_on_the_plant_and_the_sensors() {
+        let f = default_file();
+        let base = PlantConfig::from_file(&f).expect("valid");
+        let base_e = f.emulator().expect("valid");
+        let s = Scenario::parse(
+            "[load]\nearth_pressure_n = 9.0e6\nsteps = [ { t_s = 2.0, delta_n = 1.0e6 } ]\n\
+             [mass]\nbase_kg = 3.0e5\n[sensors]\nnoise_x1_m = 3e-7\nseed = 9\ndelay_samples = 2\n",
+            "s.toml",
+        )
+        .expect("valid");
+        let mut p = base;
+        s.apply_to_plant(&mut p, "s.toml").expect("valid");
+        assert_eq!((p.load.at(0.0), p.load.at(2.0)), (9.0e6, 10.0e6));
+        assert_eq!(p.params.earth_pressure_n, 9.0e6);
+        assert_eq!(p.params.mass_base_kg, 3.0e5);
+        assert_eq!(p.params.mass_amplitude_kg, base.params.mass_amplitude_kg);
+        assert_eq!(p.initial, base.initial);
+        let mut e = base_e;
+        s.apply_to_sensors(&mut e);
+        assert_eq!((e.noise_x1_m, e.noise_seed), (3e-7, 9));
+        assert_eq!(e.noise_x2_mps, base_e.noise_x2_mps);
+        assert_eq!(e.quantization_x1_m, base_e.quantization_x1_m);
+        // An empty scenario changes nothing.
+        let empty = Scenario::default();
+        let mut q = base;
+        empty.apply_to_plant(&mut q, "e.toml").expect("valid");
+        assert_eq!(q, base);
+        let mut e = base_e;
+        empty.apply_to_sensors(&mut e);
+        assert_eq!(e, base_e);
+    }
+
+    #[test]
+    fn a_mass_amplitude_not_below_the_base_names_the_key() {
+        let mut p = PlantConfig::from_file(&default_file()).expect("valid");
+        let s = Scenario::parse("[mass]\nbase_kg = 1.0e3\n", "s.toml").expect("valid");
+        let e = s
+            .apply_to_plant(&mut p, "s.toml")
+            .expect_err("amplitude")
+            .to_string();
+        assert!(e.starts_with("s.toml: mass.amplitude_kg"), "{e}");
     }
 
     #[test]

@@ -2,10 +2,22 @@
 //! clock, no allocation; time enters as explicit `dt`. It is the emulator's
 //! [`PlantIo`]: the plant end itself (command gate, timeout, stamping, ports, pacing) is
 //! `shield-plant-link`'s, exactly as for a hardware adapter.
+//!
+//! Time base: the plant's own time t starts at 0 with the state of the emulator's first
+//! published sample (measurement seq 1) and advances only by what the driver integrates
+//! ([`Emulator::advance_ns`]). The earth pressure F(t) of a scenario and the mass M(t) are
+//! evaluated on it. Free running, t is the real time the periodic schedule has passed
+//! since that sample. In lockstep the plant is frozen (t = 0, F(0)) until the controller's
+//! first command and then follows the controller's deadline clock: the measurement that
+//! answers a command valid at deadline D has t = D + one period - D_1, D_1 the deadline of
+//! the first command, i.e. simulate's tick time of the same run. Controller pauses longer
+//! than `MAX_LOCKSTEP_GAP_PERIODS` are not integrated (plant time then lags that clock),
+//! the safe behaviour integrates real time at the period, and a restarted emulator starts
+//! again at t = 0.
 
 use core::convert::Infallible;
 
-use shield_plant::{ExponentialStep, Integrator, PlantParams, PlantState};
+use shield_plant::{ExponentialStep, Integrator, LoadProfile, PlantParams, PlantState};
 use shield_plant_link::{PlantIo, Sample};
 
 pub use shield_plant::{Gaussian, SensorModel, XorShift64Star, quantize};
@@ -13,8 +25,10 @@ pub use shield_plant::{Gaussian, SensorModel, XorShift64Star, quantize};
 /// Everything the core needs, taken from the validated config.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EmulatorSettings {
-    /// Plant parameters.
+    /// Plant parameters (`earth_pressure_n` is not used: the load is `load`).
     pub params: PlantParams,
+    /// The earth pressure F(t) [N] on plant time (constant unless a scenario says more).
+    pub load: LoadProfile,
     /// Initial plant state.
     pub initial: PlantState,
     /// Longest integration substep [s]; a step of `dt` uses ceil(dt / this) substeps.
@@ -49,7 +63,7 @@ pub struct Emulator {
     settings: EmulatorSettings,
     /// True plant state.
     state: PlantState,
-    /// Plant time [ns] since start (M(t) depends on it).
+    /// Plant time [ns] since the first published sample (F(t) and M(t) depend on it).
     t_ns: u64,
     /// Thrust the actuator applies [N] (zero-order hold between writes).
     f_u_n: f64,
@@ -79,8 +93,9 @@ impl Emulator {
         self.f_u_n = f_u_n;
     }
 
-    /// Integrate `dt_ns` with the thrust in effect (zero-order hold): `ExponentialStep`
-    /// with ceil(dt / max_substep) substeps.
+    /// Integrate `dt_ns` with the thrust in effect (zero-order hold) against F(t):
+    /// `ExponentialStep::advance_loaded` with ceil(dt / max_substep) substeps, the load
+    /// taken at the middle of each substep of plant time.
     pub fn advance_ns(&mut self, dt_ns: u64) {
         if dt_ns == 0 {
             return;
@@ -89,8 +104,9 @@ impl Emulator {
         let integ = ExponentialStep {
             substeps: substeps_for(dt_s, self.settings.max_substep_s),
         };
-        integ.advance(
+        integ.advance_loaded(
             &self.settings.params,
+            &self.settings.load,
             self.t_s(),
             &mut self.state,
             self.f_u_n,
@@ -121,7 +137,14 @@ impl Emulator {
         self.f_u_n
     }
 
-    /// Plant time [s] (lockstep: periods integrated; free running: real time integrated).
+    /// The earth pressure acting now, F(t) [N].
+    #[must_use]
+    pub fn load_n(&self) -> f64 {
+        self.settings.load.at(self.t_s())
+    }
+
+    /// Plant time [s] since the first published sample (see the module doc: lockstep, the
+    /// controller's deadline clock from its first command; free running, real time).
     #[must_use]
     pub fn t_s(&self) -> f64 {
         self.t_ns as f64 * 1e-9
@@ -153,6 +176,7 @@ mod tests {
     fn settings() -> EmulatorSettings {
         EmulatorSettings {
             params: PlantParams::PAPER,
+            load: LoadProfile::constant(PlantParams::PAPER.earth_pressure_n),
             initial: PlantState::default(),
             max_substep_s: 2.5e-4,
             noise_x1_m: 0.0,
@@ -244,5 +268,102 @@ mod tests {
             assert!(s.truth_z_m.is_some_and(f64::is_finite));
             assert!(s.x2_mps.abs() < 0.01, "{s:?}");
         }
+    }
+
+    /// A `[load]` step changes the integrated plant at the step time and not before: with
+    /// the same constant thrust the trajectory is bit for bit the constant-load one up to
+    /// t_s; from the first period after it the shield, sliding at its steady speed before,
+    /// decelerates (the net force changes sign) and ends far slower than on constant ground.
+    #[test]
+    fn a_load_step_changes_the_plant_at_its_time() {
+        use shield_plant::LoadStep;
+        let f0 = PlantParams::PAPER.earth_pressure_n;
+        let delta = 6.0e6;
+        let stepped = LoadProfile::new(
+            f0,
+            &[LoadStep {
+                t_s: 2.0,
+                delta_n: delta,
+            }],
+            &[],
+            0.0,
+            1,
+        )
+        .unwrap();
+        let thrust = 1.28e7;
+        assert!(
+            thrust > f0 && thrust < f0 + delta,
+            "the net force changes sign"
+        );
+        let mut flat = Emulator::new(settings(), thrust);
+        let mut step = Emulator::new(
+            EmulatorSettings {
+                load: stepped,
+                ..settings()
+            },
+            thrust,
+        );
+        let k_step = 2000u64; // t_s at one period of 1 ms per advance
+        let mut v_at_step = 0.0;
+        for k in 1..=4000u64 {
+            flat.advance_ns(1_000_000);
+            step.advance_ns(1_000_000);
+            let (a, b) = (flat.state(), step.state());
+            if k <= k_step {
+                assert_eq!(a, b, "k {k}: identical before the step");
+                let f = if k < k_step { f0 } else { f0 + delta };
+                assert_eq!(step.load_n(), f, "k {k}: F(t) on plant time");
+                v_at_step = b.x2;
+            } else {
+                assert!(b.x2 < a.x2, "k {k}: slower than on constant ground");
+                if k == k_step + 1 {
+                    assert!(b.x2 < v_at_step, "decelerating after the step");
+                }
+            }
+        }
+        assert!(v_at_step > 1e-4, "it slid before the step: {v_at_step}");
+        assert!(
+            step.state().x2 < 0.1 * flat.state().x2,
+            "the harder ground stops it: {:?} vs {:?}",
+            step.state(),
+            flat.state()
+        );
+        assert!((step.t_s() - 4.0).abs() < 1e-9);
+    }
+
+    /// F(t) is evaluated on plant time, however the driver splits it: one 5 ms advance and
+    /// five 1 ms advances meet the same ramp (up to the substep split).
+    #[test]
+    fn the_load_follows_plant_time_not_calls() {
+        use shield_plant::LoadRamp;
+        let ramp = LoadProfile::new(
+            PlantParams::PAPER.earth_pressure_n,
+            &[],
+            &[LoadRamp {
+                t_s: 0.0,
+                duration_s: 1.0,
+                delta_n: -2.0e6,
+            }],
+            0.0,
+            1,
+        )
+        .unwrap();
+        let s = EmulatorSettings {
+            load: ramp,
+            ..settings()
+        };
+        let mut a = Emulator::new(s, 9.0e6);
+        let mut b = Emulator::new(s, 9.0e6);
+        for _ in 0..100 {
+            a.advance_ns(5_000_000);
+            for _ in 0..5 {
+                b.advance_ns(1_000_000);
+            }
+        }
+        assert!((a.t_s() - 0.5).abs() < 1e-12 && (b.t_s() - 0.5).abs() < 1e-12);
+        assert_eq!(a.load_n(), b.load_n());
+        let (sa, sb) = (a.state(), b.state());
+        assert!(sb.x2 > 1e-5, "it moves: {sb:?}");
+        assert!((sa.x2 - sb.x2).abs() < 1e-9 * sb.x2, "{sa:?} vs {sb:?}");
     }
 }
