@@ -34,10 +34,8 @@ pub fn apply(base: &Config, s: &Scenario, file: &str) -> Result<Applied, ConfigE
     if let Some(d) = s.duration_s {
         cfg.simulate.duration_s = d;
     }
-    if s.load.is_some() {
-        cfg.plant.load = s.load_profile(base.plant.params.earth_pressure_n);
-        cfg.plant.params.earth_pressure_n = cfg.plant.load.at(0.0);
-    }
+    // The machine's sections, as the emulator applies them.
+    s.apply_to_plant(&mut cfg.plant, file)?;
     if let Some(f) = s.start.and_then(|st| st.f_u0_n) {
         cfg.controller.f_u0_n = v.range("start.f_u0_n", f, f_min, p_max)?;
     }
@@ -69,34 +67,8 @@ pub fn apply(base: &Config, s: &Scenario, file: &str) -> Result<Applied, ConfigE
         // breakaway at its Coulomb level.
         model.fs_n = model.fs_n.max(model.fc_n);
     }
-    if let Some(m) = s.mass {
-        let p = &mut cfg.plant.params;
-        if let Some(b) = m.base_kg {
-            p.mass_base_kg = b;
-        }
-        if let Some(a) = m.amplitude_kg {
-            p.mass_amplitude_kg = a;
-        }
-        if let Some(w) = m.omega_rad_per_s {
-            p.mass_omega_rad_per_s = w;
-        }
-        if p.mass_amplitude_kg >= p.mass_base_kg {
-            return Err(v.err(
-                "mass.amplitude_kg",
-                p.mass_amplitude_kg,
-                &format!("must be below the base mass ({} kg)", p.mass_base_kg),
-            ));
-        }
-    }
-    let mut measurement_delay_samples = 0;
-    if let Some(ss) = s.sensors {
-        let e = &mut cfg.emulator;
-        e.noise_x1_m = ss.noise_x1_m.unwrap_or(e.noise_x1_m);
-        e.noise_x2_mps = ss.noise_x2_mps.unwrap_or(e.noise_x2_mps);
-        e.quantization_x1_m = ss.quantization_x1_m.unwrap_or(e.quantization_x1_m);
-        e.noise_seed = ss.seed.unwrap_or(e.noise_seed);
-        measurement_delay_samples = ss.delay_samples.unwrap_or(0);
-    }
+    s.apply_to_sensors(&mut cfg.emulator);
+    let measurement_delay_samples = s.sensors.and_then(|x| x.delay_samples).unwrap_or(0);
     if let Some(d) = s.timing.as_ref().and_then(|t| t.command_delay_samples) {
         cfg.cycle.delay_samples = d;
     }
