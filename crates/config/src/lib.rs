@@ -141,7 +141,7 @@ pub struct PlantSection {
 }
 
 /// Software-in-the-loop settings.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct SimulateConfig {
     /// Default run length [s].
     pub duration_s: f64,
@@ -153,6 +153,29 @@ pub struct SimulateConfig {
     pub preflight_duration_s: f64,
     /// Tracking bound the preflight enforces after the window [m].
     pub preflight_max_abs_e1_m: f64,
+    /// The envelope the preflight draws its scenarios from: `""` the
+    /// shipped default (config/envelope.toml, embedded), `"off"` no
+    /// envelope check, otherwise a path (relative to the configuration
+    /// file's directory).
+    pub preflight_envelope: String,
+    /// Scenarios the preflight draws from the envelope (0: none).
+    pub preflight_scenarios: u32,
+    /// Simulated time of each of them [s].
+    pub preflight_scenario_duration_s: f64,
+    /// Seed of the draw.
+    pub preflight_seed: u64,
+}
+
+/// Defaults of the `[simulate]` keys a file from the first release lacks.
+pub mod simulate_defaults {
+    /// `preflight_envelope`: the shipped envelope.
+    pub const PREFLIGHT_ENVELOPE: &str = "";
+    /// `preflight_scenarios`.
+    pub const PREFLIGHT_SCENARIOS: u32 = 32;
+    /// `preflight_scenario_duration_s` [s].
+    pub const PREFLIGHT_SCENARIO_DURATION_S: f64 = 20.0;
+    /// `preflight_seed`.
+    pub const PREFLIGHT_SEED: u64 = 1;
 }
 
 /// Real-time thread settings.
@@ -352,6 +375,31 @@ impl ConfigFile {
                 .pos("simulate.preflight_duration_s", sm.preflight_duration_s)?,
             preflight_max_abs_e1_m: v
                 .pos("simulate.preflight_max_abs_e1_m", sm.preflight_max_abs_e1_m)?,
+            preflight_envelope: sm
+                .preflight_envelope
+                .clone()
+                .unwrap_or_else(|| simulate_defaults::PREFLIGHT_ENVELOPE.to_string()),
+            preflight_scenarios: v.int(
+                "simulate.preflight_scenarios",
+                sm.preflight_scenarios
+                    .unwrap_or(i64::from(simulate_defaults::PREFLIGHT_SCENARIOS)),
+                0,
+                10_000,
+            )? as u32,
+            preflight_scenario_duration_s: v.range(
+                "simulate.preflight_scenario_duration_s",
+                sm.preflight_scenario_duration_s
+                    .unwrap_or(simulate_defaults::PREFLIGHT_SCENARIO_DURATION_S),
+                1.0,
+                3600.0,
+            )?,
+            preflight_seed: v.int(
+                "simulate.preflight_seed",
+                sm.preflight_seed
+                    .unwrap_or(simulate_defaults::PREFLIGHT_SEED as i64),
+                0,
+                i64::MAX,
+            )? as u64,
         };
         if simulate.preflight_duration_s <= simulate.metrics_after_s {
             return Err(v.err(

@@ -181,6 +181,15 @@ pub struct RawSimulate {
     pub metrics_after_s: f64,
     pub preflight_duration_s: f64,
     pub preflight_max_abs_e1_m: f64,
+    // Added after the first release: optional, with documented defaults.
+    #[serde(default)]
+    pub preflight_envelope: Option<String>,
+    #[serde(default)]
+    pub preflight_scenarios: Option<i64>,
+    #[serde(default)]
+    pub preflight_scenario_duration_s: Option<f64>,
+    #[serde(default)]
+    pub preflight_seed: Option<i64>,
 }
 
 #[derive(Debug, Deserialize)]
