@@ -17,6 +17,8 @@ use serde::{Deserialize, Serialize};
 use shield_config::{ConfigError, Validator, parse_toml};
 use shield_plant::{LoadProfile, LoadRamp, LoadStep, MAX_LOAD_EVENTS};
 
+pub mod envelope;
+
 /// Most setpoint changes and timing events a scenario holds.
 pub const MAX_SCENARIO_EVENTS: usize = 64;
 
