@@ -97,6 +97,8 @@ enum Command {
         #[arg(long)]
         delay: Option<u32>,
     },
+    /// Sample N scenarios from an envelope and run each law on each, in parallel; writes campaign.csv, campaign.json, scenarios/ and figures.
+    Campaign(crate::campaign::CampaignArgs),
 }
 
 fn load(path: Option<&Path>) -> Result<Config, ExitCode> {
@@ -300,6 +302,7 @@ pub fn main() -> ExitCode {
             }
             check_config(&cfg)
         }
+        Command::Campaign(a) => crate::campaign::command(&a),
     }
 }
 

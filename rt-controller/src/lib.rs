@@ -1,6 +1,7 @@
 //! The shield thrust soft-PLC controller process: the 1 kHz service, the
 //! software-in-the-loop simulator, the paper reproduction and the preflight.
 
+pub mod campaign;
 pub mod cli;
 pub mod config;
 pub mod ode45;
