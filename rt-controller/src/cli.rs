@@ -106,6 +106,8 @@ enum Command {
         #[arg(long)]
         scenario: Option<PathBuf>,
     },
+    /// Sample N scenarios from an envelope and run each law on each, in parallel; writes campaign.csv, campaign.json, scenarios/ and figures.
+    Campaign(crate::campaign::CampaignArgs),
 }
 
 /// A scenario file overlaid on `cfg`, or the exit code after printing why not.
@@ -359,6 +361,7 @@ pub fn main() -> ExitCode {
             };
             check_config(&cfg, applied.as_ref())
         }
+        Command::Campaign(a) => crate::campaign::command(&a),
     }
 }
 

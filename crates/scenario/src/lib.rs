@@ -18,6 +18,8 @@ use shield_config::{ConfigError, EmulatorConfig, Validator, parse_toml};
 use shield_plant::{LoadProfile, LoadRamp, LoadStep, MAX_LOAD_EVENTS};
 use shield_plant_config::PlantConfig;
 
+pub mod envelope;
+
 /// Most setpoint changes and timing events a scenario holds.
 pub const MAX_SCENARIO_EVENTS: usize = 64;
 
