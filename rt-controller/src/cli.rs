@@ -12,7 +12,10 @@ use shield_control::LawKind;
 use shield_program::codes::LawName;
 
 use crate::output::write_run;
-use crate::preflight::{Verdict, preflight, preflight_scenario};
+use crate::preflight::{
+    Verdict, envelope_of, preflight, preflight_envelope, preflight_scenario,
+};
+use shield_config::ConfigError;
 use crate::scenario::{Applied, apply};
 use crate::sim::simulate_scenario;
 use shield_scenario::Scenario;
@@ -91,6 +94,22 @@ enum Command {
         /// Test hook: stall the cycle once, AFTER seconds into the run, for FOR seconds.
         #[arg(long, num_args = 2, value_names = ["AFTER", "FOR"], hide = true)]
         debug_stall: Option<Vec<f64>>,
+    },
+    /// Print scenario INDEX of an envelope's draw with SEED as a scenario file (what a
+    /// campaign or the preflight ran under that index).
+    SampleScenario {
+        /// Envelope file (default: the shipped config/envelope.toml).
+        #[arg(long)]
+        envelope: Option<PathBuf>,
+        /// Seed of the draw.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Index of the scenario in the draw.
+        #[arg(long)]
+        index: u64,
+        /// Simulated time [s] (default: the envelope's duration_s).
+        #[arg(long)]
+        duration: Option<f64>,
     },
     /// Validate a configuration and run its preflight; exit 2 if refused.
     CheckConfig {
@@ -324,6 +343,35 @@ pub fn main() -> ExitCode {
             };
             ExitCode::from(crate::run::run(&cfg, &opts))
         }
+        Command::SampleScenario {
+            envelope,
+            seed,
+            index,
+            duration,
+        } => {
+            let env = match envelope.as_deref() {
+                None => Ok(shield_scenario::envelope::Envelope::embedded_default()),
+                Some(p) => shield_scenario::envelope::Envelope::load(p),
+            };
+            let mut env = match env {
+                Ok(e) => e,
+                Err(e) => return usage_error(&e.to_string()),
+            };
+            if let Some(d) = duration {
+                if !(d.is_finite() && (1e-3..=1e7).contains(&d)) {
+                    return usage_error(&format!("--duration {d}: must be in [1e-3, 1e7] s"));
+                }
+                env.duration_s = d;
+            }
+            print!(
+                "# scenario {index} of {} with seed {seed}\n{}",
+                envelope
+                    .as_deref()
+                    .map_or("config/envelope.toml".to_string(), |p| p.display().to_string()),
+                env.sample(seed, index).to_toml()
+            );
+            ExitCode::SUCCESS
+        }
         Command::CheckConfig {
             file,
             period,
@@ -359,7 +407,7 @@ pub fn main() -> ExitCode {
                 },
                 None => None,
             };
-            check_config(&cfg, applied.as_ref())
+            check_config(&cfg, Some(&file), applied.as_ref())
         }
         Command::Campaign(a) => crate::campaign::command(&a),
     }
@@ -367,17 +415,62 @@ pub fn main() -> ExitCode {
 
 /// Print the preflight verdict (and the scenario's, if any); exit 2 when
 /// refused.
-pub fn check_config(cfg: &Config, scenario: Option<&Applied>) -> ExitCode {
+pub fn check_config(
+    cfg: &Config,
+    config_path: Option<&Path>,
+    scenario: Option<&Applied>,
+) -> ExitCode {
     let nominal = print_verdict(cfg, &preflight(cfg), "nominal");
     let scenario_ok = scenario.is_none_or(|a| {
         let v = preflight_scenario(a);
         print_verdict(&a.cfg, &v, "scenario")
     });
-    if nominal && scenario_ok {
+    let envelope_ok = match check_envelope(cfg, config_path) {
+        Ok(ok) => ok,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::from(EXIT_CONFIG);
+        }
+    };
+    if nominal && scenario_ok && envelope_ok {
         println!("accepted");
         ExitCode::SUCCESS
     } else {
         ExitCode::from(EXIT_CONFIG)
+    }
+}
+
+/// The envelope part of the preflight, printed; true when accepted (or
+/// off). `Err`: the envelope file is bad.
+pub fn check_envelope(cfg: &Config, config_path: Option<&Path>) -> Result<bool, ConfigError> {
+    let Some((env, source)) = envelope_of(cfg, config_path)? else {
+        println!("  envelope check off (simulate.preflight_envelope = \"off\" or preflight_scenarios = 0)");
+        return Ok(true);
+    };
+    let v = preflight_envelope(cfg, env, source, config_path)?;
+    println!(
+        "  envelope: {} scenarios of {} (seed {}, {} feasible), {} s each, {} in {:.2} s wall: worst settled |e1| (feasible) {:.3e} m",
+        v.count,
+        v.envelope_source,
+        v.seed,
+        v.feasible,
+        v.duration_s,
+        cfg.controller.law.name(),
+        v.wall_s,
+        v.worst_e1_settled_m
+    );
+    match &v.refused {
+        None => Ok(true),
+        Some(r) => {
+            eprintln!(
+                "refused (envelope): scenario {:04} ({}): {}",
+                r.index,
+                if r.feasible { "feasible" } else { "infeasible: ground too hard for the set speed" },
+                r.reasons.join("; ")
+            );
+            eprintln!("  reproduce: {}", r.reproduce);
+            Ok(false)
+        }
     }
 }
 

@@ -3,8 +3,14 @@
 //! delay; a closed loop that leaves the barrier, the thrust range or the
 //! tracking bound is refused.
 
+use std::path::Path;
+
+use crate::campaign::{CampaignSpec, run_campaign};
 use crate::config::Config;
+use shield_config::ConfigError;
 use shield_control::metrics::Metrics;
+use shield_program::codes::LawName;
+use shield_scenario::envelope::Envelope;
 
 use crate::scenario::Applied;
 use crate::sim::{SimResult, SimSpec, simulate, simulate_scenario};
@@ -99,4 +105,156 @@ fn judge(cfg: &Config, spec: SimSpec, r: &SimResult, e1: f64, window: &str) -> V
         reasons,
         spec,
     }
+}
+
+/// The envelope part of the preflight: a small campaign of the configured
+/// law over the configured envelope (`simulate.preflight_envelope`,
+/// `preflight_scenarios`, `preflight_scenario_duration_s`,
+/// `preflight_seed`). The true earth pressure of a machine is unknowable,
+/// so the nominal `[plant]` alone proves little.
+#[derive(Debug, Clone)]
+pub struct EnvelopeVerdict {
+    /// Where the envelope came from.
+    pub envelope_source: String,
+    /// Scenarios run.
+    pub count: u64,
+    /// Of which feasible (SPEC §7).
+    pub feasible: u64,
+    /// Seed of the draw.
+    pub seed: u64,
+    /// Simulated time of each [s].
+    pub duration_s: f64,
+    /// Wall time of the check [s].
+    pub wall_s: f64,
+    /// Worst settled |e1| over the feasible scenarios [m] (NaN: none).
+    pub worst_e1_settled_m: f64,
+    /// The first scenario (lowest index) the configuration fails, if any.
+    pub refused: Option<EnvelopeRefusal>,
+}
+
+/// A scenario of the envelope the configuration fails.
+#[derive(Debug, Clone)]
+pub struct EnvelopeRefusal {
+    /// Its index in the draw.
+    pub index: u64,
+    /// Feasible or not.
+    pub feasible: bool,
+    /// What went wrong.
+    pub reasons: Vec<String>,
+    /// The commands that reproduce it.
+    pub reproduce: String,
+}
+
+/// Where the envelope of `cfg` is: `None` when the check is off.
+/// `config_path` is the configuration file (relative envelope paths are
+/// relative to its directory).
+pub fn envelope_of(
+    cfg: &Config,
+    config_path: Option<&Path>,
+) -> Result<Option<(Envelope, String)>, ConfigError> {
+    let e = cfg.simulate.preflight_envelope.as_str();
+    if e == "off" || cfg.simulate.preflight_scenarios == 0 {
+        return Ok(None);
+    }
+    if e.is_empty() {
+        return Ok(Some((
+            Envelope::embedded_default(),
+            "config/envelope.toml (embedded)".to_string(),
+        )));
+    }
+    let p = Path::new(e);
+    let path = match config_path.and_then(Path::parent) {
+        Some(dir) if p.is_relative() => dir.join(p),
+        _ => p.to_path_buf(),
+    };
+    Ok(Some((
+        Envelope::load(&path)?,
+        path.display().to_string(),
+    )))
+}
+
+/// Run the envelope check of `cfg` (its law, period and delays as the
+/// scenarios set them). `config_path` names the configuration in the
+/// reproduce command (None: the embedded default).
+pub fn preflight_envelope(
+    cfg: &Config,
+    envelope: Envelope,
+    envelope_source: String,
+    config_path: Option<&Path>,
+) -> Result<EnvelopeVerdict, ConfigError> {
+    let config_arg =
+        config_path.map_or(String::new(), |p| format!("--config {} ", p.display()));
+    let mut envelope = envelope;
+    envelope.duration_s = cfg.simulate.preflight_scenario_duration_s;
+    let spec = CampaignSpec {
+        envelope,
+        envelope_source: envelope_source.clone(),
+        count: u64::from(cfg.simulate.preflight_scenarios),
+        seed: cfg.simulate.preflight_seed,
+        laws: vec![cfg.controller.law],
+        jobs: std::thread::available_parallelism().map_or(1, |n| n.get()),
+    };
+    let c = run_campaign(cfg, &spec, |_, _| {})?;
+    let bound = cfg.simulate.preflight_max_abs_e1_m;
+    let mut refused = None;
+    let mut worst = f64::NAN;
+    let mut feasible = 0;
+    for o in &c.outcomes {
+        let f = o.feasibility.feasible;
+        if f {
+            feasible += 1;
+            worst = worst.max(o.max_abs_e1_settled_m);
+        }
+        let mut reasons = Vec::new();
+        if o.tripped() {
+            let first = o.first_fault.map_or(String::new(), |(t, f)| {
+                format!(", first at t = {t:.3} s: {}", f.describe())
+            });
+            reasons.push(format!(
+                "safety: the interlock entered the safe state {} times{first}",
+                o.safe_state_entries
+            ));
+        }
+        if f && o.max_abs_e1_settled_m > bound {
+            reasons.push(format!(
+                "tracking: max |e1| settled is {:.3e} m, bound simulate.preflight_max_abs_e1_m = {bound:.1e} m",
+                o.max_abs_e1_settled_m
+            ));
+        }
+        if refused.is_none() && !reasons.is_empty() {
+            refused = Some(EnvelopeRefusal {
+                index: o.index,
+                feasible: f,
+                reasons,
+                reproduce: format!(
+                    "rt-controller sample-scenario --envelope {} --seed {} --index {} --duration {} > scenario-{:04}.toml && rt-controller simulate {config_arg}--scenario scenario-{:04}.toml --law {} --out out/scenario-{:04}",
+                    envelope_arg(&envelope_source),
+                    spec.seed,
+                    o.index,
+                    spec.envelope.duration_s,
+                    o.index,
+                    o.index,
+                    o.law.name(),
+                    o.index
+                ),
+            });
+        }
+    }
+    Ok(EnvelopeVerdict {
+        envelope_source,
+        count: spec.count,
+        feasible,
+        seed: spec.seed,
+        duration_s: spec.envelope.duration_s,
+        wall_s: c.wall_s,
+        worst_e1_settled_m: worst,
+        refused,
+    })
+}
+
+/// The `--envelope` argument that names an envelope source.
+fn envelope_arg(source: &str) -> &str {
+    source
+        .strip_suffix(" (embedded)")
+        .unwrap_or(source)
 }
