@@ -10,8 +10,17 @@
 //!   a real run at t = 3..4 s.
 //! * `plant/advance_1ms`: one 1 ms plant interval (the other half of a
 //!   simulated tick), for context.
+//! * `tick/<case>`: one `ClosedLoop::tick` (program step, the loopback's
+//!   plant integration over the period, sensor model, delay lines) of the
+//!   default config in steady state: the loop runs for 3 s, is snapshotted,
+//!   and each timed tick continues from the snapshot (restored, untimed,
+//!   every 1000 ticks, so every tick lies in t = 3..4 s). Cases: the
+//!   constant load with ideal sensors (`constant`), and a load profile with
+//!   steps, a ramp and a random walk plus sensor noise and quantisation
+//!   (`loaded-noisy`). The per-tick budget of a 1000 x 60 s campaign.
 //! * `simulate/<law>/<duration>@<period>`: `rt_controller::sim::simulate`
-//!   end to end (10 samples, flat sampling).
+//!   end to end (10 samples, flat sampling), which adds the metrics to the
+//!   ticks.
 //!
 //! After criterion's own report a table with the median, its 95 % confidence
 //! interval and the goal is printed (read back from criterion's
@@ -26,7 +35,7 @@ use rt_controller::config::Config;
 use rt_controller::setup::{loopback_config, program_config};
 use rt_controller::sim::{SimSpec, simulate};
 use shield_control::LawKind;
-use shield_plant::{ExponentialStep, Integrator};
+use shield_plant::{ExponentialStep, Integrator, LoadProfile, LoadRamp, LoadStep};
 use shield_program::codes::LawName;
 use shield_program::{ClosedLoop, ControllerProgram, LoopbackLink, Tick};
 use shield_protocol::PlantMeasurement;
@@ -137,12 +146,97 @@ fn bench_plant(c: &mut Criterion, cfg: &Config) {
     group.finish();
 }
 
+/// The `tick/loaded-noisy` case: the default config against a load that
+/// steps, ramps and wanders inside the window t = 3..4 s (and stays where
+/// the set speed is reachable), seen through noisy, quantised sensors.
+fn loaded_noisy(cfg: &Config) -> Config {
+    let mut c = cfg.clone();
+    let base = c.plant.params.earth_pressure_n;
+    c.plant.load = LoadProfile::new(
+        base,
+        &[
+            LoadStep {
+                t_s: 3.2,
+                delta_n: -3e5,
+            },
+            LoadStep {
+                t_s: 3.6,
+                delta_n: 2e5,
+            },
+        ],
+        &[LoadRamp {
+            t_s: 3.0,
+            duration_s: 1.0,
+            delta_n: -2e5,
+        }],
+        1e5,
+        7,
+    )
+    .expect("valid profile");
+    c.emulator.noise_x1_m = 3e-7;
+    c.emulator.noise_x2_mps = 2e-5;
+    c.emulator.quantization_x1_m = 1e-6;
+    c
+}
+
+/// Ticks between restores of the `tick` snapshot.
+const TICK_WINDOW: u64 = 1000;
+
+fn bench_tick(c: &mut Criterion, cfg: &Config) {
+    let mut group = c.benchmark_group("tick");
+    for (name, cfg) in [
+        ("constant", cfg.clone()),
+        ("loaded-noisy", loaded_noisy(cfg)),
+    ] {
+        let h = cfg.cycle.period_s;
+        let lc = loopback_config(&cfg, h, cfg.cycle.delay_samples);
+        let mut cl = ClosedLoop::new(
+            ControllerProgram::new(program_config(&cfg, h), lc.t0_ns),
+            LoopbackLink::new(lc, &[]),
+        );
+        for _ in 0..(WARM_S / h).round() as u64 {
+            cl.tick(&[], false);
+        }
+        // The window must be normal operation, or the bench times the
+        // interlock instead of the law.
+        let mut check = cl.clone();
+        for _ in 0..TICK_WINDOW {
+            let t = check.tick(&[], false);
+            let o = t.step.and_then(|s| s.record.out).expect("started");
+            assert!(
+                o.law_active && o.fault.is_none(),
+                "tick/{name}: not in normal operation at tick {}",
+                t.index
+            );
+        }
+        group.bench_function(name, |b| {
+            b.iter_custom(|iters| {
+                let mut spent = Duration::ZERO;
+                let mut left = iters;
+                while left > 0 {
+                    let n = left.min(TICK_WINDOW);
+                    let mut run = cl.clone();
+                    let start = Instant::now();
+                    for _ in 0..n {
+                        black_box(run.tick(&[], false));
+                    }
+                    spent += start.elapsed();
+                    left -= n;
+                }
+                spent
+            });
+        });
+    }
+    group.finish();
+}
+
 /// `full`: the real 300 s runs; otherwise (`cargo test --benches`, where
 /// criterion runs each bench once, in a debug build) a 1 s smoke run.
 fn bench_simulate(c: &mut Criterion, cfg: &Config, full: bool) {
     let mut group = c.benchmark_group("simulate");
     group.sample_size(10).sampling_mode(SamplingMode::Flat);
     let cases = [
+        (LawKind::Backstepping, 60.0, 1e-3, 3),
         (LawKind::Backstepping, 300.0, 1e-3, 5),
         (LawKind::PiFf, 300.0, 1e-3, 5),
         (LawKind::Backstepping, 300.0, 2e-5, 90),
@@ -212,7 +306,7 @@ fn print_table() {
         return;
     };
     // (criterion directory, label, goal in ns)
-    let rows: [(&str, &str, Option<f64>); 6] = [
+    let rows: [(&str, &str, Option<f64>); 9] = [
         (
             "step/backstepping",
             "step, backstepping (warm, t = 3-4 s)",
@@ -223,6 +317,21 @@ fn print_table() {
             "plant/advance_1ms",
             "plant, one 1 ms interval (4 substeps)",
             None,
+        ),
+        (
+            "tick/constant",
+            "ClosedLoop::tick, constant load (t = 3-4 s)",
+            Some(0.8e3),
+        ),
+        (
+            "tick/loaded-noisy",
+            "ClosedLoop::tick, steps + ramp + walk, noisy sensors",
+            Some(0.8e3),
+        ),
+        (
+            "simulate/backstepping_60s@1e-3",
+            "simulate 60 s @ 1 ms, backstepping",
+            Some(48e6),
         ),
         (
             "simulate/backstepping_300s@1e-3",
@@ -270,6 +379,7 @@ fn main() {
     let mut c = Criterion::default().configure_from_args();
     bench_step(&mut c, &cfg);
     bench_plant(&mut c, &cfg);
+    bench_tick(&mut c, &cfg);
     bench_simulate(&mut c, &cfg, full);
     c.final_summary();
     if full {
