@@ -454,6 +454,9 @@ impl Controller {
         }
 
         let capturing = self.capture_left_s > 0.0 && !self.interlock.is_safe();
+        // The governor's speed limit, kept for the output: nothing below
+        // changes the load estimate it is computed from (a Newton solve).
+        let mut v_limit = None;
         if obs_on && rejected.is_none() {
             if capturing {
                 // Bumpless start from the measured state: the thrust is held
@@ -461,9 +464,9 @@ impl Controller {
                 // the machine and starts from where it is at release.
                 self.reference.start_at(inp.t, inp.x1, inp.x2);
             } else {
-                let v_limit = self.load.velocity_achievable();
+                let v = *v_limit.insert(self.load.velocity_achievable());
                 self.reference
-                    .govern(inp.t, v_limit, self.cfg.load.governor_tau_s);
+                    .govern(inp.t, v, self.cfg.load.governor_tau_s);
             }
         }
         let (x1d, x2d) = self.reference.at(inp.t);
@@ -560,7 +563,7 @@ impl Controller {
             self.load.record_sent(f_u);
             LoadSignals {
                 f_hat_n: self.load.f_hat(),
-                v_limit_mps: self.load.velocity_achievable(),
+                v_limit_mps: v_limit.unwrap_or_else(|| self.load.velocity_achievable()),
                 // At a bound now, or the ground does not allow the setpoint
                 // even at full thrust (the governor's planning margin aside).
                 thrust_limited: at_bound

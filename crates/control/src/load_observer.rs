@@ -77,6 +77,20 @@ pub struct LoadObserver {
     started: bool,
     /// Speed of least steady thrust on the nominal friction curve [m/s].
     v_knee: f64,
+    /// The exponentials of the last period seen (they depend on dt only,
+    /// which is one period cycle after cycle).
+    per_dt: Option<PeriodConstants>,
+}
+
+/// The factors of one update that depend on dt alone.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct PeriodConstants {
+    dt: f64,
+    /// exp(-y) and 1 - exp(-y) (well conditioned), y = J2n dt / M.
+    p: f64,
+    one_minus_p: f64,
+    /// Gain of the low-pass over dt.
+    beta: f64,
 }
 
 impl LoadObserver {
@@ -92,6 +106,7 @@ impl LoadObserver {
             f_hat: f64::NAN,
             started: false,
             v_knee: knee(&model),
+            per_dt: None,
         }
     }
 
@@ -128,16 +143,14 @@ impl LoadObserver {
     /// Update with the velocity x2 [m/s] measured now, the friction
     /// observer's z_hat [m] and the period dt [s]. Returns F_hat [N].
     pub fn update(&mut self, x2: f64, z_hat: f64, dt: f64) -> f64 {
+        let k = self.period_constants(dt);
         let m = &self.model;
         let j2 = m.j2();
         let f_app = self.applied();
         let w_raw = match self.x2_prev {
             Some(x2p) if dt > 0.0 => {
-                let y = j2 * dt / self.cfg.mass_kg;
-                let p = (-y).exp();
                 // (x2 - p x2p)/(1 - p), well conditioned for small y.
-                let one_minus_p = -(-y).exp_m1();
-                f_app - j2 * (x2 - p * x2p) / one_minus_p
+                f_app - j2 * (x2 - k.p * x2p) / k.one_minus_p
             }
             // First sample: assume the machine is in balance at this speed.
             _ => f_app - j2 * x2,
@@ -147,8 +160,7 @@ impl LoadObserver {
             return self.f_hat;
         }
         if self.started {
-            let beta = -(-self.cfg.bandwidth_rad_per_s * dt.max(0.0)).exp_m1();
-            self.w_hat += beta * (w_raw - self.w_hat);
+            self.w_hat += k.beta * (w_raw - self.w_hat);
         } else {
             self.w_hat = w_raw;
             self.started = true;
@@ -156,6 +168,25 @@ impl LoadObserver {
         let j1 = m.sigma0_n_per_m - m.sigma0_n_per_m * m.sigma1_n_s_per_m * x2.abs() / m.g(x2);
         self.f_hat = self.w_hat - j1 * z_hat;
         self.f_hat
+    }
+
+    /// The dt-only factors of `update`, evaluated again only when dt
+    /// changes (bit for bit: the same dt gives the same exponentials).
+    fn period_constants(&mut self, dt: f64) -> PeriodConstants {
+        if let Some(k) = self.per_dt
+            && k.dt.to_bits() == dt.to_bits()
+        {
+            return k;
+        }
+        let y = self.model.j2() * dt / self.cfg.mass_kg;
+        let k = PeriodConstants {
+            dt,
+            p: (-y).exp(),
+            one_minus_p: -(-y).exp_m1(),
+            beta: -(-self.cfg.bandwidth_rad_per_s * dt.max(0.0)).exp_m1(),
+        };
+        self.per_dt = Some(k);
+        k
     }
 
     /// Lumped resistance w_hat = F + J1 z + (J2 - J2n) x2 [N] (NaN before
@@ -172,8 +203,12 @@ impl LoadObserver {
     /// Steady thrust the nominal model needs at speed v with the estimated
     /// load, F_hat + g(v) + sigma2 v [N].
     pub fn thrust_needed(&self, v: f64) -> f64 {
-        let m = &self.model;
-        self.f_hat + m.g(v) * v.signum() + m.sigma2_n_s_per_m * v
+        self.thrust_needed_with_g(v, self.model.g(v))
+    }
+
+    /// [`Self::thrust_needed`] with g(v) at hand.
+    fn thrust_needed_with_g(&self, v: f64, g_v: f64) -> f64 {
+        self.f_hat + g_v * v.signum() + self.model.sigma2_n_s_per_m * v
     }
 
     /// Largest speed [m/s] the estimated load allows at the planning thrust
@@ -197,9 +232,9 @@ impl LoadObserver {
         // non-positive slope means the Stribeck branch: no steady advance.
         let mut v = v0;
         for _ in 0..8 {
-            let h = self.thrust_needed(v) - limit;
-            let r = v / m.vs_mps;
-            let slope = s2 - (m.fs_n - m.fc_n) * 2.0 * r / m.vs_mps * (-r * r).exp();
+            let (g_v, dg_v) = m.g_and_slope(v);
+            let h = self.thrust_needed_with_g(v, g_v) - limit;
+            let slope = s2 + dg_v;
             if slope <= 0.0 {
                 return self.v_knee;
             }

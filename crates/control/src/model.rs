@@ -36,8 +36,18 @@ impl NominalModel {
     /// Stribeck curve g(x2) [N].
     #[inline]
     pub fn g(&self, x2: f64) -> f64 {
+        self.g_and_slope(x2).0
+    }
+
+    /// g(x2) [N] and its slope g'(x2) [N s/m] from one exponential (the
+    /// governor's Newton solve needs both at every iterate).
+    #[inline]
+    pub fn g_and_slope(&self, x2: f64) -> (f64, f64) {
         let r = x2 / self.vs_mps;
-        self.fc_n + (self.fs_n - self.fc_n) * (-r * r).exp()
+        let e = (-r * r).exp();
+        let g = self.fc_n + (self.fs_n - self.fc_n) * e;
+        let slope = -((self.fs_n - self.fc_n) * 2.0 * r / self.vs_mps * e);
+        (g, slope)
     }
 
     /// J2 = sigma1 + sigma2 [N s/m].

@@ -29,9 +29,21 @@ impl RbfLayout {
         let inv = 2.0 / (self.width * self.width);
         self.centres
             .iter()
-            .map(|&mu| (-(z.add_scalar(-mu)).norm_squared() * inv).exp())
+            .map(|&mu| exp_or_zero(-(z.add_scalar(-mu)).norm_squared() * inv))
             .sum()
     }
+}
+
+/// Below this exp(x) is +0 in f64 (exp(-745.14) is under half the least
+/// subnormal, 2^-1075), so it need not be evaluated.
+const EXP_UNDERFLOW: f64 = -746.0;
+
+/// exp(x), bit for bit, without calling exp where the result is +0: the
+/// third network's input holds thrust-sized components (|Z3|^2 ~ 1e19), so
+/// all of its nodes underflow every cycle, and libm's underflow path is slow.
+#[inline]
+fn exp_or_zero(x: f64) -> f64 {
+    if x < EXP_UNDERFLOW { 0.0 } else { x.exp() }
 }
 
 #[cfg(test)]
@@ -55,5 +67,15 @@ mod tests {
     fn energy_vanishes_far_away() {
         let s = RbfLayout::PAPER.energy(&SVector::<f64, 3>::from([6e6, 0.0, 0.0]));
         assert_eq!(s, 0.0);
+    }
+
+    #[test]
+    fn skipping_underflowing_nodes_is_exp_bit_for_bit() {
+        for x in [
+            -2000.0, -800.0, -746.0, -745.5, -745.2, -745.1, -744.0, -700.0, -1.0,
+        ] {
+            assert_eq!(exp_or_zero(x).to_bits(), f64::exp(x).to_bits(), "{x}");
+        }
+        assert_eq!(f64::exp(EXP_UNDERFLOW).to_bits(), 0.0f64.to_bits());
     }
 }

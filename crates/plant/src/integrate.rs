@@ -52,24 +52,50 @@ fn phi(y: f64) -> f64 {
     }
 }
 
-/// Exact solution of x2' = (a - j2 x2)/m over h: returns (delta x1, x2(h)).
-#[inline]
-fn velocity_update(x2_0: f64, a: f64, j2: f64, m: f64, h: f64) -> (f64, f64) {
-    let x_inf = a / j2;
-    let y = j2 / m * h;
-    let decay = (-y).exp();
-    let x2_end = x_inf + (x2_0 - x_inf) * decay;
-    // integral of x2 over the step: x_inf h + (x2_0 - x_inf) (1 - e^-y)/lambda
-    let dx1 = x_inf * h + (x2_0 - x_inf) * h * phi(y);
-    (dx1, x2_end)
+/// The coefficients of the velocity equation x2' = (a - j2 x2)/m over one
+/// substep of length h that depend on time only (through m(t)): the
+/// predictor and the corrector of a substep share them, so their
+/// exponentials are evaluated once per substep, not once per update.
+#[derive(Debug, Clone, Copy)]
+struct VelocityDecay {
+    j2: f64,
+    h: f64,
+    /// exp(-y), y = j2 h / m.
+    decay: f64,
+    /// (1 - exp(-y)) / y.
+    phi: f64,
+}
+
+impl VelocityDecay {
+    #[inline]
+    fn new(j2: f64, m: f64, h: f64) -> Self {
+        let y = j2 / m * h;
+        Self {
+            j2,
+            h,
+            decay: (-y).exp(),
+            phi: phi(y),
+        }
+    }
+
+    /// Exact solution of x2' = (a - j2 x2)/m over h: returns (delta x1, x2(h)).
+    #[inline]
+    fn update(&self, x2_0: f64, a: f64) -> (f64, f64) {
+        let x_inf = a / self.j2;
+        let x2_end = x_inf + (x2_0 - x_inf) * self.decay;
+        // integral of x2 over the step: x_inf h + (x2_0 - x_inf) (1 - e^-y)/lambda
+        let dx1 = x_inf * self.h + (x2_0 - x_inf) * self.h * self.phi;
+        (dx1, x2_end)
+    }
 }
 
 /// z' = x2 - k z with k = sigma0 |x̄|/g(x̄) frozen at the step's mean
-/// velocity x̄ = dx1/h; the forcing integrates to exactly dx1.
+/// velocity x̄ = dx1/h; the forcing integrates to exactly dx1. `g_xbar` is
+/// g(x̄), passed in because the corrector's friction needs the same value.
 #[inline]
-fn bristle_update(p: &PlantParams, z0: f64, dx1: f64, h: f64) -> f64 {
+fn bristle_update(p: &PlantParams, z0: f64, dx1: f64, h: f64, g_xbar: f64) -> f64 {
     let xbar = dx1 / h;
-    let k = p.sigma0_n_per_m * xbar.abs() / p.g(xbar);
+    let k = p.sigma0_n_per_m * xbar.abs() / g_xbar;
     let y = k * h;
     z0 * (-y).exp() + dx1 * phi(y)
 }
@@ -77,29 +103,50 @@ fn bristle_update(p: &PlantParams, z0: f64, dx1: f64, h: f64) -> f64 {
 impl ExponentialStep {
     #[inline]
     fn substep(p: &PlantParams, t: f64, s: &mut PlantState, f_u: f64, f_load: f64, h: f64) {
-        let m = p.mass(t + 0.5 * h);
-        let j2 = p.j2();
+        let v = VelocityDecay::new(p.j2(), p.mass(t + 0.5 * h), h);
         let drive = f_u - f_load;
         // Predictor: friction from the start state gives the mean velocity,
         // which gives the bristle state at mid-step.
-        let (dx1_p, _) = velocity_update(s.x2, drive - p.j1(s.x2) * s.z, j2, m, h);
-        let z_mid = bristle_update(p, s.z, 0.5 * dx1_p, 0.5 * h);
-        // Corrector: friction at mid-step.
+        let (dx1_p, _) = v.update(s.x2, drive - p.j1(s.x2) * s.z);
+        // The half step's mean velocity (0.5 dx1_p)/(0.5 h) is the whole
+        // step's dx1_p/h: halving is exact, and where it is not (dx1_p
+        // subnormal) (x̄/vs)^2 underflows to 0 in g either way. One g serves
+        // the bristle state and the corrector's J1.
         let xbar = dx1_p / h;
-        let (dx1, x2_end) = velocity_update(s.x2, drive - p.j1(xbar) * z_mid, j2, m, h);
-        s.z = bristle_update(p, s.z, dx1, h);
+        let g_xbar = p.g(xbar);
+        let z_mid = bristle_update(p, s.z, 0.5 * dx1_p, 0.5 * h, g_xbar);
+        // Corrector: friction at mid-step.
+        let (dx1, x2_end) = v.update(s.x2, drive - p.j1_with_g(xbar, g_xbar) * z_mid);
+        s.z = bristle_update(p, s.z, dx1, h, p.g(dx1 / h));
         s.x1 += dx1;
         s.x2 = x2_end;
+    }
+
+    /// `advance` against the load `f_load(t)`, evaluated once per substep at
+    /// its middle: the one loop behind both trait methods, and what a caller
+    /// with its own [`crate::LoadSampler`] uses.
+    #[inline]
+    pub fn advance_with(
+        &self,
+        p: &PlantParams,
+        t: f64,
+        state: &mut PlantState,
+        f_u: f64,
+        dt: f64,
+        mut f_load: impl FnMut(f64) -> f64,
+    ) {
+        let n = self.substeps.max(1);
+        let h = dt / f64::from(n);
+        for i in 0..n {
+            let ts = t + f64::from(i) * h;
+            Self::substep(p, ts, state, f_u, f_load(ts + 0.5 * h), h);
+        }
     }
 }
 
 impl Integrator for ExponentialStep {
     fn advance(&self, p: &PlantParams, t: f64, state: &mut PlantState, f_u: f64, dt: f64) {
-        let n = self.substeps.max(1);
-        let h = dt / f64::from(n);
-        for i in 0..n {
-            Self::substep(p, t + f64::from(i) * h, state, f_u, p.earth_pressure_n, h);
-        }
+        self.advance_with(p, t, state, f_u, dt, |_| p.earth_pressure_n);
     }
 
     fn advance_loaded(
@@ -111,12 +158,7 @@ impl Integrator for ExponentialStep {
         f_u: f64,
         dt: f64,
     ) {
-        let n = self.substeps.max(1);
-        let h = dt / f64::from(n);
-        for i in 0..n {
-            let ts = t + f64::from(i) * h;
-            Self::substep(p, ts, state, f_u, load.at(ts + 0.5 * h), h);
-        }
+        self.advance_with(p, t, state, f_u, dt, |t| load.at(t));
     }
 }
 
@@ -144,9 +186,14 @@ impl Rk4 {
             x2: a.x2 + c * k.x2,
             z: a.z + c * k.z,
         };
+        // k2 and k3 share their time, so M and F are evaluated once for
+        // both. (k4's t + h is not reused for the next substep's k1: that
+        // one starts at t0 + (i + 1) h, which rounds differently.)
+        let t_mid = t + 0.5 * h;
+        let (m_mid, f_mid) = (p.mass(t_mid), f(t_mid));
         let k1 = p.derivative_loaded(t, s, f_u, f(t));
-        let k2 = p.derivative_loaded(t + 0.5 * h, &add(s, &k1, 0.5 * h), f_u, f(t + 0.5 * h));
-        let k3 = p.derivative_loaded(t + 0.5 * h, &add(s, &k2, 0.5 * h), f_u, f(t + 0.5 * h));
+        let k2 = p.derivative_with_mass(m_mid, &add(s, &k1, 0.5 * h), f_u, f_mid);
+        let k3 = p.derivative_with_mass(m_mid, &add(s, &k2, 0.5 * h), f_u, f_mid);
         let k4 = p.derivative_loaded(t + h, &add(s, &k3, h), f_u, f(t + h));
         s.x1 += h / 6.0 * (k1.x1 + 2.0 * k2.x1 + 2.0 * k3.x1 + k4.x1);
         s.x2 += h / 6.0 * (k1.x2 + 2.0 * k2.x2 + 2.0 * k3.x2 + k4.x2);

@@ -10,6 +10,8 @@ mod model;
 pub mod sensor;
 
 pub use integrate::{ExponentialStep, Integrator, Rk4};
-pub use load::{LoadProfile, LoadProfileError, LoadRamp, LoadStep, MAX_LOAD_EVENTS, WALK_KNOT_S};
+pub use load::{
+    LoadProfile, LoadProfileError, LoadRamp, LoadSampler, LoadStep, MAX_LOAD_EVENTS, WALK_KNOT_S,
+};
 pub use model::{PlantParams, PlantState};
 pub use sensor::{Gaussian, SensorModel, XorShift64Star, quantize};

@@ -141,6 +141,13 @@ impl LoadProfile {
     /// F(t) [N], never negative.
     #[inline]
     pub fn at(&self, t: f64) -> f64 {
+        self.at_with(t, |n| walk_knot(self.seed, n))
+    }
+
+    /// F(t) with the random walk's knot interval n given by `knot(n)`
+    /// (W at its left knot, increment over it).
+    #[inline]
+    fn at_with(&self, t: f64, knot: impl FnOnce(u64) -> (f64, f64)) -> f64 {
         if self.is_constant() {
             return self.base_n.max(0.0);
         }
@@ -155,9 +162,71 @@ impl LoadProfile {
             f += r.delta_n * x;
         }
         if self.walk_n_per_sqrt_s > 0.0 && t > 0.0 {
-            f += self.walk_n_per_sqrt_s * walk(self.seed, t);
+            let (n, frac) = knot_position(t);
+            let (w, sum) = knot(n);
+            // W(t), linear between the knots.
+            f += self.walk_n_per_sqrt_s * (w + frac * sum);
         }
         f.max(0.0)
+    }
+}
+
+/// F(t) of one profile for a caller that asks for times in order (the
+/// loopback's integrator, four times per millisecond): the random walk's
+/// descent (25 hashed levels) depends only on the knot interval
+/// (`WALK_KNOT_S` long), so the last interval's descent is kept. Bit for bit
+/// [`LoadProfile::at`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LoadSampler {
+    profile: LoadProfile,
+    /// (interval index, W at its left knot, increment over it).
+    knot: Option<(u64, f64, f64)>,
+}
+
+impl LoadSampler {
+    /// A sampler of `profile` with nothing kept yet.
+    pub fn new(profile: LoadProfile) -> Self {
+        Self {
+            profile,
+            knot: None,
+        }
+    }
+
+    /// The profile sampled.
+    pub fn profile(&self) -> &LoadProfile {
+        &self.profile
+    }
+
+    /// The kept descent if it is interval n's.
+    fn kept(&self, n: u64) -> Option<(f64, f64)> {
+        self.knot
+            .filter(|&(k, _, _)| k == n)
+            .map(|(_, w, sum)| (w, sum))
+    }
+
+    /// F(t) [N]; t's knot interval is kept for the next call.
+    #[inline]
+    pub fn sample(&mut self, t: f64) -> f64 {
+        let seed = self.profile.seed;
+        let kept = &mut self.knot;
+        self.profile.at_with(t, |n| match *kept {
+            Some((k, w, sum)) if k == n => (w, sum),
+            _ => {
+                let (w, sum) = walk_knot(seed, n);
+                *kept = Some((n, w, sum));
+                (w, sum)
+            }
+        })
+    }
+
+    /// F(t) [N] without changing what is kept (for a look at another time,
+    /// such as the deadline, between samples).
+    #[inline]
+    pub fn at(&self, t: f64) -> f64 {
+        self.profile.at_with(t, |n| {
+            self.kept(n)
+                .unwrap_or_else(|| walk_knot(self.profile.seed, n))
+        })
     }
 }
 
@@ -180,13 +249,18 @@ fn normal(seed: u64, level: u32, index: u64) -> f64 {
     (u(0) + u(1) + u(2) + u(3) - 2.0) * 3f64.sqrt()
 }
 
-/// Standard Brownian motion W(t) (variance t) at t > 0, piecewise linear
-/// between knots.
-fn walk(seed: u64, t: f64) -> f64 {
+/// Where t > 0 lies on the knot grid: the index of its knot interval and
+/// the fraction of the interval before t.
+#[inline]
+fn knot_position(t: f64) -> (u64, f64) {
     let pos = t / WALK_KNOT_S;
     let n = pos.floor();
-    let frac = pos - n;
-    let n = n as u64;
+    (n as u64, pos - n)
+}
+
+/// Standard Brownian motion W (variance t) at knot n and its increment to
+/// knot n + 1: one descent of the tree. W(t) is linear in between.
+fn walk_knot(seed: u64, n: u64) -> (f64, f64) {
     let block = n >> WALK_LEVELS;
     let within = n & ((1u64 << WALK_LEVELS) - 1);
     let root_len = (1u64 << WALK_LEVELS) as f64 * WALK_KNOT_S;
@@ -212,7 +286,7 @@ fn walk(seed: u64, t: f64) -> f64 {
             sum = left;
         }
     }
-    w + frac * sum
+    (w, sum)
 }
 
 #[cfg(test)]
@@ -270,6 +344,35 @@ mod tests {
             (var_inc - 1.0).abs() < 0.1,
             "Var of a 1 s increment {var_inc}"
         );
+    }
+
+    #[test]
+    fn sampler_is_the_profile_bit_for_bit() {
+        let p = LoadProfile::new(
+            7e6,
+            &[LoadStep {
+                t_s: 0.3,
+                delta_n: 1e5,
+            }],
+            &[LoadRamp {
+                t_s: 0.1,
+                duration_s: 0.5,
+                delta_n: -2e5,
+            }],
+            2e5,
+            11,
+        )
+        .unwrap();
+        let mut s = LoadSampler::new(p);
+        // Forwards in substeps, across knots, then back and far ahead.
+        let times = (0..4000)
+            .map(|k| k as f64 * 2.5e-4 + 1.25e-4)
+            .chain([0.0, 0.05, 0.73, 1e3, 0.2]);
+        for t in times {
+            let look = s.at(t + 0.01);
+            assert_eq!(look.to_bits(), p.at(t + 0.01).to_bits(), "at {t}");
+            assert_eq!(s.sample(t).to_bits(), p.at(t).to_bits(), "sample {t}");
+        }
     }
 
     #[test]

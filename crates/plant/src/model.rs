@@ -50,7 +50,14 @@ impl PlantParams {
     /// J1(x2) = sigma0 - sigma0 sigma1 |x2| / g(x2) [N/m].
     #[inline]
     pub fn j1(&self, x2: f64) -> f64 {
-        self.sigma0_n_per_m - self.sigma0_n_per_m * self.sigma1_n_s_per_m * x2.abs() / self.g(x2)
+        self.j1_with_g(x2, self.g(x2))
+    }
+
+    /// [`Self::j1`] with g(x2) already at hand (the integrator needs g at
+    /// the same velocity for the bristle state).
+    #[inline]
+    pub fn j1_with_g(&self, x2: f64, g_x2: f64) -> f64 {
+        self.sigma0_n_per_m - self.sigma0_n_per_m * self.sigma1_n_s_per_m * x2.abs() / g_x2
     }
 
     /// J2 = sigma1 + sigma2 [N s/m].
@@ -113,7 +120,20 @@ impl PlantParams {
     /// `earth_pressure_n` (for a time-varying F(t)).
     #[inline]
     pub fn derivative_loaded(&self, t: f64, s: &PlantState, f_u: f64, f_load: f64) -> PlantState {
-        let x2_dot = (f_u - f_load - self.friction(s.x2, s.z)) / self.mass(t);
+        self.derivative_with_mass(self.mass(t), s, f_u, f_load)
+    }
+
+    /// [`Self::derivative_loaded`] with the mass M(t) already evaluated
+    /// (RK4's two mid-point stages share their time, hence M and F).
+    #[inline]
+    pub fn derivative_with_mass(
+        &self,
+        mass_kg: f64,
+        s: &PlantState,
+        f_u: f64,
+        f_load: f64,
+    ) -> PlantState {
+        let x2_dot = (f_u - f_load - self.friction(s.x2, s.z)) / mass_kg;
         PlantState {
             x1: s.x2,
             x2: x2_dot,

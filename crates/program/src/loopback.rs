@@ -14,7 +14,7 @@
 use std::collections::VecDeque;
 
 use shield_plant::{
-    ExponentialStep, Integrator, LoadProfile, PlantParams, PlantState, SensorModel,
+    ExponentialStep, LoadProfile, LoadSampler, PlantParams, PlantState, SensorModel,
 };
 use shield_protocol::{
     CommandMode, OperatorRequest, PlantMeasurement, SCHEMA_VERSION, ThrustCommand,
@@ -154,6 +154,8 @@ struct Gate {
 pub struct LoopbackLink {
     cfg: LoopbackConfig,
     integrator: ExponentialStep,
+    /// F(t) of `cfg.load`, keeping the random walk's current knot interval.
+    load: LoadSampler,
     sensor: SensorModel,
     injections: Vec<Injection>,
     plant: PlantState,
@@ -182,6 +184,7 @@ impl LoopbackLink {
             integrator: ExponentialStep {
                 substeps: (h / cfg.max_substep_s).ceil().max(1.0) as u32,
             },
+            load: LoadSampler::new(cfg.load),
             sensor: SensorModel::new(
                 cfg.sensors.noise_x1_m,
                 cfg.sensors.noise_x2_mps,
@@ -228,7 +231,7 @@ impl LoopbackLink {
 
     /// The true earth pressure at tick k's deadline [N].
     pub fn load_at(&self, k: u64) -> f64 {
-        self.cfg.load.at((k * self.cfg.period_ns) as f64 * 1e-9)
+        self.load.at((k * self.cfg.period_ns) as f64 * 1e-9)
     }
 
     /// Thrust in effect now (what acts over the next period) [N].
@@ -267,13 +270,14 @@ impl LoopbackLink {
             let t = (self.tick * self.cfg.period_ns) as f64 * 1e-9;
             let h = self.cfg.period_ns as f64 * 1e-9;
             self.thrust_applied_last = self.gate.f_u_n;
-            self.integrator.advance_loaded(
+            let load = &mut self.load;
+            self.integrator.advance_with(
                 &self.cfg.params,
-                &self.cfg.load,
                 t,
                 &mut self.plant,
                 self.gate.f_u_n,
                 h,
+                |t| load.sample(t),
             );
             self.tick += 1;
             self.sample(self.tick);
