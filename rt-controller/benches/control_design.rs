@@ -18,6 +18,7 @@ use shield_program::codes::LawName;
 use shield_program::{ClosedLoop, ControllerProgram, LoopbackLink};
 
 include!("../tests/support/scenarios.rs");
+include!("../tests/support/old_profile.rs");
 
 const LAWS: [LawKind; 2] = [LawKind::Backstepping, LawKind::PiFf];
 

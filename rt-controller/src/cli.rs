@@ -12,12 +12,10 @@ use shield_control::LawKind;
 use shield_program::codes::LawName;
 
 use crate::output::write_run;
-use crate::preflight::{
-    Verdict, envelope_of, preflight, preflight_envelope, preflight_scenario,
-};
-use shield_config::ConfigError;
+use crate::preflight::{Verdict, envelope_of, preflight, preflight_envelope, preflight_scenario};
 use crate::scenario::{Applied, apply};
 use crate::sim::simulate_scenario;
+use shield_config::ConfigError;
 use shield_scenario::Scenario;
 
 pub use shield_rt::{EXIT_CONFIG, EXIT_RUNTIME};
@@ -334,6 +332,43 @@ pub fn main() -> ExitCode {
                     cfg.simulate.metrics_after_s,
                     v.metrics.max_abs_e1_after_10s
                 );
+                match envelope_of(&cfg, config.as_deref()).and_then(|e| {
+                    e.map(|(env, src)| preflight_envelope(&cfg, env, src, config.as_deref()))
+                        .transpose()
+                }) {
+                    Err(e) => {
+                        eprintln!("error: {e}");
+                        return ExitCode::from(EXIT_CONFIG);
+                    }
+                    Ok(None) => tracing::warn!(
+                        "preflight envelope check off (simulate.preflight_envelope = \"off\" or preflight_scenarios = 0): only the nominal [plant] was checked"
+                    ),
+                    Ok(Some(ev)) => {
+                        if let Some(r) = &ev.refused {
+                            eprintln!(
+                                "refused: {}: envelope scenario {:04} of {} (seed {}, {}): {}",
+                                cfg.source,
+                                r.index,
+                                ev.envelope_source,
+                                ev.seed,
+                                if r.feasible { "feasible" } else { "infeasible" },
+                                r.reasons.join("; ")
+                            );
+                            eprintln!("  reproduce: {}", r.reproduce);
+                            return ExitCode::from(EXIT_CONFIG);
+                        }
+                        tracing::info!(
+                            "preflight envelope passed: {} scenarios of {} (seed {}, {} feasible), {} s each, in {:.2} s: no safe state, worst settled |e1| {:.3e} m",
+                            ev.count,
+                            ev.envelope_source,
+                            ev.seed,
+                            ev.feasible,
+                            ev.duration_s,
+                            ev.wall_s,
+                            ev.worst_e1_settled_m
+                        );
+                    }
+                }
             }
             let opts = crate::run::RunOptions {
                 duration_s: duration,
@@ -367,7 +402,9 @@ pub fn main() -> ExitCode {
                 "# scenario {index} of {} with seed {seed}\n{}",
                 envelope
                     .as_deref()
-                    .map_or("config/envelope.toml".to_string(), |p| p.display().to_string()),
+                    .map_or("config/envelope.toml".to_string(), |p| p
+                        .display()
+                        .to_string()),
                 env.sample(seed, index).to_toml()
             );
             ExitCode::SUCCESS
@@ -444,7 +481,9 @@ pub fn check_config(
 /// off). `Err`: the envelope file is bad.
 pub fn check_envelope(cfg: &Config, config_path: Option<&Path>) -> Result<bool, ConfigError> {
     let Some((env, source)) = envelope_of(cfg, config_path)? else {
-        println!("  envelope check off (simulate.preflight_envelope = \"off\" or preflight_scenarios = 0)");
+        println!(
+            "  envelope check off (simulate.preflight_envelope = \"off\" or preflight_scenarios = 0)"
+        );
         return Ok(true);
     };
     let v = preflight_envelope(cfg, env, source, config_path)?;
@@ -465,7 +504,11 @@ pub fn check_envelope(cfg: &Config, config_path: Option<&Path>) -> Result<bool, 
             eprintln!(
                 "refused (envelope): scenario {:04} ({}): {}",
                 r.index,
-                if r.feasible { "feasible" } else { "infeasible: ground too hard for the set speed" },
+                if r.feasible {
+                    "feasible"
+                } else {
+                    "infeasible: ground too hard for the set speed"
+                },
                 r.reasons.join("; ")
             );
             eprintln!("  reproduce: {}", r.reproduce);

@@ -167,10 +167,7 @@ pub fn envelope_of(
         Some(dir) if p.is_relative() => dir.join(p),
         _ => p.to_path_buf(),
     };
-    Ok(Some((
-        Envelope::load(&path)?,
-        path.display().to_string(),
-    )))
+    Ok(Some((Envelope::load(&path)?, path.display().to_string())))
 }
 
 /// Run the envelope check of `cfg` (its law, period and delays as the
@@ -182,8 +179,7 @@ pub fn preflight_envelope(
     envelope_source: String,
     config_path: Option<&Path>,
 ) -> Result<EnvelopeVerdict, ConfigError> {
-    let config_arg =
-        config_path.map_or(String::new(), |p| format!("--config {} ", p.display()));
+    let config_arg = config_path.map_or(String::new(), |p| format!("--config {} ", p.display()));
     let mut envelope = envelope;
     envelope.duration_s = cfg.simulate.preflight_scenario_duration_s;
     let spec = CampaignSpec {
@@ -254,7 +250,5 @@ pub fn preflight_envelope(
 
 /// The `--envelope` argument that names an envelope source.
 fn envelope_arg(source: &str) -> &str {
-    source
-        .strip_suffix(" (embedded)")
-        .unwrap_or(source)
+    source.strip_suffix(" (embedded)").unwrap_or(source)
 }

@@ -26,6 +26,7 @@ fn assert_holds(sc: &Scenario, o: &Outcome) {
 }
 
 include!("support/scenarios.rs");
+include!("support/old_profile.rs");
 
 const LAWS: [LawKind; 2] = [LawKind::Backstepping, LawKind::PiFf];
 

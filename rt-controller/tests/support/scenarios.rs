@@ -269,21 +269,6 @@ fn feasible(f: f64, v: f64) -> bool {
     (1e5..=0.98 * 1.28e7).contains(&need)
 }
 
-/// The old 1 kHz profile: the printed law with c3 = 10 and the soft start,
-/// no observer (what issue 10 measured).
-fn old_profile() -> Config {
-    let mut cfg = Config::parse(DEFAULT_TOML, "default.toml").unwrap();
-    let g = &mut cfg.controller.gains;
-    g.c1 = 100.0;
-    g.c2 = 100.0;
-    g.c3 = 10.0;
-    g.filter_step = shield_control::FilterStep::Euler;
-    g.theta2_max = f64::INFINITY;
-    g.estimate_prior = shield_control::EstimatePrior::Zero;
-    cfg.controller.load = shield_control::LoadObserverConfig::OFF;
-    cfg
-}
-
 fn sim_ok(cfg: &Config, period: f64, delay: u32, duration: f64) -> (bool, f64, u64) {
     use rt_controller::sim::{SimSpec, simulate};
     let spec = SimSpec {

@@ -1,0 +1,92 @@
+#![allow(clippy::unwrap_used)] // a panic in a test is a failed test
+//! Issue 10 §4: the preflight checks the configured law over the envelope,
+//! not only on the nominal `[plant]`. The shipped profile passes; the first
+//! release's 1 kHz profile (printed law, c3 = 10, soft start, no observer)
+//! passes the nominal case and is refused by the envelope, naming the first
+//! scenario that trips, and the named scenario, regenerated alone, trips
+//! again when simulated.
+
+use rt_controller::config::Config;
+use rt_controller::preflight::{envelope_of, preflight, preflight_envelope};
+use rt_controller::scenario::apply;
+use rt_controller::sim::{SimSpec, simulate_scenario};
+use shield_control::LawKind;
+use shield_scenario::envelope::Envelope;
+
+include!("support/old_profile.rs");
+
+#[test]
+fn the_shipped_profile_passes_the_envelope() {
+    let cfg = Config::embedded_default();
+    let (env, src) = envelope_of(&cfg, None).unwrap().unwrap();
+    let v = preflight_envelope(&cfg, env, src, None).unwrap();
+    eprintln!("{v:?}");
+    assert_eq!(v.count, 32);
+    assert!(v.feasible > 0 && v.feasible < v.count, "both kinds drawn");
+    assert!(v.refused.is_none(), "{:?}", v.refused);
+    assert!(v.worst_e1_settled_m < cfg.simulate.preflight_max_abs_e1_m);
+}
+
+#[test]
+fn the_old_profile_passes_nominal_and_is_refused_by_the_envelope() {
+    let cfg = old_profile();
+    assert!(preflight(&cfg).accepted(), "the nominal case alone passes");
+    let (env, src) = envelope_of(&cfg, None).unwrap().unwrap();
+    let v = preflight_envelope(&cfg, env, src, None).unwrap();
+    let r = v.refused.expect("refused by the envelope");
+    eprintln!("scenario {}: {:?}\n{}", r.index, r.reasons, r.reproduce);
+    assert!(r.reasons.iter().any(|x| x.contains("safe state")), "{r:?}");
+    assert!(
+        r.reproduce.contains(&format!("--index {} ", r.index))
+            && r.reproduce.contains("--seed 1 ")
+            && r.reproduce.contains("--duration 20 ")
+            && r.reproduce.contains("--law backstepping"),
+        "{}",
+        r.reproduce
+    );
+    // The reproduce command's two steps, in-process: the scenario drawn
+    // alone, applied and simulated, trips again.
+    let mut env = Envelope::embedded_default();
+    env.duration_s = 20.0;
+    let s = env.sample(1, r.index);
+    let s = shield_scenario::Scenario::parse(&s.to_toml(), "scenario.toml").unwrap();
+    let a = apply(&cfg, &s, "scenario.toml").unwrap();
+    let spec = SimSpec {
+        law: LawKind::Backstepping,
+        ..a.spec()
+    };
+    let run = simulate_scenario(&a, &spec, |_| {});
+    assert!(run.metrics.safe_state_entries > 0, "{:?}", run.first_fault);
+    // No scenario before it trips: it is the first.
+    for i in 0..r.index {
+        let a = apply(&cfg, &env.sample(1, i), "s").unwrap();
+        let run = simulate_scenario(
+            &a,
+            &SimSpec {
+                law: LawKind::Backstepping,
+                ..a.spec()
+            },
+            |_| {},
+        );
+        assert_eq!(
+            run.metrics.safe_state_entries, 0,
+            "scenario {i} tripped before {}",
+            r.index
+        );
+    }
+}
+
+#[test]
+fn the_envelope_check_can_be_turned_off_and_a_bad_path_names_the_key_file() {
+    let mut cfg = Config::embedded_default();
+    cfg.simulate.preflight_envelope = "off".into();
+    assert!(envelope_of(&cfg, None).unwrap().is_none());
+    cfg.simulate.preflight_envelope = "missing-envelope.toml".into();
+    let e = envelope_of(
+        &cfg,
+        Some(std::path::Path::new("/etc/shield-plc/controller.toml")),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("/etc/shield-plc/missing-envelope.toml"), "{e}");
+}
