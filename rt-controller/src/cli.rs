@@ -169,6 +169,18 @@ pub fn progress_printer(what: &str) -> impl FnMut(f64) + '_ {
     }
 }
 
+/// The offline commands print to stdout, often into a pipe (`| head`):
+/// when the reader goes away they end quietly as any Unix filter does
+/// (killed by SIGPIPE) instead of panicking on the failed write. Not for
+/// `run`: the service must not die because its log reader did.
+fn default_sigpipe() {
+    // SAFETY: restoring the default disposition of SIGPIPE before any other
+    // thread exists; no handler is installed.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 /// Entry point of the binary.
 pub fn main() -> ExitCode {
     let cli = match Cli::try_parse() {
@@ -179,6 +191,9 @@ pub fn main() -> ExitCode {
             return ExitCode::from(code);
         }
     };
+    if !matches!(cli.cmd, Command::Run { .. }) {
+        default_sigpipe();
+    }
     match cli.cmd {
         Command::Simulate {
             config,

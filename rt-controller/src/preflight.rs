@@ -159,7 +159,7 @@ pub fn envelope_of(
     if e.is_empty() {
         return Ok(Some((
             Envelope::embedded_default(),
-            "config/envelope.toml (embedded)".to_string(),
+            format!("config/envelope.toml{EMBEDDED}"),
         )));
     }
     let p = Path::new(e);
@@ -223,7 +223,7 @@ pub fn preflight_envelope(
                 feasible: f,
                 reasons,
                 reproduce: format!(
-                    "rt-controller sample-scenario --envelope {} --seed {} --index {} --duration {} > scenario-{:04}.toml && rt-controller simulate {config_arg}--scenario scenario-{:04}.toml --law {} --out out/scenario-{:04}",
+                    "rt-controller sample-scenario {}--seed {} --index {} --duration {} > scenario-{:04}.toml && rt-controller simulate {config_arg}--scenario scenario-{:04}.toml --law {} --out out/scenario-{:04}",
                     envelope_arg(&envelope_source),
                     spec.seed,
                     o.index,
@@ -248,7 +248,16 @@ pub fn preflight_envelope(
     })
 }
 
-/// The `--envelope` argument that names an envelope source.
-fn envelope_arg(source: &str) -> &str {
-    source.strip_suffix(" (embedded)").unwrap_or(source)
+/// The `--envelope PATH ` argument that names an envelope source; none for
+/// the embedded one (`sample-scenario`'s default: no file needed on the
+/// machine).
+fn envelope_arg(source: &str) -> String {
+    if source.ends_with(EMBEDDED) {
+        String::new()
+    } else {
+        format!("--envelope {source} ")
+    }
 }
+
+/// How the embedded envelope is named in reports.
+const EMBEDDED: &str = " (embedded)";

@@ -191,3 +191,84 @@ fn sd_notify_ready_after_a_good_cycle_watchdog_stops_when_the_cycle_stalls() {
     );
     assert!(msgs.iter().any(|(_, m)| m.contains("STATUS=")), "{msgs:?}");
 }
+
+/// The first release's 1 kHz profile as a file: passes the nominal
+/// preflight, fails the envelope. `check-config` refuses it naming the first
+/// failing scenario, and the two reproduce commands it prints, run as
+/// printed, show the same safe state.
+#[test]
+fn check_config_refuses_a_law_that_fails_the_envelope_and_its_reproduce_commands_work() {
+    let dir = scratch("envelope-refusal");
+    let base = std::fs::read_to_string(workspace_root().join("config/default.toml")).unwrap();
+    let replace = [
+        ("c1 = ", "c1 = 100.0"),
+        ("c2 = ", "c2 = 100.0"),
+        ("c3 = ", "c3 = 10.0"),
+        ("filter_step = ", "filter_step = \"euler\""),
+        ("theta2_max = ", "theta2_max = inf"),
+        ("estimate_prior = ", "estimate_prior = \"zero\""),
+        ("enabled = ", "enabled = false"),
+    ];
+    let mut text = String::new();
+    for line in base.lines() {
+        match replace.iter().find(|(k, _)| line.starts_with(k)) {
+            Some((_, v)) => text.push_str(v),
+            None => text.push_str(line),
+        }
+        text.push('\n');
+    }
+    let path = dir.join("old-profile.toml");
+    std::fs::write(&path, text).unwrap();
+    let (code, out) = check_config(&[path.to_str().unwrap()]);
+    assert_eq!(code, 2, "{out}");
+    assert!(out.contains("nominal preflight"), "{out}");
+    assert!(out.contains("refused (envelope): scenario "), "{out}");
+    let cmd = out
+        .lines()
+        .find_map(|l| l.trim().strip_prefix("reproduce: "))
+        .unwrap_or_else(|| panic!("no reproduce line: {out}"));
+    assert!(cmd.starts_with("rt-controller sample-scenario "), "{cmd}");
+    let bin_dir = bin("rt-controller").parent().unwrap().to_path_buf();
+    let run = Command::new("bash")
+        .args(["-c", cmd])
+        .current_dir(&dir)
+        .env(
+            "PATH",
+            format!("{}:{}", bin_dir.display(), std::env::var("PATH").unwrap()),
+        )
+        .output()
+        .unwrap();
+    let printed = String::from_utf8_lossy(&run.stdout);
+    assert!(run.status.success(), "{cmd}: {run:?}");
+    assert!(
+        !printed.contains("first fault: none") && printed.contains("first fault: "),
+        "the reproduced run must trip as the preflight's did: {printed}"
+    );
+}
+
+/// Offline commands end quietly when their reader goes away (`| head`):
+/// killed by SIGPIPE like any filter, never a panic.
+#[test]
+fn an_offline_command_into_a_closed_pipe_does_not_panic() {
+    use std::os::unix::process::ExitStatusExt;
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let out = Command::new(bin("rt-controller"))
+        .args(["sample-scenario", "--index", "3"])
+        .stdout(writer)
+        .stderr(std::process::Stdio::piped())
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!err.contains("panicked"), "{err}");
+    assert_eq!(
+        out.status.signal(),
+        Some(libc_sigpipe()),
+        "{:?}",
+        out.status
+    );
+}
+
+fn libc_sigpipe() -> i32 {
+    13 // SIGPIPE on Linux
+}
