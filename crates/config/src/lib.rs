@@ -283,11 +283,7 @@ pub struct ConfigFile {
 impl ConfigFile {
     /// Read and parse a file.
     pub fn load(path: &Path) -> Result<ConfigFile, ConfigError> {
-        let file = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Read {
-            file: file.clone(),
-            reason: e.to_string(),
-        })?;
+        let (text, file) = read_file(path)?;
         Self::parse(&text, &file)
     }
 
@@ -554,6 +550,16 @@ fn key_prefix(key: &str) -> String {
 /// table guessed from the lines above it.
 fn parse_raw(text: &str, file: &str) -> Result<raw::RawConfig, ConfigError> {
     parse_toml(text, file)
+}
+
+/// Read a file of the product: its text and its name for errors.
+pub fn read_file(path: &Path) -> Result<(String, String), ConfigError> {
+    let file = path.display().to_string();
+    let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Read {
+        file: file.clone(),
+        reason: e.to_string(),
+    })?;
+    Ok((text, file))
 }
 
 /// Stage one for any file of the product (a configuration, a scenario, an envelope): TOML

@@ -13,7 +13,7 @@
 //! Pure: no I/O but reading the file in [`Envelope::load`], no clocks.
 
 use serde::{Deserialize, Serialize};
-use shield_config::{ConfigError, Validator, parse_toml};
+use shield_config::{ConfigError, Validator, parse_toml, read_file};
 use shield_plant::{LoadProfile, MAX_LOAD_EVENTS, PlantParams, WALK_KNOT_S};
 
 use crate::{
@@ -304,11 +304,7 @@ fn round6(x: f64) -> f64 {
 impl Envelope {
     /// Read, parse and validate an envelope file.
     pub fn load(path: &std::path::Path) -> Result<Envelope, ConfigError> {
-        let file = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Read {
-            file: file.clone(),
-            reason: e.to_string(),
-        })?;
+        let (text, file) = read_file(path)?;
         Self::parse(&text, &file)
     }
 

@@ -14,7 +14,7 @@
 //! parts.
 
 use serde::{Deserialize, Serialize};
-use shield_config::{ConfigError, EmulatorConfig, Validator, parse_toml};
+use shield_config::{ConfigError, EmulatorConfig, Validator, parse_toml, read_file};
 use shield_plant::{LoadProfile, LoadRamp, LoadStep, MAX_LOAD_EVENTS};
 use shield_plant_config::PlantConfig;
 
@@ -317,11 +317,7 @@ pub const MAX_DELAY_SAMPLES: u32 = 16;
 impl Scenario {
     /// Read, parse and validate a scenario file.
     pub fn load(path: &std::path::Path) -> Result<Scenario, ConfigError> {
-        let file = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Read {
-            file: file.clone(),
-            reason: e.to_string(),
-        })?;
+        let (text, file) = read_file(path)?;
         Self::parse(&text, &file)
     }
 
