@@ -502,8 +502,13 @@ pub fn campaign_json(c: &Campaign, spec: &CampaignSpec, config_source: &str) -> 
 
 /// Command that re-runs scenario `index` under `law`.
 pub fn rerun_command(config: &str, dir: &Path, index: u64, law: LawKind) -> String {
+    let config = if config.is_empty() {
+        String::new()
+    } else {
+        format!("--config {config} ")
+    };
     format!(
-        "rt-controller simulate --config {config} --scenario {} --law {} --out {}",
+        "rt-controller simulate {config}--scenario {} --law {} --out {}",
         dir.join("scenarios")
             .join(format!("{index:04}.toml"))
             .display(),
@@ -514,7 +519,7 @@ pub fn rerun_command(config: &str, dir: &Path, index: u64, law: LawKind) -> Stri
 }
 
 /// Write every file of a campaign into `dir`; `config_arg` is how the
-/// configuration is named in re-run commands. Re-runs each law's worst
+/// configuration is named in re-run commands ("": the embedded default). Re-runs each law's worst
 /// scenario with rows for its figures (`worst-<law>/`).
 pub fn write_campaign(
     dir: &Path,
@@ -847,12 +852,12 @@ pub fn command(a: &CampaignArgs) -> std::process::ExitCode {
         Ok(c) => c,
         Err(e) => return fail(EXIT_CONFIG, &e),
     };
+    // No --config: the embedded default, which the re-run command then
+    // names by leaving --config out (no file needed on the machine).
     let config_arg = a
         .config
         .as_deref()
-        .map_or("config/default.toml".to_string(), |p| {
-            p.display().to_string()
-        });
+        .map_or(String::new(), |p| p.display().to_string());
     let written = Instant::now();
     let sums = match write_campaign(&a.out, &cfg, &spec, &c, &config_arg) {
         Ok(s) => s,
@@ -898,6 +903,21 @@ mod tests {
             laws: vec![LawKind::Backstepping, LawKind::PiFf],
             jobs,
         }
+    }
+
+    #[test]
+    fn rerun_commands_name_a_file_only_when_one_was_given() {
+        let dir = Path::new("out/c");
+        let embedded = rerun_command("", dir, 7, LawKind::PiFf);
+        assert_eq!(
+            embedded,
+            "rt-controller simulate --scenario out/c/scenarios/0007.toml --law pi-ff --out out/c/rerun-0007-pi-ff"
+        );
+        let file = rerun_command("site.toml", dir, 7, LawKind::Backstepping);
+        assert!(
+            file.starts_with("rt-controller simulate --config site.toml --scenario "),
+            "{file}"
+        );
     }
 
     #[test]
