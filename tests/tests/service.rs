@@ -26,7 +26,9 @@ fn check_config(args: &[&str]) -> (i32, String) {
 fn preflight_refuses_the_printed_gains_at_1ms_and_accepts_the_profile() {
     let (code, text) = check_config(&["config/paper.toml", "--period", "1e-3", "--delay", "1"]);
     assert_eq!(code, 2, "{text}");
-    assert!(text.contains("refused: barrier"), "{text}");
+    assert!(text.contains("refused (nominal): barrier"), "{text}");
+    // The envelope refuses it too, naming a scenario.
+    assert!(text.contains("refused (envelope): scenario "), "{text}");
     let (code, text) = check_config(&["config/default.toml"]);
     assert_eq!(code, 0, "{text}");
     assert!(text.contains("accepted"), "{text}");
