@@ -57,7 +57,7 @@ pub struct Row {
 }
 
 /// CSV header matching [`Row::write_csv`].
-pub const CSV_HEADER: &str = "t,x1,x2,z,x1d,x2d,f_u,f_u_law,f_u_applied,u,eta1,eta2,eta3,theta1,theta2,theta3,d_hat,sigma0_hat,sigma1_hat,j2_hat,z_used,safe,reason";
+pub const CSV_HEADER: &str = "t,x1,x2,z,x1d,x2d,f_u,f_u_law,f_u_applied,u,eta1,eta2,eta3,theta1,theta2,theta3,d_hat,sigma0_hat,sigma1_hat,j2_hat,z_used,f_hat,v_limit,thrust_limited,safe,reason";
 
 impl Row {
     /// Append the row as CSV (no newline).
@@ -70,7 +70,7 @@ impl Row {
         // Writing to a String cannot fail.
         let _ = write!(
             out,
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             self.t,
             self.plant.x1,
             self.plant.x2,
@@ -92,6 +92,9 @@ impl Row {
             s.sigma1_hat,
             s.j2_hat,
             o.z_used,
+            o.load.f_hat_n,
+            o.load.v_limit_mps,
+            u8::from(o.load.thrust_limited),
             u8::from(o.fault.is_some()),
             reason
         );

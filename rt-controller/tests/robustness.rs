@@ -134,6 +134,30 @@ fn an_infeasible_speed_runs_thrust_limited_and_recovers() {
     }
 }
 
+/// A controller model that overestimates stiction (Fs x 1.35, vs x 1.39,
+/// sigma2 x 1.39, Fc x 0.8) at 0.3 mm/s on 5.9 MN: 10.4 MN holds the
+/// speed, but the model's static curve says 13.3 MN with the load estimate
+/// of the first minute (its bristle state converges over about 50 s). The
+/// machine advances on its setpoint: not thrust-limited once the start is
+/// over (it was for 33 of 40 s when the flag judged F_hat + g(v) + sigma2 v).
+#[test]
+fn a_feasible_advance_under_an_overestimated_stiction_is_not_reported_limited() {
+    for law in LAWS {
+        let sc = Scenario {
+            scale: [0.8, 1.35, 1.0, 1.0, 1.39, 1.39],
+            f_u0: 1.12e7,
+            duration_s: 40.0,
+            ..Scenario::new(law, 5.9e6, 3.07e-4)
+        };
+        assert!(feasible(5.9e6, 3.07e-4));
+        let o = run(&sc);
+        eprintln!("{}: {o:?}", law.name());
+        assert_holds(&sc, &o);
+        assert!((o.final_x2 - 3.07e-4).abs() < 2e-6, "{o:?}");
+        assert!(o.limited_s < 5.0, "limited {:.3} s: {o:?}", o.limited_s);
+    }
+}
+
 /// Ground too hard to move at all (11 MN + the least friction > P_max):
 /// push at the thrust bound, report it, never trip.
 #[test]

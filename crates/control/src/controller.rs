@@ -13,7 +13,7 @@ use crate::load_observer::{LoadObserver, LoadObserverConfig};
 use crate::model::NominalModel;
 use crate::observer::FrictionObserver;
 use crate::pi_ff::{PiFf, PiFfGains};
-use crate::reference::{Reference, ReferenceConfig};
+use crate::reference::{GOVERNOR_DEADBAND_MPS, Reference, ReferenceConfig};
 
 /// Which control law runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -568,7 +568,7 @@ impl Controller {
                 // even at full thrust (the governor's planning margin aside).
                 thrust_limited: at_bound
                     || self.reference.is_governed()
-                    || self.load.thrust_needed(self.reference.setpoint()) > p_max,
+                    || self.thrust_needed_for_setpoint(x2d) > p_max,
                 capturing,
             }
         } else {
@@ -601,6 +601,25 @@ impl Controller {
             state,
             barrier_ratio,
             load,
+        }
+    }
+
+    /// Steady thrust the setpoint needs [N], for the thrust-limited flag.
+    /// While the reference still moves towards the setpoint (start, speed
+    /// change, governor) the nominal curve predicts it from the load
+    /// estimate, F_hat + g(v) + sigma2 v, so a setpoint the ground cannot
+    /// carry is reported before the thrust reaches its bound. Once the
+    /// reference runs at the setpoint, the thrust that holds it now decides
+    /// (w_hat + J2n v): with a friction model that differs from the
+    /// machine, F_hat + g(v) + sigma2 v is off by the model's error until
+    /// the bristle estimate has converged, which at low speed takes
+    /// minutes ([`LoadObserver::thrust_needed_from`]).
+    fn thrust_needed_for_setpoint(&self, x2d: f64) -> f64 {
+        let v_sp = self.reference.setpoint();
+        if (x2d - v_sp).abs() <= GOVERNOR_DEADBAND_MPS {
+            self.load.thrust_needed_from(v_sp, x2d)
+        } else {
+            self.load.thrust_needed(v_sp)
         }
     }
 

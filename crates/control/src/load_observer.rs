@@ -206,6 +206,27 @@ impl LoadObserver {
         self.thrust_needed_with_g(v, self.model.g(v))
     }
 
+    /// Steady thrust the nominal model needs at speed `v` [N], judged from
+    /// the resistance measured now while the machine runs at `v_now`:
+    /// w_hat + J2n v_now is the thrust that holds `v_now` (whatever the
+    /// bristles are doing), and the nominal friction curve carries the
+    /// change from `v_now` to `v`:
+    ///
+    ///   w_hat + J2n v_now + (g(v) + sigma2 v) - (g(v_now) + sigma2 v_now).
+    ///
+    /// [`Self::thrust_needed`] adds g(v) to F_hat, which holds the bristle
+    /// force J1 z_hat of the moment: at low speed z_hat converges with the
+    /// time constant g/(sigma0 v) (about 50 s at 0.3 mm/s), and until then
+    /// F_hat + g(v) + sigma2 v misses the thrust the machine is advancing
+    /// with by the bristle force still to come (measured: 13.3 MN
+    /// "needed" while 9.7 MN held 0.3 mm/s under a model with 1.35 Fs).
+    /// NaN before the first sample.
+    pub fn thrust_needed_from(&self, v: f64, v_now: f64) -> f64 {
+        let m = &self.model;
+        let steady = |x: f64| m.g(x) * x.signum() + m.sigma2_n_s_per_m * x;
+        self.w_hat + m.j2() * v_now + steady(v) - steady(v_now)
+    }
+
     /// [`Self::thrust_needed`] with g(v) at hand.
     fn thrust_needed_with_g(&self, v: f64, g_v: f64) -> f64 {
         self.f_hat + g_v * v.signum() + self.model.sigma2_n_s_per_m * v
@@ -304,6 +325,33 @@ mod tests {
         let va = o.velocity_achievable();
         let need = o.thrust_needed(va);
         assert!((need - 0.98 * m.p_max_n).abs() < 1e3, "{va} {need}");
+    }
+
+    #[test]
+    fn the_thrust_needed_from_the_present_speed_ignores_a_bristle_transient() {
+        // The machine holds v with `thrust`; the friction observer's z_hat is
+        // still at half its steady value (a slow bristle transient at low
+        // speed), so F_hat carries the missing half of the bristle force.
+        let m = NominalModel::PAPER;
+        let (f, v) = (6e6, 3e-4);
+        let thrust = f + m.g(v) + m.sigma2_n_s_per_m * v;
+        let mut o = LoadObserver::new(cfg(), m, thrust);
+        let z_half = 0.5 * m.g(v) / m.sigma0_n_per_m;
+        for _ in 0..200 {
+            o.update(v, z_half, 1e-3);
+            o.record_sent(thrust);
+        }
+        assert!(o.f_hat() > f + 0.4 * m.g(v), "{}", o.f_hat());
+        // F_hat + g(v) + sigma2 v overstates the thrust by about g(v)/2 ...
+        assert!(o.thrust_needed(v) > thrust + 0.4 * m.g(v));
+        // ... the present balance does not: it is the thrust that holds v
+        // (to sigma1 v, 0.06 N) ...
+        assert!((o.thrust_needed_from(v, v) - thrust).abs() < 1.0);
+        // ... and another speed adds the nominal curve's change.
+        let v2 = 1e-3;
+        let curve = |x: f64| m.g(x) + m.sigma2_n_s_per_m * x;
+        let want = thrust + curve(v2) - curve(v);
+        assert!((o.thrust_needed_from(v2, v) - want).abs() < 1.0);
     }
 
     #[test]
