@@ -137,10 +137,11 @@ impl Reference {
     /// Start the reference at time t from the measured displacement x1 and
     /// velocity x2, with the configured soft start (a controller that takes
     /// over a machine that is already advancing starts from where it is).
+    /// The operator's setpoint is kept: one set before the take-over or
+    /// during the start capture is the speed the start heads for.
     pub fn start_at(&mut self, t: f64, x1: f64, x2: f64) {
         self.x1_anchor = x1;
         self.t_anchor = t;
-        self.v_set = self.cfg.velocity_mps;
         self.v = self.v_set.min(self.v_limit.max(0.0));
         if self.cfg.soft_start_tau_s > 0.0 {
             self.v0 = x2;

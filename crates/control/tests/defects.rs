@@ -4,7 +4,9 @@
 
 #![allow(clippy::unwrap_used)] // a panic in a test is a failed test
 
-use shield_control::{Controller, ControllerConfig, Fault, FaultSet, Input, LawKind, Output};
+use shield_control::{
+    Controller, ControllerConfig, Fault, FaultSet, Input, LawKind, LoadObserverConfig, Output,
+};
 
 const V: f64 = 1e-3;
 const MS: f64 = 1e-3;
@@ -167,4 +169,35 @@ fn the_filter_anti_windup_uses_the_interlock_range() {
         (lowest - F_MIN).abs() < 1e-6,
         "filter thrust floor {lowest} N, interlock floor {F_MIN} N"
     );
+}
+
+/// Defect 7 (found by the program's property test): a speed setpoint the
+/// operator set before the take-over, or during the start capture, was
+/// answered ok and then dropped: every (re)start of the reference put the
+/// configured speed back.
+#[test]
+fn an_accepted_setpoint_survives_the_take_over_and_the_start_capture() {
+    let cfg = ControllerConfig {
+        load: LoadObserverConfig {
+            enabled: true,
+            feed_law: true,
+            capture_s: 0.02,
+            ..LoadObserverConfig::OFF
+        },
+        ..config(LawKind::Backstepping)
+    };
+    let mut c = Controller::new(cfg);
+    // Before the take-over.
+    c.set_velocity(0.0, 2e-3);
+    c.start_at(0.0, 0.0, 0.0, 7.77e6);
+    assert_eq!(c.reference().setpoint(), 2e-3, "take-over");
+    // During the capture (the reference follows the machine).
+    c.step(&on_reference(1));
+    c.set_velocity(2.0 * MS, 3e-3);
+    for k in 2..40 {
+        let out = c.step(&on_reference(k));
+        assert_eq!(c.reference().setpoint(), 3e-3, "cycle {k}, {:?}", out.load);
+    }
+    assert!(!c.step(&on_reference(40)).load.capturing);
+    assert_eq!(c.reference().setpoint(), 3e-3, "after the capture");
 }
