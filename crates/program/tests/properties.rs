@@ -19,8 +19,11 @@
 //!   its resume, the shutdown never);
 //! - a request takes effect in the step that receives it: its answer is what
 //!   the fault set before it implies, a hold or the shutdown is in that
-//!   step's fault set and command mode, an accepted speed is the setpoint of
-//!   that step and stays it until the next accepted one.
+//!   step's fault set and command mode, what an acknowledge or a resume
+//!   unlatched is unlatched in that step, an accepted speed is the setpoint
+//!   of that step and stays it until the next accepted one;
+//! - a cycle of the running law without a new sample repeats the thrust (the
+//!   law runs on samples, not on deadlines).
 //!
 //! `the_generated_runs_exercise_the_law` checks on a fixed seed that the
 //! generator keeps the law running for a good part of the steps and reaches
@@ -455,6 +458,7 @@ fn run(case: &Case, stats: &mut Stats) -> Result<(), TestCaseError> {
     let mut setpoint = pc.controller.reference.velocity_mps;
     let mut stopping = false;
     let mut law_was_active = false;
+    let mut f_prev = f64::NAN;
 
     for (i, s) in case.steps.iter().enumerate() {
         let k = next_index + s.skip;
@@ -568,6 +572,8 @@ fn run(case: &Case, stats: &mut Stats) -> Result<(), TestCaseError> {
         prop_assert_eq!(answers.len(), requests.len().min(MAX_REQUESTS_PER_CYCLE));
         let mut hold_active = faults_before.contains(Fault::OperatorHold);
         let mut must_keep = latched_before;
+        // What the requests of this step unlatched.
+        let mut unlatched = FaultSet::EMPTY;
         for (r, a) in requests.iter().zip(answers) {
             prop_assert_eq!(a.request_id, r.request_id);
             let expect = if r.schema_version != SCHEMA_VERSION {
@@ -581,11 +587,14 @@ fn run(case: &Case, stats: &mut Stats) -> Result<(), TestCaseError> {
                         }
                         hold_active = true;
                         must_keep.insert(Fault::OperatorHold);
+                        unlatched.remove(Fault::OperatorHold);
                         holding = true;
                         ResponseCode::Ok
                     }
                     Ok(OperatorAction::Resume) => {
-                        must_keep.remove(Fault::OperatorHold);
+                        if must_keep.remove(Fault::OperatorHold) {
+                            unlatched.insert(Fault::OperatorHold);
+                        }
                         if hold_active {
                             holding = false;
                             stats.resumes += 1;
@@ -598,6 +607,7 @@ fn run(case: &Case, stats: &mut Stats) -> Result<(), TestCaseError> {
                         let ack = must_keep.intersection(acknowledgeable());
                         if !ack.is_empty() {
                             must_keep = must_keep.difference(ack);
+                            unlatched = unlatched.union(ack);
                             stats.acknowledged += 1;
                             ResponseCode::Ok
                         } else if must_keep.is_empty() {
@@ -658,6 +668,18 @@ fn run(case: &Case, stats: &mut Stats) -> Result<(), TestCaseError> {
             latched,
             faults
         );
+        // ... and what an acknowledge or a resume unlatched is unlatched in
+        // this step, unless this step engaged it anew (a sensor still
+        // inconsistent, the overrun budget exceeded again).
+        let relatchable: FaultSet = [Fault::InconsistentMeasurement, Fault::OverrunBudget]
+            .into_iter()
+            .collect();
+        prop_assert!(
+            latched.intersection(unlatched).is_subset(relatchable),
+            "{:?} still latched after its request; {}",
+            latched.intersection(unlatched),
+            ctx()
+        );
 
         let started = program.started();
         prop_assert_eq!(rec.out.is_some(), started);
@@ -699,6 +721,11 @@ fn run(case: &Case, stats: &mut Stats) -> Result<(), TestCaseError> {
                 ctx()
             );
         }
+        // The hold on a late sample: a cycle of the running law without a
+        // new sample does not step the law, it repeats the thrust.
+        if law_active && law_was_active && !rec.fresh {
+            prop_assert_eq!(f.to_bits(), f_prev.to_bits(), "{}", ctx());
+        }
         // An accepted speed is the setpoint of its own step and of every
         // step until the next accepted one.
         prop_assert_eq!(rec.v_set_mps, setpoint, "{}", ctx());
@@ -711,6 +738,7 @@ fn run(case: &Case, stats: &mut Stats) -> Result<(), TestCaseError> {
         stats.seen = stats.seen.union(faults);
         stats.latched = stats.latched.union(latched);
         law_was_active = law_active;
+        f_prev = f;
     }
     stats.stopping_runs += u64::from(stopping);
     Ok(())
