@@ -53,6 +53,10 @@ fn every_shipped_scenario_holds_for_both_laws() {
             if file.contains("too-hard") {
                 assert!(m.time_thrust_limited_s > 10.0, "{file}");
             }
+            if file.contains("stop-and-restart") {
+                // Standing still needs no more than F - Fs: never limited.
+                assert!(m.time_thrust_limited_s < 1.0, "{file}");
+            }
         }
     }
 }

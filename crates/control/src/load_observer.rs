@@ -203,7 +203,7 @@ impl LoadObserver {
     /// Steady thrust the nominal model needs at speed v with the estimated
     /// load, F_hat + g(v) + sigma2 v [N].
     pub fn thrust_needed(&self, v: f64) -> f64 {
-        self.thrust_needed_with_g(v, self.model.g(v))
+        self.f_hat + steady_friction(&self.model, v, self.model.g(v))
     }
 
     /// Steady thrust the nominal model needs at speed `v` [N], judged from
@@ -223,11 +223,13 @@ impl LoadObserver {
     /// NaN before the first sample.
     pub fn thrust_needed_from(&self, v: f64, v_now: f64) -> f64 {
         let m = &self.model;
-        let steady = |x: f64| m.g(x) * x.signum() + m.sigma2_n_s_per_m * x;
+        let steady = |x: f64| steady_friction(m, x, m.g(x));
         self.w_hat + m.j2() * v_now + steady(v) - steady(v_now)
     }
 
-    /// [`Self::thrust_needed`] with g(v) at hand.
+    /// F_hat + g(v) sgn(v) + sigma2 v with g(v) at hand, for the governor's
+    /// Newton solve, which walks the moving branch (v > 0; v = 0 is only
+    /// its clamp, where this is the breakaway thrust F_hat + Fs).
     fn thrust_needed_with_g(&self, v: f64, g_v: f64) -> f64 {
         self.f_hat + g_v * v.signum() + self.model.sigma2_n_s_per_m * v
     }
@@ -266,11 +268,24 @@ impl LoadObserver {
             }
             v = next;
         }
-        if self.thrust_needed(v) > limit * (1.0 + 1e-6) {
+        if self.thrust_needed_with_g(v, m.g(v)) > limit * (1.0 + 1e-6) {
             self.v_knee
         } else {
             v
         }
+    }
+}
+
+/// Steady friction of the nominal model at speed v [N], g(v) sgn(v) +
+/// sigma2 v, with `g_v` = g(v). At rest the bristles take up any force in
+/// [-g(0), g(0)] = [-Fs, Fs]; the least thrust that holds the machine still
+/// against the load is the one a need is judged by, so v = 0 gives -g(0)
+/// (f64::signum(0.0) is +1: standing still would otherwise "need" F + Fs).
+fn steady_friction(m: &NominalModel, v: f64, g_v: f64) -> f64 {
+    if v == 0.0 {
+        -g_v
+    } else {
+        g_v * v.signum() + m.sigma2_n_s_per_m * v
     }
 }
 
@@ -352,6 +367,26 @@ mod tests {
         let curve = |x: f64| m.g(x) + m.sigma2_n_s_per_m * x;
         let want = thrust + curve(v2) - curve(v);
         assert!((o.thrust_needed_from(v2, v) - want).abs() < 1.0);
+    }
+
+    #[test]
+    fn standing_still_needs_the_load_less_the_stiction() {
+        let m = NominalModel::PAPER;
+        let f = 7e6;
+        let mut o = LoadObserver::new(cfg(), m, f);
+        for _ in 0..200 {
+            o.update(0.0, 0.0, 1e-3);
+            o.record_sent(f);
+        }
+        assert!((o.f_hat() - f).abs() < 1.0, "{}", o.f_hat());
+        // Any thrust in [F - Fs, F + Fs] holds the machine still; the least
+        // is the need (not F + Fs = 14.8 MN > P_max).
+        assert!((o.thrust_needed(0.0) - (f - m.fs_n)).abs() < 1.0);
+        assert!((o.thrust_needed_from(0.0, 0.0) - f).abs() < 1.0);
+        // Just off rest the curve is back: F + g(v) + sigma2 v.
+        let v = 1e-9;
+        let want = f + m.g(v) + m.sigma2_n_s_per_m * v;
+        assert!((o.thrust_needed(v) - want).abs() < 1.0);
     }
 
     #[test]
