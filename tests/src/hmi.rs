@@ -18,7 +18,7 @@ use crate::faults::{
     Domain, assert_thrust_in_range, controller, emulator, log_of, print_latency, stop, test_config,
     unexplained,
 };
-use crate::{Proc, Recording, bin, exclusive, read_json, scratch, wait_for};
+use crate::{DeployedLayout, Proc, Recording, bin, exclusive, read_json, scratch, wait_for};
 
 /// Operator token of the HMI tests.
 pub const TOKEN: &str = "fault-token-9c1e5d";
@@ -409,8 +409,12 @@ pub fn hmi_under_attack(test: &str, fuzz: impl FnOnce(u16, &Path)) {
     let domain = Domain::new(test);
     let dir = scratch(test);
     let cfg = test_config(&dir, &[]);
+    // As deployed: the attack (this thread's clients), the bridge and the
+    // emulator on CPU 0, the controller on CPU 1.
+    let layout = DeployedLayout::apply();
     let mut emu = emulator(&dir, &domain, &cfg, "plant-emulator");
-    let mut ctl = controller(&dir, &domain, &cfg, 3600.0, "rt-controller", &[]);
+    let mut ctl =
+        layout.on_cycle_cpu(|| controller(&dir, &domain, &cfg, 3600.0, "rt-controller", &[]));
     let (mut hmi, port) = bridge(&dir, &domain, &cfg, "hmi-bridge", TOKEN);
     let live = wait_for(Duration::from_secs(10), || {
         let r = http(port, "GET", "/api/status", &[], b"");

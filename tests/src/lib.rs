@@ -75,6 +75,85 @@ pub struct Proc {
     pub name: String,
 }
 
+/// The CPUs the calling thread may run on (None where the host does not say).
+fn thread_affinity() -> Option<libc::cpu_set_t> {
+    // SAFETY: cpu_set_t is plain data; sched_getaffinity(0, ..) writes the
+    // calling thread's mask into it.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        (libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) == 0)
+            .then_some(set)
+    }
+}
+
+fn set_thread_affinity(set: &libc::cpu_set_t) -> bool {
+    // SAFETY: sets the calling thread's mask from a valid cpu_set_t.
+    unsafe { libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), set) == 0 }
+}
+
+/// The calling thread (and every process it starts: a child inherits the
+/// mask of the thread that forks it) on `cpu` alone until dropped; None when
+/// the host has no such CPU, or refuses.
+pub struct Pinned(libc::cpu_set_t);
+
+impl std::fmt::Debug for Pinned {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Pinned")
+    }
+}
+
+impl Pinned {
+    /// Pin the calling thread to `cpu`.
+    pub fn to(cpu: usize) -> Option<Pinned> {
+        let before = thread_affinity()?;
+        // SAFETY: plain data, filled by CPU_ZERO / CPU_SET.
+        let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+        unsafe {
+            libc::CPU_ZERO(&mut set);
+            libc::CPU_SET(cpu, &mut set);
+        }
+        set_thread_affinity(&set).then_some(Pinned(before))
+    }
+}
+
+impl Drop for Pinned {
+    fn drop(&mut self) {
+        set_thread_affinity(&self.0);
+    }
+}
+
+/// The deployed CPU layout of `deploy/*.service`: the controller process on
+/// CPU 1 (its cycle thread pins itself there too), the plant emulator, the
+/// HMI bridge and its clients on CPU 0. Holds the calling thread on CPU 0
+/// (so whatever it starts lands there) and starts the controller on CPU 1
+/// through [`DeployedLayout::on_cycle_cpu`]. Without a second CPU, nothing
+/// is pinned and the test says so.
+#[derive(Debug)]
+pub struct DeployedLayout {
+    pin: Option<Pinned>,
+}
+
+impl DeployedLayout {
+    /// Pin the calling thread to CPU 0 when CPU 1 exists.
+    pub fn apply() -> DeployedLayout {
+        let two = std::thread::available_parallelism().is_ok_and(|n| n.get() >= 2);
+        let pin = if two { Pinned::to(0) } else { None };
+        if pin.is_none() {
+            eprintln!(
+                "note: not pinned to the deployed CPU layout (fewer than 2 CPUs, or refused)"
+            );
+        }
+        DeployedLayout { pin }
+    }
+
+    /// Run `start` (which starts the controller) with the calling thread on
+    /// CPU 1, then back on CPU 0.
+    pub fn on_cycle_cpu<R>(&self, start: impl FnOnce() -> R) -> R {
+        let _pin = self.pin.as_ref().and_then(|_| Pinned::to(1));
+        start()
+    }
+}
+
 impl Proc {
     /// Start `bin` with `args`, environment `env`, output to files in `dir`.
     pub fn start(
