@@ -150,6 +150,24 @@ impl LinkMonitor {
         now_ns: u64,
         received: Option<PlantMeasurement>,
     ) -> LinkView {
+        self.update_after(index, 1, deadline_ns, now_ns, received)
+    }
+
+    /// [`LinkMonitor::update`] for a cycle that runs `deadlines` deadlines
+    /// after the previous executed one (more than 1 after deadlines the
+    /// controller itself skipped). A periodic plant published a sample at
+    /// each of them: a sequence jump of up to `deadlines` is the controller's
+    /// own lateness, not samples the link lost, and does not count towards
+    /// the gap storm (as a stall of ours is not a stale plant). The
+    /// sequence numbers missed are counted all the same.
+    pub fn update_after(
+        &mut self,
+        index: u64,
+        deadlines: u64,
+        deadline_ns: u64,
+        now_ns: u64,
+        received: Option<PlantMeasurement>,
+    ) -> LinkView {
         let mut fresh = false;
         let mut fault = None;
         if self.last.is_some() && now_ns.saturating_sub(self.last_arrival_ns) > self.limits.lost_ns
@@ -165,7 +183,7 @@ impl LinkMonitor {
                         && m.seq > prev.seq + 1
                     {
                         self.gap_total += m.seq - prev.seq - 1;
-                        if self.gaps.record(index) {
+                        if m.seq > prev.seq + deadlines.max(1) && self.gaps.record(index) {
                             fault = Some(Fault::SequenceGapStorm);
                         }
                     }

@@ -103,6 +103,11 @@ pub struct CycleRecord {
     pub sequence_gaps: u64,
     /// Current speed setpoint [m/s].
     pub v_set_mps: f64,
+    /// Controller time [s] the output's reference (x1d, x2d) belongs to:
+    /// the time of validity of the sample the law last ran on (held over
+    /// a late sample), or `t` when it ran without one. The true tracking
+    /// error compares the machine at this instant with the reference.
+    pub t_law: f64,
     /// Filled by the runtime.
     pub timing: CycleTiming,
 }
@@ -170,6 +175,8 @@ pub struct ControllerProgram {
     last_out: Option<Output>,
     /// Start of the schedule [ns]: time zero of the controller.
     t0_ns: u64,
+    /// The time the last output's reference belongs to [s].
+    t_law: f64,
 }
 
 impl ControllerProgram {
@@ -189,6 +196,7 @@ impl ControllerProgram {
             last_used_t_valid_ns: 0,
             last_out: None,
             t0_ns,
+            t_law: 0.0,
             cfg,
         }
     }
@@ -322,9 +330,14 @@ impl ControllerProgram {
         // thread) are not deadlines the plant failed to answer. A lockstep
         // plant answers commands, and none were sent while we stalled.
         self.cycles += 1;
-        let mut view = self
-            .link
-            .update(self.cycles, tick.deadline_ns, tick.now_ns, received);
+        let deadlines = tick.elapsed_ns / self.cfg.period_ns.max(1);
+        let mut view = self.link.update_after(
+            self.cycles,
+            deadlines,
+            tick.deadline_ns,
+            tick.now_ns,
+            received,
+        );
         let plant_in_own_safe_behaviour = view
             .measurement
             .is_some_and(|m| m.status & measurement_status::SAFE_BEHAVIOUR != 0);
@@ -393,6 +406,7 @@ impl ControllerProgram {
             rejected: self.link.rejected(),
             sequence_gaps: self.link.gaps(),
             v_set_mps: self.controller.reference().setpoint(),
+            t_law: if self.started { self.t_law } else { t },
             timing: CycleTiming {
                 wake_latency_ns: tick.now_ns.saturating_sub(tick.deadline_ns),
                 ..CycleTiming::default()
@@ -466,6 +480,7 @@ impl ControllerProgram {
         } else {
             (t, dt)
         };
+        self.t_law = t_law;
         self.controller.step(&Input {
             t: t_law,
             dt: dt_law,
