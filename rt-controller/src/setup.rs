@@ -46,6 +46,8 @@ pub fn loopback_config(cfg: &Config, period_s: f64, delay_samples: u32) -> Loopb
         max_substep_s: cfg.simulate.plant_max_substep_s,
         command_delay_samples: delay_samples,
         measurement_delay_samples: 0,
+        // A scenario's `[timing.jitter]` (`RunEvents::jitter`); none here.
+        jitter: None,
         command_timeout_ns: duration_ns(cfg.emulator.command_timeout_s),
         safe_thrust_n: cfg.emulator.safe_thrust_n,
         // The sensors of `[emulator]`: simulate, the preflight and the stack

@@ -9,7 +9,7 @@ use shield_control::controller::Output;
 use shield_control::metrics::{Metrics, MetricsAccumulator, Sample};
 use shield_control::{BacksteppingSignals, Fault, LawKind};
 use shield_plant::PlantState;
-use shield_program::{ClosedLoop, ControllerProgram, Injection, LoopbackLink};
+use shield_program::{ClosedLoop, ControllerProgram, Injection, LoopbackLink, TimingJitter};
 use shield_protocol::{OperatorAction, OperatorRequest};
 
 use crate::setup::{loopback_config, program_config};
@@ -145,6 +145,62 @@ pub struct SimResult {
     pub first_fault: Option<(f64, Fault)>,
     /// Setpoint changes the program refused (none for a validated scenario).
     pub refused_setpoints: u64,
+    /// Deadlines the controller skipped (its stalls, wake-ups a period late).
+    pub skipped_deadlines: u64,
+}
+
+/// The true plant state of the last ticks, so a cycle's output is judged
+/// against the machine at the instant its reference belongs to
+/// (`CycleRecord::t_law`): the time of validity of the sample the law ran
+/// on, which differs from the cycle's deadline when the sample came late
+/// (the output held over it) or through a measurement delay. Compared at
+/// the deadline instead, a held output at 1 mm/s shows v h = 1 um of
+/// tracking error that the machine never had. One allocation, up front.
+#[derive(Debug, Clone)]
+pub struct TruthRing {
+    states: Vec<PlantState>,
+    /// Newest tick pushed.
+    newest: Option<u64>,
+}
+
+impl TruthRing {
+    /// Ticks kept (more than any delay and lateness a scenario allows).
+    pub const LEN: usize = 4096;
+
+    /// Empty.
+    pub fn new() -> Self {
+        Self {
+            states: vec![PlantState::default(); Self::LEN],
+            newest: None,
+        }
+    }
+
+    /// The true state at tick `k`'s deadline.
+    pub fn push(&mut self, k: u64, plant: PlantState) {
+        self.states[(k % Self::LEN as u64) as usize] = plant;
+        self.newest = Some(k);
+    }
+
+    /// The true state at controller time `t_s` on the tick grid of period
+    /// `h_s` (the newest pushed when `t_s` is later or no longer kept).
+    pub fn at(&self, t_s: f64, h_s: f64) -> PlantState {
+        let Some(newest) = self.newest else {
+            return PlantState::default();
+        };
+        let k = (t_s / h_s).round().max(0.0) as u64;
+        let k = if k > newest || newest - k >= Self::LEN as u64 {
+            newest
+        } else {
+            k
+        };
+        self.states[(k % Self::LEN as u64) as usize]
+    }
+}
+
+impl Default for TruthRing {
+    fn default() -> Self {
+        Self::new()
+    }
 }
 
 /// Time after the start and after each event within which |e1| must have
@@ -162,6 +218,9 @@ pub struct RunEvents {
     pub setpoints: Vec<(u64, f64)>,
     /// Samples between the plant's state and the controller seeing it.
     pub measurement_delay_samples: u32,
+    /// Random wake-up latency and late samples over the whole run (no
+    /// settling window of its own: the run is judged under it).
+    pub jitter: Option<TimingJitter>,
     /// Windows [start, end] [s] of events, sorted by start: the run is
     /// not judged settled from a window's start to [`SETTLE_S`] after its
     /// end.
@@ -202,6 +261,7 @@ pub fn simulate_with(
     pc.controller.law = spec.law;
     let mut lc = loopback_config(cfg, h, spec.delay_samples);
     lc.measurement_delay_samples = events.measurement_delay_samples;
+    lc.jitter = events.jitter;
     let t0_ns = lc.t0_ns;
     let mut cl = ClosedLoop::new(
         ControllerProgram::new(pc, t0_ns),
@@ -221,6 +281,7 @@ pub fn simulate_with(
     let mut settled_from = SETTLE_S;
     let windows = &events.event_windows_s;
     let mut pending: Option<OperatorRequest> = None;
+    let mut truth = TruthRing::new();
 
     for k in 0..n {
         let t_k = k as f64 * h;
@@ -245,6 +306,7 @@ pub fn simulate_with(
         // A request waits for a tick the controller executes (not a stall).
         let requests = pending.as_slice();
         let lt = cl.tick(requests, false);
+        truth.push(k, lt.plant);
         if let Some(step) = &lt.step {
             if pending.take().is_some() && step.responses.as_slice().iter().any(|r| r.accepted == 0)
             {
@@ -252,7 +314,9 @@ pub fn simulate_with(
             }
             let r = &step.record;
             if let Some(out) = &r.out {
-                let e1 = lt.plant.x1 - out.x1d;
+                // The machine when the output's reference was true.
+                let at = truth.at(r.t_law, h);
+                let e1 = at.x1 - out.x1d;
                 if t_k >= settled_from {
                     max_e1_settled = max_e1_settled.max(e1.abs());
                 }
@@ -265,7 +329,7 @@ pub fn simulate_with(
                     t: r.t,
                     dt: r.dt,
                     e1,
-                    e2: lt.plant.x2 - out.x2d,
+                    e2: at.x2 - out.x2d,
                     f_u_law: out.f_u_law_n,
                     f_u: out.f_u_n,
                     barrier_ratio: out.barrier_ratio,
@@ -297,6 +361,7 @@ pub fn simulate_with(
         max_abs_e1_settled: max_e1_settled,
         first_fault,
         refused_setpoints,
+        skipped_deadlines: cl.skipped(),
     }
 }
 

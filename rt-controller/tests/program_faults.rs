@@ -567,3 +567,119 @@ fn a_controller_stall_against_a_lockstep_plant_is_not_a_stale_plant() {
     assert_eq!(next.record.out.unwrap().fault, None);
     assert!(next.record.out.unwrap().law_active);
 }
+
+/// A jitter of constant wake-ups `latency_ns` late (a stall every cycle of
+/// exactly that length) and nothing else.
+fn constant_wake(latency_ns: f64) -> shield_program::TimingJitter {
+    shield_program::TimingJitter {
+        wake_median_ns: 0.0,
+        wake_p99_ns: latency_ns,
+        stall_probability: 1.0,
+        stall_max_ns: latency_ns,
+        late_probability: 0.0,
+        late_max_ticks: 1,
+        seed: 1,
+    }
+}
+
+fn jittered_loop(c: &Config, delay: u32, jitter: shield_program::TimingJitter) -> ClosedLoop {
+    let pc = program_config(c, c.cycle.period_s);
+    let mut lc = loopback_config(c, c.cycle.period_s, delay);
+    lc.jitter = Some(jitter);
+    ClosedLoop::new(
+        ControllerProgram::new(pc, lc.t0_ns),
+        LoopbackLink::new(lc, &[]),
+    )
+}
+
+/// Wake-ups past a period skip deadlines exactly as the run loop's
+/// `Schedule` does: the newest deadline passed runs, at its wake time, with
+/// dt over the skipped ones; the latency is against the deadline slept for.
+#[test]
+fn late_wake_ups_skip_deadlines_as_the_run_loop_does() {
+    let c = cfg();
+    // 2.5 periods late every time: every third deadline runs.
+    let mut cl = jittered_loop(&c, 1, constant_wake(2.5e6));
+    let period = cl.link.config().period_ns;
+    let mut schedule = shield_rt::Schedule::new(cl.link.config().t0_ns, period).unwrap();
+    let mut executed = 0;
+    for _ in 0..3000 {
+        let lt = cl.tick(&[], false);
+        let Some(step) = lt.step else { continue };
+        let r = step.record;
+        let due = schedule.next_deadline();
+        let woke = due + r.timing.wake_latency_ns;
+        let t = schedule.on_wake(woke);
+        assert_eq!(t.index, lt.index, "the deadline the run loop would run");
+        assert_eq!(t.elapsed_ns as f64 * 1e-9, r.dt);
+        assert!(schedule.on_done(woke).next_deadline_ns > woke);
+        assert!((2_499_000..=2_500_000).contains(&r.timing.wake_latency_ns));
+        executed += 1;
+    }
+    assert_eq!(executed, 1000);
+    assert_eq!(cl.skipped(), 2000);
+    assert_eq!(schedule.skipped(), 2000);
+    // Held by the law all along: a 3 ms sampling period, no fault.
+    assert_eq!(cl.program.controller().interlock().entries(), 0);
+}
+
+/// A command is never applied before it is sent: without a command delay,
+/// a cycle that wakes 0.4 periods late leaves the thrust before it acting
+/// for those 0.4 periods (the plant differs from an on-time run), and with
+/// one sample of delay the latency inside a period changes nothing.
+#[test]
+fn a_command_acts_no_earlier_than_its_late_wake_up() {
+    let c = cfg();
+    let run = |delay: u32, jitter: Option<shield_program::TimingJitter>| {
+        let pc = program_config(&c, c.cycle.period_s);
+        let mut lc = loopback_config(&c, c.cycle.period_s, delay);
+        lc.jitter = jitter;
+        let mut cl = ClosedLoop::new(
+            ControllerProgram::new(pc, lc.t0_ns),
+            LoopbackLink::new(lc, &[]),
+        );
+        let mut x1 = Vec::new();
+        for _ in 0..2000 {
+            x1.push(cl.tick(&[], false).plant.x1.to_bits());
+        }
+        (x1, cl.skipped())
+    };
+    let late = Some(constant_wake(4e5));
+    let (on_time0, _) = run(0, None);
+    let (late0, skipped0) = run(0, late);
+    assert_eq!(skipped0, 0);
+    assert_ne!(on_time0, late0, "the held thrust acted for 0.4 ms");
+    let (on_time1, _) = run(1, None);
+    let (late1, skipped1) = run(1, late);
+    assert_eq!(skipped1, 0);
+    assert_eq!(on_time1, late1, "due a period later: sent in time");
+}
+
+/// Late samples of the jitter hold the samples behind them (the link is
+/// FIFO): no sample is ever rejected as out of order, and the law holds
+/// the output over them.
+#[test]
+fn late_samples_of_the_jitter_arrive_in_order_and_are_held_over() {
+    let c = cfg();
+    let jitter = shield_program::TimingJitter {
+        wake_median_ns: 0.0,
+        wake_p99_ns: 0.0,
+        stall_probability: 0.0,
+        stall_max_ns: 0.0,
+        late_probability: 0.01,
+        late_max_ticks: 3,
+        seed: 4,
+    };
+    let mut cl = jittered_loop(&c, 1, jitter);
+    let mut not_fresh = 0;
+    for _ in 0..(2 * AT) {
+        let lt = cl.tick(&[], false);
+        let r = lt.step.unwrap().record;
+        if lt.index > 100 && !r.fresh {
+            not_fresh += 1;
+        }
+    }
+    assert!(not_fresh > 100, "{not_fresh}");
+    assert_eq!(cl.program.link().rejected(), 0);
+    assert_eq!(cl.program.controller().interlock().entries(), 0);
+}

@@ -23,6 +23,7 @@ pub mod program;
 pub use link::{LinkLimits, LinkMonitor, LinkView, Rejection, WindowCounter};
 pub use loopback::{
     ClosedLoop, Injected, Injection, LoopTick, LoopbackConfig, LoopbackLink, SensorConfig,
+    TimingJitter,
 };
 pub use program::{
     ControllerProgram, CycleRecord, CycleTiming, MAX_REQUESTS_PER_CYCLE, ProgramConfig, Responses,

@@ -10,11 +10,18 @@
 //! ticks later). The command sent at tick k acts on the plant from
 //! D_{k + command_delay_samples} on (zero-order hold), after the plant's
 //! command gate has accepted it.
+//!
+//! With [`TimingJitter`] the controller wakes at D_k plus a random latency
+//! (a latency of a period or more skips deadlines exactly as the run loop's
+//! `Schedule` does: the cycle runs the newest deadline passed, with its own
+//! wake time as `now_ns`), a command never acts before it is sent, and a
+//! sample can arrive whole periods late, holding the samples behind it.
 
 use std::collections::VecDeque;
 
 use shield_plant::{
-    ExponentialStep, LoadProfile, LoadSampler, PlantParams, PlantState, SensorModel,
+    ExponentialStep, Gaussian, LoadProfile, LoadSampler, PlantParams, PlantState, SensorModel,
+    XorShift64Star,
 };
 use shield_protocol::{
     CommandMode, OperatorRequest, PlantMeasurement, SCHEMA_VERSION, ThrustCommand,
@@ -121,6 +128,121 @@ pub struct LoopbackConfig {
     pub safe_thrust_n: f64,
     /// The sensors between the truth and the samples.
     pub sensors: SensorConfig,
+    /// Random wake-up latency and late samples (None: on time, always).
+    pub jitter: Option<TimingJitter>,
+}
+
+/// The random timing of a real industrial PC (scenario `[timing.jitter]`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TimingJitter {
+    /// Median wake-up latency [ns] (0: none).
+    pub wake_median_ns: f64,
+    /// 99th percentile of the log-normal wake-up latency [ns].
+    pub wake_p99_ns: f64,
+    /// Probability per cycle of a stall instead, log-uniform in
+    /// [`wake_p99_ns`, `stall_max_ns`].
+    pub stall_probability: f64,
+    /// Longest stall [ns].
+    pub stall_max_ns: f64,
+    /// Probability per sample that it arrives late.
+    pub late_probability: f64,
+    /// A late sample is 1 ..= this many periods late (uniform).
+    pub late_max_ticks: u64,
+    /// Seed (its own streams: independent of the load's and the sensors').
+    pub seed: u64,
+}
+
+/// The 99 % quantile of the standard normal distribution.
+const Z99: f64 = 2.326_347_874_040_841;
+
+// Streams of the jitter seed.
+const STREAM_WAKE: u64 = 0x7761_6B65_0000_0001;
+const STREAM_STALL: u64 = 0x7374_616C_0000_0002;
+const STREAM_LATE: u64 = 0x6C61_7465_0000_0003;
+
+/// The wake-up latency of each cycle: log-normal (median, p99) or a stall.
+#[derive(Debug, Clone)]
+struct WakeLatency {
+    ln_median: f64,
+    sigma: f64,
+    stall_probability: f64,
+    ln_stall_lo: f64,
+    ln_stall_hi: f64,
+    normal: Gaussian,
+    uniform: XorShift64Star,
+}
+
+impl WakeLatency {
+    fn new(j: &TimingJitter) -> Option<Self> {
+        if j.wake_median_ns <= 0.0 && j.stall_probability <= 0.0 {
+            return None;
+        }
+        let (ln_median, sigma) = if j.wake_median_ns > 0.0 {
+            (
+                j.wake_median_ns.ln(),
+                (j.wake_p99_ns / j.wake_median_ns).ln().max(0.0) / Z99,
+            )
+        } else {
+            (f64::NEG_INFINITY, 0.0)
+        };
+        Some(Self {
+            ln_median,
+            sigma,
+            stall_probability: j.stall_probability,
+            ln_stall_lo: j.wake_p99_ns.max(1.0).ln(),
+            ln_stall_hi: j.stall_max_ns.max(j.wake_p99_ns).max(1.0).ln(),
+            normal: Gaussian::new(j.seed ^ STREAM_WAKE),
+            uniform: XorShift64Star::new(j.seed ^ STREAM_STALL),
+        })
+    }
+
+    /// The next cycle's latency [ns]. Every stream advances by the same
+    /// count whatever is drawn, so a stall does not shift later wake-ups.
+    fn draw(&mut self) -> u64 {
+        let z = self.normal.sample();
+        let u_stall = self.uniform.next_unit_open0();
+        let u_len = self.uniform.next_unit_open0();
+        let ns = if u_stall <= self.stall_probability {
+            (self.ln_stall_lo + u_len * (self.ln_stall_hi - self.ln_stall_lo)).exp()
+        } else {
+            (self.ln_median + self.sigma * z).exp()
+        };
+        // Saturating: a finite f64 past u64::MAX is u64::MAX.
+        ns as u64
+    }
+}
+
+/// Late samples of the jitter.
+#[derive(Debug, Clone)]
+struct LateSamples {
+    probability: f64,
+    max_ticks: u64,
+    rng: XorShift64Star,
+    /// No sample is delivered before this tick (the last late one's).
+    fifo_floor: u64,
+}
+
+impl LateSamples {
+    fn new(j: &TimingJitter) -> Self {
+        Self {
+            probability: j.late_probability,
+            max_ticks: j.late_max_ticks.max(1),
+            rng: XorShift64Star::new(j.seed ^ STREAM_LATE),
+            fifo_floor: 0,
+        }
+    }
+
+    /// Delivery tick of a sample due at `deliver`.
+    fn deliver(&mut self, deliver: u64) -> u64 {
+        let u = self.rng.next_unit_open0();
+        let extra = self.rng.next_u64() % self.max_ticks + 1;
+        let mut at = deliver.max(self.fifo_floor);
+        if u <= self.probability {
+            at = deliver + extra;
+            self.fifo_floor = self.fifo_floor.max(at);
+        }
+        at
+    }
 }
 
 /// Noise and quantisation of the position and velocity sensors.
@@ -173,6 +295,11 @@ pub struct LoopbackLink {
     /// Values frozen at the start of a window (x1, x2, t_valid).
     frozen: Option<(f64, f64, u64)>,
     thrust_applied_last: f64,
+    /// Late samples of `cfg.jitter`.
+    late: Option<LateSamples>,
+    /// A command that took effect after the current tick's deadline: the
+    /// time into the period it was sent [ns] and the thrust before it.
+    switched_late: Option<(u64, f64)>,
 }
 
 impl LoopbackLink {
@@ -208,6 +335,8 @@ impl LoopbackLink {
             seq: 0,
             frozen: None,
             thrust_applied_last: cfg.f_u0_n,
+            late: cfg.jitter.as_ref().map(LateSamples::new),
+            switched_late: None,
             cfg,
         };
         link.sample(0);
@@ -271,14 +400,39 @@ impl LoopbackLink {
             let h = self.cfg.period_ns as f64 * 1e-9;
             self.thrust_applied_last = self.gate.f_u_n;
             let load = &mut self.load;
-            self.integrator.advance_with(
-                &self.cfg.params,
-                t,
-                &mut self.plant,
-                self.gate.f_u_n,
-                h,
-                |t| load.sample(t),
-            );
+            match self.switched_late.take() {
+                Some((into_ns, before)) if into_ns < self.cfg.period_ns => {
+                    // The command was sent `into_ns` after the deadline: the
+                    // thrust before it acted until then.
+                    let h1 = into_ns as f64 * 1e-9;
+                    let h2 = h - h1;
+                    self.integrator.advance_with(
+                        &self.cfg.params,
+                        t,
+                        &mut self.plant,
+                        before,
+                        h1,
+                        |t| load.sample(t),
+                    );
+                    self.integrator.advance_with(
+                        &self.cfg.params,
+                        t + h1,
+                        &mut self.plant,
+                        self.gate.f_u_n,
+                        h2,
+                        |t| load.sample(t),
+                    );
+                    self.thrust_applied_last = (before * h1 + self.gate.f_u_n * h2) / h;
+                }
+                _ => self.integrator.advance_with(
+                    &self.cfg.params,
+                    t,
+                    &mut self.plant,
+                    self.gate.f_u_n,
+                    h,
+                    |t| load.sample(t),
+                ),
+            }
             self.tick += 1;
             self.sample(self.tick);
         }
@@ -304,6 +458,9 @@ impl LoopbackLink {
                 self.seq = 0;
                 self.history = [None; 3];
                 self.samples.clear();
+                if let Some(l) = &mut self.late {
+                    l.fifo_floor = 0;
+                }
             }
             self.commands.retain(|(due, _)| *due > k);
             return;
@@ -375,6 +532,9 @@ impl LoopbackLink {
             _pad: 0,
         };
         let mut deliver = k + u64::from(self.cfg.measurement_delay_samples);
+        if let Some(l) = &mut self.late {
+            deliver = l.deliver(deliver);
+        }
         let freezes = self
             .active(k, |w| {
                 matches!(
@@ -457,15 +617,28 @@ impl LoopbackLink {
         newest
     }
 
-    /// The command the program sent at tick k.
+    /// The command the program sent at tick k, at its deadline.
     pub fn send(&mut self, k: u64, cmd: &ThrustCommand) {
+        self.send_at(k, self.deadline_ns(k), cmd);
+    }
+
+    /// The command the program sent at tick k, at `sent_ns` (a cycle that
+    /// woke late). It acts from D_{k + command_delay_samples}, but never
+    /// before it was sent: without a command delay the thrust before it
+    /// holds from D_k to `sent_ns`.
+    pub fn send_at(&mut self, k: u64, sent_ns: u64, cmd: &ThrustCommand) {
         if self.plant_down(k) {
             return;
         }
         let due = k + u64::from(self.cfg.command_delay_samples);
         self.commands.push_back((due, *cmd));
         if due == k {
+            let before = self.gate.f_u_n;
             self.apply_due(k);
+            let into_ns = sent_ns.saturating_sub(self.deadline_ns(k));
+            if into_ns > 0 && self.gate.f_u_n.to_bits() != before.to_bits() {
+                self.switched_late = Some((into_ns, before));
+            }
         }
     }
 }
@@ -481,6 +654,11 @@ pub struct ClosedLoop {
     last_executed: Option<u64>,
     executed: u64,
     skipped: u64,
+    /// Wake-up latency of `link.config().jitter`.
+    wake: Option<WakeLatency>,
+    /// A wake-up past the next deadline: (the deadline slept for, the wake
+    /// time) [ns]; the deadlines up to it are skipped.
+    asleep: Option<(u64, u64)>,
 }
 
 /// One tick of a [`ClosedLoop`].
@@ -499,6 +677,7 @@ pub struct LoopTick {
 impl ClosedLoop {
     /// Program and plant, both starting at the link's t0.
     pub fn new(program: ControllerProgram, link: LoopbackLink) -> Self {
+        let wake = link.config().jitter.as_ref().and_then(WakeLatency::new);
         Self {
             program,
             link,
@@ -506,6 +685,8 @@ impl ClosedLoop {
             last_executed: None,
             executed: 0,
             skipped: 0,
+            wake,
+            asleep: None,
         }
     }
 
@@ -540,25 +721,63 @@ impl ClosedLoop {
                 step: None,
             };
         }
-        let received = self.link.receive(k);
         let period = self.link.config().period_ns;
         let deadline_ns = self.link.deadline_ns(k);
+        // When this cycle wakes, and for which deadline it slept.
+        let (now_ns, slept_for_ns) = match (self.asleep, &mut self.wake) {
+            (_, None) => (deadline_ns, deadline_ns),
+            (Some((slept_for, woke)), Some(_)) => {
+                if woke >= deadline_ns + period {
+                    self.skipped += 1;
+                    return LoopTick {
+                        index: k,
+                        plant,
+                        f_applied_n,
+                        step: None,
+                    };
+                }
+                self.asleep = None;
+                // (A stall of our own may have outlasted the wake-up.)
+                (woke.max(deadline_ns), slept_for)
+            }
+            (None, Some(w)) => {
+                let woke = deadline_ns.saturating_add(w.draw());
+                if woke >= deadline_ns + period {
+                    // Asleep past the next deadline: like the run loop's
+                    // schedule, the newest deadline passed runs at `woke`.
+                    self.asleep = Some((deadline_ns, woke));
+                    self.skipped += 1;
+                    return LoopTick {
+                        index: k,
+                        plant,
+                        f_applied_n,
+                        step: None,
+                    };
+                }
+                (woke, deadline_ns)
+            }
+        };
+        let received = self.link.receive(k);
+        // As the run loop's schedule: the first cycle counts from deadline -1.
         let elapsed_ns = match self.last_executed {
             Some(prev) => (k - prev) * period,
-            None => period,
+            None => (k + 1) * period,
         };
         let tick = Tick {
             index: k,
             deadline_ns,
-            now_ns: deadline_ns,
+            now_ns,
             elapsed_ns,
         };
         let mut out = self.program.step(&tick, received, requests, stopping);
         self.executed += 1;
         out.record.timing.executed = self.executed;
         out.record.timing.skipped = self.skipped;
+        // Against the deadline slept for, as the run loop records it.
+        out.record.timing.wake_latency_ns = now_ns - slept_for_ns;
         self.last_executed = Some(k);
-        self.link.send(k, &out.command);
+        // The loopback's cycles take no time: the command leaves at the wake.
+        self.link.send_at(k, now_ns, &out.command);
         LoopTick {
             index: k,
             plant,
