@@ -252,7 +252,7 @@ pub fn run_campaign(
 }
 
 /// Header of `campaign.csv`.
-pub const CSV_HEADER: &str = "index,law,feasible,f_need_min_n,f_need_max_n,first_infeasible_s,earth_pressure_n,velocity_mps,f_u0_n,n_steps,steps_t_s_delta_n,n_ramps,ramps_t_s_duration_s_delta_n,velocity_changes_t_s_mps,random_walk_n_per_sqrt_s,walk_seed,scale_fc,scale_fs,scale_sigma0,scale_sigma1,scale_sigma2,scale_vs,noise_x1_m,noise_x2_mps,quantization_x1_m,sensor_seed,measurement_delay_samples,command_delay_samples,timing_events,safe_state_entries,first_reason,first_reason_t_s,time_thrust_limited_s,max_abs_e1_settled_m,iae_e1_m_s,total_variation_f_u_n,max_abs_load_estimate_error_n,max_abs_eta2_over_kb2";
+pub const CSV_HEADER: &str = "index,law,feasible,f_need_min_n,f_need_max_n,first_infeasible_s,earth_pressure_n,velocity_mps,f_u0_n,n_steps,steps_t_s_delta_n,n_ramps,ramps_t_s_duration_s_delta_n,velocity_changes_t_s_mps,random_walk_n_per_sqrt_s,walk_seed,scale_fc,scale_fs,scale_sigma0,scale_sigma1,scale_sigma2,scale_vs,noise_x1_m,noise_x2_mps,quantization_x1_m,sensor_seed,measurement_delay_samples,command_delay_samples,timing_events,timing_jitter,safe_state_entries,first_reason,first_reason_t_s,time_thrust_limited_s,max_abs_e1_settled_m,iae_e1_m_s,total_variation_f_u_n,max_abs_load_estimate_error_n,max_abs_eta2_over_kb2";
 
 fn opt(x: Option<f64>) -> String {
     x.map_or(String::new(), |v| v.to_string())
@@ -298,9 +298,22 @@ fn scenario_columns(s: &Scenario, out: &mut String) {
             )
         })
         .collect();
+    // median:p99:stall probability:stall max:late probability:late max:seed
+    let jitter = t.jitter.map_or(String::new(), |j| {
+        format!(
+            "{}:{}:{}:{}:{}:{}:{}",
+            j.wake_median_us,
+            j.wake_p99_us,
+            j.stall_probability,
+            opt(j.stall_max_us),
+            j.late_probability,
+            j.late_max_samples,
+            j.seed
+        )
+    });
     let _ = write!(
         out,
-        "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+        "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
         opt(l.earth_pressure_n),
         opt(r.velocity_mps),
         opt(s.start.and_then(|x| x.f_u0_n)),
@@ -325,6 +338,7 @@ fn scenario_columns(s: &Scenario, out: &mut String) {
         t.command_delay_samples
             .map_or(String::new(), |x| x.to_string()),
         events.join(";"),
+        jitter,
     );
 }
 

@@ -7,7 +7,7 @@
 //! configuration file would.
 
 use shield_config::{ConfigError, Validator};
-use shield_program::{Injected, Injection};
+use shield_program::{Injected, Injection, TimingJitter};
 use shield_scenario::{Scenario, TimingKind};
 
 use crate::config::Config;
@@ -130,6 +130,15 @@ impl Applied {
                     },
                 })
                 .collect();
+            ev.jitter = t.jitter.map(|j| TimingJitter {
+                wake_median_ns: j.wake_median_us * 1e3,
+                wake_p99_ns: j.wake_p99_us * 1e3,
+                stall_probability: j.stall_probability,
+                stall_max_ns: j.stall_max_us.unwrap_or(j.wake_p99_us) * 1e3,
+                late_probability: j.late_probability,
+                late_max_ticks: u64::from(j.late_max_samples),
+                seed: j.seed,
+            });
         }
         ev
     }
@@ -216,6 +225,29 @@ events = [ { t_s = 2.0, duration_s = 0.01, kind = "stall" } ]
             ev.event_windows_s,
             vec![(2.0, 2.01), (5.0, 5.0), (8.0, 8.0)]
         );
+    }
+
+    #[test]
+    fn jitter_reaches_the_loopback_in_its_units() {
+        let a = applied(
+            "[timing]\njitter = { wake_median_us = 40.0, wake_p99_us = 150.0, stall_probability = 0.002, stall_max_us = 1e4, late_probability = 0.001, late_max_samples = 2, seed = 9 }\n",
+        )
+        .expect("valid");
+        let ev = a.run_events(1e-3);
+        assert_eq!(
+            ev.jitter,
+            Some(TimingJitter {
+                wake_median_ns: 40e3,
+                wake_p99_ns: 150e3,
+                stall_probability: 0.002,
+                stall_max_ns: 1e7,
+                late_probability: 0.001,
+                late_max_ticks: 2,
+                seed: 9,
+            })
+        );
+        assert!(ev.event_windows_s.is_empty(), "no window: it is everywhere");
+        assert!(ev.injections.is_empty());
     }
 
     #[test]

@@ -297,3 +297,157 @@ fn feasible_grid_holds_for_both_laws() {
         assert_eq!(held, 8);
     }
 }
+
+/// This VM's timing (docs/PERFORMANCE.md §2, `rt-controller run` with the
+/// emulator: wake p50 23-56 us, p99 76-214 us, p99.9 0.3-3.3 ms, max
+/// 9-10 ms, 0.3-1.1 % of deadlines skipped) and rare late samples.
+fn vm_jitter(seed: u64) -> shield_scenario::JitterSection {
+    shield_scenario::JitterSection {
+        wake_median_us: 40.0,
+        wake_p99_us: 150.0,
+        stall_probability: 0.003,
+        stall_max_us: Some(1.0e4),
+        late_probability: 0.001,
+        late_max_samples: 1,
+        seed,
+    }
+}
+
+/// A harder tail than this VM shows: p99 400 us, a stall in 1 % of the
+/// cycles up to 20 ms, 1 % of the samples up to 3 periods late.
+fn heavy_jitter(seed: u64) -> shield_scenario::JitterSection {
+    shield_scenario::JitterSection {
+        wake_median_us: 60.0,
+        wake_p99_us: 400.0,
+        stall_probability: 0.01,
+        stall_max_us: Some(2.0e4),
+        late_probability: 0.01,
+        late_max_samples: 3,
+        seed,
+    }
+}
+
+/// The +1.5 MN step with a real stroke sensor and `jitter`.
+fn jittered(law: LawKind, jitter: shield_scenario::JitterSection) -> Scenario {
+    Scenario {
+        jitter: Some(jitter),
+        ..plus_step(law).with_sensor_noise()
+    }
+}
+
+fn assert_holds_in_range(sc: &Scenario, o: &Outcome) {
+    assert_holds(sc, o);
+    let (lo, hi) = o.f_u_range;
+    assert!(
+        lo.is_finite() && hi.is_finite() && lo >= 1e5 && hi <= 1.28e7,
+        "thrust [{lo:.4e}, {hi:.4e}] N: {o:?}"
+    );
+}
+
+#[test]
+fn this_vms_timing_jitter_is_held_and_changes_the_result() {
+    for law in LAWS {
+        let clean = run(&plus_step(law).with_sensor_noise());
+        let sc = jittered(law, vm_jitter(1));
+        let started = std::time::Instant::now();
+        let o = run(&sc);
+        eprintln!(
+            "{} VM jitter: trips {} settled e1 {:.3e} m (no jitter {:.3e}), thrust [{:.4e}, {:.4e}] N, skipped {} not fresh {} of {} ticks, {:.2} s wall",
+            law.name(),
+            o.trips,
+            o.max_e1_settled,
+            clean.max_e1_settled,
+            o.f_u_range.0,
+            o.f_u_range.1,
+            o.skipped,
+            o.not_fresh,
+            (sc.duration_s / H) as u64,
+            started.elapsed().as_secs_f64()
+        );
+        assert_holds_in_range(&sc, &o);
+        // The jitter is there: deadlines skipped, samples missing.
+        assert!(o.skipped > 20 && o.not_fresh > 5, "{o:?}");
+        assert_ne!(o.f_u_tv.to_bits(), clean.f_u_tv.to_bits());
+        assert_ne!(o.max_e1_settled.to_bits(), clean.max_e1_settled.to_bits());
+    }
+}
+
+#[test]
+fn a_heavy_tail_of_jitter_is_held() {
+    for law in LAWS {
+        let sc = jittered(law, heavy_jitter(3));
+        let started = std::time::Instant::now();
+        let o = run(&sc);
+        eprintln!(
+            "{} heavy jitter: trips {} settled e1 {:.3e} m, thrust [{:.4e}, {:.4e}] N, skipped {} not fresh {}, {:.2} s wall",
+            law.name(),
+            o.trips,
+            o.max_e1_settled,
+            o.f_u_range.0,
+            o.f_u_range.1,
+            o.skipped,
+            o.not_fresh,
+            started.elapsed().as_secs_f64()
+        );
+        assert_holds_in_range(&sc, &o);
+        assert!(o.skipped > 200, "{o:?}");
+    }
+}
+
+#[test]
+fn jitter_is_a_function_of_its_seed() {
+    let law = LawKind::Backstepping;
+    let key = |o: &Outcome| {
+        (
+            o.f_u_tv.to_bits(),
+            o.max_e1_settled.to_bits(),
+            o.final_f_u.to_bits(),
+            o.skipped,
+            o.not_fresh,
+        )
+    };
+    let a = run(&jittered(law, heavy_jitter(5)));
+    let b = run(&jittered(law, heavy_jitter(5)));
+    assert_eq!(key(&a), key(&b));
+    let c = run(&jittered(law, heavy_jitter(6)));
+    assert_ne!(key(&a), key(&c));
+    // Independent of the sensor seed: the same jitter with other noise
+    // skips the same deadlines.
+    let mut other_noise = jittered(law, heavy_jitter(5));
+    other_noise.seed = 77;
+    assert_eq!(run(&other_noise).skipped, a.skipped);
+}
+
+/// A late sample is held over (the law runs on samples at their own
+/// times): the machine does not leave its trajectory. At 1.5 mm/s the first
+/// build judged each held cycle against the machine one period later and
+/// counted v h = 1.5 um of tracking error the machine never had.
+#[test]
+fn late_samples_alone_are_not_a_tracking_error() {
+    for law in LAWS {
+        let sc = Scenario {
+            duration_s: 12.0,
+            jitter: Some(shield_scenario::JitterSection {
+                late_probability: 0.005,
+                late_max_samples: 2,
+                ..shield_scenario::JitterSection::default()
+            }),
+            ..Scenario::new(law, 5e6, 1.5e-3)
+        };
+        let clean = run(&Scenario {
+            jitter: None,
+            ..sc.clone()
+        });
+        let o = run(&sc);
+        eprintln!(
+            "{} late samples: settled e1 {:.3e} m (on time {:.3e}), not fresh {}",
+            law.name(),
+            o.max_e1_settled,
+            clean.max_e1_settled,
+            o.not_fresh
+        );
+        assert!(o.not_fresh > 50, "{o:?}");
+        assert_holds_in_range(&sc, &o);
+        assert!(o.max_e1_settled < 2e-7, "{o:?}");
+    }
+}

@@ -27,7 +27,13 @@ fn shipped() -> Vec<PathBuf> {
 #[test]
 fn every_shipped_scenario_holds_for_both_laws() {
     let files = shipped();
-    assert!(files.len() >= 4, "{files:?}");
+    assert!(files.len() >= 5, "{files:?}");
+    assert!(
+        files
+            .iter()
+            .any(|f| f.ends_with("industrial-pc-timing.toml")),
+        "{files:?}"
+    );
     let base = Config::embedded_default();
     for path in &files {
         let file = path.display().to_string();
@@ -41,17 +47,22 @@ fn every_shipped_scenario_holds_for_both_laws() {
             let r = simulate_scenario(&applied, &spec, |_| {});
             let m = &r.metrics;
             eprintln!(
-                "{file} {}: trips {} settled |e1| {:.3e} m, limited {:.3} s",
+                "{file} {}: trips {} settled |e1| {:.3e} m, limited {:.3} s, skipped {} deadlines",
                 law.name(),
                 m.safe_state_entries,
                 r.max_abs_e1_settled,
-                m.time_thrust_limited_s
+                m.time_thrust_limited_s,
+                r.skipped_deadlines
             );
             assert_eq!(m.safe_state_entries, 0, "{file} {}", law.name());
             assert!(r.max_abs_e1_settled < 1e-6, "{file} {}", law.name());
             assert_eq!(r.refused_setpoints, 0);
             if file.contains("too-hard") {
                 assert!(m.time_thrust_limited_s > 10.0, "{file}");
+            }
+            if file.contains("industrial-pc-timing") {
+                // The jitter ran: wake-ups past a period skipped deadlines.
+                assert!(r.skipped_deadlines > 20, "{file}");
             }
         }
     }

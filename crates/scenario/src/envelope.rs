@@ -17,7 +17,8 @@ use shield_config::{ConfigError, Validator, parse_toml, read_file};
 use shield_plant::{LoadProfile, MAX_LOAD_EVENTS, PlantParams, WALK_KNOT_S};
 
 use crate::{
-    LoadSection, MAX_DELAY_SAMPLES, MAX_SCENARIO_EVENTS, MassSection, ModelScale, ModelSection,
+    JitterSection, LoadSection, MAX_DELAY_SAMPLES, MAX_LATE_SAMPLES, MAX_SCENARIO_EVENTS,
+    MAX_STALL_PROBABILITY, MAX_WAKE_MEDIAN_US, MAX_WAKE_US, MassSection, ModelScale, ModelSection,
     RampSpec, ReferenceSection, Scenario, SensorSection, StartSection, StepSpec, TimingEvent,
     TimingKind, TimingSection, VelocityChange, VelocitySource,
 };
@@ -191,6 +192,29 @@ pub struct TimingEnvelope {
     /// Link events (absent: none).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub events: Option<TimingEventEnvelope>,
+    /// Random timing over the whole run (absent: none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub jitter: Option<JitterEnvelope>,
+}
+
+/// `[timing.jitter]`: the ranges of `[timing.jitter]` of a scenario. Every
+/// drawn p99 is at or above every drawn median and every stall bound at or
+/// above every p99 (the ranges must not overlap); the seed is drawn.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JitterEnvelope {
+    /// Median wake-up latency [us].
+    pub wake_median_us: Range,
+    /// 99th percentile of the wake-up latency outside stalls [us].
+    pub wake_p99_us: Range,
+    /// Probability per cycle of a stall.
+    pub stall_probability: Range,
+    /// Longest stall [us].
+    pub stall_max_us: Range,
+    /// Probability per sample that it arrives late.
+    pub late_probability: Range,
+    /// A late sample is 1 ..= this many periods late.
+    pub late_max_samples: CountRange,
 }
 
 /// `[timing.events]`.
@@ -225,6 +249,13 @@ const S_SENSOR_DELAY: u64 = 13;
 const S_SENSOR_SEED: u64 = 14;
 const S_COMMAND_DELAY: u64 = 15;
 const S_EVENT_COUNT: u64 = 16;
+const S_JITTER_MEDIAN: u64 = 17;
+const S_JITTER_P99: u64 = 18;
+const S_JITTER_STALL_P: u64 = 19;
+const S_JITTER_STALL_MAX: u64 = 20;
+const S_JITTER_LATE_P: u64 = 21;
+const S_JITTER_LATE_MAX: u64 = 22;
+const S_JITTER_SEED: u64 = 23;
 // Lists: stream base + 64 * item.
 const S_STEP_T: u64 = 1 << 10;
 const S_STEP_D: u64 = 2 << 10;
@@ -458,6 +489,9 @@ impl Envelope {
                 ));
             }
         }
+        if let Some(j) = &t.jitter {
+            validate_jitter(&v, j)?;
+        }
         Ok(())
     }
 
@@ -557,6 +591,19 @@ impl Envelope {
             }
             events.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
         }
+        let jitter = t.jitter.map(|j| {
+            let stall_probability = d.real(S_JITTER_STALL_P, j.stall_probability);
+            JitterSection {
+                wake_median_us: d.real(S_JITTER_MEDIAN, j.wake_median_us),
+                wake_p99_us: d.real(S_JITTER_P99, j.wake_p99_us),
+                stall_probability,
+                stall_max_us: (stall_probability > 0.0)
+                    .then(|| d.real(S_JITTER_STALL_MAX, j.stall_max_us)),
+                late_probability: d.real(S_JITTER_LATE_P, j.late_probability),
+                late_max_samples: d.int(S_JITTER_LATE_MAX, j.late_max_samples),
+                seed: d.seed(S_JITTER_SEED),
+            }
+        });
 
         Scenario {
             name: Some(format!("campaign seed {seed}, scenario {index}")),
@@ -575,9 +622,99 @@ impl Envelope {
             timing: Some(TimingSection {
                 command_delay_samples: Some(d.int(S_COMMAND_DELAY, t.command_delay_samples)),
                 events,
+                jitter,
             }),
         }
     }
+}
+
+fn validate_jitter(v: &Validator<'_>, j: &JitterEnvelope) -> Result<(), ConfigError> {
+    const K: &str = "timing.jitter";
+    range(
+        v,
+        &format!("{K}.wake_median_us"),
+        j.wake_median_us,
+        0.0,
+        MAX_WAKE_MEDIAN_US,
+    )?;
+    range(
+        v,
+        &format!("{K}.wake_p99_us"),
+        j.wake_p99_us,
+        0.0,
+        MAX_WAKE_US,
+    )?;
+    range(
+        v,
+        &format!("{K}.stall_probability"),
+        j.stall_probability,
+        0.0,
+        MAX_STALL_PROBABILITY,
+    )?;
+    range(
+        v,
+        &format!("{K}.stall_max_us"),
+        j.stall_max_us,
+        0.0,
+        MAX_WAKE_US,
+    )?;
+    range(
+        v,
+        &format!("{K}.late_probability"),
+        j.late_probability,
+        0.0,
+        1.0,
+    )?;
+    count(
+        v,
+        &format!("{K}.late_max_samples"),
+        j.late_max_samples,
+        MAX_LATE_SAMPLES,
+    )?;
+    if j.late_max_samples.min < 1 {
+        return Err(v.err(
+            &format!("{K}.late_max_samples.min"),
+            j.late_max_samples.min,
+            &format!("must be an integer in [1, {MAX_LATE_SAMPLES}]"),
+        ));
+    }
+    if j.wake_p99_us.min < j.wake_median_us.max {
+        return Err(v.err(
+            &format!("{K}.wake_p99_us.min"),
+            j.wake_p99_us.min,
+            &format!(
+                "must be >= {K}.wake_median_us.max = {} (every p99 at or above every median)",
+                j.wake_median_us.max
+            ),
+        ));
+    }
+    if j.wake_median_us.min == 0.0 && j.wake_p99_us.max > 0.0 {
+        return Err(v.err(
+            &format!("{K}.wake_median_us.min"),
+            0,
+            &format!("must be > 0 unless {K}.wake_p99_us.max = 0 (a latency of median 0 is 0)"),
+        ));
+    }
+    if j.stall_probability.max > 0.0 {
+        if j.wake_p99_us.min <= 0.0 {
+            return Err(v.err(
+                &format!("{K}.wake_p99_us.min"),
+                j.wake_p99_us.min,
+                "must be > 0 with stalls: they are drawn log-uniformly from the p99 to stall_max_us",
+            ));
+        }
+        if j.stall_max_us.min < j.wake_p99_us.max {
+            return Err(v.err(
+                &format!("{K}.stall_max_us.min"),
+                j.stall_max_us.min,
+                &format!(
+                    "must be >= {K}.wake_p99_us.max = {} (every stall bound at or above every p99)",
+                    j.wake_p99_us.max
+                ),
+            ));
+        }
+    }
+    Ok(())
 }
 
 fn range(v: &Validator<'_>, key: &str, r: Range, lo: f64, hi: f64) -> Result<(), ConfigError> {
@@ -905,6 +1042,16 @@ mod tests {
                 .and_then(|t| t.command_delay_samples)
                 .expect("delay");
             assert!((1..=3).contains(&d));
+            let j = s.timing.as_ref().and_then(|t| t.jitter).expect("jitter");
+            let je = e.timing.jitter.expect("the default envelope has jitter");
+            assert!(within(j.wake_median_us, je.wake_median_us));
+            assert!(within(j.wake_p99_us, je.wake_p99_us));
+            assert!(within(j.stall_probability, je.stall_probability));
+            if j.stall_probability > 0.0 {
+                assert!(within(j.stall_max_us.expect("stall max"), je.stall_max_us));
+            }
+            assert!(within(j.late_probability, je.late_probability));
+            assert!(count(j.late_max_samples as usize, je.late_max_samples));
         }
         // The envelope's optional parts occur.
         assert!(
@@ -983,6 +1130,26 @@ mod tests {
                 "model.scale",
             ),
             ("duration_s = 60.0", "duraton_s = 60.0", "duraton_s"),
+            (
+                "wake_p99_us = { min = 90.0, max = 400.0 }",
+                "wake_p99_us = { min = 50.0, max = 400.0 }",
+                "timing.jitter.wake_p99_us.min",
+            ),
+            (
+                "stall_max_us = { min = 5.0e3, max = 2.0e4 }",
+                "stall_max_us = { min = 300.0, max = 2.0e4 }",
+                "timing.jitter.stall_max_us.min",
+            ),
+            (
+                "late_probability = { min = 0.0, max = 0.005 }",
+                "late_probability = { min = 0.0, max = 2.0 }",
+                "timing.jitter.late_probability.max",
+            ),
+            (
+                "late_max_samples = { min = 1, max = 3 }",
+                "late_max_samples = { min = 0, max = 3 }",
+                "timing.jitter.late_max_samples.min",
+            ),
         ];
         for (from, to, key) in cases {
             assert!(DEFAULT_ENVELOPE_TOML.contains(from), "{from}");

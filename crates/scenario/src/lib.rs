@@ -290,10 +290,155 @@ pub struct TimingSection {
     /// Link events.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub events: Vec<TimingEvent>,
+    /// Random timing over the whole run (absent: every cycle wakes at its
+    /// deadline and every sample is on time).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub jitter: Option<JitterSection>,
+}
+
+/// `[timing.jitter]`: the timing a real industrial PC shows, over the whole
+/// run. The wake-up latency of each cycle is log-normal, fitted to its
+/// median and 99th percentile, except that with `stall_probability` a
+/// cycle meets a stall instead (a hypervisor's or an SMI's), drawn
+/// log-uniformly in [`wake_p99_us`, `stall_max_us`]; a latency beyond a
+/// period skips deadlines as the real run loop does. Each sample arrives
+/// 1 ..= `late_max_samples` periods late with `late_probability` (and holds
+/// the samples behind it: the link is FIFO). Seeded by `seed` alone.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JitterSection {
+    /// Median wake-up latency [us] (0: none).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub wake_median_us: f64,
+    /// 99th percentile of the wake-up latency outside stalls [us].
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub wake_p99_us: f64,
+    /// Probability per cycle of a stall instead of a log-normal wake-up.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub stall_probability: f64,
+    /// Longest stall [us] (required with a stall probability).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stall_max_us: Option<f64>,
+    /// Probability per sample that it arrives late.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub late_probability: f64,
+    /// A late sample is 1 ..= this many periods late (uniform).
+    #[serde(default = "one_u32", skip_serializing_if = "is_one_u32")]
+    pub late_max_samples: u32,
+    /// Seed of the jitter (independent of the load's and the sensors').
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub seed: u64,
+}
+
+impl Default for JitterSection {
+    fn default() -> Self {
+        Self {
+            wake_median_us: 0.0,
+            wake_p99_us: 0.0,
+            stall_probability: 0.0,
+            stall_max_us: None,
+            late_probability: 0.0,
+            late_max_samples: 1,
+            seed: 1,
+        }
+    }
+}
+
+/// Largest `timing.jitter.wake_median_us` [us].
+pub const MAX_WAKE_MEDIAN_US: f64 = 1e5;
+/// Largest `timing.jitter.wake_p99_us` and `stall_max_us` [us].
+pub const MAX_WAKE_US: f64 = 1e6;
+/// Largest `timing.jitter.stall_probability`.
+pub const MAX_STALL_PROBABILITY: f64 = 0.1;
+/// Largest `timing.jitter.late_max_samples` (and `late_samples` of an event).
+pub const MAX_LATE_SAMPLES: u32 = 1000;
+
+impl JitterSection {
+    /// The checks of `[timing.jitter]`; keys are named under `prefix`.
+    pub fn validate(&self, v: &Validator<'_>, prefix: &str) -> Result<(), ConfigError> {
+        let key = |k: &str| format!("{prefix}.{k}");
+        v.range(
+            &key("wake_median_us"),
+            self.wake_median_us,
+            0.0,
+            MAX_WAKE_MEDIAN_US,
+        )?;
+        let med = self.wake_median_us;
+        if med == 0.0 {
+            if self.wake_p99_us != 0.0 {
+                return Err(v.err(
+                    &key("wake_p99_us"),
+                    self.wake_p99_us,
+                    &format!(
+                        "must be 0 with {prefix}.wake_median_us = 0 (a latency of median 0 is 0)"
+                    ),
+                ));
+            }
+        } else if !(self.wake_p99_us.is_finite()
+            && self.wake_p99_us >= med
+            && self.wake_p99_us <= MAX_WAKE_US)
+        {
+            return Err(v.err(
+                &key("wake_p99_us"),
+                self.wake_p99_us,
+                &format!("must be in [{prefix}.wake_median_us = {med}, {MAX_WAKE_US}]"),
+            ));
+        }
+        v.range(
+            &key("stall_probability"),
+            self.stall_probability,
+            0.0,
+            MAX_STALL_PROBABILITY,
+        )?;
+        match self.stall_max_us {
+            None if self.stall_probability > 0.0 => {
+                return Err(v.err(
+                    &key("stall_max_us"),
+                    "missing",
+                    &format!(
+                        "a stall says how long it can be: in [{prefix}.wake_p99_us, {MAX_WAKE_US}]"
+                    ),
+                ));
+            }
+            None => {}
+            Some(m) => {
+                let p99 = self.wake_p99_us;
+                if p99 <= 0.0 && self.stall_probability > 0.0 {
+                    return Err(v.err(
+                        &key("wake_p99_us"),
+                        p99,
+                        "must be > 0 with stalls: they are drawn log-uniformly from it to stall_max_us",
+                    ));
+                }
+                if !(m.is_finite() && m >= p99 && m <= MAX_WAKE_US) {
+                    return Err(v.err(
+                        &key("stall_max_us"),
+                        m,
+                        &format!("must be in [{prefix}.wake_p99_us = {p99}, {MAX_WAKE_US}]"),
+                    ));
+                }
+            }
+        }
+        v.range(&key("late_probability"), self.late_probability, 0.0, 1.0)?;
+        v.int(
+            &key("late_max_samples"),
+            i64::from(self.late_max_samples),
+            1,
+            i64::from(MAX_LATE_SAMPLES),
+        )?;
+        Ok(())
+    }
 }
 
 fn one() -> u64 {
     1
+}
+fn one_u32() -> u32 {
+    1
+}
+#[allow(clippy::trivially_copy_pass_by_ref)]
+fn is_one_u32(v: &u32) -> bool {
+    *v == 1
 }
 fn unit() -> f64 {
     1.0
@@ -461,6 +606,9 @@ impl Scenario {
                     (_, None) => {}
                 }
             }
+            if let Some(j) = &t.jitter {
+                j.validate(&v, "timing.jitter")?;
+            }
         }
         Ok(())
     }
@@ -548,6 +696,8 @@ impl Scenario {
     /// Windows [start, end] [s] in which something happens to the machine
     /// (a load step, a ramp, a setpoint change, a link event), sorted by
     /// start: a run is judged settled some time after the end of each.
+    /// `[timing.jitter]` opens no window: it acts over the whole run, so a
+    /// jittered run is judged settled under its jitter.
     pub fn event_windows(&self) -> Vec<(f64, f64)> {
         let mut w = Vec::new();
         if let Some(l) = &self.load {
@@ -643,6 +793,44 @@ events = [ { t_s = 12.0, duration_s = 0.05, kind = "late", late_samples = 3 },
     }
 
     #[test]
+    fn jitter_parses_round_trips_and_opens_no_window() {
+        let text = "[timing]\njitter = { wake_median_us = 40.0, wake_p99_us = 150.0, stall_probability = 0.003, stall_max_us = 1.0e4, late_probability = 0.001, late_max_samples = 2, seed = 7 }\n";
+        let s = Scenario::parse(text, "s.toml").expect("valid");
+        let j = s.timing.as_ref().and_then(|t| t.jitter).expect("jitter");
+        assert_eq!(
+            j,
+            JitterSection {
+                wake_median_us: 40.0,
+                wake_p99_us: 150.0,
+                stall_probability: 0.003,
+                stall_max_us: Some(1.0e4),
+                late_probability: 0.001,
+                late_max_samples: 2,
+                seed: 7,
+            }
+        );
+        let back = Scenario::parse(&s.to_toml(), "back.toml").expect("round trip");
+        assert_eq!(back, s, "{}", s.to_toml());
+        assert!(s.event_windows().is_empty(), "jitter is everywhere");
+        // Every key has its default: an empty table is no jitter.
+        let e = Scenario::parse("[timing.jitter]\n", "e.toml").expect("valid");
+        let d = e.timing.and_then(|t| t.jitter).expect("jitter");
+        assert_eq!(d, JitterSection::default());
+        // The allowed range is stated.
+        let err = Scenario::parse(
+            "[timing.jitter]\nwake_median_us = 40.0\nwake_p99_us = 2e6\n",
+            "s.toml",
+        )
+        .expect_err("too long")
+        .to_string();
+        assert!(
+            err.contains("timing.jitter.wake_p99_us")
+                && err.contains("[timing.jitter.wake_median_us = 40, 1000000]"),
+            "{err}"
+        );
+    }
+
+    #[test]
     fn an_empty_file_changes_nothing() {
         let s = Scenario::parse("", "empty.toml").expect("valid");
         assert_eq!(s, Scenario::default());
@@ -718,6 +906,43 @@ events = [ { t_s = 12.0, duration_s = 0.05, kind = "late", late_samples = 3 },
             ("[sensors]\nvelocity = \"derived\"\n", "sensors.velocity"),
             ("[sensors]\ndelay_samples = 99\n", "sensors.delay_samples"),
             ("[start]\nf_u0 = 1.0\n", "start"),
+            (
+                "[timing.jitter]\nwake_median_us = -1.0\n",
+                "timing.jitter.wake_median_us",
+            ),
+            (
+                "[timing.jitter]\nwake_median_us = 40.0\nwake_p99_us = 30.0\n",
+                "timing.jitter.wake_p99_us",
+            ),
+            (
+                "[timing.jitter]\nwake_p99_us = 30.0\n",
+                "timing.jitter.wake_p99_us",
+            ),
+            (
+                "[timing.jitter]\nwake_median_us = 40.0\nwake_p99_us = 150.0\nstall_probability = 0.01\n",
+                "timing.jitter.stall_max_us",
+            ),
+            (
+                "[timing.jitter]\nwake_median_us = 40.0\nwake_p99_us = 150.0\nstall_probability = 0.01\nstall_max_us = 100.0\n",
+                "timing.jitter.stall_max_us",
+            ),
+            (
+                "[timing.jitter]\nstall_probability = 0.01\nstall_max_us = 100.0\n",
+                "timing.jitter.wake_p99_us",
+            ),
+            (
+                "[timing.jitter]\nwake_median_us = 40.0\nwake_p99_us = 150.0\nstall_probability = 0.5\nstall_max_us = 1e4\n",
+                "timing.jitter.stall_probability",
+            ),
+            (
+                "[timing.jitter]\nlate_probability = 1.5\n",
+                "timing.jitter.late_probability",
+            ),
+            (
+                "[timing.jitter]\nlate_max_samples = 0\n",
+                "timing.jitter.late_max_samples",
+            ),
+            ("[timing.jitter]\nwake_p50_us = 40.0\n", "timing.jitter"),
             ("[lod]\n", "lod"),
         ];
         for (text, key) in cases {

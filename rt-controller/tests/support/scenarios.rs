@@ -26,6 +26,8 @@ struct Scenario {
     duration_s: f64,
     /// A stale-measurement fault reported by the link over [t, t + 0.1 s).
     glitch_at_s: Option<f64>,
+    /// Random wake-up latency and late samples over the whole run.
+    jitter: Option<shield_scenario::JitterSection>,
 }
 
 impl Scenario {
@@ -44,6 +46,7 @@ impl Scenario {
             seed: 1,
             duration_s: 20.0,
             glitch_at_s: None,
+            jitter: None,
         }
     }
 
@@ -74,6 +77,12 @@ struct Outcome {
     final_f_u: f64,
     /// Time thrust-limited before the first load event [s].
     limited_before_events_s: f64,
+    /// Smallest and largest thrust sent [N].
+    f_u_range: (f64, f64),
+    /// Deadlines the controller skipped (its own stalls, late wake-ups).
+    skipped: u64,
+    /// Cycles without a new sample (late samples, skipped deadlines aside).
+    not_fresh: u64,
 }
 
 /// The case as a scenario file would state it, overlaid on the shipped
@@ -140,6 +149,7 @@ fn config(sc: &Scenario) -> (rt_controller::scenario::Applied, LoadProfile) {
                 })
                 .into_iter()
                 .collect(),
+            jitter: sc.jitter,
         }),
         ..s::Scenario::default()
     };
@@ -161,6 +171,7 @@ fn run(sc: &Scenario) -> Outcome {
     let pc = program_config(cfg, H);
     let mut lc = loopback_config(cfg, H, cfg.cycle.delay_samples);
     lc.measurement_delay_samples = events.measurement_delay_samples;
+    lc.jitter = events.jitter;
     let mut cl = ClosedLoop::new(
         ControllerProgram::new(pc, lc.t0_ns),
         LoopbackLink::new(lc, &events.injections),
@@ -203,15 +214,27 @@ fn run(sc: &Scenario) -> Outcome {
         max_x2_after_last_event: 0.0,
         final_f_u: 0.0,
         limited_before_events_s: 0.0,
+        f_u_range: (f64::INFINITY, f64::NEG_INFINITY),
+        skipped: 0,
+        not_fresh: 0,
     };
     let first_event = events.iter().copied().fold(f64::INFINITY, f64::min);
     let last_event = events.iter().copied().fold(0.0f64, f64::max);
     let mut prev_f = sc.f_u0;
+    let mut truth = rt_controller::sim::TruthRing::new();
     for k in 0..n {
         let lt = cl.tick(&[], false);
-        let Some(out) = lt.step.and_then(|st| st.record.out) else {
+        truth.push(k, lt.plant);
+        if lt.step.is_some_and(|st| !st.record.fresh) {
+            o.not_fresh += 1;
+        }
+        let Some(step) = lt.step else {
             continue;
         };
+        let Some(out) = step.record.out else {
+            continue;
+        };
+        o.f_u_range = (o.f_u_range.0.min(out.f_u_n), o.f_u_range.1.max(out.f_u_n));
         let t = k as f64 * H;
         let plant = lt.plant;
         if let Some(f) = out.fault
@@ -235,7 +258,9 @@ fn run(sc: &Scenario) -> Outcome {
             o.max_eta2_ratio = o.max_eta2_ratio.max(out.barrier_ratio);
         }
         if settled_from(t) {
-            o.max_e1_settled = o.max_e1_settled.max((plant.x1 - out.x1d).abs());
+            // The machine when the output's reference was true.
+            let x1 = truth.at(step.record.t_law, H).x1;
+            o.max_e1_settled = o.max_e1_settled.max((x1 - out.x1d).abs());
         }
         if estimate_settled(t) && out.load.f_hat_n.is_finite() {
             o.max_f_hat_err = o.max_f_hat_err.max((out.load.f_hat_n - load.at(t)).abs());
@@ -259,6 +284,7 @@ fn run(sc: &Scenario) -> Outcome {
         o.final_x1d_minus_x1 = out.x1d - plant.x1;
     }
     o.trips = cl.program.controller().interlock().entries();
+    o.skipped = cl.skipped();
     o
 }
 
