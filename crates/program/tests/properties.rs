@@ -152,6 +152,7 @@ fn plant(s: &Setup) -> LoopbackConfig {
         command_timeout_ns: 50 * P,
         safe_thrust_n: 8.5e6,
         sensors: SensorConfig::default(),
+        jitter: None,
     }
 }
 
