@@ -16,7 +16,8 @@ use shield_control::load_observer::MAX_OBSERVER_DELAY;
 use shield_control::rbf::RbfLayout;
 use shield_control::{
     BacksteppingGains, ControllerConfig, EstimatePrior, FilterStep, FrictionSource,
-    LoadObserverConfig, NominalModel, PiFfGains, ReferenceConfig,
+    LoadObserverConfig, NominalModel, PiFfGains, ReferenceConfig, VelocityEstimatorConfig,
+    VelocitySource,
 };
 use shield_plant_config::PlantConfig;
 use shield_program::codes::{law_from_name, law_names_quoted};
@@ -310,6 +311,37 @@ pub fn controller_config(
         consistency_limit_m: v.pos("safety.consistency_limit_m", s.consistency_limit_m)?,
         consistency_tau_s: v.pos("safety.consistency_tau_s", s.consistency_tau_s)?,
     };
+    let (velocity, estimator) = match &r.sensors {
+        None => (VelocitySource::Measured, VelocityEstimatorConfig::DEFAULT),
+        Some(sn) => {
+            let velocity = match sn.velocity.as_str() {
+                "measured" => VelocitySource::Measured,
+                "derived" => VelocitySource::Derived,
+                other => {
+                    return Err(v.err(
+                        "sensors.velocity",
+                        format!("\"{other}\""),
+                        "must be \"measured\" or \"derived\"",
+                    ));
+                }
+            };
+            let estimator = VelocityEstimatorConfig {
+                bandwidth_rad_per_s: v.range(
+                    "sensors.estimator_bandwidth_rad_per_s",
+                    sn.estimator_bandwidth_rad_per_s,
+                    1.0,
+                    300.0,
+                )?,
+                frozen_distance_m: v.range(
+                    "sensors.frozen_distance_m",
+                    sn.frozen_distance_m,
+                    1e-6,
+                    1e-2,
+                )?,
+            };
+            (velocity, estimator)
+        }
+    };
     let controller = ControllerConfig {
         law,
         friction,
@@ -324,6 +356,8 @@ pub fn controller_config(
         z0_m: 0.0,
         recovery_blend_s: v.pos("safety.recovery_blend_s", s.recovery_blend_s)?,
         load,
+        velocity,
+        estimator,
     };
     Ok(controller)
 }

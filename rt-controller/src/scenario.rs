@@ -8,7 +8,7 @@
 
 use shield_config::{ConfigError, Validator};
 use shield_program::{Injected, Injection};
-use shield_scenario::{Scenario, TimingKind};
+use shield_scenario::{Scenario, TimingKind, VelocitySource};
 
 use crate::config::Config;
 use crate::sim::{RunEvents, SimSpec};
@@ -68,6 +68,14 @@ pub fn apply(base: &Config, s: &Scenario, file: &str) -> Result<Applied, ConfigE
         model.fs_n = model.fs_n.max(model.fc_n);
     }
     s.apply_to_sensors(&mut cfg.emulator);
+    // A stroke-only machine: the controller derives its velocity (the
+    // configuration's estimator tuning). A scenario cannot add a velocity
+    // sensor to a configuration that says there is none.
+    if s.sensors
+        .is_some_and(|x| x.velocity == VelocitySource::Derived)
+    {
+        cfg.controller.velocity = shield_control::VelocitySource::Derived;
+    }
     let measurement_delay_samples = s.sensors.and_then(|x| x.delay_samples).unwrap_or(0);
     if let Some(d) = s.timing.as_ref().and_then(|t| t.command_delay_samples) {
         cfg.cycle.delay_samples = d;

@@ -4,6 +4,7 @@
 
 use crate::config::Config;
 use shield_config::{duration_ns, period_ns};
+use shield_control::VelocitySource;
 use shield_program::{LinkLimits, LoopbackConfig, ProgramConfig, SensorConfig};
 
 /// The program of `cfg` at period `period_s` (the config's own period for
@@ -55,6 +56,9 @@ pub fn loopback_config(cfg: &Config, period_s: f64, delay_samples: u32) -> Loopb
             noise_x2_mps: cfg.emulator.noise_x2_mps,
             quantization_x1_m: cfg.emulator.quantization_x1_m,
             seed: cfg.emulator.noise_seed,
+            // The controller's configuration decides: a stroke-only machine
+            // sends no velocity.
+            stroke_only: cfg.controller.velocity == VelocitySource::Derived,
         },
     }
 }

@@ -112,6 +112,7 @@ pub fn placeholder_output(f_u_sent_n: f64, fault: Option<Fault>) -> Output {
         x1d: nan,
         x2d: nan,
         z_used: nan,
+        x2_used: nan,
         signals: BacksteppingSignals {
             eta1: nan,
             eta2: nan,

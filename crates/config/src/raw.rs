@@ -13,6 +13,8 @@ pub struct RawConfig {
     pub model: Option<RawModel>,
     pub reference: RawReference,
     pub law: RawLaw,
+    #[serde(default)]
+    pub sensors: Option<RawSensors>,
     pub cycle: RawCycle,
     pub safety: RawSafety,
     pub simulate: RawSimulate,
@@ -120,6 +122,32 @@ fn default_theta2_max() -> f64 {
 
 fn default_estimate_prior() -> String {
     "zero".to_string()
+}
+
+/// `[sensors]`: which sensors the machine has, as the controller sees it
+/// (absent: a velocity sensor).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+#[allow(missing_docs)]
+pub struct RawSensors {
+    #[serde(default = "default_velocity")]
+    pub velocity: String,
+    #[serde(default = "default_estimator_bandwidth")]
+    pub estimator_bandwidth_rad_per_s: f64,
+    #[serde(default = "default_frozen_distance")]
+    pub frozen_distance_m: f64,
+}
+
+fn default_velocity() -> String {
+    "measured".to_string()
+}
+
+fn default_estimator_bandwidth() -> f64 {
+    30.0
+}
+
+fn default_frozen_distance() -> f64 {
+    2e-5
 }
 
 /// `[law.observer]`: the load observer, start capture and speed governor

@@ -14,6 +14,7 @@ use crate::model::NominalModel;
 use crate::observer::FrictionObserver;
 use crate::pi_ff::{PiFf, PiFfGains};
 use crate::reference::{Reference, ReferenceConfig};
+use crate::velocity::{VelocityEstimator, VelocityEstimatorConfig, VelocitySource};
 
 /// Which control law runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -79,6 +80,10 @@ pub struct ControllerConfig {
     pub recovery_blend_s: f64,
     /// Load observer, start capture and speed governor (docs/CONTROL.md).
     pub load: LoadObserverConfig,
+    /// Where x2 comes from: the velocity sensor or the estimator.
+    pub velocity: VelocitySource,
+    /// Tuning of the velocity estimator (used with a derived velocity).
+    pub estimator: VelocityEstimatorConfig,
 }
 
 impl ControllerConfig {
@@ -129,6 +134,8 @@ impl ControllerConfig {
             z0_m: 0.0,
             recovery_blend_s: 0.5,
             load: LoadObserverConfig::OFF,
+            velocity: VelocitySource::Measured,
+            estimator: VelocityEstimatorConfig::DEFAULT,
         }
     }
 }
@@ -142,7 +149,8 @@ pub struct Input {
     pub dt: f64,
     /// Measured displacement [m].
     pub x1: f64,
-    /// Measured velocity [m/s].
+    /// Measured velocity [m/s]; ignored (and may be NaN) when the velocity
+    /// is derived.
     pub x2: f64,
     /// True bristle state from an emulator [m]; NaN when there is none.
     pub z_truth: f64,
@@ -172,6 +180,9 @@ pub struct Output {
     pub x2d: f64,
     /// Friction state the law used [m].
     pub z_used: f64,
+    /// Velocity the law used [m/s]: the measurement, or the estimate when
+    /// the velocity is derived (NaN before the first sample).
+    pub x2_used: f64,
     /// Law signals (NaN for the PI baseline's eta2/eta3).
     pub signals: BacksteppingSignals,
     /// Backstepping adaptive state after the cycle.
@@ -240,6 +251,7 @@ pub struct Controller {
     law_suspect: bool,
     load: LoadObserver,
     capture_left_s: f64,
+    velocity: VelocityEstimator,
 }
 
 /// Faults after which the law's estimates restart from their initial
@@ -288,12 +300,22 @@ impl Controller {
             } else {
                 0.0
             },
+            velocity: VelocityEstimator::new(cfg.estimator, &cfg.model),
         }
     }
 
     /// The load observer.
     pub fn load_observer(&self) -> &LoadObserver {
         &self.load
+    }
+
+    /// The velocity estimator (used when the velocity is derived).
+    pub fn velocity_estimator(&self) -> &VelocityEstimator {
+        &self.velocity
+    }
+
+    fn derived(&self) -> bool {
+        self.cfg.velocity == VelocitySource::Derived
     }
 
     /// Configuration in use.
@@ -313,8 +335,11 @@ impl Controller {
 
     /// Take over a machine at time t: start the reference from the measured
     /// (x1, x2) and continue from the thrust `f_u_now_n` the actuator is
-    /// applying, so the first demand equals it (bumpless start).
+    /// applying, so the first demand equals it (bumpless start). With a
+    /// derived velocity x2 is ignored: the estimate starts from rest.
     pub fn start_at(&mut self, t: f64, x1: f64, x2: f64, f_u_now_n: f64) {
+        let x2 = if self.derived() { 0.0 } else { x2 };
+        self.velocity.reset();
         self.reference.start_at(t, x1, x2);
         self.interlock.set_last_output(f_u_now_n);
         let f = self.interlock.last_output();
@@ -328,6 +353,9 @@ impl Controller {
         if self.cfg.load.enabled {
             self.load = LoadObserver::new(self.cfg.load, self.cfg.model, f);
             self.capture_left_s = self.cfg.load.capture_s;
+        } else if self.derived() {
+            // The estimator's thrust history (the observer is not used).
+            self.load = LoadObserver::new(self.cfg.load, self.cfg.model, f);
         }
     }
 
@@ -364,6 +392,12 @@ impl Controller {
     /// the accepted samples [m].
     pub fn kinematic_residual_m(&self) -> f64 {
         self.kinematics.residual_m()
+    }
+
+    /// Travel the velocity estimate predicted over the current run of
+    /// bit-identical x1 samples (derived velocity) [m].
+    pub fn frozen_travel_m(&self) -> f64 {
+        self.kinematics.frozen_travel_m()
     }
 
     /// A fault the runtime detected outside any sample (the overrun
@@ -407,12 +441,40 @@ impl Controller {
         // A NaN or backwards time gives 0 (max ignores NaN): the predictor
         // then expects the last position, which is the conservative guess.
         let prev = self.prev.map(|(x1, x2, t)| (x1, x2, (inp.t - t).max(0.0)));
+        let derived = self.derived();
+        // With a derived velocity the checks judge x1 against the model's
+        // a-priori velocity (thrust in effect, nominal bristle force, load
+        // estimate): the measurement's x2 is never read.
+        let (f_app, f_fric) = if derived {
+            let x2p = self.velocity.x2_hat();
+            (
+                self.load.applied(),
+                self.cfg.model.j1(x2p) * self.observer.z_hat(),
+            )
+        } else {
+            (f64::NAN, f64::NAN)
+        };
+        let x2_check = if derived {
+            self.velocity.prior(f_app, f_fric)
+        } else {
+            inp.x2
+        };
         let rejected = inp
             .link_fault
-            .or_else(|| Interlock::validate(&self.cfg.limits, inp.x1, inp.x2, prev))
+            .or_else(|| Interlock::validate(&self.cfg.limits, inp.x1, x2_check, prev))
             .or_else(|| {
-                self.kinematics
-                    .check(&self.cfg.limits, inp.x1, inp.x2, prev)
+                if derived {
+                    self.kinematics.check_derived(
+                        &self.cfg.limits,
+                        self.cfg.estimator.frozen_distance_m,
+                        inp.x1,
+                        x2_check,
+                        prev,
+                    )
+                } else {
+                    self.kinematics
+                        .check(&self.cfg.limits, inp.x1, inp.x2, prev)
+                }
             });
         if matches!(
             rejected,
@@ -421,12 +483,21 @@ impl Controller {
             // Whatever comes back is judged on its own, not against the
             // last sample of a plant that went away.
             self.prev = None;
+            self.velocity.reset();
         }
+        let x2 = if !derived {
+            inp.x2
+        } else if rejected.is_none() {
+            self.velocity.update(inp.x1, dt, f_app, f_fric)
+        } else {
+            self.velocity.reanchor();
+            self.velocity.x2_hat()
+        };
 
         let z_hat = match rejected {
             None => {
-                self.prev = Some((inp.x1, inp.x2, inp.t));
-                self.observer.update(&self.cfg.model, inp.x2, dt)
+                self.prev = Some((inp.x1, x2, inp.t));
+                self.observer.update(&self.cfg.model, x2, dt)
             }
             Some(fault) => {
                 self.observer.restart();
@@ -437,7 +508,7 @@ impl Controller {
         let obs_on = self.cfg.load.enabled;
         if obs_on {
             if rejected.is_none() {
-                self.load.update(inp.x2, z_hat, dt);
+                self.load.update(x2, z_hat, dt);
             } else {
                 self.load.restart();
             }
@@ -450,7 +521,7 @@ impl Controller {
         };
 
         if rejected.is_none() && self.interlock.is_safe() && self.interlock.good_sample() {
-            self.recover(inp, z);
+            self.recover(inp, x2, z);
         }
 
         let capturing = self.capture_left_s > 0.0 && !self.interlock.is_safe();
@@ -462,7 +533,7 @@ impl Controller {
                 // Bumpless start from the measured state: the thrust is held
                 // while the observer learns the load; the reference follows
                 // the machine and starts from where it is at release.
-                self.reference.start_at(inp.t, inp.x1, inp.x2);
+                self.reference.start_at(inp.t, inp.x1, x2);
             } else {
                 let v = *v_limit.insert(self.load.velocity_achievable());
                 self.reference
@@ -494,7 +565,7 @@ impl Controller {
                         b.set_load_feed(Some(self.load.f_hat()));
                     }
                     let before = *b.state();
-                    signals = b.step(inp.x1, inp.x2, z, x1d, x2d, dt);
+                    signals = b.step(inp.x1, x2, z, x1d, x2d, dt);
                     let kb2 = b.gains().kb2;
                     if signals.d2 <= 0.0 || signals.eta2.abs() >= kb2 {
                         b.set_state(before);
@@ -510,7 +581,7 @@ impl Controller {
                         p.set_load_feed(Some(self.load.w_hat()), x2d);
                     }
                     let f = p.step(inp.x1, x1d, x2d, dt);
-                    signals.eta2 = inp.x2 - x2d;
+                    signals.eta2 = x2 - x2d;
                     signals.f_u = f;
                     signals.u = f - 0.5 * self.cfg.model.p_max_n;
                     if !f.is_finite() {
@@ -532,7 +603,7 @@ impl Controller {
             // Keep the barrier margin visible while the law is suspended, on
             // samples that are valid (a rejected or stale one would show a
             // margin that is not the machine's).
-            signals.eta2 = b.eta2(inp.x1, inp.x2, x1d, x2d);
+            signals.eta2 = b.eta2(inp.x1, x2, x1d, x2d);
         }
         if !self
             .interlock
@@ -559,8 +630,10 @@ impl Controller {
                 self.reference.slip_to(inp.t, inp.x1);
             }
         }
-        let load = if obs_on {
+        if obs_on || derived {
             self.load.record_sent(f_u);
+        }
+        let load = if obs_on {
             LoadSignals {
                 f_hat_n: self.load.f_hat(),
                 v_limit_mps: v_limit.unwrap_or_else(|| self.load.velocity_achievable()),
@@ -597,6 +670,7 @@ impl Controller {
             x1d,
             x2d,
             z_used: z,
+            x2_used: x2,
             signals,
             state,
             barrier_ratio,
@@ -610,9 +684,9 @@ impl Controller {
     /// fault of [`LAW_STATE_SUSPECT`] (or with any estimate non-finite)
     /// every estimate restarts from its initial value: the rolled-back state
     /// is the wound-up one that caused the fault.
-    fn recover(&mut self, inp: &Input, z: f64) {
+    fn recover(&mut self, inp: &Input, x2: f64, z: f64) {
         let f_now = self.interlock.last_output();
-        self.reference.reanchor(inp.t, inp.x1, inp.x2);
+        self.reference.reanchor(inp.t, inp.x1, x2);
         match &mut self.law {
             Law::Backstepping(b) if self.law_suspect || !b.state().is_finite() => b.reseed(f_now),
             Law::Backstepping(b) => b.reset_bumpless(f_now),
@@ -625,7 +699,7 @@ impl Controller {
         let mut probe = self.law;
         let (x1d, x2d) = self.reference.at(inp.t);
         let first = match &mut probe {
-            Law::Backstepping(b) => b.step(inp.x1, inp.x2, z, x1d, x2d, 0.0).f_u,
+            Law::Backstepping(b) => b.step(inp.x1, x2, z, x1d, x2d, 0.0).f_u,
             Law::PiFf(p) => p.step(inp.x1, x1d, x2d, 0.0),
         };
         self.blend_offset = if first.is_finite() {

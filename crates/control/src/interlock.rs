@@ -327,6 +327,9 @@ pub struct KinematicCheck {
     residual_m: f64,
     last_bits: Option<(u64, u64)>,
     repeats: u32,
+    /// Travel the velocity estimate predicted over bit-identical x1
+    /// samples (derived velocity only) [m].
+    frozen_travel_m: f64,
 }
 
 /// A sample repeated bit for bit this many times while the velocity says
@@ -347,6 +350,58 @@ impl KinematicCheck {
         self.residual_m = 0.0;
         self.last_bits = None;
         self.repeats = 0;
+        self.frozen_travel_m = 0.0;
+    }
+
+    /// Travel predicted over the current run of bit-identical x1 samples
+    /// (derived velocity) [m].
+    pub fn frozen_travel_m(&self) -> f64 {
+        self.frozen_travel_m
+    }
+
+    /// The same checks for a machine without a velocity sensor: `x2` is the
+    /// estimator's a-priori velocity (the thrust in effect and the load
+    /// estimate, before this sample corrects it), `prev` holds the last
+    /// accepted x1 and velocity estimate. The residual then sums the
+    /// model's prediction errors. A frozen stroke sensor is x1 repeated bit
+    /// for bit while the estimate predicts a travel of more than
+    /// `frozen_distance_m` over the repeats (a real sensor changes within
+    /// its resolution; a machine that really stopped shows a bounded
+    /// predicted travel while the estimate settles, about 2 v / omega).
+    pub fn check_derived(
+        &mut self,
+        limits: &ValidationLimits,
+        frozen_distance_m: f64,
+        x1: f64,
+        x2: f64,
+        prev: Option<(f64, f64, f64)>,
+    ) -> Option<Fault> {
+        let bits = (x1.to_bits(), 0);
+        match prev {
+            Some((_, _, dt)) if self.last_bits == Some(bits) => {
+                if x2.abs() > FROZEN_MIN_SPEED_MPS {
+                    self.frozen_travel_m += x2 * dt;
+                }
+            }
+            _ => self.frozen_travel_m = 0.0,
+        }
+        self.last_bits = Some(bits);
+        if self.frozen_travel_m.abs() > frozen_distance_m {
+            self.reset();
+            return Some(Fault::InconsistentMeasurement);
+        }
+        let Some((x1p, x2p, dt)) = prev else {
+            self.residual_m = 0.0;
+            return None;
+        };
+        let decay = (-dt.max(0.0) / limits.consistency_tau_s).exp();
+        let r = self.residual_m * decay + (x1 - x1p) - 0.5 * (x2 + x2p) * dt;
+        if r.abs() > limits.consistency_limit_m {
+            self.reset();
+            return Some(Fault::InconsistentMeasurement);
+        }
+        self.residual_m = r;
+        None
     }
 
     /// Check the new sample against the last accepted one.

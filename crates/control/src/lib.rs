@@ -20,6 +20,7 @@ pub mod observer;
 pub mod pi_ff;
 pub mod rbf;
 pub mod reference;
+pub mod velocity;
 
 pub use backstepping::{
     Backstepping, BacksteppingGains, BacksteppingSignals, EstimatePrior, FilterStep, InputFilter,
@@ -32,3 +33,4 @@ pub use model::NominalModel;
 pub use observer::FrictionObserver;
 pub use pi_ff::{PiFf, PiFfGains};
 pub use reference::{Reference, ReferenceConfig};
+pub use velocity::{VelocityEstimator, VelocityEstimatorConfig, VelocitySource};

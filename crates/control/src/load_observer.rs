@@ -128,8 +128,9 @@ impl LoadObserver {
     }
 
     /// The thrust that acted over the last period (sent `delay` cycles
-    /// before the last one) [N].
-    fn applied(&self) -> f64 {
+    /// before the last one) [N]: the thrust in effect, as the controller
+    /// knows it (the velocity estimator's input too).
+    pub fn applied(&self) -> f64 {
         let d = (self.cfg.delay_samples as usize).min(MAX_OBSERVER_DELAY);
         let n = self.sent.len();
         self.sent[(self.head + n - d) % n]
@@ -165,8 +166,7 @@ impl LoadObserver {
             self.w_hat = w_raw;
             self.started = true;
         }
-        let j1 = m.sigma0_n_per_m - m.sigma0_n_per_m * m.sigma1_n_s_per_m * x2.abs() / m.g(x2);
-        self.f_hat = self.w_hat - j1 * z_hat;
+        self.f_hat = self.w_hat - m.j1(x2) * z_hat;
         self.f_hat
     }
 

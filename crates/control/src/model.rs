@@ -50,6 +50,13 @@ impl NominalModel {
         (g, slope)
     }
 
+    /// J1(x2) = sigma0 - sigma0 sigma1 |x2| / g(x2) [N/m]: J1 z is the
+    /// bristle force (SPEC §1).
+    #[inline]
+    pub fn j1(&self, x2: f64) -> f64 {
+        self.sigma0_n_per_m - self.sigma0_n_per_m * self.sigma1_n_s_per_m * x2.abs() / self.g(x2)
+    }
+
     /// J2 = sigma1 + sigma2 [N s/m].
     #[inline]
     pub fn j2(&self) -> f64 {

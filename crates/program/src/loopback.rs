@@ -134,6 +134,9 @@ pub struct SensorConfig {
     pub quantization_x1_m: f64,
     /// Noise seed.
     pub seed: u64,
+    /// No velocity sensor (a stroke-only machine): x2 is sent as NaN, so a
+    /// run proves the controller never reads it.
+    pub stroke_only: bool,
 }
 
 /// The plant's command gate as the loopback models it: a valid command is
@@ -366,7 +369,11 @@ impl LoopbackLink {
             t_valid_ns: t_valid,
             cmd_seq_applied: self.gate.applied_seq,
             x1_m: x1,
-            x2_mps: x2,
+            x2_mps: if self.cfg.sensors.stroke_only {
+                f64::NAN
+            } else {
+                x2
+            },
             truth_z_m: self.plant.z,
             f_u_applied_n: self.gate.f_u_n,
             schema_version: SCHEMA_VERSION,

@@ -221,7 +221,9 @@ pub enum VelocitySource {
     /// A velocity sensor (the paper's assumption).
     #[default]
     Measured,
-    /// A stroke sensor only: velocity derived from displacement.
+    /// A stroke sensor only: the controller estimates the velocity from
+    /// displacement (the controller's `sensors.velocity = "derived"`; the
+    /// loopback then sends no velocity).
     Derived,
 }
 
@@ -417,13 +419,6 @@ impl Scenario {
                     0,
                     i64::from(MAX_DELAY_SAMPLES),
                 )?;
-            }
-            if s.velocity == VelocitySource::Derived {
-                return Err(v.err(
-                    "sensors.velocity",
-                    "\"derived\"",
-                    "only \"measured\" is supported: the law needs a velocity sensor (a velocity estimator for stroke-only machines is not part of this release)",
-                ));
             }
         }
         if let Some(t) = &self.timing {
@@ -715,7 +710,7 @@ events = [ { t_s = 12.0, duration_s = 0.05, kind = "late", late_samples = 3 },
                 "[timing]\nevents = [ { t_s = 1.0, duration_s = 0.1, kind = \"slow\" } ]\n",
                 "timing.events[0].kind",
             ),
-            ("[sensors]\nvelocity = \"derived\"\n", "sensors.velocity"),
+            ("[sensors]\nvelocity = \"guessed\"\n", "sensors"),
             ("[sensors]\ndelay_samples = 99\n", "sensors.delay_samples"),
             ("[start]\nf_u0 = 1.0\n", "start"),
             ("[lod]\n", "lod"),

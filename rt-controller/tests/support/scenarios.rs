@@ -26,6 +26,8 @@ struct Scenario {
     duration_s: f64,
     /// A stale-measurement fault reported by the link over [t, t + 0.1 s).
     glitch_at_s: Option<f64>,
+    /// A stroke-only machine: the controller derives the velocity.
+    derived: bool,
 }
 
 impl Scenario {
@@ -44,6 +46,7 @@ impl Scenario {
             seed: 1,
             duration_s: 20.0,
             glitch_at_s: None,
+            derived: false,
         }
     }
 
@@ -74,6 +77,10 @@ struct Outcome {
     final_f_u: f64,
     /// Time thrust-limited before the first load event [s].
     limited_before_events_s: f64,
+    /// Velocity the law used minus the true velocity, from 1 s on: largest
+    /// magnitude [m/s] and RMS [m/s].
+    x2_err_max: f64,
+    x2_err_rms: f64,
 }
 
 /// The case as a scenario file would state it, overlaid on the shipped
@@ -125,6 +132,11 @@ fn config(sc: &Scenario) -> (rt_controller::scenario::Applied, LoadProfile) {
             quantization_x1_m: Some(sc.noise.1),
             noise_x2_mps: Some(sc.noise.2),
             seed: Some(sc.seed ^ 0xA5A5),
+            velocity: if sc.derived {
+                s::VelocitySource::Derived
+            } else {
+                s::VelocitySource::Measured
+            },
             ..s::SensorSection::default()
         }),
         timing: Some(s::TimingSection {
@@ -203,7 +215,11 @@ fn run(sc: &Scenario) -> Outcome {
         max_x2_after_last_event: 0.0,
         final_f_u: 0.0,
         limited_before_events_s: 0.0,
+        x2_err_max: 0.0,
+        x2_err_rms: 0.0,
     };
+    let mut x2_err_sq = 0.0;
+    let mut x2_err_n = 0u64;
     let first_event = events.iter().copied().fold(f64::INFINITY, f64::min);
     let last_event = events.iter().copied().fold(0.0f64, f64::max);
     let mut prev_f = sc.f_u0;
@@ -255,10 +271,19 @@ fn run(sc: &Scenario) -> Outcome {
                 out.z_used
             );
         }
+        if t >= 1.0 && out.x2_used.is_finite() {
+            let e = out.x2_used - plant.x2;
+            o.x2_err_max = o.x2_err_max.max(e.abs());
+            x2_err_sq += e * e;
+            x2_err_n += 1;
+        }
         o.final_x2 = plant.x2;
         o.final_x1d_minus_x1 = out.x1d - plant.x1;
     }
     o.trips = cl.program.controller().interlock().entries();
+    if x2_err_n > 0 {
+        o.x2_err_rms = (x2_err_sq / x2_err_n as f64).sqrt();
+    }
     o
 }
 
