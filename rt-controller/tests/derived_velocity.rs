@@ -114,6 +114,22 @@ fn starts_at_f_min_and_at_p_max_are_held() {
     }
 }
 
+/// The controller's friction model 30 % off (all six parameters), with the
+/// +1.5 MN step: the estimator's model (J2n, the bristle force) is wrong
+/// too, and its load state absorbs the difference.
+#[test]
+fn model_scales_0_7_and_1_3_are_held() {
+    for law in LAWS {
+        for scale in [0.7, 1.3] {
+            let sc = Scenario {
+                scale: [scale; 6],
+                ..plus_step(law, 1)
+            };
+            check(&format!("model scale {scale}"), &sc, &run(&sc));
+        }
+    }
+}
+
 /// The machine really stops (the ground turns too hard for any thrust):
 /// the stroke sensor then repeats its reading like a frozen one, but the
 /// estimate settles at zero before it predicts `frozen_distance_m` of
@@ -213,6 +229,39 @@ fn a_frozen_stroke_sensor_is_caught() {
             eprintln!("{what:?} at {v:.1e} m/s: caught after {} ms", k - at);
             assert_eq!(f, Fault::InconsistentMeasurement);
             assert!(k >= at && k < at + 100, "tick {k}");
+        }
+    }
+}
+
+/// The tuning sweep of docs/CONTROL.md §5 (prints; `--ignored`).
+#[test]
+#[ignore = "a measurement, not a check"]
+fn bandwidth_sweep() {
+    for law in LAWS {
+        for w in [10.0, 20.0, 30.0, 50.0, 100.0, 200.0] {
+            let nominal = stroke_only(Scenario {
+                duration_s: 15.0,
+                estimator_bandwidth: Some(w),
+                ..Scenario::new(law, 7.77e6, 1e-3)
+            });
+            let step = Scenario {
+                estimator_bandwidth: Some(w),
+                ..plus_step(law, 1)
+            };
+            let (a, b) = (run(&nominal), run(&step));
+            eprintln!(
+                "{} omega {w:>5}: nominal x2 err rms {:.2e} max {:.2e} m/s, e1 {:.2e} m, TV {:.2e} N | step: trips {} e1 {:.2e} m, eta2/kb2 {:.3}, x2 err max {:.2e}, TV {:.2e} N",
+                law.name(),
+                a.x2_err_rms,
+                a.x2_err_max,
+                a.max_e1_settled,
+                a.f_u_tv,
+                b.trips,
+                b.max_e1_settled,
+                b.max_eta2_ratio,
+                b.x2_err_max,
+                b.f_u_tv
+            );
         }
     }
 }

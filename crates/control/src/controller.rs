@@ -855,4 +855,32 @@ mod tests {
             assert!(out.f_u_law_n.is_finite());
         }
     }
+
+    /// A stroke-only machine: the measured x2 is never read (NaN, inf or a
+    /// lie give the same outputs) and the law runs on the estimate.
+    #[test]
+    fn a_derived_velocity_ignores_the_measured_one() {
+        let cfg = ControllerConfig {
+            velocity: VelocitySource::Derived,
+            ..config(LawKind::Backstepping)
+        };
+        let outs: Vec<Vec<Output>> = [f64::NAN, f64::INFINITY, 5.0, V]
+            .iter()
+            .map(|&x2| {
+                let mut c = Controller::new(cfg);
+                (1..500).map(|k| c.step(&sample(k, x2))).collect()
+            })
+            .collect();
+        for o in &outs[1..] {
+            assert_eq!(format!("{o:?}"), format!("{:?}", outs[0]));
+        }
+        // (Open loop: the samples do not answer the thrust, so this old
+        // profile winds up and trips; identically for every x2.)
+        assert!(
+            outs[0]
+                .iter()
+                .all(|o| o.f_u_n.is_finite() && o.x2_used.is_finite())
+        );
+        assert!(outs[0].iter().all(|o| o.rejected.is_none()));
+    }
 }

@@ -949,4 +949,49 @@ mod tests {
             None
         );
     }
+
+    const DERIVED_LIMITS: ValidationLimits = ValidationLimits {
+        x1_min_m: -1.0,
+        x1_max_m: 1e4,
+        x2_max_abs_mps: 0.05,
+        max_jump_m: 5e-3,
+        consistency_limit_m: 5e-4,
+        consistency_tau_s: 2.0,
+    };
+
+    /// Derived velocity: a 1 um stroke sensor on a machine crawling at
+    /// 0.1 mm/s repeats each reading for 10 samples; the estimate predicts
+    /// 1 um over them, far below the frozen distance: never a fault. A
+    /// standing machine whose estimate is noise below 10 um/s neither.
+    #[test]
+    fn derived_slow_motion_and_standstill_are_not_a_frozen_sensor() {
+        let l = DERIVED_LIMITS;
+        for v in [1e-4, 0.0] {
+            let mut k = KinematicCheck::default();
+            let mut prev = None;
+            for i in 0..60_000u32 {
+                let t = f64::from(i) * 1e-3;
+                let x1 = (v * t / 1e-6).floor() * 1e-6;
+                // The estimate: the speed, or noise below the threshold.
+                let x2 = v + 5e-6 * (f64::from(i) * 0.7).sin();
+                assert_eq!(k.check_derived(&l, 2e-5, x1, x2, prev), None, "{v} {t}");
+                prev = Some((x1, x2, 1e-3));
+            }
+        }
+    }
+
+    /// Derived velocity: x1 frozen while the estimate says 1 mm/s is caught
+    /// once 20 um of travel are predicted (about 20 samples).
+    #[test]
+    fn derived_frozen_x1_is_caught_by_the_predicted_travel() {
+        let l = DERIVED_LIMITS;
+        let mut k = KinematicCheck::default();
+        let x1 = 0.01;
+        let caught = (0..100).find(|_| {
+            k.check_derived(&l, 2e-5, x1, 1e-3, Some((x1, 1e-3, 1e-3)))
+                .is_some()
+        });
+        // 20 or 21 repeats of 1 um, as the sum rounds.
+        assert!(matches!(caught, Some(20 | 21)), "{caught:?}");
+    }
 }

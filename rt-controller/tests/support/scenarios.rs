@@ -28,6 +28,8 @@ struct Scenario {
     glitch_at_s: Option<f64>,
     /// A stroke-only machine: the controller derives the velocity.
     derived: bool,
+    /// Velocity estimator bandwidth [rad/s] (None: the shipped one).
+    estimator_bandwidth: Option<f64>,
 }
 
 impl Scenario {
@@ -47,6 +49,7 @@ impl Scenario {
             duration_s: 20.0,
             glitch_at_s: None,
             derived: false,
+            estimator_bandwidth: None,
         }
     }
 
@@ -159,6 +162,9 @@ fn config(sc: &Scenario) -> (rt_controller::scenario::Applied, LoadProfile) {
     let base = Config::parse(DEFAULT_TOML, "default.toml").unwrap();
     let mut applied = rt_controller::scenario::apply(&base, &file, "case").unwrap();
     applied.cfg.controller.law = sc.law;
+    if let Some(w) = sc.estimator_bandwidth {
+        applied.cfg.controller.estimator.bandwidth_rad_per_s = w;
+    }
     let load = applied.cfg.plant.load;
     (applied, load)
 }
