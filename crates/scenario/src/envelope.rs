@@ -180,6 +180,10 @@ pub struct SensorEnvelope {
     pub quantization_x1_m: Range,
     /// Measurement-path delay [samples].
     pub delay_samples: CountRange,
+    /// Probability that a scenario is a stroke-only machine (the controller
+    /// derives its velocity; absent: never, and nothing is drawn).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stroke_only_probability: Option<f64>,
 }
 
 /// `[timing]`.
@@ -223,6 +227,7 @@ const S_NOISE_X2: u64 = 11;
 const S_QUANT: u64 = 12;
 const S_SENSOR_DELAY: u64 = 13;
 const S_SENSOR_SEED: u64 = 14;
+const S_STROKE_ONLY: u64 = 24;
 const S_COMMAND_DELAY: u64 = 15;
 const S_EVENT_COUNT: u64 = 16;
 // Lists: stream base + 64 * item.
@@ -426,6 +431,9 @@ impl Envelope {
             s.delay_samples,
             MAX_DELAY_SAMPLES,
         )?;
+        if let Some(p) = s.stroke_only_probability {
+            v.range("sensors.stroke_only_probability", p, 0.0, 1.0)?;
+        }
         let t = &self.timing;
         count(
             &v,
@@ -538,7 +546,10 @@ impl Envelope {
             quantization_x1_m: Some(d.real(S_QUANT, s.quantization_x1_m)),
             seed: Some(d.seed(S_SENSOR_SEED)),
             delay_samples: Some(d.int(S_SENSOR_DELAY, s.delay_samples)),
-            velocity: VelocitySource::Measured,
+            velocity: match s.stroke_only_probability {
+                Some(p) if d.unit(S_STROKE_ONLY) < p => VelocitySource::Derived,
+                _ => VelocitySource::Measured,
+            },
         };
 
         let t = &self.timing;
@@ -1059,5 +1070,39 @@ mod tests {
             .filter(|&i| feasibility(&e.sample(1, i), &p, 1e-3, 60.0, 1e5, 1.28e7).feasible)
             .count();
         assert!((60..290).contains(&n), "{n} of 300 feasible");
+    }
+
+    /// Stroke-only machines are drawn with the stated probability; the other
+    /// draws do not move (their own streams), and without the key every
+    /// scenario has a velocity sensor as before.
+    #[test]
+    fn stroke_only_machines_are_drawn_with_their_probability() {
+        let base = Envelope::parse(DEFAULT_ENVELOPE_TOML, "e.toml").expect("valid");
+        assert_eq!(base.sensors.stroke_only_probability, None);
+        let mut e = base.clone();
+        e.sensors.stroke_only_probability = Some(0.5);
+        let mut derived = 0;
+        for i in 0..200 {
+            let (a, mut b) = (base.sample(1, i), e.sample(1, i));
+            assert_eq!(a.sensors.expect("s").velocity, VelocitySource::Measured);
+            let bs = b.sensors.as_mut().expect("s");
+            if bs.velocity == VelocitySource::Derived {
+                derived += 1;
+                b.validate("s.toml").expect("valid");
+                assert_eq!(
+                    Scenario::parse(&b.to_toml(), "b.toml").expect("round trip"),
+                    b
+                );
+                b.sensors.as_mut().expect("s").velocity = VelocitySource::Measured;
+            }
+            assert_eq!(a, b, "scenario {i}");
+        }
+        assert!((70..=130).contains(&derived), "{derived} of 200");
+        e.sensors.stroke_only_probability = Some(1.5);
+        let text = toml::to_string(&e).expect("serialises");
+        let err = Envelope::parse(&text, "e.toml")
+            .expect_err("1.5")
+            .to_string();
+        assert!(err.contains("sensors.stroke_only_probability"), "{err}");
     }
 }
