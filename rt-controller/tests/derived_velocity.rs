@@ -27,14 +27,15 @@ fn stroke_only(sc: Scenario) -> Scenario {
 
 fn check(name: &str, sc: &Scenario, o: &Outcome) {
     eprintln!(
-        "{name} {}: trips {} settled max |e1| {:.2e} m, eta2/kb2 {:.3}, x2 error rms {:.2e} max {:.2e} m/s, thrust TV {:.2e} N",
+        "{name} {}: trips {} settled max |e1| {:.2e} m, eta2/kb2 {:.3}, x2 error rms {:.2e} max {:.2e} m/s, thrust TV {:.2e} N, F_hat error 2 s after events {:.2e} N",
         sc.law.name(),
         o.trips,
         o.max_e1_settled,
         o.max_eta2_ratio,
         o.x2_err_rms,
         o.x2_err_max,
-        o.f_u_tv
+        o.f_u_tv,
+        o.max_f_hat_err
     );
     assert_eq!(o.trips, 0, "{sc:?}\n{o:?}");
     assert!(
