@@ -461,4 +461,46 @@ mod tests {
         .to_string();
         assert!(e.contains("law.observer.delay_samples = 99"), "{e}");
     }
+
+    /// `[sensors]`: optional (absent: measured), each key checked by name.
+    #[test]
+    fn the_sensors_table_is_optional_and_checked() {
+        let with = |from: &str, to: &str| {
+            assert!(DEFAULT_TOML.contains(from), "{from}");
+            DEFAULT_TOML.replacen(from, to, 1)
+        };
+        let d = Config::parse(DEFAULT_TOML, "d.toml").unwrap();
+        assert_eq!(d.controller.velocity, VelocitySource::Measured);
+        assert_eq!(d.controller.estimator, VelocityEstimatorConfig::DEFAULT);
+        let p = Config::parse(PAPER_TOML, "p.toml").unwrap();
+        assert_eq!(p.controller.velocity, VelocitySource::Measured);
+        let c = Config::parse(
+            &with("velocity = \"measured\"", "velocity = \"derived\""),
+            "x.toml",
+        )
+        .unwrap();
+        assert_eq!(c.controller.velocity, VelocitySource::Derived);
+        for (from, to, key) in [
+            (
+                "velocity = \"measured\"",
+                "velocity = \"guessed\"",
+                "sensors.velocity",
+            ),
+            (
+                "estimator_bandwidth_rad_per_s = 30.0",
+                "estimator_bandwidth_rad_per_s = 0.0",
+                "sensors.estimator_bandwidth_rad_per_s = 0",
+            ),
+            (
+                "frozen_distance_m = 2e-5",
+                "frozen_distance_m = -1.0",
+                "sensors.frozen_distance_m = -1",
+            ),
+        ] {
+            let e = Config::parse(&with(from, to), "x.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("x.toml") && e.contains(key), "{e}");
+        }
+    }
 }
