@@ -266,3 +266,26 @@ fn bandwidth_sweep() {
         }
     }
 }
+
+/// A stroke reading that jumps: by more than `safety.max_jump_m` (5 mm) it
+/// is an implausible jump against the estimate's prediction; by 1 mm
+/// (below it, above `safety.consistency_limit_m`) the model's prediction
+/// residual catches it at once.
+#[test]
+fn a_jumping_stroke_sensor_is_caught() {
+    let c = derived_config();
+    for (offset_m, fault) in [
+        (1e-2, Fault::MeasurementJump),
+        (1e-3, Fault::InconsistentMeasurement),
+    ] {
+        let at = 6000;
+        let jump = Injection {
+            from_tick: at,
+            ticks: 1000,
+            what: Injected::JumpX1 { offset_m },
+        };
+        let mut cl = closed_loop(&c, &[jump]);
+        let (k, f) = first_fault(&mut cl, 8000).expect("caught");
+        assert_eq!((k, f), (at, fault), "offset {offset_m}");
+    }
+}
