@@ -327,6 +327,9 @@ pub struct KinematicCheck {
     residual_m: f64,
     last_bits: Option<(u64, u64)>,
     repeats: u32,
+    /// Travel the velocity estimate predicted over bit-identical x1
+    /// samples (derived velocity only) [m].
+    frozen_travel_m: f64,
 }
 
 /// A sample repeated bit for bit this many times while the velocity says
@@ -347,6 +350,58 @@ impl KinematicCheck {
         self.residual_m = 0.0;
         self.last_bits = None;
         self.repeats = 0;
+        self.frozen_travel_m = 0.0;
+    }
+
+    /// Travel predicted over the current run of bit-identical x1 samples
+    /// (derived velocity) [m].
+    pub fn frozen_travel_m(&self) -> f64 {
+        self.frozen_travel_m
+    }
+
+    /// The same checks for a machine without a velocity sensor: `x2` is the
+    /// estimator's a-priori velocity (the thrust in effect and the load
+    /// estimate, before this sample corrects it), `prev` holds the last
+    /// accepted x1 and velocity estimate. The residual then sums the
+    /// model's prediction errors. A frozen stroke sensor is x1 repeated bit
+    /// for bit while the estimate predicts a travel of more than
+    /// `frozen_distance_m` over the repeats (a real sensor changes within
+    /// its resolution; a machine that really stopped shows a bounded
+    /// predicted travel while the estimate settles, about 2 v / omega).
+    pub fn check_derived(
+        &mut self,
+        limits: &ValidationLimits,
+        frozen_distance_m: f64,
+        x1: f64,
+        x2: f64,
+        prev: Option<(f64, f64, f64)>,
+    ) -> Option<Fault> {
+        let bits = (x1.to_bits(), 0);
+        match prev {
+            Some((_, _, dt)) if self.last_bits == Some(bits) => {
+                if x2.abs() > FROZEN_MIN_SPEED_MPS {
+                    self.frozen_travel_m += x2 * dt;
+                }
+            }
+            _ => self.frozen_travel_m = 0.0,
+        }
+        self.last_bits = Some(bits);
+        if self.frozen_travel_m.abs() > frozen_distance_m {
+            self.reset();
+            return Some(Fault::InconsistentMeasurement);
+        }
+        let Some((x1p, x2p, dt)) = prev else {
+            self.residual_m = 0.0;
+            return None;
+        };
+        let decay = (-dt.max(0.0) / limits.consistency_tau_s).exp();
+        let r = self.residual_m * decay + (x1 - x1p) - 0.5 * (x2 + x2p) * dt;
+        if r.abs() > limits.consistency_limit_m {
+            self.reset();
+            return Some(Fault::InconsistentMeasurement);
+        }
+        self.residual_m = r;
+        None
     }
 
     /// Check the new sample against the last accepted one.
@@ -893,5 +948,50 @@ mod tests {
             Interlock::validate(&l, 1e-6, 1e-3, Some((0.0, 1e-3, 1e-3))),
             None
         );
+    }
+
+    const DERIVED_LIMITS: ValidationLimits = ValidationLimits {
+        x1_min_m: -1.0,
+        x1_max_m: 1e4,
+        x2_max_abs_mps: 0.05,
+        max_jump_m: 5e-3,
+        consistency_limit_m: 5e-4,
+        consistency_tau_s: 2.0,
+    };
+
+    /// Derived velocity: a 1 um stroke sensor on a machine crawling at
+    /// 0.1 mm/s repeats each reading for 10 samples; the estimate predicts
+    /// 1 um over them, far below the frozen distance: never a fault. A
+    /// standing machine whose estimate is noise below 10 um/s neither.
+    #[test]
+    fn derived_slow_motion_and_standstill_are_not_a_frozen_sensor() {
+        let l = DERIVED_LIMITS;
+        for v in [1e-4, 0.0] {
+            let mut k = KinematicCheck::default();
+            let mut prev = None;
+            for i in 0..60_000u32 {
+                let t = f64::from(i) * 1e-3;
+                let x1 = (v * t / 1e-6).floor() * 1e-6;
+                // The estimate: the speed, or noise below the threshold.
+                let x2 = v + 5e-6 * (f64::from(i) * 0.7).sin();
+                assert_eq!(k.check_derived(&l, 2e-5, x1, x2, prev), None, "{v} {t}");
+                prev = Some((x1, x2, 1e-3));
+            }
+        }
+    }
+
+    /// Derived velocity: x1 frozen while the estimate says 1 mm/s is caught
+    /// once 20 um of travel are predicted (about 20 samples).
+    #[test]
+    fn derived_frozen_x1_is_caught_by_the_predicted_travel() {
+        let l = DERIVED_LIMITS;
+        let mut k = KinematicCheck::default();
+        let x1 = 0.01;
+        let caught = (0..100).find(|_| {
+            k.check_derived(&l, 2e-5, x1, 1e-3, Some((x1, 1e-3, 1e-3)))
+                .is_some()
+        });
+        // 20 or 21 repeats of 1 um, as the sum rounds.
+        assert!(matches!(caught, Some(20 | 21)), "{caught:?}");
     }
 }

@@ -28,6 +28,10 @@ struct Scenario {
     glitch_at_s: Option<f64>,
     /// Random wake-up latency and late samples over the whole run.
     jitter: Option<shield_scenario::JitterSection>,
+    /// A stroke-only machine: the controller derives the velocity.
+    derived: bool,
+    /// Velocity estimator bandwidth [rad/s] (None: the shipped one).
+    estimator_bandwidth: Option<f64>,
 }
 
 impl Scenario {
@@ -47,6 +51,8 @@ impl Scenario {
             duration_s: 20.0,
             glitch_at_s: None,
             jitter: None,
+            derived: false,
+            estimator_bandwidth: None,
         }
     }
 
@@ -83,6 +89,10 @@ struct Outcome {
     skipped: u64,
     /// Cycles without a new sample (late samples, skipped deadlines aside).
     not_fresh: u64,
+    /// Velocity the law used minus the true velocity, from 1 s on: largest
+    /// magnitude [m/s] and RMS [m/s].
+    x2_err_max: f64,
+    x2_err_rms: f64,
 }
 
 /// The case as a scenario file would state it, overlaid on the shipped
@@ -134,6 +144,11 @@ fn config(sc: &Scenario) -> (rt_controller::scenario::Applied, LoadProfile) {
             quantization_x1_m: Some(sc.noise.1),
             noise_x2_mps: Some(sc.noise.2),
             seed: Some(sc.seed ^ 0xA5A5),
+            velocity: if sc.derived {
+                s::VelocitySource::Derived
+            } else {
+                s::VelocitySource::Measured
+            },
             ..s::SensorSection::default()
         }),
         timing: Some(s::TimingSection {
@@ -157,6 +172,9 @@ fn config(sc: &Scenario) -> (rt_controller::scenario::Applied, LoadProfile) {
     let base = Config::parse(DEFAULT_TOML, "default.toml").unwrap();
     let mut applied = rt_controller::scenario::apply(&base, &file, "case").unwrap();
     applied.cfg.controller.law = sc.law;
+    if let Some(w) = sc.estimator_bandwidth {
+        applied.cfg.controller.estimator.bandwidth_rad_per_s = w;
+    }
     let load = applied.cfg.plant.load;
     (applied, load)
 }
@@ -217,7 +235,11 @@ fn run(sc: &Scenario) -> Outcome {
         f_u_range: (f64::INFINITY, f64::NEG_INFINITY),
         skipped: 0,
         not_fresh: 0,
+        x2_err_max: 0.0,
+        x2_err_rms: 0.0,
     };
+    let mut x2_err_sq = 0.0;
+    let mut x2_err_n = 0u64;
     let first_event = events.iter().copied().fold(f64::INFINITY, f64::min);
     let last_event = events.iter().copied().fold(0.0f64, f64::max);
     let mut prev_f = sc.f_u0;
@@ -280,11 +302,20 @@ fn run(sc: &Scenario) -> Outcome {
                 out.z_used
             );
         }
+        if t >= 1.0 && out.x2_used.is_finite() {
+            let e = out.x2_used - plant.x2;
+            o.x2_err_max = o.x2_err_max.max(e.abs());
+            x2_err_sq += e * e;
+            x2_err_n += 1;
+        }
         o.final_x2 = plant.x2;
         o.final_x1d_minus_x1 = out.x1d - plant.x1;
     }
     o.trips = cl.program.controller().interlock().entries();
     o.skipped = cl.skipped();
+    if x2_err_n > 0 {
+        o.x2_err_rms = (x2_err_sq / x2_err_n as f64).sqrt();
+    }
     o
 }
 
