@@ -150,6 +150,15 @@ pub fn apply_scenario(cfg: &Config, s: &Scenario, file: &str) -> Result<Config, 
              the configuration"
         ));
     }
+    if s.sensors
+        .is_some_and(|x| x.velocity == shield_scenario::VelocitySource::Derived)
+    {
+        ignored.push(format!(
+            "[sensors] velocity = \"derived\": whether the controller reads x2 is its own \
+             [sensors] velocity ({controller}); the emulator keeps publishing x2, as a plant \
+             end with a velocity sensor does"
+        ));
+    }
     if s.timing.is_some() {
         ignored.push(format!(
             "[timing]: link timing is injected on the loopback link only ({controller}); live, \
@@ -358,13 +367,26 @@ events = [ { t_s = 2.0, duration_s = 0.01, kind = "stall" } ]
     }
 
     #[test]
+    fn a_stroke_only_scenario_is_the_controllers_and_the_emulator_says_so() {
+        let c = applied("[sensors]\nvelocity = \"derived\"\nnoise_x1_m = 3.0e-7\n").unwrap();
+        assert_eq!(c.emulator.noise_x1_m, 3.0e-7);
+        let ignored = c.scenario.expect("in effect").ignored;
+        assert_eq!(ignored.len(), 1, "{ignored:#?}");
+        assert!(
+            ignored[0].starts_with("[sensors] velocity")
+                && ignored[0].contains("keeps publishing x2"),
+            "{}",
+            ignored[0]
+        );
+    }
+
+    #[test]
     fn errors_name_the_file_and_the_key() {
         for (text, key) in [
             ("[mass]\namplitude_kg = 1.0e9\n", "mass.amplitude_kg"),
             ("[mass]\nbase_kg = 1.0e4\n", "mass.amplitude_kg"),
             ("[sensors]\ndelay_samples = 1\n", "sensors.delay_samples"),
             ("[load]\nearth_pressure_n = -1.0\n", "load.earth_pressure_n"),
-            ("[sensors]\nvelocity = \"derived\"\n", "sensors.velocity"),
         ] {
             let e = applied(text).expect_err(text).to_string();
             assert!(e.starts_with("s.toml") && e.contains(key), "{text:?}: {e}");
