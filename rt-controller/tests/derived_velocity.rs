@@ -234,11 +234,13 @@ fn a_frozen_stroke_sensor_is_caught() {
     }
 }
 
-/// The tuning sweep of docs/CONTROL.md §5 (prints; `--ignored`).
+/// The tuning sweep of docs/CONTROL.md §5 (prints its table): every
+/// bandwidth from 10 to 200 rad/s holds the nominal case and the +1.5 MN
+/// step, and the estimate's noise grows with the bandwidth.
 #[test]
-#[ignore = "a measurement, not a check"]
 fn bandwidth_sweep() {
     for law in LAWS {
+        let mut rms_prev = 0.0;
         for w in [10.0, 20.0, 30.0, 50.0, 100.0, 200.0] {
             let nominal = stroke_only(Scenario {
                 duration_s: 15.0,
@@ -263,6 +265,10 @@ fn bandwidth_sweep() {
                 b.x2_err_max,
                 b.f_u_tv
             );
+            check("sweep nominal", &nominal, &a);
+            check("sweep step", &step, &b);
+            assert!(a.x2_err_rms > rms_prev, "omega {w}: {a:?}");
+            rms_prev = a.x2_err_rms;
         }
     }
 }
