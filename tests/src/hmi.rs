@@ -463,9 +463,10 @@ pub fn hmi_under_attack(test: &str, fuzz: impl FnOnce(u16, &Path)) {
     let cycles = s["cycles"].as_u64().unwrap() as f64;
     let skipped = s["skipped_cycles"].as_u64().unwrap() as f64;
     // A cycle the HMI stalls shows as a safe state (asserted above) and as
-    // skipped deadlines by the thousand. A few per cent are this shared
-    // 2-vCPU VM's noise under 200 requests/s (1.2-1.5 % in two of three CI
-    // runs on 2026-12-17, under 1 % in the third): counted, never hidden.
+    // skipped deadlines by the thousand. On a quiet machine the attack skips
+    // at most 0.34 % (six runs, deployed layout and floating alike,
+    // docs/PERFORMANCE.md); host load on this shared 2-vCPU VM has taken it
+    // to 1.2-1.5 % in CI and to 6.3 % beside two builds: counted, never hidden.
     assert!(
         skipped <= 0.05 * cycles,
         "{skipped} skipped of {cycles} cycles"

@@ -134,8 +134,14 @@ pub struct DeployedLayout {
 }
 
 impl DeployedLayout {
-    /// Pin the calling thread to CPU 0 when CPU 1 exists.
+    /// Pin the calling thread to CPU 0 when CPU 1 exists, unless
+    /// `SHIELD_TEST_LAYOUT=floating` asks for every process to float over
+    /// all CPUs (the A/B in docs/PERFORMANCE.md, "The HMI bridge ...").
     pub fn apply() -> DeployedLayout {
+        if std::env::var("SHIELD_TEST_LAYOUT").is_ok_and(|v| v == "floating") {
+            eprintln!("note: SHIELD_TEST_LAYOUT=floating: no process pinned");
+            return DeployedLayout { pin: None };
+        }
         let two = std::thread::available_parallelism().is_ok_and(|n| n.get() >= 2);
         let pin = if two { Pinned::to(0) } else { None };
         if pin.is_none() {
