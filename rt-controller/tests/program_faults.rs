@@ -683,3 +683,33 @@ fn late_samples_of_the_jitter_arrive_in_order_and_are_held_over() {
     assert_eq!(cl.program.link().rejected(), 0);
     assert_eq!(cl.program.controller().interlock().entries(), 0);
 }
+
+#[test]
+fn the_safe_ramp_moves_at_its_rate_per_command_across_a_gap_in_the_samples() {
+    // The ramp limits the thrust the actuator is sent, command by command:
+    // 1e6 N/s is 1e3 N per 1 ms cycle whatever the samples do. A plant
+    // silent for 15 ms during the stopping ramp makes the first sample after
+    // it 16 ms younger than the last one used; the ramp once took that
+    // sample interval as its time step and moved 16e3 N in one cycle.
+    let mut c = cfg();
+    c.controller.interlock.action = shield_control::SafeAction::Ramp {
+        target_n: 1e6,
+        rate_n_per_s: 1e6,
+    };
+    let gap = window(AT + 200, 15, Injected::Lost);
+    let mut cl = closed_loop(&c, &[gap]);
+    let ticks: Vec<LoopTick> = (0..AT + 600).map(|k| cl.tick(&[], k >= AT)).collect();
+    assert_thrust_in_range(&ticks);
+    let step = max_thrust_step(&ticks, AT + 1, AT + 600);
+    let f = |k: u64| ticks[k as usize].step.unwrap().command.f_u_n;
+    assert!(
+        f(AT + 599) < f(AT) - 5e5,
+        "the ramp runs: {} -> {}",
+        f(AT),
+        f(AT + 599)
+    );
+    assert!(
+        step <= 1e3 * (1.0 + 1e-9),
+        "thrust step {step} N in one 1 ms cycle of the safe ramp"
+    );
+}

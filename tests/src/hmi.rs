@@ -16,9 +16,11 @@ use serde_json::Value;
 
 use crate::faults::{
     Domain, assert_thrust_in_range, controller, emulator, log_of, print_latency, stop, test_config,
-    unexplained,
+    unexplained_on_this_host,
 };
-use crate::{DeployedLayout, Proc, Recording, bin, exclusive, read_json, scratch, wait_for};
+use crate::{
+    DeployedLayout, HostSteal, Proc, Recording, bin, exclusive, read_json, scratch, wait_for,
+};
 
 /// Operator token of the HMI tests.
 pub const TOKEN: &str = "fault-token-9c1e5d";
@@ -412,6 +414,7 @@ pub fn hmi_under_attack(test: &str, fuzz: impl FnOnce(u16, &Path)) {
     // As deployed: the attack (this thread's clients), the bridge and the
     // emulator on CPU 0, the controller on CPU 1.
     let layout = DeployedLayout::apply();
+    let steal = HostSteal::start();
     let mut emu = emulator(&dir, &domain, &cfg, "plant-emulator");
     let mut ctl =
         layout.on_cycle_cpu(|| controller(&dir, &domain, &cfg, 3600.0, "rt-controller", &[]));
@@ -446,14 +449,17 @@ pub fn hmi_under_attack(test: &str, fuzz: impl FnOnce(u16, &Path)) {
     let safe = rec.col("safe");
     let start = safe.iter().position(|&x| x == 0.0).unwrap();
     let stop_row = rec.stop_row();
-    let unexpected = unexplained(&rec, start, stop_row);
+    let unexpected = unexplained_on_this_host(&rec, start, stop_row, &[]);
     let safe_rows = safe[start..stop_row].iter().filter(|&&x| x == 1.0).count();
     assert!(
         unexpected.is_empty(),
         "safe state during the HMI attack: {unexpected:?}; {}",
         dir.display()
     );
-    eprintln!("{test}: {safe_rows} safe rows between take-over and stop, all plant stalls");
+    eprintln!(
+        "{test}: {safe_rows} safe rows between take-over and stop, all plant stalls or counted stalls of the host ({})",
+        steal.describe()
+    );
     let x2d = rec.col("x2d");
     let settled = x2d[stop_row - 1];
     assert!(
@@ -462,14 +468,24 @@ pub fn hmi_under_attack(test: &str, fuzz: impl FnOnce(u16, &Path)) {
     );
     let cycles = s["cycles"].as_u64().unwrap() as f64;
     let skipped = s["skipped_cycles"].as_u64().unwrap() as f64;
-    // A cycle the HMI stalls shows as a safe state (asserted above) and as
-    // skipped deadlines by the thousand. On a quiet machine the attack skips
+    // A cycle the HMI stalls shows as skipped deadlines by the thousand (a
+    // single stall of the host's, counted, is accepted above: the cycle
+    // cannot tell the two apart). On a quiet machine the attack skips
     // at most 0.34 % (six runs, deployed layout and floating alike,
     // docs/PERFORMANCE.md); host load on this shared 2-vCPU VM has taken it
-    // to 1.2-1.5 % in CI and to 6.3 % beside two builds: counted, never hidden.
+    // to 1.2-1.5 % in CI, to 6.3 % beside two builds and to 16.5 % in one
+    // CI run: counted, never hidden. Busy vCPUs of this VM see a third of
+    // their time stolen at such moments (/proc/stat), and the deadlines
+    // stolen from the cycle's CPU (rt.cpu = 1 of the embedded profile) are
+    // the hypervisor's, not the HMI's.
+    let stolen_ms = steal.cpu_ms(1).unwrap_or(0.0);
+    let stolen = stolen_ms / (s["period_s"].as_f64().unwrap() * 1e3);
+    eprintln!(
+        "{test}: {skipped} skipped of {cycles} cycles; {stolen_ms:.0} ms stolen from the cycle's CPU"
+    );
     assert!(
-        skipped <= 0.05 * cycles,
-        "{skipped} skipped of {cycles} cycles"
+        skipped <= 0.05 * cycles + stolen,
+        "{skipped} skipped of {cycles} cycles, {stolen_ms:.0} ms stolen from the cycle's CPU"
     );
 }
 

@@ -223,6 +223,57 @@ impl Drop for Proc {
     }
 }
 
+/// CPU time the hypervisor took from this VM (the `steal` column of `/proc/stat`), from
+/// the moment this is created: a stall of a SCHED_FIFO thread that no process here caused
+/// shows in it. USER_HZ resolution (10 ms), per CPU and in total.
+#[derive(Debug, Clone)]
+pub struct HostSteal(Vec<(String, u64)>);
+
+impl HostSteal {
+    /// Start counting.
+    pub fn start() -> HostSteal {
+        HostSteal(Self::read())
+    }
+
+    /// (line name, steal ticks) of `cpu` (the total) and each `cpuN`.
+    fn read() -> Vec<(String, u64)> {
+        let stat = std::fs::read_to_string("/proc/stat").unwrap_or_default();
+        stat.lines()
+            .filter(|l| l.starts_with("cpu"))
+            .filter_map(|l| {
+                // cpu user nice system idle iowait irq softirq steal ...
+                let mut f = l.split_whitespace();
+                let name = f.next()?.to_string();
+                Some((name, f.nth(7)?.parse().ok()?))
+            })
+            .collect()
+    }
+
+    fn since(&self, name: &str) -> Option<f64> {
+        let before = self.0.iter().find(|(n, _)| n == name)?.1;
+        let now = Self::read().into_iter().find(|(n, _)| n == name)?.1;
+        let ticks_per_s = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
+        Some(now.saturating_sub(before) as f64 * 1e3 / ticks_per_s)
+    }
+
+    /// Steal time since [`HostSteal::start`] summed over the CPUs [ms], if readable.
+    pub fn ms(&self) -> Option<f64> {
+        self.since("cpu")
+    }
+
+    /// Steal time of CPU `cpu` since [`HostSteal::start`] [ms], if readable.
+    pub fn cpu_ms(&self, cpu: usize) -> Option<f64> {
+        self.since(&format!("cpu{cpu}"))
+    }
+
+    /// "N ms of host steal" for a test's report.
+    pub fn describe(&self) -> String {
+        self.ms().map_or("steal time unreadable".into(), |ms| {
+            format!("{ms:.0} ms of host steal")
+        })
+    }
+}
+
 /// Poll `f` every 10 ms until it returns Some or `timeout` passes.
 pub fn wait_for<T>(timeout: Duration, mut f: impl FnMut() -> Option<T>) -> Option<T> {
     let end = Instant::now() + timeout;
@@ -297,6 +348,14 @@ impl Recording {
             .iter()
             .map(|r| r[i].parse::<f64>().unwrap_or(f64::NAN))
             .collect()
+    }
+
+    /// A numeric column, if the recording has it.
+    pub fn try_col(&self, name: &str) -> Option<Vec<f64>> {
+        self.header
+            .iter()
+            .any(|h| h == name)
+            .then(|| self.col(name))
     }
 
     /// A text column.

@@ -177,7 +177,8 @@ fn killed_controller_gives_emulator_safe_thrust_and_a_restarted_controller_recon
         "the law ran after the restart"
     );
     // The take-over of a machine held by the emulator's safe thrust is bumpless: no
-    // thrust step at the actuator, the shield never pushed back, no safe state.
+    // thrust step at the actuator, the shield never pushed back, no safe state (but a
+    // plant stall or a counted stall of the host's, which are not the take-over's).
     let (fa, x2) = (rec.col("f_u_applied"), rec.col("x2"));
     let stop_row = rec.stop_row();
     let max_step = (2..stop_row)
@@ -187,7 +188,7 @@ fn killed_controller_gives_emulator_safe_thrust_and_a_restarted_controller_recon
         .iter()
         .copied()
         .fold(f64::INFINITY, f64::min);
-    let eps = unexplained(&rec, 1, stop_row);
+    let eps = unexplained_on_this_host(&rec, 1, stop_row, &[]);
     eprintln!(
         "take-over after the restart: largest step of the applied thrust {max_step:.0} N per cycle, smallest x2 {min_x2:.3e} m/s, safe states {eps:?}"
     );

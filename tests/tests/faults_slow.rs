@@ -139,26 +139,19 @@ fn thirty_seconds(test: &str, load: bool) -> serde_json::Value {
     }
     // Under load the controller's own cycle stalls, and it may then find its sample stale:
     // that is what this test loads the host for, so such a safe state is accepted once it is
-    // shown to be counted as an overrun or a late wake. Without load it is a failure.
+    // shown to be counted as an overrun or a late wake. Without the load process the host
+    // (steal, kernel paths) can still do the same, less often: the same rule, the count
+    // printed for the comparison.
     let episodes = Episodes::of(&rec, 1, rec.stop_row(), &[]);
     let stalls = episodes.controller_stalls.len();
-    let left = if load {
-        episodes.assert_controller_stalls_counted()
-    } else {
-        episodes.unexplained()
-    };
-    let unexpected: Vec<_> = left
+    let unexpected: Vec<_> = episodes
+        .assert_controller_stalls_counted()
         .into_iter()
         .filter(|e| !e.reason.contains("overrun budget"))
         .collect();
     assert!(
         unexpected.is_empty(),
-        "safe states other than plant stalls, {} and the overrun budget: {unexpected:?}",
-        if load {
-            "counted controller stalls"
-        } else {
-            "(without load, no controller stall)"
-        }
+        "safe states other than plant stalls, counted controller stalls and the overrun budget: {unexpected:?}"
     );
     eprintln!("{test}: {stalls} safe states after a stall of the controller itself");
     eprintln!(

@@ -9,7 +9,7 @@ use std::path::Path;
 use std::time::Duration;
 
 use serde_json::Value;
-use system_tests::faults::{BUMPLESS_N, P_MAX, unexplained};
+use system_tests::faults::{BUMPLESS_N, P_MAX, unexplained_on_this_host};
 use system_tests::{Proc, Recording, bin, exclusive, read_json, scratch, unique_prefix, wait_for};
 
 /// Largest thrust step in one cycle during the 2 s after the law takes over again [N]:
@@ -125,14 +125,15 @@ fn closed_loop_over_shared_memory_meets_the_1khz_profile() {
     // and then stalls the plant side for more than 8 ms, the controller
     // rightly goes to "stale measurement" and re-anchors its reference, and
     // the 2 s after that are a recovery (asserted in faults.rs), not tracking.
-    // Only such plant stalls are excused: a safe state after the controller's
-    // own cycle stalled, or for any other reason, fails the test.
+    // Only such plant stalls, and stalls of the controller's own cycle that its
+    // schedule counted (the host's: steal, kernel paths), are excused; an
+    // uncounted stall or a safe state for any other reason fails the test.
     let (t, safe) = (rec.col("t"), rec.col("safe"));
     let take_over = safe.iter().position(|&x| x == 0.0).expect("the law ran");
-    let unexpected = unexplained(&rec, take_over, rec.stop_row());
+    let unexpected = unexplained_on_this_host(&rec, take_over, rec.stop_row(), &[]);
     assert!(
         unexpected.is_empty(),
-        "safe states after the take-over that are not plant stalls: {unexpected:?}; {}",
+        "safe states after the take-over that are neither plant stalls nor counted host stalls: {unexpected:?}; {}",
         dir.display()
     );
     let (x1, x1d) = (rec.col("x1"), rec.col("x1d"));

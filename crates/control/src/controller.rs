@@ -435,8 +435,19 @@ impl Controller {
         self.reference.retarget(t, v_mps);
     }
 
-    /// One cycle.
+    /// One cycle whose command follows the previous one by the sample
+    /// interval `inp.dt` (a loop clocked by its samples).
     pub fn step(&mut self, inp: &Input) -> Output {
+        self.step_commanded(inp, inp.dt)
+    }
+
+    /// One cycle. The law, its filters and its estimators advance by the
+    /// interval between the samples' times of validity (`inp.dt`); the
+    /// interlock's output stage (the safe ramp's rate, the held thrust's
+    /// filter) by `command_dt` [s], the time since the previous command,
+    /// because its rates are the actuator's, command to command. The two
+    /// differ when samples arrive late or after a gap.
+    pub fn step_commanded(&mut self, inp: &Input, command_dt: f64) -> Output {
         let dt = inp.dt.max(0.0);
         // A NaN or backwards time gives 0 (max ignores NaN): the predictor
         // then expects the last position, which is the conservative guess.
@@ -613,7 +624,7 @@ impl Controller {
         {
             self.law_suspect = true;
         }
-        let f_u = self.interlock.output(demand, dt);
+        let f_u = self.interlock.output(demand, command_dt);
         let p_max = self.cfg.interlock.p_max_n;
         let f_min = self.cfg.interlock.f_min_n;
         let at_bound =

@@ -481,7 +481,7 @@ impl ControllerProgram {
             (t, dt)
         };
         self.t_law = t_law;
-        self.controller.step(&Input {
+        let input = Input {
             t: t_law,
             dt: dt_law,
             x1: m.x1_m,
@@ -492,6 +492,9 @@ impl ControllerProgram {
                 f64::NAN
             },
             link_fault: view.fault,
-        })
+        };
+        // The output stage's rates run command to command (`dt`, this
+        // tick's interval), the law on the samples' times (`dt_law`).
+        self.controller.step_commanded(&input, dt)
     }
 }

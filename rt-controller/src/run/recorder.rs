@@ -95,8 +95,11 @@ pub fn run_recorder(
         Some(path) => {
             let f = File::create(path).map_err(record_error(path))?;
             let mut w = BufWriter::with_capacity(1 << 20, f);
-            writeln!(w, "{CSV_HEADER},seq,wake_latency_ns,compute_ns,overruns")
-                .map_err(record_error(path))?;
+            writeln!(
+                w,
+                "{CSV_HEADER},seq,wake_latency_ns,compute_ns,overruns,valid_lag_ns"
+            )
+            .map_err(record_error(path))?;
             Some((w, path.clone()))
         }
         None => None,
@@ -184,10 +187,18 @@ pub fn run_recorder(
             }
             .write_csv(&mut line);
             use std::fmt::Write as _;
+            // How old the sample was at this cycle's deadline (negative: a
+            // lockstep answer valid after it), so a reader can tell a plant
+            // that fell behind from a controller that did.
+            let valid_lag_ns = i128::from(r.deadline_ns) - i128::from(m.t_valid_ns);
             let _ = writeln!(
                 line,
-                ",{},{},{},{}",
-                m.seq, r.timing.wake_latency_ns, r.timing.compute_ns, r.timing.overruns
+                ",{},{},{},{},{}",
+                m.seq,
+                r.timing.wake_latency_ns,
+                r.timing.compute_ns,
+                r.timing.overruns,
+                valid_lag_ns
             );
             w.write_all(line.as_bytes()).map_err(record_error(path))?;
             rows += 1;
