@@ -243,6 +243,7 @@ pub fn main() -> ExitCode {
             let started = Instant::now();
             let r = simulate_scenario(&applied, &spec, progress_printer("simulate"));
             let wall = started.elapsed().as_secs_f64();
+            let writing = Instant::now();
             if let Err(e) = write_run(
                 &out,
                 &r,
@@ -253,14 +254,16 @@ pub fn main() -> ExitCode {
                 eprintln!("error: {e}");
                 return ExitCode::from(EXIT_RUNTIME);
             }
+            let files = writing.elapsed().as_secs_f64();
             let m = &r.metrics;
             println!(
-                "simulated {} s of {} at period {} s, delay {}: {} ticks in {wall:.2} s wall",
+                "simulated {} s of {} at period {} s, delay {}: {} ticks in {wall:.2} s wall; {} rows and figures written in {files:.2} s",
                 spec.duration_s,
                 spec.law.name(),
                 spec.period_s,
                 spec.delay_samples,
-                r.ticks
+                r.ticks,
+                r.rows.len()
             );
             println!(
                 "max |e1| after {} s = {:.3e} m, F_u final = {:.6e} N, F_u outside (0, P_max] for {} s, max |eta2|/kb2 = {:.3}, safe-state entries = {}",

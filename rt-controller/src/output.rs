@@ -1,6 +1,7 @@
 //! Files a run leaves behind: `run.csv`, `summary.json` and the figures.
 
 use std::fs;
+use std::io::Write as _;
 use std::path::{Path, PathBuf};
 
 use serde_json::{Map, Value, json};
@@ -49,14 +50,35 @@ pub fn summary_json(r: &SimResult, spec: &SimSpec, config_source: &str) -> Value
 
 /// Write `run.csv`.
 pub fn write_csv(path: &Path, rows: &[Row]) -> std::io::Result<()> {
-    let mut s = String::with_capacity(rows.len() * 300 + 256);
-    s.push_str(CSV_HEADER);
-    s.push('\n');
-    for r in rows {
-        r.write_csv(&mut s);
-        s.push('\n');
+    // Formatting the numbers is the cost (about 0.3 us a field): the rows
+    // are formatted in as many slices as there are CPUs, written in order.
+    let jobs = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let per = rows.len().div_ceil(jobs).max(4096);
+    let format = |chunk: &[Row]| {
+        let mut s = String::with_capacity(chunk.len() * 448);
+        for r in chunk {
+            r.write_csv(&mut s);
+            s.push('\n');
+        }
+        s
+    };
+    let texts: Vec<String> = std::thread::scope(|scope| {
+        let handles: Vec<_> = rows
+            .chunks(per)
+            .map(|chunk| scope.spawn(move || format(chunk)))
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
+            .collect()
+    });
+    let mut w = std::io::BufWriter::new(fs::File::create(path)?);
+    w.write_all(CSV_HEADER.as_bytes())?;
+    w.write_all(b"\n")?;
+    for t in &texts {
+        w.write_all(t.as_bytes())?;
     }
-    fs::write(path, s)
+    w.flush()
 }
 
 /// A run's files could not be written.
@@ -110,16 +132,24 @@ pub fn write_run(
 ) -> Result<(), OutputError> {
     fs::create_dir_all(dir).map_err(OutputError::io(dir))?;
     let csv = dir.join("run.csv");
-    write_csv(&csv, &r.rows).map_err(OutputError::io(&csv))?;
-    let summary = serde_json::to_string_pretty(&summary_json(r, spec, config_source))?;
-    let json = dir.join("summary.json");
-    fs::write(&json, summary + "\n").map_err(OutputError::io(&json))?;
-    write_figures(
-        dir,
-        &r.rows,
-        &format!("{} at {} s period", spec.law.name(), spec.period_s),
-        p_max,
-    )
+    // The CSV and the figures are independent: written side by side.
+    std::thread::scope(|scope| {
+        let csv_done = scope.spawn(|| write_csv(&csv, &r.rows));
+        let summary = serde_json::to_string_pretty(&summary_json(r, spec, config_source))?;
+        let json = dir.join("summary.json");
+        fs::write(&json, summary + "\n").map_err(OutputError::io(&json))?;
+        let figures = write_figures(
+            dir,
+            &r.rows,
+            &format!("{} at {} s period", spec.law.name(), spec.period_s),
+            p_max,
+        );
+        match csv_done.join() {
+            Ok(written) => written.map_err(OutputError::io(&csv))?,
+            Err(panic) => std::panic::resume_unwind(panic),
+        }
+        figures
+    })
 }
 
 /// Displacement, tracking error, velocity and thrust figures.

@@ -53,6 +53,45 @@ pub mod colors {
     pub const BAND: RGBColor = RGBColor(200, 200, 200);
 }
 
+/// Buckets across a chart's width (1200 px) for [`min_max_decimate`].
+const PLOT_BUCKETS: usize = 2400;
+
+/// At most `2 buckets` points of `points` (sorted by x) that draw the same
+/// line at the chart's resolution: in each of `buckets` equal slices of the
+/// points, the lowest and the highest, in their order. Spikes and the
+/// envelope of noise stay visible; the cost of drawing 60 000 points does
+/// not grow with the run's length.
+pub fn min_max_decimate(points: &[(f64, f64)], buckets: usize) -> Vec<(f64, f64)> {
+    if buckets == 0 || points.len() <= 2 * buckets {
+        return points.to_vec();
+    }
+    let mut out = Vec::with_capacity(2 * buckets + 1);
+    let n = points.len();
+    for b in 0..buckets {
+        let slice = &points[b * n / buckets..(b + 1) * n / buckets];
+        let Some(first) = slice.first() else { continue };
+        let (mut lo, mut hi) = (*first, *first);
+        let (mut i_lo, mut i_hi) = (0, 0);
+        for (i, p) in slice.iter().enumerate() {
+            if p.1 < lo.1 {
+                (lo, i_lo) = (*p, i);
+            }
+            if p.1 > hi.1 {
+                (hi, i_hi) = (*p, i);
+            }
+        }
+        if i_lo <= i_hi {
+            out.extend([lo, hi]);
+        } else {
+            out.extend([hi, lo]);
+        }
+    }
+    if let Some(last) = points.last() {
+        out.push(*last);
+    }
+    out
+}
+
 fn fit(series: &[Series]) -> (f64, f64, f64, f64) {
     let (mut x0, mut x1, mut y0, mut y1) = (
         f64::INFINITY,
@@ -125,11 +164,13 @@ pub fn render(path: &Path, chart: &Chart<'_>) -> Result<(), OutputError> {
     }
     for s in &chart.series {
         let color = s.color;
-        let pts = s
+        let finite: Vec<(f64, f64)> = s
             .points
             .iter()
             .copied()
-            .filter(|(x, y)| x.is_finite() && y.is_finite());
+            .filter(|(x, y)| x.is_finite() && y.is_finite())
+            .collect();
+        let pts = min_max_decimate(&finite, PLOT_BUCKETS);
         c.draw_series(LineSeries::new(pts, color.stroke_width(2)))
             .map_err(OutputError::plot(path))?
             .label(s.label.as_str())
@@ -145,4 +186,28 @@ pub fn render(path: &Path, chart: &Chart<'_>) -> Result<(), OutputError> {
         .draw()
         .map_err(OutputError::plot(path))?;
     root.present().map_err(OutputError::plot(path))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn decimation_keeps_the_extremes_in_order_and_short_series_whole() {
+        let short: Vec<(f64, f64)> = (0..10).map(|i| (i as f64, i as f64)).collect();
+        assert_eq!(min_max_decimate(&short, 5), short);
+        // A noisy line with one spike: the spike and both ends survive.
+        let mut pts: Vec<(f64, f64)> = (0..60_000)
+            .map(|i| (i as f64 * 1e-3, ((i * 7919) % 13) as f64 * 1e-3))
+            .collect();
+        pts[31_234].1 = 5.0;
+        let d = min_max_decimate(&pts, 2400);
+        assert!(d.len() <= 2 * 2400 + 1);
+        assert!(d.contains(&pts[31_234]));
+        assert_eq!(d.first(), pts.first());
+        assert_eq!(d.last(), pts.last());
+        assert!(d.windows(2).all(|w| w[0].0 <= w[1].0), "in x order");
+        let ymin = pts.iter().map(|p| p.1).fold(f64::INFINITY, f64::min);
+        assert!(d.iter().any(|p| p.1 == ymin));
+    }
 }

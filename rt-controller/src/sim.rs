@@ -62,15 +62,11 @@ pub const CSV_HEADER: &str = "t,x1,x2,z,x1d,x2d,f_u,f_u_law,f_u_applied,u,eta1,e
 impl Row {
     /// Append the row as CSV (no newline).
     pub fn write_csv(&self, out: &mut String) {
-        use std::fmt::Write;
         let o = &self.out;
         let s = &o.state;
         let g = &o.signals;
-        let reason = o.fault.map_or("", |f| f.describe());
-        // Writing to a String cannot fail.
-        let _ = write!(
-            out,
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+        let mut w = CsvFloats::new(out);
+        for x in [
             self.t,
             self.plant.x1,
             self.plant.x2,
@@ -94,10 +90,51 @@ impl Row {
             o.z_used,
             o.load.f_hat_n,
             o.load.v_limit_mps,
-            u8::from(o.load.thrust_limited),
-            u8::from(o.fault.is_some()),
-            reason
-        );
+        ] {
+            w.push(x);
+        }
+        out.push_str(if o.load.thrust_limited { ",1" } else { ",0" });
+        out.push_str(if o.fault.is_some() { ",1," } else { ",0," });
+        out.push_str(o.fault.map_or("", |f| f.describe()));
+    }
+}
+
+/// Comma-separated f64 fields: each the shortest text that reads back as the
+/// same number (`ryu`, several times faster than `Display`, which dominated
+/// writing `run.csv`), "NaN", "inf" or "-inf" otherwise, and a whole number
+/// without its ".0".
+pub struct CsvFloats<'a> {
+    out: &'a mut String,
+    buf: ryu::Buffer,
+    first: bool,
+}
+
+impl std::fmt::Debug for CsvFloats<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("CsvFloats")
+            .field("first", &self.first)
+            .finish()
+    }
+}
+
+impl<'a> CsvFloats<'a> {
+    /// Fields appended to `out`, the first without a leading comma.
+    pub fn new(out: &'a mut String) -> Self {
+        CsvFloats {
+            out,
+            buf: ryu::Buffer::new(),
+            first: true,
+        }
+    }
+
+    /// Append `x` as the next field.
+    pub fn push(&mut self, x: f64) {
+        if !self.first {
+            self.out.push(',');
+        }
+        self.first = false;
+        let text = self.buf.format(x);
+        self.out.push_str(text.strip_suffix(".0").unwrap_or(text));
     }
 }
 
