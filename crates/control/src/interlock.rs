@@ -390,18 +390,7 @@ impl KinematicCheck {
             self.reset();
             return Some(Fault::InconsistentMeasurement);
         }
-        let Some((x1p, x2p, dt)) = prev else {
-            self.residual_m = 0.0;
-            return None;
-        };
-        let decay = (-dt.max(0.0) / limits.consistency_tau_s).exp();
-        let r = self.residual_m * decay + (x1 - x1p) - 0.5 * (x2 + x2p) * dt;
-        if r.abs() > limits.consistency_limit_m {
-            self.reset();
-            return Some(Fault::InconsistentMeasurement);
-        }
-        self.residual_m = r;
-        None
+        self.residual(limits, x1, x2, prev)
     }
 
     /// Check the new sample against the last accepted one.
@@ -423,6 +412,18 @@ impl KinematicCheck {
             self.reset();
             return Some(Fault::InconsistentMeasurement);
         }
+        self.residual(limits, x1, x2, prev)
+    }
+
+    /// The x1-against-integral-of-x2 residual, leaky with
+    /// `consistency_tau_s`, shared by both checks.
+    fn residual(
+        &mut self,
+        limits: &ValidationLimits,
+        x1: f64,
+        x2: f64,
+        prev: Option<(f64, f64, f64)>,
+    ) -> Option<Fault> {
         let Some((x1p, x2p, dt)) = prev else {
             self.residual_m = 0.0;
             return None;
@@ -950,14 +951,10 @@ mod tests {
         );
     }
 
-    const DERIVED_LIMITS: ValidationLimits = ValidationLimits {
-        x1_min_m: -1.0,
-        x1_max_m: 1e4,
-        x2_max_abs_mps: 0.05,
-        max_jump_m: 5e-3,
-        consistency_limit_m: 5e-4,
-        consistency_tau_s: 2.0,
-    };
+    /// The limits of the shared test fixture.
+    fn derived_limits() -> ValidationLimits {
+        crate::ControllerConfig::example(crate::LawKind::Backstepping).limits
+    }
 
     /// Derived velocity: a 1 um stroke sensor on a machine crawling at
     /// 0.1 mm/s repeats each reading for 10 samples; the estimate predicts
@@ -965,7 +962,7 @@ mod tests {
     /// standing machine whose estimate is noise below 10 um/s neither.
     #[test]
     fn derived_slow_motion_and_standstill_are_not_a_frozen_sensor() {
-        let l = DERIVED_LIMITS;
+        let l = derived_limits();
         for v in [1e-4, 0.0] {
             let mut k = KinematicCheck::default();
             let mut prev = None;
@@ -984,7 +981,7 @@ mod tests {
     /// once 20 um of travel are predicted (about 20 samples).
     #[test]
     fn derived_frozen_x1_is_caught_by_the_predicted_travel() {
-        let l = DERIVED_LIMITS;
+        let l = derived_limits();
         let mut k = KinematicCheck::default();
         let x1 = 0.01;
         let caught = (0..100).find(|_| {
