@@ -767,6 +767,42 @@ mod tests {
     }
 
     #[test]
+    fn set_algebra_on_overlapping_sets() {
+        // The oracles of the property tests (`is_subset`, `union`,
+        // `difference`) are checked here on sets that overlap, so that a
+        // wrong operator cannot make those tests pass vacuously.
+        let a: FaultSet = [Fault::StaleMeasurement, Fault::OperatorHold]
+            .into_iter()
+            .collect();
+        let b: FaultSet = [Fault::OperatorHold, Fault::Shutdown].into_iter().collect();
+        let both = FaultSet::only(Fault::OperatorHold);
+        let all3: FaultSet = [
+            Fault::StaleMeasurement,
+            Fault::OperatorHold,
+            Fault::Shutdown,
+        ]
+        .into_iter()
+        .collect();
+        assert_eq!(a.union(b), all3, "the common fault stays in the union");
+        assert_eq!(a.intersection(b), both);
+        assert_eq!(a.difference(b), FaultSet::only(Fault::StaleMeasurement));
+        assert!(both.is_subset(a) && both.is_subset(b) && a.is_subset(all3));
+        assert!(!a.is_subset(b) && !all3.is_subset(a), "not a subset");
+        assert!(FaultSet::EMPTY.is_subset(FaultSet::EMPTY) && !a.is_subset(FaultSet::EMPTY));
+        assert_eq!(
+            format!("{a}"),
+            "stale measurement, operator hold",
+            "descriptions in index order, comma separated"
+        );
+        assert_eq!(format!("{a:?}"), "{StaleMeasurement, OperatorHold}");
+        assert_eq!(format!("{:?}", FaultSet::EMPTY), "{}");
+        let mut it = all3.iter();
+        assert_eq!((it.len(), it.size_hint()), (3, (3, Some(3))));
+        it.next();
+        assert_eq!(it.size_hint(), (2, Some(2)), "counts down as it goes");
+    }
+
+    #[test]
     fn every_fault_is_kept_and_the_earliest_is_primary() {
         let mut i = Interlock::new(CFG, 7.77e6);
         i.engage(Fault::StaleMeasurement);
@@ -788,6 +824,37 @@ mod tests {
         }
         assert_eq!(i.primary(), Some(Fault::BarrierEscape));
         assert!(!i.faults().contains(Fault::StaleMeasurement));
+    }
+
+    #[test]
+    fn the_primary_reason_is_the_earliest_engaged_not_the_lowest_index() {
+        let mut i = Interlock::new(CFG, 7.77e6);
+        i.engage(Fault::Shutdown); // index 10
+        i.engage(Fault::NonFiniteMeasurement); // index 0, later
+        assert_eq!(i.primary(), Some(Fault::Shutdown));
+        assert_eq!(i.reason(), Some(Fault::Shutdown));
+        i.engage(Fault::StaleMeasurement);
+        assert_eq!(i.primary(), Some(Fault::Shutdown), "still the first");
+        assert_eq!(i.entries(), 1);
+    }
+
+    #[test]
+    fn release_restarts_the_recovery_count() {
+        let mut i = Interlock::new(CFG, 7.77e6);
+        i.engage(Fault::StaleMeasurement);
+        let n = CFG.recovery_samples;
+        for k in 1..n {
+            assert!(!i.good_sample());
+            assert_eq!(i.good_run(), k);
+        }
+        assert!(i.good_sample(), "the set is empty after the recovery count");
+        assert_eq!(i.good_run(), n);
+        i.release();
+        assert!(!i.is_safe() && i.good_run() == 0 && !i.is_latched());
+        // A second entry counts again.
+        i.engage(Fault::PlantLost);
+        assert_eq!(i.entries(), 2);
+        assert!(i.is_safe());
     }
 
     #[test]
@@ -951,6 +1018,58 @@ mod tests {
         );
     }
 
+    /// Each limit is inclusive: a reading on it is good, the next f64
+    /// beyond it is not (binary fractions, so the arithmetic is exact).
+    #[test]
+    fn validation_limits_are_inclusive_to_the_last_bit() {
+        let l = ValidationLimits {
+            x1_min_m: -1.0,
+            x1_max_m: 8.0,
+            x2_max_abs_mps: 0.125,
+            max_jump_m: 0.25,
+            consistency_limit_m: 0.5,
+            consistency_tau_s: 1e300,
+        };
+        let v = |x1: f64, x2: f64, prev| Interlock::validate(&l, x1, x2, prev);
+        let out = Some(Fault::OutOfRangeMeasurement);
+        for (x1, x2) in [(-1.0, 0.0), (8.0, 0.0), (0.0, 0.125), (0.0, -0.125)] {
+            assert_eq!(v(x1, x2, None), None, "({x1}, {x2}) is on a limit");
+        }
+        for (x1, x2) in [
+            (f64::next_down(-1.0), 0.0),
+            (f64::next_up(8.0), 0.0),
+            (0.0, f64::next_up(0.125)),
+            (0.0, f64::next_down(-0.125)),
+        ] {
+            assert_eq!(v(x1, x2, None), out, "({x1}, {x2}) is beyond a limit");
+        }
+        // The jump: x1 against x1p + x2p dt = 1 + 0.5 * 0.5 = 1.25.
+        let prev = Some((1.0, 0.5, 0.5));
+        assert_eq!(v(1.5, 0.0, prev), None, "0.25 off: on the limit");
+        assert_eq!(v(1.0, 0.0, prev), None, "-0.25 off: on the limit");
+        assert_eq!(v(1.5 + 1e-12, 0.0, prev), Some(Fault::MeasurementJump));
+        assert_eq!(v(1.0 - 1e-12, 0.0, prev), Some(Fault::MeasurementJump));
+        // The same prediction with x2p 0: 1.25 is then 0.25 off, still on.
+        assert_eq!(v(1.25, 0.0, Some((1.0, 0.0, 0.5))), None);
+        assert_eq!(
+            v(1.375, 0.0, Some((1.0, 0.0, 0.5))),
+            Some(Fault::MeasurementJump)
+        );
+        // The consistency residual: a disagreement equal to the limit is
+        // consistent, one beyond it is not (no decay at tau = 1e300).
+        let mut k = KinematicCheck::default();
+        assert_eq!(k.check(&l, 0.5, 0.0, Some((0.0, 0.0, 0.5))), None);
+        assert_eq!(k.residual_m(), 0.5);
+        let mut k = KinematicCheck::default();
+        assert_eq!(
+            k.check(&l, f64::next_up(0.5), 0.0, Some((0.0, 0.0, 0.5))),
+            Some(Fault::InconsistentMeasurement)
+        );
+        let mut k = KinematicCheck::default();
+        assert_eq!(k.check(&l, -0.5, 0.0, Some((0.0, 0.0, 0.5))), None);
+        assert_eq!(k.residual_m(), -0.5);
+    }
+
     /// The limits of the shared test fixture.
     fn derived_limits() -> ValidationLimits {
         crate::ControllerConfig::example(crate::LawKind::Backstepping).limits
@@ -990,5 +1109,119 @@ mod tests {
         });
         // 20 or 21 repeats of 1 um, as the sum rounds.
         assert!(matches!(caught, Some(20 | 21)), "{caught:?}");
+    }
+
+    /// Limits that only the frozen-sensor rules can trip.
+    fn only_frozen() -> ValidationLimits {
+        ValidationLimits {
+            consistency_limit_m: 1e9,
+            consistency_tau_s: 1e9,
+            ..derived_limits()
+        }
+    }
+
+    /// The predicted travel over repeated x1 is the sum of x2 dt, with its
+    /// sign; a speed at the threshold exactly does not count, and a travel
+    /// equal to the frozen distance is not yet a fault. Values in binary
+    /// fractions, so every sum is exact.
+    #[test]
+    fn derived_frozen_travel_sums_and_its_boundaries() {
+        let l = only_frozen();
+        let mut k = KinematicCheck::default();
+        let prev = Some((1.0, 0.0, 0.25));
+        assert_eq!(k.check_derived(&l, 0.5, 1.0, 0.5, prev), None);
+        assert_eq!(k.frozen_travel_m(), 0.0, "the first reading is no repeat");
+        for n in 1..=4 {
+            assert_eq!(k.check_derived(&l, 0.5, 1.0, 0.5, prev), None, "{n}");
+            assert_eq!(k.frozen_travel_m(), 0.125 * f64::from(n));
+        }
+        // 0.5 m predicted: equal to the distance, still no fault; one more
+        // repeat passes it.
+        assert_eq!(
+            k.check_derived(&l, 0.5, 1.0, 0.5, prev),
+            Some(Fault::InconsistentMeasurement)
+        );
+        assert_eq!(k.frozen_travel_m(), 0.0, "the trip starts afresh");
+        // Backwards: the travel keeps its sign.
+        let mut k = KinematicCheck::default();
+        for _ in 0..3 {
+            k.check_derived(&l, 10.0, 1.0, -0.5, prev);
+        }
+        assert_eq!(k.frozen_travel_m(), -0.25);
+        // At the standing-machine threshold exactly: nothing is predicted.
+        let mut k = KinematicCheck::default();
+        for _ in 0..10 {
+            k.check_derived(&l, 10.0, 1.0, FROZEN_MIN_SPEED_MPS, prev);
+        }
+        assert_eq!(k.frozen_travel_m(), 0.0);
+        // A new reading ends the run.
+        let mut k = KinematicCheck::default();
+        for _ in 0..3 {
+            k.check_derived(&l, 10.0, 1.0, 0.5, prev);
+        }
+        assert!(k.frozen_travel_m() > 0.0);
+        k.check_derived(&l, 10.0, 1.5, 0.5, prev);
+        assert_eq!(k.frozen_travel_m(), 0.0);
+    }
+
+    /// The residual against an independent sum, and what `reset` forgets.
+    #[test]
+    fn the_kinematic_residual_is_the_leaky_sum_and_reset_forgets_it() {
+        let l = ValidationLimits {
+            consistency_limit_m: 1.0,
+            consistency_tau_s: 2.0,
+            ..derived_limits()
+        };
+        let mut k = KinematicCheck::default();
+        // x1 advances 0.25 a sample while x2 says 0 (dt 0.5): each sample
+        // adds 0.25 to the residual, which decays by exp(-0.25) per sample.
+        let decay = (-0.25f64).exp();
+        let mut r = 0.0;
+        let mut x1 = 0.0;
+        assert_eq!(k.check(&l, x1, 0.0, None), None);
+        assert_eq!(k.residual_m(), 0.0);
+        for n in 1..=3 {
+            let x1p = x1;
+            x1 += 0.25;
+            r = r * decay + 0.25;
+            assert_eq!(k.check(&l, x1, 0.0, Some((x1p, 0.0, 0.5))), None, "{n}");
+            assert!(
+                (k.residual_m() - r).abs() < 1e-15,
+                "{} vs {r}",
+                k.residual_m()
+            );
+        }
+        assert!(r > 0.59 && r * decay + 0.6 > 1.0 && r < 1.0);
+        // Without reset the next 0.6 of disagreement passes the 1 m limit;
+        // after it, the residual starts from zero and the same sample passes.
+        let mut tripped = k;
+        assert_eq!(
+            tripped.check(&l, x1 + 0.6, 0.0, Some((x1, 0.0, 0.5))),
+            Some(Fault::InconsistentMeasurement)
+        );
+        assert_eq!(tripped.residual_m(), 0.0, "a trip resets");
+        k.reset();
+        assert_eq!(k.residual_m(), 0.0);
+        assert_eq!(k.check(&l, x1 + 0.6, 0.0, Some((x1, 0.0, 0.5))), None);
+        // reset also forgets the repeated readings of the frozen rule.
+        let mut k = KinematicCheck::default();
+        let p = Some((1.0, 1e-3, 1e-3));
+        for _ in 0..FROZEN_REPEATS {
+            assert_eq!(k.check(&only_frozen(), 1.0, 1e-3, p), None);
+        }
+        let mut unreset = k;
+        assert_eq!(
+            unreset.check(&only_frozen(), 1.0, 1e-3, p),
+            Some(Fault::InconsistentMeasurement),
+            "the reading repeated FROZEN_REPEATS times after the first is frozen"
+        );
+        k.reset();
+        assert_eq!(k.check(&only_frozen(), 1.0, 1e-3, p), None, "counts from 0");
+        let mut k = KinematicCheck::default();
+        for _ in 0..3 {
+            k.check_derived(&only_frozen(), 10.0, 1.0, 0.5, Some((1.0, 0.0, 0.25)));
+        }
+        k.reset();
+        assert_eq!(k.frozen_travel_m(), 0.0);
     }
 }
