@@ -836,6 +836,32 @@ mod tests {
         i.engage(Fault::StaleMeasurement);
         assert_eq!(i.primary(), Some(Fault::Shutdown), "still the first");
         assert_eq!(i.entries(), 1);
+        assert!(i.is_latched(), "the shutdown latches");
+        assert!(!Interlock::new(CFG, 7.77e6).is_latched());
+    }
+
+    #[test]
+    fn the_held_thrust_follows_the_output_over_a_second_and_a_take_over_sets_it() {
+        let mut i = Interlock::new(CFG, 7.77e6);
+        assert_eq!((i.last_output(), i.trusted_output()), (7.77e6, 7.77e6));
+        assert_eq!(i.output(9e6, 0.25), 9e6);
+        assert_eq!(i.trusted_output(), 7.77e6 + (9e6 - 7.77e6) * 0.25);
+        // An interval longer than the time constant goes all the way, no further.
+        i.output(9e6, 2.5);
+        assert_eq!(i.trusted_output(), 9e6);
+        i.set_last_output(5e6);
+        assert_eq!((i.last_output(), i.trusted_output()), (5e6, 5e6));
+        i.set_last_output(2e7);
+        assert_eq!(
+            (i.last_output(), i.trusted_output()),
+            (CFG.p_max_n, CFG.p_max_n)
+        );
+        i.set_last_output(f64::NAN);
+        assert_eq!(
+            i.last_output(),
+            CFG.p_max_n,
+            "a non-finite take-over keeps the last"
+        );
     }
 
     #[test]
@@ -1217,6 +1243,14 @@ mod tests {
         );
         k.reset();
         assert_eq!(k.check(&only_frozen(), 1.0, 1e-3, p), None, "counts from 0");
+        // A standing machine repeats its readings: at the threshold speed
+        // exactly, or below it, no count.
+        for x2 in [FROZEN_MIN_SPEED_MPS, -FROZEN_MIN_SPEED_MPS, 0.0] {
+            let mut k = KinematicCheck::default();
+            for n in 0..3 * FROZEN_REPEATS {
+                assert_eq!(k.check(&only_frozen(), 1.0, x2, p), None, "{x2} {n}");
+            }
+        }
         let mut k = KinematicCheck::default();
         for _ in 0..3 {
             k.check_derived(&only_frozen(), 10.0, 1.0, 0.5, Some((1.0, 0.0, 0.25)));
