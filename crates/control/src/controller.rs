@@ -913,4 +913,129 @@ mod tests {
         );
         assert!(outs[0].iter().all(|o| o.rejected.is_none()));
     }
+
+    /// The example is what its documentation promises: the first
+    /// release's 1 kHz filter gain, not the paper's c3 = 500.
+    #[test]
+    fn the_example_configuration_is_the_documented_one() {
+        let c = config(LawKind::Backstepping);
+        assert_eq!(c.gains.c3, 10.0);
+        assert_ne!(BacksteppingGains::PAPER.c3, c.gains.c3);
+        assert!(c.gains.anti_windup);
+        assert_eq!(c.reference.velocity_mps, 1e-3);
+        assert_eq!(c.reference.soft_start_tau_s, 0.0);
+        assert_eq!(c.interlock.recovery_samples, 3);
+        assert!(c.interlock.latch_law_faults);
+        assert!(!c.load.enabled);
+    }
+
+    /// A take-over at t = 2 s of a machine at 0.5 m, 0.8 mm/s, pushed with
+    /// 6 MN: the reference starts there and the thrust continues from 6 MN.
+    #[test]
+    fn a_take_over_starts_from_the_measured_state_and_the_applied_thrust() {
+        for law in [LawKind::Backstepping, LawKind::PiFf] {
+            let mut c = Controller::new(config(law));
+            c.start_at(2.0, 0.5, 8e-4, 6e6);
+            assert_eq!(c.interlock().last_output(), 6e6, "{law:?}");
+            let out = c.step(&Input {
+                t: 2.0,
+                dt: MS,
+                x1: 0.5,
+                x2: 8e-4,
+                z_truth: f64::NAN,
+                link_fault: None,
+            });
+            assert!(out.law_active && out.fault.is_none(), "{law:?}: {out:?}");
+            assert_eq!(out.x1d, 0.5, "{law:?}: the reference starts at x1");
+            assert!(
+                (out.f_u_n - 6e6).abs() < 1e4,
+                "{law:?}: bumpless, {} N",
+                out.f_u_n
+            );
+        }
+    }
+
+    /// The kinematic residual the controller reports is its check's: x1
+    /// advancing 1 um a sample while x2 reads 0 accumulates (leakily).
+    #[test]
+    fn the_reported_kinematic_residual_and_frozen_travel_are_the_checks() {
+        let mut c = Controller::new(config(LawKind::PiFf));
+        let mut r = 0.0;
+        let decay = (-MS / c.config().limits.consistency_tau_s).exp();
+        for k in 1..20u32 {
+            c.step(&Input {
+                x1: f64::from(k) * 1e-6,
+                x2: 0.0,
+                ..sample(k, 0.0)
+            });
+            if k > 1 {
+                r = r * decay + 1e-6;
+            }
+            assert!((c.kinematic_residual_m() - r).abs() < 1e-15, "{k}");
+        }
+        assert!(r > 1e-5);
+        // Derived velocity: x1 repeated bit for bit while the estimate
+        // moves adds up the travel it predicts.
+        let cfg = ControllerConfig {
+            velocity: VelocitySource::Derived,
+            ..config(LawKind::PiFf)
+        };
+        let mut c = Controller::new(cfg);
+        for k in 1..200u32 {
+            c.step(&sample(k, f64::NAN));
+        }
+        assert_eq!(c.frozen_travel_m(), 0.0, "x1 changes every sample");
+        let frozen = c.step(&Input {
+            x1: V * 0.199,
+            ..sample(200, f64::NAN)
+        });
+        assert!(frozen.fault.is_none());
+        c.step(&Input {
+            x1: V * 0.199,
+            ..sample(201, f64::NAN)
+        });
+        let travel = c.frozen_travel_m();
+        assert!(travel > 1e-7 && travel < 1e-5, "{travel}");
+    }
+
+    /// Faults the runtime finds outside any sample, and the operator's and
+    /// the service's own, act at once and latch as documented.
+    #[test]
+    fn engage_hold_and_shutdown_enter_the_safe_state_at_once() {
+        let mut c = Controller::new(config(LawKind::Backstepping));
+        for k in 1..5 {
+            assert!(c.step(&sample(k, V)).law_active);
+        }
+        c.engage(Fault::OverrunBudget);
+        assert!(c.interlock().is_safe());
+        let out = c.step(&sample(5, V));
+        assert_eq!(out.fault, Some(Fault::OverrunBudget));
+        assert!(!out.law_active);
+        assert!(c.acknowledge(), "a law fault is acknowledged");
+        assert!(!c.acknowledge(), "nothing left to acknowledge");
+        let mut c = Controller::new(config(LawKind::Backstepping));
+        c.step(&sample(1, V));
+        c.hold();
+        assert_eq!(c.step(&sample(2, V)).fault, Some(Fault::OperatorHold));
+        assert!(!c.acknowledge(), "acknowledge never ends a hold");
+        for k in 3..20 {
+            assert_eq!(
+                c.step(&sample(k, V)).fault,
+                Some(Fault::OperatorHold),
+                "{k}"
+            );
+        }
+        assert!(c.resume());
+        assert!(c.resume(), "the hold is active until the recovery count");
+        let mut k = 20;
+        while c.step(&sample(k, V)).fault.is_some() {
+            k += 1;
+            assert!(k < 30, "the hold never ended");
+        }
+        assert!(!c.resume(), "no hold left");
+        c.shutdown();
+        assert_eq!(c.step(&sample(k + 1, V)).fault, Some(Fault::Shutdown));
+        assert!(!c.resume() && !c.acknowledge(), "nothing ends a shutdown");
+        assert!(c.faults().contains(Fault::Shutdown));
+    }
 }
