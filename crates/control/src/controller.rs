@@ -1038,4 +1038,55 @@ mod tests {
         assert!(!c.resume() && !c.acknowledge(), "nothing ends a shutdown");
         assert!(c.faults().contains(Fault::Shutdown));
     }
+
+    /// A cycle without a new sample: while nothing is wrong the law's last
+    /// demand is actuated again (not the last actuated value, not the law
+    /// re-run); a law that was not running keeps the interlock's output;
+    /// a fault engaged since acts in this cycle.
+    #[test]
+    fn a_cycle_without_a_sample_repeats_the_demand_or_acts_on_a_new_fault() {
+        let mut c = Controller::new(config(LawKind::Backstepping));
+        let mut prev = c.step(&sample(1, V));
+        for k in 2..5 {
+            prev = c.step(&sample(k, V));
+        }
+        assert!(prev.law_active && prev.fault.is_none());
+        let demand = prev.f_u_law_n;
+        // Every field the cycle must set itself differs in `prev`.
+        let prev = Output {
+            f_u_n: demand - 1e5,
+            rejected: Some(Fault::MeasurementJump),
+            fault: Some(Fault::PlantLost),
+            faults: FaultSet::only(Fault::PlantLost),
+            ..prev
+        };
+        let out = c.hold_cycle(&prev, MS);
+        assert_eq!((out.f_u_n, out.f_u_law_n), (demand, demand));
+        assert!(out.law_active && out.fault.is_none() && out.faults.is_empty());
+        assert_eq!(out.rejected, None);
+        // The law was not running (waiting, or just recovered): the
+        // interlock's output, not the stale demand.
+        let last = c.interlock().last_output();
+        let idle = Output {
+            law_active: false,
+            f_u_law_n: last + 2e5,
+            ..prev
+        };
+        let out = c.hold_cycle(&idle, MS);
+        assert!(!out.law_active);
+        assert_eq!((out.f_u_n, out.f_u_law_n), (last, last));
+        // A hold engaged since the last sample: safe now, moving at the
+        // safe action's rate at most.
+        c.hold();
+        let before = c.interlock().last_output();
+        let out = c.hold_cycle(&prev, MS);
+        assert_eq!(out.fault, Some(Fault::OperatorHold));
+        assert!(out.faults.contains(Fault::OperatorHold) && !out.law_active);
+        assert_eq!(
+            out.f_u_law_n, out.f_u_n,
+            "the actuated value while suspended"
+        );
+        assert!((out.f_u_n - before).abs() <= 1e6 * MS + 1e-6);
+        assert_eq!(out.rejected, None);
+    }
 }
