@@ -1089,4 +1089,34 @@ mod tests {
         assert!((out.f_u_n - before).abs() <= 1e6 * MS + 1e-6);
         assert_eq!(out.rejected, None);
     }
+
+    /// `friction_state = "truth"` uses the emulator's z when it sends one,
+    /// and falls back to the observer when it does not (a real machine).
+    #[test]
+    fn the_truth_friction_source_uses_a_finite_truth_and_falls_back_to_the_observer() {
+        let run = |friction, z_truth: f64| {
+            let mut c = Controller::new(ControllerConfig {
+                friction,
+                ..config(LawKind::Backstepping)
+            });
+            (1..50)
+                .map(|k| {
+                    c.step(&Input {
+                        z_truth,
+                        ..sample(k, V)
+                    })
+                })
+                .collect::<Vec<_>>()
+        };
+        let observer = run(FrictionSource::Observer, f64::NAN);
+        let truth_absent = run(FrictionSource::Truth, f64::NAN);
+        let truth = run(FrictionSource::Truth, 3e-6);
+        assert_eq!(format!("{truth_absent:?}"), format!("{observer:?}"));
+        assert!(
+            truth
+                .iter()
+                .all(|o| o.f_u_n.is_finite() && o.z_used == 3e-6)
+        );
+        assert!(observer.iter().all(|o| o.z_used != 3e-6));
+    }
 }
