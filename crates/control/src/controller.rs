@@ -1053,8 +1053,10 @@ mod tests {
         assert!(prev.law_active && prev.fault.is_none());
         let demand = prev.f_u_law_n;
         // Every field the cycle must set itself differs in `prev`.
+        let demand = demand + 1e5;
         let prev = Output {
-            f_u_n: demand - 1e5,
+            f_u_law_n: demand,
+            f_u_n: demand - 2e5,
             rejected: Some(Fault::MeasurementJump),
             fault: Some(Fault::PlantLost),
             faults: FaultSet::only(Fault::PlantLost),
@@ -1118,5 +1120,30 @@ mod tests {
                 .all(|o| o.f_u_n.is_finite() && o.z_used == 3e-6)
         );
         assert!(observer.iter().all(|o| o.z_used != 3e-6));
+    }
+
+    /// The tracking errors are reported whatever the law: eta1 = x1 - x1d
+    /// always, eta2 and eta3 NaN on a sample the law did not run on.
+    #[test]
+    fn the_reported_errors_are_the_tracking_errors_or_nan() {
+        let mut c = Controller::new(config(LawKind::PiFf));
+        for k in 1..10 {
+            let inp = Input {
+                x1: V * f64::from(k) * MS + 2e-6,
+                ..sample(k, V)
+            };
+            let out = c.step(&inp);
+            assert_eq!(out.signals.eta1, inp.x1 - out.x1d, "{k}");
+            assert_eq!(out.signals.eta2, V - out.x2d, "{k}");
+        }
+        let out = c.step(&Input {
+            x1: f64::NAN,
+            ..sample(10, V)
+        });
+        assert_eq!(out.rejected, Some(Fault::NonFiniteMeasurement));
+        assert!(
+            out.signals.eta2.is_nan() && out.signals.eta3.is_nan(),
+            "{out:?}"
+        );
     }
 }
