@@ -1,4 +1,5 @@
-//! Command line: `run`, `simulate`, `reproduce`, `check-config`.
+//! Command line: `run`, `simulate`, `reproduce`, `check-config`, `campaign`,
+//! `replay`, `export`.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -83,6 +84,10 @@ enum Command {
         /// Record every cycle to this CSV file.
         #[arg(long)]
         record: Option<PathBuf>,
+        /// Black box: record every cycle's inputs and outputs to MCAP files in this directory
+        /// (overrides recording.dir; rotation and disk budget from [recording]).
+        #[arg(long)]
+        record_dir: Option<PathBuf>,
         /// Write the run's summary (metrics, cycle statistics, RT rights) to this JSON file.
         #[arg(long)]
         summary: Option<PathBuf>,
@@ -122,6 +127,39 @@ enum Command {
         /// Also check the configuration against this scenario.
         #[arg(long)]
         scenario: Option<PathBuf>,
+    },
+    /// Replay a black-box recording (a .mcap file or a run's directory) through the
+    /// controller program and check every command bit for bit; with --config, the
+    /// what-if: the same inputs through another configuration.
+    Replay {
+        /// The recording.
+        recording: PathBuf,
+        /// Start at the snapshot at or before this controller time [s].
+        #[arg(long)]
+        from: Option<f64>,
+        /// Stop after this controller time [s].
+        #[arg(long)]
+        to: Option<f64>,
+        /// What-if: another configuration (law, gains) on the recorded inputs.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// What-if output directory (CSV and figures).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Export a black-box recording to the CSV `run --record` writes.
+    Export {
+        /// The recording.
+        recording: PathBuf,
+        /// CSV file to write.
+        #[arg(long)]
+        csv: PathBuf,
+        /// From this controller time [s].
+        #[arg(long)]
+        from: Option<f64>,
+        /// To this controller time [s].
+        #[arg(long)]
+        to: Option<f64>,
     },
     /// Sample N scenarios from an envelope and run each law on each, in parallel; writes campaign.csv, campaign.json, scenarios/ and figures.
     Campaign(crate::campaign::CampaignArgs),
@@ -313,6 +351,7 @@ pub fn main() -> ExitCode {
             config,
             duration,
             record,
+            record_dir,
             summary,
             skip_preflight,
             debug_stall,
@@ -391,11 +430,31 @@ pub fn main() -> ExitCode {
             let opts = crate::run::RunOptions {
                 duration_s: duration,
                 record,
+                record_dir,
                 summary,
                 debug_stall: debug_stall.and_then(|v| (v.len() == 2).then(|| (v[0], v[1]))),
             };
             ExitCode::from(crate::run::run(&cfg, &opts))
         }
+        Command::Replay {
+            recording,
+            from,
+            to,
+            config,
+            out,
+        } => crate::blackbox::commands::replay(
+            &recording,
+            from,
+            to,
+            config.as_deref(),
+            out.as_deref(),
+        ),
+        Command::Export {
+            recording,
+            csv,
+            from,
+            to,
+        } => crate::blackbox::commands::export(&recording, &csv, from, to),
         Command::SampleScenario {
             envelope,
             seed,

@@ -29,6 +29,10 @@ pub use shield_config::{DEFAULT_TOML, PAPER_TOML};
 pub struct Config {
     /// Where it came from (file name or "<embedded default>").
     pub source: String,
+    /// The file's text (the black box records it).
+    pub text: String,
+    /// The black box.
+    pub recording: shield_config::RecordingConfig,
     /// The plant the loopback integrates (simulate, preflight).
     pub plant: PlantConfig,
     /// The controller program.
@@ -72,6 +76,8 @@ impl Config {
         let plant = f.plant()?;
         Ok(Config {
             source: f.source.clone(),
+            text: f.text.clone(),
+            recording: f.recording()?,
             plant: PlantConfig::from_section(&plant),
             controller: controller_config(f, &plant, &link)?,
             cycle: f.cycle()?,

@@ -1,6 +1,7 @@
 //! The shield thrust soft-PLC controller process: the 1 kHz service, the
 //! software-in-the-loop simulator, the paper reproduction and the preflight.
 
+pub mod blackbox;
 pub mod campaign;
 pub mod cli;
 pub mod config;
@@ -13,3 +14,4 @@ pub mod run;
 pub mod scenario;
 pub mod setup;
 pub mod sim;
+pub mod telemetry;

@@ -294,8 +294,24 @@ pub fn simulate_with(
     cfg: &Config,
     spec: &SimSpec,
     events: &RunEvents,
-    mut progress: impl FnMut(f64),
+    progress: impl FnMut(f64),
 ) -> SimResult {
+    match simulate_recorded(cfg, spec, events, progress, None) {
+        Ok(r) => r,
+        // Without a recording nothing can fail.
+        Err(_) => unreachable!("a simulation without a recording has no file to fail"),
+    }
+}
+
+/// [`simulate_with`], writing every cycle to a black-box recording in
+/// `record_dir` (the format of `run --record-dir`).
+pub fn simulate_recorded(
+    cfg: &Config,
+    spec: &SimSpec,
+    events: &RunEvents,
+    mut progress: impl FnMut(f64),
+    record_dir: Option<&std::path::Path>,
+) -> Result<SimResult, shield_recording::RecordingError> {
     let h = spec.period_s;
     let n = (spec.duration_s / h).round() as u64;
     let mut pc = program_config(cfg, h);
@@ -323,6 +339,9 @@ pub fn simulate_with(
     let windows = &events.event_windows_s;
     let mut pending: Option<OperatorRequest> = None;
     let mut truth = TruthRing::new();
+    let mut recorder = record_dir
+        .map(|d| crate::blackbox::sim::SimRecorder::create(cfg, d, &cl))
+        .transpose()?;
 
     for k in 0..n {
         let t_k = k as f64 * h;
@@ -347,6 +366,9 @@ pub fn simulate_with(
         // A request waits for a tick the controller executes (not a stall).
         let requests = pending.as_slice();
         let lt = cl.tick(requests, false);
+        if let Some(r) = recorder.as_mut() {
+            r.tick(&cl, &lt, requests, false)?;
+        }
         truth.push(k, lt.plant);
         if let Some(step) = &lt.step {
             if pending.take().is_some() && step.responses.as_slice().iter().any(|r| r.accepted == 0)
@@ -395,7 +417,10 @@ pub fn simulate_with(
         }
     }
     progress(1.0);
-    SimResult {
+    if let Some(r) = recorder {
+        r.finish()?;
+    }
+    Ok(SimResult {
         rows,
         metrics: acc.finish(cl.program.controller().interlock().entries()),
         ticks: n,
@@ -403,7 +428,7 @@ pub fn simulate_with(
         first_fault,
         refused_setpoints,
         skipped_deadlines: cl.skipped(),
-    }
+    })
 }
 
 #[cfg(test)]

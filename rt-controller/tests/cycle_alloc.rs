@@ -25,7 +25,7 @@ use shield_plant_link::{
     GateSettings, Pacing, PlantEndSettings, PlantIo, RunOptions, Sample, serve,
 };
 use shield_program::ControllerProgram;
-use shield_protocol::{IsolatedDomain, Role, create_node};
+use shield_protocol::{IsolatedDomain, OperatorAction, OperatorRequest, Role, create_node};
 use shield_rt::{Clock, MonotonicClock, Schedule};
 
 struct Counting;
@@ -196,6 +196,9 @@ fn the_cycle_does_not_allocate() {
             pc.overrun_budget = 1000;
             let start = (now / period_ns + 1) * period_ns;
             let mut program = ControllerProgram::new(pc, start);
+            // The black box's snapshots are taken on the cycle: every 50
+            // cycles here, so the steady state copies the program ~40 times.
+            shared.enable_snapshots(&program, 50);
             let schedule = Schedule::new(start, period_ns).unwrap();
             let mut probe = AllocProbe {
                 cycle: 0,
@@ -220,10 +223,31 @@ fn the_cycle_does_not_allocate() {
     };
     // Drain the records as the recorder would; count cycles where the law ran.
     let mut law_cycles = 0u64;
+    let mut snapshots = 0u64;
+    let mut exchanges = 0u64;
     let end = std::time::Instant::now() + Duration::from_millis(2500);
+    let mut request_id = 0;
     while std::time::Instant::now() < end {
         while let Some(r) = shared.records.pop() {
-            law_cycles += u64::from(r.out.is_some_and(|o| o.law_active));
+            law_cycles += u64::from(r.record.out.is_some_and(|o| o.law_active));
+        }
+        while let Some(s) = shared.snapshots.pop() {
+            snapshots += u64::from(s.after_executed > 200);
+            let _ = shared.snapshot_slots.push(s);
+        }
+        while shared.operator_log.pop().is_some() {
+            exchanges += 1;
+        }
+        // Operator requests now and then: their answers go to the black
+        // box's log on the cycle too.
+        request_id += 1;
+        if request_id % 20 == 0 {
+            let _ = shared.requests.push(OperatorRequest {
+                request_id,
+                value_mps: 1e-4,
+                action: OperatorAction::SetVelocity.as_u32(),
+                ..OperatorRequest::default()
+            });
         }
         std::thread::sleep(Duration::from_millis(5));
     }
@@ -232,8 +256,16 @@ fn the_cycle_does_not_allocate() {
     stop_plant.store(1, Ordering::Relaxed);
     plant.join().unwrap();
     while let Some(r) = shared.records.pop() {
-        law_cycles += u64::from(r.out.is_some_and(|o| o.law_active));
+        law_cycles += u64::from(r.record.out.is_some_and(|o| o.law_active));
     }
+    assert!(
+        snapshots > 20,
+        "only {snapshots} steady snapshots were taken"
+    );
+    assert!(
+        exchanges > 5,
+        "only {exchanges} operator exchanges were logged"
+    );
     eprintln!(
         "allocations: {} in the first {} cycles (peer connection set-up inside iceoryx2), {} in {} steady cycles (worst cycle {}); law active in {law_cycles} cycles",
         probe.warmup_allocs,

@@ -268,6 +268,51 @@ pub struct HmiConfig {
     pub token: String,
 }
 
+/// Defaults of the optional `[recording]` keys (the black box).
+pub mod recording_defaults {
+    /// `dir`: empty = no recording unless `run --record-dir` names one.
+    pub const DIR: &str = "";
+    /// `compression`.
+    pub const COMPRESSION: &str = "zstd";
+    /// `chunk_max_s` [s]: the most a kill -9 or a power loss can lose.
+    pub const CHUNK_MAX_S: f64 = 1.0;
+    /// `snapshot_every_s` [s]: replay and seek start at a snapshot.
+    pub const SNAPSHOT_EVERY_S: f64 = 1.0;
+    /// `max_file_mb` [MiB]: rotation by size.
+    pub const MAX_FILE_MB: f64 = 256.0;
+    /// `max_file_s` [s]: rotation by time.
+    pub const MAX_FILE_S: f64 = 3600.0;
+    /// `disk_budget_mb` [MiB]: the oldest files go first beyond it.
+    pub const DISK_BUDGET_MB: f64 = 8192.0;
+    /// `retention_days` [d]: 0 = keep until the budget needs the space.
+    pub const RETENTION_DAYS: f64 = 30.0;
+    /// `fsync`: sync each closed chunk to the disk.
+    pub const FSYNC: bool = true;
+}
+
+/// Black-box recording settings (`[recording]`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordingConfig {
+    /// Directory of the recording files; None = off.
+    pub dir: Option<String>,
+    /// "zstd", "lz4" or "none".
+    pub compression: String,
+    /// A chunk is closed and written once its first cycle is this old [s].
+    pub chunk_max_s: f64,
+    /// A snapshot of the controller program this often [s].
+    pub snapshot_every_s: f64,
+    /// Rotation by size [bytes].
+    pub max_file_bytes: u64,
+    /// Rotation by time [s].
+    pub max_file_s: f64,
+    /// Disk budget of all files [bytes].
+    pub disk_budget_bytes: u64,
+    /// Files older than this are deleted [s]; None = kept until the budget.
+    pub retention_s: Option<f64>,
+    /// Sync each closed chunk.
+    pub fsync: bool,
+}
+
 /// A configuration file after stage one: syntax and schema checked (every
 /// table present, no unknown key anywhere, every value of its type), values
 /// not yet validated. One file serves the whole stack, so every process
@@ -276,6 +321,8 @@ pub struct HmiConfig {
 pub struct ConfigFile {
     /// Where it came from (file name or "<embedded default>").
     pub source: String,
+    /// The text as read (recorded with every black-box file).
+    pub text: String,
     /// The tables as written.
     pub raw: raw::RawConfig,
 }
@@ -297,6 +344,7 @@ impl ConfigFile {
     pub fn parse(text: &str, file: &str) -> Result<ConfigFile, ConfigError> {
         Ok(ConfigFile {
             source: file.to_string(),
+            text: text.to_string(),
             raw: parse_raw(text, file)?,
         })
     }
@@ -419,6 +467,76 @@ impl ConfigFile {
             1e-7,
             1e-3,
         )
+    }
+
+    /// `[recording]` (optional; every key has a default).
+    pub fn recording(&self) -> Result<RecordingConfig, ConfigError> {
+        use recording_defaults as d;
+        let v = self.validator();
+        let empty = raw::RawRecording::default();
+        let r = self.raw.recording.as_ref().unwrap_or(&empty);
+        let dir = r.dir.clone().unwrap_or_else(|| d::DIR.to_string());
+        let compression = r
+            .compression
+            .clone()
+            .unwrap_or_else(|| d::COMPRESSION.to_string());
+        if !matches!(compression.as_str(), "zstd" | "lz4" | "none") {
+            return Err(v.err(
+                "recording.compression",
+                format!("{compression:?}"),
+                "one of \"zstd\", \"lz4\", \"none\"",
+            ));
+        }
+        let mb = |key: &str, x: f64| -> Result<u64, ConfigError> {
+            Ok((v.range(key, x, 1.0, 1e9)? * 1024.0 * 1024.0) as u64)
+        };
+        let max_file_bytes = mb(
+            "recording.max_file_mb",
+            r.max_file_mb.unwrap_or(d::MAX_FILE_MB),
+        )?;
+        let disk_budget_bytes = mb(
+            "recording.disk_budget_mb",
+            r.disk_budget_mb.unwrap_or(d::DISK_BUDGET_MB),
+        )?;
+        if disk_budget_bytes < 2 * max_file_bytes {
+            return Err(v.err(
+                "recording.disk_budget_mb",
+                r.disk_budget_mb.unwrap_or(d::DISK_BUDGET_MB),
+                "at least twice recording.max_file_mb (the file being written and one more)",
+            ));
+        }
+        let days = v.range(
+            "recording.retention_days",
+            r.retention_days.unwrap_or(d::RETENTION_DAYS),
+            0.0,
+            36_500.0,
+        )?;
+        Ok(RecordingConfig {
+            dir: (!dir.is_empty()).then_some(dir),
+            compression,
+            chunk_max_s: v.range(
+                "recording.chunk_max_s",
+                r.chunk_max_s.unwrap_or(d::CHUNK_MAX_S),
+                0.01,
+                60.0,
+            )?,
+            snapshot_every_s: v.range(
+                "recording.snapshot_every_s",
+                r.snapshot_every_s.unwrap_or(d::SNAPSHOT_EVERY_S),
+                0.01,
+                600.0,
+            )?,
+            max_file_bytes,
+            max_file_s: v.range(
+                "recording.max_file_s",
+                r.max_file_s.unwrap_or(d::MAX_FILE_S),
+                1.0,
+                86_400.0,
+            )?,
+            disk_budget_bytes,
+            retention_s: (days > 0.0).then_some(days * 86_400.0),
+            fsync: r.fsync.unwrap_or(d::FSYNC),
+        })
     }
 
     /// `[rt]`.

@@ -23,6 +23,25 @@ pub struct RawConfig {
     pub emulator: RawEmulator,
     pub ipc: RawIpc,
     pub hmi: RawHmi,
+    // Added after the first release: optional, every key with a documented
+    // default (`recording_defaults`).
+    #[serde(default)]
+    pub recording: Option<RawRecording>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+#[allow(missing_docs)]
+pub struct RawRecording {
+    pub dir: Option<String>,
+    pub compression: Option<String>,
+    pub chunk_max_s: Option<f64>,
+    pub snapshot_every_s: Option<f64>,
+    pub max_file_mb: Option<f64>,
+    pub max_file_s: Option<f64>,
+    pub disk_budget_mb: Option<f64>,
+    pub retention_days: Option<f64>,
+    pub fsync: Option<bool>,
 }
 
 #[derive(Debug, Deserialize)]

@@ -23,6 +23,7 @@ use crate::rbf::RbfLayout;
 
 /// Whether the auxiliary input filter u' = -c u + v is used.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub enum InputFilter {
     /// u is the filter state (eqs. 28-34); F_u = u + P_max/2.
     Filtered,
@@ -32,6 +33,7 @@ pub enum InputFilter {
 
 /// How the input filter u' = -kappa (u - alpha2) is stepped.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub enum FilterStep {
     /// Forward Euler (the paper's law sampled; unstable for kappa h > 2).
     Euler,
@@ -42,6 +44,7 @@ pub enum FilterStep {
 /// What the leakage of the friction estimates (sigma0h, sigma1h, J2h)
 /// pulls them towards.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub enum EstimatePrior {
     /// "- 2 theta": towards 0 (the printed law; they then estimate nothing).
     Zero,
@@ -52,6 +55,7 @@ pub enum EstimatePrior {
 
 /// Gains and design constants (SPEC §2; the paper's values in [`Self::PAPER`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct BacksteppingGains {
     /// Barrier on eta2, kb2 [m/s].
     pub kb2: f64,
@@ -111,6 +115,7 @@ impl BacksteppingGains {
 
 /// Adaptive state of the law (all estimates start at 0, SPEC §2).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct BacksteppingState {
     /// RBF weight-norm estimate of step 1.
     pub theta1: f64,
@@ -150,6 +155,7 @@ impl BacksteppingState {
 
 /// Every internal signal of one tick, for telemetry and tests.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct BacksteppingSignals {
     /// eta1 = e1 [m].
     pub eta1: f64,
@@ -171,6 +177,7 @@ pub struct BacksteppingSignals {
 
 /// The backstepping controller.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct Backstepping {
     gains: BacksteppingGains,
     model: NominalModel,

@@ -18,6 +18,7 @@ use crate::velocity::{VelocityEstimator, VelocityEstimatorConfig, VelocitySource
 
 /// Which control law runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub enum LawKind {
     /// The paper's law with its input filter.
     Backstepping,
@@ -40,6 +41,7 @@ impl LawKind {
 
 /// Where the law takes the (unmeasurable) friction state z from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub enum FrictionSource {
     /// Model-copy observer from measured x2 (the product default).
     Observer,
@@ -52,6 +54,7 @@ pub enum FrictionSource {
 /// Everything the controller program needs, valid by construction (the
 /// config crate validates ranges before building it).
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct ControllerConfig {
     /// Law to run.
     pub law: LawKind,
@@ -142,6 +145,7 @@ impl ControllerConfig {
 
 /// One cycle's input.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct Input {
     /// Controller time [s] (time of validity of the measurement).
     pub t: f64,
@@ -160,6 +164,7 @@ pub struct Input {
 
 /// One cycle's output and every signal worth recording.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct Output {
     /// Thrust to actuate [N]: finite and in [f_min, P_max], always.
     pub f_u_n: f64,
@@ -195,6 +200,7 @@ pub struct Output {
 
 /// What the load observer and the governor report each cycle.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct LoadSignals {
     /// Earth-pressure estimate F_hat [N] (NaN without an observer).
     pub f_hat_n: f64,
@@ -227,6 +233,7 @@ impl Default for LoadSignals {
 // Both variants live inline on purpose: boxing would put the law on the heap.
 #[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 enum Law {
     Backstepping(Backstepping),
     PiFf(PiFf),
@@ -234,6 +241,7 @@ enum Law {
 
 /// The controller program (pure; no allocation in `step`).
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct Controller {
     cfg: ControllerConfig,
     law: Law,

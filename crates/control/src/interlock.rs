@@ -4,6 +4,7 @@
 
 /// Why the output is (or went) into the safe state.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub enum Fault {
     /// A measured value is NaN or infinite.
     NonFiniteMeasurement,
@@ -136,6 +137,7 @@ impl Fault {
 /// A set of faults (the PLC alarm list): a bitmask over [`Fault::index`].
 /// Copy, allocation-free; iterates in index order.
 #[derive(Clone, Copy, PartialEq, Eq, Hash, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct FaultSet(u32);
 
 impl FaultSet {
@@ -256,6 +258,7 @@ impl std::fmt::Display for FaultSet {
 
 /// Iterator over a [`FaultSet`] in index order.
 #[derive(Debug, Clone, Copy)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct FaultSetIter(u32);
 
 impl Iterator for FaultSetIter {
@@ -278,6 +281,7 @@ impl ExactSizeIterator for FaultSetIter {}
 
 /// What the output does in the safe state.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub enum SafeAction {
     /// Hold the thrust the machine was advancing with: the actuated thrust
     /// averaged over the last second of normal operation (not the last
@@ -302,6 +306,7 @@ pub const TRUSTED_THRUST_TAU_S: f64 = 1.0;
 
 /// Plausibility limits on the measurement.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct ValidationLimits {
     /// Smallest plausible displacement [m].
     pub x1_min_m: f64,
@@ -323,6 +328,7 @@ pub struct ValidationLimits {
 /// for a real machine and grows when x1 is frozen while x2 says the machine
 /// moves (or the other way round).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct KinematicCheck {
     residual_m: f64,
     last_bits: Option<(u64, u64)>,
@@ -441,6 +447,7 @@ impl KinematicCheck {
 
 /// Interlock settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct InterlockConfig {
     /// Smallest thrust ever sent [N] (> 0: the range is (0, P_max]).
     pub f_min_n: f64,
@@ -464,6 +471,7 @@ pub struct InterlockConfig {
 /// resume for the operator hold, never for the shutdown) and then also
 /// needs the recovery count; the law returns only when the set is empty.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct Interlock {
     cfg: InterlockConfig,
     active: FaultSet,

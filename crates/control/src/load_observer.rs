@@ -28,6 +28,7 @@ pub const MAX_OBSERVER_DELAY: usize = 15;
 
 /// Observer settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct LoadObserverConfig {
     /// Estimate the load at all (the paper's law runs without it).
     pub enabled: bool,
@@ -66,6 +67,7 @@ impl LoadObserverConfig {
 
 /// The load observer (pure, no allocation).
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct LoadObserver {
     cfg: LoadObserverConfig,
     model: NominalModel,
@@ -84,6 +86,7 @@ pub struct LoadObserver {
 
 /// The factors of one update that depend on dt alone.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 struct PeriodConstants {
     dt: f64,
     /// exp(-y) and 1 - exp(-y) (well conditioned), y = J2n dt / M.

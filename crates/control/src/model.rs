@@ -4,6 +4,7 @@
 /// Nominal parameters the controller is configured with (SI units). On the
 /// emulator they may equal the plant's; on a machine they are estimates.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct NominalModel {
     /// Coulomb friction Fc [N].
     pub fc_n: f64,

@@ -6,6 +6,7 @@ use crate::model::NominalModel;
 
 /// Model-copy observer of the bristle deflection z [m].
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct FrictionObserver {
     z_hat: f64,
     x2_prev: Option<f64>,

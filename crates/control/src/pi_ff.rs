@@ -6,6 +6,7 @@ use crate::model::NominalModel;
 
 /// PI + feed-forward tuning.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct PiFfGains {
     /// Closed-loop bandwidth wc [rad/s]; Kp = wc J2.
     pub wc_rad_per_s: f64,
@@ -15,6 +16,7 @@ pub struct PiFfGains {
 
 /// The PI + friction feed-forward controller.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct PiFf {
     kp: f64,
     ki: f64,

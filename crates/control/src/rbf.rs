@@ -8,6 +8,7 @@ pub const NODES: usize = 7;
 
 /// RBF layout: node centres (all components equal) and width.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct RbfLayout {
     /// Centre value mu_j of node j; its centre vector is mu_j * 1.
     pub centres: [f64; NODES],

@@ -5,6 +5,7 @@
 
 /// Reference shape.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct ReferenceConfig {
     /// Advance speed setpoint v [m/s].
     pub velocity_mps: f64,
@@ -21,6 +22,7 @@ pub const GOVERNOR_DEADBAND_MPS: f64 = 1e-5;
 
 /// x2d(t) = v + (v0 - v) exp(-(t - ta)/tau), x1d its integral from xa.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct Reference {
     cfg: ReferenceConfig,
     /// Operator setpoint [m/s].

@@ -29,6 +29,7 @@ use crate::model::NominalModel;
 
 /// Where the controller's velocity x2 comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub enum VelocitySource {
     /// A velocity sensor: the measurement's x2 (the paper's assumption).
     #[default]
@@ -41,6 +42,7 @@ pub enum VelocitySource {
 
 /// Estimator tuning.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct VelocityEstimatorConfig {
     /// Steady-state bandwidth omega: both error poles at exp(-omega h) [rad/s].
     pub bandwidth_rad_per_s: f64,
@@ -65,6 +67,7 @@ impl Default for VelocityEstimatorConfig {
 
 /// The estimator (pure, no allocation).
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct VelocityEstimator {
     cfg: VelocityEstimatorConfig,
     j2: f64,

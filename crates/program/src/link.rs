@@ -10,6 +10,7 @@ use shield_protocol::{PlantMeasurement, SCHEMA_VERSION};
 /// Counts events and says when `n` of them fell within a window of `w`
 /// cycles (a fixed ring of the last `n` event indices).
 #[derive(Debug, Clone)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct WindowCounter {
     ring: Vec<u64>,
     next: usize,
@@ -45,10 +46,27 @@ impl WindowCounter {
     pub fn total(&self) -> u64 {
         self.total
     }
+
+    /// Copy into `dst`; no allocation when its ring has the same length.
+    pub fn snapshot_into(&self, dst: &mut WindowCounter) {
+        let WindowCounter {
+            ring,
+            next,
+            filled,
+            window,
+            total,
+        } = self;
+        dst.ring.clone_from(ring);
+        dst.next = *next;
+        dst.filled = *filled;
+        dst.window = *window;
+        dst.total = *total;
+    }
 }
 
 /// Settings of the link supervision, in nanoseconds and counts.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct LinkLimits {
     /// No new measurement for this many executed cycles: stale.
     pub stale_periods: u64,
@@ -67,6 +85,7 @@ pub struct LinkLimits {
 
 /// What the cycle gets from the link this time.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct LinkView {
     /// The newest accepted measurement (None before the first one).
     pub measurement: Option<PlantMeasurement>,
@@ -80,6 +99,7 @@ pub struct LinkView {
 
 /// Why a received measurement was not accepted.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub enum Rejection {
     /// Sequence number not above the last accepted one.
     OutOfOrder,
@@ -91,6 +111,7 @@ pub enum Rejection {
 
 /// The supervisor.
 #[derive(Debug, Clone)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct LinkMonitor {
     limits: LinkLimits,
     last: Option<PlantMeasurement>,
@@ -117,6 +138,30 @@ impl LinkMonitor {
             gap_total: 0,
             last_rejection: None,
         }
+    }
+
+    /// Copy into `dst`; no allocation when built with the same limits.
+    pub fn snapshot_into(&self, dst: &mut LinkMonitor) {
+        let LinkMonitor {
+            limits,
+            last,
+            last_arrival_ns,
+            last_fresh_index,
+            prev_deadline_ns,
+            gaps,
+            rejected,
+            gap_total,
+            last_rejection,
+        } = self;
+        dst.limits = *limits;
+        dst.last = *last;
+        dst.last_arrival_ns = *last_arrival_ns;
+        dst.last_fresh_index = *last_fresh_index;
+        dst.prev_deadline_ns = *prev_deadline_ns;
+        gaps.snapshot_into(&mut dst.gaps);
+        dst.rejected = *rejected;
+        dst.gap_total = *gap_total;
+        dst.last_rejection = *last_rejection;
     }
 
     /// Measurements rejected so far (out of order, future, schema).

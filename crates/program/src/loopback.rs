@@ -679,6 +679,9 @@ pub struct LoopTick {
     pub f_applied_n: f64,
     /// The program's step (None while the controller was stalled).
     pub step: Option<StepOutput>,
+    /// What the step was given: the tick and the measurement received
+    /// (None while stalled), as the black box records them.
+    pub input: Option<(Tick, Option<PlantMeasurement>)>,
 }
 
 impl ClosedLoop {
@@ -726,6 +729,7 @@ impl ClosedLoop {
                 plant,
                 f_applied_n,
                 step: None,
+                input: None,
             };
         }
         let period = self.link.config().period_ns;
@@ -741,6 +745,7 @@ impl ClosedLoop {
                         plant,
                         f_applied_n,
                         step: None,
+                        input: None,
                     };
                 }
                 self.asleep = None;
@@ -759,6 +764,7 @@ impl ClosedLoop {
                         plant,
                         f_applied_n,
                         step: None,
+                        input: None,
                     };
                 }
                 (woke, deadline_ns)
@@ -790,6 +796,7 @@ impl ClosedLoop {
             plant,
             f_applied_n,
             step: Some(out),
+            input: Some((tick, received)),
         }
     }
 }

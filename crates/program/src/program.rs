@@ -23,6 +23,7 @@ pub const MAX_REQUESTS_PER_CYCLE: usize = 16;
 
 /// Everything the program needs besides the law, valid by construction.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct ProgramConfig {
     /// The law, its reference, interlock and limits.
     pub controller: ControllerConfig,
@@ -40,6 +41,7 @@ pub struct ProgramConfig {
 
 /// One tick of the schedule, as the runtime saw it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct Tick {
     /// Deadline index since the start of the schedule.
     pub index: u64,
@@ -55,6 +57,7 @@ pub struct Tick {
 /// Timing the runtime adds to a record after the step (zero in simulation
 /// unless the driver fills it).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct CycleTiming {
     /// Wake-up latency against the deadline slept for [ns].
     pub wake_latency_ns: u64,
@@ -72,6 +75,7 @@ pub struct CycleTiming {
 
 /// Everything one cycle decided, for recording, telemetry and metrics.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct CycleRecord {
     /// Deadline index.
     pub index: u64,
@@ -114,6 +118,7 @@ pub struct CycleRecord {
 
 /// The operator answers of one cycle (fixed capacity, no allocation).
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct Responses {
     buf: [OperatorResponse; MAX_REQUESTS_PER_CYCLE],
     len: usize,
@@ -147,6 +152,7 @@ impl Responses {
 
 /// What one step returns.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct StepOutput {
     /// The command to send this cycle.
     pub command: ThrustCommand,
@@ -158,6 +164,7 @@ pub struct StepOutput {
 
 /// The controller program of the 1 kHz cycle.
 #[derive(Debug, Clone)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct ControllerProgram {
     cfg: ProgramConfig,
     controller: Controller,
@@ -199,6 +206,41 @@ impl ControllerProgram {
             t_law: 0.0,
             cfg,
         }
+    }
+
+    /// Copy this program's whole state into `dst` without allocating when
+    /// `dst` was built with the same budgets (a snapshot slot made by
+    /// `clone` at start): the recorder's snapshots are taken on the cycle.
+    pub fn snapshot_into(&self, dst: &mut ControllerProgram) {
+        // Destructured so that a new field cannot be forgotten here.
+        let ControllerProgram {
+            cfg,
+            controller,
+            link,
+            overruns,
+            overrun_tripped,
+            started,
+            ran_on_good_sample,
+            cycles,
+            cmd_seq,
+            last_used_t_valid_ns,
+            last_out,
+            t0_ns,
+            t_law,
+        } = self;
+        dst.cfg = *cfg;
+        dst.controller = *controller;
+        link.snapshot_into(&mut dst.link);
+        overruns.snapshot_into(&mut dst.overruns);
+        dst.overrun_tripped = *overrun_tripped;
+        dst.started = *started;
+        dst.ran_on_good_sample = *ran_on_good_sample;
+        dst.cycles = *cycles;
+        dst.cmd_seq = *cmd_seq;
+        dst.last_used_t_valid_ns = *last_used_t_valid_ns;
+        dst.last_out = *last_out;
+        dst.t0_ns = *t0_ns;
+        dst.t_law = *t_law;
     }
 
     /// The configuration.

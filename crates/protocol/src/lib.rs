@@ -21,15 +21,18 @@ pub use codes::{
 };
 pub use ipc::*;
 pub use messages::{
-    ControllerTelemetry, Heartbeat, LinkDifference, LinkMismatch, LinkParams, Message,
-    OperatorRequest, OperatorResponse, PlantMeasurement, ThrustCommand,
+    CDR_LE_HEADER, CdrError, ControllerTelemetry, FieldValue, Heartbeat, LinkDifference,
+    LinkMismatch, LinkParams, Message, OperatorRequest, OperatorResponse, PlantMeasurement,
+    RecordedTick, ThrustCommand,
 };
 
 /// Version of the wire schema. Bump on any change of a message layout or code meaning.
 ///
 /// 3: `LinkParams` on [`SERVICE_LINK_PARAMS`] (peers of version 2 would not
 /// check the link parameters).
-pub const SCHEMA_VERSION: u32 = 3;
+/// 4: `ControllerTelemetry` carries the used measurement's seq, time of
+/// validity, truth z and applied thrust (the recording's cycle record).
+pub const SCHEMA_VERSION: u32 = 4;
 
 /// A peer speaks a different [`SCHEMA_VERSION`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

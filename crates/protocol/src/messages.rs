@@ -26,16 +26,85 @@ pub trait Message: Copy + Default + core::fmt::Debug {
     fn schema_version(&self) -> u32;
 }
 
+/// One field's value, for generic readers of a message (export, replay
+/// reports).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum FieldValue {
+    /// A `u64` field.
+    U64(u64),
+    /// An `f64` field.
+    F64(f64),
+    /// A `u32` field.
+    U32(u32),
+}
+
+/// A message's bytes could not be decoded.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CdrError {
+    /// The message type.
+    pub type_name: &'static str,
+    /// Bytes expected (4-byte encapsulation header plus the fields).
+    pub expected: usize,
+    /// Bytes found.
+    pub found: usize,
+    /// True when the length was right but the encapsulation header was not
+    /// little-endian plain CDR.
+    pub bad_header: bool,
+}
+
+impl core::fmt::Display for CdrError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        if self.bad_header {
+            write!(
+                f,
+                "{}: not little-endian CDR (encapsulation header)",
+                self.type_name
+            )
+        } else {
+            write!(
+                f,
+                "{}: {} bytes, expected {}",
+                self.type_name, self.found, self.expected
+            )
+        }
+    }
+}
+
+impl std::error::Error for CdrError {}
+
+/// The encapsulation header of little-endian plain CDR (ROS 2's encoding).
+pub const CDR_LE_HEADER: [u8; 4] = [0x00, 0x01, 0x00, 0x00];
+
+/// The ROS 2 `.msg` type of a field type.
+macro_rules! ros2_type {
+    (u64) => {
+        "uint64"
+    };
+    (f64) => {
+        "float64"
+    };
+    (u32) => {
+        "uint32"
+    };
+}
+
 /// Defines a wire struct and asserts at compile time that it has no padding.
+///
+/// The same field list gives its recording encoding: ROS 2 CDR, little
+/// endian, with the `.msg` schema text in `ROS2MSG` (what MCAP readers such
+/// as Foxglove decode). With 8-byte fields first and an even number of
+/// 4-byte fields, CDR's alignment adds no padding, so the encoding is the
+/// 4-byte header followed by the fields in order.
 macro_rules! message {
     (
         $(#[$meta:meta])*
         pub struct $name:ident : $type_name:literal {
-            $( $(#[$fmeta:meta])* pub $field:ident : $ty:ty ),+ $(,)?
+            $( $(#[$fmeta:meta])* pub $field:ident : $ty:ident ),+ $(,)?
         }
     ) => {
         $(#[$meta])*
         #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+        #[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
         #[type_name($type_name)]
         #[repr(C)]
         pub struct $name {
@@ -51,7 +120,64 @@ macro_rules! message {
         impl $name {
             /// The `#[type_name]` under which iceoryx2 registers this type.
             pub const TYPE_NAME: &'static str = $type_name;
+            /// The ROS 2 `.msg` definition of the recording encoding.
+            pub const ROS2MSG: &'static str =
+                concat!($( ros2_type!($ty), " ", stringify!($field), "\n" ),+);
+            /// Field names, in order.
+            pub const FIELDS: &'static [&'static str] = &[$( stringify!($field) ),+];
+            /// Length of the CDR encoding [bytes].
+            pub const CDR_LEN: usize = 4 + core::mem::size_of::<$name>();
+
+            /// Append the CDR encoding (little endian) to `out`.
+            pub fn encode_cdr(&self, out: &mut Vec<u8>) {
+                out.extend_from_slice(&CDR_LE_HEADER);
+                $( out.extend_from_slice(&self.$field.to_le_bytes()); )+
+            }
+
+            /// Decode a CDR encoding written by [`Self::encode_cdr`].
+            pub fn decode_cdr(b: &[u8]) -> Result<Self, CdrError> {
+                let err = |bad_header| CdrError {
+                    type_name: $type_name,
+                    expected: Self::CDR_LEN,
+                    found: b.len(),
+                    bad_header,
+                };
+                if b.len() != Self::CDR_LEN {
+                    return Err(err(false));
+                }
+                if b[..4] != CDR_LE_HEADER {
+                    return Err(err(true));
+                }
+                let mut at = 4;
+                $(
+                    let n = core::mem::size_of::<$ty>();
+                    let mut raw = [0u8; core::mem::size_of::<$ty>()];
+                    raw.copy_from_slice(&b[at..at + n]);
+                    let $field = <$ty>::from_le_bytes(raw);
+                    at += n;
+                )+
+                debug_assert_eq!(at, Self::CDR_LEN);
+                Ok(Self { $( $field ),+ })
+            }
+
+            /// Visit every field with its name, in order.
+            pub fn for_each_field(&self, mut f: impl FnMut(&'static str, FieldValue)) {
+                $( f(stringify!($field), field_value!($ty, self.$field)); )+
+            }
         }
+    };
+}
+
+/// Wrap a field in its [`FieldValue`] variant.
+macro_rules! field_value {
+    (u64, $e:expr) => {
+        FieldValue::U64($e)
+    };
+    (f64, $e:expr) => {
+        FieldValue::F64($e)
+    };
+    (u32, $e:expr) => {
+        FieldValue::U32($e)
     };
 }
 
@@ -161,6 +287,10 @@ message! {
         pub rejected_measurements: u64,
         /// Number of transitions into the safe state since start.
         pub safe_state_entries: u64,
+        /// `seq` of the measurement used in this cycle (0 before the first).
+        pub measurement_seq: u64,
+        /// Time of validity of the measurement used in this cycle (ns, monotonic).
+        pub measurement_t_valid_ns: u64,
         /// Controller time since start (s).
         pub t_s: f64,
         /// Measured position used by the law (m).
@@ -169,6 +299,11 @@ message! {
         pub x2_mps: f64,
         /// Observer estimate of the LuGre bristle deflection z (m).
         pub z_hat_m: f64,
+        /// The emulator's true bristle deflection z of that measurement (m); NaN from
+        /// hardware.
+        pub truth_z_m: f64,
+        /// Thrust the plant reported applied in that measurement (N).
+        pub f_u_applied_n: f64,
         /// Reference position (m).
         pub x1d_m: f64,
         /// Reference velocity (m/s).
@@ -248,10 +383,14 @@ impl Default for ControllerTelemetry {
             measurement_age_ns: 0,
             rejected_measurements: 0,
             safe_state_entries: 0,
+            measurement_seq: 0,
+            measurement_t_valid_ns: 0,
             t_s: 0.0,
             x1_m: 0.0,
             x2_mps: 0.0,
             z_hat_m: 0.0,
+            truth_z_m: f64::NAN,
+            f_u_applied_n: 0.0,
             x1d_m: 0.0,
             x2d_mps: 0.0,
             f_u_n: 0.0,
@@ -530,6 +669,38 @@ impl Default for OperatorResponse {
     }
 }
 
+message! {
+    /// One cycle of the controller as its black box records it: the tick the
+    /// runtime saw and what reached the cycle (a measurement or none, the
+    /// number of operator requests), so a replay can run the same program
+    /// step. Not sent over IPC.
+    #[derive(Default)]
+    pub struct RecordedTick: "shield::RecordedTick" {
+        /// Deadline index since the start of the schedule.
+        pub index: u64,
+        /// The deadline the cycle ran for (ns, monotonic).
+        pub deadline_ns: u64,
+        /// When the cycle woke (ns, monotonic).
+        pub now_ns: u64,
+        /// Time since the previous executed deadline (ns).
+        pub elapsed_ns: u64,
+        /// Executed cycles including this one (consecutive in a complete recording).
+        pub executed: u64,
+        /// Records the cycle could not queue before this one (a full recorder queue).
+        pub dropped_before: u64,
+        /// 1 when the service was stopping (the stopping ramp).
+        pub stopping: u32,
+        /// 1 when this cycle finished after the next deadline (counted towards the
+        /// overrun budget after the step).
+        pub overrun: u32,
+        /// 1 when a measurement was received this cycle (recorded beside the tick).
+        pub measurement: u32,
+        /// Operator requests handed to this cycle (recorded beside the tick).
+        pub requests: u32,
+    }
+}
+
+
 macro_rules! impl_message {
     ($name:ident, $seq:ident) => {
         impl Message for $name {
@@ -565,12 +736,71 @@ mod tests {
         // Changing a size is a wire change: bump SCHEMA_VERSION and update these.
         assert_eq!(size_of::<PlantMeasurement>(), 72);
         assert_eq!(size_of::<ThrustCommand>(), 40);
-        // Schema 2 added f_hat_n, v_limit_mps, active_faults, thrust_limited.
-        assert_eq!(size_of::<ControllerTelemetry>(), 12 * 8 + 24 * 8 + 8 * 4);
+        // Schema 2 added f_hat_n, v_limit_mps, active_faults, thrust_limited; schema 4
+        // the used measurement's seq, time of validity, truth z and applied thrust.
+        assert_eq!(size_of::<ControllerTelemetry>(), 14 * 8 + 26 * 8 + 8 * 4);
         assert_eq!(size_of::<Heartbeat>(), 32);
         assert_eq!(size_of::<LinkParams>(), 48);
         assert_eq!(size_of::<OperatorRequest>(), 32);
         assert_eq!(size_of::<OperatorResponse>(), 40);
+    }
+
+    #[test]
+    fn cdr_round_trips_every_bit_and_refuses_wrong_lengths_and_headers() {
+        let m = PlantMeasurement {
+            seq: u64::MAX - 3,
+            t_valid_ns: 123_456_789,
+            x1_m: -0.0,
+            x2_mps: f64::from_bits(0x7ff8_dead_beef_0001), // a NaN with a payload
+            truth_z_m: f64::INFINITY,
+            f_u_applied_n: 1.2569e7,
+            status: 5,
+            ..PlantMeasurement::default()
+        };
+        let mut b = Vec::new();
+        m.encode_cdr(&mut b);
+        assert_eq!(b.len(), PlantMeasurement::CDR_LEN);
+        assert_eq!(b.len(), 4 + size_of::<PlantMeasurement>());
+        let back = PlantMeasurement::decode_cdr(&b).unwrap();
+        assert_eq!(back.seq, m.seq);
+        assert_eq!(back.x1_m.to_bits(), m.x1_m.to_bits());
+        assert_eq!(back.x2_mps.to_bits(), m.x2_mps.to_bits());
+        assert_eq!(back.truth_z_m, m.truth_z_m);
+        assert_eq!(back.status, 5);
+        // Little endian, fields in declaration order right after the header.
+        assert_eq!(&b[4..12], &m.seq.to_le_bytes());
+        assert_eq!(&b[12..20], &m.t_valid_ns.to_le_bytes());
+        let short = PlantMeasurement::decode_cdr(&b[..b.len() - 1]).unwrap_err();
+        assert_eq!((short.expected, short.found), (76, 75));
+        let mut be = b.clone();
+        be[1] = 0x00; // big-endian CDR
+        assert!(PlantMeasurement::decode_cdr(&be).unwrap_err().bad_header);
+        let t = ControllerTelemetry {
+            f_hat_n: 3.5e6,
+            thrust_limited: 1,
+            ..ControllerTelemetry::default()
+        };
+        b.clear();
+        t.encode_cdr(&mut b);
+        let back = ControllerTelemetry::decode_cdr(&b).unwrap();
+        assert_eq!(back.f_hat_n, 3.5e6);
+        assert_eq!(back.thrust_limited, 1);
+        assert!(back.truth_z_m.is_nan());
+    }
+
+    #[test]
+    fn the_ros2_schema_lists_every_field_with_its_type_in_order() {
+        assert_eq!(
+            ThrustCommand::ROS2MSG,
+            "uint64 seq\nuint64 t_valid_ns\nuint64 answers_measurement_seq\nfloat64 f_u_n\n\
+             uint32 schema_version\nuint32 mode\n"
+        );
+        let lines = ControllerTelemetry::ROS2MSG.lines().count();
+        assert_eq!(lines, ControllerTelemetry::FIELDS.len());
+        let mut names = Vec::new();
+        ControllerTelemetry::default().for_each_field(|n, _| names.push(n));
+        assert_eq!(names, ControllerTelemetry::FIELDS);
+        assert_eq!(size_of::<RecordedTick>() + 4, RecordedTick::CDR_LEN);
     }
 
     #[test]

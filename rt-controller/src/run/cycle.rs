@@ -11,8 +11,12 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use crossbeam::queue::ArrayQueue;
 use shield_program::{ControllerProgram, CycleRecord, CycleTiming, MAX_REQUESTS_PER_CYCLE, Tick};
-use shield_protocol::{OperatorRequest, OperatorResponse, PlantMeasurement, ThrustCommand};
+use shield_protocol::{
+    OperatorRequest, OperatorResponse, PlantMeasurement, RecordedTick, ThrustCommand,
+};
 use shield_rt::{Clock, Heartbeat, Schedule};
+
+use crate::blackbox::frame::{CycleFrame, OperatorExchange, Snapshot};
 
 /// The plant side as the cycle sees it: a non-blocking receive of the
 /// newest measurement and a non-blocking send of the command.
@@ -26,8 +30,20 @@ pub trait Link {
 /// Queues and flags shared with the non-real-time threads.
 #[derive(Debug)]
 pub struct Shared {
-    /// Cycle records to the recorder (bounded, lock-free).
-    pub records: ArrayQueue<CycleRecord>,
+    /// Cycle frames to the recorder (bounded, lock-free).
+    pub records: ArrayQueue<CycleFrame>,
+    /// Operator requests taken and answered, to the recorder.
+    pub operator_log: ArrayQueue<OperatorExchange>,
+    /// Operator exchanges the full `operator_log` could not take.
+    pub operator_log_dropped: AtomicU64,
+    /// Snapshots of the program, to the recorder.
+    pub snapshots: ArrayQueue<Box<Snapshot>>,
+    /// Empty snapshot slots, back from the recorder.
+    pub snapshot_slots: ArrayQueue<Box<Snapshot>>,
+    /// Snapshots not taken because no slot was free.
+    pub snapshots_missed: AtomicU64,
+    /// A snapshot every this many executed cycles (0 = none).
+    pub snapshot_every: AtomicU64,
     /// Operator requests to the cycle.
     pub requests: ArrayQueue<OperatorRequest>,
     /// Responses back to the operator server.
@@ -50,6 +66,12 @@ impl Shared {
     pub fn new(record_capacity: usize) -> Arc<Self> {
         Arc::new(Self {
             records: ArrayQueue::new(record_capacity.max(16)),
+            operator_log: ArrayQueue::new(256),
+            operator_log_dropped: AtomicU64::new(0),
+            snapshots: ArrayQueue::new(SNAPSHOT_SLOTS),
+            snapshot_slots: ArrayQueue::new(SNAPSHOT_SLOTS),
+            snapshots_missed: AtomicU64::new(0),
+            snapshot_every: AtomicU64::new(0),
             requests: ArrayQueue::new(64),
             responses: ArrayQueue::new(64),
             stop: AtomicBool::new(false),
@@ -58,6 +80,25 @@ impl Shared {
             heartbeat: Heartbeat::new(),
             stall_ms: AtomicU64::new(0),
         })
+    }
+}
+
+/// Snapshot slots in circulation between the cycle and the recorder.
+pub const SNAPSHOT_SLOTS: usize = 4;
+
+impl Shared {
+    /// Take a snapshot of `program` every `every` executed cycles (0 =
+    /// none), starting with one of its state now (before the first cycle).
+    /// Allocates the slots: call before the cycle starts.
+    pub fn enable_snapshots(&self, program: &ControllerProgram, every: u64) {
+        self.snapshot_every.store(every, Ordering::Release);
+        if every == 0 {
+            return;
+        }
+        while self.snapshot_slots.len() + 1 < SNAPSHOT_SLOTS {
+            let _ = self.snapshot_slots.push(Snapshot::slot(program));
+        }
+        let _ = self.snapshots.push(Snapshot::slot(program));
     }
 }
 
@@ -89,6 +130,7 @@ pub fn run_loop<L: Link, C: Clock, P: Probe>(
     let mut stop_left: Option<u64> = None;
     let mut dropped = 0u64;
     let mut requests = [OperatorRequest::default(); MAX_REQUESTS_PER_CYCLE];
+    let snapshot_every = shared.snapshot_every.load(Ordering::Acquire);
     loop {
         let due = schedule.next_deadline();
         shield_rt::sleep_until_ns(due);
@@ -106,6 +148,7 @@ pub fn run_loop<L: Link, C: Clock, P: Probe>(
         if stop_left.is_none() && shared.stop.load(Ordering::Acquire) {
             stop_left = Some(stop_cycles);
         }
+        let stopping = stop_left.is_some();
         let mut n = 0;
         while n < MAX_REQUESTS_PER_CYCLE
             && let Some(r) = shared.requests.pop()
@@ -123,7 +166,7 @@ pub fn run_loop<L: Link, C: Clock, P: Probe>(
             },
             received,
             &requests[..n],
-            stop_left.is_some(),
+            stopping,
         );
         link.send(&out.command);
         for r in out.responses.as_slice() {
@@ -150,7 +193,51 @@ pub fn run_loop<L: Link, C: Clock, P: Probe>(
             executed: schedule.executed(),
             dropped_records: dropped,
         };
-        if shared.records.push(record).is_err() {
+        let executed = schedule.executed();
+        for (request, response) in requests[..n].iter().zip(out.responses.as_slice()) {
+            let exchange = OperatorExchange {
+                executed,
+                request: *request,
+                response: *response,
+            };
+            if shared.operator_log.push(exchange).is_err() {
+                shared.operator_log_dropped.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+        // The snapshot goes first: once the recorder holds this cycle's
+        // frame, the state after it is already queued.
+        if snapshot_every > 0 && executed.is_multiple_of(snapshot_every) {
+            match shared.snapshot_slots.pop() {
+                Some(mut slot) => {
+                    slot.fill(program, executed, tick.index, tick.deadline_ns);
+                    if let Err(slot) = shared.snapshots.push(slot) {
+                        let _ = shared.snapshot_slots.push(slot);
+                        shared.snapshots_missed.fetch_add(1, Ordering::Relaxed);
+                    }
+                }
+                None => {
+                    shared.snapshots_missed.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+        }
+        let frame = CycleFrame {
+            tick: RecordedTick {
+                index: tick.index,
+                deadline_ns: tick.deadline_ns,
+                now_ns: woke,
+                elapsed_ns: tick.elapsed_ns,
+                executed,
+                dropped_before: dropped,
+                stopping: u32::from(stopping),
+                overrun: u32::from(completion.overrun),
+                measurement: u32::from(received.is_some()),
+                requests: n as u32,
+            },
+            received,
+            command: out.command,
+            record,
+        };
+        if shared.records.push(frame).is_err() {
             dropped += 1;
         }
         probe.end();

@@ -35,6 +35,8 @@ pub struct RunOptions {
     pub duration_s: Option<f64>,
     /// CSV recording.
     pub record: Option<PathBuf>,
+    /// Black-box directory (overrides `recording.dir`).
+    pub record_dir: Option<PathBuf>,
     /// JSON summary.
     pub summary: Option<PathBuf>,
     /// Stall the cycle for this long once, this far into the run (watchdog
@@ -185,6 +187,14 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
     });
 
     let program_cfg = program_config(cfg, cfg.cycle.period_s);
+    let blackbox = blackbox_settings(cfg, opts);
+    let snapshot_every = if blackbox.is_some() {
+        (cfg.recording.snapshot_every_s / cfg.cycle.period_s)
+            .round()
+            .max(1.0) as u64
+    } else {
+        0
+    };
     let stop_cycles = (0.2 / cfg.cycle.period_s).ceil() as u64;
     let cycle_shared = Arc::clone(&shared);
     let cycle_ipc = ipc.clone();
@@ -215,6 +225,7 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
             Err(_) => return None,
         };
         let mut program = ControllerProgram::new(program_cfg, start);
+        cycle_shared.enable_snapshots(&program, snapshot_every);
         cycle::run_loop(
             &mut program,
             &mut link,
@@ -272,6 +283,7 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
         p_max_n: cfg.controller.interlock.p_max_n,
         metrics_after_s: cfg.simulate.metrics_after_s,
         rt_flags: Arc::clone(&rt_flags_atomic),
+        blackbox,
     };
     let recorder = std::thread::Builder::new()
         .name("shield-recorder".into())
@@ -415,6 +427,30 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
     0
 }
 
+/// The black box's settings, when a directory is configured or given.
+fn blackbox_settings(cfg: &Config, opts: &RunOptions) -> Option<recorder::BlackBoxSettings> {
+    let dir = opts
+        .record_dir
+        .clone()
+        .or_else(|| cfg.recording.dir.as_ref().map(PathBuf::from))?;
+    Some(recorder::BlackBoxSettings {
+        files: crate::blackbox::writer::writer_config(&cfg.recording, &dir, "shield"),
+        info: crate::blackbox::writer::RunInfo {
+            kind: "run".into(),
+            software_version: env!("CARGO_PKG_VERSION").into(),
+            config_source: cfg.source.clone(),
+            config_toml: cfg.text.clone(),
+            t0_ns: 0,
+            wall_offset_ns: 0,
+            period_ns: cfg.cycle.period_ns(),
+            law: cfg.controller.law.name().into(),
+            host: std::fs::read_to_string("/proc/sys/kernel/hostname")
+                .map(|h| h.trim().to_string())
+                .unwrap_or_default(),
+        },
+    })
+}
+
 fn summary_json(
     rec: &recorder::RecorderReport,
     safe_state_entries: u64,
@@ -451,6 +487,23 @@ fn summary_json(
     );
     put("receive_errors", json!(receive_errors));
     put("telemetry_sent", json!(rec.telemetry_sent));
+    if let Some(b) = &rec.blackbox {
+        put(
+            "blackbox",
+            json!({
+                "cycles": b.cycles,
+                "files": b.files,
+                "bytes": b.bytes,
+                "files_deleted": b.files_deleted,
+                "last_file": b.last_file.as_ref().map(|p| p.display().to_string()),
+                "dropped_records": b.end.dropped_records,
+                "operator_log_dropped": b.end.operator_log_dropped,
+                "snapshots_missed": b.end.snapshots_missed,
+                "complete": b.end.complete() && b.error.is_none(),
+                "error": b.error,
+            }),
+        );
+    }
     put("wake_latency_p50_ns", json!(rec.wake.percentile(50.0)));
     put("wake_latency_p99_ns", json!(rec.wake.percentile(99.0)));
     put("wake_latency_p999_ns", json!(rec.wake.percentile(99.9)));

@@ -11,8 +11,7 @@ use std::time::Duration;
 
 use shield_control::metrics::{Metrics, MetricsAccumulator, Sample};
 use shield_control::{Fault, LawKind};
-use shield_plant::PlantState;
-use shield_program::codes::{fault_bits, law_code, safe_reason};
+
 use shield_program::{CycleRecord, Rejection};
 use shield_protocol::{
     ControllerTelemetry, IpcError, QOS_LATEST, SCHEMA_VERSION, SERVICE_TELEMETRY, open_pubsub,
@@ -20,7 +19,11 @@ use shield_protocol::{
 use shield_rt::LatencyHistogram;
 
 use super::cycle::Shared;
-use crate::sim::{CSV_HEADER, Row, placeholder_output};
+use crate::blackbox::export::{RUN_CSV_EXTRA, write_run_row};
+use crate::blackbox::frame::{OperatorExchange, Snapshot};
+use crate::blackbox::writer::{BlackBoxWriter, EndInfo, RunInfo};
+use crate::sim::{CSV_HEADER, placeholder_output};
+use crate::telemetry::{TelemetryContext, telemetry_of};
 
 /// What the recorder hands back at the end of the run.
 #[derive(Debug, Clone)]
@@ -39,6 +42,37 @@ pub struct RecorderReport {
     pub last: Option<CycleRecord>,
     /// Telemetry samples published.
     pub telemetry_sent: u64,
+    /// The black box, when it recorded.
+    pub blackbox: Option<BlackBoxReport>,
+}
+
+/// What the black box wrote.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BlackBoxReport {
+    /// Cycles written.
+    pub cycles: u64,
+    /// Files started.
+    pub files: u64,
+    /// Bytes written.
+    pub bytes: u64,
+    /// Files deleted by the disk budget or the retention.
+    pub files_deleted: u64,
+    /// The last file.
+    pub last_file: Option<PathBuf>,
+    /// How it ended (drops make it incomplete).
+    pub end: EndInfo,
+    /// The error that stopped it, if any (the service kept running).
+    pub error: Option<String>,
+}
+
+/// The black box's settings.
+#[derive(Debug, Clone)]
+pub struct BlackBoxSettings {
+    /// The file layer's settings.
+    pub files: shield_recording::WriterConfig,
+    /// The run's metadata; `t0_ns` and `wall_offset_ns` are filled when
+    /// the cycle's first snapshot arrives.
+    pub info: RunInfo,
 }
 
 /// Recorder settings.
@@ -58,6 +92,177 @@ pub struct RecorderSettings {
     pub metrics_after_s: f64,
     /// RT flags obtained (set by the cycle thread at start).
     pub rt_flags: Arc<AtomicU32>,
+    /// The black box (None = off).
+    pub blackbox: Option<BlackBoxSettings>,
+}
+
+/// The black box inside the recorder thread: created at the first
+/// snapshot (which carries the schedule's start), fed frame by frame, and
+/// switched off (logged, counted) on a file error so the service goes on.
+struct BlackBox {
+    settings: Option<BlackBoxSettings>,
+    writer: Option<BlackBoxWriter>,
+    pending_exchange: Option<OperatorExchange>,
+    pending_snapshot: Option<Box<Snapshot>>,
+    exchanges: Vec<OperatorExchange>,
+    orphans: u64,
+    report: Option<BlackBoxReport>,
+}
+
+fn wall_offset_ns() -> i128 {
+    let mono = shield_rt::Clock::now_ns(&shield_rt::MonotonicClock);
+    let wall = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as i128);
+    wall - i128::from(mono)
+}
+
+impl BlackBox {
+    fn new(settings: Option<BlackBoxSettings>) -> BlackBox {
+        BlackBox {
+            report: settings.as_ref().map(|_| BlackBoxReport {
+                cycles: 0,
+                files: 0,
+                bytes: 0,
+                files_deleted: 0,
+                last_file: None,
+                end: EndInfo::default(),
+                error: None,
+            }),
+            settings,
+            writer: None,
+            pending_exchange: None,
+            pending_snapshot: None,
+            exchanges: Vec::with_capacity(64),
+            orphans: 0,
+        }
+    }
+
+    fn fail(&mut self, e: impl std::fmt::Display) {
+        tracing::error!("black box: {e}; recording stopped, the controller goes on");
+        if let Some(r) = self.report.as_mut() {
+            r.error = Some(e.to_string());
+        }
+        self.writer = None;
+        self.settings = None;
+    }
+
+    /// The exchanges of executed cycle `k`.
+    fn take_exchanges(&mut self, shared: &Shared, k: u64, wanted: u32) {
+        self.exchanges.clear();
+        while self.exchanges.len() < wanted as usize {
+            let Some(x) = self
+                .pending_exchange
+                .take()
+                .or_else(|| shared.operator_log.pop())
+            else {
+                break;
+            };
+            if x.executed < k {
+                self.orphans += 1;
+            } else if x.executed == k {
+                self.exchanges.push(x);
+            } else {
+                self.pending_exchange = Some(x);
+                break;
+            }
+        }
+    }
+
+    /// Write the snapshots taken after cycles up to `upto` (and return
+    /// their slots).
+    fn snapshots(&mut self, shared: &Shared, upto: u64) {
+        loop {
+            let Some(s) = self
+                .pending_snapshot
+                .take()
+                .or_else(|| shared.snapshots.pop())
+            else {
+                return;
+            };
+            if s.after_executed > upto {
+                self.pending_snapshot = Some(s);
+                return;
+            }
+            if self.writer.is_none()
+                && let Some(st) = self.settings.as_ref()
+            {
+                let mut info = st.info.clone();
+                info.t0_ns = s.program.t0_ns();
+                info.wall_offset_ns = wall_offset_ns();
+                let run_id = crate::blackbox::writer::run_id(
+                    (info.log_time(info.t0_ns) / 1_000_000_000).max(1),
+                );
+                match BlackBoxWriter::create(st.files.clone(), info, &run_id) {
+                    Ok(w) => {
+                        tracing::info!(dir = %st.files.dir.display(), run_id, "black box recording");
+                        self.writer = Some(w);
+                    }
+                    Err(e) => self.fail(e),
+                }
+            }
+            if let Some(w) = self.writer.as_mut()
+                && let Err(e) = w.write_snapshot(&s)
+            {
+                self.fail(e);
+            }
+            let _ = shared.snapshot_slots.push(s);
+        }
+    }
+
+    fn cycle(
+        &mut self,
+        shared: &Shared,
+        f: &crate::blackbox::frame::CycleFrame,
+        tel: &ControllerTelemetry,
+    ) {
+        let k = f.tick.executed;
+        self.snapshots(shared, k.saturating_sub(1));
+        self.take_exchanges(shared, k, f.tick.requests);
+        if let Some(w) = self.writer.as_mut()
+            && let Err(e) = w.write_cycle(f, &self.exchanges, tel)
+        {
+            self.fail(e);
+        }
+        self.snapshots(shared, k);
+    }
+
+    fn finish(mut self, shared: &Shared, cycles: u64, dropped: u64) -> Option<BlackBoxReport> {
+        self.snapshots(shared, u64::MAX);
+        let end = EndInfo {
+            cycles,
+            dropped_records: dropped,
+            operator_log_dropped: shared.operator_log_dropped.load(Ordering::Relaxed)
+                + self.orphans,
+            snapshots_missed: shared.snapshots_missed.load(Ordering::Relaxed),
+        };
+        let mut report = self.report.take()?;
+        report.end = end;
+        if let Some(w) = self.writer.take() {
+            report.cycles = w.cycles();
+            let stats = w.stats();
+            report.last_file = Some(stats.current_file.clone());
+            match w.finish(&end) {
+                Ok(st) => {
+                    report.files = st.files_started;
+                    report.bytes = st.bytes_written;
+                    report.files_deleted = st.files_deleted;
+                }
+                Err(e) => {
+                    tracing::error!("black box: {e}");
+                    report.error = Some(e.to_string());
+                }
+            }
+            if !end.complete() {
+                tracing::warn!(
+                    dropped_records = end.dropped_records,
+                    operator_log_dropped = end.operator_log_dropped,
+                    "black box: the recording is incomplete (the recorder fell behind)"
+                );
+            }
+        }
+        Some(report)
+    }
 }
 
 /// Why the recorder stopped early.
@@ -95,11 +300,7 @@ pub fn run_recorder(
         Some(path) => {
             let f = File::create(path).map_err(record_error(path))?;
             let mut w = BufWriter::with_capacity(1 << 20, f);
-            writeln!(
-                w,
-                "{CSV_HEADER},seq,wake_latency_ns,compute_ns,overruns,valid_lag_ns"
-            )
-            .map_err(record_error(path))?;
+            writeln!(w, "{CSV_HEADER},{RUN_CSV_EXTRA}").map_err(record_error(path))?;
             Some((w, path.clone()))
         }
         None => None,
@@ -113,14 +314,18 @@ pub fn run_recorder(
     let mut last_fault: Option<Fault> = None;
     let mut schema_logged = false;
     let mut entries = 0u64;
+    let mut blackbox = BlackBox::new(s.blackbox.clone());
+    let mut dropped = 0u64;
     loop {
-        let Some(r) = shared.records.pop() else {
+        let Some(frame) = shared.records.pop() else {
             if shared.finished.load(Ordering::Acquire) && shared.records.is_empty() {
                 break;
             }
             std::thread::sleep(Duration::from_millis(2));
             continue;
         };
+        let r = frame.record;
+        dropped = r.timing.dropped_records;
         records += 1;
         wake.record(r.timing.wake_latency_ns);
         compute.record(r.timing.compute_ns);
@@ -172,85 +377,27 @@ pub fn run_recorder(
                 load_estimate_error_n: f64::NAN,
             });
         }
+        let tel = telemetry_of(
+            &r,
+            &out,
+            &TelemetryContext {
+                law: s.law,
+                kb2: s.kb2,
+                p_max_n: s.p_max_n,
+                rt_flags: s.rt_flags.load(Ordering::Relaxed),
+                safe_state_entries: entries,
+                wake_latency_p99_ns: wake.percentile(99.0),
+                wake_latency_max_ns: wake.max(),
+            },
+        );
         if let Some((w, path)) = csv.as_mut() {
             line.clear();
-            let m = &r.measurement;
-            Row {
-                t: r.t,
-                plant: PlantState {
-                    x1: m.x1_m,
-                    x2: m.x2_mps,
-                    z: m.truth_z_m,
-                },
-                f_applied: m.f_u_applied_n,
-                out,
-            }
-            .write_csv(&mut line);
-            use std::fmt::Write as _;
-            // How old the sample was at this cycle's deadline (negative: a
-            // lockstep answer valid after it), so a reader can tell a plant
-            // that fell behind from a controller that did.
-            let valid_lag_ns = i128::from(r.deadline_ns) - i128::from(m.t_valid_ns);
-            let _ = writeln!(
-                line,
-                ",{},{},{},{},{}",
-                m.seq,
-                r.timing.wake_latency_ns,
-                r.timing.compute_ns,
-                r.timing.overruns,
-                valid_lag_ns
-            );
+            write_run_row(&tel, &mut line);
+            line.push('\n');
             w.write_all(line.as_bytes()).map_err(record_error(path))?;
             rows += 1;
         }
-        let st = &out.state;
-        let g = &out.signals;
-        let tel = ControllerTelemetry {
-            seq: r.index + 1,
-            t_valid_ns: r.deadline_ns,
-            cycles: r.timing.executed,
-            overruns: r.timing.overruns,
-            skipped_cycles: r.timing.skipped,
-            wake_latency_ns: r.timing.wake_latency_ns,
-            compute_ns: r.timing.compute_ns,
-            wake_latency_p99_ns: wake.percentile(99.0),
-            wake_latency_max_ns: wake.max(),
-            measurement_age_ns: r.age_ns,
-            rejected_measurements: r.rejected,
-            safe_state_entries: entries,
-            t_s: r.t,
-            x1_m: r.measurement.x1_m,
-            x2_mps: r.measurement.x2_mps,
-            z_hat_m: out.z_used,
-            x1d_m: out.x1d,
-            x2d_mps: out.x2d,
-            f_u_n: out.f_u_n,
-            f_u_law_n: out.f_u_law_n,
-            u_n: g.u,
-            eta1: g.eta1,
-            eta2: g.eta2,
-            eta3: g.eta3,
-            theta1: st.theta1,
-            theta2: st.theta2,
-            theta3: st.theta3,
-            d_hat: st.d_hat,
-            sigma0_hat: st.sigma0_hat,
-            sigma1_hat: st.sigma1_hat,
-            j2_hat: st.j2_hat,
-            kb2: s.kb2,
-            p_max_n: s.p_max_n,
-            v_set_mps: r.v_set_mps,
-            schema_version: SCHEMA_VERSION,
-            safe: u32::from(fault.is_some()),
-            safe_reason: safe_reason(fault).as_u32(),
-            law_kind: law_code(s.law).as_u32(),
-            mode: r.mode.as_u32(),
-            rt_flags: s.rt_flags.load(Ordering::Relaxed),
-            f_hat_n: out.load.f_hat_n,
-            v_limit_mps: out.load.v_limit_mps,
-            active_faults: fault_bits(out.faults),
-            thrust_limited: u32::from(out.load.thrust_limited),
-        };
+        blackbox.cycle(&shared, &frame, &tel);
         if publisher.send_copy(tel).is_ok() {
             sent += 1;
         }
@@ -259,7 +406,9 @@ pub fn run_recorder(
     if let Some((mut w, path)) = csv {
         w.flush().map_err(record_error(&path))?;
     }
+    let blackbox = blackbox.finish(&shared, records, dropped);
     Ok(RecorderReport {
+        blackbox,
         metrics: acc.finish(entries),
         wake,
         compute,

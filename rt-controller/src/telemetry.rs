@@ -1,0 +1,86 @@
+//! The telemetry sample of a cycle: what the HMI shows and the black box
+//! records as the cycle's output, built in one place for the service and
+//! the simulator.
+
+use shield_control::LawKind;
+use shield_control::controller::Output;
+use shield_program::CycleRecord;
+use shield_program::codes::{fault_bits, law_code, safe_reason};
+use shield_protocol::{ControllerTelemetry, SCHEMA_VERSION};
+
+/// What a telemetry sample adds to a cycle record.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TelemetryContext {
+    /// Law in use.
+    pub law: LawKind,
+    /// Barrier kb2 [m/s].
+    pub kb2: f64,
+    /// P_max [N].
+    pub p_max_n: f64,
+    /// RT flags obtained.
+    pub rt_flags: u32,
+    /// Safe-state entries so far.
+    pub safe_state_entries: u64,
+    /// Running wake-latency p99 [ns].
+    pub wake_latency_p99_ns: u64,
+    /// Wake-latency maximum [ns].
+    pub wake_latency_max_ns: u64,
+}
+
+/// The telemetry sample of a cycle record (`out`: its output, or the
+/// placeholder of a cycle the law did not run).
+pub fn telemetry_of(r: &CycleRecord, out: &Output, c: &TelemetryContext) -> ControllerTelemetry {
+    let st = &out.state;
+    let g = &out.signals;
+    let m = &r.measurement;
+    ControllerTelemetry {
+        seq: r.index + 1,
+        t_valid_ns: r.deadline_ns,
+        cycles: r.timing.executed,
+        overruns: r.timing.overruns,
+        skipped_cycles: r.timing.skipped,
+        wake_latency_ns: r.timing.wake_latency_ns,
+        compute_ns: r.timing.compute_ns,
+        wake_latency_p99_ns: c.wake_latency_p99_ns,
+        wake_latency_max_ns: c.wake_latency_max_ns,
+        measurement_age_ns: r.age_ns,
+        rejected_measurements: r.rejected,
+        safe_state_entries: c.safe_state_entries,
+        measurement_seq: m.seq,
+        measurement_t_valid_ns: m.t_valid_ns,
+        t_s: r.t,
+        x1_m: m.x1_m,
+        x2_mps: m.x2_mps,
+        z_hat_m: out.z_used,
+        truth_z_m: m.truth_z_m,
+        f_u_applied_n: m.f_u_applied_n,
+        x1d_m: out.x1d,
+        x2d_mps: out.x2d,
+        f_u_n: out.f_u_n,
+        f_u_law_n: out.f_u_law_n,
+        u_n: g.u,
+        eta1: g.eta1,
+        eta2: g.eta2,
+        eta3: g.eta3,
+        theta1: st.theta1,
+        theta2: st.theta2,
+        theta3: st.theta3,
+        d_hat: st.d_hat,
+        sigma0_hat: st.sigma0_hat,
+        sigma1_hat: st.sigma1_hat,
+        j2_hat: st.j2_hat,
+        kb2: c.kb2,
+        p_max_n: c.p_max_n,
+        v_set_mps: r.v_set_mps,
+        schema_version: SCHEMA_VERSION,
+        safe: u32::from(out.fault.is_some()),
+        safe_reason: safe_reason(out.fault).as_u32(),
+        law_kind: law_code(c.law).as_u32(),
+        mode: r.mode.as_u32(),
+        rt_flags: c.rt_flags,
+        f_hat_n: out.load.f_hat_n,
+        v_limit_mps: out.load.v_limit_mps,
+        active_faults: fault_bits(out.faults),
+        thrust_limited: u32::from(out.load.thrust_limited),
+    }
+}
