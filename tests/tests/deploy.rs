@@ -125,7 +125,7 @@ fn units_reference_the_installed_paths_and_say_why() {
         "WatchdogSec=",
         "Restart=on-failure",
         "ExecStartPre=/usr/local/bin/rt-controller check-config /etc/shield-plc/controller.toml",
-        "ExecStart=/usr/local/bin/rt-controller run --config /etc/shield-plc/controller.toml",
+        "ExecStart=/usr/local/bin/rt-controller run --config /etc/shield-plc/controller.toml --record-dir /var/lib/shield-plc/recordings",
         "LimitMEMLOCK=infinity",
         "PrivateTmp=no",
         "User=shield-plc",

@@ -700,7 +700,6 @@ message! {
     }
 }
 
-
 macro_rules! impl_message {
     ($name:ident, $seq:ident) => {
         impl Message for $name {

@@ -69,8 +69,8 @@ fn describe(rec: &Recording) {
 fn print_verify(r: &VerifyReport, rec: &Recording, wall_s: f64) -> ExitCode {
     if let Some((a, b)) = r.span_s {
         println!(
-            "replayed {} cycles ({a:.3} s to {b:.3} s) in {wall_s:.2} s, {} snapshots matched",
-            r.cycles, r.snapshots_matched
+            "replayed {} cycles ({a:.3} s to {b:.3} s) in {wall_s:.2} s, {} snapshots matched, operator requests: {}",
+            r.cycles, r.snapshots_matched, r.requests
         );
     }
     for (first, n) in &r.gaps {

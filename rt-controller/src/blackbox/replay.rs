@@ -29,6 +29,8 @@ pub struct Divergence {
 pub struct VerifyReport {
     /// Cycles stepped and compared.
     pub cycles: u64,
+    /// Operator requests among them.
+    pub requests: u64,
     /// Cycles before the first usable snapshot (not replayable).
     pub before_snapshot: u64,
     /// Snapshots met after the start, whose state the replay matched.
@@ -154,11 +156,13 @@ pub fn verify(
                     }
                     r.snapshots_matched += 1;
                 }
-                // After a gap: start again from this snapshot.
-                Some(_) => {
+                // Ahead of the replay: start again from this snapshot.
+                Some(_) if s.after_executed + 1 > next => {
                     next = s.after_executed + 1;
                     program = Some(s.program);
                 }
+                // A snapshot of a cycle already passed (written late).
+                Some(_) => {}
             },
             Item::Cycle(c) => {
                 let t_s = rec.t_of(c.log_time_ns);
@@ -213,6 +217,7 @@ pub fn verify(
                 }
                 r.span_s = Some((r.span_s.map_or(t_s, |s| s.0), t_s));
                 r.cycles += 1;
+                r.requests += c.requests.len() as u64;
                 if !fields.is_empty() {
                     r.divergence = Some(Divergence {
                         executed: c.tick.executed,

@@ -1,0 +1,233 @@
+//! The black box of the real stack (issue "Black box: MCAP recording of
+//! every cycle, and deterministic replay"): a run with an operator's hold
+//! and resume, the emulator killed with SIGKILL, a burst of NaN samples
+//! from the plant side while it is away, and the emulator restarted, is
+//! recorded by `rt-controller run --record-dir` and replays bit for bit
+//! with `rt-controller replay`; `export` writes exactly the CSV `run
+//! --record` wrote in the same run. A controller killed with SIGKILL
+//! leaves a recording that replays up to its last chunk and says it is
+//! incomplete.
+
+#![allow(clippy::unwrap_used)] // a panic in a test is a failed test
+
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+
+use shield_protocol::{
+    OperatorAction, OperatorRequest, PlantMeasurement, QOS_LATEST, SCHEMA_VERSION,
+    SERVICE_MEASUREMENT, create_node, measurement_status as st, open_operator_service, open_pubsub,
+};
+use system_tests::faults::*;
+use system_tests::{bin, exclusive, read_json, scratch, wait_for};
+
+fn operator(domain: &Domain, action: OperatorAction, id: u64) -> bool {
+    let node = create_node(&domain.config, "bb-test-operator").unwrap();
+    let service = open_operator_service(&node).unwrap();
+    let client = service.client_builder().create().unwrap();
+    let req = OperatorRequest {
+        request_id: id,
+        t_valid_ns: mono_ns(),
+        value_mps: 0.0,
+        action: action.as_u32(),
+        schema_version: SCHEMA_VERSION,
+    };
+    let pending = client.send_copy(req).unwrap();
+    wait_for(Duration::from_secs(2), || {
+        pending
+            .receive()
+            .ok()
+            .flatten()
+            .map(|r| r.payload().accepted)
+    })
+    .is_some()
+}
+
+/// 30 samples with x1 = NaN at 1 ms, from a plant end of the test's own
+/// (the emulator is dead; its publisher slot is freed first).
+fn nan_burst(domain: &Domain) {
+    let _ = rt_controller::run::ipc::clean_stale_nodes(&domain.config);
+    let node = create_node(&domain.config, "bb-test-nan-plant").unwrap();
+    let svc = open_pubsub::<PlantMeasurement>(&node, SERVICE_MEASUREMENT, &QOS_LATEST).unwrap();
+    let publisher = svc.publisher_builder().create().unwrap();
+    for seq in 1..=30u64 {
+        let m = PlantMeasurement {
+            seq,
+            t_valid_ns: mono_ns(),
+            x1_m: f64::NAN,
+            x2_mps: 1e-3,
+            f_u_applied_n: 8.5e6,
+            ..PlantMeasurement::default()
+        };
+        publisher.send_copy(m).unwrap();
+        std::thread::sleep(Duration::from_millis(1));
+    }
+}
+
+fn rt_controller(args: &[&str]) -> (i32, String) {
+    let out = Command::new(bin("rt-controller"))
+        .args(args)
+        .output()
+        .unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    (out.status.code().unwrap_or(-1), text)
+}
+
+fn replayed_cycles(text: &str) -> u64 {
+    number_after(text, "replayed").unwrap_or(0.0) as u64
+}
+
+fn advancing(domain: &Domain, name: &str) -> bool {
+    let meas = Sub::<PlantMeasurement>::open(domain, name, SERVICE_MEASUREMENT);
+    meas.wait(Duration::from_secs(10), |m| {
+        m.status & st::LOCKSTEP != 0 && m.x2_mps > 5e-4
+    })
+    .is_some()
+}
+
+#[test]
+fn a_recording_of_the_stack_with_faults_replays_bit_for_bit_and_exports_the_run_csv() {
+    let _g = exclusive();
+    let dir = scratch("blackbox-stack");
+    let domain = Domain::new("blackboxstack");
+    let rec_dir = dir.join("recording");
+    let cfg_path = test_config(
+        &dir,
+        &[
+            ("dir", &format!("\"{}\"", rec_dir.display())),
+            ("snapshot_every_s", "0.5"),
+        ],
+    );
+    let mut emu = emulator(&dir, &domain, &cfg_path, "plant-emulator");
+    let mut ctl = controller(&dir, &domain, &cfg_path, 60.0, "rt-controller", &[]);
+    assert!(
+        advancing(&domain, "bb-meas-1"),
+        "not advancing; {}",
+        dir.display()
+    );
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(
+        operator(&domain, OperatorAction::Hold, 1),
+        "no answer to hold"
+    );
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(
+        operator(&domain, OperatorAction::Resume, 2),
+        "no answer to resume"
+    );
+    std::thread::sleep(Duration::from_millis(500));
+    emu.signal(libc::SIGKILL);
+    emu.wait_timeout(Duration::from_secs(2))
+        .expect("emulator killed");
+    std::thread::sleep(Duration::from_millis(100));
+    nan_burst(&domain);
+    std::thread::sleep(Duration::from_millis(200));
+    let mut emu = emulator(&dir, &domain, &cfg_path, "plant-emulator-2");
+    assert!(
+        advancing(&domain, "bb-meas-2"),
+        "not advancing again; {}",
+        dir.display()
+    );
+    let _ = operator(&domain, OperatorAction::Acknowledge, 3);
+    std::thread::sleep(Duration::from_millis(1000));
+    stop(&mut ctl, &dir);
+    stop(&mut emu, &dir);
+
+    let summary = read_json(&dir.join("rt-controller.json"));
+    let bb = &summary["blackbox"];
+    eprintln!("black box: {bb}");
+    assert_eq!(bb["complete"], true, "{bb}");
+    let cycles = summary["cycles"].as_u64().unwrap();
+    assert_eq!(bb["cycles"].as_u64().unwrap(), cycles);
+    assert!(
+        summary["safe_state_entries"].as_u64().unwrap() >= 2,
+        "{summary}"
+    );
+
+    let (code, text) = rt_controller(&["replay", rec_dir.to_str().unwrap()]);
+    eprintln!("{text}");
+    assert_eq!(code, 0, "{text}");
+    assert!(text.contains("bit-identical: every command and answer, complete recording"));
+    assert_eq!(replayed_cycles(&text), cycles, "{text}");
+    assert!(
+        number_after(&text, "operator requests").unwrap_or(0.0) >= 3.0,
+        "{text}"
+    );
+
+    // Seek: from the middle, bit for bit to the end.
+    let (code, text) = rt_controller(&["replay", rec_dir.to_str().unwrap(), "--from", "2.0"]);
+    assert!(text.contains("bit-identical"), "{text}");
+    assert_eq!(code, 0, "{text}");
+
+    let csv = dir.join("export.csv");
+    let (code, text) = rt_controller(&[
+        "export",
+        rec_dir.to_str().unwrap(),
+        "--csv",
+        csv.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{text}");
+    let exported = std::fs::read_to_string(&csv).unwrap();
+    let recorded = std::fs::read_to_string(dir.join("rt-controller.csv")).unwrap();
+    assert_eq!(exported.lines().count(), recorded.lines().count());
+    assert!(exported == recorded, "export differs from run --record");
+}
+
+fn mcap_bytes(dir: &Path) -> u64 {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.path().extension().is_some_and(|x| x == "mcap"))
+        .map(|e| e.metadata().unwrap().len())
+        .sum()
+}
+
+#[test]
+fn a_controller_killed_mid_run_leaves_a_recording_that_replays_up_to_its_last_chunk() {
+    let _g = exclusive();
+    let dir = scratch("blackbox-kill");
+    let domain = Domain::new("blackboxkill");
+    let rec_dir = dir.join("recording");
+    let cfg_path = test_config(&dir, &[("dir", &format!("\"{}\"", rec_dir.display()))]);
+    let mut emu = emulator(&dir, &domain, &cfg_path, "plant-emulator");
+    let mut ctl = controller(&dir, &domain, &cfg_path, 60.0, "rt-controller", &[]);
+    assert!(
+        advancing(&domain, "bb-meas"),
+        "not advancing; {}",
+        dir.display()
+    );
+    std::thread::sleep(Duration::from_secs(3));
+    ctl.signal(libc::SIGKILL);
+    ctl.wait_timeout(Duration::from_secs(2))
+        .expect("controller killed");
+    stop(&mut emu, &dir);
+    assert!(mcap_bytes(&rec_dir) > 0);
+    let (code, text) = rt_controller(&["replay", rec_dir.to_str().unwrap()]);
+    eprintln!("{text}");
+    assert_eq!(
+        code, 3,
+        "a killed recording is bit-identical but incomplete: {text}"
+    );
+    assert!(text.contains("no end record"), "{text}");
+    assert!(text.contains("NOT complete"), "{text}");
+    // At least the run's advancing seconds less the open chunk (<= 1 s).
+    let replayed = replayed_cycles(&text);
+    assert!(replayed >= 2000, "only {replayed} cycles survived: {text}");
+    let csv = dir.join("export.csv");
+    let (code, text) = rt_controller(&[
+        "export",
+        rec_dir.to_str().unwrap(),
+        "--csv",
+        csv.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{text}");
+    let rows = std::fs::read_to_string(&csv).unwrap().lines().count() as u64 - 1;
+    assert!(
+        rows + 2 >= replayed,
+        "{rows} rows, {replayed} cycles replayed"
+    );
+}
