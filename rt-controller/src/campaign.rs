@@ -628,8 +628,17 @@ pub fn write_campaign(
             message: e.to_string(),
         })?;
         let run = run_spec(&a, s.law, Some(1e-2));
-        let r = simulate_scenario(&a, &run, |_| {});
         let wdir: PathBuf = dir.join(format!("worst-{}", s.law.name()));
+        // Its black box too, for `replay`, `export` and a what-if.
+        let rec_dir = wdir.join("recording");
+        let _ = std::fs::remove_dir_all(&rec_dir);
+        let r = crate::sim::simulate_recorded(
+            &a.cfg,
+            &run,
+            &a.run_events(run.period_s),
+            |_| {},
+            Some(&rec_dir),
+        )?;
         write_run(
             &wdir,
             &r,
@@ -888,7 +897,7 @@ pub fn command(a: &CampaignArgs) -> std::process::ExitCode {
         written.elapsed().as_secs_f64()
     );
     println!(
-        "wrote {0}/campaign.csv, campaign.json, e1_settled_cdf.png, scenarios/, worst-<law>/",
+        "wrote {0}/campaign.csv, campaign.json, e1_settled_cdf.png, scenarios/, worst-<law>/ (with its black box in recording/)",
         a.out.display()
     );
     for s in &sums {

@@ -15,7 +15,6 @@ use shield_program::codes::LawName;
 use crate::output::write_run;
 use crate::preflight::{Verdict, envelope_of, preflight, preflight_envelope, preflight_scenario};
 use crate::scenario::{Applied, apply};
-use crate::sim::simulate_scenario;
 use shield_config::ConfigError;
 use shield_scenario::Scenario;
 
@@ -63,6 +62,10 @@ enum Command {
         /// model, mass, sensors, timing); its duration_s is the default duration.
         #[arg(long)]
         scenario: Option<PathBuf>,
+        /// Also write every cycle to black-box MCAP files in this directory (the format of
+        /// `run --record-dir`: replay, export and what-if read it).
+        #[arg(long)]
+        record_dir: Option<PathBuf>,
     },
     /// Run the paper's cases and write their figures and a markdown table.
     Reproduce {
@@ -134,6 +137,9 @@ enum Command {
     Replay {
         /// The recording.
         recording: PathBuf,
+        /// The run to replay when the directory holds several (its id, from the file names).
+        #[arg(long)]
+        run: Option<String>,
         /// Start at the snapshot at or before this controller time [s].
         #[arg(long)]
         from: Option<f64>,
@@ -151,6 +157,9 @@ enum Command {
     Export {
         /// The recording.
         recording: PathBuf,
+        /// The run to export when the directory holds several.
+        #[arg(long)]
+        run: Option<String>,
         /// CSV file to write.
         #[arg(long)]
         csv: PathBuf,
@@ -241,6 +250,7 @@ pub fn main() -> ExitCode {
             delay,
             law,
             scenario,
+            record_dir,
         } => {
             let base = match load(config.as_deref()) {
                 Ok(c) => c,
@@ -279,7 +289,19 @@ pub fn main() -> ExitCode {
                 spec.law = l;
             }
             let started = Instant::now();
-            let r = simulate_scenario(&applied, &spec, progress_printer("simulate"));
+            let r = match crate::sim::simulate_recorded(
+                cfg,
+                &spec,
+                &applied.run_events(spec.period_s),
+                progress_printer("simulate"),
+                record_dir.as_deref(),
+            ) {
+                Ok(r) => r,
+                Err(e) => {
+                    eprintln!("error: black box: {e}");
+                    return ExitCode::from(EXIT_RUNTIME);
+                }
+            };
             let wall = started.elapsed().as_secs_f64();
             let writing = Instant::now();
             if let Err(e) = write_run(
@@ -438,12 +460,14 @@ pub fn main() -> ExitCode {
         }
         Command::Replay {
             recording,
+            run,
             from,
             to,
             config,
             out,
         } => crate::blackbox::commands::replay(
             &recording,
+            run.as_deref(),
             from,
             to,
             config.as_deref(),
@@ -451,10 +475,11 @@ pub fn main() -> ExitCode {
         ),
         Command::Export {
             recording,
+            run,
             csv,
             from,
             to,
-        } => crate::blackbox::commands::export(&recording, &csv, from, to),
+        } => crate::blackbox::commands::export(&recording, run.as_deref(), &csv, from, to),
         Command::SampleScenario {
             envelope,
             seed,

@@ -103,6 +103,9 @@ pub enum OutputError {
     /// A summary could not be encoded.
     #[error("cannot encode JSON: {0}")]
     Json(#[from] serde_json::Error),
+    /// A black-box recording could not be written.
+    #[error("black box: {0}")]
+    Recording(#[from] shield_recording::RecordingError),
 }
 
 impl OutputError {

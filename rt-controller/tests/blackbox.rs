@@ -110,6 +110,20 @@ fn a_troubled_run_replays_bit_for_bit_from_its_start_and_from_any_snapshot() {
         (measurements as u64) < end.cycles,
         "the lost link left no gap"
     );
+    // Exactly at a snapshot's time: the cycle it follows is not "missing".
+    let snap_t: Vec<f64> = rec
+        .items()
+        .filter_map(|i| match i.unwrap() {
+            Item::Snapshot(s) if s.after_executed > 0 => {
+                Some(rec.t_of(rec.info.log_time(s.deadline_ns)))
+            }
+            _ => None,
+        })
+        .collect();
+    for &t in [snap_t[3], snap_t[snap_t.len() / 2]].iter() {
+        let v = verify(&rec, Some(t), None).unwrap();
+        assert!(v.bit_identical() && v.complete(), "from {t}: {v:?}");
+    }
     // From any snapshot: the replay starts there and matches to the end.
     for from in [0.3, 4.2, 6.6, 8.001, 11.9] {
         let v = verify(&rec, Some(from), None).unwrap();
@@ -119,6 +133,41 @@ fn a_troubled_run_replays_bit_for_bit_from_its_start_and_from_any_snapshot() {
             a >= from - 1e-9 && a < from + 0.01,
             "from {from}: started at {a}"
         );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_directory_of_several_runs_is_opened_run_by_run() {
+    let dir = tmp("runs");
+    troubled_run(&dir, 256.0);
+    troubled_run(&dir, 256.0);
+    let e = Recording::open(&dir).unwrap_err().to_string();
+    assert!(
+        e.contains("several recording runs") && e.contains("--run"),
+        "{e}"
+    );
+    let runs: std::collections::BTreeSet<String> = RecordingSet::open_run(&dir, "none")
+        .err()
+        .map(|_| ())
+        .into_iter()
+        .flat_map(|_| {
+            std::fs::read_dir(&dir)
+                .unwrap()
+                .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+                .filter_map(|n| {
+                    let n = n.strip_suffix(".mcap")?.to_string();
+                    let (run, _) = n.strip_prefix("shield_sim-")?.rsplit_once('-')?;
+                    Some(run.to_string())
+                })
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    assert_eq!(runs.len(), 2, "{runs:?}");
+    for run in &runs {
+        let rec = Recording::open_run(&dir, run).unwrap();
+        let v = verify(&rec, None, None).unwrap();
+        assert!(v.bit_identical() && v.complete(), "{run}: {v:?}");
     }
     let _ = std::fs::remove_dir_all(&dir);
 }

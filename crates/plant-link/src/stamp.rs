@@ -131,7 +131,7 @@ impl Stamper {
             schema_version: SCHEMA_VERSION,
             status,
             truth_valid: u32::from(sample.truth_z_m.is_some()),
-            _pad: 0,
+            reserved: 0,
         })
     }
 

@@ -536,7 +536,7 @@ impl LoopbackLink {
             schema_version: SCHEMA_VERSION,
             status,
             truth_valid: 1,
-            _pad: 0,
+            reserved: 0,
         };
         let mut deliver = k + u64::from(self.cfg.measurement_delay_samples);
         if let Some(l) = &mut self.late {

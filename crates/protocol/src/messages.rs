@@ -2,7 +2,7 @@
 //!
 //! Layout rules (checked at compile time by the `message!` macro):
 //! * `#[repr(C)]`, only `u64` / `f64` / `u32` fields, 8-byte fields first, then 4-byte fields,
-//!   an explicit `_pad` where the number of 4-byte fields is odd: the size of every message is
+//!   an explicit `reserved` field (always 0) where the number of 4-byte fields is odd: the size of every message is
 //!   exactly the sum of its field sizes, so there are no (uninitialised) padding bytes.
 //! * No `bool`: a peer could write any byte and an invalid `bool` is undefined behaviour.
 //!   Flags are `u32` (0 = false, anything else = true, writers write 0/1).
@@ -205,7 +205,7 @@ message! {
         /// 1 when the `truth_*` fields are valid (emulator), 0 otherwise (hardware).
         pub truth_valid: u32,
         /// Explicit padding, always 0.
-        pub _pad: u32,
+        pub reserved: u32,
     }
 }
 
@@ -223,7 +223,7 @@ impl Default for PlantMeasurement {
             schema_version: SCHEMA_VERSION,
             status: 0,
             truth_valid: 0,
-            _pad: 0,
+            reserved: 0,
         }
     }
 }
@@ -650,7 +650,7 @@ message! {
         /// Schema version the writer speaks.
         pub schema_version: u32,
         /// Explicit padding, always 0.
-        pub _pad: u32,
+        pub reserved: u32,
     }
 }
 
@@ -664,7 +664,7 @@ impl Default for OperatorResponse {
             accepted: 0,
             code: 0,
             schema_version: SCHEMA_VERSION,
-            _pad: 0,
+            reserved: 0,
         }
     }
 }

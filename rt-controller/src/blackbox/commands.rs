@@ -18,8 +18,12 @@ use shield_rt::{EXIT_CONFIG, EXIT_RUNTIME};
 /// dropped, a truncated file, or files deleted before the start).
 pub const EXIT_INCOMPLETE: u8 = 3;
 
-fn open(path: &Path) -> Result<Recording, ExitCode> {
-    Recording::open(path).map_err(|e| {
+fn open(path: &Path, run: Option<&str>) -> Result<Recording, ExitCode> {
+    match run {
+        Some(id) => Recording::open_run(path, id),
+        None => Recording::open(path),
+    }
+    .map_err(|e| {
         eprintln!("error: {e}");
         ExitCode::from(EXIT_CONFIG)
     })
@@ -57,11 +61,11 @@ fn describe(rec: &Recording) {
         ),
         None => println!("  no end record: the recorder did not finish (killed, power loss)"),
     }
-    if i.software_version != env!("CARGO_PKG_VERSION") {
+    if i.software_version != super::SOFTWARE_VERSION {
         println!(
-            "  note: recorded by version {}, replayed by {}: bit-identity holds only for the same build",
+            "  note: recorded by {}, this is {}: bit-identity holds only for the same build",
             i.software_version,
-            env!("CARGO_PKG_VERSION")
+            super::SOFTWARE_VERSION
         );
     }
 }
@@ -80,6 +84,12 @@ fn print_verify(r: &VerifyReport, rec: &Recording, wall_s: f64) -> ExitCode {
     }
     if r.partial > 0 {
         println!("  {} cycle(s) cut off at the end of a file", r.partial);
+    }
+    if r.missing_exchanges > 0 {
+        println!(
+            "  {} cycle(s) lack operator requests or answers the recorder could not queue (not replayable)",
+            r.missing_exchanges
+        );
     }
     if r.before_snapshot > 0 {
         println!(
@@ -116,12 +126,13 @@ fn print_verify(r: &VerifyReport, rec: &Recording, wall_s: f64) -> ExitCode {
 /// `replay REC [--from S] [--to S] [--config OTHER --out DIR]`.
 pub fn replay(
     path: &Path,
+    run: Option<&str>,
     from: Option<f64>,
     to: Option<f64>,
     config: Option<&Path>,
     out: Option<&Path>,
 ) -> ExitCode {
-    let rec = match open(path) {
+    let rec = match open(path, run) {
         Ok(r) => r,
         Err(c) => return c,
     };
@@ -281,8 +292,14 @@ fn write_what_if(
 }
 
 /// `export REC --csv OUT [--from S --to S]`.
-pub fn export(path: &Path, csv: &Path, from: Option<f64>, to: Option<f64>) -> ExitCode {
-    let rec = match open(path) {
+pub fn export(
+    path: &Path,
+    run: Option<&str>,
+    csv: &Path,
+    from: Option<f64>,
+    to: Option<f64>,
+) -> ExitCode {
+    let rec = match open(path, run) {
         Ok(r) => r,
         Err(c) => return c,
     };

@@ -24,6 +24,14 @@ use shield_protocol::{
 };
 use shield_recording::ChannelSpec;
 
+/// The software that writes a recording: package version and commit.
+pub const SOFTWARE_VERSION: &str = concat!(
+    env!("CARGO_PKG_VERSION"),
+    " (",
+    env!("SHIELD_BUILD_COMMIT"),
+    ")"
+);
+
 /// Version of the recording's layout (channels, metadata, snapshot
 /// encoding). A reader refuses another.
 pub const RECORDING_FORMAT: u32 = 1;

@@ -95,7 +95,16 @@ pub struct Recording {
 impl Recording {
     /// A file or a directory of one run's files.
     pub fn open(path: &Path) -> Result<Recording, BlackBoxError> {
-        let set = RecordingSet::open(path)?;
+        Self::from_set(path, RecordingSet::open(path)?)
+    }
+
+    /// Run `run_id`'s files in a directory that holds several runs (the
+    /// service starts a run at every start).
+    pub fn open_run(dir: &Path, run_id: &str) -> Result<Recording, BlackBoxError> {
+        Self::from_set(dir, RecordingSet::open_run(dir, run_id)?)
+    }
+
+    fn from_set(path: &Path, set: RecordingSet) -> Result<Recording, BlackBoxError> {
         let meta_err = |message: String| BlackBoxError::Metadata {
             path: path.display().to_string(),
             message,

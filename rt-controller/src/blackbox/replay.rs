@@ -40,6 +40,8 @@ pub struct VerifyReport {
     pub gaps: Vec<(u64, u64)>,
     /// Cycles whose messages were incomplete (the end of a truncated file).
     pub partial: u64,
+    /// Cycles whose operator exchanges the recorder could not queue.
+    pub missing_exchanges: u64,
     /// The first difference, if any (the replay stops there).
     pub divergence: Option<Divergence>,
     /// Controller time of the first and last cycle compared [s].
@@ -54,7 +56,10 @@ impl VerifyReport {
 
     /// Nothing was missing.
     pub fn complete(&self) -> bool {
-        self.gaps.is_empty() && self.partial == 0 && self.before_snapshot == 0
+        self.gaps.is_empty()
+            && self.partial == 0
+            && self.missing_exchanges == 0
+            && self.before_snapshot == 0
     }
 }
 
@@ -181,7 +186,11 @@ pub fn verify(
                     continue;
                 }
                 let Some(p) = program.as_mut() else {
-                    r.before_snapshot += 1;
+                    // Reading from a seek point starts with the cycle the
+                    // first snapshot follows: not a missing one.
+                    if from_s.is_none() || r.cycles > 0 {
+                        r.before_snapshot += 1;
+                    }
                     continue;
                 };
                 if c.tick.executed < next {
@@ -194,7 +203,11 @@ pub fn verify(
                     continue;
                 }
                 if !c.is_whole() {
-                    r.partial += 1;
+                    if c.command.is_some() && c.telemetry.is_some() {
+                        r.missing_exchanges += 1;
+                    } else {
+                        r.partial += 1;
+                    }
                     program = None;
                     continue;
                 }

@@ -37,7 +37,7 @@ impl SimRecorder {
         let pc = cl.program.config();
         let info = RunInfo {
             kind: "simulate".into(),
-            software_version: env!("CARGO_PKG_VERSION").into(),
+            software_version: crate::blackbox::SOFTWARE_VERSION.into(),
             config_source: cfg.source.clone(),
             config_toml: cfg.text.clone(),
             t0_ns: cl.program.t0_ns(),

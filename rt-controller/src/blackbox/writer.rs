@@ -231,8 +231,11 @@ pub fn writer_config(rc: &RecordingConfig, dir: &Path, file_prefix: &str) -> Wri
     }
 }
 
-/// A run id from the wall clock and the process: `YYYYMMDDTHHMMSSZ-pid`.
+/// A run id from the wall clock and the process: `YYYYMMDDTHHMMSSZ-pid`,
+/// and `-n` for the n-th further recording this process starts.
 pub fn run_id(wall_unix_s: u64) -> String {
+    static STARTED: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+    let n = STARTED.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     let days = (wall_unix_s / 86_400) as i64;
     let secs = wall_unix_s % 86_400;
     // Civil date from days since 1970-01-01 (H. Hinnant's algorithm).
@@ -245,13 +248,17 @@ pub fn run_id(wall_unix_s: u64) -> String {
     let d = doy - (153 * mp + 2) / 5 + 1;
     let m = if mp < 10 { mp + 3 } else { mp - 9 };
     let y = yoe + era * 400 + i64::from(m <= 2);
-    format!(
+    let mut id = format!(
         "{y:04}{m:02}{d:02}T{:02}{:02}{:02}Z-{}",
         secs / 3600,
         secs / 60 % 60,
         secs % 60,
         std::process::id()
-    )
+    );
+    if n > 0 {
+        id.push_str(&format!("-{n}"));
+    }
+    id
 }
 
 /// Writes one recording (a run's files).

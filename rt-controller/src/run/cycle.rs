@@ -32,6 +32,8 @@ pub trait Link {
 pub struct Shared {
     /// Cycle frames to the recorder (bounded, lock-free).
     pub records: ArrayQueue<CycleFrame>,
+    /// Frames the full `records` queue could not take.
+    pub records_dropped: AtomicU64,
     /// Operator requests taken and answered, to the recorder.
     pub operator_log: ArrayQueue<OperatorExchange>,
     /// Operator exchanges the full `operator_log` could not take.
@@ -67,6 +69,7 @@ impl Shared {
         Arc::new(Self {
             records: ArrayQueue::new(record_capacity.max(16)),
             operator_log: ArrayQueue::new(256),
+            records_dropped: AtomicU64::new(0),
             operator_log_dropped: AtomicU64::new(0),
             snapshots: ArrayQueue::new(SNAPSHOT_SLOTS),
             snapshot_slots: ArrayQueue::new(SNAPSHOT_SLOTS),
@@ -239,6 +242,7 @@ pub fn run_loop<L: Link, C: Clock, P: Probe>(
         };
         if shared.records.push(frame).is_err() {
             dropped += 1;
+            shared.records_dropped.store(dropped, Ordering::Relaxed);
         }
         probe.end();
         if let Some(left) = stop_left.as_mut() {

@@ -437,7 +437,7 @@ fn blackbox_settings(cfg: &Config, opts: &RunOptions) -> Option<recorder::BlackB
         files: crate::blackbox::writer::writer_config(&cfg.recording, &dir, "shield"),
         info: crate::blackbox::writer::RunInfo {
             kind: "run".into(),
-            software_version: env!("CARGO_PKG_VERSION").into(),
+            software_version: crate::blackbox::SOFTWARE_VERSION.into(),
             config_source: cfg.source.clone(),
             config_toml: cfg.text.clone(),
             t0_ns: 0,

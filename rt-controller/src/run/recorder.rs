@@ -406,6 +406,8 @@ pub fn run_recorder(
     if let Some((mut w, path)) = csv {
         w.flush().map_err(record_error(&path))?;
     }
+    // Frames dropped after the last one that got through count too.
+    let dropped = dropped.max(shared.records_dropped.load(Ordering::Acquire));
     let blackbox = blackbox.finish(&shared, records, dropped);
     Ok(RecorderReport {
         blackbox,
