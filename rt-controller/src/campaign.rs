@@ -637,7 +637,10 @@ pub fn write_campaign(
             &run,
             &a.run_events(run.period_s),
             |_| {},
-            Some(&rec_dir),
+            Some(crate::sim::RecordTo {
+                dir: &rec_dir,
+                scenario_toml: &a.scenario.to_toml(),
+            }),
         )?;
         write_run(
             &wdir,

@@ -288,13 +288,21 @@ pub fn main() -> ExitCode {
             if let Some(l) = law {
                 spec.law = l;
             }
+            let scenario_toml = if scenario.is_some() {
+                applied.scenario.to_toml()
+            } else {
+                String::new()
+            };
             let started = Instant::now();
             let r = match crate::sim::simulate_recorded(
                 cfg,
                 &spec,
                 &applied.run_events(spec.period_s),
                 progress_printer("simulate"),
-                record_dir.as_deref(),
+                record_dir.as_deref().map(|dir| crate::sim::RecordTo {
+                    dir,
+                    scenario_toml: &scenario_toml,
+                }),
             ) {
                 Ok(r) => r,
                 Err(e) => {

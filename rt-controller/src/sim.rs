@@ -303,14 +303,23 @@ pub fn simulate_with(
     }
 }
 
-/// [`simulate_with`], writing every cycle to a black-box recording in
-/// `record_dir` (the format of `run --record-dir`).
+/// Where a simulation writes its black box.
+#[derive(Debug, Clone, Copy)]
+pub struct RecordTo<'a> {
+    /// The directory.
+    pub dir: &'a std::path::Path,
+    /// The scenario overlaid on the configuration (TOML, "" = none).
+    pub scenario_toml: &'a str,
+}
+
+/// [`simulate_with`], writing every cycle to a black-box recording (the
+/// format of `run --record-dir`).
 pub fn simulate_recorded(
     cfg: &Config,
     spec: &SimSpec,
     events: &RunEvents,
     mut progress: impl FnMut(f64),
-    record_dir: Option<&std::path::Path>,
+    record: Option<RecordTo<'_>>,
 ) -> Result<SimResult, shield_recording::RecordingError> {
     let h = spec.period_s;
     let n = (spec.duration_s / h).round() as u64;
@@ -339,8 +348,8 @@ pub fn simulate_recorded(
     let windows = &events.event_windows_s;
     let mut pending: Option<OperatorRequest> = None;
     let mut truth = TruthRing::new();
-    let mut recorder = record_dir
-        .map(|d| crate::blackbox::sim::SimRecorder::create(cfg, d, &cl))
+    let mut recorder = record
+        .map(|r| crate::blackbox::sim::SimRecorder::create(cfg, r.dir, r.scenario_toml, &cl))
         .transpose()?;
 
     for k in 0..n {

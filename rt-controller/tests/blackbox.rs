@@ -66,7 +66,12 @@ fn troubled_run(dir: &Path, max_file_mb: f64) -> SimResult {
         .setpoints
         .extend([(tick(5.5), 0.0008), (tick(10.0), 0.001)]);
     events.setpoints.sort_by_key(|s| s.0);
-    simulate_recorded(&applied.cfg, &spec, &events, |_| {}, Some(dir)).unwrap()
+    let scenario_toml = applied.scenario.to_toml();
+    let to = rt_controller::sim::RecordTo {
+        dir,
+        scenario_toml: &scenario_toml,
+    };
+    simulate_recorded(&applied.cfg, &spec, &events, |_| {}, Some(to)).unwrap()
 }
 
 #[test]
@@ -332,5 +337,64 @@ fn the_what_if_with_the_recorded_configuration_sends_the_recorded_thrust() {
             && p.what_if_f_u_n <= p_max)
     );
     let _ = TOPICS;
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn the_closed_loop_what_if_on_a_right_model_reproduces_the_recorded_thrust() {
+    use rt_controller::blackbox::whatif::{
+        load_profile_of, recorded_config, recorded_series, resimulate,
+    };
+    // A softening ground under the shipped profile (its model right).
+    let dir = tmp("closed");
+    let cfg = Config::embedded_default();
+    let s = Scenario::parse(
+        "name = \"softening\"\nduration_s = 20.0\n[load]\nearth_pressure_n = 8.0e6\nramps = [ { t_s = 6.0, duration_s = 6.0, delta_n = -2.0e6 } ]\n",
+        "<test>",
+    )
+    .unwrap();
+    let applied = apply(&cfg, &s, "<test>").unwrap();
+    let spec = applied.spec();
+    let toml = applied.scenario.to_toml();
+    simulate_recorded(
+        &applied.cfg,
+        &spec,
+        &applied.run_events(spec.period_s),
+        |_| {},
+        Some(rt_controller::sim::RecordTo {
+            dir: &dir,
+            scenario_toml: &toml,
+        }),
+    )
+    .unwrap();
+    let rec = Recording::open(&dir).unwrap();
+    let recorded = recorded_config(&rec).unwrap();
+    assert_eq!(
+        recorded.plant, applied.cfg.plant,
+        "the scenario was not recorded"
+    );
+    let series = recorded_series(&rec, None).unwrap();
+    let load = load_profile_of(&series).expect("the load observer is on in the shipped profile");
+    let r = resimulate(&recorded, &recorded, &series, load);
+    assert_eq!(r.metrics.safe_state_entries, 0);
+    // After the start, the re-simulated thrust follows the recorded one.
+    let mut worst: f64 = 0.0;
+    for row in r.rows.iter().filter(|x| x.t > 3.0) {
+        let k = series
+            .points
+            .partition_point(|p| p.t_s < row.t + series.t_start_s)
+            .min(series.points.len() - 1);
+        let rel = (row.out.f_u_n - series.points[k].f_u_n).abs() / series.points[k].f_u_n;
+        worst = worst.max(rel);
+    }
+    eprintln!(
+        "closed loop vs recording: worst thrust difference {:.2} %",
+        worst * 100.0
+    );
+    assert!(
+        worst < 0.03,
+        "re-simulated thrust off by {:.1} %",
+        worst * 100.0
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

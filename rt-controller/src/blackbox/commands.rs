@@ -176,13 +176,167 @@ pub fn replay(
         .into_iter()
         .filter(|p| from.is_none_or(|f| p.t_s >= f))
         .collect();
-    match write_what_if(out, &points, &cfg, &rec) {
+    if let Err(e) = write_what_if(out, &points, &cfg, &rec) {
+        eprintln!("error: {e}");
+        return ExitCode::from(EXIT_RUNTIME);
+    }
+    match closed_loop(out, &cfg, &rec, to) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e}");
             ExitCode::from(EXIT_RUNTIME)
         }
     }
+}
+
+/// The closed-loop what-if: both configurations on the re-simulated plant.
+fn closed_loop(
+    out: &Path,
+    cfg: &Config,
+    rec: &Recording,
+    to: Option<f64>,
+) -> Result<(), OutputError> {
+    use super::whatif::{load_profile_of, recorded_config, recorded_series, resimulate};
+    use std::io::Write;
+    let recorded_cfg = match recorded_config(rec) {
+        Ok(c) => c,
+        Err(e) => {
+            println!(
+                "closed loop: skipped, the recorded configuration does not load in this build: {e}"
+            );
+            return Ok(());
+        }
+    };
+    let series = recorded_series(rec, to).map_err(|e| OutputError::Plot {
+        path: out.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    if series.t_start_s.is_nan() || series.points.len() < 2 {
+        println!("closed loop: skipped, the recording has no measurement to start from");
+        return Ok(());
+    }
+    let (load, load_note) = match load_profile_of(&series) {
+        Some(l) => (l, "the recorded load estimate (16 ramps through its means)"),
+        None => (
+            recorded_cfg.plant.load,
+            "the configured load: the recording has no load estimate",
+        ),
+    };
+    let base = resimulate(&recorded_cfg, &recorded_cfg, &series, load);
+    let other = resimulate(cfg, &recorded_cfg, &series, load);
+    let csv = out.join("closed_loop.csv");
+    let mut w =
+        std::io::BufWriter::new(std::fs::File::create(&csv).map_err(OutputError::io(&csv))?);
+    writeln!(w, "t,recorded_config_f_u,what_if_f_u,recorded_config_e1,what_if_e1,recorded_config_safe,what_if_safe")
+        .map_err(OutputError::io(&csv))?;
+    let mut line = String::new();
+    for (a, b) in base.rows.iter().zip(&other.rows) {
+        line.clear();
+        let mut f = crate::sim::CsvFloats::new(&mut line);
+        for x in [
+            a.t + series.t_start_s,
+            a.out.f_u_n,
+            b.out.f_u_n,
+            a.plant.x1 - a.out.x1d,
+            b.plant.x1 - b.out.x1d,
+        ] {
+            f.push(x);
+        }
+        line.push_str(&format!(
+            ",{},{}\n",
+            u8::from(a.out.fault.is_some()),
+            u8::from(b.out.fault.is_some())
+        ));
+        w.write_all(line.as_bytes())
+            .map_err(OutputError::io(&csv))?;
+    }
+    w.flush().map_err(OutputError::io(&csv))?;
+    let rows =
+        |r: &crate::sim::SimResult, f: &dyn Fn(&crate::sim::Row) -> f64| -> Vec<(f64, f64)> {
+            r.rows
+                .iter()
+                .map(|x| (x.t + series.t_start_s, f(x)))
+                .collect()
+        };
+    let recorded = |f: &dyn Fn(&super::whatif::RecordedPoint) -> f64| -> Vec<(f64, f64)> {
+        series.points.iter().map(|p| (p.t_s, f(p))).collect()
+    };
+    let title = format!("Closed loop on the re-simulated plant ({load_note}): thrust");
+    render(
+        &out.join("closed_loop_thrust.png"),
+        &Chart {
+            title: &title,
+            x_label: "t [s]",
+            y_label: "F_u [N]",
+            series: vec![
+                Series {
+                    label: "recorded (machine)".into(),
+                    color: colors::SECONDARY,
+                    points: recorded(&|p| p.f_u_n),
+                },
+                Series {
+                    label: "recorded configuration, re-simulated".into(),
+                    color: colors::ACTUAL,
+                    points: rows(&base, &|r| r.out.f_u_n),
+                },
+                Series {
+                    label: "what-if configuration, re-simulated".into(),
+                    color: colors::REFERENCE,
+                    points: rows(&other, &|r| r.out.f_u_n),
+                },
+            ],
+            band: Some((0.0, cfg.controller.interlock.p_max_n, "(0, P_max]")),
+            y_range: None,
+        },
+    )?;
+    render(
+        &out.join("closed_loop_e1.png"),
+        &Chart {
+            title: "Closed loop on the re-simulated plant: position error e1 = x1 - x1d",
+            x_label: "t [s]",
+            y_label: "e1 [m]",
+            series: vec![
+                Series {
+                    label: "recorded (machine)".into(),
+                    color: colors::SECONDARY,
+                    points: recorded(&|p| p.e1_m),
+                },
+                Series {
+                    label: "recorded configuration, re-simulated".into(),
+                    color: colors::ACTUAL,
+                    points: rows(&base, &|r| r.plant.x1 - r.out.x1d),
+                },
+                Series {
+                    label: "what-if configuration, re-simulated".into(),
+                    color: colors::REFERENCE,
+                    points: rows(&other, &|r| r.plant.x1 - r.out.x1d),
+                },
+            ],
+            band: None,
+            y_range: None,
+        },
+    )?;
+    println!(
+        "closed loop: the plant re-simulated from t = {:.3} s (x1 {:.6e} m, x2 {:.3e} m/s) against {load_note}, {:.3} s:",
+        series.t_start_s,
+        series.start.x1,
+        series.start.x2,
+        series.t_end_s - series.t_start_s
+    );
+    for (name, r) in [
+        ("recorded configuration", &base),
+        ("what-if configuration", &other),
+    ] {
+        println!(
+            "  {name}: {} safe-state entries, max |e1| settled {:.3e} m, thrust-limited {:.3} s",
+            r.metrics.safe_state_entries, r.max_abs_e1_settled, r.metrics.time_thrust_limited_s
+        );
+    }
+    println!(
+        "wrote {}/closed_loop.csv, closed_loop_thrust.png, closed_loop_e1.png",
+        out.display()
+    );
+    Ok(())
 }
 
 fn write_what_if(

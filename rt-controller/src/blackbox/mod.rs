@@ -16,6 +16,7 @@ pub mod frame;
 pub mod reader;
 pub mod replay;
 pub mod sim;
+pub mod whatif;
 pub mod writer;
 
 use shield_protocol::{

@@ -28,10 +28,12 @@ pub struct SimRecorder {
 }
 
 impl SimRecorder {
-    /// Start a recording in `dir` of the loop `cl` before its first tick.
+    /// Start a recording in `dir` of the loop `cl` before its first tick;
+    /// `scenario_toml` is the scenario overlaid on `cfg`'s file ("" = none).
     pub fn create(
         cfg: &Config,
         dir: &Path,
+        scenario_toml: &str,
         cl: &ClosedLoop,
     ) -> Result<SimRecorder, RecordingError> {
         let pc = cl.program.config();
@@ -40,6 +42,7 @@ impl SimRecorder {
             software_version: crate::blackbox::SOFTWARE_VERSION.into(),
             config_source: cfg.source.clone(),
             config_toml: cfg.text.clone(),
+            scenario_toml: scenario_toml.to_string(),
             t0_ns: cl.program.t0_ns(),
             // Simulated time: log times are the loopback's clock.
             wall_offset_ns: 0,

@@ -25,6 +25,8 @@ pub struct RunInfo {
     pub config_source: String,
     /// The configuration file's text.
     pub config_toml: String,
+    /// A simulation's scenario overlaid on it (TOML; empty for the service).
+    pub scenario_toml: String,
     /// Start of the schedule [ns, monotonic]: controller time zero.
     pub t0_ns: u64,
     /// Wall clock minus monotonic clock at the start [ns]: log times are
@@ -63,6 +65,9 @@ impl RunInfo {
         put("software_version", self.software_version.clone());
         put("config_source", self.config_source.clone());
         put("config_toml", self.config_toml.clone());
+        if !self.scenario_toml.is_empty() {
+            put("scenario_toml", self.scenario_toml.clone());
+        }
         put("t0_ns", self.t0_ns.to_string());
         put("wall_offset_ns", self.wall_offset_ns.to_string());
         put("period_ns", self.period_ns.to_string());
@@ -90,6 +95,7 @@ impl RunInfo {
             software_version: get(m, "software_version")?.to_string(),
             config_source: get(m, "config_source")?.to_string(),
             config_toml: get(m, "config_toml")?.to_string(),
+            scenario_toml: m.get("scenario_toml").cloned().unwrap_or_default(),
             t0_ns: parse(m, "t0_ns")?,
             wall_offset_ns: parse(m, "wall_offset_ns")?,
             period_ns: parse(m, "period_ns")?,

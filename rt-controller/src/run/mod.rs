@@ -440,6 +440,7 @@ fn blackbox_settings(cfg: &Config, opts: &RunOptions) -> Option<recorder::BlackB
             software_version: crate::blackbox::SOFTWARE_VERSION.into(),
             config_source: cfg.source.clone(),
             config_toml: cfg.text.clone(),
+            scenario_toml: String::new(),
             t0_ns: 0,
             wall_offset_ns: 0,
             period_ns: cfg.cycle.period_ns(),
