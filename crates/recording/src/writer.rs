@@ -431,7 +431,8 @@ impl RecordingWriter {
             // Buffered chunks: an open chunk lives in memory, the file only gets whole records.
             .disable_seeking(true)
             // No zstd worker threads next to the control loop.
-            .compression_threads(0);
+            .compression_threads(0)
+            .compression_level(1);
         let mcap_err = |e| RecordingError::mcap(&path, "start file", e);
         let mut mcap = mcap::Writer::with_options(sink, options).map_err(mcap_err)?;
 
