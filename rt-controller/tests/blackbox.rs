@@ -196,8 +196,8 @@ fn rotated_files_each_replay_alone_and_together() {
 }
 
 /// Copy a recording file, changing the thrust of executed cycle `at` by
-/// one unit in the last place.
-fn tampered_copy(src: &Path, dst_dir: &Path, at: u64) {
+/// one unit in the last place, and leaving out the cycles in `skip`.
+fn tampered_copy(src: &Path, dst_dir: &Path, at: u64, skip: std::ops::Range<u64>) {
     let set = RecordingSet::open(src).unwrap();
     let file = &set.files[0];
     let meta: Vec<_> = file
@@ -223,6 +223,9 @@ fn tampered_copy(src: &Path, dst_dir: &Path, at: u64) {
                 .unwrap()
                 .executed;
         }
+        if skip.contains(&executed) && ch != Channel::Snapshot {
+            continue;
+        }
         if ch == Channel::Command && executed == at {
             let mut c = ThrustCommand::decode_cdr(&data).unwrap();
             c.f_u_n = f64::from_bits(c.f_u_n.to_bits() + 1);
@@ -240,7 +243,7 @@ fn an_altered_command_is_the_first_divergence_and_a_cut_off_file_is_incomplete()
     let dir = tmp("tamper");
     troubled_run(&dir, 256.0);
     let bad = tmp("tamper-out");
-    tampered_copy(&dir, &bad, 7_777);
+    tampered_copy(&dir, &bad, 7_777, 0..0);
     let rec = Recording::open(&bad).unwrap();
     let v = verify(&rec, None, None).unwrap();
     let d = v.divergence.expect("the altered command was not found");
@@ -251,6 +254,16 @@ fn an_altered_command_is_the_first_divergence_and_a_cut_off_file_is_incomplete()
         "{:?}",
         d.fields
     );
+
+    // Cycles the recorder lost: a gap, resynchronised at the next snapshot,
+    // bit for bit elsewhere, and not complete.
+    let gap = tmp("gap");
+    tampered_copy(&dir, &gap, 0, 5_000..5_010);
+    let v = verify(&Recording::open(&gap).unwrap(), None, None).unwrap();
+    assert!(v.divergence.is_none(), "{:?}", v.divergence);
+    assert_eq!(v.gaps, vec![(5_000, 10)], "{v:?}");
+    assert!(v.before_snapshot > 0 && !v.complete(), "{v:?}");
+    let _ = std::fs::remove_dir_all(&gap);
 
     // Cut the file at 60 %: what is left replays, and says it is not whole.
     let set = RecordingSet::open(&dir).unwrap();

@@ -118,6 +118,15 @@ fn step(program: &mut ControllerProgram, c: &RecordedCycle) -> shield_program::S
     out
 }
 
+/// Record `n` missing cycles from `first`, joined to the previous gap when
+/// they continue it.
+fn add_gap(gaps: &mut Vec<(u64, u64)>, first: u64, n: u64) {
+    match gaps.last_mut() {
+        Some((a, m)) if *a + *m == first => *m += n,
+        _ => gaps.push((first, n)),
+    }
+}
+
 fn state_bytes(s: &Snapshot) -> Vec<u8> {
     encode_snapshot(s, Vec::new()).unwrap_or_default()
 }
@@ -161,8 +170,10 @@ pub fn verify(
                     }
                     r.snapshots_matched += 1;
                 }
-                // Ahead of the replay: start again from this snapshot.
+                // Ahead of the replay (the cycles up to it are missing):
+                // start again from this snapshot.
                 Some(_) if s.after_executed + 1 > next => {
+                    add_gap(&mut r.gaps, next, s.after_executed + 1 - next);
                     next = s.after_executed + 1;
                     program = Some(s.program);
                 }
@@ -197,7 +208,7 @@ pub fn verify(
                     continue; // before the snapshot we started from
                 }
                 if c.tick.executed > next {
-                    r.gaps.push((next, c.tick.executed - next));
+                    add_gap(&mut r.gaps, next, c.tick.executed - next);
                     program = None; // resynchronise at the next snapshot
                     r.before_snapshot += 1;
                     continue;
