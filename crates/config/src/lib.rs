@@ -828,7 +828,56 @@ mod tests {
         f.emulator()?;
         f.ipc_prefix()?;
         f.hmi()?;
+        f.recording()?;
         Ok(())
+    }
+
+    #[test]
+    fn recording_is_optional_with_its_documented_defaults_and_names_a_bad_key() {
+        use recording_defaults as d;
+        // The shipped default writes every key with its default value.
+        let shipped = ConfigFile::parse(DEFAULT_TOML, "default.toml")
+            .unwrap()
+            .recording()
+            .unwrap();
+        // The paper's file has no [recording] table at all.
+        let absent = ConfigFile::parse(PAPER_TOML, "paper.toml")
+            .unwrap()
+            .recording()
+            .unwrap();
+        assert!(PAPER_TOML.find("[recording]").is_none());
+        assert_eq!(shipped, absent);
+        assert_eq!(absent.dir, None);
+        assert_eq!(absent.compression, d::COMPRESSION);
+        assert_eq!(absent.max_file_bytes, (d::MAX_FILE_MB * 1048576.0) as u64);
+        assert_eq!(absent.retention_s, Some(d::RETENTION_DAYS * 86400.0));
+        let f = ConfigFile::parse(
+            &with("compression = \"zstd\"", "compression = \"gzip\""),
+            "x.toml",
+        )
+        .unwrap();
+        assert_eq!(
+            f.recording().unwrap_err().to_string(),
+            "x.toml: recording.compression = \"gzip\": one of \"zstd\", \"lz4\", \"none\""
+        );
+        f.link().unwrap();
+        let f = ConfigFile::parse(
+            &with("disk_budget_mb = 8192.0", "disk_budget_mb = 300.0"),
+            "x.toml",
+        )
+        .unwrap();
+        assert!(
+            f.recording()
+                .unwrap_err()
+                .to_string()
+                .starts_with("x.toml: recording.disk_budget_mb = 300: at least twice"),
+        );
+        let f = ConfigFile::parse(
+            &with("retention_days = 30.0", "retention_days = 0.0"),
+            "x.toml",
+        )
+        .unwrap();
+        assert_eq!(f.recording().unwrap().retention_s, None);
     }
 
     #[test]
