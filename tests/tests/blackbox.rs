@@ -231,3 +231,37 @@ fn a_controller_killed_mid_run_leaves_a_recording_that_replays_up_to_its_last_ch
         "{rows} rows, {replayed} cycles replayed"
     );
 }
+
+#[test]
+fn a_recording_that_cannot_be_written_stops_the_recording_not_the_controller() {
+    let _g = exclusive();
+    let dir = scratch("blackbox-nodisk");
+    let domain = Domain::new("blackboxnodisk");
+    // A directory under a regular file can never be created.
+    let blocker = dir.join("not-a-directory");
+    std::fs::write(&blocker, b"x").unwrap();
+    let rec_dir = blocker.join("recording");
+    let cfg_path = test_config(&dir, &[("dir", &format!("\"{}\"", rec_dir.display()))]);
+    let mut emu = emulator(&dir, &domain, &cfg_path, "plant-emulator");
+    let mut ctl = controller(&dir, &domain, &cfg_path, 3.0, "rt-controller", &[]);
+    finish(&mut ctl, Duration::from_secs(20), &dir);
+    stop(&mut emu, &dir);
+    let summary = read_json(&dir.join("rt-controller.json"));
+    let bb = &summary["blackbox"];
+    eprintln!("black box: {bb}");
+    assert_eq!(bb["complete"], false, "{bb}");
+    assert!(
+        bb["error"].as_str().unwrap_or("").contains("not-a-directory"),
+        "the error names the path: {bb}"
+    );
+    assert!(
+        log_of(&dir, "rt-controller").contains("recording stopped, the controller goes on"),
+        "{}",
+        log_of(&dir, "rt-controller")
+    );
+    // The controller ran its cycles and its other recording as usual.
+    let cycles = summary["cycles"].as_u64().unwrap();
+    assert!(cycles > 2000, "{summary}");
+    assert_eq!(summary["rows_written"].as_u64().unwrap(), cycles);
+    assert_eq!(summary["dropped_records"].as_u64().unwrap(), 0);
+}
