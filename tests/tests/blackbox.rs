@@ -251,7 +251,10 @@ fn a_recording_that_cannot_be_written_stops_the_recording_not_the_controller() {
     eprintln!("black box: {bb}");
     assert_eq!(bb["complete"], false, "{bb}");
     assert!(
-        bb["error"].as_str().unwrap_or("").contains("not-a-directory"),
+        bb["error"]
+            .as_str()
+            .unwrap_or("")
+            .contains("not-a-directory"),
         "the error names the path: {bb}"
     );
     assert!(
@@ -264,4 +267,106 @@ fn a_recording_that_cannot_be_written_stops_the_recording_not_the_controller() {
     assert!(cycles > 2000, "{summary}");
     assert_eq!(summary["rows_written"].as_u64().unwrap(), cycles);
     assert_eq!(summary["dropped_records"].as_u64().unwrap(), 0);
+}
+
+/// The interpreter with the MCAP project's reader (`tests/python/requirements.txt`).
+fn python_with_mcap() -> String {
+    std::env::var("SHIELD_PYTHON").unwrap_or_else(|_| "python3".to_string())
+}
+
+#[test]
+#[ignore = "needs python3 with tests/python/requirements.txt (mcap, mcap-ros2-support); .ci/run installs them in a virtual environment and sets SHIELD_PYTHON"]
+fn an_independent_mcap_reader_decodes_every_channel_from_the_embedded_schemas() {
+    use rt_controller::blackbox::reader::{Item, Recording};
+    let dir = scratch("blackbox-python");
+    let rec_dir = dir.join("recording");
+    let _ = std::fs::remove_dir_all(&rec_dir);
+    let scenario = system_tests::workspace_root().join("config/scenarios/stop-and-restart.toml");
+    let (code, text) = rt_controller(&[
+        "simulate",
+        "--out",
+        dir.join("sim").to_str().unwrap(),
+        "--duration",
+        "12",
+        "--scenario",
+        scenario.to_str().unwrap(),
+        "--record-dir",
+        rec_dir.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{text}");
+    let script = system_tests::workspace_root().join("tests/python/read_recording.py");
+    let out = Command::new(python_with_mcap())
+        .arg(&script)
+        .arg(&rec_dir)
+        .output()
+        .expect("python3");
+    assert!(
+        out.status.success(),
+        "the independent reader failed (install tests/python/requirements.txt): {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let py: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    // Our own reader's view of the same files.
+    let rec = Recording::open(&rec_dir).unwrap();
+    let (mut cycles, mut measurements, mut requests, mut last) = (0u64, 0u64, 0u64, None);
+    for item in rec.items() {
+        if let Item::Cycle(c) = item.unwrap() {
+            cycles += 1;
+            measurements += u64::from(c.measurement.is_some());
+            requests += c.requests.len() as u64;
+            last = c.telemetry;
+        }
+    }
+    let topics = &py["topics"];
+    let count = |t: &str| topics[t]["count"].as_u64().unwrap();
+    assert_eq!(count("/cycle/tick"), cycles);
+    assert_eq!(count("/controller/command"), cycles);
+    assert_eq!(count("/controller/telemetry"), cycles);
+    assert_eq!(count("/plant/measurement"), measurements);
+    assert_eq!(count("/operator/request"), requests);
+    assert_eq!(count("/operator/response"), requests);
+    assert!(requests >= 1, "the scenario sets the speed to 0 at 10 s");
+    assert_eq!(
+        topics["/controller/telemetry"]["schema_name"],
+        "shield/msg/ControllerTelemetry"
+    );
+    assert_eq!(
+        topics["/controller/telemetry"]["schema_encoding"],
+        "ros2msg"
+    );
+    for name in ["shield.recording", "shield.file", "shield.recording.end"] {
+        assert!(
+            py["metadata"].as_array().unwrap().iter().any(|m| m == name),
+            "{name}"
+        );
+    }
+    // Every field of the last cycle's telemetry, decoded by the schema alone.
+    let theirs = &topics["/controller/telemetry"]["last"];
+    let mut compared = 0;
+    last.unwrap().for_each_field(|name, v| {
+        let t = &theirs[name];
+        match v {
+            shield_protocol::FieldValue::U64(x) => assert_eq!(t.as_u64(), Some(x), "{name}"),
+            shield_protocol::FieldValue::U32(x) => {
+                assert_eq!(t.as_u64(), Some(u64::from(x)), "{name}")
+            }
+            shield_protocol::FieldValue::F64(x) if x.is_finite() => {
+                let y = t.as_f64().unwrap();
+                assert!((x - y).abs() <= 1e-15 * x.abs(), "{name}: {x} vs {y}");
+            }
+            shield_protocol::FieldValue::F64(x) => {
+                assert_eq!(
+                    t.as_str().map(str::to_lowercase),
+                    Some(format!("{x}").to_lowercase()),
+                    "{name}"
+                )
+            }
+        }
+        compared += 1;
+    });
+    assert_eq!(compared, shield_protocol::ControllerTelemetry::FIELDS.len());
+    eprintln!(
+        "{} cycles, {measurements} measurements, {requests} requests decoded alike",
+        cycles
+    );
 }

@@ -120,6 +120,9 @@ macro_rules! message {
         impl $name {
             /// The `#[type_name]` under which iceoryx2 registers this type.
             pub const TYPE_NAME: &'static str = $type_name;
+            /// The ROS 2 type name of the recording encoding
+            /// (`package/msg/Type`, as ROS 2 tools and Foxglove expect).
+            pub const ROS2_NAME: &'static str = concat!("shield/msg/", stringify!($name));
             /// The ROS 2 `.msg` definition of the recording encoding.
             pub const ROS2MSG: &'static str =
                 concat!($( ros2_type!($ty), " ", stringify!($field), "\n" ),+);
@@ -800,6 +803,7 @@ mod tests {
         ControllerTelemetry::default().for_each_field(|n, _| names.push(n));
         assert_eq!(names, ControllerTelemetry::FIELDS);
         assert_eq!(size_of::<RecordedTick>() + 4, RecordedTick::CDR_LEN);
+        assert_eq!(ThrustCommand::ROS2_NAME, "shield/msg/ThrustCommand");
     }
 
     #[test]

@@ -93,10 +93,10 @@ impl Channel {
     }
 }
 
-fn cdr_channel(topic: &str, type_name: &str, schema: &str) -> ChannelSpec {
+fn cdr_channel(topic: &str, ros2_name: &str, schema: &str) -> ChannelSpec {
     ChannelSpec {
         topic: topic.to_string(),
-        schema_name: type_name.to_string(),
+        schema_name: ros2_name.to_string(),
         schema_encoding: "ros2msg".to_string(),
         schema: schema.as_bytes().to_vec(),
         message_encoding: "cdr".to_string(),
@@ -106,26 +106,26 @@ fn cdr_channel(topic: &str, type_name: &str, schema: &str) -> ChannelSpec {
 /// The channel specifications, indexed by [`Channel`].
 pub fn channels() -> Vec<ChannelSpec> {
     vec![
-        cdr_channel(TOPICS[0], RecordedTick::TYPE_NAME, RecordedTick::ROS2MSG),
+        cdr_channel(TOPICS[0], RecordedTick::ROS2_NAME, RecordedTick::ROS2MSG),
         cdr_channel(
             TOPICS[1],
-            PlantMeasurement::TYPE_NAME,
+            PlantMeasurement::ROS2_NAME,
             PlantMeasurement::ROS2MSG,
         ),
         cdr_channel(
             TOPICS[2],
-            OperatorRequest::TYPE_NAME,
+            OperatorRequest::ROS2_NAME,
             OperatorRequest::ROS2MSG,
         ),
-        cdr_channel(TOPICS[3], ThrustCommand::TYPE_NAME, ThrustCommand::ROS2MSG),
+        cdr_channel(TOPICS[3], ThrustCommand::ROS2_NAME, ThrustCommand::ROS2MSG),
         cdr_channel(
             TOPICS[4],
-            OperatorResponse::TYPE_NAME,
+            OperatorResponse::ROS2_NAME,
             OperatorResponse::ROS2MSG,
         ),
         cdr_channel(
             TOPICS[5],
-            ControllerTelemetry::TYPE_NAME,
+            ControllerTelemetry::ROS2_NAME,
             ControllerTelemetry::ROS2MSG,
         ),
         ChannelSpec {
