@@ -47,6 +47,6 @@ pub use schedule::{Completion, Schedule, ScheduleError, Tick};
 pub use stats::LatencyHistogram;
 pub use thread::{
     DmaLatencyGuard, Outcome, ProcessReport, RtReport, RtRequest, ThreadReport,
-    apply_current_thread, apply_process_wide, online_cpus, spawn_rt_thread,
+    apply_current_thread, apply_process_wide, keep_off_cpu, online_cpus, spawn_rt_thread,
 };
 pub use watchdog::{Heartbeat, HeartbeatMonitor, Liveness, StallDetector};

@@ -331,6 +331,39 @@ fn lock_all_memory() -> Outcome {
     }
 }
 
+/// Keep the calling thread off `cpu` (the real-time cycle's CPU): its
+/// current CPUs minus that one. For helper threads whose system calls
+/// (file writes, fsync) would otherwise run in kernel mode on the cycle's
+/// CPU, where a kernel without full preemption delays the cycle's wake-up
+/// until they return. Not obtained (and nothing changed) when `cpu` is the
+/// only CPU the thread may use.
+pub fn keep_off_cpu(cpu: usize) -> Outcome {
+    if cpu >= libc::CPU_SETSIZE as usize {
+        return Outcome::Failed(format!("sched_setaffinity: cpu {cpu} >= CPU_SETSIZE"));
+    }
+    // SAFETY: cpu_set_t is a plain bitmap for which all-zero is valid.
+    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    // SAFETY: `set` is a valid cpu_set_t of the size passed; pid 0 = calling thread.
+    let rc =
+        unsafe { libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) };
+    if rc != 0 {
+        return failed("sched_getaffinity", last_errno(), "");
+    }
+    // SAFETY: `cpu` < CPU_SETSIZE was checked above.
+    unsafe { libc::CPU_CLR(cpu, &mut set) };
+    // SAFETY: `set` is a valid cpu_set_t.
+    if unsafe { libc::CPU_COUNT(&set) } == 0 {
+        return Outcome::Failed(format!("cpu {cpu} is the only CPU this thread may use"));
+    }
+    // SAFETY: as above.
+    let rc = unsafe { libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) };
+    if rc == 0 {
+        Outcome::Obtained
+    } else {
+        failed("sched_setaffinity", last_errno(), "")
+    }
+}
+
 fn pin_to_cpu(cpu: usize) -> Outcome {
     // CPU_SET indexes a fixed bitmap; out-of-range would be out of bounds.
     if cpu >= libc::CPU_SETSIZE as usize {

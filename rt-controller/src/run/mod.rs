@@ -158,6 +158,7 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
     tracing::info!(prefix = %tag, cleaned_stale_nodes = cleaned, "rt-controller starting: law {}, period {} s", cfg.controller.law.name(), cfg.cycle.period_s);
 
     let req = rt_request(cfg);
+    let rt_cpu = req.cpu;
     if let Some(c) = cfg.rt.cpu
         && req.cpu.is_none()
     {
@@ -287,7 +288,22 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
     };
     let recorder = std::thread::Builder::new()
         .name("shield-recorder".into())
-        .spawn(move || run_recorder(rec_shared, rec_settings));
+        .spawn(move || {
+            // Its file writes and fsyncs stay off the cycle's CPU: in kernel
+            // mode they would delay the cycle's wake-up on a kernel without
+            // full preemption.
+            if let Some(cpu) = rt_cpu {
+                match shield_rt::keep_off_cpu(cpu) {
+                    shield_rt::Outcome::Obtained => {
+                        tracing::info!("recorder thread kept off CPU {cpu} (the cycle's)")
+                    }
+                    other => {
+                        tracing::warn!("recorder thread shares CPU {cpu} with the cycle: {other:?}")
+                    }
+                }
+            }
+            run_recorder(rec_shared, rec_settings)
+        });
     let op_done = Arc::new(AtomicBool::new(false));
     let op_shared = Arc::clone(&shared);
     let op_ipc = ipc.clone();
