@@ -2,6 +2,8 @@
 //! built from ("unknown" outside a git checkout). Bit-identical replay is
 //! promised for the same build, so a recording names it.
 
+use std::path::Path;
+
 fn main() {
     let id = std::process::Command::new("git")
         .args(["rev-parse", "--short=12", "HEAD"])
@@ -12,7 +14,20 @@ fn main() {
         .filter(|s| !s.is_empty())
         .unwrap_or_else(|| "unknown".to_string());
     println!("cargo:rustc-env=SHIELD_BUILD_COMMIT={id}");
-    for p in ["../.git/HEAD", "../.git/refs/heads", "../.git/packed-refs"] {
-        println!("cargo:rerun-if-changed={p}");
+    // Rebuild when HEAD moves: HEAD itself, the branch it names and the
+    // packed refs. Only files that exist (a missing one would make cargo
+    // run this script, and rebuild the crate, on every build).
+    let git = Path::new("../.git");
+    let mut watch = vec![git.join("HEAD"), git.join("packed-refs")];
+    if let Ok(head) = std::fs::read_to_string(git.join("HEAD"))
+        && let Some(r) = head.trim().strip_prefix("ref: ")
+    {
+        watch.push(git.join(r));
+    }
+    for p in watch.iter().filter(|p| p.exists()) {
+        println!("cargo:rerun-if-changed={}", p.display());
+    }
+    if !git.join("HEAD").exists() {
+        println!("cargo:rerun-if-changed=build.rs");
     }
 }
