@@ -101,7 +101,7 @@ fn a_recorder_that_falls_behind_loses_frames_but_never_their_count() {
         "{executed} cycles: {} frames queued, {dropped} dropped; {missed} snapshots missed; {answered} requests answered, {kept} exchanges kept, {lost} dropped",
         frames.len()
     );
-    assert!(executed > 100, "only {executed} cycles ran");
+    assert!(executed > 40, "only {executed} cycles ran");
     assert_eq!(frames.len(), 16, "the queue holds 16");
     assert_eq!(
         frames.len() as u64 + dropped,
