@@ -77,6 +77,26 @@ fn rt_controller(args: &[&str]) -> (i32, String) {
     (out.status.code().unwrap_or(-1), text)
 }
 
+/// `rt-controller export REC --csv OUT`, which must succeed; the CSV's text.
+fn export(rec_dir: &Path, csv: &Path) -> String {
+    let (code, text) = rt_controller(&[
+        "export",
+        rec_dir.to_str().unwrap(),
+        "--csv",
+        csv.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{text}");
+    std::fs::read_to_string(csv).unwrap()
+}
+
+/// The test configuration recording to `rec_dir`, with more `replace` lines.
+fn recording_config(dir: &Path, rec_dir: &Path, replace: &[(&str, &str)]) -> String {
+    let quoted = format!("\"{}\"", rec_dir.display());
+    let mut all = vec![("dir", quoted.as_str())];
+    all.extend_from_slice(replace);
+    test_config(dir, &all)
+}
+
 fn replayed_cycles(text: &str) -> u64 {
     number_after(text, "replayed").unwrap_or(0.0) as u64
 }
@@ -95,13 +115,7 @@ fn a_recording_of_the_stack_with_faults_replays_bit_for_bit_and_exports_the_run_
     let dir = scratch("blackbox-stack");
     let domain = Domain::new("blackboxstack");
     let rec_dir = dir.join("recording");
-    let cfg_path = test_config(
-        &dir,
-        &[
-            ("dir", &format!("\"{}\"", rec_dir.display())),
-            ("snapshot_every_s", "0.5"),
-        ],
-    );
+    let cfg_path = recording_config(&dir, &rec_dir, &[("snapshot_every_s", "0.5")]);
     let mut emu = emulator(&dir, &domain, &cfg_path, "plant-emulator");
     let mut ctl = controller(&dir, &domain, &cfg_path, 60.0, "rt-controller", &[]);
     assert!(
@@ -163,15 +177,7 @@ fn a_recording_of_the_stack_with_faults_replays_bit_for_bit_and_exports_the_run_
     assert!(text.contains("bit-identical"), "{text}");
     assert_eq!(code, 0, "{text}");
 
-    let csv = dir.join("export.csv");
-    let (code, text) = rt_controller(&[
-        "export",
-        rec_dir.to_str().unwrap(),
-        "--csv",
-        csv.to_str().unwrap(),
-    ]);
-    assert_eq!(code, 0, "{text}");
-    let exported = std::fs::read_to_string(&csv).unwrap();
+    let exported = export(&rec_dir, &dir.join("export.csv"));
     let recorded = std::fs::read_to_string(dir.join("rt-controller.csv")).unwrap();
     assert_eq!(exported.lines().count(), recorded.lines().count());
     assert!(exported == recorded, "export differs from run --record");
@@ -192,7 +198,7 @@ fn a_controller_killed_mid_run_leaves_a_recording_that_replays_up_to_its_last_ch
     let dir = scratch("blackbox-kill");
     let domain = Domain::new("blackboxkill");
     let rec_dir = dir.join("recording");
-    let cfg_path = test_config(&dir, &[("dir", &format!("\"{}\"", rec_dir.display()))]);
+    let cfg_path = recording_config(&dir, &rec_dir, &[]);
     let mut emu = emulator(&dir, &domain, &cfg_path, "plant-emulator");
     let mut ctl = controller(&dir, &domain, &cfg_path, 60.0, "rt-controller", &[]);
     assert!(
@@ -217,15 +223,7 @@ fn a_controller_killed_mid_run_leaves_a_recording_that_replays_up_to_its_last_ch
     // At least the run's advancing seconds less the open chunk (<= 1 s).
     let replayed = replayed_cycles(&text);
     assert!(replayed >= 2000, "only {replayed} cycles survived: {text}");
-    let csv = dir.join("export.csv");
-    let (code, text) = rt_controller(&[
-        "export",
-        rec_dir.to_str().unwrap(),
-        "--csv",
-        csv.to_str().unwrap(),
-    ]);
-    assert_eq!(code, 0, "{text}");
-    let rows = std::fs::read_to_string(&csv).unwrap().lines().count() as u64 - 1;
+    let rows = export(&rec_dir, &dir.join("export.csv")).lines().count() as u64 - 1;
     assert!(
         rows + 2 >= replayed,
         "{rows} rows, {replayed} cycles replayed"
@@ -241,7 +239,7 @@ fn a_recording_that_cannot_be_written_stops_the_recording_not_the_controller() {
     let blocker = dir.join("not-a-directory");
     std::fs::write(&blocker, b"x").unwrap();
     let rec_dir = blocker.join("recording");
-    let cfg_path = test_config(&dir, &[("dir", &format!("\"{}\"", rec_dir.display()))]);
+    let cfg_path = recording_config(&dir, &rec_dir, &[]);
     let mut emu = emulator(&dir, &domain, &cfg_path, "plant-emulator");
     let mut ctl = controller(&dir, &domain, &cfg_path, 3.0, "rt-controller", &[]);
     finish(&mut ctl, Duration::from_secs(20), &dir);
