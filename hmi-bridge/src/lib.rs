@@ -57,6 +57,8 @@ pub struct Config {
     pub link: LinkKeys,
     /// iceoryx2 prefix ("" = the default, overridable by SHIELD_IPC_PREFIX).
     pub ipc_prefix: String,
+    /// iceoryx2 root directory ("" = iceoryx2's default, overridable by SHIELD_IPC_ROOT_DIR).
+    pub ipc_root_dir: String,
 }
 
 impl Config {
@@ -73,11 +75,13 @@ impl Config {
 
     /// Validate the sections the HMI reads.
     pub fn from_file(f: &ConfigFile) -> Result<Config, ConfigError> {
+        let ipc_prefix = f.ipc_prefix()?;
         Ok(Config {
             source: f.source.clone(),
             hmi: f.hmi()?,
             link: f.link()?,
-            ipc_prefix: f.ipc_prefix()?,
+            ipc_root_dir: ipc_root_dir(f, &ipc_prefix)?,
+            ipc_prefix,
         })
     }
 
@@ -87,8 +91,22 @@ impl Config {
             self.link.period_ns(),
             self.link.p_max_n,
             self.link.velocity_max_mps,
+            self.link.machine_id.as_str(),
         )
     }
+}
+
+/// `ipc.root_dir` ("" when absent), checked for the prefix tag this process will use
+/// (`SHIELD_IPC_PREFIX` or `ipc.prefix`): an absolute path under which every iceoryx2 event
+/// socket fits `sun_path`.
+fn ipc_root_dir(f: &ConfigFile, ipc_prefix: &str) -> Result<String, ConfigError> {
+    let root = f.raw.ipc.root_dir.clone().unwrap_or_default();
+    let (tag, _) = shield_protocol::prefix_tag_for(ipc_prefix);
+    shield_protocol::check_root_dir(&root, &tag).map_err(|e| {
+        f.validator()
+            .err("ipc.root_dir", format!("\"{root}\""), &e.to_string())
+    })?;
+    Ok(root)
 }
 
 /// Why the server stopped.
@@ -166,14 +184,14 @@ pub fn main_entry() -> ExitCode {
             }
         },
     };
-    let (tag, tag_source) = shield_protocol::prefix_tag_for(&cfg.ipc_prefix);
-    let ipc_config = match shield_protocol::node_config_with_prefix(&tag) {
-        Ok(c) => c,
-        Err(e) => {
-            eprintln!("hmi-bridge: IPC prefix {tag:?} (from {tag_source}): {e}");
-            return ExitCode::from(EXIT_CONFIG);
-        }
-    };
+    let (tag, ipc_config) =
+        match shield_protocol::resolve_node_config(&cfg.ipc_prefix, &cfg.ipc_root_dir) {
+            Ok(r) => (r.tag, r.config),
+            Err(e) => {
+                eprintln!("hmi-bridge: {e}");
+                return ExitCode::from(EXIT_CONFIG);
+            }
+        };
     shield_rt::init_logging();
 
     let token_env = if cfg.hmi.token_env.is_empty() {

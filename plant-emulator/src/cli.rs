@@ -9,7 +9,7 @@ use std::sync::{Mutex, PoisonError};
 use clap::{Parser, ValueEnum};
 use shield_config::EmulatorMode;
 use shield_plant_link::SettingsError;
-use shield_protocol::{LinkEvent, node_config_with_prefix, watch_link_params};
+use shield_protocol::{LinkEvent, watch_link_params};
 use shield_scenario::Scenario;
 use tracing::{error, info, warn};
 
@@ -101,11 +101,11 @@ pub fn main() -> ExitCode {
             "--duration {d}: must be a finite number of seconds > 0"
         ));
     }
-    let (tag, tag_source) = shield_protocol::prefix_tag_for(&cfg.ipc_prefix);
-    let iox = match node_config_with_prefix(&tag) {
-        Ok(c) => c,
-        Err(e) => return config_error(format!("IPC prefix {tag:?} (from {tag_source}): {e}")),
+    let resolved = match shield_protocol::resolve_node_config(&cfg.ipc_prefix, &cfg.ipc_root_dir) {
+        Ok(r) => r,
+        Err(e) => return config_error(e),
     };
+    let (tag, tag_source, iox) = (resolved.tag, resolved.tag_source, resolved.config);
     let mode = cli.mode.map_or(cfg.emulator.mode, EmulatorMode::from);
     let end_settings = match plant_end_settings(&cfg, mode) {
         Ok(s) => s,
@@ -129,9 +129,10 @@ pub fn main() -> ExitCode {
     }
 
     info!(
-        "plant emulator {}: mode {}, prefix tag {tag:?} (from {tag_source}), config {}, period {} s, command timeout {} s, safe thrust {} N, sensors ({}): noise x1 {} m / x2 {} m/s, x1 quantisation {} m, noise seed {}; {}",
+        "plant emulator {}: mode {}, prefix tag {tag:?} (from {tag_source}), iceoryx2 root {}, config {}, period {} s, command timeout {} s, safe thrust {} N, sensors ({}): noise x1 {} m / x2 {} m/s, x1 quantisation {} m, noise seed {}; {}",
         env!("CARGO_PKG_VERSION"),
         mode_name(mode),
+        iox.global.root_path(),
         cfg.source,
         cfg.link.period_s,
         cfg.emulator.command_timeout_s,

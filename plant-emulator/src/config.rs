@@ -31,6 +31,8 @@ pub struct Config {
     pub rt: RtConfig,
     /// iceoryx2 prefix ("" = the default, overridable by SHIELD_IPC_PREFIX).
     pub ipc_prefix: String,
+    /// iceoryx2 root directory ("" = iceoryx2's default, overridable by SHIELD_IPC_ROOT_DIR).
+    pub ipc_root_dir: String,
     /// The scenario overlaid on the file, if any ([`apply_scenario`]).
     pub scenario: Option<ScenarioInEffect>,
 }
@@ -61,6 +63,7 @@ impl Config {
 
     /// Validate the sections the emulator reads.
     pub fn from_file(f: &ConfigFile) -> Result<Config, ConfigError> {
+        let ipc_prefix = f.ipc_prefix()?;
         Ok(Config {
             source: f.source.clone(),
             plant: PlantConfig::from_file(f)?,
@@ -68,7 +71,8 @@ impl Config {
             plant_max_substep_s: f.plant_max_substep_s()?,
             emulator: f.emulator()?,
             rt: f.rt()?,
-            ipc_prefix: f.ipc_prefix()?,
+            ipc_root_dir: ipc_root_dir(f, &ipc_prefix)?,
+            ipc_prefix,
             scenario: None,
         })
     }
@@ -79,8 +83,22 @@ impl Config {
             self.link.period_ns(),
             self.link.p_max_n,
             self.link.velocity_max_mps,
+            self.link.machine_id.as_str(),
         )
     }
+}
+
+/// `ipc.root_dir` ("" when absent), checked for the prefix tag this process will use
+/// (`SHIELD_IPC_PREFIX` or `ipc.prefix`): an absolute path under which every iceoryx2 event
+/// socket fits `sun_path`.
+fn ipc_root_dir(f: &ConfigFile, ipc_prefix: &str) -> Result<String, ConfigError> {
+    let root = f.raw.ipc.root_dir.clone().unwrap_or_default();
+    let (tag, _) = shield_protocol::prefix_tag_for(ipc_prefix);
+    shield_protocol::check_root_dir(&root, &tag).map_err(|e| {
+        f.validator()
+            .err("ipc.root_dir", format!("\"{root}\""), &e.to_string())
+    })?;
+    Ok(root)
 }
 
 /// Overlay the plant's part of scenario `s` (read from `file`, named in

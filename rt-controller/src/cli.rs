@@ -172,6 +172,12 @@ enum Command {
     },
     /// Sample N scenarios from an envelope and run each law on each, in parallel; writes campaign.csv, campaign.json, scenarios/ and figures.
     Campaign(crate::campaign::CampaignArgs),
+    /// The configuration files: print the shipped default, diff a file against it, migrate
+    /// an older file to this schema.
+    Config {
+        #[command(subcommand)]
+        action: ConfigAction,
+    },
 }
 
 /// A scenario file overlaid on `cfg`, or the exit code after printing why not.
@@ -185,14 +191,25 @@ fn load_scenario(cfg: &Config, path: &Path) -> Result<Applied, ExitCode> {
         })
 }
 
-fn load(path: Option<&Path>) -> Result<Config, ExitCode> {
-    match path {
-        None => Ok(Config::embedded_default()),
+/// The configuration of a command (`None`: the embedded default); a file of
+/// an older schema is migrated in memory and said so on stderr (through the
+/// log when `logged`, as `run` is).
+fn load(path: Option<&Path>, logged: bool) -> Result<Config, ExitCode> {
+    let cfg = match path {
+        None => Config::embedded_default(),
         Some(p) => Config::load(p).map_err(|e| {
             eprintln!("error: {e}");
             ExitCode::from(EXIT_CONFIG)
-        }),
+        })?,
+    };
+    if let Some(w) = &cfg.migration_warning {
+        if logged {
+            tracing::warn!("{w}");
+        } else {
+            eprintln!("warning: {w}");
+        }
     }
+    Ok(cfg)
 }
 
 fn usage_error(msg: &str) -> ExitCode {
@@ -228,6 +245,27 @@ fn default_sigpipe() {
     }
 }
 
+#[derive(Debug, Subcommand)]
+enum ConfigAction {
+    /// Print the shipped default configuration (every key, documented).
+    PrintDefault,
+    /// Every key FILE (through its site file) sets to another value than the shipped
+    /// default, and the keys it writes with the default value.
+    Diff {
+        /// Configuration file.
+        file: PathBuf,
+    },
+    /// Print FILE brought to this build's schema_version, comments kept (older keys written
+    /// out with the values they had, removed keys dropped).
+    Migrate {
+        /// Configuration file.
+        file: PathBuf,
+        /// Replace FILE (the old text is kept beside it as FILE.schema<N>.bak).
+        #[arg(long)]
+        write: bool,
+    },
+}
+
 /// Entry point of the binary.
 pub fn main() -> ExitCode {
     let cli = match Cli::try_parse() {
@@ -252,7 +290,7 @@ pub fn main() -> ExitCode {
             scenario,
             record_dir,
         } => {
-            let base = match load(config.as_deref()) {
+            let base = match load(config.as_deref(), false) {
                 Ok(c) => c,
                 Err(code) => return code,
             };
@@ -387,7 +425,7 @@ pub fn main() -> ExitCode {
             debug_stall,
         } => {
             shield_rt::init_logging();
-            let cfg = match load(config.as_deref()) {
+            let cfg = match load(config.as_deref(), true) {
                 Ok(c) => c,
                 Err(code) => return code,
             };
@@ -535,6 +573,9 @@ pub fn main() -> ExitCode {
                     return ExitCode::from(EXIT_CONFIG);
                 }
             };
+            if let Some(w) = &cfg.migration_warning {
+                eprintln!("warning: {w}");
+            }
             if let Some(p) = period {
                 if !(p.is_finite() && (1e-6..=1.0).contains(&p)) {
                     return usage_error(&format!("--period {p}: must be in [1e-6, 1] s"));
@@ -557,6 +598,11 @@ pub fn main() -> ExitCode {
             check_config(&cfg, Some(&file), applied.as_ref())
         }
         Command::Campaign(a) => crate::campaign::command(&a),
+        Command::Config { action } => match action {
+            ConfigAction::PrintDefault => crate::config_tool::print_default(),
+            ConfigAction::Diff { file } => crate::config_tool::diff(&file),
+            ConfigAction::Migrate { file, write } => crate::config_tool::migrate(&file, write),
+        },
     }
 }
 

@@ -49,8 +49,15 @@ pub struct Config {
     pub emulator: EmulatorConfig,
     /// iceoryx2 prefix ("" = the default, overridable by SHIELD_IPC_PREFIX).
     pub ipc_prefix: String,
+    /// iceoryx2 root directory ("" = iceoryx2's default, overridable by SHIELD_IPC_ROOT_DIR).
+    pub ipc_root_dir: String,
     /// Operator command limit V_max [m/s].
     pub velocity_max_mps: f64,
+    /// The machine's identity.
+    pub machine: shield_config::MachineConfig,
+    /// Set when the file was of an older schema and migrated in memory: the
+    /// line the process logs at start.
+    pub migration_warning: Option<String>,
 }
 
 impl Config {
@@ -74,6 +81,7 @@ impl Config {
     pub fn from_file(f: &ConfigFile) -> Result<Config, ConfigError> {
         let link = f.link()?;
         let plant = f.plant()?;
+        let ipc_prefix = f.ipc_prefix()?;
         Ok(Config {
             source: f.source.clone(),
             text: f.text.clone(),
@@ -85,19 +93,36 @@ impl Config {
             rt: f.rt()?,
             watchdog: f.watchdog()?,
             emulator: f.emulator()?,
-            ipc_prefix: f.ipc_prefix()?,
+            ipc_root_dir: ipc_root_dir(f, &ipc_prefix)?,
+            ipc_prefix,
             velocity_max_mps: link.velocity_max_mps,
+            machine: f.machine()?,
+            migration_warning: f.migration_warning(),
         })
     }
 
     /// The keys the emulator and the HMI must agree on.
     pub fn link_keys(&self) -> LinkKeys {
         LinkKeys {
+            machine_id: shield_config::MachineId::new(&self.machine.id),
             period_s: self.cycle.period_s,
             p_max_n: self.controller.interlock.p_max_n,
             velocity_max_mps: self.velocity_max_mps,
         }
     }
+}
+
+/// `ipc.root_dir` ("" when absent), checked for the prefix tag this process will use
+/// (`SHIELD_IPC_PREFIX` or `ipc.prefix`): an absolute path under which every iceoryx2 event
+/// socket fits `sun_path`.
+fn ipc_root_dir(f: &ConfigFile, ipc_prefix: &str) -> Result<String, ConfigError> {
+    let root = f.raw.ipc.root_dir.clone().unwrap_or_default();
+    let (tag, _) = shield_protocol::prefix_tag_for(ipc_prefix);
+    shield_protocol::check_root_dir(&root, &tag).map_err(|e| {
+        f.validator()
+            .err("ipc.root_dir", format!("\"{root}\""), &e.to_string())
+    })?;
+    Ok(root)
 }
 
 /// `check-config`: the controller's sections and every other process's
@@ -121,7 +146,10 @@ pub fn controller_config(
         return Err(v.err(
             "actuator.f_min_n",
             f_min,
-            &format!("must be in (0, actuator.p_max_n = {p_max})"),
+            &format!(
+                "must be in (0, actuator.p_max_n = {})",
+                v.written("actuator.p_max_n", p_max)
+            ),
         ));
     }
     let f_u0 = v.range("actuator.f_u0_n", a.f_u0_n, f_min, p_max)?;
@@ -151,7 +179,10 @@ pub fn controller_config(
         return Err(v.err(
             "model.fs_n",
             model.fs_n,
-            &format!("must be >= model.fc_n = {}", model.fc_n),
+            &format!(
+                "must be >= model.fc_n = {}",
+                v.written("model.fc_n", model.fc_n)
+            ),
         ));
     }
 
@@ -248,9 +279,9 @@ pub fn controller_config(
             }
         },
     };
-    let load = match &r.law.observer {
-        None => LoadObserverConfig::OFF,
-        Some(o) => LoadObserverConfig {
+    let load = {
+        let o = &r.law.observer;
+        LoadObserverConfig {
             enabled: o.enabled,
             bandwidth_rad_per_s: v.range(
                 "law.observer.bandwidth_rad_per_s",
@@ -269,7 +300,7 @@ pub fn controller_config(
             feed_law: o.feed_law,
             capture_s: v.range("law.observer.capture_s", o.capture_s, 0.0, 10.0)?,
             governor_tau_s: v.pos("law.observer.governor_tau_s", o.governor_tau_s)?,
-        },
+        }
     };
     let pi = PiFfGains {
         wc_rad_per_s: v.pos("law.pi_ff.wc_rad_per_s", r.law.pi_ff.wc_rad_per_s)?,
@@ -306,7 +337,10 @@ pub fn controller_config(
         return Err(v.err(
             "safety.x1_max_m",
             x1_max,
-            &format!("must be > safety.x1_min_m = {x1_min}"),
+            &format!(
+                "must be > safety.x1_min_m = {}",
+                v.written("safety.x1_min_m", x1_min)
+            ),
         ));
     }
     let limits = ValidationLimits {
@@ -317,9 +351,9 @@ pub fn controller_config(
         consistency_limit_m: v.pos("safety.consistency_limit_m", s.consistency_limit_m)?,
         consistency_tau_s: v.pos("safety.consistency_tau_s", s.consistency_tau_s)?,
     };
-    let (velocity, estimator) = match &r.sensors {
-        None => (VelocitySource::Measured, VelocityEstimatorConfig::DEFAULT),
-        Some(sn) => {
+    let (velocity, estimator) = {
+        let sn = &r.sensors;
+        {
             let velocity = match sn.velocity.as_str() {
                 "measured" => VelocitySource::Measured,
                 "derived" => VelocitySource::Derived,
@@ -403,12 +437,12 @@ mod tests {
             .to_string();
         assert_eq!(
             e,
-            "x.toml: law.backstepping.kb2 = 0: must be finite and > 0"
+            "x.toml: law.backstepping.kb2 = 0.0: must be finite and > 0"
         );
         let e = Config::parse(&with(line("c3 = "), "c3 = nan"), "x.toml")
             .unwrap_err()
             .to_string();
-        assert!(e.contains("law.backstepping.c3 = NaN"), "{e}");
+        assert!(e.contains("law.backstepping.c3 = nan"), "{e}");
         let e = Config::parse(&with(line("kind = "), "kind = \"pid\""), "x.toml")
             .unwrap_err()
             .to_string();
@@ -427,7 +461,7 @@ mod tests {
         let e = check_whole_file(&ConfigFile::parse(&text, "x.toml").unwrap()).unwrap_err();
         assert_eq!(
             e.to_string(),
-            "x.toml: hmi.history_s = 1: must be in [10, 86400]"
+            "x.toml: hmi.history_s = 1.0: must be in [10, 86400]"
         );
     }
 

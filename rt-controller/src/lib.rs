@@ -5,6 +5,7 @@ pub mod blackbox;
 pub mod campaign;
 pub mod cli;
 pub mod config;
+pub mod config_tool;
 pub mod ode45;
 pub mod output;
 pub mod plot;

@@ -1,5 +1,6 @@
 //! The connect check: the emulator and the HMI refuse a controller whose
-//! link parameters (period, P_max, V_max, schema) differ from theirs, with
+//! link parameters (period, P_max, V_max, machine id, schema) differ from
+//! theirs (another machine's site file, another copy of a key), with
 //! one line naming both values, and exit 2; equal parameters are accepted.
 
 use std::time::Duration;
@@ -82,6 +83,33 @@ fn emulator_and_hmi_refuse_a_controller_with_other_link_parameters() {
     assert!(
         err.lines().any(|l| l.starts_with("hmi-bridge: ")
             && l.contains("reference.velocity_max_mps: controller 0.005 m/s, ours 0.004 m/s")),
+        "{err}"
+    );
+
+    // Another machine's site file (the process file names it): refused, both ids named.
+    std::fs::write(
+        dir.join("site-b.toml"),
+        "schema_version = 1\n[machine]\nid = \"shield-2\"\n",
+    )
+    .unwrap();
+    let emu_b = dir.join("emulator-b.toml");
+    std::fs::write(&emu_b, "schema_version = 1\nsite = \"site-b.toml\"\n").unwrap();
+    let emu_b = emu_b.to_str().unwrap().to_string();
+    let mut emu = Proc::start(
+        "plant-emulator-site-b",
+        &bin("plant-emulator"),
+        &["--config", &emu_b],
+        &env,
+        &dir,
+    );
+    let status = emu.wait_timeout(Duration::from_secs(10));
+    let err = stderr_of(&dir, "plant-emulator-site-b");
+    assert_eq!(status.and_then(|s| s.code()), Some(2), "{err}");
+    assert!(
+        err.lines().any(|l| l.starts_with("error: ")
+            && l.contains(&emu_b)
+            && l.contains("machine.id: controller \"shield-1\", ours \"shield-2\"")
+            && !l.contains("period")),
         "{err}"
     );
 

@@ -11,7 +11,10 @@
 //! plant's `PlantParams` in `shield-plant-config`, so the emulator and the
 //! HMI do not link the control law (docs/ARCHITECTURE.md, "Config").
 
+pub mod layers;
 pub mod raw;
+
+pub use layers::{Origins, SCHEMA_VERSION, SITE_KEYS};
 
 use std::fmt;
 use std::path::Path;
@@ -59,6 +62,23 @@ pub enum ConfigError {
         /// What is allowed.
         allowed: String,
     },
+    /// A process file sets a key its site file owns, to another value.
+    #[error(
+        "{file}: {key} = {value} disagrees with {site_file}: {key} = {site_value} \
+         (the site file owns it: remove it here, or change both)"
+    )]
+    Conflict {
+        /// Dotted key path.
+        key: String,
+        /// The process file.
+        file: String,
+        /// Its value as written there.
+        value: String,
+        /// The site file.
+        site_file: String,
+        /// Its value as written there.
+        site_value: String,
+    },
 }
 
 /// A period in seconds as whole nanoseconds (at least 1): the one rule
@@ -73,15 +93,58 @@ pub fn duration_ns(s: f64) -> u64 {
 }
 
 /// The keys every process of a stack must agree on (checked when they
-/// connect, `shield_protocol::LinkParams`): the period, P_max and V_max.
+/// connect, `shield_protocol::LinkParams`): the period, P_max, V_max and the
+/// machine id.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LinkKeys {
+    /// `machine.id`.
+    pub machine_id: MachineId,
     /// Control period `cycle.period_s` [s].
     pub period_s: f64,
     /// Largest thrust `actuator.p_max_n` [N]; the thrust range is (0, P_max].
     pub p_max_n: f64,
     /// Largest operator speed `reference.velocity_max_mps` (V_max) [m/s].
     pub velocity_max_mps: f64,
+}
+
+/// `machine.id` as a value that copies (at most [`MACHINE_ID_MAX`] bytes).
+#[derive(Clone, Copy, PartialEq, Eq)]
+pub struct MachineId {
+    bytes: [u8; MACHINE_ID_MAX],
+    len: u8,
+}
+
+impl MachineId {
+    /// The id of a validated `machine.id` (cut at [`MACHINE_ID_MAX`] bytes).
+    pub fn new(id: &str) -> Self {
+        let mut bytes = [0u8; MACHINE_ID_MAX];
+        let mut n = id.len().min(MACHINE_ID_MAX);
+        while !id.is_char_boundary(n) {
+            n -= 1;
+        }
+        bytes[..n].copy_from_slice(&id.as_bytes()[..n]);
+        Self {
+            bytes,
+            len: n as u8,
+        }
+    }
+
+    /// The id.
+    pub fn as_str(&self) -> &str {
+        std::str::from_utf8(&self.bytes[..usize::from(self.len)]).unwrap_or("")
+    }
+}
+
+impl fmt::Debug for MachineId {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{:?}", self.as_str())
+    }
+}
+
+impl fmt::Display for MachineId {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
 }
 
 impl LinkKeys {
@@ -164,18 +227,6 @@ pub struct SimulateConfig {
     pub preflight_scenario_duration_s: f64,
     /// Seed of the draw.
     pub preflight_seed: u64,
-}
-
-/// Defaults of the `[simulate]` keys a file from the first release lacks.
-pub mod simulate_defaults {
-    /// `preflight_envelope`: the shipped envelope.
-    pub const PREFLIGHT_ENVELOPE: &str = "";
-    /// `preflight_scenarios`.
-    pub const PREFLIGHT_SCENARIOS: u32 = 32;
-    /// `preflight_scenario_duration_s` [s].
-    pub const PREFLIGHT_SCENARIO_DURATION_S: f64 = 20.0;
-    /// `preflight_seed`.
-    pub const PREFLIGHT_SEED: u64 = 1;
 }
 
 /// Real-time thread settings.
@@ -268,26 +319,20 @@ pub struct HmiConfig {
     pub token: String,
 }
 
-/// Defaults of the optional `[recording]` keys (the black box).
-pub mod recording_defaults {
-    /// `dir`: empty = no recording unless `run --record-dir` names one.
-    pub const DIR: &str = "";
-    /// `compression`.
-    pub const COMPRESSION: &str = "zstd";
-    /// `chunk_max_s` [s]: the most a kill -9 or a power loss can lose.
-    pub const CHUNK_MAX_S: f64 = 1.0;
-    /// `snapshot_every_s` [s]: replay and seek start at a snapshot.
-    pub const SNAPSHOT_EVERY_S: f64 = 1.0;
-    /// `max_file_mb` [MiB]: rotation by size.
-    pub const MAX_FILE_MB: f64 = 256.0;
-    /// `max_file_s` [s]: rotation by time.
-    pub const MAX_FILE_S: f64 = 3600.0;
-    /// `disk_budget_mb` [MiB]: the oldest files go first beyond it.
-    pub const DISK_BUDGET_MB: f64 = 8192.0;
-    /// `retention_days` [d]: 0 = keep until the budget needs the space.
-    pub const RETENTION_DAYS: f64 = 30.0;
-    /// `fsync`: sync each closed chunk to the disk.
-    pub const FSYNC: bool = true;
+/// Longest `machine.id` (it travels in the link parameters).
+pub const MACHINE_ID_MAX: usize = 32;
+
+/// The machine's identity (`[machine]`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct MachineConfig {
+    /// Short id naming the machine in the link check, SCADA and the fleet.
+    pub id: String,
+    /// Manufacturer.
+    pub manufacturer: String,
+    /// Model.
+    pub model: String,
+    /// Serial number.
+    pub serial_number: String,
 }
 
 /// Black-box recording settings (`[recording]`).
@@ -313,25 +358,36 @@ pub struct RecordingConfig {
     pub fsync: bool,
 }
 
-/// A configuration file after stage one: syntax and schema checked (every
-/// table present, no unknown key anywhere, every value of its type), values
-/// not yet validated. One file serves the whole stack, so every process
-/// refuses a file with a misspelt key, even in a section it does not read.
+/// A configuration file after stage one: its layers applied (schema
+/// migration, site file, shipped defaults: [`layers`]), syntax and schema
+/// checked (no unknown key anywhere, every value of its type), values not
+/// yet validated. Every process refuses a file with a misspelt key, even in
+/// a section it does not read.
 #[derive(Debug)]
 pub struct ConfigFile {
     /// Where it came from (file name or "<embedded default>").
     pub source: String,
-    /// The text as read (recorded with every black-box file).
+    /// The effective configuration as TOML (every key, this schema, the
+    /// site file's keys in): what the black box records and replays.
     pub text: String,
-    /// The tables as written.
+    /// The tables, every key present.
     pub raw: raw::RawConfig,
+    /// Where each key written in the file (or its site file) came from.
+    pub origins: Origins,
+    /// The file's schema version when it was older than this build's and
+    /// was migrated in memory (`rt-controller config migrate` writes it).
+    pub migrated_from: Option<i64>,
+    /// What the migration changed, one line each.
+    pub migration_notes: Vec<String>,
+    /// The site file the process file names.
+    pub site: Option<String>,
 }
 
 impl ConfigFile {
-    /// Read and parse a file.
+    /// Read and parse a file (its `site` path is relative to its directory).
     pub fn load(path: &Path) -> Result<ConfigFile, ConfigError> {
         let (text, file) = read_file(path)?;
-        Self::parse(&text, &file)
+        Self::parse_in(&text, &file, path.parent())
     }
 
     /// The embedded default profile.
@@ -340,24 +396,60 @@ impl ConfigFile {
         Self::parse(DEFAULT_TOML, "<embedded default>").expect("embedded default.toml is valid")
     }
 
-    /// Parse TOML text; `file` names it in errors.
+    /// Parse TOML text; `file` names it in errors (a `site` path is relative
+    /// to the current directory).
     pub fn parse(text: &str, file: &str) -> Result<ConfigFile, ConfigError> {
+        Self::parse_in(text, file, None)
+    }
+
+    /// Parse TOML text whose `site` path is relative to `dir`.
+    pub fn parse_in(text: &str, file: &str, dir: Option<&Path>) -> Result<ConfigFile, ConfigError> {
+        let l = layers::layered(text, file, dir)?;
+        let raw = raw_of(&l.table, file, &l.origins)?;
+        let mut effective = toml::Table::new();
+        effective.insert(
+            "schema_version".into(),
+            toml::Value::Integer(SCHEMA_VERSION),
+        );
+        effective.extend(l.table);
         Ok(ConfigFile {
             source: file.to_string(),
-            text: text.to_string(),
-            raw: parse_raw(text, file)?,
+            text: toml::to_string(&effective).expect("a parsed table prints"),
+            raw,
+            origins: l.origins,
+            migrated_from: l.migrated_from,
+            migration_notes: l.notes,
+            site: l.site,
         })
     }
 
-    /// The validator whose errors name this file.
+    /// The validator whose errors name this file and quote its values as
+    /// written.
     pub fn validator(&self) -> Validator<'_> {
-        Validator { file: &self.source }
+        Validator {
+            file: &self.source,
+            origins: Some(&self.origins),
+        }
+    }
+
+    /// The one line a process logs at start about an older file (None: the
+    /// file is of this schema).
+    pub fn migration_warning(&self) -> Option<String> {
+        let from = self.migrated_from?;
+        Some(format!(
+            "{}: schema_version {from} is older than this build's {SCHEMA_VERSION}; migrated in \
+             memory ({}); `rt-controller config migrate {} --write` updates the file",
+            self.source,
+            self.migration_notes.join("; "),
+            self.source
+        ))
     }
 
     /// The keys every process must agree on.
     pub fn link(&self) -> Result<LinkKeys, ConfigError> {
         let v = self.validator();
         Ok(LinkKeys {
+            machine_id: MachineId::new(&self.machine()?.id),
             period_s: v.range("cycle.period_s", self.raw.cycle.period_s, 1e-6, 1.0)?,
             p_max_n: v.pos("actuator.p_max_n", self.raw.actuator.p_max_n)?,
             velocity_max_mps: v.pos(
@@ -400,7 +492,10 @@ impl ConfigFile {
             return Err(v.err(
                 "plant.fs_n",
                 s.fs_n,
-                &format!("must be >= plant.fc_n = {}", s.fc_n),
+                &format!(
+                    "must be >= plant.fc_n = {}",
+                    v.written("plant.fc_n", s.fc_n)
+                ),
             ));
         }
         Ok(s)
@@ -419,31 +514,21 @@ impl ConfigFile {
                 .pos("simulate.preflight_duration_s", sm.preflight_duration_s)?,
             preflight_max_abs_e1_m: v
                 .pos("simulate.preflight_max_abs_e1_m", sm.preflight_max_abs_e1_m)?,
-            preflight_envelope: sm
-                .preflight_envelope
-                .clone()
-                .unwrap_or_else(|| simulate_defaults::PREFLIGHT_ENVELOPE.to_string()),
+            preflight_envelope: sm.preflight_envelope.clone(),
             preflight_scenarios: v.int(
                 "simulate.preflight_scenarios",
-                sm.preflight_scenarios
-                    .unwrap_or(i64::from(simulate_defaults::PREFLIGHT_SCENARIOS)),
+                sm.preflight_scenarios,
                 0,
                 10_000,
             )? as u32,
             preflight_scenario_duration_s: v.range(
                 "simulate.preflight_scenario_duration_s",
-                sm.preflight_scenario_duration_s
-                    .unwrap_or(simulate_defaults::PREFLIGHT_SCENARIO_DURATION_S),
+                sm.preflight_scenario_duration_s,
                 1.0,
                 3600.0,
             )?,
-            preflight_seed: v.int(
-                "simulate.preflight_seed",
-                sm.preflight_seed
-                    .unwrap_or(simulate_defaults::PREFLIGHT_SEED as i64),
-                0,
-                i64::MAX,
-            )? as u64,
+            preflight_seed: v.int("simulate.preflight_seed", sm.preflight_seed, 0, i64::MAX)?
+                as u64,
         };
         if simulate.preflight_duration_s <= simulate.metrics_after_s {
             return Err(v.err(
@@ -451,7 +536,7 @@ impl ConfigFile {
                 simulate.preflight_duration_s,
                 &format!(
                     "must be > simulate.metrics_after_s = {}",
-                    simulate.metrics_after_s
+                    v.written("simulate.metrics_after_s", simulate.metrics_after_s)
                 ),
             ));
         }
@@ -469,73 +554,83 @@ impl ConfigFile {
         )
     }
 
-    /// `[recording]` (optional; every key has a default).
+    /// `[recording]`.
     pub fn recording(&self) -> Result<RecordingConfig, ConfigError> {
-        use recording_defaults as d;
         let v = self.validator();
-        let empty = raw::RawRecording::default();
-        let r = self.raw.recording.as_ref().unwrap_or(&empty);
-        let dir = r.dir.clone().unwrap_or_else(|| d::DIR.to_string());
-        let compression = r
-            .compression
-            .clone()
-            .unwrap_or_else(|| d::COMPRESSION.to_string());
-        if !matches!(compression.as_str(), "zstd" | "lz4" | "none") {
+        let r = &self.raw.recording;
+        if !matches!(r.compression.as_str(), "zstd" | "lz4" | "none") {
             return Err(v.err(
                 "recording.compression",
-                format!("{compression:?}"),
+                format!("{:?}", r.compression),
                 "one of \"zstd\", \"lz4\", \"none\"",
             ));
         }
         let mb = |key: &str, x: f64| -> Result<u64, ConfigError> {
             Ok((v.range(key, x, 1.0, 1e9)? * 1024.0 * 1024.0) as u64)
         };
-        let max_file_bytes = mb(
-            "recording.max_file_mb",
-            r.max_file_mb.unwrap_or(d::MAX_FILE_MB),
-        )?;
-        let disk_budget_bytes = mb(
-            "recording.disk_budget_mb",
-            r.disk_budget_mb.unwrap_or(d::DISK_BUDGET_MB),
-        )?;
+        let max_file_bytes = mb("recording.max_file_mb", r.max_file_mb)?;
+        let disk_budget_bytes = mb("recording.disk_budget_mb", r.disk_budget_mb)?;
         if disk_budget_bytes < 2 * max_file_bytes {
             return Err(v.err(
                 "recording.disk_budget_mb",
-                r.disk_budget_mb.unwrap_or(d::DISK_BUDGET_MB),
+                r.disk_budget_mb,
                 "at least twice recording.max_file_mb (the file being written and one more)",
             ));
         }
-        let days = v.range(
-            "recording.retention_days",
-            r.retention_days.unwrap_or(d::RETENTION_DAYS),
-            0.0,
-            36_500.0,
-        )?;
+        let days = v.range("recording.retention_days", r.retention_days, 0.0, 36_500.0)?;
         Ok(RecordingConfig {
-            dir: (!dir.is_empty()).then_some(dir),
-            compression,
-            chunk_max_s: v.range(
-                "recording.chunk_max_s",
-                r.chunk_max_s.unwrap_or(d::CHUNK_MAX_S),
-                0.01,
-                60.0,
-            )?,
+            dir: (!r.dir.is_empty()).then(|| r.dir.clone()),
+            compression: r.compression.clone(),
+            chunk_max_s: v.range("recording.chunk_max_s", r.chunk_max_s, 0.01, 60.0)?,
             snapshot_every_s: v.range(
                 "recording.snapshot_every_s",
-                r.snapshot_every_s.unwrap_or(d::SNAPSHOT_EVERY_S),
+                r.snapshot_every_s,
                 0.01,
                 600.0,
             )?,
             max_file_bytes,
-            max_file_s: v.range(
-                "recording.max_file_s",
-                r.max_file_s.unwrap_or(d::MAX_FILE_S),
-                1.0,
-                86_400.0,
-            )?,
+            max_file_s: v.range("recording.max_file_s", r.max_file_s, 1.0, 86_400.0)?,
             disk_budget_bytes,
             retention_s: (days > 0.0).then_some(days * 86_400.0),
-            fsync: r.fsync.unwrap_or(d::FSYNC),
+            fsync: r.fsync,
+        })
+    }
+
+    /// `[machine]`: the machine's identity.
+    pub fn machine(&self) -> Result<MachineConfig, ConfigError> {
+        let v = self.validator();
+        let m = &self.raw.machine;
+        if m.id.is_empty()
+            || m.id.len() > MACHINE_ID_MAX
+            || !m
+                .id
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
+        {
+            return Err(v.err(
+                "machine.id",
+                format!("{:?}", m.id),
+                &format!("must be 1 to {MACHINE_ID_MAX} characters of [A-Za-z0-9._-]"),
+            ));
+        }
+        for (key, text) in [
+            ("machine.manufacturer", &m.manufacturer),
+            ("machine.model", &m.model),
+            ("machine.serial_number", &m.serial_number),
+        ] {
+            if text.len() > 128 || text.chars().any(char::is_control) {
+                return Err(v.err(
+                    key,
+                    format!("{text:?}"),
+                    "must be at most 128 printable characters",
+                ));
+            }
+        }
+        Ok(MachineConfig {
+            id: m.id.clone(),
+            manufacturer: m.manufacturer.clone(),
+            model: m.model.clone(),
+            serial_number: m.serial_number.clone(),
         })
     }
 
@@ -663,11 +758,51 @@ fn key_prefix(key: &str) -> String {
     }
 }
 
-/// Stage one: TOML syntax, then serde into the raw tables with the path of every key
-/// tracked (`serde_path_to_error`), so an error names the key it is about instead of a
-/// table guessed from the lines above it.
-fn parse_raw(text: &str, file: &str) -> Result<raw::RawConfig, ConfigError> {
-    parse_toml(text, file)
+/// Stage one: the effective tables into the raw schema with the path of every key
+/// tracked (`serde_path_to_error`), so an error names the key it is about, the file that
+/// wrote it and where.
+fn raw_of(
+    table: &toml::Table,
+    file: &str,
+    origins: &Origins,
+) -> Result<raw::RawConfig, ConfigError> {
+    serde_path_to_error::deserialize(toml::Value::Table(table.clone())).map_err(|e| {
+        let mut key = e.path().to_string();
+        let message = e.inner().message().trim().replace('\n', " ");
+        // serde reports a missing key at the table that lacks it (an unknown one by its
+        // own path): it is reported where that table starts.
+        let missing = missing_field(&message);
+        let table = key.clone();
+        if let Some(field) = missing {
+            key = if key == "." {
+                field.to_string()
+            } else {
+                format!("{key}.{field}")
+            };
+        }
+        if key == "." {
+            key.clear();
+        }
+        let unknown = unknown_field(&message).is_some();
+        let (file, (line, column)) = match (origins.get(&key), origins.get(&table)) {
+            (Some(o), _) if unknown => (o.file.clone(), o.key_at),
+            (Some(o), _) => (o.file.clone(), o.value_at),
+            (None, Some(t)) if missing.is_some() => (t.file.clone(), t.key_at),
+            _ => (file.to_string(), (0, 0)),
+        };
+        ConfigError::Parse {
+            file,
+            line,
+            column,
+            key,
+            message,
+        }
+    })
+}
+
+/// The field name of serde's "unknown field `name`, expected ..." message.
+fn unknown_field(message: &str) -> Option<&str> {
+    message.strip_prefix("unknown field `")?.split('`').next()
 }
 
 /// Read a file of the product: its text and its name for errors.
@@ -729,28 +864,67 @@ fn parse_error(text: &str, file: &str, key: String, e: &toml::de::Error) -> Conf
     }
 }
 
+/// A number for a message, the way an engineer writes it: `1e-6`,
+/// `1.28e7`, `0.98` (Rust's shortest round trip, in exponent form outside
+/// [1e-3, 1e5)).
+pub fn num(x: f64) -> String {
+    if x != 0.0 && x.is_finite() && !(1e-3..1e5).contains(&x.abs()) {
+        format!("{x:e}")
+    } else {
+        format!("{x}")
+    }
+}
+
 /// Stage-two checks with errors naming this file: one line with the key,
 /// the value as read and what is allowed. Each process builds its own
 /// typed sections with it.
 #[derive(Debug, Clone, Copy)]
 pub struct Validator<'a> {
     file: &'a str,
+    origins: Option<&'a Origins>,
 }
 
 impl<'a> Validator<'a> {
     /// A validator whose errors name `file`.
     pub fn new(file: &'a str) -> Self {
-        Self { file }
+        Self {
+            file,
+            origins: None,
+        }
     }
 
-    /// The error for `key = value`, with what is allowed.
+    /// The error for `key = value`, with what is allowed. A key the file (or
+    /// its site file) wrote is quoted as written there and names that file;
+    /// a key it left to the shipped default says so.
     pub fn err(&self, key: &str, value: impl fmt::Display, allowed: &str) -> ConfigError {
+        let (file, value) = match self.origins {
+            Some(origins) => match origins.get(key) {
+                Some(o) => (o.file.clone(), o.text.clone()),
+                None => match layers::shipped_origins().get(key) {
+                    Some(o) => (
+                        self.file.to_string(),
+                        format!("{} (the shipped default)", o.text),
+                    ),
+                    None => (self.file.to_string(), value.to_string()),
+                },
+            },
+            None => (self.file.to_string(), value.to_string()),
+        };
         ConfigError::Invalid {
-            file: self.file.to_string(),
+            file,
             key: key.to_string(),
-            value: value.to_string(),
+            value,
             allowed: allowed.to_string(),
         }
+    }
+
+    /// The value of `key` for a message about another key: as written in
+    /// the file, else as the engineer would write it.
+    pub fn written(&self, key: &str, v: f64) -> String {
+        self.origins
+            .and_then(|o| o.get(key))
+            .or_else(|| layers::shipped_origins().get(key))
+            .map_or_else(|| num(v), |o| o.text.clone())
     }
 
     /// Finite and strictly positive.
@@ -758,7 +932,7 @@ impl<'a> Validator<'a> {
         if v.is_finite() && v > 0.0 {
             Ok(v)
         } else {
-            Err(self.err(key, v, "must be finite and > 0"))
+            Err(self.err(key, num(v), "must be finite and > 0"))
         }
     }
 
@@ -767,7 +941,7 @@ impl<'a> Validator<'a> {
         if v.is_finite() && v >= 0.0 {
             Ok(v)
         } else {
-            Err(self.err(key, v, "must be finite and >= 0"))
+            Err(self.err(key, num(v), "must be finite and >= 0"))
         }
     }
 
@@ -776,7 +950,7 @@ impl<'a> Validator<'a> {
         if v.is_finite() {
             Ok(v)
         } else {
-            Err(self.err(key, v, "must be finite"))
+            Err(self.err(key, num(v), "must be finite"))
         }
     }
 
@@ -785,7 +959,11 @@ impl<'a> Validator<'a> {
         if v.is_finite() && v >= lo && v <= hi {
             Ok(v)
         } else {
-            Err(self.err(key, v, &format!("must be in [{lo}, {hi}]")))
+            Err(self.err(
+                key,
+                num(v),
+                &format!("must be in [{}, {}]", num(lo), num(hi)),
+            ))
         }
     }
 
@@ -797,8 +975,11 @@ impl<'a> Validator<'a> {
         } else {
             Err(self.err(
                 key,
-                v,
-                &format!("must be in (0, actuator.p_max_n = {p_max}]"),
+                num(v),
+                &format!(
+                    "must be in (0, actuator.p_max_n = {}]",
+                    self.written("actuator.p_max_n", p_max)
+                ),
             ))
         }
     }
@@ -834,7 +1015,6 @@ mod tests {
 
     #[test]
     fn recording_is_optional_with_its_documented_defaults_and_names_a_bad_key() {
-        use recording_defaults as d;
         // The shipped default writes every key with its default value.
         let shipped = ConfigFile::parse(DEFAULT_TOML, "default.toml")
             .unwrap()
@@ -848,9 +1028,9 @@ mod tests {
         assert!(PAPER_TOML.find("[recording]").is_none());
         assert_eq!(shipped, absent);
         assert_eq!(absent.dir, None);
-        assert_eq!(absent.compression, d::COMPRESSION);
-        assert_eq!(absent.max_file_bytes, (d::MAX_FILE_MB * 1048576.0) as u64);
-        assert_eq!(absent.retention_s, Some(d::RETENTION_DAYS * 86400.0));
+        assert_eq!(absent.compression, "zstd");
+        assert_eq!(absent.max_file_bytes, 256 * 1048576);
+        assert_eq!(absent.retention_s, Some(30.0 * 86400.0));
         let f = ConfigFile::parse(
             &with("compression = \"zstd\"", "compression = \"gzip\""),
             "x.toml",
@@ -870,7 +1050,7 @@ mod tests {
             f.recording()
                 .unwrap_err()
                 .to_string()
-                .starts_with("x.toml: recording.disk_budget_mb = 300: at least twice"),
+                .starts_with("x.toml: recording.disk_budget_mb = 300.0: at least twice"),
         );
         let f = ConfigFile::parse(
             &with("retention_days = 30.0", "retention_days = 0.0"),
@@ -899,7 +1079,7 @@ mod tests {
         let f = ConfigFile::parse(&with("history_s = 600.0", "history_s = 1.0"), "x.toml").unwrap();
         assert_eq!(
             f.hmi().unwrap_err().to_string(),
-            "x.toml: hmi.history_s = 1: must be in [10, 86400]"
+            "x.toml: hmi.history_s = 1.0: must be in [10, 86400]"
         );
         f.link().unwrap();
         f.emulator().unwrap();
@@ -976,25 +1156,31 @@ mod tests {
     }
 
     #[test]
-    fn missing_key_names_the_key_not_the_table_above() {
-        // period_s is the first key of [cycle]: the old label named [law.pi_ff].
+    fn a_missing_key_takes_the_shipped_default_and_an_incomplete_model_names_its_key() {
         let line = DEFAULT_TOML
             .lines()
             .find(|l| l.starts_with("period_s = "))
             .unwrap();
-        let text = with(line, "");
-        let (line, col) = position(&text, "[cycle]");
+        let f = ConfigFile::parse(&with(line, ""), "x.toml").unwrap();
+        assert_eq!(f.cycle().unwrap().period_s, 1e-3);
+        assert!(f.origins.get("cycle.period_s").is_none());
+        // A missing table is every key of it at its default.
+        let a = DEFAULT_TOML.find("[ipc]").unwrap();
+        let b = a + DEFAULT_TOML[a..].find("[hmi]").unwrap();
+        let f = ConfigFile::parse(
+            &format!("{}{}", &DEFAULT_TOML[..a], &DEFAULT_TOML[b..]),
+            "x.toml",
+        )
+        .unwrap();
+        assert_eq!(f.ipc_prefix().unwrap(), "");
+        // [model] has no default (absent: the nominal [plant]); written, it is whole.
+        let text = format!("{DEFAULT_TOML}\n[model]\nfc_n = 7e5\n");
+        let (line, col) = position(&text, "model]");
         let e = ConfigFile::parse(&text, "x.toml").unwrap_err().to_string();
         assert_eq!(
             e,
-            format!("x.toml:{line}:{col}: cycle.period_s: missing field `period_s`")
+            format!("x.toml:{line}:{col}: model.fs_n: missing field `fs_n`")
         );
-        // A missing table is a missing key of the root.
-        let a = DEFAULT_TOML.find("[ipc]").unwrap();
-        let b = a + DEFAULT_TOML[a..].find("[hmi]").unwrap();
-        let text = format!("{}{}", &DEFAULT_TOML[..a], &DEFAULT_TOML[b..]);
-        let e = ConfigFile::parse(&text, "x.toml").unwrap_err().to_string();
-        assert_eq!(e, "x.toml:1:1: ipc: missing field `ipc`");
     }
 
     #[test]
@@ -1025,7 +1211,7 @@ mod tests {
             .unwrap();
         let f = ConfigFile::parse(&with(line, "period_s = 0.0"), "x.toml").unwrap();
         let e = f.cycle().unwrap_err().to_string();
-        assert_eq!(e, "x.toml: cycle.period_s = 0: must be in [0.000001, 1]");
+        assert_eq!(e, "x.toml: cycle.period_s = 0.0: must be in [1e-6, 1]");
         assert_eq!(f.link().unwrap_err().to_string(), e);
         let line = DEFAULT_TOML
             .lines()
@@ -1033,11 +1219,11 @@ mod tests {
             .unwrap();
         let f = ConfigFile::parse(&with(line, "p_max_n = -1.0"), "x.toml").unwrap();
         let e = f.link().unwrap_err().to_string();
-        assert_eq!(e, "x.toml: actuator.p_max_n = -1: must be finite and > 0");
+        assert_eq!(e, "x.toml: actuator.p_max_n = -1.0: must be finite and > 0");
         let f = ConfigFile::parse(&with("fs_n = 7.77e6 ", "fs_n = 1.0 "), "x.toml").unwrap();
         assert_eq!(
             f.plant().unwrap_err().to_string(),
-            "x.toml: plant.fs_n = 1: must be >= plant.fc_n = 699000"
+            "x.toml: plant.fs_n = 1.0: must be >= plant.fc_n = 6.99e5"
         );
         let f = ConfigFile::parse(&with("prefix = \"\"", "prefix = \"a_b\""), "x.toml").unwrap();
         assert!(
@@ -1064,8 +1250,8 @@ mod tests {
                 .unwrap_err()
                 .to_string();
             assert!(
-                e.starts_with("x.toml: emulator.safe_thrust_n = ")
-                    && e.ends_with("must be in (0, actuator.p_max_n = 12800000]"),
+                e.starts_with(&format!("x.toml: emulator.safe_thrust_n = {bad}: "))
+                    && e.ends_with("must be in (0, actuator.p_max_n = 1.28e7]"),
                 "{e}"
             );
         }

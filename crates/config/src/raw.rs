@@ -1,6 +1,9 @@
-//! Stage one: the TOML file as written, every table closed to unknown keys.
-//! Field names are the keys; their meaning and units are documented in
-//! `config/README.md` and the shipped `config/*.toml`.
+//! Stage one: the effective tables (the file through its layers,
+//! [`crate::layers`]: every key present, the shipped default's value where
+//! the file is silent), every table closed to unknown keys. Field names are
+//! the keys; their meaning and units are documented in `config/README.md`
+//! and the shipped `config/*.toml`. Only `[model]` stays optional: absent,
+//! the controller's model is the nominal `[plant]`.
 
 use serde::Deserialize;
 
@@ -13,8 +16,7 @@ pub struct RawConfig {
     pub model: Option<RawModel>,
     pub reference: RawReference,
     pub law: RawLaw,
-    #[serde(default)]
-    pub sensors: Option<RawSensors>,
+    pub sensors: RawSensors,
     pub cycle: RawCycle,
     pub safety: RawSafety,
     pub simulate: RawSimulate,
@@ -23,25 +25,35 @@ pub struct RawConfig {
     pub emulator: RawEmulator,
     pub ipc: RawIpc,
     pub hmi: RawHmi,
-    // Added after the first release: optional, every key with a documented
-    // default (`recording_defaults`).
-    #[serde(default)]
-    pub recording: Option<RawRecording>,
+    pub recording: RawRecording,
+    pub machine: RawMachine,
 }
 
-#[derive(Debug, Default, Deserialize)]
+/// `[machine]`: the machine's identity (a site key; SCADA and the fleet
+/// name the machine by it).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+#[allow(missing_docs)]
+pub struct RawMachine {
+    pub id: String,
+    pub manufacturer: String,
+    pub model: String,
+    pub serial_number: String,
+}
+
+#[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 #[allow(missing_docs)]
 pub struct RawRecording {
-    pub dir: Option<String>,
-    pub compression: Option<String>,
-    pub chunk_max_s: Option<f64>,
-    pub snapshot_every_s: Option<f64>,
-    pub max_file_mb: Option<f64>,
-    pub max_file_s: Option<f64>,
-    pub disk_budget_mb: Option<f64>,
-    pub retention_days: Option<f64>,
-    pub fsync: Option<bool>,
+    pub dir: String,
+    pub compression: String,
+    pub chunk_max_s: f64,
+    pub snapshot_every_s: f64,
+    pub max_file_mb: f64,
+    pub max_file_s: f64,
+    pub disk_budget_mb: f64,
+    pub retention_days: f64,
+    pub fsync: bool,
 }
 
 #[derive(Debug, Deserialize)]
@@ -102,7 +114,7 @@ pub struct RawLaw {
     pub friction_state: String,
     pub backstepping: RawBackstepping,
     pub pi_ff: RawPiFf,
-    pub observer: Option<RawObserver>,
+    pub observer: RawObserver,
 }
 
 #[derive(Debug, Deserialize)]
@@ -123,54 +135,22 @@ pub struct RawBackstepping {
     pub rbf_centres: Vec<f64>,
     pub rbf_width: f64,
     pub anti_windup: bool,
-    #[serde(default = "default_filter_step")]
     pub filter_step: String,
-    #[serde(default = "default_theta2_max")]
     pub theta2_max: f64,
-    #[serde(default = "default_estimate_prior")]
     pub estimate_prior: String,
 }
 
-fn default_filter_step() -> String {
-    "euler".to_string()
-}
-
-fn default_theta2_max() -> f64 {
-    f64::INFINITY
-}
-
-fn default_estimate_prior() -> String {
-    "zero".to_string()
-}
-
-/// `[sensors]`: which sensors the machine has, as the controller sees it
-/// (absent: a velocity sensor).
+/// `[sensors]`: which sensors the machine has, as the controller sees it.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 #[allow(missing_docs)]
 pub struct RawSensors {
-    #[serde(default = "default_velocity")]
     pub velocity: String,
-    #[serde(default = "default_estimator_bandwidth")]
     pub estimator_bandwidth_rad_per_s: f64,
-    #[serde(default = "default_frozen_distance")]
     pub frozen_distance_m: f64,
 }
 
-fn default_velocity() -> String {
-    "measured".to_string()
-}
-
-fn default_estimator_bandwidth() -> f64 {
-    30.0
-}
-
-fn default_frozen_distance() -> f64 {
-    2e-5
-}
-
-/// `[law.observer]`: the load observer, start capture and speed governor
-/// (absent: off, the paper's law).
+/// `[law.observer]`: the load observer, start capture and speed governor.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 #[allow(missing_docs)]
@@ -228,15 +208,10 @@ pub struct RawSimulate {
     pub metrics_after_s: f64,
     pub preflight_duration_s: f64,
     pub preflight_max_abs_e1_m: f64,
-    // Added after the first release: optional, with documented defaults.
-    #[serde(default)]
-    pub preflight_envelope: Option<String>,
-    #[serde(default)]
-    pub preflight_scenarios: Option<i64>,
-    #[serde(default)]
-    pub preflight_scenario_duration_s: Option<f64>,
-    #[serde(default)]
-    pub preflight_seed: Option<i64>,
+    pub preflight_envelope: String,
+    pub preflight_scenarios: i64,
+    pub preflight_scenario_duration_s: f64,
+    pub preflight_seed: i64,
 }
 
 #[derive(Debug, Deserialize)]
@@ -281,6 +256,8 @@ pub struct RawEmulator {
 #[allow(missing_docs)]
 pub struct RawIpc {
     pub prefix: String,
+    #[serde(default)]
+    pub root_dir: Option<String>,
 }
 
 #[derive(Debug, Deserialize)]

@@ -109,25 +109,233 @@ pub fn iceoryx2_prefix(tag: &str) -> Result<String, PrefixError> {
     Ok(format!("shield_{tag}_"))
 }
 
-/// An iceoryx2 config whose resources are isolated by `tag`.
+/// An iceoryx2 config whose resources are isolated by `tag`, under iceoryx2's default root
+/// directory (`/tmp/iceoryx2/`): [`node_config`] with an empty root directory.
+pub fn node_config_with_prefix(tag: &str) -> Result<Config, PrefixError> {
+    node_config(tag, "").map_err(|e| match e {
+        NodeConfigError::Prefix(p) => p,
+        // An empty root directory is never checked, so this arm is unreachable.
+        NodeConfigError::RootDir(_) => PrefixError::Empty,
+    })
+}
+
+/// An iceoryx2 config whose resources are isolated by `tag` and whose files live under
+/// `root_dir` ("" = iceoryx2's default, `/tmp/iceoryx2/`).
 ///
 /// Sets `config.global.prefix` to `shield_<tag>_`. The prefix is applied by iceoryx2 0.10 to
 /// *every* resource (shared memory in `/dev/shm`, the unix datagram sockets of events, the
-/// service / node files under the root path), so it alone separates stacks. The root path
-/// (`config.global.root_path()`, default `/tmp/iceoryx2/`) is left unchanged on purpose: it
-/// is only a directory hint (ignored for POSIX shared memory), and event sockets live there, so
-/// a long root path would push socket paths towards the 108-byte `sun_path` limit.
+/// service / node files under the root path), so it alone separates stacks. The root
+/// directory (`config.global.set_root_path`) only moves the sockets and the service / node
+/// files (POSIX shared memory ignores it); every process of a stack must use the same one,
+/// and it is checked with [`check_root_dir`] so that no event socket path exceeds `sun_path`.
 ///
 /// Based on `Config::default()` (not `Config::global_config()`) so that no `iceoryx2.toml`
 /// lying around changes the behaviour of our processes or tests.
-pub fn node_config_with_prefix(tag: &str) -> Result<Config, PrefixError> {
-    let prefix = iceoryx2_prefix(tag)?;
+pub fn node_config(tag: &str, root_dir: &str) -> Result<Config, NodeConfigError> {
+    let prefix = iceoryx2_prefix(tag).map_err(NodeConfigError::Prefix)?;
     let mut config = Config::default();
     // iceoryx2_prefix guarantees a valid, short file name, so this cannot fail; map anyway.
-    config.global.prefix =
-        FileName::new(prefix.as_bytes()).map_err(|_| PrefixError::TooLong(prefix.len()))?;
+    config.global.prefix = FileName::new(prefix.as_bytes())
+        .map_err(|_| NodeConfigError::Prefix(PrefixError::TooLong(prefix.len())))?;
+    if !root_dir.is_empty() {
+        check_root_dir(root_dir, tag).map_err(NodeConfigError::RootDir)?;
+        // Trailing separator as in iceoryx2's own default ("/tmp/iceoryx2/").
+        let with_sep = format!("{}/", root_dir.trim_end_matches('/'));
+        let path = Path::new(with_sep.as_bytes())
+            .map_err(|_| NodeConfigError::RootDir(RootDirError::NotAPath))?;
+        config.global.set_root_path(&path);
+    }
     Ok(config)
 }
+
+/// Environment variable that overrides `ipc.root_dir` (the units set it, so that the three
+/// processes agree whatever their configuration files say), as [`SHIELD_IPC_PREFIX`] does for
+/// the prefix.
+pub const SHIELD_IPC_ROOT_DIR: &str = "SHIELD_IPC_ROOT_DIR";
+
+/// The `sun_path` size of a Unix socket address on Linux, terminating NUL included.
+pub const SUN_PATH_LEN: usize = 108;
+
+/// Digits of the longest event socket name: iceoryx2 0.10 names a listener's socket after its
+/// `u128` id in decimal (`service/naming_scheme.rs`, `event_concept_name`).
+const LISTENER_ID_DIGITS: usize = 39;
+/// Suffix of an event socket (`config.global.service.event_connection_suffix`).
+const EVENT_SUFFIX: &str = ".event";
+
+/// Length of the longest event socket path iceoryx2 0.10 creates under `root_dir` for `tag`:
+/// `<root_dir>/shield_<tag>_<u128 listener id><.event>` (events are the only Unix sockets; the
+/// other resources are files and shared memory, whose limit is 255 bytes).
+#[must_use]
+pub fn longest_socket_path(root_dir: &str, tag: &str) -> usize {
+    let root = if root_dir.is_empty() {
+        "/tmp/iceoryx2"
+    } else {
+        root_dir.trim_end_matches('/')
+    };
+    // "shield_" + tag + "_", as iceoryx2_prefix builds it.
+    let prefix = "shield_".len() + tag.len() + 1;
+    root.len() + 1 + prefix + LISTENER_ID_DIGITS + EVENT_SUFFIX.len()
+}
+
+/// A root directory iceoryx2 cannot use.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum RootDirError {
+    /// Not an absolute path.
+    NotAbsolute,
+    /// Not a path iceoryx2 accepts (NUL or control characters).
+    NotAPath,
+    /// An event socket path would not fit a Unix socket address.
+    SocketPathTooLong {
+        /// Bytes of the longest socket path.
+        longest: usize,
+        /// Bytes allowed ([`SUN_PATH_LEN`] less the terminating NUL).
+        max: usize,
+        /// The prefix tag it was computed for.
+        tag: String,
+    },
+}
+
+impl fmt::Display for RootDirError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            RootDirError::NotAbsolute => {
+                write!(f, "must be \"\" (iceoryx2's default) or an absolute path")
+            }
+            RootDirError::NotAPath => write!(
+                f,
+                "must be a path without NUL or control characters, or \"\" (iceoryx2's default)"
+            ),
+            RootDirError::SocketPathTooLong { longest, max, tag } => write!(
+                f,
+                "too long: the longest iceoryx2 event socket under it (prefix tag {tag:?}) is \
+                 {longest} bytes, a Unix socket path holds at most {max}; use a shorter directory \
+                 (e.g. /run/shield-plc) or prefix tag"
+            ),
+        }
+    }
+}
+
+impl std::error::Error for RootDirError {}
+
+/// Check `root_dir` ("" = iceoryx2's default, always fine) for prefix tag `tag`: an absolute
+/// path that iceoryx2 accepts, under which the longest event socket path
+/// ([`longest_socket_path`]) still fits `sun_path` with its NUL.
+pub fn check_root_dir(root_dir: &str, tag: &str) -> Result<(), RootDirError> {
+    if root_dir.is_empty() {
+        return Ok(());
+    }
+    if !root_dir.starts_with('/') {
+        return Err(RootDirError::NotAbsolute);
+    }
+    if root_dir.chars().any(char::is_control) {
+        return Err(RootDirError::NotAPath);
+    }
+    let longest = longest_socket_path(root_dir, tag);
+    let max = SUN_PATH_LEN - 1;
+    if longest > max {
+        return Err(RootDirError::SocketPathTooLong {
+            longest,
+            max,
+            tag: tag.to_owned(),
+        });
+    }
+    Ok(())
+}
+
+/// Where the root directory of a process came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RootDirSource {
+    /// The [`SHIELD_IPC_ROOT_DIR`] environment variable.
+    Env,
+    /// `ipc.root_dir` of the configuration (also when it is "", iceoryx2's default).
+    Config,
+}
+
+impl fmt::Display for RootDirSource {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            RootDirSource::Env => SHIELD_IPC_ROOT_DIR,
+            RootDirSource::Config => "ipc.root_dir",
+        })
+    }
+}
+
+/// The root directory rule of every process: a non-empty [`SHIELD_IPC_ROOT_DIR`] (`env`),
+/// else `ipc.root_dir` of the config ("" = iceoryx2's default). Pure.
+#[must_use]
+pub fn root_dir(env: Option<&str>, config_root_dir: &str) -> (String, RootDirSource) {
+    match env {
+        Some(v) if !v.is_empty() => (v.to_owned(), RootDirSource::Env),
+        _ => (config_root_dir.to_owned(), RootDirSource::Config),
+    }
+}
+
+/// [`root_dir`] with [`SHIELD_IPC_ROOT_DIR`] read from the environment.
+#[must_use]
+pub fn root_dir_for(config_root_dir: &str) -> (String, RootDirSource) {
+    root_dir(
+        std::env::var(SHIELD_IPC_ROOT_DIR).ok().as_deref(),
+        config_root_dir,
+    )
+}
+
+/// The iceoryx2 settings of a process, resolved from its environment and configuration.
+#[derive(Debug, Clone)]
+pub struct ResolvedIpc {
+    /// The prefix tag.
+    pub tag: String,
+    /// Where the tag came from.
+    pub tag_source: PrefixSource,
+    /// The root directory ("" = iceoryx2's default).
+    pub root_dir: String,
+    /// Where the root directory came from.
+    pub root_source: RootDirSource,
+    /// The node config built from both.
+    pub config: Config,
+}
+
+/// [`node_config`] for the tag of [`prefix_tag_for`] and the root directory of
+/// [`root_dir_for`]; an error is one line naming the variable or key and the value.
+pub fn resolve_node_config(
+    config_prefix: &str,
+    config_root_dir: &str,
+) -> Result<ResolvedIpc, String> {
+    let (tag, tag_source) = prefix_tag_for(config_prefix);
+    let (root_dir, root_source) = root_dir_for(config_root_dir);
+    match node_config(&tag, &root_dir) {
+        Ok(config) => Ok(ResolvedIpc {
+            tag,
+            tag_source,
+            root_dir,
+            root_source,
+            config,
+        }),
+        Err(NodeConfigError::Prefix(e)) => {
+            Err(format!("IPC prefix {tag:?} (from {tag_source}): {e}"))
+        }
+        Err(NodeConfigError::RootDir(e)) => Err(format!("{root_source} = {root_dir:?}: {e}")),
+    }
+}
+
+/// Why [`node_config`] refused.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum NodeConfigError {
+    /// The prefix tag.
+    Prefix(PrefixError),
+    /// The root directory.
+    RootDir(RootDirError),
+}
+
+impl fmt::Display for NodeConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            NodeConfigError::Prefix(e) => write!(f, "{e}"),
+            NodeConfigError::RootDir(e) => write!(f, "iceoryx2 root directory {e}"),
+        }
+    }
+}
+
+impl std::error::Error for NodeConfigError {}
 
 /// The prefix tag from [`SHIELD_IPC_PREFIX`], or [`DEFAULT_PREFIX_TAG`] when unset/empty.
 #[must_use]
@@ -588,6 +796,83 @@ mod tests {
         let c = node_config_with_prefix("abc").expect("valid tag");
         assert_eq!(c.global.prefix.as_str(), "shield_abc_");
         assert_eq!(c.global.root_path(), Config::default().global.root_path());
+    }
+
+    #[test]
+    fn config_carries_root_dir() {
+        let c = node_config("abc", "/run/shield-plc").expect("valid");
+        assert_eq!(c.global.prefix.as_str(), "shield_abc_");
+        assert_eq!(c.global.root_path().to_string(), "/run/shield-plc/");
+        let c = node_config("abc", "/run/shield-plc/").expect("valid");
+        assert_eq!(c.global.root_path().to_string(), "/run/shield-plc/");
+        assert_eq!(
+            c.global.service_dir().to_string(),
+            "/run/shield-plc/services"
+        );
+        let c = node_config("abc", "").expect("valid");
+        assert_eq!(c.global.root_path(), Config::default().global.root_path());
+    }
+
+    #[test]
+    fn root_dir_validation() {
+        assert_eq!(check_root_dir("", "plc"), Ok(()));
+        assert_eq!(check_root_dir("/run/shield-plc", "plc"), Ok(()));
+        assert_eq!(
+            check_root_dir("run/shield-plc", "plc"),
+            Err(RootDirError::NotAbsolute)
+        );
+        assert_eq!(
+            check_root_dir("/run/a\nb", "plc"),
+            Err(RootDirError::NotAPath)
+        );
+        // The formula against iceoryx2's default root and a name it really creates:
+        // /tmp/iceoryx2/shield_t25919-linkparams_396141290972600295070709626303.event
+        // has a 30-digit id; the longest has 39.
+        let seen = "/tmp/iceoryx2/shield_t25919-linkparams_396141290972600295070709626303.event";
+        assert_eq!(
+            longest_socket_path("/tmp/iceoryx2/", "t25919-linkparams"),
+            seen.len() + 9
+        );
+        assert_eq!(longest_socket_path("", "t25919-linkparams"), seen.len() + 9);
+        // The boundary: 107 bytes fit, 108 do not.
+        // "/" + name: the socket name under the root, without the root.
+        let name = longest_socket_path("/", "plc") - 1;
+        let root_len = SUN_PATH_LEN - 1 - 1 - name;
+        let fits = format!("/{}", "d".repeat(root_len - 1));
+        assert_eq!(longest_socket_path(&fits, "plc"), SUN_PATH_LEN - 1);
+        assert_eq!(check_root_dir(&fits, "plc"), Ok(()));
+        let long = format!("{fits}d");
+        assert_eq!(
+            check_root_dir(&long, "plc"),
+            Err(RootDirError::SocketPathTooLong {
+                longest: SUN_PATH_LEN,
+                max: SUN_PATH_LEN - 1,
+                tag: "plc".into()
+            })
+        );
+        assert!(matches!(
+            node_config("plc", &long),
+            Err(NodeConfigError::RootDir(
+                RootDirError::SocketPathTooLong { .. }
+            ))
+        ));
+        // A long tag is what makes a root too long.
+        let tag = "x".repeat(MAX_PREFIX_TAG_LEN);
+        assert!(check_root_dir("/run/shield-plc", &tag).is_err());
+    }
+
+    #[test]
+    fn root_dir_rule_env_then_config() {
+        assert_eq!(
+            root_dir(Some("/a"), "/b"),
+            ("/a".into(), RootDirSource::Env)
+        );
+        assert_eq!(
+            root_dir(Some(""), "/b"),
+            ("/b".into(), RootDirSource::Config)
+        );
+        assert_eq!(root_dir(None, ""), (String::new(), RootDirSource::Config));
+        assert_eq!(RootDirSource::Config.to_string(), "ipc.root_dir");
     }
 
     #[test]

@@ -32,7 +32,8 @@ pub use messages::{
 /// check the link parameters).
 /// 4: `ControllerTelemetry` carries the used measurement's seq, time of
 /// validity, truth z and applied thrust (the recording's cycle record).
-pub const SCHEMA_VERSION: u32 = 4;
+/// 5: `LinkParams` carries `machine.id` (the site file's machine).
+pub const SCHEMA_VERSION: u32 = 5;
 
 /// A peer speaks a different [`SCHEMA_VERSION`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -475,6 +475,15 @@ message! {
         pub p_max_n: f64,
         /// Largest operator speed `reference.velocity_max_mps` (V_max) [m/s].
         pub velocity_max_mps: f64,
+        /// `machine.id`, bytes 0-7 (ASCII, little-endian, zero-padded to 32 bytes:
+        /// [`LinkParams::machine_id`]).
+        pub machine_id_0: u64,
+        /// `machine.id`, bytes 8-15.
+        pub machine_id_1: u64,
+        /// `machine.id`, bytes 16-23.
+        pub machine_id_2: u64,
+        /// `machine.id`, bytes 24-31.
+        pub machine_id_3: u64,
         /// Schema version the writer speaks.
         pub schema_version: u32,
         /// Process id of the writer.
@@ -491,23 +500,60 @@ impl Default for LinkParams {
             period_ns: 0,
             p_max_n: 0.0,
             velocity_max_mps: 0.0,
+            machine_id_0: 0,
+            machine_id_1: 0,
+            machine_id_2: 0,
+            machine_id_3: 0,
             schema_version: SCHEMA_VERSION,
             pid: 0,
         }
     }
 }
 
+/// The longest `machine.id` the link parameters carry [bytes].
+pub const MACHINE_ID_BYTES: usize = 32;
+
 impl LinkParams {
-    /// This process's parameters (this build's schema, this pid).
+    /// This process's parameters (this build's schema, this pid). A machine
+    /// id longer than [`MACHINE_ID_BYTES`] is cut there (the configuration
+    /// refuses one).
     #[must_use]
-    pub fn ours(period_ns: u64, p_max_n: f64, velocity_max_mps: f64) -> Self {
+    pub fn ours(period_ns: u64, p_max_n: f64, velocity_max_mps: f64, machine_id: &str) -> Self {
+        let mut bytes = [0u8; MACHINE_ID_BYTES];
+        let n = machine_id.len().min(MACHINE_ID_BYTES);
+        bytes[..n].copy_from_slice(&machine_id.as_bytes()[..n]);
+        let word = |i: usize| {
+            let mut w = [0u8; 8];
+            w.copy_from_slice(&bytes[8 * i..8 * i + 8]);
+            u64::from_le_bytes(w)
+        };
         Self {
             period_ns,
             p_max_n,
             velocity_max_mps,
+            machine_id_0: word(0),
+            machine_id_1: word(1),
+            machine_id_2: word(2),
+            machine_id_3: word(3),
             pid: std::process::id(),
             ..Self::default()
         }
+    }
+
+    /// `machine.id` as published (lossy for bytes that are not UTF-8).
+    #[must_use]
+    pub fn machine_id(&self) -> String {
+        let mut bytes = Vec::with_capacity(MACHINE_ID_BYTES);
+        for w in [
+            self.machine_id_0,
+            self.machine_id_1,
+            self.machine_id_2,
+            self.machine_id_3,
+        ] {
+            bytes.extend_from_slice(&w.to_le_bytes());
+        }
+        let end = bytes.iter().position(|&b| b == 0).unwrap_or(bytes.len());
+        String::from_utf8_lossy(&bytes[..end]).into_owned()
     }
 
     /// Compare a peer's parameters (`peer`, published by `peer_role`) with
@@ -548,6 +594,14 @@ impl LinkParams {
                 "reference.velocity_max_mps",
                 format!("{} m/s", peer.velocity_max_mps),
                 format!("{} m/s", self.velocity_max_mps),
+            );
+        }
+        let (theirs_id, ours_id) = (peer.machine_id(), self.machine_id());
+        if theirs_id != ours_id {
+            differ(
+                "machine.id",
+                format!("{theirs_id:?}"),
+                format!("{ours_id:?}"),
             );
         }
         if differences.is_empty() {
@@ -742,7 +796,8 @@ mod tests {
         // the used measurement's seq, time of validity, truth z and applied thrust.
         assert_eq!(size_of::<ControllerTelemetry>(), 14 * 8 + 26 * 8 + 8 * 4);
         assert_eq!(size_of::<Heartbeat>(), 32);
-        assert_eq!(size_of::<LinkParams>(), 48);
+        // Schema 5: LinkParams carries machine.id (32 bytes).
+        assert_eq!(size_of::<LinkParams>(), 80);
         assert_eq!(size_of::<OperatorRequest>(), 32);
         assert_eq!(size_of::<OperatorResponse>(), 40);
     }
@@ -863,7 +918,7 @@ mod tests {
 
     #[test]
     fn link_params_agree_or_name_both_values() {
-        let ours = LinkParams::ours(1_000_000, 1.28e7, 0.005);
+        let ours = LinkParams::ours(1_000_000, 1.28e7, 0.005, "shield-1");
         let mut peer = LinkParams {
             pid: 4242,
             seq: 9,
@@ -882,6 +937,9 @@ mod tests {
         peer.p_max_n = 1.2e7;
         peer.velocity_max_mps = 0.004;
         peer.schema_version = SCHEMA_VERSION + 1;
+        let other = LinkParams::ours(1, 1.0, 1.0, "TBM-S1229-west-drive-0123456789ab");
+        assert_eq!(other.machine_id(), "TBM-S1229-west-drive-0123456789a");
+        peer.machine_id_1 = other.machine_id_1;
         let e = ours.check_peer(&peer, "controller").unwrap_err();
         let keys: Vec<_> = e.differences.iter().map(|d| d.key).collect();
         assert_eq!(
@@ -890,7 +948,8 @@ mod tests {
                 "schema version",
                 "cycle.period_s",
                 "actuator.p_max_n",
-                "reference.velocity_max_mps"
+                "reference.velocity_max_mps",
+                "machine.id"
             ]
         );
         let line = e.to_string();
@@ -898,7 +957,8 @@ mod tests {
         assert!(
             line.contains("actuator.p_max_n: controller 12000000 N, ours 12800000 N")
                 && line
-                    .contains("reference.velocity_max_mps: controller 0.004 m/s, ours 0.005 m/s"),
+                    .contains("reference.velocity_max_mps: controller 0.004 m/s, ours 0.005 m/s")
+                && line.contains("machine.id: controller \"shield-19-west-d\", ours \"shield-1\""),
             "{line}"
         );
     }

@@ -146,16 +146,16 @@ fn operator_server(
 
 /// Run the service; returns the process exit code.
 pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
-    let (tag, tag_source) = prefix_tag_for(&cfg.ipc_prefix);
-    let ipc = match node_config_with_prefix(&tag) {
-        Ok(c) => c,
+    let (tag, ipc) = match shield_protocol::resolve_node_config(&cfg.ipc_prefix, &cfg.ipc_root_dir)
+    {
+        Ok(r) => (r.tag, r.config),
         Err(e) => {
-            tracing::error!("iceoryx2 prefix {tag:?} (from {tag_source}): {e}");
+            tracing::error!("{e}");
             return crate::cli::EXIT_CONFIG;
         }
     };
     let cleaned = ipc::clean_stale_nodes(&ipc);
-    tracing::info!(prefix = %tag, cleaned_stale_nodes = cleaned, "rt-controller starting: law {}, period {} s", cfg.controller.law.name(), cfg.cycle.period_s);
+    tracing::info!(prefix = %tag, root_dir = %ipc.global.root_path(), cleaned_stale_nodes = cleaned, "rt-controller starting: law {}, period {} s", cfg.controller.law.name(), cfg.cycle.period_s);
 
     let req = rt_request(cfg);
     let rt_cpu = req.cpu;
@@ -180,7 +180,12 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
     // P_max, V_max or schema refuses us before our first command.
     let node = create_node(&ipc, "rt-controller-supervisor").ok();
     let keys = cfg.link_keys();
-    let ours = LinkParams::ours(keys.period_ns(), keys.p_max_n, keys.velocity_max_mps);
+    let ours = LinkParams::ours(
+        keys.period_ns(),
+        keys.p_max_n,
+        keys.velocity_max_mps,
+        keys.machine_id.as_str(),
+    );
     let mut link_params = node.as_ref().and_then(|n| {
         LinkParamsPublisher::open(n, ours)
             .map_err(|e| tracing::warn!("link parameters not published: {e}"))
