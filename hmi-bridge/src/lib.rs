@@ -59,6 +59,9 @@ pub struct Config {
     pub ipc_prefix: String,
     /// iceoryx2 root directory ("" = iceoryx2's default, overridable by SHIELD_IPC_ROOT_DIR).
     pub ipc_root_dir: String,
+    /// Set when the file was of an older schema and migrated in memory: the
+    /// line the process logs at start.
+    pub migration_warning: Option<String>,
 }
 
 impl Config {
@@ -82,6 +85,7 @@ impl Config {
             link: f.link()?,
             ipc_root_dir: ipc_root_dir(f, &ipc_prefix)?,
             ipc_prefix,
+            migration_warning: f.migration_warning(),
         })
     }
 
@@ -193,6 +197,9 @@ pub fn main_entry() -> ExitCode {
             }
         };
     shield_rt::init_logging();
+    if let Some(w) = &cfg.migration_warning {
+        tracing::warn!("{w}");
+    }
 
     let token_env = if cfg.hmi.token_env.is_empty() {
         None

@@ -120,6 +120,9 @@ pub fn main() -> ExitCode {
     };
 
     shield_rt::init_logging();
+    if let Some(w) = &cfg.migration_warning {
+        tracing::warn!("{w}");
+    }
     let stop = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         if let Err(e) = signal_hook::flag::register(sig, Arc::clone(&stop)) {

@@ -35,6 +35,9 @@ pub struct Config {
     pub ipc_root_dir: String,
     /// The scenario overlaid on the file, if any ([`apply_scenario`]).
     pub scenario: Option<ScenarioInEffect>,
+    /// Set when the file was of an older schema and migrated in memory: the
+    /// line the process logs at start.
+    pub migration_warning: Option<String>,
 }
 
 /// A scenario overlaid on the emulator's configuration.
@@ -74,6 +77,7 @@ impl Config {
             ipc_root_dir: ipc_root_dir(f, &ipc_prefix)?,
             ipc_prefix,
             scenario: None,
+            migration_warning: f.migration_warning(),
         })
     }
 

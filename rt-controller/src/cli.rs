@@ -97,7 +97,9 @@ enum Command {
         /// Start without the preflight software-in-the-loop check (logged as a warning).
         #[arg(long)]
         skip_preflight: bool,
-        /// Test hook: stall the cycle once, AFTER seconds into the run, for FOR seconds.
+        /// Test hook: stall the cycle once, AFTER seconds into the run, for FOR seconds
+        /// (feature `test-hooks`: the test suite's build only, never a production binary).
+        #[cfg(feature = "test-hooks")]
         #[arg(long, num_args = 2, value_names = ["AFTER", "FOR"], hide = true)]
         debug_stall: Option<Vec<f64>>,
     },
@@ -422,6 +424,7 @@ pub fn main() -> ExitCode {
             record_dir,
             summary,
             skip_preflight,
+            #[cfg(feature = "test-hooks")]
             debug_stall,
         } => {
             shield_rt::init_logging();
@@ -500,6 +503,7 @@ pub fn main() -> ExitCode {
                 record,
                 record_dir,
                 summary,
+                #[cfg(feature = "test-hooks")]
                 debug_stall: debug_stall.and_then(|v| (v.len() == 2).then(|| (v[0], v[1]))),
             };
             ExitCode::from(crate::run::run(&cfg, &opts))

@@ -113,11 +113,9 @@ mod tests {
         assert_eq!(syslog_prefix(tracing::Level::WARN), "<4>");
         assert_eq!(syslog_prefix(tracing::Level::INFO), "<6>");
         assert_eq!(syslog_prefix(tracing::Level::TRACE), "<7>");
-        let mut out = Vec::new();
-        let mut w = Prefixed::new(&mut out, "<4>");
+        let mut w = Prefixed::new(Vec::new(), "<4>");
         w.write_all(b"{\"level\":\"WARN\"").unwrap();
         w.write_all(b"}\n").unwrap();
-        drop(w);
-        assert_eq!(out, b"<4>{\"level\":\"WARN\"}\n");
+        assert_eq!(w.inner, b"<4>{\"level\":\"WARN\"}\n");
     }
 }

@@ -58,8 +58,10 @@ pub struct Shared {
     pub finished: AtomicBool,
     /// Bumped once per cycle (the supervisor's watchdog input).
     pub heartbeat: Heartbeat,
-    /// Test hook: while non-zero the cycle spins this many ms once
-    /// (a stalled cycle on purpose, for watchdog tests).
+    /// Test hook (feature `test-hooks`, never in a production build): while
+    /// non-zero the cycle spins this many ms once (a stalled cycle on
+    /// purpose, for watchdog tests).
+    #[cfg(feature = "test-hooks")]
     pub stall_ms: AtomicU64,
 }
 
@@ -81,6 +83,7 @@ impl Shared {
             first_good_cycle: AtomicBool::new(false),
             finished: AtomicBool::new(false),
             heartbeat: Heartbeat::new(),
+            #[cfg(feature = "test-hooks")]
             stall_ms: AtomicU64::new(0),
         })
     }
@@ -140,8 +143,8 @@ pub fn run_loop<L: Link, C: Clock, P: Probe>(
         let woke = clock.now_ns();
         probe.begin();
         let tick = schedule.on_wake(woke);
-        let stall = shared.stall_ms.swap(0, Ordering::AcqRel);
-        if stall > 0 {
+        #[cfg(feature = "test-hooks")]
+        if let stall @ 1.. = shared.stall_ms.swap(0, Ordering::AcqRel) {
             // Deliberate stall for watchdog tests: busy, so nothing beats.
             let until = clock.now_ns() + stall * 1_000_000;
             while clock.now_ns() < until {

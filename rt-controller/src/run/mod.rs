@@ -19,7 +19,7 @@ use shield_program::codes::LawName;
 use shield_protocol::{
     Heartbeat as HeartbeatMsg, IpcError, LinkParams, LinkParamsPublisher, ProcessState, QOS_LATEST,
     Role, SCHEMA_VERSION, SERVICE_HEARTBEAT_CONTROLLER, SERVICE_OPERATOR_REQUEST, create_node,
-    node_config_with_prefix, open_operator_service, open_pubsub, prefix_tag_for, rt_flags,
+    open_operator_service, open_pubsub, rt_flags,
 };
 use shield_rt::{Clock, HeartbeatMonitor, Liveness, MonotonicClock, RtRequest, Schedule, SdNotify};
 
@@ -40,7 +40,8 @@ pub struct RunOptions {
     /// JSON summary.
     pub summary: Option<PathBuf>,
     /// Stall the cycle for this long once, this far into the run (watchdog
-    /// tests): (after_s, stall_s).
+    /// tests): (after_s, stall_s). Feature `test-hooks` only.
+    #[cfg(feature = "test-hooks")]
     pub debug_stall: Option<(f64, f64)>,
 }
 
@@ -345,11 +346,13 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
     let mut ready_sent = false;
     let mut hb_seq = 0u64;
     let mut last_ping = Instant::now();
+    #[cfg(feature = "test-hooks")]
     let mut stall_armed = opts.debug_stall;
     let mut stopping_sent = false;
     while !shared.finished.load(Ordering::Acquire) {
         std::thread::sleep(Duration::from_millis(20));
         let elapsed = started.elapsed().as_secs_f64();
+        #[cfg(feature = "test-hooks")]
         if let Some((after, len)) = stall_armed
             && elapsed >= after
         {
