@@ -12,7 +12,6 @@
 
 use std::fmt::Write as _;
 use std::fs;
-use std::io::{IsTerminal, Write as _};
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
@@ -701,81 +700,6 @@ pub fn table(sums: &[LawSummary]) -> String {
     s
 }
 
-/// Progress on stderr: a bar with an ETA on a terminal, a line every 10 %
-/// otherwise.
-#[derive(Debug)]
-pub struct Progress {
-    started: Instant,
-    tty: bool,
-    last_decile: u64,
-    last_draw: Option<Instant>,
-}
-
-impl Progress {
-    /// Start the clock.
-    pub fn new() -> Self {
-        Self {
-            started: Instant::now(),
-            tty: std::io::stderr().is_terminal(),
-            last_decile: 0,
-            last_draw: None,
-        }
-    }
-
-    /// Report `done` of `total` runs.
-    pub fn update(&mut self, done: u64, total: u64) {
-        let total = total.max(1);
-        let el = self.started.elapsed().as_secs_f64();
-        let eta = if done > 0 {
-            el * (total - done.min(total)) as f64 / done as f64
-        } else {
-            f64::NAN
-        };
-        let mut err = std::io::stderr().lock();
-        if self.tty {
-            let redraw = self
-                .last_draw
-                .is_none_or(|t| t.elapsed() >= Duration::from_millis(200));
-            if !redraw && done < total {
-                return;
-            }
-            self.last_draw = Some(Instant::now());
-            let width = 30;
-            let filled = (done * width / total) as usize;
-            let _ = write!(
-                err,
-                "\r[{}{}] {done}/{total} runs, {el:.1} s, ETA {} ",
-                "#".repeat(filled),
-                ".".repeat(width as usize - filled),
-                if eta.is_finite() {
-                    format!("{eta:.0} s")
-                } else {
-                    "-".into()
-                }
-            );
-            if done >= total {
-                let _ = writeln!(err);
-            }
-        } else {
-            let decile = done * 10 / total;
-            if decile > self.last_decile {
-                self.last_decile = decile;
-                let _ = writeln!(
-                    err,
-                    "campaign: {:3} % ({done}/{total} runs, {el:.1} s, ETA {eta:.0} s)",
-                    decile * 10
-                );
-            }
-        }
-    }
-}
-
-impl Default for Progress {
-    fn default() -> Self {
-        Self::new()
-    }
-}
-
 /// `rt-controller campaign`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct CampaignArgs {
@@ -873,8 +797,9 @@ pub fn command(a: &CampaignArgs) -> std::process::ExitCode {
         spec.seed,
         jobs
     );
-    let mut bar = Progress::new();
-    let c = match run_campaign(&cfg, &spec, |d, t| bar.update(d, t)) {
+    let mut bar =
+        crate::progress::Progress::new("campaign", spec.count * spec.laws.len() as u64, "runs");
+    let c = match run_campaign(&cfg, &spec, |d, _total| bar.set(d)) {
         Ok(c) => c,
         Err(e) => return fail(EXIT_CONFIG, &e),
     };

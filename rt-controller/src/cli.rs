@@ -219,22 +219,6 @@ fn usage_error(msg: &str) -> ExitCode {
     ExitCode::from(EXIT_CONFIG)
 }
 
-/// Prints progress to stderr once a run has taken more than two seconds.
-pub fn progress_printer(what: &str) -> impl FnMut(f64) + '_ {
-    let start = Instant::now();
-    let mut last_pct = -1i64;
-    move |f| {
-        let pct = (f * 100.0).round() as i64;
-        if start.elapsed().as_secs_f64() > 2.0 && pct / 10 != last_pct / 10 {
-            eprintln!(
-                "{what}: {pct:3} % ({:.1} s wall)",
-                start.elapsed().as_secs_f64()
-            );
-            last_pct = pct;
-        }
-    }
-}
-
 /// The offline commands print to stdout, often into a pipe (`| head`):
 /// when the reader goes away they end quietly as any Unix filter does
 /// (killed by SIGPIPE) instead of panicking on the failed write. Not for
@@ -338,7 +322,7 @@ pub fn main() -> ExitCode {
                 cfg,
                 &spec,
                 &applied.run_events(spec.period_s),
-                progress_printer("simulate"),
+                crate::progress::printer("simulate"),
                 record_dir.as_deref().map(|dir| crate::sim::RecordTo {
                     dir,
                     scenario_toml: &scenario_toml,

@@ -10,6 +10,7 @@ pub mod ode45;
 pub mod output;
 pub mod plot;
 pub mod preflight;
+pub mod progress;
 pub mod reproduce;
 pub mod run;
 pub mod scenario;

@@ -10,7 +10,6 @@ use crate::config::{Config, PAPER_TOML};
 use shield_control::{FrictionSource, LawKind};
 use shield_program::codes::LawName;
 
-use crate::cli::progress_printer;
 use crate::ode45::{Tolerances, solve_unfiltered};
 use crate::output::{OutputError, summary_json, write_figures};
 use crate::plot::{Chart, Series, colors, render};
@@ -151,7 +150,7 @@ pub fn reproduce(out: &Path, duration: Option<f64>) -> Result<(), OutputError> {
     let mut notes = String::new();
     for c in &cases {
         let started = Instant::now();
-        let r = simulate(&c.cfg, &c.spec, progress_printer(c.id));
+        let r = simulate(&c.cfg, &c.spec, crate::progress::printer(c.id));
         let dir = out.join(c.id);
         fs::create_dir_all(&dir).map_err(OutputError::io(&dir))?;
         write_json(
