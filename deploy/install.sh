@@ -160,14 +160,7 @@ done
 if [[ -e "$conf_dir/hmi.env" ]]; then
     say "kept $conf_dir/hmi.env"
 else
-    umask_old=$(umask)
-    umask 0027
-    cat >"$conf_dir/hmi.env" <<'EOF'
-# Environment of hmi-bridge.service. The operator token for writes through
-# the HMI; without it the HMI is read-only. Keep this file 0640 root:shield-plc.
-#SHIELD_HMI_TOKEN=change-me
-EOF
-    umask "$umask_old"
+    install -m 0640 "$here/hmi.env" "$conf_dir/hmi.env"
     if ((live)); then chgrp "$SERVICE_USER" "$conf_dir/hmi.env"; fi
     say "created $conf_dir/hmi.env (set SHIELD_HMI_TOKEN there)"
 fi
@@ -177,7 +170,7 @@ install -D -m 0644 "$here/99-shield-plc-cpu-dma-latency.rules" \
     "$etc/udev/rules.d/99-shield-plc-cpu-dma-latency.rules"
 say "installed udev rule $etc/udev/rules.d/99-shield-plc-cpu-dma-latency.rules (group $SERVICE_USER rw on /dev/cpu_dma_latency)"
 install -D -m 0644 "$here/shield-plc.tmpfiles" "$etc/tmpfiles.d/shield-plc.conf"
-say "installed tmpfiles entry $etc/tmpfiles.d/shield-plc.conf (/tmp/iceoryx2)"
+say "installed tmpfiles entry $etc/tmpfiles.d/shield-plc.conf (/run/shield-plc, /var/lib/shield-plc)"
 install -D -m 0644 "$here/limits.conf" "$etc/security/limits.d/shield-plc.conf"
 say "installed limits note $etc/security/limits.d/shield-plc.conf (rtprio/memlock for manual runs)"
 install -D -m 0644 "$here/README.md" "$doc_dir/README.md"

@@ -87,14 +87,15 @@ if ((purge)); then
         say "purged $etc/shield-plc"
     fi
     if ((live)); then
-        rm -rf -- /var/lib/shield-plc
-        say "purged /var/lib/shield-plc"
+        rm -rf -- /var/lib/shield-plc /run/shield-plc
+        rm -f -- /dev/shm/shield_plc_*
+        say "purged /var/lib/shield-plc, /run/shield-plc and the stack's shared memory (/dev/shm/shield_plc_*)"
         if getent passwd "$SERVICE_USER" >/dev/null; then
             userdel "$SERVICE_USER"
             say "deleted user $SERVICE_USER"
         fi
     else
-        say "DESTDIR uninstall: would delete user $SERVICE_USER and /var/lib/shield-plc"
+        say "DESTDIR uninstall: would delete user $SERVICE_USER, /var/lib/shield-plc and /run/shield-plc"
     fi
 else
     say "kept $etc/shield-plc (configs, hmi.env) and the user $SERVICE_USER; --purge removes them"

@@ -127,7 +127,9 @@ fn units_reference_the_installed_paths_and_say_why() {
         "ExecStartPre=/usr/local/bin/rt-controller check-config /etc/shield-plc/controller.toml",
         "ExecStart=/usr/local/bin/rt-controller run --config /etc/shield-plc/controller.toml --record-dir /var/lib/shield-plc/recordings",
         "LimitMEMLOCK=infinity",
-        "PrivateTmp=no",
+        "PrivateTmp=yes",
+        "Environment=SHIELD_IPC_ROOT_DIR=/run/shield-plc",
+        "ReadWritePaths=/run/shield-plc /dev/shm",
         "User=shield-plc",
         "Environment=SHIELD_IPC_PREFIX=plc",
     ] {
@@ -156,21 +158,38 @@ fn units_reference_the_installed_paths_and_say_why() {
             }
         }
     }
-    // Every unit shares the same iceoryx2 prefix and keeps /tmp shared.
+    // Every unit shares the same iceoryx2 prefix and root directory, which is
+    // not in /tmp, so /tmp is private; the tmpfiles entry creates the directory.
     for u in &UNITS[..3] {
         let text = fs::read_to_string(d.join(u)).expect("unit");
-        assert!(
-            text.contains("Environment=SHIELD_IPC_PREFIX=plc"),
-            "{u}: prefix"
-        );
-        assert!(text.contains("PrivateTmp=no"), "{u}: PrivateTmp");
-        assert!(text.contains("RemoveIPC=no"), "{u}: RemoveIPC");
+        for needle in [
+            "Environment=SHIELD_IPC_PREFIX=plc",
+            "Environment=SHIELD_IPC_ROOT_DIR=/run/shield-plc",
+            "ReadWritePaths=/run/shield-plc /dev/shm",
+            "PrivateTmp=yes",
+            "RemoveIPC=no",
+        ] {
+            assert!(text.lines().any(|l| l == needle), "{u}: {needle}");
+        }
+        assert!(!text.contains("/tmp/iceoryx2"), "{u}: /tmp/iceoryx2");
     }
+    let tmpfiles = fs::read_to_string(d.join("shield-plc.tmpfiles")).expect("tmpfiles");
+    assert!(
+        tmpfiles
+            .lines()
+            .any(|l| l == "d /run/shield-plc 0750 shield-plc shield-plc -"),
+        "shield-plc.tmpfiles must create /run/shield-plc"
+    );
+    // The units' directory fits iceoryx2's socket paths under their prefix.
+    assert_eq!(
+        shield_protocol::check_root_dir("/run/shield-plc", "plc"),
+        Ok(())
+    );
 }
 
 #[test]
 fn scripts_parse() {
-    for s in ["install.sh", "uninstall.sh"] {
+    for s in ["install.sh", "uninstall.sh", "build-deb.sh"] {
         let p = deploy_dir().join(s);
         assert!(is_executable(&p), "{s} is not executable");
         let out = Command::new("bash")
@@ -182,6 +201,28 @@ fn scripts_parse() {
         // shellcheck when present (not required).
         if let Ok(out) = Command::new("shellcheck").arg(&p).output() {
             assert!(out.status.success(), "shellcheck {s}:\n{}", show(&out));
+        }
+    }
+    // The package's maintainer scripts run under /bin/sh (dash on Debian).
+    for s in ["postinst", "prerm", "postrm"] {
+        let p = deploy_dir().join("debian").join(s);
+        assert!(is_executable(&p), "debian/{s} is not executable");
+        let out = Command::new("sh")
+            .arg("-n")
+            .arg(&p)
+            .output()
+            .expect("sh -n");
+        assert!(out.status.success(), "sh -n debian/{s}:\n{}", show(&out));
+        if let Ok(out) = Command::new("shellcheck")
+            .args(["-s", "sh"])
+            .arg(&p)
+            .output()
+        {
+            assert!(
+                out.status.success(),
+                "shellcheck debian/{s}:\n{}",
+                show(&out)
+            );
         }
     }
 }

@@ -72,6 +72,18 @@ fn malformed_configurations_are_refused_naming_the_key() {
             "cycle.period_s",
         ),
         ("missing key", "a = 0.1\n", "", "missing field `a`"),
+        (
+            "relative root_dir",
+            "root_dir = \"\"",
+            "root_dir = \"run/shield-plc\"",
+            "ipc.root_dir",
+        ),
+        (
+            "root_dir too long for a socket",
+            "root_dir = \"\"",
+            "root_dir = \"/run/shield-plc/a-directory-name-much-too-long-for-an-event-socket\"",
+            "ipc.root_dir",
+        ),
     ];
     for (what, from, to, key) in cases {
         assert!(base.contains(from), "{what}: {from}");
