@@ -767,22 +767,11 @@ fn raw_of(
     origins: &Origins,
 ) -> Result<raw::RawConfig, ConfigError> {
     serde_path_to_error::deserialize(toml::Value::Table(table.clone())).map_err(|e| {
-        let mut key = e.path().to_string();
         let message = e.inner().message().trim().replace('\n', " ");
-        // serde reports a missing key at the table that lacks it (an unknown one by its
-        // own path): it is reported where that table starts.
+        let table = e.path().to_string();
+        let key = key_of(&e);
+        // A missing key is reported where the table that lacks it starts.
         let missing = missing_field(&message);
-        let table = key.clone();
-        if let Some(field) = missing {
-            key = if key == "." {
-                field.to_string()
-            } else {
-                format!("{key}.{field}")
-            };
-        }
-        if key == "." {
-            key.clear();
-        }
         let unknown = unknown_field(&message).is_some();
         let (file, (line, column)) = match (origins.get(&key), origins.get(&table)) {
             (Some(o), _) if unknown => (o.file.clone(), o.key_at),
@@ -798,6 +787,18 @@ fn raw_of(
             message,
         }
     })
+}
+
+/// The dotted key a serde error is about: serde reports a missing key at the
+/// table that lacks it, so its name is added to the table's path.
+fn key_of(e: &serde_path_to_error::Error<toml::de::Error>) -> String {
+    let path = e.path().to_string();
+    let key = match missing_field(e.inner().message()) {
+        Some(field) if path == "." => field.to_string(),
+        Some(field) => format!("{path}.{field}"),
+        None => path,
+    };
+    if key == "." { String::new() } else { key }
 }
 
 /// The field name of serde's "unknown field `name`, expected ..." message.
@@ -824,18 +825,7 @@ pub fn parse_toml<T: serde::de::DeserializeOwned>(
     let de =
         toml::Deserializer::parse(text).map_err(|e| parse_error(text, file, String::new(), &e))?;
     serde_path_to_error::deserialize(de).map_err(|e| {
-        let mut key = e.path().to_string();
-        // serde reports a missing key at the table that lacks it; the path is the table's.
-        if let Some(field) = missing_field(e.inner().message()) {
-            key = if key == "." {
-                field.to_string()
-            } else {
-                format!("{key}.{field}")
-            };
-        }
-        if key == "." {
-            key.clear();
-        }
+        let key = key_of(&e);
         parse_error(text, file, key, e.inner())
     })
 }
