@@ -83,7 +83,8 @@ impl Config {
             source: f.source.clone(),
             hmi: f.hmi()?,
             link: f.link()?,
-            ipc_root_dir: ipc_root_dir(f, &ipc_prefix)?,
+            ipc_root_dir: f
+                .ipc_root_dir(|r| shield_protocol::check_config_root_dir(r, &ipc_prefix))?,
             ipc_prefix,
             migration_warning: f.migration_warning(),
         })
@@ -98,19 +99,6 @@ impl Config {
             self.link.machine_id.as_str(),
         )
     }
-}
-
-/// `ipc.root_dir` ("" when absent), checked for the prefix tag this process will use
-/// (`SHIELD_IPC_PREFIX` or `ipc.prefix`): an absolute path under which every iceoryx2 event
-/// socket fits `sun_path`.
-fn ipc_root_dir(f: &ConfigFile, ipc_prefix: &str) -> Result<String, ConfigError> {
-    let root = f.raw.ipc.root_dir.clone().unwrap_or_default();
-    let (tag, _) = shield_protocol::prefix_tag_for(ipc_prefix);
-    shield_protocol::check_root_dir(&root, &tag).map_err(|e| {
-        f.validator()
-            .err("ipc.root_dir", format!("\"{root}\""), &e.to_string())
-    })?;
-    Ok(root)
 }
 
 /// Why the server stopped.

@@ -93,7 +93,8 @@ impl Config {
             rt: f.rt()?,
             watchdog: f.watchdog()?,
             emulator: f.emulator()?,
-            ipc_root_dir: ipc_root_dir(f, &ipc_prefix)?,
+            ipc_root_dir: f
+                .ipc_root_dir(|r| shield_protocol::check_config_root_dir(r, &ipc_prefix))?,
             ipc_prefix,
             velocity_max_mps: link.velocity_max_mps,
             machine: f.machine()?,
@@ -110,19 +111,6 @@ impl Config {
             velocity_max_mps: self.velocity_max_mps,
         }
     }
-}
-
-/// `ipc.root_dir` ("" when absent), checked for the prefix tag this process will use
-/// (`SHIELD_IPC_PREFIX` or `ipc.prefix`): an absolute path under which every iceoryx2 event
-/// socket fits `sun_path`.
-fn ipc_root_dir(f: &ConfigFile, ipc_prefix: &str) -> Result<String, ConfigError> {
-    let root = f.raw.ipc.root_dir.clone().unwrap_or_default();
-    let (tag, _) = shield_protocol::prefix_tag_for(ipc_prefix);
-    shield_protocol::check_root_dir(&root, &tag).map_err(|e| {
-        f.validator()
-            .err("ipc.root_dir", format!("\"{root}\""), &e.to_string())
-    })?;
-    Ok(root)
 }
 
 /// `check-config`: the controller's sections and every other process's

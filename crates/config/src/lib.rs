@@ -728,6 +728,21 @@ impl ConfigFile {
         Ok(prefix.clone())
     }
 
+    /// `ipc.root_dir` ("" = iceoryx2's default), checked by `check`: the
+    /// IPC layer's rule for the prefix tag this process will use (the
+    /// config crate does not know iceoryx2), its error text the allowed part.
+    pub fn ipc_root_dir(
+        &self,
+        check: impl FnOnce(&str) -> Result<(), String>,
+    ) -> Result<String, ConfigError> {
+        let root = &self.raw.ipc.root_dir;
+        check(root).map_err(|e| {
+            self.validator()
+                .err("ipc.root_dir", format!("\"{root}\""), &e)
+        })?;
+        Ok(root.clone())
+    }
+
     /// `[hmi]`.
     pub fn hmi(&self) -> Result<HmiConfig, ConfigError> {
         let v = self.validator();

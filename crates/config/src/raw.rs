@@ -256,8 +256,7 @@ pub struct RawEmulator {
 #[allow(missing_docs)]
 pub struct RawIpc {
     pub prefix: String,
-    #[serde(default)]
-    pub root_dir: Option<String>,
+    pub root_dir: String,
 }
 
 #[derive(Debug, Deserialize)]

@@ -217,6 +217,14 @@ impl fmt::Display for RootDirError {
 
 impl std::error::Error for RootDirError {}
 
+/// [`check_root_dir`] for the prefix tag a process with `ipc.prefix = config_prefix`
+/// will use ([`prefix_tag_for`]), as the check `shield_config::ConfigFile::ipc_root_dir`
+/// applies.
+pub fn check_config_root_dir(root_dir: &str, config_prefix: &str) -> Result<(), String> {
+    let (tag, _) = prefix_tag_for(config_prefix);
+    check_root_dir(root_dir, &tag).map_err(|e| e.to_string())
+}
+
 /// Check `root_dir` ("" = iceoryx2's default, always fine) for prefix tag `tag`: an absolute
 /// path that iceoryx2 accepts, under which the longest event socket path
 /// ([`longest_socket_path`]) still fits `sun_path` with its NUL.
