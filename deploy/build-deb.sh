@@ -79,8 +79,10 @@ export SOURCE_DATE_EPOCH=${SOURCE_DATE_EPOCH:-$changelog_epoch}
 
 # --- binaries -------------------------------------------------------------------
 if ((build)); then
-    say "building: (cd $src && ${CARGO:-cargo} build --release --bins --locked)"
-    (cd "$src" && "${CARGO:-cargo}" build --release --bins --locked)
+    # The three packages by name: a workspace build would include the system
+    # tests, whose dependency turns on rt-controller's test hooks (--debug-stall).
+    say "building: (cd $src && ${CARGO:-cargo} build --release --locked -p rt-controller -p plant-emulator -p hmi-bridge)"
+    (cd "$src" && "${CARGO:-cargo}" build --release --locked -p rt-controller -p plant-emulator -p hmi-bridge)
 fi
 for b in "${BINS[@]}"; do
     [[ -x "$bin_dir/$b" ]] || die "no executable $bin_dir/$b (build first, or set SHIELD_BIN_DIR)"

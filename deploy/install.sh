@@ -21,10 +21,10 @@ set -euo pipefail
 SERVICE_USER=shield-plc
 BINS=(rt-controller plant-emulator hmi-bridge)
 UNITS=(rt-controller.service plant-emulator.service hmi-bridge.service shield-plc.target)
-# Each starts as a copy of config/default.toml, the whole stack's config;
-# each process reads the sections it owns, and separate files let a site
-# tune one process without touching the others.
-CONFIGS=(controller.toml emulator.toml hmi.toml)
+# The layered files of config/: site.toml holds what all processes share, each
+# process file only what that process changes and names site.toml; every
+# other key has the shipped default (config/README.md, "Layers").
+CONFIGS=(site.toml controller.toml emulator.toml hmi.toml)
 
 usage() {
     sed -n '2,18p' "$0" | sed 's/^# \{0,1\}//'
@@ -86,8 +86,10 @@ doc_dir=$DESTDIR$PREFIX/share/doc/shield-plc
 
 # --- build ------------------------------------------------------------------
 if ((build)); then
-    say "building: (cd $root && ${CARGO:-cargo} build --release --bins)"
-    (cd "$root" && "${CARGO:-cargo}" build --release --bins)
+    # The three packages by name: a workspace build would include the system
+    # tests, whose dependency turns on rt-controller's test hooks (--debug-stall).
+    say "building: (cd $root && ${CARGO:-cargo} build --release -p rt-controller -p plant-emulator -p hmi-bridge)"
+    (cd "$root" && "${CARGO:-cargo}" build --release -p rt-controller -p plant-emulator -p hmi-bridge)
     if [[ -z "${SHIELD_BIN_DIR:-}" ]]; then
         bin_dir=${CARGO_TARGET_DIR:-$root/target}/release
     fi
@@ -155,7 +157,7 @@ install_config() { # <source> <destination> <mode>
 }
 for c in "${CONFIGS[@]}"; do
     # 0640 root:shield-plc: the HMI section may hold an operator token.
-    install_config "$root/config/default.toml" "$conf_dir/$c" 0640
+    install_config "$root/config/$c" "$conf_dir/$c" 0640
 done
 if [[ -e "$conf_dir/hmi.env" ]]; then
     say "kept $conf_dir/hmi.env"

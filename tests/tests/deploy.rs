@@ -16,7 +16,7 @@ const UNITS: [&str; 4] = [
     "shield-plc.target",
 ];
 const BINS: [&str; 3] = ["rt-controller", "plant-emulator", "hmi-bridge"];
-const CONFIGS: [&str; 3] = ["controller.toml", "emulator.toml", "hmi.toml"];
+const CONFIGS: [&str; 4] = ["site.toml", "controller.toml", "emulator.toml", "hmi.toml"];
 
 fn deploy_dir() -> PathBuf {
     workspace_root().join("deploy")
@@ -251,8 +251,9 @@ fn install_and_uninstall_into_destdir() {
     let dir = scratch("deploy-install");
     let dest = dir.join("root");
     let prefix = "/opt/shield-plc";
-    let default_toml =
-        fs::read_to_string(workspace_root().join("config/default.toml")).expect("default.toml");
+    let shipped = |c: &str| {
+        fs::read_to_string(workspace_root().join("config").join(c)).expect("shipped config")
+    };
 
     let out = run_script("install.sh", &["--no-build"], &dest, prefix, &bin_dir);
     let log = String::from_utf8_lossy(&out.stdout).to_string();
@@ -299,7 +300,7 @@ fn install_and_uninstall_into_destdir() {
     let conf = dest.join("etc/shield-plc");
     for c in CONFIGS {
         let text = fs::read_to_string(conf.join(c)).unwrap_or_else(|e| panic!("{c}: {e}"));
-        assert_eq!(text, default_toml, "{c} is not config/default.toml");
+        assert_eq!(text, shipped(c), "{c} is not config/{c}");
     }
     assert!(conf.join("hmi.env").is_file(), "hmi.env template");
     for f in [
@@ -312,7 +313,7 @@ fn install_and_uninstall_into_destdir() {
     }
 
     // A site edit survives a re-install; the new default lands beside it.
-    let edited = format!("{default_toml}\n# site edit\n");
+    let edited = format!("{}\n# site edit\n", shipped("controller.toml"));
     fs::write(conf.join("controller.toml"), &edited).expect("edit");
     fs::write(conf.join("hmi.env"), "SHIELD_HMI_TOKEN=secret\n").expect("token");
     let out = run_script("install.sh", &["--no-build"], &dest, prefix, &bin_dir);
@@ -323,7 +324,7 @@ fn install_and_uninstall_into_destdir() {
     );
     assert_eq!(
         fs::read_to_string(conf.join("controller.toml.new")).expect(".new"),
-        default_toml
+        shipped("controller.toml")
     );
     assert!(
         log.contains("controller.toml.new"),

@@ -457,6 +457,25 @@ fn package_builds_passes_lintian_installs_runs_and_purges_clean() {
 
     // --- the installed stack, as the units run it --------------------------------
     // The preflight as ExecStartPre= runs it: the service user reads the conffile.
+    // A production build has no test hooks (`run --debug-stall` is the rt-controller
+    // feature `test-hooks`, which only the system tests' build turns on). .ci/run
+    // packages a production build; a package made here from the tests' own binaries
+    // has the hook, so the check needs SHIELD_DEB.
+    if std::env::var_os("SHIELD_DEB").is_some() {
+        let out = run(
+            "/usr/bin/rt-controller",
+            &["run", "--debug-stall", "1", "1"],
+        );
+        assert!(
+            out.status.code() == Some(2)
+                && String::from_utf8_lossy(&out.stderr)
+                    .contains("unexpected argument '--debug-stall'"),
+            "the packaged rt-controller accepts a test hook:\n{}",
+            show(&out)
+        );
+    } else {
+        eprintln!("package of the tests' own binaries: the test-hook check needs SHIELD_DEB");
+    }
     let u = parse_unit(Path::new(UNIT_DIR).join("rt-controller.service").as_path());
     let out = Command::new("/usr/bin/rt-controller")
         .args(["check-config", "/etc/shield-plc/controller.toml"])
