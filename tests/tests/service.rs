@@ -71,7 +71,13 @@ fn malformed_configurations_are_refused_naming_the_key() {
             "period_s = 0.0",
             "cycle.period_s",
         ),
-        ("missing key", "a = 0.1\n", "", "missing field `a`"),
+        // Every key has a shipped default except an incomplete [model].
+        (
+            "incomplete model",
+            "[law]\n",
+            "[model]\nfc_n = 7e5\n\n[law]\n",
+            "model.fs_n: missing field `fs_n`",
+        ),
         (
             "relative root_dir",
             "root_dir = \"\"",
