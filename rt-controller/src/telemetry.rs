@@ -6,7 +6,17 @@ use shield_control::LawKind;
 use shield_control::controller::Output;
 use shield_program::CycleRecord;
 use shield_program::codes::{fault_bits, law_code, safe_reason};
-use shield_protocol::{ControllerTelemetry, SCHEMA_VERSION};
+use shield_protocol::{ControllerTelemetry, SCHEMA_VERSION, WAKE_LATENCY_BOUNDS_NS};
+use shield_rt::BucketCounts;
+
+/// The wake-latency counts of every executed cycle, in the telemetry's buckets.
+pub type WakeCounts = BucketCounts<{ WAKE_LATENCY_BOUNDS_NS.len() }>;
+
+/// No cycle counted yet.
+#[must_use]
+pub const fn wake_counts() -> WakeCounts {
+    BucketCounts::new(WAKE_LATENCY_BOUNDS_NS)
+}
 
 /// What a telemetry sample adds to a cycle record.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -25,6 +35,8 @@ pub struct TelemetryContext {
     pub wake_latency_p99_ns: u64,
     /// Wake-latency maximum [ns].
     pub wake_latency_max_ns: u64,
+    /// Every executed cycle's wake latency so far, bucketed (counted by the cycle).
+    pub wake: WakeCounts,
 }
 
 /// The telemetry sample of a cycle record (`out`: its output, or the
@@ -33,7 +45,7 @@ pub fn telemetry_of(r: &CycleRecord, out: &Output, c: &TelemetryContext) -> Cont
     let st = &out.state;
     let g = &out.signals;
     let m = &r.measurement;
-    ControllerTelemetry {
+    let mut t = ControllerTelemetry {
         seq: r.index + 1,
         t_valid_ns: r.deadline_ns,
         cycles: r.timing.executed,
@@ -82,5 +94,58 @@ pub fn telemetry_of(r: &CycleRecord, out: &Output, c: &TelemetryContext) -> Cont
         v_limit_mps: out.load.v_limit_mps,
         active_faults: fault_bits(out.faults),
         thrust_limited: u32::from(out.load.thrust_limited),
+        wake_latency_sum_ns: c.wake.sum(),
+        ..ControllerTelemetry::default()
+    };
+    t.set_wake_latency_le(c.wake.le());
+    t
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The counts of the context become the telemetry's buckets, in order.
+    #[test]
+    fn wake_counts_reach_the_telemetry() {
+        let mut wake = wake_counts();
+        for ns in [5_000, 15_000, 30_000, 2_500_000, 50_000_000] {
+            wake.record(ns);
+        }
+        let c = TelemetryContext {
+            law: LawKind::Backstepping,
+            kb2: 0.1,
+            p_max_n: 1e7,
+            rt_flags: 0,
+            safe_state_entries: 0,
+            wake_latency_p99_ns: 0,
+            wake_latency_max_ns: 0,
+            wake,
+        };
+        let r = CycleRecord {
+            index: 0,
+            deadline_ns: 0,
+            t: 0.0,
+            dt: 0.0,
+            measurement: shield_protocol::PlantMeasurement::default(),
+            fresh: false,
+            age_ns: 0,
+            link_fault: None,
+            rejection: None,
+            out: None,
+            f_u_sent_n: 1e6,
+            mode: shield_protocol::CommandMode::SafeHold,
+            rejected: 0,
+            sequence_gaps: 0,
+            v_set_mps: 0.0,
+            t_law: 0.0,
+            timing: shield_program::CycleTiming::default(),
+        };
+        let out = crate::sim::placeholder_output(1e6, None);
+        let t = telemetry_of(&r, &out, &c);
+        assert_eq!(t.wake_latency_le(), [1, 2, 3, 3, 3, 3, 3, 3, 4, 4, 4]);
+        assert_eq!(t.wake_le_10us_cycles, 1);
+        assert_eq!(t.wake_le_5ms_cycles, 4);
+        assert_eq!(t.wake_latency_sum_ns, 52_550_000);
     }
 }

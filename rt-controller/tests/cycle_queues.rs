@@ -4,7 +4,8 @@
 //! a count of them. Every executed cycle is either in the queue or counted
 //! as dropped, each frame says how many were dropped before it, the
 //! snapshots without a free slot are counted, and the operator exchanges
-//! beyond their queue are counted too. (A short run at the real period:
+//! beyond their queue are counted too; every frame carries the wake-latency
+//! counts of all cycles before it. (A short run at the real period:
 //! what it asserts holds for any scheduling of the host.)
 
 use std::sync::Arc;
@@ -112,6 +113,23 @@ fn a_recorder_that_falls_behind_loses_frames_but_never_their_count() {
     for (i, f) in frames.iter().enumerate() {
         assert_eq!(f.tick.executed, i as u64 + 1);
         assert_eq!(f.tick.dropped_before, 0);
+    }
+    // Each frame carries the wake-latency buckets of every cycle up to it,
+    // counted by the cycle: the next frame that gets through has the counts
+    // of those the queue dropped (the telemetry's histogram).
+    let mut prev = rt_controller::telemetry::wake_counts();
+    for f in &frames {
+        assert_eq!(f.wake.count(), f.tick.executed);
+        let lat = f.record.timing.wake_latency_ns;
+        for (j, b) in f.wake.bounds().iter().enumerate() {
+            assert_eq!(
+                f.wake.le()[j],
+                prev.le()[j] + u64::from(lat <= *b),
+                "bucket {j}"
+            );
+        }
+        assert_eq!(f.wake.sum(), prev.sum() + lat);
+        prev = f.wake;
     }
     // One snapshot wanted every 10 executed cycles; the slots are 4 (the
     // initial snapshot takes one), nobody returns them.

@@ -23,7 +23,7 @@ pub use ipc::*;
 pub use messages::{
     CDR_LE_HEADER, CdrError, ControllerTelemetry, FieldValue, Heartbeat, LinkDifference,
     LinkMismatch, LinkParams, Message, OperatorRequest, OperatorResponse, PlantMeasurement,
-    RecordedTick, ThrustCommand,
+    RecordedTick, ThrustCommand, WAKE_LATENCY_BOUNDS_NS,
 };
 
 /// Version of the wire schema. Bump on any change of a message layout or code meaning.
@@ -32,7 +32,9 @@ pub use messages::{
 /// check the link parameters).
 /// 4: `ControllerTelemetry` carries the used measurement's seq, time of
 /// validity, truth z and applied thrust (the recording's cycle record).
-pub const SCHEMA_VERSION: u32 = 4;
+/// 5: `ControllerTelemetry` carries the cumulative wake-latency bucket counts
+/// of every cycle (`wake_le_*_cycles`, `wake_latency_sum_ns`).
+pub const SCHEMA_VERSION: u32 = 5;
 
 /// A peer speaks a different [`SCHEMA_VERSION`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -349,6 +349,41 @@ message! {
         /// Highest speed the ground allows within the thrust range at that load (m/s); NaN
         /// while unknown.
         pub v_limit_mps: f64,
+        /// Cycles since start whose wake-up latency was at most 10 us (cumulative
+        /// over the run; every executed cycle, counted by the cycle itself).
+        pub wake_le_10us_cycles: u64,
+        /// Cycles since start whose wake-up latency was at most 20 us (cumulative
+        /// over the run; every executed cycle, counted by the cycle itself).
+        pub wake_le_20us_cycles: u64,
+        /// Cycles since start whose wake-up latency was at most 50 us (cumulative
+        /// over the run; every executed cycle, counted by the cycle itself).
+        pub wake_le_50us_cycles: u64,
+        /// Cycles since start whose wake-up latency was at most 100 us (cumulative
+        /// over the run; every executed cycle, counted by the cycle itself).
+        pub wake_le_100us_cycles: u64,
+        /// Cycles since start whose wake-up latency was at most 200 us (cumulative
+        /// over the run; every executed cycle, counted by the cycle itself).
+        pub wake_le_200us_cycles: u64,
+        /// Cycles since start whose wake-up latency was at most 500 us (cumulative
+        /// over the run; every executed cycle, counted by the cycle itself).
+        pub wake_le_500us_cycles: u64,
+        /// Cycles since start whose wake-up latency was at most 1 ms (cumulative
+        /// over the run; every executed cycle, counted by the cycle itself).
+        pub wake_le_1ms_cycles: u64,
+        /// Cycles since start whose wake-up latency was at most 2 ms (cumulative
+        /// over the run; every executed cycle, counted by the cycle itself).
+        pub wake_le_2ms_cycles: u64,
+        /// Cycles since start whose wake-up latency was at most 5 ms (cumulative
+        /// over the run; every executed cycle, counted by the cycle itself).
+        pub wake_le_5ms_cycles: u64,
+        /// Cycles since start whose wake-up latency was at most 10 ms (cumulative
+        /// over the run; every executed cycle, counted by the cycle itself).
+        pub wake_le_10ms_cycles: u64,
+        /// Cycles since start whose wake-up latency was at most 20 ms (cumulative
+        /// over the run; every executed cycle, counted by the cycle itself).
+        pub wake_le_20ms_cycles: u64,
+        /// Sum of the wake-up latency of every executed cycle since start (ns).
+        pub wake_latency_sum_ns: u64,
         /// Schema version the writer speaks.
         pub schema_version: u32,
         /// 1 while the controller is in a safe state, 0 otherwise.
@@ -414,6 +449,18 @@ impl Default for ControllerTelemetry {
             v_set_mps: 0.0,
             f_hat_n: f64::NAN,
             v_limit_mps: f64::NAN,
+            wake_le_10us_cycles: 0,
+            wake_le_20us_cycles: 0,
+            wake_le_50us_cycles: 0,
+            wake_le_100us_cycles: 0,
+            wake_le_200us_cycles: 0,
+            wake_le_500us_cycles: 0,
+            wake_le_1ms_cycles: 0,
+            wake_le_2ms_cycles: 0,
+            wake_le_5ms_cycles: 0,
+            wake_le_10ms_cycles: 0,
+            wake_le_20ms_cycles: 0,
+            wake_latency_sum_ns: 0,
             schema_version: SCHEMA_VERSION,
             safe: 0,
             safe_reason: 0,
@@ -423,6 +470,50 @@ impl Default for ControllerTelemetry {
             active_faults: 0,
             thrust_limited: 0,
         }
+    }
+}
+
+/// Upper bounds of the wake-up latency buckets the controller counts [ns]
+/// (`ControllerTelemetry::wake_le_*_cycles`, in this order; `+Inf` is `cycles`).
+pub const WAKE_LATENCY_BOUNDS_NS: [u64; 11] = [
+    10_000, 20_000, 50_000, 100_000, 200_000, 500_000, 1_000_000, 2_000_000, 5_000_000, 10_000_000,
+    20_000_000,
+];
+
+impl ControllerTelemetry {
+    /// The cumulative wake-latency bucket counts, in [`WAKE_LATENCY_BOUNDS_NS`] order.
+    #[must_use]
+    pub fn wake_latency_le(&self) -> [u64; 11] {
+        [
+            self.wake_le_10us_cycles,
+            self.wake_le_20us_cycles,
+            self.wake_le_50us_cycles,
+            self.wake_le_100us_cycles,
+            self.wake_le_200us_cycles,
+            self.wake_le_500us_cycles,
+            self.wake_le_1ms_cycles,
+            self.wake_le_2ms_cycles,
+            self.wake_le_5ms_cycles,
+            self.wake_le_10ms_cycles,
+            self.wake_le_20ms_cycles,
+        ]
+    }
+
+    /// Sets the cumulative wake-latency bucket counts ([`WAKE_LATENCY_BOUNDS_NS`] order).
+    pub fn set_wake_latency_le(&mut self, le: &[u64; 11]) {
+        [
+            self.wake_le_10us_cycles,
+            self.wake_le_20us_cycles,
+            self.wake_le_50us_cycles,
+            self.wake_le_100us_cycles,
+            self.wake_le_200us_cycles,
+            self.wake_le_500us_cycles,
+            self.wake_le_1ms_cycles,
+            self.wake_le_2ms_cycles,
+            self.wake_le_5ms_cycles,
+            self.wake_le_10ms_cycles,
+            self.wake_le_20ms_cycles,
+        ] = *le;
     }
 }
 

@@ -44,7 +44,7 @@ pub use clock::{Clock, ManualClock, MonotonicClock, sleep_until_ns};
 pub use notify::SdNotify;
 pub use process::{EXIT_CONFIG, EXIT_RUNTIME, init_logging};
 pub use schedule::{Completion, Schedule, ScheduleError, Tick};
-pub use stats::LatencyHistogram;
+pub use stats::{BucketCounts, LatencyHistogram};
 pub use thread::{
     DmaLatencyGuard, Outcome, ProcessReport, RtReport, RtRequest, ThreadReport,
     apply_current_thread, apply_process_wide, keep_off_cpu, online_cpus, spawn_rt_thread,

@@ -131,6 +131,59 @@ impl LatencyHistogram {
     }
 }
 
+/// Cumulative counts of samples at or below each of `N` fixed bounds, with the
+/// total count and sum: what a Prometheus histogram exports. Plain `Copy`
+/// data (no heap), O(N) per sample, so the 1 kHz cycle can count every cycle
+/// and hand the totals on inside its record.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BucketCounts<const N: usize> {
+    bounds: [u64; N],
+    le: [u64; N],
+    count: u64,
+    sum: u64,
+}
+
+impl<const N: usize> BucketCounts<N> {
+    /// No sample yet; `bounds` ascending [ns].
+    pub const fn new(bounds: [u64; N]) -> Self {
+        Self {
+            bounds,
+            le: [0; N],
+            count: 0,
+            sum: 0,
+        }
+    }
+
+    /// Count one sample (no allocation).
+    pub fn record(&mut self, ns: u64) {
+        for (n, b) in self.le.iter_mut().zip(self.bounds.iter()) {
+            *n += u64::from(ns <= *b);
+        }
+        self.count += 1;
+        self.sum = self.sum.saturating_add(ns);
+    }
+
+    /// The bounds [ns].
+    pub fn bounds(&self) -> &[u64; N] {
+        &self.bounds
+    }
+
+    /// Samples at or below each bound (cumulative, as Prometheus' `le`).
+    pub fn le(&self) -> &[u64; N] {
+        &self.le
+    }
+
+    /// Every sample (the `+Inf` bucket).
+    pub fn count(&self) -> u64 {
+        self.count
+    }
+
+    /// Sum of the samples [ns] (saturating).
+    pub fn sum(&self) -> u64 {
+        self.sum
+    }
+}
+
 /// Bucket of a value `<= MAX_RESOLVED_NS`.
 fn bucket_index(v: u64) -> usize {
     if v < EXACT_LIMIT {
@@ -194,6 +247,17 @@ mod tests {
             bucket_upper(LatencyHistogram::BUCKETS - 1),
             LatencyHistogram::MAX_RESOLVED_NS
         );
+    }
+
+    #[test]
+    fn bucket_counts_are_cumulative() {
+        let mut b = BucketCounts::new([10, 20, 50]);
+        for v in [0, 10, 11, 20, 49, 51, 1_000_000] {
+            b.record(v);
+        }
+        assert_eq!(b.le(), &[2, 4, 5]);
+        assert_eq!(b.count(), 7);
+        assert_eq!(b.sum(), 1_000_161);
     }
 
     #[test]

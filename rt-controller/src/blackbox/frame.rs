@@ -20,6 +20,9 @@ pub struct CycleFrame {
     pub command: ThrustCommand,
     /// The cycle record.
     pub record: CycleRecord,
+    /// Every executed cycle's wake latency up to this one, bucketed (the
+    /// telemetry's histogram: a frame the full queue drops loses no count).
+    pub wake: crate::telemetry::WakeCounts,
 }
 
 /// One operator request a cycle took and the program's answer to it.

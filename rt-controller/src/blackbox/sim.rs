@@ -75,6 +75,7 @@ impl SimRecorder {
                 safe_state_entries: 0,
                 wake_latency_p99_ns: 0,
                 wake_latency_max_ns: 0,
+                wake: crate::telemetry::wake_counts(),
             },
             wake: LatencyHistogram::new(),
             exchanges: Vec::new(),
@@ -95,6 +96,7 @@ impl SimRecorder {
         let r = &step.record;
         let executed = r.timing.executed;
         self.wake.record(r.timing.wake_latency_ns);
+        self.ctx.wake.record(r.timing.wake_latency_ns);
         self.exchanges.clear();
         for (request, response) in requests.iter().zip(step.responses.as_slice()) {
             self.exchanges.push(OperatorExchange {
@@ -119,6 +121,7 @@ impl SimRecorder {
             received: *received,
             command: step.command,
             record: *r,
+            wake: self.ctx.wake,
         };
         self.ctx.safe_state_entries = cl.program.controller().interlock().entries();
         self.ctx.wake_latency_p99_ns = self.wake.percentile(99.0);

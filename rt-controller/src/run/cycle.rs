@@ -134,6 +134,7 @@ pub fn run_loop<L: Link, C: Clock, P: Probe>(
     let mut dropped = 0u64;
     let mut requests = [OperatorRequest::default(); MAX_REQUESTS_PER_CYCLE];
     let snapshot_every = shared.snapshot_every.load(Ordering::Acquire);
+    let mut wake = crate::telemetry::wake_counts();
     loop {
         let due = schedule.next_deadline();
         shield_rt::sleep_until_ns(due);
@@ -186,10 +187,12 @@ pub fn run_loop<L: Link, C: Clock, P: Probe>(
             program.note_overrun(tick.index);
         }
         let mut record: CycleRecord = out.record;
+        // Latency against the deadline slept for: after a long stall the
+        // schedule runs a later deadline, but the lateness is the stall's.
+        let wake_latency_ns = woke.saturating_sub(due);
+        wake.record(wake_latency_ns);
         record.timing = CycleTiming {
-            // Latency against the deadline slept for: after a long stall the
-            // schedule runs a later deadline, but the lateness is the stall's.
-            wake_latency_ns: woke.saturating_sub(due),
+            wake_latency_ns,
             compute_ns: done.saturating_sub(woke),
             overruns: schedule.overruns(),
             skipped: schedule.skipped(),
@@ -239,6 +242,7 @@ pub fn run_loop<L: Link, C: Clock, P: Probe>(
             received,
             command: out.command,
             record,
+            wake,
         };
         if shared.records.push(frame).is_err() {
             dropped += 1;

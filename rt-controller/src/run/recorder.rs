@@ -388,6 +388,7 @@ pub fn run_recorder(
                 safe_state_entries: entries,
                 wake_latency_p99_ns: wake.percentile(99.0),
                 wake_latency_max_ns: wake.max(),
+                wake: frame.wake,
             },
         );
         if let Some((w, path)) = csv.as_mut() {
