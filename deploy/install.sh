@@ -154,7 +154,7 @@ install_config() { # <source> <destination> <mode>
     fi
 }
 for c in "${CONFIGS[@]}"; do
-    # 0640 root:shield-plc: the HMI section may hold an operator token.
+    # 0640 root:shield-plc: site settings are not for every local user.
     install_config "$root/config/default.toml" "$conf_dir/$c" 0640
 done
 if [[ -e "$conf_dir/hmi.env" ]]; then
@@ -163,13 +163,23 @@ else
     umask_old=$(umask)
     umask 0027
     cat >"$conf_dir/hmi.env" <<'EOF'
-# Environment of hmi-bridge.service. The operator token for writes through
-# the HMI; without it the HMI is read-only. Keep this file 0640 root:shield-plc.
-#SHIELD_HMI_TOKEN=change-me
+# Environment of hmi-bridge.service (e.g. RUST_LOG=info,audit=info).
+# Operator accounts are not here: `hmi-bridge --config /etc/shield-plc/hmi.toml
+# user add NAME --role operator` writes them to users.toml beside it.
 EOF
     umask "$umask_old"
     if ((live)); then chgrp "$SERVICE_USER" "$conf_dir/hmi.env"; fi
-    say "created $conf_dir/hmi.env (set SHIELD_HMI_TOKEN there)"
+    say "created $conf_dir/hmi.env"
+fi
+# The operator accounts (hmi.users_file = "users.toml" beside hmi.toml), empty
+# until `hmi-bridge user add`: the HMI is read-only until then. 0640
+# root:shield-plc; the CLI keeps owner, group and mode when it rewrites it.
+if [[ -e "$conf_dir/users.toml" ]]; then
+    say "kept $conf_dir/users.toml"
+else
+    install -m 0640 /dev/null "$conf_dir/users.toml"
+    if ((live)); then chgrp "$SERVICE_USER" "$conf_dir/users.toml"; fi
+    say "created $conf_dir/users.toml (add operators with: hmi-bridge --config $conf_dir/hmi.toml user add NAME --role operator)"
 fi
 
 # --- host integration files ---------------------------------------------------

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Remove what deploy/install.sh installed. Keeps /etc/shield-plc (the site's
-# configs and the HMI token), the system user and /var/lib/shield-plc unless
+# configs, hmi.env and the operator accounts (users.toml)), the system user and /var/lib/shield-plc unless
 # --purge is given.
 #
 # Usage: deploy/uninstall.sh [--purge] [--help]
@@ -97,7 +97,7 @@ if ((purge)); then
         say "DESTDIR uninstall: would delete user $SERVICE_USER and /var/lib/shield-plc"
     fi
 else
-    say "kept $etc/shield-plc (configs, hmi.env) and the user $SERVICE_USER; --purge removes them"
+    say "kept $etc/shield-plc (configs, hmi.env, users.toml) and the user $SERVICE_USER; --purge removes them"
 fi
 
 if ((systemd_up)); then

@@ -1,10 +1,10 @@
 // Shield thrust HMI: live values from /api/stream (SSE, ~20 Hz), history from
-// /api/history, plots drawn on <canvas>, operator commands to /api/command.
+// /api/history, plots drawn on <canvas>, login to /api/login (session cookie), operator
+// commands to /api/command.
 // No external libraries; everything is served by hmi-bridge.
 'use strict';
 
 const KEEP_S = 600;            // longest plot window [s]
-const TOKEN_KEY = 'shield.hmi.token';
 const $ = (id) => document.getElementById(id);
 
 let windowS = 60;
@@ -66,7 +66,7 @@ function applyStatus(s) {
   vmaxMps = s.velocity_max_mps;
   setText('vmax', fmt(vmaxMps, 3, 1000));
   setText('vmax2', fmt(vmaxMps, 3, 1000));
-  setText('writes', s.writes_enabled ? '' : 'Operator commands are disabled on this bridge (no token configured).');
+  setText('writes', s.writes_enabled ? '' : (s.writes_note || 'Operator commands are disabled on this bridge.'));
 
   const conn = $('connection');
   conn.textContent = s.connected ? 'CONTROLLER CONNECTED' : 'NO DATA';
@@ -408,13 +408,67 @@ function clock() {
   return new Date().toTimeString().slice(0, 8);
 }
 
+// ---------- login (the session is an HttpOnly cookie: this script never sees it) ----------
+
+let me = null; // {user, role, may_command} while logged in
+
+function showSession() {
+  $('login-form').hidden = me != null;
+  $('session').hidden = me == null;
+  setText('whoami', me ? 'Logged in as ' + me.user + ' (' + me.role + ')' : '–');
+}
+
+async function loadSession() {
+  try {
+    const r = await fetch('/api/session', { credentials: 'same-origin' });
+    me = r.status === 200 ? await r.json() : null;
+  } catch (e) { me = null; }
+  showSession();
+}
+
+async function login(e) {
+  e.preventDefault();
+  const username = $('username').value.trim();
+  const password = $('password').value;
+  $('password').value = '';
+  if (!username || !password) {
+    showResult('bad', '✘ log in: enter user name and password · ' + clock(), 0);
+    return;
+  }
+  try {
+    const r = await fetch('/api/login', {
+      method: 'POST',
+      credentials: 'same-origin',
+      headers: { 'Content-Type': 'application/json' },
+      body: JSON.stringify({ username, password }),
+    });
+    let j = {};
+    try { j = await r.json(); } catch (err) { /* non-JSON error body */ }
+    if (r.status === 200) {
+      me = { user: j.user, role: j.role, may_command: j.may_command };
+      showResult('ok', '✔ logged in as ' + j.user + ' (' + j.role + ') · ' + clock(), r.status);
+    } else {
+      me = null;
+      showResult('bad', '✘ log in failed (HTTP ' + r.status + '): ' + (j.error || r.statusText) + ' · ' + clock(), r.status);
+    }
+  } catch (err) {
+    showResult('bad', '✘ log in: no connection to hmi-bridge', -1);
+  }
+  showSession();
+}
+
+async function logout() {
+  try { await fetch('/api/logout', { method: 'POST', credentials: 'same-origin' }); } catch (e) { /* gone anyway */ }
+  me = null;
+  showSession();
+  showResult('', 'logged out · ' + clock(), 0);
+}
+
 async function sendCommand(body, button) {
-  const token = $('token').value.trim();
-  sessionStorage.setItem(TOKEN_KEY, token);
   const label = body.action.replace('_', ' ');
-  if (!token) {
-    showResult('bad', '✘ ' + label + ': enter the operator token first · ' + clock(), 0);
-    $('token').focus();
+  if (!me) {
+    showResult('bad', '✘ ' + label + ': log in first · ' + clock(), 0);
+    $('username').focus();
     return;
   }
   showResult('', label + ': sending…', 0);
@@ -422,7 +476,8 @@ async function sendCommand(body, button) {
   try {
     const r = await fetch('/api/command', {
       method: 'POST',
-      headers: { 'Content-Type': 'application/json', 'Authorization': 'Bearer ' + token },
+      credentials: 'same-origin',
+      headers: { 'Content-Type': 'application/json' },
       body: JSON.stringify(body),
     });
     let j = {};
@@ -435,6 +490,7 @@ async function sendCommand(body, button) {
     } else if (r.status === 409) {
       showResult('bad', '✘ ' + label + ' refused by the controller: ' + j.code_name + ' · ' + time, r.status);
     } else {
+      if (r.status === 401) { me = null; showSession(); }
       showResult('bad', '✘ ' + label + ' failed (HTTP ' + r.status + '): ' + (j.error || r.statusText) + ' · ' + time, r.status);
     }
   } catch (e) {
@@ -448,8 +504,9 @@ function setup() {
   startedAt = performance.now();
   // The fields sit in a form (password managers expect that); it is never submitted.
   $('operator-form').addEventListener('submit', (e) => e.preventDefault());
-  $('token').value = sessionStorage.getItem(TOKEN_KEY) || '';
-  $('token').addEventListener('change', () => sessionStorage.setItem(TOKEN_KEY, $('token').value.trim()));
+  $('login-form').addEventListener('submit', login);
+  $('btn-logout').addEventListener('click', logout);
+  loadSession();
   $('btn-hold').addEventListener('click', (e) => sendCommand({ action: 'hold' }, e.currentTarget));
   $('btn-resume').addEventListener('click', (e) => sendCommand({ action: 'resume' }, e.currentTarget));
   $('btn-ack').addEventListener('click', (e) => sendCommand({ action: 'acknowledge' }, e.currentTarget));

@@ -7,8 +7,11 @@
 //! ([`web`]). They meet in [`state::Shared`] (a short mutex) and a command channel. The
 //! controller never waits for this process: it only publishes into shared memory.
 
+pub mod auth;
+pub mod cli;
 pub mod ipc;
 pub mod state;
+pub mod users;
 pub mod views;
 pub mod web;
 
@@ -25,8 +28,9 @@ use shield_config::{ConfigError, ConfigFile, HmiConfig, LinkKeys};
 use shield_protocol::{LinkEvent, LinkMismatch, LinkParams, watch_link_params};
 pub use shield_rt::{EXIT_CONFIG, EXIT_RUNTIME};
 
+use crate::auth::UserStore;
 use crate::state::{Settings, Shared};
-use crate::web::{App, Token};
+use crate::web::App;
 
 /// Command line.
 #[derive(Debug, Parser)]
@@ -37,11 +41,14 @@ use crate::web::{App, Token};
 )]
 pub struct Cli {
     /// Configuration file (TOML); the embedded default profile when omitted.
-    #[arg(long, value_name = "FILE")]
+    #[arg(long, value_name = "FILE", global = true)]
     pub config: Option<PathBuf>,
     /// Listen address (overrides hmi.listen), e.g. 127.0.0.1:8080.
     #[arg(long, value_name = "ADDR")]
     pub listen: Option<SocketAddr>,
+    /// Manage operator accounts instead of serving.
+    #[command(subcommand)]
+    pub command: Option<cli::Command>,
 }
 
 /// The HMI's view of a configuration file: `[hmi]`, `ipc.prefix` and the
@@ -57,12 +64,18 @@ pub struct Config {
     pub link: LinkKeys,
     /// iceoryx2 prefix ("" = the default, overridable by SHIELD_IPC_PREFIX).
     pub ipc_prefix: String,
+    /// `hmi.users_file` resolved: relative to the configuration file's directory, or
+    /// to the current directory for the embedded default.
+    pub users_file: PathBuf,
 }
 
 impl Config {
     /// Load and validate a file.
     pub fn load(path: &Path) -> Result<Config, ConfigError> {
-        Self::from_file(&ConfigFile::load(path)?)
+        let mut c = Self::from_file(&ConfigFile::load(path)?)?;
+        let dir = path.parent().unwrap_or_else(|| Path::new(""));
+        c.users_file = dir.join(&c.hmi.users_file);
+        Ok(c)
     }
 
     /// The embedded default profile.
@@ -73,9 +86,11 @@ impl Config {
 
     /// Validate the sections the HMI reads.
     pub fn from_file(f: &ConfigFile) -> Result<Config, ConfigError> {
+        let hmi = f.hmi()?;
         Ok(Config {
             source: f.source.clone(),
-            hmi: f.hmi()?,
+            users_file: PathBuf::from(&hmi.users_file),
+            hmi,
             link: f.link()?,
             ipc_prefix: f.ipc_prefix()?,
         })
@@ -110,28 +125,6 @@ pub enum ServeError {
     Http(std::io::Error),
 }
 
-/// The operator token and a description of where it came from (never the token itself).
-#[must_use]
-pub fn resolve_token(cfg: &HmiConfig, env: Option<String>) -> (Option<Token>, String) {
-    if !cfg.token_env.is_empty()
-        && let Some(v) = env.filter(|v| !v.is_empty())
-    {
-        return (
-            Token::new(v),
-            format!("token from environment variable {}", cfg.token_env),
-        );
-    }
-    if !cfg.token.is_empty() {
-        return (Token::new(cfg.token.clone()), "token from hmi.token".into());
-    }
-    let var = if cfg.token_env.is_empty() {
-        "hmi.token_env is empty".to_owned()
-    } else {
-        format!("set environment variable {}", cfg.token_env)
-    };
-    (None, format!("{var} or hmi.token"))
-}
-
 /// The process: parse, load, serve until SIGINT/SIGTERM.
 #[must_use]
 pub fn main_entry() -> ExitCode {
@@ -153,6 +146,9 @@ pub fn main_entry() -> ExitCode {
         },
         None => Config::embedded_default(),
     };
+    if let Some(cmd) = &cli.command {
+        return cli::run(cmd, &cfg);
+    }
     let listen: SocketAddr = match cli.listen {
         Some(a) => a,
         None => match cfg.hmi.listen.parse() {
@@ -176,17 +172,17 @@ pub fn main_entry() -> ExitCode {
     };
     shield_rt::init_logging();
 
-    let token_env = if cfg.hmi.token_env.is_empty() {
-        None
-    } else {
-        std::env::var(&cfg.hmi.token_env).ok()
+    let users = match UserStore::new(cfg.users_file.clone()) {
+        Ok(u) => u,
+        Err(e) => {
+            eprintln!("hmi-bridge: {}: hmi.users_file: {e}", cfg.source);
+            return ExitCode::from(EXIT_CONFIG);
+        }
     };
-    let (token, token_source) = resolve_token(&cfg.hmi, token_env);
     let settings = Settings {
         history_s: cfg.hmi.history_s,
         history_rate_hz: cfg.hmi.history_rate_hz,
         velocity_max_mps: cfg.link.velocity_max_mps,
-        writes_enabled: token.is_some(),
         ipc_prefix: tag.clone(),
     };
     let shared = Arc::new(Shared::new(settings));
@@ -200,10 +196,15 @@ pub fn main_entry() -> ExitCode {
             );
         }
     }
-    if token.is_some() {
-        tracing::info!("operator commands enabled ({token_source})");
-    } else {
-        tracing::warn!("operator commands disabled: {token_source}");
+    match users.current().users.len() {
+        0 => tracing::warn!(
+            "operator commands disabled: no account in {} (add one with `hmi-bridge user add NAME --role operator`)",
+            cfg.users_file.display()
+        ),
+        n => tracing::info!(
+            "operator commands enabled: {n} account(s) in {}",
+            cfg.users_file.display()
+        ),
     }
 
     let rt = match tokio::runtime::Builder::new_multi_thread()
@@ -229,7 +230,13 @@ pub fn main_entry() -> ExitCode {
         }
     };
     let (shutdown_tx, shutdown_rx) = tokio::sync::watch::channel(false);
-    let app = Arc::new(App::new(shared, jobs_tx, token, token_source, shutdown_rx));
+    let app = Arc::new(App::new(
+        shared,
+        jobs_tx,
+        users,
+        Duration::from_secs(cfg.hmi.session_ttl_s),
+        shutdown_rx,
+    ));
 
     // The connect check: a controller whose period, P_max, V_max or schema
     // differ from ours is refused (the server stops, the process exits 2).
@@ -331,7 +338,8 @@ async fn serve(
     let local = listener.local_addr().map_err(ServeError::LocalAddr)?;
     tracing::info!("listening on http://{local} (config {source}, IPC prefix tag {tag:?})");
     let (grace_tx, grace_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = axum::serve(listener, web::router(app)).with_graceful_shutdown(async move {
+    let service = web::router(app).into_make_service_with_connect_info::<SocketAddr>();
+    let server = axum::serve(listener, service).with_graceful_shutdown(async move {
         let which = signal.await.unwrap_or("signal task failed");
         tracing::info!("{which}: shutting down");
         // Ends the SSE streams, which would otherwise keep the server open.
@@ -377,16 +385,26 @@ mod tests {
     }
 
     #[test]
-    fn token_rule() {
-        let mut h = Config::embedded_default().hmi;
-        h.token_env = "X".into();
-        h.token = String::new();
-        assert!(resolve_token(&h, None).0.is_none());
-        assert!(resolve_token(&h, Some(String::new())).0.is_none());
-        assert!(resolve_token(&h, Some("a".into())).0.is_some());
-        h.token = "file".into();
-        let (t, src) = resolve_token(&h, None);
-        assert!(t.is_some());
-        assert!(!src.contains("file"));
+    fn users_file_is_relative_to_the_config_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("hmi.toml");
+        std::fs::write(&path, shield_config::DEFAULT_TOML).unwrap();
+        let c = Config::load(&path).unwrap();
+        assert_eq!(c.users_file, dir.path().join("users.toml"));
+        assert_eq!(c.hmi.session_ttl_s, 28_800);
+        let text = shield_config::DEFAULT_TOML.replacen(
+            "users_file = \"users.toml\"",
+            "users_file = \"/etc/x/u.toml\"",
+            1,
+        );
+        std::fs::write(&path, text).unwrap();
+        assert_eq!(
+            Config::load(&path).unwrap().users_file,
+            Path::new("/etc/x/u.toml")
+        );
+        assert_eq!(
+            Config::embedded_default().users_file,
+            Path::new("users.toml")
+        );
     }
 }

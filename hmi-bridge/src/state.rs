@@ -1,6 +1,6 @@
 //! The shared snapshot between the iceoryx2 thread (writer) and the web side (readers):
-//! the newest telemetry sample, the decimated history ring, the wake-latency histogram and
-//! the command counters.
+//! the newest telemetry sample, the decimated history ring and the command and login
+//! counters.
 //!
 //! One `Mutex` guards it. The writer holds it for one sample update (a few hundred ns); the
 //! readers copy what they need under the lock and format outside it, so neither side ever
@@ -19,11 +19,6 @@ pub const STALE_AFTER_S: f64 = 0.5;
 /// Most history points ever kept, whatever the config asks (~100 MB at 104 B each).
 pub const MAX_HISTORY_POINTS: usize = 1_000_000;
 
-/// Upper bounds of the wake-latency histogram buckets [s] (+Inf is implicit).
-pub const LATENCY_BUCKETS_S: [f64; 11] = [
-    10e-6, 20e-6, 50e-6, 100e-6, 200e-6, 500e-6, 1e-3, 2e-3, 5e-3, 10e-3, 20e-3,
-];
-
 /// Fixed settings of this bridge, known at start-up.
 #[derive(Debug, Clone)]
 pub struct Settings {
@@ -33,8 +28,6 @@ pub struct Settings {
     pub history_rate_hz: f64,
     /// Largest velocity an operator may command, V_max [m/s].
     pub velocity_max_mps: f64,
-    /// Operator writes are possible (a token is configured).
-    pub writes_enabled: bool,
     /// iceoryx2 prefix tag in use.
     pub ipc_prefix: String,
 }
@@ -109,30 +102,6 @@ pub fn barrier_ratio(t: &ControllerTelemetry) -> f64 {
         t.eta2.abs() / t.kb2
     } else {
         f64::NAN
-    }
-}
-
-/// Cumulative-on-output histogram of the wake-up latency.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct Histogram {
-    /// Per-bucket (non-cumulative) counts; the last entry is the +Inf overflow.
-    pub counts: [u64; LATENCY_BUCKETS_S.len() + 1],
-    /// Number of observations.
-    pub count: u64,
-    /// Sum of the observations [s].
-    pub sum_s: f64,
-}
-
-impl Histogram {
-    /// Records one observation [s].
-    pub fn observe(&mut self, v_s: f64) {
-        let i = LATENCY_BUCKETS_S
-            .iter()
-            .position(|b| v_s <= *b)
-            .unwrap_or(LATENCY_BUCKETS_S.len());
-        self.counts[i] += 1;
-        self.count += 1;
-        self.sum_s += v_s;
     }
 }
 
@@ -219,9 +188,9 @@ pub enum CommandResult {
     Refused,
     /// No controller answered.
     Timeout,
-    /// Missing or wrong token.
+    /// Not logged in, or an expired, logged-out or unknown token.
     Unauthorized,
-    /// Writes disabled (no token configured).
+    /// Writes disabled (no account), or a role that may not command.
     Forbidden,
     /// Malformed or out-of-range request.
     BadRequest,
@@ -264,6 +233,81 @@ impl CommandResult {
     }
 }
 
+/// The `command` label of `shield_hmi_commands_total` and of the audit log.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CommandLabel {
+    /// Operator hold.
+    Hold,
+    /// Resume after a hold.
+    Resume,
+    /// New velocity setpoint.
+    SetVelocity,
+    /// Acknowledge latched faults.
+    Acknowledge,
+    /// Not known (refused before the body was read, or not parseable).
+    Unknown,
+}
+
+impl CommandLabel {
+    /// Every label, in counter order.
+    pub const ALL: [CommandLabel; 5] = [
+        CommandLabel::Hold,
+        CommandLabel::Resume,
+        CommandLabel::SetVelocity,
+        CommandLabel::Acknowledge,
+        CommandLabel::Unknown,
+    ];
+
+    /// Label value.
+    #[must_use]
+    pub const fn label(self) -> &'static str {
+        match self {
+            CommandLabel::Hold => "hold",
+            CommandLabel::Resume => "resume",
+            CommandLabel::SetVelocity => "set_velocity",
+            CommandLabel::Acknowledge => "acknowledge",
+            CommandLabel::Unknown => "unknown",
+        }
+    }
+}
+
+/// Outcome of `POST /api/login`, the `result` label of `shield_hmi_logins_total`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LoginResult {
+    /// Logged in.
+    Success,
+    /// Wrong user name or password.
+    Failed,
+    /// Too many failures for the user or the address.
+    RateLimited,
+    /// No account exists.
+    Disabled,
+}
+
+impl LoginResult {
+    /// Every result, in counter order.
+    pub const ALL: [LoginResult; 4] = [
+        LoginResult::Success,
+        LoginResult::Failed,
+        LoginResult::RateLimited,
+        LoginResult::Disabled,
+    ];
+
+    /// Label value.
+    #[must_use]
+    pub const fn label(self) -> &'static str {
+        match self {
+            LoginResult::Success => "success",
+            LoginResult::Failed => "failed",
+            LoginResult::RateLimited => "rate_limited",
+            LoginResult::Disabled => "disabled",
+        }
+    }
+}
+
+/// Command counters: `[command][result]`.
+pub type CommandCounts = [[u64; CommandResult::ALL.len()]; CommandLabel::ALL.len()];
+
 /// Everything under the lock.
 #[derive(Debug)]
 pub struct Inner {
@@ -275,8 +319,6 @@ pub struct Inner {
     pub schema_rejected: u64,
     /// Decimated history.
     pub history: History,
-    /// Wake-latency histogram over every received sample.
-    pub latency: Histogram,
     /// The iceoryx2 telemetry subscriber is currently open.
     pub subscriber_open: bool,
     /// Times the subscriber was (re-)created.
@@ -291,7 +333,8 @@ pub struct Shared {
     pub start: Instant,
     /// Fixed settings.
     pub settings: Settings,
-    commands: [AtomicU64; CommandResult::ALL.len()],
+    commands: [[AtomicU64; CommandResult::ALL.len()]; CommandLabel::ALL.len()],
+    logins: [AtomicU64; LoginResult::ALL.len()],
 }
 
 /// What a reader copies out under the lock (no history).
@@ -305,8 +348,6 @@ pub struct Snapshot {
     pub samples_received: u64,
     /// Samples rejected for their schema version.
     pub schema_rejected: u64,
-    /// Wake-latency histogram.
-    pub latency: Histogram,
     /// Subscriber open.
     pub subscriber_open: bool,
 }
@@ -336,13 +377,13 @@ impl Shared {
                 samples_received: 0,
                 schema_rejected: 0,
                 history,
-                latency: Histogram::default(),
                 subscriber_open: false,
                 subscriber_opens: 0,
             }),
             start: Instant::now(),
             settings,
             commands: Default::default(),
+            logins: Default::default(),
         }
     }
 
@@ -375,7 +416,6 @@ impl Shared {
             rx_t_hmi_s: now,
         });
         g.samples_received += 1;
-        g.latency.observe(tel.wake_latency_ns as f64 * 1e-9);
         g.history.offer(HistPoint::from_sample(now, tel));
         true
     }
@@ -389,7 +429,6 @@ impl Shared {
             latest: g.latest,
             samples_received: g.samples_received,
             schema_rejected: g.schema_rejected,
-            latency: g.latency,
             subscriber_open: g.subscriber_open,
         }
     }
@@ -403,18 +442,37 @@ impl Shared {
     }
 
     /// Counts a command outcome.
-    pub fn count_command(&self, r: CommandResult) {
+    pub fn count_command(&self, c: CommandLabel, r: CommandResult) {
         let i = CommandResult::ALL
             .iter()
             .position(|x| *x == r)
             .unwrap_or(CommandResult::ALL.len() - 1);
-        self.commands[i].fetch_add(1, Ordering::Relaxed);
+        let j = CommandLabel::ALL
+            .iter()
+            .position(|x| *x == c)
+            .unwrap_or(CommandLabel::ALL.len() - 1);
+        self.commands[j][i].fetch_add(1, Ordering::Relaxed);
     }
 
-    /// Command outcome counters, in [`CommandResult::ALL`] order.
+    /// Command outcome counters, `[command][result]` in [`CommandLabel::ALL`] and
+    /// [`CommandResult::ALL`] order.
     #[must_use]
-    pub fn command_counts(&self) -> [u64; CommandResult::ALL.len()] {
-        std::array::from_fn(|i| self.commands[i].load(Ordering::Relaxed))
+    pub fn command_counts(&self) -> CommandCounts {
+        std::array::from_fn(|j| {
+            std::array::from_fn(|i| self.commands[j][i].load(Ordering::Relaxed))
+        })
+    }
+
+    /// Counts a login outcome.
+    pub fn count_login(&self, r: LoginResult) {
+        let i = LoginResult::ALL.iter().position(|x| *x == r).unwrap_or(0);
+        self.logins[i].fetch_add(1, Ordering::Relaxed);
+    }
+
+    /// Login outcome counters, in [`LoginResult::ALL`] order.
+    #[must_use]
+    pub fn login_counts(&self) -> [u64; LoginResult::ALL.len()] {
+        std::array::from_fn(|i| self.logins[i].load(Ordering::Relaxed))
     }
 }
 
@@ -440,24 +498,11 @@ mod tests {
     }
 
     #[test]
-    fn histogram_buckets() {
-        let mut hist = Histogram::default();
-        hist.observe(5e-6);
-        hist.observe(15e-6);
-        hist.observe(1.0);
-        assert_eq!(hist.counts[0], 1);
-        assert_eq!(hist.counts[1], 1);
-        assert_eq!(hist.counts[LATENCY_BUCKETS_S.len()], 1);
-        assert_eq!(hist.count, 3);
-    }
-
-    #[test]
     fn record_dedupes_repeated_sample() {
         let s = Shared::new(Settings {
             history_s: 10.0,
             history_rate_hz: 10.0,
             velocity_max_mps: 0.005,
-            writes_enabled: false,
             ipc_prefix: "x".into(),
         });
         let t = ControllerTelemetry {

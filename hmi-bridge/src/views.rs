@@ -6,11 +6,23 @@ use std::borrow::Cow;
 use std::fmt::Write as _;
 
 use serde::Serialize;
-use shield_protocol::{CommandMode, ControllerTelemetry, LawKind, SafeReason, rt_flags};
+use shield_protocol::{
+    CommandMode, ControllerTelemetry, LawKind, SafeReason, WAKE_LATENCY_BOUNDS_NS, rt_flags,
+};
 
 use crate::state::{
-    CommandResult, HistPoint, LATENCY_BUCKETS_S, Settings, Snapshot, barrier_ratio,
+    CommandCounts, CommandLabel, CommandResult, HistPoint, LoginResult, Settings, Snapshot,
+    barrier_ratio,
 };
+
+/// Whether operator commands are possible, and the sentence the HMI shows about it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Access {
+    /// At least one account exists.
+    pub writes_enabled: bool,
+    /// What the operator is told (no account: how to add one).
+    pub note: String,
+}
 
 fn code_name<T>(v: u32) -> Cow<'static, str>
 where
@@ -210,6 +222,7 @@ pub struct StatusView<'a> {
     ipc_prefix: &'a str,
     velocity_max_mps: f64,
     writes_enabled: bool,
+    writes_note: &'a str,
     history_s: f64,
     history_rate_hz: f64,
     telemetry: Option<TelemetryView>,
@@ -217,7 +230,7 @@ pub struct StatusView<'a> {
 
 /// The status JSON text.
 #[must_use]
-pub fn status_json(s: &Snapshot, settings: &Settings) -> String {
+pub fn status_json(s: &Snapshot, settings: &Settings, access: &Access) -> String {
     let v = StatusView {
         connected: s.connected(),
         data_age_s: s.data_age_s(),
@@ -227,7 +240,8 @@ pub fn status_json(s: &Snapshot, settings: &Settings) -> String {
         subscriber_open: s.subscriber_open,
         ipc_prefix: &settings.ipc_prefix,
         velocity_max_mps: settings.velocity_max_mps,
-        writes_enabled: settings.writes_enabled,
+        writes_enabled: access.writes_enabled,
+        writes_note: &access.note,
         history_s: settings.history_s,
         history_rate_hz: settings.history_rate_hz,
         telemetry: s.latest.map(|l| TelemetryView::new(&l.tel, l.rx_t_hmi_s)),
@@ -345,171 +359,251 @@ fn escape_label(v: &str) -> String {
         .replace('\n', "\\n")
 }
 
-/// `GET /metrics`: Prometheus text exposition format 0.0.4.
-#[must_use]
-pub fn metrics_text(s: &Snapshot, commands: &[u64]) -> String {
-    let mut o = String::with_capacity(6 * 1024);
-    let t = s.latest.map(|l| l.tel);
-    let g = |f: fn(&ControllerTelemetry) -> f64| t.as_ref().map_or(f64::NAN, f);
-    let gauge = |o: &mut String, name: &str, help: &str, v: f64| {
+/// The build this bridge runs: crate version and the commit it was built from.
+pub const BUILD_VERSION: &str = env!("CARGO_PKG_VERSION");
+/// Commit of this build ("unknown" outside a git checkout), set by `build.rs`.
+pub const BUILD_COMMIT: &str = env!("SHIELD_BUILD_COMMIT");
+
+/// Writes `# HELP` and `# TYPE`.
+fn family(o: &mut String, name: &str, kind: &str, help: &str) {
+    let _ = writeln!(o, "# HELP {name} {help}\n# TYPE {name} {kind}");
+}
+
+/// A state set: one series per state, the current one 1 and the others 0.
+fn state_set<'a>(
+    o: &mut String,
+    name: &str,
+    label: &str,
+    help: &str,
+    states: impl IntoIterator<Item = &'a str>,
+    current: &str,
+) {
+    family(o, name, "gauge", help);
+    for st in states {
         let _ = writeln!(
             o,
-            "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {}",
-            Num(v)
+            "{name}{{{label}=\"{}\"}} {}",
+            escape_label(st),
+            u32::from(st == current)
         );
+    }
+}
+
+/// `GET /metrics`: Prometheus text exposition format 0.0.4.
+///
+/// Conventions: a series with no value yet (before the first telemetry sample) is left
+/// out rather than exported as NaN; enumerations are state sets (`shield_mode{mode="..."}`
+/// 1 for the current mode, 0 for the others); info metrics carry static facts only
+/// (`shield_build_info`); the wake-latency histogram is the controller's own count of
+/// every cycle, not a sample of what reached the bridge.
+#[must_use]
+pub fn metrics_text(
+    s: &Snapshot,
+    commands: &CommandCounts,
+    logins: &[u64; LoginResult::ALL.len()],
+) -> String {
+    let mut o = String::with_capacity(12 * 1024);
+    family(
+        &mut o,
+        "shield_build_info",
+        "gauge",
+        "The hmi-bridge build: crate version and git commit (always 1).",
+    );
+    let _ = writeln!(
+        o,
+        "shield_build_info{{version=\"{}\",commit=\"{}\"}} 1",
+        escape_label(BUILD_VERSION),
+        escape_label(BUILD_COMMIT)
+    );
+    let gauge = |o: &mut String, name: &str, help: &str, v: f64| {
+        family(o, name, "gauge", help);
+        let _ = writeln!(o, "{name} {}", Num(v));
     };
-    gauge(
-        &mut o,
-        "shield_thrust_newtons",
-        "Actuated thrust force F_u commanded by the controller (N).",
-        g(|t| t.f_u_n),
-    );
-    gauge(
-        &mut o,
-        "shield_thrust_law_newtons",
-        "Control law output before interlocks (N).",
-        g(|t| t.f_u_law_n),
-    );
-    gauge(
-        &mut o,
-        "shield_thrust_max_newtons",
-        "Maximum admissible thrust force P_max (N).",
-        g(|t| t.p_max_n),
-    );
-    gauge(
-        &mut o,
-        "shield_displacement_meters",
-        "Measured shield position x1 (m).",
-        g(|t| t.x1_m),
-    );
-    gauge(
-        &mut o,
-        "shield_displacement_reference_meters",
-        "Reference position x1d (m).",
-        g(|t| t.x1d_m),
-    );
-    gauge(
-        &mut o,
-        "shield_velocity_meters_per_second",
-        "Measured advance velocity x2 (m/s).",
-        g(|t| t.x2_mps),
-    );
-    gauge(
-        &mut o,
-        "shield_velocity_reference_meters_per_second",
-        "Reference velocity x2d (m/s).",
-        g(|t| t.x2d_mps),
-    );
-    gauge(
-        &mut o,
-        "shield_velocity_setpoint_meters_per_second",
-        "Operator velocity setpoint (m/s).",
-        g(|t| t.v_set_mps),
-    );
-    gauge(
-        &mut o,
-        "shield_load_estimate_newtons",
-        "Estimate of the earth-pressure load F from measured motion and thrust (N).",
-        g(|t| t.f_hat_n),
-    );
-    gauge(
-        &mut o,
-        "shield_velocity_limit_meters_per_second",
-        "Highest speed the ground allows within the thrust range at the estimated load (m/s).",
-        g(|t| t.v_limit_mps),
-    );
-    gauge(
-        &mut o,
-        "shield_thrust_limited",
-        "1 while the advance is thrust-limited (the ground is too hard for the setpoint), else 0.",
-        g(|t| f64::from(u32::from(t.thrust_limited != 0))),
-    );
-    gauge(
-        &mut o,
-        "shield_tracking_error_meters",
-        "Position tracking error x1 - x1d (m).",
-        g(|t| t.x1_m - t.x1d_m),
-    );
-    gauge(
-        &mut o,
-        "shield_barrier_ratio",
-        "Barrier margin |eta2| / kb2 (1 = constraint reached).",
-        g(barrier_ratio),
-    );
-    gauge(
-        &mut o,
-        "shield_safe_state",
-        "1 while the controller is in a safe state, else 0.",
-        g(|t| f64::from(u32::from(t.safe != 0))),
-    );
-    gauge(
-        &mut o,
-        "shield_mode_code",
-        "Controller command mode code (1 normal, 2 safe hold, 3 safe ramp, 4 stopping).",
-        g(|t| f64::from(t.mode)),
-    );
-    gauge(
-        &mut o,
-        "shield_safe_reason_code",
-        "Reason code of the (last) safe state (0 none).",
-        g(|t| f64::from(t.safe_reason)),
-    );
-    gauge(
-        &mut o,
-        "shield_cycle_wake_latency_p99_seconds",
-        "Controller's running p99 of the wake-up latency (s).",
-        g(|t| t.wake_latency_p99_ns as f64 * 1e-9),
-    );
-    gauge(
-        &mut o,
-        "shield_cycle_wake_latency_max_seconds",
-        "Controller's maximum wake-up latency since start (s).",
-        g(|t| t.wake_latency_max_ns as f64 * 1e-9),
-    );
-    gauge(
-        &mut o,
-        "shield_cycle_compute_seconds",
-        "Compute time of the newest cycle (s).",
-        g(|t| t.compute_ns as f64 * 1e-9),
-    );
-    gauge(
-        &mut o,
-        "shield_measurement_age_seconds",
-        "Age of the measurement used in the newest cycle (s).",
-        g(|t| t.measurement_age_ns as f64 * 1e-9),
-    );
-    gauge(
-        &mut o,
-        "shield_data_age_seconds",
-        "Time since the bridge received the newest telemetry sample (s); NaN before the first.",
-        s.data_age_s().unwrap_or(f64::NAN),
-    );
     gauge(
         &mut o,
         "shield_controller_connected",
         "1 when telemetry arrived within the last 0.5 s, else 0.",
         f64::from(u32::from(s.connected())),
     );
+    if let Some(age) = s.data_age_s() {
+        gauge(
+            &mut o,
+            "shield_data_age_seconds",
+            "Time since the bridge received the newest telemetry sample (s).",
+            age,
+        );
+    }
+    let counter = |o: &mut String, name: &str, help: &str, v: u64| {
+        family(o, name, "counter", help);
+        let _ = writeln!(o, "{name} {v}");
+    };
+    counter(
+        &mut o,
+        "shield_hmi_telemetry_samples_total",
+        "Telemetry samples received by the bridge.",
+        s.samples_received,
+    );
+    counter(
+        &mut o,
+        "shield_hmi_telemetry_schema_rejected_total",
+        "Telemetry samples ignored for a different schema version.",
+        s.schema_rejected,
+    );
+    family(
+        &mut o,
+        "shield_hmi_commands_total",
+        "counter",
+        "Operator commands handled by the bridge, by command and result (every one is also in the audit log).",
+    );
+    for (c, row) in CommandLabel::ALL.iter().zip(commands) {
+        for (r, n) in CommandResult::ALL.iter().zip(row) {
+            let _ = writeln!(
+                o,
+                "shield_hmi_commands_total{{command=\"{}\",result=\"{}\"}} {n}",
+                c.label(),
+                r.label()
+            );
+        }
+    }
+    family(
+        &mut o,
+        "shield_hmi_logins_total",
+        "counter",
+        "Logins to the bridge, by result.",
+    );
+    for (r, n) in LoginResult::ALL.iter().zip(logins) {
+        let _ = writeln!(o, "shield_hmi_logins_total{{result=\"{}\"}} {n}", r.label());
+    }
 
-    let _ = writeln!(
-        o,
-        "# HELP shield_fault_active Fault in the controller's active fault set (1) or not (0).\n# TYPE shield_fault_active gauge"
+    // Everything below describes the controller: only once a sample has arrived.
+    let Some(t) = s.latest.map(|l| l.tel) else {
+        return o;
+    };
+    let t = &t;
+    for (name, help, v) in [
+        (
+            "shield_thrust_newtons",
+            "Actuated thrust force F_u commanded by the controller (N).",
+            t.f_u_n,
+        ),
+        (
+            "shield_thrust_law_newtons",
+            "Control law output before interlocks (N).",
+            t.f_u_law_n,
+        ),
+        (
+            "shield_thrust_max_newtons",
+            "Maximum admissible thrust force P_max (N).",
+            t.p_max_n,
+        ),
+        (
+            "shield_displacement_meters",
+            "Measured shield position x1 (m).",
+            t.x1_m,
+        ),
+        (
+            "shield_displacement_reference_meters",
+            "Reference position x1d (m).",
+            t.x1d_m,
+        ),
+        (
+            "shield_velocity_meters_per_second",
+            "Measured advance velocity x2 (m/s).",
+            t.x2_mps,
+        ),
+        (
+            "shield_velocity_reference_meters_per_second",
+            "Reference velocity x2d (m/s).",
+            t.x2d_mps,
+        ),
+        (
+            "shield_velocity_setpoint_meters_per_second",
+            "Operator velocity setpoint (m/s).",
+            t.v_set_mps,
+        ),
+        (
+            "shield_load_estimate_newtons",
+            "Estimate of the earth-pressure load F from measured motion and thrust (N).",
+            t.f_hat_n,
+        ),
+        (
+            "shield_velocity_limit_meters_per_second",
+            "Highest speed the ground allows within the thrust range at the estimated load (m/s).",
+            t.v_limit_mps,
+        ),
+        (
+            "shield_tracking_error_meters",
+            "Position tracking error x1 - x1d (m).",
+            t.x1_m - t.x1d_m,
+        ),
+        (
+            "shield_barrier_ratio",
+            "Barrier margin |eta2| / kb2 (1 = constraint reached).",
+            barrier_ratio(t),
+        ),
+    ] {
+        // A quantity the controller does not know (NaN: no load estimate yet, kb2 = 0)
+        // is left out, like a series before the first sample.
+        if v.is_finite() {
+            gauge(&mut o, name, help, v);
+        }
+    }
+    gauge(
+        &mut o,
+        "shield_thrust_limited",
+        "1 while the advance is thrust-limited (the ground is too hard for the setpoint), else 0.",
+        f64::from(u32::from(t.thrust_limited != 0)),
+    );
+    gauge(
+        &mut o,
+        "shield_safe_state",
+        "1 while the controller is in a safe state, else 0.",
+        f64::from(u32::from(t.safe != 0)),
+    );
+    state_set(
+        &mut o,
+        "shield_mode",
+        "mode",
+        "Controller command mode: 1 for the current mode, 0 for the others.",
+        CommandMode::ALL.iter().map(|m| m.name()),
+        &code_name::<CommandMode>(t.mode),
+    );
+    state_set(
+        &mut o,
+        "shield_safe_reason",
+        "reason",
+        "Reason of the (last) safe state: 1 for the current one (\"none\" without), 0 for the others.",
+        SafeReason::ALL.iter().map(|m| m.name()),
+        &code_name::<SafeReason>(t.safe_reason),
+    );
+    state_set(
+        &mut o,
+        "shield_law",
+        "law",
+        "Control law in use: 1 for the active law, 0 for the others.",
+        LawKind::ALL.iter().map(|m| m.name()),
+        &code_name::<LawKind>(t.law_kind),
+    );
+    family(
+        &mut o,
+        "shield_fault_active",
+        "gauge",
+        "Fault in the controller's active fault set (1) or not (0).",
     );
     for code in SafeReason::ALL.iter().filter(|c| **c != SafeReason::None) {
-        let v = t.map_or(f64::NAN, |t| {
-            f64::from(u32::from(t.active_faults & (1 << code.as_u32()) != 0))
-        });
+        let on = t.active_faults & (1 << code.as_u32()) != 0;
         let _ = writeln!(
             o,
             "shield_fault_active{{reason=\"{}\"}} {}",
             escape_label(code.name()),
-            Num(v)
+            u32::from(on)
         );
     }
-
-    let _ = writeln!(
-        o,
-        "# HELP shield_rt_privilege Real-time measure obtained by the controller (1) or not (0).\n# TYPE shield_rt_privilege gauge"
+    family(
+        &mut o,
+        "shield_rt_privilege",
+        "gauge",
+        "Real-time measure obtained by the controller (1) or not (0).",
     );
     for (bit, name) in [
         (rt_flags::RT_FIFO, "fifo"),
@@ -518,101 +612,87 @@ pub fn metrics_text(s: &Snapshot, commands: &[u64]) -> String {
         (rt_flags::RT_DMA_LATENCY, "dma_latency"),
         (rt_flags::RT_TIMERSLACK, "timerslack"),
     ] {
-        let v = t.map_or(f64::NAN, |t| f64::from(u32::from(t.rt_flags & bit != 0)));
-        let _ = writeln!(o, "shield_rt_privilege{{privilege=\"{name}\"}} {}", Num(v));
-    }
-    if let Some(t) = &t {
         let _ = writeln!(
             o,
-            "# HELP shield_controller_info Decoded mode, law and safe reason of the newest sample.\n# TYPE shield_controller_info gauge\nshield_controller_info{{mode=\"{}\",law=\"{}\",safe_reason=\"{}\"}} 1",
-            escape_label(&code_name::<CommandMode>(t.mode)),
-            escape_label(&code_name::<LawKind>(t.law_kind)),
-            escape_label(&code_name::<SafeReason>(t.safe_reason)),
+            "shield_rt_privilege{{privilege=\"{name}\"}} {}",
+            u32::from(t.rt_flags & bit != 0)
         );
     }
-
-    let counter = |o: &mut String, name: &str, help: &str, v: Option<u64>| {
-        let _ = write!(o, "# HELP {name} {help}\n# TYPE {name} counter\n");
-        match v {
-            Some(v) => writeln!(o, "{name} {v}"),
-            None => writeln!(o, "{name} NaN"),
-        }
-        .ok();
-    };
-    counter(
-        &mut o,
-        "shield_cycles_total",
-        "Controller cycles executed since the controller started.",
-        t.map(|t| t.cycles),
-    );
-    counter(
-        &mut o,
-        "shield_cycle_overruns_total",
-        "Cycles whose compute finished after the next deadline.",
-        t.map(|t| t.overruns),
-    );
-    counter(
-        &mut o,
-        "shield_cycle_skipped_total",
-        "Periods skipped entirely (missed wake-ups).",
-        t.map(|t| t.skipped_cycles),
-    );
-    counter(
-        &mut o,
-        "shield_rejected_measurements_total",
-        "Plant measurements rejected by the controller's validation.",
-        t.map(|t| t.rejected_measurements),
-    );
-    counter(
-        &mut o,
-        "shield_safe_state_entries_total",
-        "Transitions of the controller into the safe state.",
-        t.map(|t| t.safe_state_entries),
-    );
-    counter(
-        &mut o,
-        "shield_hmi_telemetry_samples_total",
-        "Telemetry samples received by the bridge.",
-        Some(s.samples_received),
-    );
-    counter(
-        &mut o,
-        "shield_hmi_telemetry_schema_rejected_total",
-        "Telemetry samples ignored for a different schema version.",
-        Some(s.schema_rejected),
-    );
-
-    let _ = writeln!(
-        o,
-        "# HELP shield_hmi_commands_total Operator commands handled by the bridge, by result.\n# TYPE shield_hmi_commands_total counter"
-    );
-    for (r, n) in CommandResult::ALL.iter().zip(commands) {
-        let _ = writeln!(
-            o,
-            "shield_hmi_commands_total{{result=\"{}\"}} {n}",
-            r.label()
-        );
+    for (name, help, v) in [
+        (
+            "shield_cycle_wake_latency_p99_seconds",
+            "Controller's running p99 of the wake-up latency (s).",
+            t.wake_latency_p99_ns,
+        ),
+        (
+            "shield_cycle_wake_latency_max_seconds",
+            "Controller's maximum wake-up latency since start (s).",
+            t.wake_latency_max_ns,
+        ),
+        (
+            "shield_cycle_compute_seconds",
+            "Compute time of the newest cycle (s).",
+            t.compute_ns,
+        ),
+        (
+            "shield_measurement_age_seconds",
+            "Age of the measurement used in the newest cycle (s).",
+            t.measurement_age_ns,
+        ),
+    ] {
+        gauge(&mut o, name, help, v as f64 * 1e-9);
+    }
+    for (name, help, v) in [
+        (
+            "shield_cycles_total",
+            "Controller cycles executed since the controller started.",
+            t.cycles,
+        ),
+        (
+            "shield_cycle_overruns_total",
+            "Cycles whose compute finished after the next deadline.",
+            t.overruns,
+        ),
+        (
+            "shield_cycle_skipped_total",
+            "Periods skipped entirely (missed wake-ups).",
+            t.skipped_cycles,
+        ),
+        (
+            "shield_rejected_measurements_total",
+            "Plant measurements rejected by the controller's validation.",
+            t.rejected_measurements,
+        ),
+        (
+            "shield_safe_state_entries_total",
+            "Transitions of the controller into the safe state.",
+            t.safe_state_entries,
+        ),
+    ] {
+        counter(&mut o, name, help, v);
     }
 
-    let h = &s.latency;
-    let _ = writeln!(
-        o,
-        "# HELP shield_cycle_wake_latency_seconds Wake-up latency of the controller cycles in the received telemetry samples (s).\n# TYPE shield_cycle_wake_latency_seconds histogram"
+    family(
+        &mut o,
+        "shield_cycle_wake_latency_seconds",
+        "histogram",
+        "Wake-up latency of every controller cycle since the controller started, as counted by the controller (s).",
     );
-    let mut cum = 0u64;
-    for (i, b) in LATENCY_BUCKETS_S.iter().enumerate() {
-        cum += h.counts[i];
+    // The controller's counts are cumulative already; a bucket never exceeds the next.
+    let mut prev = 0u64;
+    for (b, n) in WAKE_LATENCY_BOUNDS_NS.iter().zip(t.wake_latency_le()) {
+        prev = prev.max(n).min(t.cycles);
         let _ = writeln!(
             o,
-            "shield_cycle_wake_latency_seconds_bucket{{le=\"{b}\"}} {cum}"
+            "shield_cycle_wake_latency_seconds_bucket{{le=\"{}\"}} {prev}",
+            Num(*b as f64 / 1e9)
         );
     }
     let _ = writeln!(
         o,
-        "shield_cycle_wake_latency_seconds_bucket{{le=\"+Inf\"}} {}\nshield_cycle_wake_latency_seconds_sum {}\nshield_cycle_wake_latency_seconds_count {}",
-        h.count,
-        Num(h.sum_s),
-        h.count
+        "shield_cycle_wake_latency_seconds_bucket{{le=\"+Inf\"}} {c}\nshield_cycle_wake_latency_seconds_sum {}\nshield_cycle_wake_latency_seconds_count {c}",
+        Num(t.wake_latency_sum_ns as f64 * 1e-9),
+        c = t.cycles
     );
     o
 }
@@ -620,7 +700,7 @@ pub fn metrics_text(s: &Snapshot, commands: &[u64]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::state::{Histogram, Latest};
+    use crate::state::Latest;
 
     pub(super) fn snap(t: Option<ControllerTelemetry>) -> Snapshot {
         Snapshot {
@@ -631,7 +711,6 @@ mod tests {
             }),
             samples_received: 1,
             schema_rejected: 0,
-            latency: Histogram::default(),
             subscriber_open: true,
         }
     }
@@ -657,17 +736,98 @@ mod tests {
 
     #[test]
     fn metrics_parse_with_and_without_data() {
-        let counts = [0u64; CommandResult::ALL.len()];
-        check_exposition(&metrics_text(&snap(None), &counts));
+        let counts = CommandCounts::default();
+        check_exposition(&metrics_text(&snap(None), &counts, &[0; 4]));
         let t = ControllerTelemetry {
             kb2: 0.1,
             eta2: 0.05,
             ..Default::default()
         };
-        let m = metrics_text(&snap(Some(t)), &counts);
+        let m = metrics_text(&snap(Some(t)), &counts, &[0; 4]);
         check_exposition(&m);
         assert!(m.contains("shield_barrier_ratio 0.5"));
-        assert!(m.contains("shield_controller_info{mode=\"safe hold\""));
+        assert!(m.contains("shield_mode{mode=\"safe hold\"} 1"), "{m}");
+        assert!(m.contains("shield_mode{mode=\"normal\"} 0"), "{m}");
+    }
+
+    /// Before the first sample no series of the controller is exported, and none is NaN.
+    #[test]
+    fn no_nan_before_the_first_sample() {
+        let m = metrics_text(&snap(None), &CommandCounts::default(), &[0; 4]);
+        assert!(!m.contains("NaN"), "{m}");
+        assert!(!m.contains("shield_thrust_newtons"), "{m}");
+        assert!(!m.contains("shield_cycle_wake_latency_seconds"), "{m}");
+        assert!(m.contains("shield_build_info{version=\""), "{m}");
+        assert!(m.contains("shield_controller_connected 0"), "{m}");
+        // An unknown load estimate is left out too, not NaN.
+        let m = metrics_text(
+            &snap(Some(ControllerTelemetry::default())),
+            &CommandCounts::default(),
+            &[0; 4],
+        );
+        assert!(!m.contains("NaN"), "{m}");
+        assert!(!m.contains("shield_load_estimate_newtons"), "{m}");
+    }
+
+    /// Each enumeration is a state set with exactly one state at 1.
+    #[test]
+    fn enums_are_state_sets() {
+        let t = ControllerTelemetry {
+            mode: CommandMode::Normal.as_u32(),
+            safe_reason: SafeReason::OperatorHold.as_u32(),
+            law_kind: LawKind::Backstepping.as_u32(),
+            ..Default::default()
+        };
+        let m = metrics_text(&snap(Some(t)), &CommandCounts::default(), &[0; 4]);
+        for (family, n) in [
+            ("shield_mode{", CommandMode::ALL.len()),
+            ("shield_safe_reason{", SafeReason::ALL.len()),
+            ("shield_law{", LawKind::ALL.len()),
+        ] {
+            let lines: Vec<&str> = m.lines().filter(|l| l.starts_with(family)).collect();
+            assert_eq!(lines.len(), n, "{family}: {lines:?}");
+            assert_eq!(
+                lines.iter().filter(|l| l.ends_with(" 1")).count(),
+                1,
+                "{lines:?}"
+            );
+        }
+        assert!(m.contains("shield_mode{mode=\"normal\"} 1"), "{m}");
+        assert!(!m.contains("_code "), "no numeric codes: {m}");
+    }
+
+    /// The histogram is the controller's own count of every cycle.
+    #[test]
+    fn wake_histogram_is_the_controllers_count() {
+        let mut t = ControllerTelemetry {
+            cycles: 7982,
+            wake_latency_sum_ns: 7982 * 40_000,
+            ..Default::default()
+        };
+        let mut le = [0u64; 11];
+        // 100 cycles at or below 20 us, all but 3 at or below 500 us, 1 above 20 ms.
+        le[0] = 0;
+        le[1] = 100;
+        for (i, n) in le.iter_mut().enumerate().skip(2) {
+            *n = if i < 5 { 5000 } else { 7979 };
+        }
+        le[10] = 7981;
+        t.set_wake_latency_le(&le);
+        let m = metrics_text(&snap(Some(t)), &CommandCounts::default(), &[0; 4]);
+        assert!(
+            m.contains("shield_cycle_wake_latency_seconds_bucket{le=\"0.00002\"} 100"),
+            "{m}"
+        );
+        assert!(
+            m.contains("shield_cycle_wake_latency_seconds_bucket{le=\"0.02\"} 7981"),
+            "{m}"
+        );
+        assert!(m.contains("shield_cycle_wake_latency_seconds_bucket{le=\"+Inf\"} 7982"));
+        assert!(m.contains("shield_cycle_wake_latency_seconds_count 7982"));
+        assert!(
+            m.contains("shield_cycle_wake_latency_seconds_sum 0.31928"),
+            "{m}"
+        );
     }
 
     #[test]
@@ -678,8 +838,11 @@ mod tests {
                 history_s: 600.0,
                 history_rate_hz: 20.0,
                 velocity_max_mps: 0.005,
-                writes_enabled: false,
                 ipc_prefix: "p".into(),
+            },
+            &Access {
+                writes_enabled: false,
+                note: "no account".into(),
             },
         );
         let v: serde_json::Value = serde_json::from_str(&s).expect("json");
@@ -687,6 +850,8 @@ mod tests {
         assert_eq!(v["telemetry"]["safe_reason_name"], "none");
         assert_eq!(v["telemetry"]["rt_flags_names"], "none");
         assert_eq!(v["connected"], true);
+        assert_eq!(v["writes_enabled"], false);
+        assert_eq!(v["writes_note"], "no account");
         // kb2 = 0: ratio undefined -> null.
         assert!(v["telemetry"]["barrier_ratio"].is_null());
     }
@@ -728,8 +893,8 @@ mod fault_list_tests {
             SafeReason::StaleMeasurement,
             &[SafeReason::StaleMeasurement, SafeReason::OverrunBudget],
         );
-        let counts = [0u64; CommandResult::ALL.len()];
-        let m = metrics_text(&tests::snap(Some(t)), &counts);
+        let counts = CommandCounts::default();
+        let m = metrics_text(&tests::snap(Some(t)), &counts, &[0; 4]);
         tests::check_exposition(&m);
         let on: Vec<&str> = m
             .lines()
@@ -750,8 +915,8 @@ mod fault_list_tests {
             thrust_limited: 1,
             ..Default::default()
         };
-        let counts = [0u64; CommandResult::ALL.len()];
-        let m = metrics_text(&tests::snap(Some(t)), &counts);
+        let counts = CommandCounts::default();
+        let m = metrics_text(&tests::snap(Some(t)), &counts, &[0; 4]);
         tests::check_exposition(&m);
         assert!(m.contains("shield_load_estimate_newtons 9500000"), "{m}");
         assert!(m.contains("shield_thrust_limited 1"));

@@ -1,15 +1,17 @@
 //! The HTTP side: routes, the embedded page, the SSE stream and the operator command
-//! endpoint (authorisation, validation, rate limit, forwarding to the iceoryx2 thread).
+//! endpoint (authentication, role, rate limit, validation, forwarding to the iceoryx2
+//! thread, the audit record of every outcome), login and logout.
 
 use std::convert::Infallible;
+use std::net::SocketAddr;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::Sender;
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
 use axum::Router;
 use axum::body::Body;
-use axum::extract::{RawQuery, State};
+use axum::extract::{ConnectInfo, RawQuery, State};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
@@ -18,8 +20,13 @@ use serde_json::json;
 use shield_protocol::{OperatorAction, ResponseCode};
 use tokio::sync::{oneshot, watch};
 
+use crate::auth::{
+    FAILURE_WINDOW, FailureLimiter, Identity, MAX_FAILURES, MAX_FAILURES_PER_ADDR, Sessions,
+    UserStore, addr_key, user_key,
+};
 use crate::ipc::{COMMAND_TIMEOUT, CommandJob, CommandOutcome};
-use crate::state::{CommandResult, Shared};
+use crate::state::{CommandLabel, CommandResult, LoginResult, Shared};
+use crate::users::API_TOKEN_PREFIX;
 use crate::views;
 
 /// Largest accepted command body [bytes].
@@ -34,42 +41,14 @@ const APP_JS: &str = include_str!("../assets/app.js");
 const APP_CSS: &str = include_str!("../assets/app.css");
 const FAVICON_SVG: &str = include_str!("../assets/favicon.svg");
 
-/// The operator token; never printed.
-#[derive(Clone)]
-pub struct Token(String);
-
-impl Token {
-    /// A token, None when empty (writes disabled).
-    #[must_use]
-    pub fn new(s: String) -> Option<Token> {
-        if s.is_empty() { None } else { Some(Token(s)) }
-    }
-}
-
-impl std::fmt::Debug for Token {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str("Token(<redacted>)")
-    }
-}
-
-/// Compares in time independent of where the inputs differ (length may leak, content not).
-#[must_use]
-pub fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
-    let n = a.len().max(b.len());
-    let mut diff = a.len() ^ b.len();
-    for i in 0..n {
-        let x = a.get(i).copied().unwrap_or(0);
-        let y = b.get(i).copied().unwrap_or(0);
-        diff |= usize::from(x ^ y);
-    }
-    std::hint::black_box(diff) == 0
-}
-
 #[derive(Debug)]
 struct Bucket {
     tokens: f64,
     last: Instant,
 }
+
+/// Name of the session cookie.
+pub const SESSION_COOKIE: &str = "shield_session";
 
 /// State of the web side.
 #[derive(Debug)]
@@ -77,21 +56,25 @@ pub struct App {
     /// The shared snapshot.
     pub shared: Arc<Shared>,
     jobs: Sender<CommandJob>,
-    token: Option<Token>,
-    token_source: String,
+    /// The operator accounts.
+    pub users: UserStore,
+    /// Login sessions.
+    pub sessions: Sessions,
+    user_failures: FailureLimiter,
+    addr_failures: FailureLimiter,
     bucket: Mutex<Bucket>,
     next_request_id: AtomicU64,
     shutdown: watch::Receiver<bool>,
 }
 
 impl App {
-    /// Web state; `token_source` says where the token came from (for messages only).
+    /// Web state over the accounts of `users`, sessions living `session_ttl`.
     #[must_use]
     pub fn new(
         shared: Arc<Shared>,
         jobs: Sender<CommandJob>,
-        token: Option<Token>,
-        token_source: String,
+        users: UserStore,
+        session_ttl: Duration,
         shutdown: watch::Receiver<bool>,
     ) -> Self {
         // Request ids unique across bridge restarts too: start at the wall clock in ns.
@@ -103,8 +86,10 @@ impl App {
         Self {
             shared,
             jobs,
-            token,
-            token_source,
+            users,
+            sessions: Sessions::new(session_ttl),
+            user_failures: FailureLimiter::new(MAX_FAILURES),
+            addr_failures: FailureLimiter::new(MAX_FAILURES_PER_ADDR),
             bucket: Mutex::new(Bucket {
                 tokens: RATE_PER_S,
                 last: Instant::now(),
@@ -130,6 +115,104 @@ impl App {
             false
         }
     }
+
+    /// Whether commands are possible at all, and what the HMI says about it.
+    #[must_use]
+    pub fn access(&self) -> views::Access {
+        let n = self.users.current().users.len();
+        if n == 0 {
+            views::Access {
+                writes_enabled: false,
+                note: format!(
+                    "operator commands are disabled: no operator account in {} (add one with `hmi-bridge user add NAME --role operator`)",
+                    self.users.path().display()
+                ),
+            }
+        } else {
+            views::Access {
+                writes_enabled: true,
+                note: format!("{n} account(s); log in to command"),
+            }
+        }
+    }
+
+    /// The caller of a request: a session token or an API token, as `Authorization:
+    /// Bearer` or (sessions only) the session cookie.
+    fn identify(&self, headers: &HeaderMap) -> Result<Identity, AuthFailure> {
+        let users = self.users.current();
+        if users.users.is_empty() {
+            return Err(AuthFailure::Disabled);
+        }
+        let Some(token) = presented_token(headers) else {
+            return Err(AuthFailure::Missing);
+        };
+        let user = if token.starts_with(API_TOKEN_PREFIX) {
+            users.by_api_token(&token).map(|u| u.name.clone())
+        } else {
+            self.sessions.user_of(&token, Instant::now())
+        };
+        let Some(name) = user else {
+            return Err(AuthFailure::Invalid);
+        };
+        // The role as the file holds it now: a removed account's sessions end with it.
+        users
+            .get(&name)
+            .map(|u| Identity {
+                user: u.name.clone(),
+                role: u.role,
+            })
+            .ok_or(AuthFailure::Invalid)
+    }
+}
+
+/// Why a request carries no usable identity.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum AuthFailure {
+    /// No account exists: writes disabled.
+    Disabled,
+    /// No credential presented.
+    Missing,
+    /// Unknown, expired or logged-out token, or its account was removed.
+    Invalid,
+}
+
+/// `Authorization: Bearer <t>`, else the session cookie.
+fn presented_token(headers: &HeaderMap) -> Option<String> {
+    if let Some(v) = headers.get(header::AUTHORIZATION) {
+        return v
+            .to_str()
+            .ok()
+            .and_then(|v| v.strip_prefix("Bearer "))
+            .map(str::trim)
+            .filter(|t| !t.is_empty())
+            .map(str::to_owned);
+    }
+    headers
+        .get_all(header::COOKIE)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(';'))
+        .filter_map(|kv| kv.trim().split_once('='))
+        .find(|(k, _)| *k == SESSION_COOKIE)
+        .map(|(_, v)| v.trim().to_owned())
+        .filter(|t| !t.is_empty())
+}
+
+/// One audit record: every command, accepted or refused, and every login and logout.
+/// Accepted at info, refused at warn; target `audit`.
+pub fn audit(
+    user: &str,
+    role: &str,
+    command: &str,
+    argument: &str,
+    result: &str,
+    controller_response: &str,
+) {
+    if result == "accepted" {
+        tracing::info!(target: "audit", user, role, command, argument, result, controller_response, "operator command");
+    } else {
+        tracing::warn!(target: "audit", user, role, command, argument, result, controller_response, "operator command");
+    }
 }
 
 /// All routes.
@@ -149,6 +232,9 @@ pub fn router(app: Arc<App>) -> Router {
         .route("/api/history.csv", get(history_csv))
         .route("/metrics", get(metrics))
         .route("/api/command", post(command))
+        .route("/api/login", post(login))
+        .route("/api/logout", post(logout))
+        .route("/api/session", get(session))
         .fallback(not_found)
         .with_state(app)
 }
@@ -216,12 +302,15 @@ async fn healthz(State(app): State<Arc<App>>) -> Response {
 
 async fn status(State(app): State<Arc<App>>) -> Response {
     let s = app.shared.snapshot();
-    json_response(StatusCode::OK, views::status_json(&s, &app.shared.settings))
+    json_response(
+        StatusCode::OK,
+        views::status_json(&s, &app.shared.settings, &app.access()),
+    )
 }
 
 async fn metrics(State(app): State<Arc<App>>) -> Response {
     let s = app.shared.snapshot();
-    let body = views::metrics_text(&s, &app.shared.command_counts());
+    let body = views::metrics_text(&s, &app.shared.command_counts(), &app.shared.login_counts());
     (
         [(
             header::CONTENT_TYPE,
@@ -248,7 +337,11 @@ async fn stream(State(app): State<Arc<App>>) -> Response {
                 _ = shutdown.changed() => return None,
             }
             let snap = app.shared.snapshot();
-            let ev = Event::default().data(views::status_json(&snap, &app.shared.settings));
+            let ev = Event::default().data(views::status_json(
+                &snap,
+                &app.shared.settings,
+                &app.access(),
+            ));
             Some((Ok::<_, Infallible>(ev), (app, interval, shutdown)))
         },
     );
@@ -423,8 +516,53 @@ pub fn parse_command(body: &[u8], v_max: f64) -> Result<Command, BadCommand> {
     })
 }
 
-fn refuse(app: &App, r: CommandResult, status: StatusCode, v: &serde_json::Value) -> Response {
-    app.shared.count_command(r);
+/// Who is commanding, for the audit log and the metrics (before authentication: "-").
+#[derive(Debug, Clone)]
+struct Actor {
+    user: String,
+    role: &'static str,
+}
+
+impl Actor {
+    fn anonymous() -> Actor {
+        Actor {
+            user: "-".into(),
+            role: "-",
+        }
+    }
+}
+
+/// Audits and counts one command outcome.
+fn record(
+    app: &App,
+    actor: &Actor,
+    command: CommandLabel,
+    argument: &str,
+    r: CommandResult,
+    controller_response: &str,
+) {
+    app.shared.count_command(command, r);
+    audit(
+        &actor.user,
+        actor.role,
+        command.label(),
+        argument,
+        r.label(),
+        controller_response,
+    );
+}
+
+#[allow(clippy::too_many_arguments)]
+fn refuse(
+    app: &App,
+    actor: &Actor,
+    command: CommandLabel,
+    argument: &str,
+    r: CommandResult,
+    status: StatusCode,
+    v: &serde_json::Value,
+) -> Response {
+    record(app, actor, command, argument, r, "-");
     json_value(status, v)
 }
 
@@ -437,8 +575,28 @@ fn action_name(a: OperatorAction) -> &'static str {
     }
 }
 
+fn label_of(a: OperatorAction) -> CommandLabel {
+    match a {
+        OperatorAction::Hold => CommandLabel::Hold,
+        OperatorAction::Resume => CommandLabel::Resume,
+        OperatorAction::SetVelocity => CommandLabel::SetVelocity,
+        OperatorAction::Acknowledge => CommandLabel::Acknowledge,
+    }
+}
+
+fn unauthorized(msg: &str) -> serde_json::Value {
+    json!({"error": msg})
+}
+
+fn with_www_authenticate(mut r: Response) -> Response {
+    r.headers_mut()
+        .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+    r
+}
+
 async fn command(State(app): State<Arc<App>>, headers: HeaderMap, body: Body) -> Response {
     let too_large = || json!({"error": format!("request body larger than {BODY_LIMIT} bytes")});
+    let unknown = CommandLabel::Unknown;
     let declared = headers
         .get(header::CONTENT_LENGTH)
         .and_then(|v| v.to_str().ok())
@@ -446,44 +604,95 @@ async fn command(State(app): State<Arc<App>>, headers: HeaderMap, body: Body) ->
     if declared.is_some_and(|n| n > BODY_LIMIT as u64) {
         return refuse(
             &app,
+            &Actor::anonymous(),
+            unknown,
+            "",
             CommandResult::TooLarge,
             StatusCode::PAYLOAD_TOO_LARGE,
             &too_large(),
         );
     }
-    let Some(token) = &app.token else {
+    let who = match app.identify(&headers) {
+        Ok(who) => who,
+        Err(AuthFailure::Disabled) => {
+            let note = app.access().note;
+            return refuse(
+                &app,
+                &Actor::anonymous(),
+                unknown,
+                "",
+                CommandResult::Forbidden,
+                StatusCode::FORBIDDEN,
+                &json!({ "error": note }),
+            );
+        }
+        Err(AuthFailure::Missing) => {
+            return with_www_authenticate(refuse(
+                &app,
+                &Actor::anonymous(),
+                unknown,
+                "",
+                CommandResult::Unauthorized,
+                StatusCode::UNAUTHORIZED,
+                &unauthorized(
+                    "not logged in: log in on the HMI, or send `Authorization: Bearer <token>` (POST /api/login gives one)",
+                ),
+            ));
+        }
+        Err(AuthFailure::Invalid) => {
+            return with_www_authenticate(refuse(
+                &app,
+                &Actor::anonymous(),
+                unknown,
+                "",
+                CommandResult::Unauthorized,
+                StatusCode::UNAUTHORIZED,
+                &unauthorized("session expired, logged out or unknown token: log in again"),
+            ));
+        }
+    };
+    let actor = Actor {
+        user: who.user.clone(),
+        role: who.role.name(),
+    };
+    let Ok(bytes) = axum::body::to_bytes(body, BODY_LIMIT).await else {
         return refuse(
             &app,
-            CommandResult::Forbidden,
-            StatusCode::FORBIDDEN,
-            &json!({"error": format!("operator commands are disabled: no token configured ({})", app.token_source)}),
+            &actor,
+            unknown,
+            "",
+            CommandResult::TooLarge,
+            StatusCode::PAYLOAD_TOO_LARGE,
+            &too_large(),
         );
     };
-    let presented = headers
-        .get(header::AUTHORIZATION)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Bearer "))
-        .map(str::trim);
-    let authorised = presented.is_some_and(|p| constant_time_eq(p.as_bytes(), token.0.as_bytes()));
-    if !authorised {
-        let msg = if presented.is_some() {
-            "wrong operator token"
-        } else {
-            "missing operator token: send `Authorization: Bearer <token>`"
-        };
-        let mut r = refuse(
+    let v_max = app.shared.settings.velocity_max_mps;
+    let parsed = parse_command(&bytes, v_max);
+    // The audit names the command even when the role or the rate refuses it.
+    let (label, argument) = match &parsed {
+        Ok(c) if c.action == OperatorAction::SetVelocity => {
+            (label_of(c.action), format!("{} m/s", c.value_mps))
+        }
+        Ok(c) => (label_of(c.action), String::new()),
+        Err(_) => (unknown, String::new()),
+    };
+    if !who.role.may_command() {
+        return refuse(
             &app,
-            CommandResult::Unauthorized,
-            StatusCode::UNAUTHORIZED,
-            &json!({"error": msg}),
+            &actor,
+            label,
+            &argument,
+            CommandResult::Forbidden,
+            StatusCode::FORBIDDEN,
+            &json!({"error": format!("user {} has role {}, which may not command (operator or engineer may)", who.user, who.role)}),
         );
-        r.headers_mut()
-            .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
-        return r;
     }
     if !app.take_rate_token() {
         let mut r = refuse(
             &app,
+            &actor,
+            label,
+            &argument,
             CommandResult::RateLimited,
             StatusCode::TOO_MANY_REQUESTS,
             &json!({"error": format!("rate limit: at most {RATE_PER_S} commands per second")}),
@@ -492,16 +701,7 @@ async fn command(State(app): State<Arc<App>>, headers: HeaderMap, body: Body) ->
             .insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
         return r;
     }
-    let Ok(bytes) = axum::body::to_bytes(body, BODY_LIMIT).await else {
-        return refuse(
-            &app,
-            CommandResult::TooLarge,
-            StatusCode::PAYLOAD_TOO_LARGE,
-            &too_large(),
-        );
-    };
-    let v_max = app.shared.settings.velocity_max_mps;
-    let cmd = match parse_command(&bytes, v_max) {
+    let cmd = match parsed {
         Ok(c) => c,
         Err(b) => {
             let mut v = json!({"error": b.message, "field": b.field});
@@ -509,13 +709,21 @@ async fn command(State(app): State<Arc<App>>, headers: HeaderMap, body: Body) ->
                 v["allowed_min_mps"] = json!(0.0);
                 v["allowed_max_mps"] = json!(v_max);
             }
-            return refuse(&app, CommandResult::BadRequest, StatusCode::BAD_REQUEST, &v);
+            return refuse(
+                &app,
+                &actor,
+                unknown,
+                "",
+                CommandResult::BadRequest,
+                StatusCode::BAD_REQUEST,
+                &v,
+            );
         }
     };
-    forward(&app, cmd).await
+    forward(&app, &actor, cmd, &argument).await
 }
 
-async fn forward(app: &App, cmd: Command) -> Response {
+async fn forward(app: &App, actor: &Actor, cmd: Command, argument: &str) -> Response {
     let request_id = app.next_request_id.fetch_add(1, Ordering::Relaxed);
     let (tx, rx) = oneshot::channel();
     let job = CommandJob {
@@ -525,6 +733,7 @@ async fn forward(app: &App, cmd: Command) -> Response {
         reply: tx,
     };
     let action = action_name(cmd.action);
+    let label = label_of(cmd.action);
     let sent = app.jobs.send(job).is_ok();
     let outcome = if sent {
         // The iceoryx2 thread times out after COMMAND_TIMEOUT; this is only a backstop.
@@ -550,20 +759,29 @@ async fn forward(app: &App, cmd: Command) -> Response {
                 "code": resp.code,
                 "code_name": code_name,
                 "applied_value_mps": resp.applied_value_mps,
+                "user": actor.user,
             });
+            let response = format!("request {request_id}: {code_name}");
             if accepted {
-                tracing::info!(
-                    request_id,
-                    action,
-                    value_mps = cmd.value_mps,
-                    "operator command accepted"
+                record(
+                    app,
+                    actor,
+                    label,
+                    argument,
+                    CommandResult::Accepted,
+                    &response,
                 );
-                app.shared.count_command(CommandResult::Accepted);
                 json_value(StatusCode::OK, &v)
             } else {
-                tracing::warn!(request_id, action, value_mps = cmd.value_mps, code = %code_name, "operator command refused by the controller");
                 v["error"] = json!(format!("controller refused: {code_name}"));
-                app.shared.count_command(CommandResult::Refused);
+                record(
+                    app,
+                    actor,
+                    label,
+                    argument,
+                    CommandResult::Refused,
+                    &response,
+                );
                 json_value(StatusCode::CONFLICT, &v)
             }
         }
@@ -573,35 +791,194 @@ async fn forward(app: &App, cmd: Command) -> Response {
             } else {
                 "the controller did not answer within 1 s"
             };
-            tracing::warn!(request_id, action, "operator command not answered: {why}");
-            refuse(
+            record(
                 app,
+                actor,
+                label,
+                argument,
                 CommandResult::Timeout,
+                &format!("request {request_id}: {why}"),
+            );
+            json_value(
                 StatusCode::GATEWAY_TIMEOUT,
                 &json!({"request_id": request_id, "action": action, "error": why}),
             )
         }
-        CommandOutcome::Unavailable => refuse(
-            app,
-            CommandResult::Error,
-            StatusCode::GATEWAY_TIMEOUT,
-            &json!({"request_id": request_id, "action": action, "error": "iceoryx2 operator channel unavailable"}),
+        CommandOutcome::Unavailable => {
+            record(
+                app,
+                actor,
+                label,
+                argument,
+                CommandResult::Error,
+                &format!("request {request_id}: iceoryx2 operator channel unavailable"),
+            );
+            json_value(
+                StatusCode::GATEWAY_TIMEOUT,
+                &json!({"request_id": request_id, "action": action, "error": "iceoryx2 operator channel unavailable"}),
+            )
+        }
+    }
+}
+
+/// A PHC string to verify unknown names against, so an unknown user costs as much time
+/// as a wrong password.
+fn dummy_hash() -> &'static str {
+    static H: OnceLock<String> = OnceLock::new();
+    H.get_or_init(|| {
+        crate::users::hash_password("no such user, no such password").unwrap_or_default()
+    })
+}
+
+fn session_cookie(token: &str, max_age_s: u64) -> HeaderValue {
+    HeaderValue::from_str(&format!(
+        "{SESSION_COOKIE}={token}; HttpOnly; SameSite=Strict; Path=/; Max-Age={max_age_s}"
+    ))
+    .unwrap_or_else(|_| HeaderValue::from_static("shield_session=; Max-Age=0; Path=/"))
+}
+
+async fn login(
+    State(app): State<Arc<App>>,
+    ConnectInfo(peer): ConnectInfo<SocketAddr>,
+    body: Body,
+) -> Response {
+    let now = Instant::now();
+    let source = peer.ip();
+    let Ok(bytes) = axum::body::to_bytes(body, BODY_LIMIT).await else {
+        return json_value(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            &json!({"error": format!("request body larger than {BODY_LIMIT} bytes")}),
+        );
+    };
+    #[derive(serde::Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct Login {
+        username: String,
+        password: String,
+    }
+    let Ok(req) = serde_json::from_slice::<Login>(&bytes) else {
+        return json_value(
+            StatusCode::BAD_REQUEST,
+            &json!({"error": "expected {\"username\": string, \"password\": string}"}),
+        );
+    };
+    let users = app.users.current();
+    if users.users.is_empty() {
+        app.shared.count_login(LoginResult::Disabled);
+        audit(&req.username, "-", "login", "", "disabled", "-");
+        return json_value(StatusCode::FORBIDDEN, &json!({"error": app.access().note}));
+    }
+    let (ukey, akey) = (user_key(&req.username), addr_key(source));
+    if app.user_failures.locked(&ukey, now) || app.addr_failures.locked(&akey, now) {
+        app.shared.count_login(LoginResult::RateLimited);
+        tracing::warn!(user = %req.username, source = %source, "login refused: too many failed logins");
+        audit(
+            &req.username,
+            "-",
+            "login",
+            &format!("from {source}"),
+            "rate_limited",
+            "-",
+        );
+        let mut r = json_value(
+            StatusCode::TOO_MANY_REQUESTS,
+            &json!({"error": format!("too many failed logins: at most {MAX_FAILURES} per {} s for a user, {MAX_FAILURES_PER_ADDR} for an address; try again later", FAILURE_WINDOW.as_secs())}),
+        );
+        r.headers_mut().insert(
+            header::RETRY_AFTER,
+            HeaderValue::from(FAILURE_WINDOW.as_secs()),
+        );
+        return r;
+    }
+    let user = users.get(&req.username).cloned();
+    let phc = user
+        .as_ref()
+        .map_or_else(|| dummy_hash().to_owned(), |u| u.password_hash.clone());
+    let password = req.password;
+    // argon2 takes tens of ms: off the async workers.
+    let good = tokio::task::spawn_blocking(move || crate::users::verify_password(&password, &phc))
+        .await
+        .unwrap_or(false);
+    let Some(user) = user.filter(|_| good) else {
+        app.user_failures.fail(&ukey, now);
+        app.addr_failures.fail(&akey, now);
+        app.shared.count_login(LoginResult::Failed);
+        tracing::warn!(user = %req.username, source = %source, "login failed: wrong user name or password");
+        audit(
+            &req.username,
+            "-",
+            "login",
+            &format!("from {source}"),
+            "unauthorized",
+            "-",
+        );
+        return with_www_authenticate(json_value(
+            StatusCode::UNAUTHORIZED,
+            &json!({"error": "wrong user name or password"}),
+        ));
+    };
+    app.user_failures.clear(&ukey);
+    let token = match app.sessions.create(&user.name, now) {
+        Ok(t) => t,
+        Err(e) => {
+            tracing::error!("cannot create a session: {e}");
+            return json_value(
+                StatusCode::INTERNAL_SERVER_ERROR,
+                &json!({"error": "cannot create a session"}),
+            );
+        }
+    };
+    app.shared.count_login(LoginResult::Success);
+    audit(
+        &user.name,
+        user.role.name(),
+        "login",
+        &format!("from {source}"),
+        "accepted",
+        "-",
+    );
+    let ttl = app.sessions.ttl().as_secs();
+    let mut r = json_value(
+        StatusCode::OK,
+        &json!({
+            "token": token,
+            "token_type": "Bearer",
+            "user": user.name,
+            "role": user.role.name(),
+            "may_command": user.role.may_command(),
+            "expires_in_s": ttl,
+        }),
+    );
+    r.headers_mut()
+        .insert(header::SET_COOKIE, session_cookie(&token, ttl));
+    r
+}
+
+async fn logout(State(app): State<Arc<App>>, headers: HeaderMap) -> Response {
+    let who = app.identify(&headers).ok();
+    let ended = presented_token(&headers).is_some_and(|t| app.sessions.remove(&t));
+    if let Some(w) = &who {
+        audit(&w.user, w.role.name(), "logout", "", "accepted", "-");
+    }
+    let mut r = json_value(StatusCode::OK, &json!({"logged_out": ended}));
+    r.headers_mut()
+        .insert(header::SET_COOKIE, session_cookie("", 0));
+    r
+}
+
+async fn session(State(app): State<Arc<App>>, headers: HeaderMap) -> Response {
+    match app.identify(&headers) {
+        Ok(w) => json_value(
+            StatusCode::OK,
+            &json!({"user": w.user, "role": w.role.name(), "may_command": w.role.may_command()}),
         ),
+        Err(_) => json_value(StatusCode::UNAUTHORIZED, &json!({"error": "not logged in"})),
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn ct_eq() {
-        assert!(constant_time_eq(b"abc", b"abc"));
-        assert!(!constant_time_eq(b"abc", b"abd"));
-        assert!(!constant_time_eq(b"abc", b"abcd"));
-        assert!(!constant_time_eq(b"", b"a"));
-        assert!(constant_time_eq(b"", b""));
-    }
 
     #[test]
     fn commands_validate() {
@@ -646,12 +1023,5 @@ mod tests {
         }
         let e = parse_command(br#"{"action":"set_velocity","value_mps":0.01}"#, v).unwrap_err();
         assert!(e.message.contains("[0, 0.005] m/s"), "{}", e.message);
-    }
-
-    #[test]
-    fn token_debug_is_redacted() {
-        let t = Token::new("secret".into());
-        assert!(!format!("{t:?}").contains("secret"));
-        assert!(Token::new(String::new()).is_none());
     }
 }

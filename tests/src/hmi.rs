@@ -8,6 +8,7 @@
 use std::io::{Read, Write};
 use std::net::{TcpListener, TcpStream};
 use std::path::Path;
+use std::process::{Command, Stdio};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -22,8 +23,10 @@ use crate::{
     DeployedLayout, HostSteal, Proc, Recording, bin, exclusive, read_json, scratch, wait_for,
 };
 
-/// Operator token of the HMI tests.
-pub const TOKEN: &str = "fault-token-9c1e5d";
+/// Operator account of the HMI tests (created with `hmi-bridge user add`).
+pub const OPERATOR: &str = "op-fault";
+/// Its password.
+pub const PASSWORD: &str = "fault-password-9c1e5d";
 /// V_max of the embedded profile [m/s].
 pub const V_MAX_MPS: f64 = 0.005;
 
@@ -124,19 +127,73 @@ fn free_port() -> u16 {
         .port()
 }
 
-/// `hmi-bridge` on a free port, answering /healthz.
-pub fn bridge(dir: &Path, domain: &Domain, cfg: &str, name: &str, token: &str) -> (Proc, u16) {
+/// `hmi-bridge user add NAME --role ROLE --password-stdin`, the real CLI, run in `dir`
+/// with `config` (None: the embedded default, whose users file is `dir/users.toml`).
+pub fn add_user(
+    hmi: &Path,
+    dir: &Path,
+    config: Option<&Path>,
+    name: &str,
+    role: &str,
+    password: &str,
+) {
+    let mut cmd = Command::new(hmi);
+    if let Some(c) = config {
+        cmd.arg("--config").arg(c);
+    }
+    let mut child = cmd
+        .args(["user", "add", name, "--role", role, "--password-stdin"])
+        .current_dir(dir)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(format!("{password}\n").as_bytes())
+        .unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "user add {name}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// `POST /api/login`; the session token on success.
+pub fn login(port: u16, user: &str, password: &str) -> Result<String, Http> {
+    let body = serde_json::json!({"username": user, "password": password}).to_string();
+    let r = http(port, "POST", "/api/login", &[], body.as_bytes());
+    if r.status != 200 {
+        return Err(r);
+    }
+    let v: Value = serde_json::from_str(&r.body).unwrap();
+    Ok(v["token"].as_str().unwrap().to_owned())
+}
+
+/// `hmi-bridge` on a free port, answering /healthz; with `operator`, the account
+/// [`OPERATOR`] is added to the users file of `cfg` first.
+pub fn bridge(dir: &Path, domain: &Domain, cfg: &str, name: &str, operator: bool) -> (Proc, u16) {
+    if operator {
+        add_user(
+            &bin("hmi-bridge"),
+            dir,
+            Some(Path::new(cfg)),
+            OPERATOR,
+            "operator",
+            PASSWORD,
+        );
+    }
     let port = free_port();
     let listen = format!("127.0.0.1:{port}");
     let p = Proc::start(
         name,
         &bin("hmi-bridge"),
         &["--config", cfg, "--listen", &listen],
-        &[
-            ("SHIELD_IPC_PREFIX", &domain.tag),
-            ("SHIELD_HMI_TOKEN", token),
-            ("RUST_LOG", "info"),
-        ],
+        &[("SHIELD_IPC_PREFIX", &domain.tag), ("RUST_LOG", "info")],
         dir,
     );
     let up = wait_for(Duration::from_secs(20), || {
@@ -283,7 +340,7 @@ const NEAR_MISSES: [&str; 20] = [
     r#""{\"action\":\"hold\"}""#,
     r#"{"action":"hold""#,
     r#"{"action":"hold"}}"#,
-    r#"{"action":"acknowledge","token":"fault-token-9c1e5d"}"#,
+    r#"{"action":"acknowledge","token":"fault-password-9c1e5d"}"#,
 ];
 
 /// One fuzz body: random bytes, random JSON, a near miss, or a valid command with a few
@@ -346,11 +403,12 @@ pub fn acceptable(body: &[u8]) -> bool {
 }
 
 /// Fuzz `POST /api/command` with `count` bodies from `seed`, one every `spacing`; with
-/// `mixed_auth` a third without a token, a third with a wrong one, a third with the right
-/// one, else all with the right one. Every answer must be 4xx. Returns (status -> count,
-/// bodies skipped as acceptable).
+/// `mixed_auth` a third without a token, a third with a wrong one, a third with the
+/// operator's session `token`, else all with it. Every answer must be 4xx. Returns
+/// (status -> count, bodies skipped as acceptable).
 pub fn fuzz_commands(
     port: u16,
+    token: &str,
     seed: u64,
     count: usize,
     spacing: Duration,
@@ -359,7 +417,7 @@ pub fn fuzz_commands(
     let mut r = Rng::new(seed);
     let mut hist: Vec<(u16, usize)> = Vec::new();
     let mut skipped = 0;
-    let bearer = format!("Bearer {TOKEN}");
+    let bearer = format!("Bearer {token}");
     let start = Instant::now();
     let mut sent = 0usize;
     while sent < count {
@@ -418,7 +476,7 @@ pub fn hmi_under_attack(test: &str, fuzz: impl FnOnce(u16, &Path)) {
     let mut emu = emulator(&dir, &domain, &cfg, "plant-emulator");
     let mut ctl =
         layout.on_cycle_cpu(|| controller(&dir, &domain, &cfg, 3600.0, "rt-controller", &[]));
-    let (mut hmi, port) = bridge(&dir, &domain, &cfg, "hmi-bridge", TOKEN);
+    let (mut hmi, port) = bridge(&dir, &domain, &cfg, "hmi-bridge", true);
     let live = wait_for(Duration::from_secs(10), || {
         let r = http(port, "GET", "/api/status", &[], b"");
         let v: Value = serde_json::from_str(&r.body).ok()?;
@@ -489,51 +547,59 @@ pub fn hmi_under_attack(test: &str, fuzz: impl FnOnce(u16, &Path)) {
     );
 }
 
-/// Unauthorised writes on a bridge with a token and on one without.
-pub fn unauthorised_writes(port: u16, dir: &Path, domain: &Domain, cfg: &str) {
+/// Unauthorised writes on a bridge with an operator account and on one without any.
+pub fn unauthorised_writes(port: u16, dir: &Path, domain: &Domain) {
     let hold = br#"{"action":"hold"}"#;
+    let token = login(port, OPERATOR, PASSWORD).unwrap();
     let wrong = [
         None,
         Some("Bearer wrong-token".to_string()),
-        Some(format!("Bearer {TOKEN}x")),
-        Some(format!("Bearer {}", &TOKEN[..TOKEN.len() - 1])),
-        Some(format!("bearer {TOKEN}")),
-        Some(format!("Basic {TOKEN}")),
-        Some(TOKEN.to_string()),
+        Some(format!("Bearer {token}x")),
+        Some(format!("Bearer {}", &token[..token.len() - 1])),
+        Some(format!("bearer {token}")),
+        Some(format!("Basic {token}")),
+        Some(token.clone()),
         Some("Bearer ".to_string()),
+        Some(format!("Bearer {PASSWORD}")),
+        Some("Bearer shk_0000000000000000000000000000000000000000000000000000000000000000".into()),
     ];
     for auth in &wrong {
         let r = post_command(port, auth.as_deref(), hold);
         assert_eq!(r.status, 401, "auth {auth:?}: {r:?}");
-        assert!(!r.body.contains(TOKEN), "token echoed");
+        assert!(!r.body.contains(&token), "token echoed");
     }
     let r = http(
         port,
         "POST",
-        &format!("/api/command?token={TOKEN}"),
+        &format!("/api/command?token={token}"),
         &[],
         hold,
     );
     assert_eq!(r.status, 401, "token in the query: {r:?}");
-    // A bridge without a token: writes disabled.
-    let (mut ro, ro_port) = bridge(dir, domain, cfg, "hmi-bridge-readonly", "");
-    let r = post_command(ro_port, Some(&format!("Bearer {TOKEN}")), hold);
+    let r = login(port, OPERATOR, "wrong-password").unwrap_err();
+    assert_eq!(r.status, 401, "{r:?}");
+    // A bridge without an account: writes disabled, and no login either.
+    let ro_dir = dir.join("readonly");
+    std::fs::create_dir_all(&ro_dir).unwrap();
+    let ro_cfg = test_config(&ro_dir, &[]);
+    let (mut ro, ro_port) = bridge(&ro_dir, domain, &ro_cfg, "hmi-bridge-readonly", false);
+    let r = post_command(ro_port, Some(&format!("Bearer {token}")), hold);
     assert_eq!(r.status, 403, "{r:?}");
-    stop(&mut ro, dir);
+    assert_eq!(login(ro_port, OPERATOR, PASSWORD).unwrap_err().status, 403);
+    stop(&mut ro, &ro_dir);
 }
 
-/// Oversized bodies (declared and streamed) while /api/status keeps answering.
-pub fn oversized_bodies(port: u16) -> f64 {
+/// Oversized bodies (declared and streamed, the operator's session `token` on the
+/// authenticated ones) while /api/status keeps answering.
+pub fn oversized_bodies(port: u16, token: &str) -> f64 {
     // Declared far beyond the limit, body never sent.
     let head = "POST /api/command HTTP/1.1\r\nHost: x\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: 99999999999\r\n\r\n";
     assert_eq!(http_raw(port, head, b"").unwrap().status, 413);
     // Declared 1 MB with the right token, streamed in a thread while status is polled.
-    let streamer = std::thread::spawn(move || {
-        let head = format!(
-            "POST /api/command HTTP/1.1\r\nHost: x\r\nConnection: close\r\nAuthorization: Bearer {TOKEN}\r\nContent-Type: application/json\r\nContent-Length: 1000000\r\n\r\n"
-        );
-        upload(port, &head, &vec![b'x'; 1_000_000])
-    });
+    let head = format!(
+        "POST /api/command HTTP/1.1\r\nHost: x\r\nConnection: close\r\nAuthorization: Bearer {token}\r\nContent-Type: application/json\r\nContent-Length: 1000000\r\n\r\n"
+    );
+    let streamer = std::thread::spawn(move || upload(port, &head, &vec![b'x'; 1_000_000]));
     let mut worst = 0.0f64;
     for _ in 0..20 {
         worst = worst.max(status_ms(port));
@@ -550,7 +616,7 @@ pub fn oversized_bodies(port: u16) -> f64 {
     }
     body.extend_from_slice(b"0\r\n\r\n");
     let head = format!(
-        "POST /api/command HTTP/1.1\r\nHost: x\r\nConnection: close\r\nAuthorization: Bearer {TOKEN}\r\nContent-Type: application/json\r\nTransfer-Encoding: chunked\r\n\r\n"
+        "POST /api/command HTTP/1.1\r\nHost: x\r\nConnection: close\r\nAuthorization: Bearer {token}\r\nContent-Type: application/json\r\nTransfer-Encoding: chunked\r\n\r\n"
     );
     assert_eq!(upload(port, &head, &body), Ok(413), "chunked 64 KiB");
     worst

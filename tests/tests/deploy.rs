@@ -261,6 +261,11 @@ fn install_and_uninstall_into_destdir() {
         assert_eq!(text, default_toml, "{c} is not config/default.toml");
     }
     assert!(conf.join("hmi.env").is_file(), "hmi.env template");
+    let users = conf.join("users.toml");
+    let mode = std::os::unix::fs::PermissionsExt::mode(
+        &fs::metadata(&users).expect("users.toml").permissions(),
+    );
+    assert_eq!(mode & 0o777, 0o640, "users.toml mode");
     for f in [
         "etc/udev/rules.d/99-shield-plc-cpu-dma-latency.rules",
         "etc/tmpfiles.d/shield-plc.conf",
@@ -273,7 +278,8 @@ fn install_and_uninstall_into_destdir() {
     // A site edit survives a re-install; the new default lands beside it.
     let edited = format!("{default_toml}\n# site edit\n");
     fs::write(conf.join("controller.toml"), &edited).expect("edit");
-    fs::write(conf.join("hmi.env"), "SHIELD_HMI_TOKEN=secret\n").expect("token");
+    fs::write(conf.join("hmi.env"), "RUST_LOG=debug\n").expect("env");
+    fs::write(&users, "# site accounts\n").expect("users");
     let out = run_script("install.sh", &["--no-build"], &dest, prefix, &bin_dir);
     let log = String::from_utf8_lossy(&out.stdout).to_string();
     assert_eq!(
@@ -294,7 +300,12 @@ fn install_and_uninstall_into_destdir() {
     );
     assert_eq!(
         fs::read_to_string(conf.join("hmi.env")).expect("env"),
-        "SHIELD_HMI_TOKEN=secret\n"
+        "RUST_LOG=debug\n"
+    );
+    assert_eq!(
+        fs::read_to_string(&users).expect("users"),
+        "# site accounts\n",
+        "install.sh must keep the site's accounts"
     );
 
     // Uninstall keeps the site's configs; --purge removes them.

@@ -220,13 +220,19 @@ fn sigterm_while_advancing_stops_in_the_safe_state_with_everything_flushed() {
 fn hmi_refuses_unauthorised_and_fuzzed_commands_and_is_not_stalled() {
     hmi_under_attack("fault_hmi", |port, dir| {
         let domain = Domain::new("fault_hmi_ro");
-        let cfg = test_config(dir, &[]);
-        unauthorised_writes(port, dir, &domain, &cfg);
+        unauthorised_writes(port, dir, &domain);
+        let token = login(port, OPERATOR, PASSWORD).unwrap();
         // 2000 bodies over about 10 s: the rate limit (10/s) lets about 100 of the ones
-        // with the right token reach the parser; faults_slow paces them all through it.
+        // with the operator's token reach the parser; faults_slow paces them all through it.
         let t0 = Instant::now();
-        let (hist, skipped) =
-            fuzz_commands(port, 0x5eed_f00d, 2000, Duration::from_millis(5), true);
+        let (hist, skipped) = fuzz_commands(
+            port,
+            &token,
+            0x5eed_f00d,
+            2000,
+            Duration::from_millis(5),
+            true,
+        );
         eprintln!(
             "fuzz: 2000 bodies in {:.1} s, statuses {hist:?}, {skipped} acceptable bodies not sent",
             t0.elapsed().as_secs_f64()
@@ -235,7 +241,7 @@ fn hmi_refuses_unauthorised_and_fuzzed_commands_and_is_not_stalled() {
             hist.iter().any(|&(s, n)| s == 400 && n >= 50),
             "too few bodies parsed: {hist:?}"
         );
-        let worst_big = oversized_bodies(port);
+        let worst_big = oversized_bodies(port, &token);
         eprintln!("oversized bodies: 413; slowest /api/status meanwhile {worst_big:.1} ms");
         assert!(
             worst_big < 100.0,

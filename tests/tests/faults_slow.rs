@@ -24,7 +24,7 @@ use system_tests::faults::{
     Domain, Episodes, assert_every_deadline_accounted, assert_thrust_in_range, controller,
     emulator, emulator_kill_rounds, finish, log_of, sigterm_while_advancing, stop, test_config,
 };
-use system_tests::hmi::{fuzz_commands, hmi_under_attack};
+use system_tests::hmi::{OPERATOR, PASSWORD, fuzz_commands, hmi_under_attack, login};
 use system_tests::{Proc, Recording, exclusive, read_json, scratch};
 
 fn require_stress_ng() {
@@ -67,10 +67,17 @@ fn sigterm_under_stress_ng_stops_in_the_safe_state_with_everything_flushed() {
 fn hmi_fuzz_2000_bodies_all_through_the_parser() {
     hmi_under_attack("slow_hmi", |port, _| {
         // 105 ms apart: under the bridge's 10 commands/s, so no 429; every body parsed.
-        let (hist, skipped) =
-            fuzz_commands(port, 0x0dd_ba11, 2000, Duration::from_millis(105), false);
+        let token = login(port, OPERATOR, PASSWORD).unwrap();
+        let (hist, skipped) = fuzz_commands(
+            port,
+            &token,
+            0x0dd_ba11,
+            2000,
+            Duration::from_millis(105),
+            false,
+        );
         eprintln!(
-            "paced fuzz: 2000 bodies with the operator token, statuses {hist:?}, {skipped} acceptable bodies not sent"
+            "paced fuzz: 2000 bodies with the operator's session token, statuses {hist:?}, {skipped} acceptable bodies not sent"
         );
         assert_eq!(hist, vec![(400, 2000)], "every body refused by the parser");
     });

@@ -15,9 +15,13 @@ use shield_protocol::{
     CommandMode, ControllerTelemetry, IsolatedDomain, LawKind, OperatorAction, OperatorRequest,
     OperatorResponse, QOS_LATEST, ResponseCode, SERVICE_TELEMETRY, SafeReason, rt_flags,
 };
+use system_tests::hmi::add_user;
 use system_tests::{Proc, scratch, wait_for, workspace_root};
 
-const TOKEN: &str = "test-token-7f3a";
+/// Accounts of the command tests: (name, role, password).
+const ANNA: (&str, &str, &str) = ("anna", "operator", "anna-password-7f3a");
+const VIKTOR: (&str, &str, &str) = ("viktor", "viewer", "viktor-password-1b2c");
+const ERIK: (&str, &str, &str) = ("erik", "engineer", "erik-password-9d8e");
 const V_MAX_MPS: f64 = 0.005; // velocity_max_mps of the embedded default profile
 
 /// The hmi-bridge binary, built once (only this package, so unrelated crates being edited
@@ -146,6 +150,7 @@ fn post(port: u16, token: Option<&str>, body: &str) -> Resp {
 struct Bridge {
     proc: Proc,
     port: u16,
+    dir: PathBuf,
 }
 
 impl Drop for Bridge {
@@ -158,29 +163,63 @@ impl Drop for Bridge {
     }
 }
 
-fn start_bridge(test: &str, tag: &str, token: Option<&str>) -> Bridge {
+/// The bridge with its own configuration file (`session_ttl_s` as given) in the test's
+/// scratch directory and the `users` added to its users file by the real CLI.
+fn start_bridge(test: &str, tag: &str, users: &[(&str, &str, &str)], session_ttl_s: u64) -> Bridge {
+    let dir = scratch(test);
+    let cfg = dir.join("hmi.toml");
+    let text = shield_config::DEFAULT_TOML.replacen(
+        "session_ttl_s = 28800",
+        &format!("session_ttl_s = {session_ttl_s}"),
+        1,
+    );
+    std::fs::write(&cfg, text).expect("config");
+    for (name, role, password) in users {
+        add_user(&hmi_bin(), &dir, Some(&cfg), name, role, password);
+    }
     let port = free_port();
     let listen = format!("127.0.0.1:{port}");
-    let mut env = vec![("SHIELD_IPC_PREFIX", tag), ("RUST_LOG", "debug")];
-    // An empty variable means "no token" (writes disabled), whatever the caller's env holds.
-    env.push(("SHIELD_HMI_TOKEN", token.unwrap_or("")));
+    let env = [("SHIELD_IPC_PREFIX", tag), ("RUST_LOG", "debug")];
     let proc = Proc::start(
         "hmi-bridge",
         &hmi_bin(),
-        &["--listen", &listen],
+        &["--config", cfg.to_str().expect("path"), "--listen", &listen],
         &env,
-        &scratch(test),
+        &dir,
     );
     let ready = wait_for(Duration::from_secs(20), || {
         TcpStream::connect(("127.0.0.1", port)).ok()?;
         (get(port, "/healthz").status == 200).then_some(())
     });
     assert!(ready.is_some(), "hmi-bridge did not come up on {listen}");
-    Bridge { proc, port }
+    Bridge { proc, port, dir }
+}
+
+/// `POST /api/login` as `user`.
+fn login(port: u16, user: (&str, &str, &str)) -> Resp {
+    let body = serde_json::json!({"username": user.0, "password": user.2}).to_string();
+    request(port, "POST", "/api/login", &[], body.as_bytes())
+}
+
+/// A session token of `user`.
+fn session_of(port: u16, user: (&str, &str, &str)) -> String {
+    let r = login(port, user);
+    assert_eq!(r.status, 200, "login {}: {r:?}", user.0);
+    r.json()["token"].as_str().expect("token").to_owned()
+}
+
+/// The bridge's log so far.
+fn stderr_of(bridge: &Bridge) -> String {
+    std::fs::read_to_string(bridge.dir.join("hmi-bridge.stderr")).expect("stderr log")
+}
+
+/// The audit lines of a log.
+fn audit_lines(log: &str) -> Vec<&str> {
+    log.lines().filter(|l| l.contains(" audit: ")).collect()
 }
 
 fn telemetry(seq: u64, base_x1: f64) -> ControllerTelemetry {
-    ControllerTelemetry {
+    let mut t = ControllerTelemetry {
         seq,
         t_valid_ns: 1_000_000_000 + seq * 1_000_000,
         cycles: seq,
@@ -210,7 +249,15 @@ fn telemetry(seq: u64, base_x1: f64) -> ControllerTelemetry {
         mode: CommandMode::SafeHold.as_u32(),
         rt_flags: rt_flags::RT_FIFO | rt_flags::RT_MLOCK,
         ..Default::default()
-    }
+    };
+    // The controller's own count of every cycle: two of every ten cycles woke within
+    // 20 us, all but one within 50 us, one above 20 ms.
+    let mut le = [seq - 1; 11];
+    le[0] = 0;
+    le[1] = seq / 5;
+    t.set_wake_latency_le(&le);
+    t.wake_latency_sum_ns = seq * 35_000;
+    t
 }
 
 /// The controller side, on its own thread (iceoryx2 ports are not `Send`).
@@ -382,7 +429,7 @@ fn metric(samples: &[(String, f64)], series: &str) -> f64 {
 #[test]
 fn hmi_status_metrics_history_stream_and_restart() {
     let domain = IsolatedDomain::new("hmi-st").expect("domain");
-    let bridge = start_bridge("hmi_status", domain.tag(), Some(TOKEN));
+    let bridge = start_bridge("hmi_status", domain.tag(), &[], 28_800);
     let port = bridge.port;
     let ctl = FakeController::start(domain.config().clone(), 12.5, false);
 
@@ -433,22 +480,32 @@ fn hmi_status_metrics_history_stream_and_restart() {
     assert_eq!(metric(&samples, "shield_barrier_ratio"), 0.5);
     assert_eq!(metric(&samples, "shield_controller_connected"), 1.0);
     assert!((metric(&samples, "shield_tracking_error_meters") + 0.001).abs() < 1e-12);
+    // The histogram is the controller's count, not the bridge's sample of it: the count
+    // is the controller's cycles, the buckets its own.
     let count = metric(&samples, "shield_cycle_wake_latency_seconds_count");
+    let cycles = metric(&samples, "shield_cycles_total");
     assert!(count > 10.0, "histogram count {count}");
-    // 30..39 us: nothing at or below 20 us, everything at or below 50 us.
+    assert_eq!(count, cycles);
     assert_eq!(
         metric(
             &samples,
-            "shield_cycle_wake_latency_seconds_bucket{le=\"0.00002\"}"
+            "shield_cycle_wake_latency_seconds_bucket{le=\"0.00001\"}"
         ),
         0.0
     );
     assert_eq!(
         metric(
             &samples,
-            "shield_cycle_wake_latency_seconds_bucket{le=\"0.00005\"}"
+            "shield_cycle_wake_latency_seconds_bucket{le=\"0.00002\"}"
         ),
-        count
+        (count / 5.0).floor()
+    );
+    assert_eq!(
+        metric(
+            &samples,
+            "shield_cycle_wake_latency_seconds_bucket{le=\"0.02\"}"
+        ),
+        count - 1.0
     );
     assert_eq!(
         metric(
@@ -458,9 +515,25 @@ fn hmi_status_metrics_history_stream_and_restart() {
         count
     );
     assert!(
+        (metric(&samples, "shield_cycle_wake_latency_seconds_sum") - count * 35e-6).abs() < 1e-9
+    );
+    // Enumerations are state sets; no numeric codes.
+    assert_eq!(metric(&samples, "shield_mode{mode=\"safe hold\"}"), 1.0);
+    assert_eq!(metric(&samples, "shield_mode{mode=\"normal\"}"), 0.0);
+    assert_eq!(
+        metric(&samples, "shield_safe_reason{reason=\"operator hold\"}"),
+        1.0
+    );
+    assert!(!m.body.contains("_code "), "{}", m.body);
+    assert!(
         samples
             .iter()
-            .any(|(s, _)| s.starts_with("shield_hmi_commands_total{result="))
+            .any(|(s, _)| s.starts_with("shield_hmi_commands_total{command="))
+    );
+    assert!(
+        samples
+            .iter()
+            .any(|(s, _)| s.starts_with("shield_build_info{version="))
     );
 
     // History JSON and CSV have rows.
@@ -594,33 +667,57 @@ fn hmi_status_metrics_history_stream_and_restart() {
 #[test]
 fn hmi_commands_are_authorised_validated_and_forwarded() {
     let domain = IsolatedDomain::new("hmi-cmd").expect("domain");
-    let bridge = start_bridge("hmi_commands", domain.tag(), Some(TOKEN));
+    let bridge = start_bridge("hmi_commands", domain.tag(), &[ANNA, VIKTOR, ERIK], 28_800);
     let port = bridge.port;
     let ctl = FakeController::start(domain.config().clone(), 1.0, true);
     wait_for(Duration::from_secs(10), || {
         (status(port)["connected"] == true).then_some(())
     })
     .expect("connected");
+    assert_eq!(status(port)["writes_enabled"], true);
+    let token = session_of(port, ANNA);
+    assert_eq!(token.len(), 64, "256 bits in hex");
 
-    // Authorisation.
+    // Authentication.
     let r = post(port, None, r#"{"action":"hold"}"#);
     assert_eq!(r.status, 401, "{r:?}");
     let r = post(port, Some("wrong-token"), r#"{"action":"hold"}"#);
     assert_eq!(r.status, 401, "{r:?}");
-    assert!(!r.body.contains(TOKEN));
+    assert!(!r.body.contains(&token));
+
+    // A viewer may look but not command.
+    let viewer = session_of(port, VIKTOR);
+    let r = post(port, Some(&viewer), r#"{"action":"hold"}"#);
+    assert_eq!(r.status, 403, "{r:?}");
+    assert!(
+        r.json()["error"]
+            .as_str()
+            .expect("error")
+            .contains("viewer"),
+        "{r:?}"
+    );
+    let r = request(
+        port,
+        "GET",
+        "/api/session",
+        &[("Authorization", &format!("Bearer {viewer}"))],
+        b"",
+    );
+    assert_eq!(r.json()["role"], "viewer", "{r:?}");
+    assert_eq!(r.json()["may_command"], false, "{r:?}");
 
     // Validation: 400 naming the field.
-    let r = post(port, Some(TOKEN), "{not json");
+    let r = post(port, Some(&token), "{not json");
     assert_eq!(r.status, 400, "{r:?}");
-    let r = post(port, Some(TOKEN), r#"{"action":"launch"}"#);
+    let r = post(port, Some(&token), r#"{"action":"launch"}"#);
     assert_eq!(r.status, 400);
     assert_eq!(r.json()["field"], "action", "{r:?}");
-    let r = post(port, Some(TOKEN), r#"{"action":"set_velocity"}"#);
+    let r = post(port, Some(&token), r#"{"action":"set_velocity"}"#);
     assert_eq!(r.status, 400);
     assert_eq!(r.json()["field"], "value_mps", "{r:?}");
     let r = post(
         port,
-        Some(TOKEN),
+        Some(&token),
         r#"{"action":"set_velocity","value_mps":0.0051}"#,
     );
     assert_eq!(r.status, 400, "{r:?}");
@@ -633,13 +730,13 @@ fn hmi_commands_are_authorised_validated_and_forwarded() {
     assert_eq!(j["allowed_max_mps"], V_MAX_MPS);
     assert!(
         ctl.received.lock().expect("lock").is_empty(),
-        "nothing invalid reaches the controller"
+        "nothing invalid or unauthorised reaches the controller"
     );
 
     // A valid set_velocity reaches the controller with exactly that value.
     let r = post(
         port,
-        Some(TOKEN),
+        Some(&token),
         r#"{"action":"set_velocity","value_mps":0.003}"#,
     );
     assert_eq!(r.status, 200, "{r:?}");
@@ -647,6 +744,7 @@ fn hmi_commands_are_authorised_validated_and_forwarded() {
     assert_eq!(j["accepted"], true);
     assert_eq!(j["code_name"], ResponseCode::Ok.name());
     assert_eq!(j["applied_value_mps"], 0.003);
+    assert_eq!(j["user"], "anna");
     {
         let got = ctl.received.lock().expect("lock");
         assert_eq!(got.len(), 1);
@@ -655,10 +753,22 @@ fn hmi_commands_are_authorised_validated_and_forwarded() {
         assert_eq!(got[0].schema_version, shield_protocol::SCHEMA_VERSION);
         assert!(got[0].request_id != 0);
     }
-    for action in ["hold", "resume", "acknowledge"] {
-        let r = post(port, Some(TOKEN), &format!(r#"{{"action":"{action}"}}"#));
-        assert_eq!(r.status, 200, "{action}: {r:?}");
-    }
+    // Hold as the operator, resume as the engineer, acknowledge with the session cookie.
+    let r = post(port, Some(&token), r#"{"action":"hold"}"#);
+    assert_eq!(r.status, 200, "hold: {r:?}");
+    let engineer = session_of(port, ERIK);
+    let r = post(port, Some(&engineer), r#"{"action":"resume"}"#);
+    assert_eq!(r.status, 200, "resume: {r:?}");
+    assert_eq!(r.json()["user"], "erik");
+    let cookie = format!("shield_session={token}");
+    let r = request(
+        port,
+        "POST",
+        "/api/command",
+        &[("Cookie", &cookie)],
+        br#"{"action":"acknowledge"}"#,
+    );
+    assert_eq!(r.status, 200, "acknowledge with the cookie: {r:?}");
     {
         let got = ctl.received.lock().expect("lock");
         let actions: Vec<u32> = got.iter().map(|r| r.action).collect();
@@ -679,7 +789,7 @@ fn hmi_commands_are_authorised_validated_and_forwarded() {
 
     // Refused by the controller: 409 with its code name.
     ctl.refuse_resume.store(true, Ordering::Relaxed);
-    let r = post(port, Some(TOKEN), r#"{"action":"resume"}"#);
+    let r = post(port, Some(&token), r#"{"action":"resume"}"#);
     assert_eq!(r.status, 409, "{r:?}");
     let j = r.json();
     assert_eq!(j["accepted"], false);
@@ -687,54 +797,432 @@ fn hmi_commands_are_authorised_validated_and_forwarded() {
 
     // Oversized body.
     let big = format!(r#"{{"action":"hold","pad":"{}"}}"#, "x".repeat(8192));
-    let r = post(port, Some(TOKEN), &big);
+    let r = post(port, Some(&token), &big);
     assert_eq!(r.status, 413, "{r:?}");
 
     // Rate limit: a burst well above 10/s is cut.
     std::thread::sleep(Duration::from_millis(1100));
     let statuses: Vec<u16> = (0..25)
-        .map(|_| post(port, Some(TOKEN), "{}").status)
+        .map(|_| post(port, Some(&token), "{}").status)
         .collect();
     assert!(statuses.contains(&429), "{statuses:?}");
     assert!(statuses.contains(&400), "{statuses:?}");
 
     let m = parse_prometheus(&get(port, "/metrics").body);
-    assert_eq!(
-        metric(&m, "shield_hmi_commands_total{result=\"accepted\"}"),
-        4.0
-    );
-    assert_eq!(
-        metric(&m, "shield_hmi_commands_total{result=\"refused\"}"),
-        1.0
-    );
-    assert_eq!(
-        metric(&m, "shield_hmi_commands_total{result=\"unauthorized\"}"),
-        2.0
-    );
-    assert!(metric(&m, "shield_hmi_commands_total{result=\"rate_limited\"}") >= 1.0);
-    assert_eq!(
-        metric(&m, "shield_hmi_commands_total{result=\"too_large\"}"),
-        1.0
-    );
+    let c = |command: &str, result: &str| {
+        metric(
+            &m,
+            &format!("shield_hmi_commands_total{{command=\"{command}\",result=\"{result}\"}}"),
+        )
+    };
+    for command in ["set_velocity", "hold", "resume", "acknowledge"] {
+        assert_eq!(c(command, "accepted"), 1.0, "{command}");
+    }
+    assert_eq!(c("resume", "refused"), 1.0);
+    assert_eq!(c("unknown", "unauthorized"), 2.0);
+    assert_eq!(c("hold", "forbidden"), 1.0, "the viewer's hold");
+    assert!(c("unknown", "rate_limited") >= 1.0);
+    assert_eq!(c("unknown", "too_large"), 1.0);
+    assert!(c("unknown", "bad_request") >= 3.0);
+    assert_eq!(c("set_velocity", "bad_request"), 0.0);
 
-    // The token never appears in the log.
+    // Every command is in the audit log with the user, the role and the result; the
+    // accepted ones at INFO, the refused ones at WARN.
+    let dir = bridge.dir.clone();
     drop(bridge);
-    let log_dir = workspace_root().join("target").join("system-tests");
-    let stderr = std::fs::read_to_string(
-        log_dir
-            .join(system_tests::unique_prefix("hmi_commands"))
-            .join("hmi-bridge.stderr"),
-    )
-    .expect("stderr log");
-    assert!(!stderr.contains(TOKEN), "token leaked into the log");
+    drop(ctl);
+    check_audit_log(&dir, &token);
+}
+
+/// The audit log of the command test's bridge (stopped), read from its stderr.
+fn check_audit_log(dir: &std::path::Path, token: &str) {
+    let log = std::fs::read_to_string(dir.join("hmi-bridge.stderr")).expect("stderr log");
+    let audit = audit_lines(&log);
+    let find = |parts: &[&str]| {
+        audit
+            .iter()
+            .find(|l| parts.iter().all(|p| l.contains(p)))
+            .copied()
+    };
+    let accepted_hold = find(&[
+        "user=\"anna\"",
+        "role=\"operator\"",
+        "command=\"hold\"",
+        "result=\"accepted\"",
+    ])
+    .unwrap_or_else(|| panic!("no audit line of anna's hold in\n{}", audit.join("\n")));
+    assert!(accepted_hold.contains(" INFO "), "{accepted_hold}");
+    assert!(
+        accepted_hold.contains("controller_response=\"request "),
+        "{accepted_hold}"
+    );
+    let resume = find(&[
+        "user=\"erik\"",
+        "role=\"engineer\"",
+        "command=\"resume\"",
+        "result=\"accepted\"",
+    ]);
+    assert!(resume.is_some(), "{}", audit.join("\n"));
+    let v = find(&[
+        "user=\"anna\"",
+        "command=\"set_velocity\"",
+        "argument=\"0.003 m/s\"",
+        "result=\"accepted\"",
+    ]);
+    assert!(v.is_some(), "{}", audit.join("\n"));
+    let viewer = find(&[
+        "user=\"viktor\"",
+        "role=\"viewer\"",
+        "command=\"hold\"",
+        "result=\"forbidden\"",
+    ])
+    .unwrap_or_else(|| {
+        panic!(
+            "no audit line of the viewer's hold in\n{}",
+            audit.join("\n")
+        )
+    });
+    assert!(viewer.contains(" WARN "), "{viewer}");
+    let refused = find(&["user=\"anna\"", "command=\"resume\"", "result=\"refused\""])
+        .unwrap_or_else(|| panic!("no refused resume in\n{}", audit.join("\n")));
+    assert!(refused.contains(" WARN "), "{refused}");
+    assert!(
+        refused.contains(ResponseCode::RejectedInSafeState.name()),
+        "{refused}"
+    );
+    for result in ["unauthorized", "rate_limited", "too_large", "bad_request"] {
+        assert!(
+            find(&[&format!("result=\"{result}\"")]).is_some_and(|l| l.contains(" WARN ")),
+            "no {result} in\n{}",
+            audit.join("\n")
+        );
+    }
+    // No secret in the log.
+    assert!(!log.contains(token), "session token leaked into the log");
+    for (_, _, password) in [ANNA, VIKTOR, ERIK] {
+        assert!(!log.contains(password), "password leaked into the log");
+    }
 }
 
 #[test]
-fn hmi_without_controller_times_out_and_without_token_refuses() {
+fn hmi_logins_fail_are_limited_and_sessions_end() {
+    let domain = IsolatedDomain::new("hmi-login").expect("domain");
+    let bob = ("bob", "operator", "bob-password-5a6b");
+    let bridge = start_bridge("hmi_login", domain.tag(), &[ANNA, bob], 2);
+    let port = bridge.port;
+    let _ctl = FakeController::start(domain.config().clone(), 1.0, true);
+    wait_for(Duration::from_secs(10), || {
+        (status(port)["connected"] == true).then_some(())
+    })
+    .expect("connected");
+
+    // The login: a bearer token and an HttpOnly, SameSite=Strict cookie with it.
+    let r = login(port, ANNA);
+    assert_eq!(r.status, 200, "{r:?}");
+    let j = r.json();
+    let token = j["token"].as_str().expect("token").to_owned();
+    assert_eq!(j["role"], "operator");
+    assert_eq!(j["expires_in_s"], 2);
+    let cookie = r
+        .headers
+        .lines()
+        .find(|l| l.to_ascii_lowercase().starts_with("set-cookie:"))
+        .unwrap_or_else(|| panic!("no cookie: {}", r.headers));
+    assert!(
+        cookie.contains(&format!("shield_session={token}")),
+        "{cookie}"
+    );
+    assert!(cookie.contains("HttpOnly"), "{cookie}");
+    assert!(cookie.contains("SameSite=Strict"), "{cookie}");
+
+    // A wrong password is refused and counted; so is an unknown user.
+    let wrong = (ANNA.0, ANNA.1, "not-annas-password");
+    assert_eq!(login(port, wrong).status, 401);
+    assert_eq!(login(port, ("nobody", "", "whatever-password")).status, 401);
+    let m = parse_prometheus(&get(port, "/metrics").body);
+    assert_eq!(
+        metric(&m, "shield_hmi_logins_total{result=\"failed\"}"),
+        2.0
+    );
+    assert_eq!(
+        metric(&m, "shield_hmi_logins_total{result=\"success\"}"),
+        1.0
+    );
+
+    // Logged out: the token is refused.
+    assert_eq!(post(port, Some(&token), r#"{"action":"hold"}"#).status, 200);
+    let r = request(
+        port,
+        "POST",
+        "/api/logout",
+        &[("Authorization", &format!("Bearer {token}"))],
+        b"",
+    );
+    assert_eq!(r.status, 200, "{r:?}");
+    assert_eq!(r.json()["logged_out"], true);
+    let r = post(port, Some(&token), r#"{"action":"hold"}"#);
+    assert_eq!(r.status, 401, "after logout: {r:?}");
+
+    // Expired (session_ttl_s = 2): refused.
+    let token = session_of(port, ANNA);
+    assert_eq!(
+        post(port, Some(&token), r#"{"action":"resume"}"#).status,
+        200
+    );
+    std::thread::sleep(Duration::from_millis(2300));
+    let r = post(port, Some(&token), r#"{"action":"hold"}"#);
+    assert_eq!(r.status, 401, "after expiry: {r:?}");
+    assert!(
+        r.json()["error"]
+            .as_str()
+            .expect("error")
+            .contains("expired"),
+        "{r:?}"
+    );
+
+    // Five wrong passwords lock bob out, even with the right one; anna is not affected.
+    let wrong_bob = (bob.0, bob.1, "not-bobs-password");
+    for _ in 0..5 {
+        assert_eq!(login(port, wrong_bob).status, 401);
+    }
+    let r = login(port, bob);
+    assert_eq!(r.status, 429, "{r:?}");
+    assert_eq!(login(port, ANNA).status, 200);
+
+    // Twenty failures from one address (a spray over user names, none of them locked
+    // by itself) lock the address out, for anna too.
+    for i in 0..20 {
+        let name = format!("nobody-{i}");
+        let r = login(port, (&name, "", "guess-password"));
+        assert!(matches!(r.status, 401 | 429), "{r:?}");
+    }
+    assert_eq!(login(port, ANNA).status, 429);
+    let m = parse_prometheus(&get(port, "/metrics").body);
+    assert!(metric(&m, "shield_hmi_logins_total{result=\"rate_limited\"}") >= 2.0);
+
+    // Each failure is logged, naming the user and the address, never the password.
+    let log = stderr_of(&bridge);
+    let failed: Vec<&str> = log.lines().filter(|l| l.contains("login failed")).collect();
+    assert!(failed.len() >= 7, "{log}");
+    assert!(
+        failed
+            .iter()
+            .any(|l| l.contains("bob") && l.contains("127.0.0.1")),
+        "{failed:?}"
+    );
+    assert!(!log.contains("not-bobs-password") && !log.contains(ANNA.2));
+    // Logins are in the audit log.
+    assert!(
+        audit_lines(&log)
+            .iter()
+            .any(|l| l.contains("command=\"login\"")
+                && l.contains("user=\"anna\"")
+                && l.contains("result=\"accepted\"")),
+        "{log}"
+    );
+}
+
+/// The users file through the real CLI: `list` never shows a hash or a token, an API token
+/// works as a bearer token, `passwd` replaces the password, `remove` ends the account, and
+/// the file is written with mode 0640.
+#[test]
+fn hmi_user_cli_manages_the_users_file() {
+    let domain = IsolatedDomain::new("hmi-users").expect("domain");
+    let bridge = start_bridge("hmi_users", domain.tag(), &[ANNA, VIKTOR], 28_800);
+    let port = bridge.port;
+    let cfg = bridge.dir.join("hmi.toml");
+    let cli = |args: &[&str], stdin: &str| {
+        let mut child = Command::new(hmi_bin())
+            .arg("--config")
+            .arg(&cfg)
+            .args(args)
+            .stdin(std::process::Stdio::piped())
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .expect("hmi-bridge user");
+        child
+            .stdin
+            .take()
+            .expect("stdin")
+            .write_all(stdin.as_bytes())
+            .expect("write");
+        child.wait_with_output().expect("wait")
+    };
+    let users_file = bridge.dir.join("users.toml");
+    let text = std::fs::read_to_string(&users_file).expect("users file");
+    assert!(text.contains("$argon2id$"), "{text}");
+    assert!(!text.contains(ANNA.2), "password in clear");
+    let mode = std::os::unix::fs::PermissionsExt::mode(
+        &std::fs::metadata(&users_file).expect("meta").permissions(),
+    );
+    assert_eq!(mode & 0o777, 0o640);
+
+    let out = cli(&["user", "token", "anna"], "");
+    assert!(out.status.success(), "{out:?}");
+    let api = String::from_utf8_lossy(&out.stdout).trim().to_owned();
+    assert!(api.starts_with("shk_") && api.len() == 68, "{api}");
+    let text = std::fs::read_to_string(&users_file).expect("users file");
+    assert!(!text.contains(&api), "API token in clear");
+
+    let out = cli(&["user", "list"], "");
+    assert!(out.status.success(), "{out:?}");
+    let listed = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        listed.contains("anna") && listed.contains("operator"),
+        "{listed}"
+    );
+    assert!(
+        listed.contains("viktor") && listed.contains("viewer"),
+        "{listed}"
+    );
+    assert!(
+        !listed.contains("argon2") && !listed.contains('$'),
+        "a hash in\n{listed}"
+    );
+    assert!(!listed.contains(&api), "{listed}");
+    for line in text.lines().filter(|l| l.starts_with("sha256")) {
+        let h = line.split('"').nth(1).expect("hash");
+        assert!(!listed.contains(h), "a token hash in\n{listed}");
+    }
+
+    // The running bridge re-reads the file: the API token commands at once.
+    let _ctl = FakeController::start(domain.config().clone(), 1.0, true);
+    wait_for(Duration::from_secs(10), || {
+        (status(port)["connected"] == true).then_some(())
+    })
+    .expect("connected");
+    let r = post(port, Some(&api), r#"{"action":"hold"}"#);
+    assert_eq!(r.status, 200, "API token: {r:?}");
+    assert_eq!(r.json()["user"], "anna");
+
+    // passwd: the old password no longer works, the new one does.
+    let out = cli(
+        &["user", "passwd", "anna", "--password-stdin"],
+        "anna-new-password-42\n",
+    );
+    assert!(out.status.success(), "{out:?}");
+    assert_eq!(login(port, ANNA).status, 401);
+    assert_eq!(
+        login(port, ("anna", "", "anna-new-password-42")).status,
+        200
+    );
+
+    // Bad input exits 2 with one line: a duplicate, a short password, an unknown role.
+    let out = cli(
+        &[
+            "user",
+            "add",
+            "anna",
+            "--role",
+            "operator",
+            "--password-stdin",
+        ],
+        "long-enough-pw\n",
+    );
+    assert_eq!(out.status.code(), Some(2), "{out:?}");
+    let out = cli(
+        &[
+            "user",
+            "add",
+            "kim",
+            "--role",
+            "operator",
+            "--password-stdin",
+        ],
+        "short\n",
+    );
+    assert_eq!(out.status.code(), Some(2), "{out:?}");
+    let out = cli(
+        &["user", "add", "kim", "--role", "admin", "--password-stdin"],
+        "long-enough-pw\n",
+    );
+    assert_eq!(out.status.code(), Some(2), "{out:?}");
+
+    // remove: the account, its sessions and its API token end.
+    let session = session_of(port, VIKTOR);
+    let out = cli(&["user", "remove", "anna"], "");
+    assert!(out.status.success(), "{out:?}");
+    let r = post(port, Some(&api), r#"{"action":"hold"}"#);
+    assert_eq!(r.status, 401, "API token of a removed user: {r:?}");
+    let out = cli(&["user", "remove", "viktor"], "");
+    assert!(out.status.success(), "{out:?}");
+    // No account left: writes disabled, and the HMI says so.
+    let r = post(port, Some(&session), r#"{"action":"hold"}"#);
+    assert_eq!(r.status, 403, "{r:?}");
+    let s = status(port);
+    assert_eq!(s["writes_enabled"], false);
+    assert!(
+        s["writes_note"]
+            .as_str()
+            .expect("note")
+            .contains("user add"),
+        "{s}"
+    );
+    let out = cli(&["user", "list"], "");
+    assert!(!String::from_utf8_lossy(&out.stdout).contains("anna"));
+}
+
+/// `promtool check metrics` on the live exposition, before the first sample and while
+/// telemetry flows; neither has a NaN.
+#[test]
+fn hmi_metrics_pass_promtool() {
+    let promtool = std::process::Command::new("promtool")
+        .arg("--version")
+        .output();
+    assert!(
+        promtool.is_ok_and(|o| o.status.success()),
+        "promtool not found: install Debian's `prometheus` package (apt-get install prometheus), which .ci/run does"
+    );
+    let check = |body: &str, when: &str| {
+        assert!(!body.contains("NaN"), "NaN {when}:\n{body}");
+        let mut child = Command::new("promtool")
+            .args(["check", "metrics"])
+            .stdin(std::process::Stdio::piped())
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .expect("promtool");
+        child
+            .stdin
+            .take()
+            .expect("stdin")
+            .write_all(body.as_bytes())
+            .expect("write");
+        let out = child.wait_with_output().expect("promtool");
+        assert!(
+            out.status.success(),
+            "promtool check metrics {when}: {}{}\n{body}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    let domain = IsolatedDomain::new("hmi-prom").expect("domain");
+    let bridge = start_bridge("hmi_promtool", domain.tag(), &[ANNA], 28_800);
+    let port = bridge.port;
+    check(&get(port, "/metrics").body, "before the first sample");
+    let _ctl = FakeController::start(domain.config().clone(), 1.0, true);
+    wait_for(Duration::from_secs(10), || {
+        (status(port)["connected"] == true).then_some(())
+    })
+    .expect("connected");
+    let token = session_of(port, ANNA);
+    assert_eq!(post(port, Some(&token), r#"{"action":"hold"}"#).status, 200);
+    let body = get(port, "/metrics").body;
+    assert!(
+        body.contains("shield_cycle_wake_latency_seconds_bucket"),
+        "{body}"
+    );
+    check(&body, "during a run");
+}
+
+#[test]
+fn hmi_without_controller_times_out_and_without_accounts_refuses() {
     let domain = IsolatedDomain::new("hmi-none").expect("domain");
-    let bridge = start_bridge("hmi_nocontroller", domain.tag(), Some(TOKEN));
+    let bridge = start_bridge("hmi_nocontroller", domain.tag(), &[ANNA], 28_800);
+    let token = session_of(bridge.port, ANNA);
     let t0 = Instant::now();
-    let r = post(bridge.port, Some(TOKEN), r#"{"action":"hold"}"#);
+    let r = post(bridge.port, Some(&token), r#"{"action":"hold"}"#);
     assert_eq!(r.status, 504, "{r:?}");
     assert!(t0.elapsed() < Duration::from_secs(3));
     let s = status(bridge.port);
@@ -743,19 +1231,40 @@ fn hmi_without_controller_times_out_and_without_token_refuses() {
     let m = parse_prometheus(&get(bridge.port, "/metrics").body);
     assert_eq!(metric(&m, "shield_controller_connected"), 0.0);
     assert_eq!(
-        metric(&m, "shield_hmi_commands_total{result=\"timeout\"}"),
+        metric(
+            &m,
+            "shield_hmi_commands_total{command=\"hold\",result=\"timeout\"}"
+        ),
         1.0
     );
 
+    // No users file at all: writes disabled, the page says why, nothing crashes.
     let domain2 = IsolatedDomain::new("hmi-ro").expect("domain");
-    let ro = start_bridge("hmi_readonly", domain2.tag(), None);
-    let r = post(ro.port, Some(TOKEN), r#"{"action":"hold"}"#);
+    let ro = start_bridge("hmi_readonly", domain2.tag(), &[], 28_800);
+    assert!(!ro.dir.join("users.toml").exists());
+    let r = post(ro.port, Some(&token), r#"{"action":"hold"}"#);
     assert_eq!(r.status, 403, "{r:?}");
     assert!(
         r.json()["error"]
             .as_str()
             .expect("message")
             .contains("disabled")
+    );
+    assert_eq!(login(ro.port, ANNA).status, 403);
+    let s = status(ro.port);
+    assert_eq!(s["writes_enabled"], false);
+    assert!(
+        s["writes_note"]
+            .as_str()
+            .expect("note")
+            .contains("disabled"),
+        "{s}"
+    );
+    // An empty users file is the same.
+    std::fs::write(ro.dir.join("users.toml"), "").expect("empty users file");
+    assert_eq!(
+        post(ro.port, Some(&token), r#"{"action":"hold"}"#).status,
+        403
     );
     assert_eq!(status(ro.port)["writes_enabled"], false);
 }
@@ -787,7 +1296,7 @@ fn hmi_bad_config_exits_2() {
 #[test]
 fn hmi_endpoint_latency() {
     let domain = IsolatedDomain::new("hmi-lat").expect("domain");
-    let bridge = start_bridge("hmi_latency", domain.tag(), Some(TOKEN));
+    let bridge = start_bridge("hmi_latency", domain.tag(), &[], 28_800);
     let _ctl = FakeController::start(domain.config().clone(), 1.0, false);
     wait_for(Duration::from_secs(10), || {
         (status(bridge.port)["connected"] == true).then_some(())

@@ -21,7 +21,10 @@ use serde_json::{Value, json};
 use shield_protocol::node_config_with_prefix;
 use system_tests::{Proc, bin, scratch, unique_prefix, wait_for, workspace_root};
 
-const TOKEN: &str = "some-test-token";
+/// The operator the browser logs in as (added with `hmi-bridge user add`).
+const OPERATOR: &str = "browser-op";
+/// Its password.
+const PASSWORD: &str = "browser-password-3e4f";
 const CHROMIUM: &str = "/usr/bin/chromium";
 const APT_HINT: &str = "install the Debian packages `chromium` and `chromium-driver` \
                         (apt-get install -y chromium chromium-driver)";
@@ -614,11 +617,13 @@ fn hmi_page_in_headless_chromium() {
     ));
     let bridge_port = free_port();
     let listen = format!("127.0.0.1:{bridge_port}");
+    // The embedded profile's users file is `users.toml` in the bridge's directory.
+    system_tests::hmi::add_user(&bridge_bin, &dir, None, OPERATOR, "operator", PASSWORD);
     let bridge = Graceful(Proc::start(
         "hmi-bridge",
         &bridge_bin,
         &["--listen", &listen],
-        &[env[0], env[1], ("SHIELD_HMI_TOKEN", TOKEN)],
+        &env,
         &dir,
     ));
     let connected = wait_for(Duration::from_secs(30), || {
@@ -658,8 +663,30 @@ fn hmi_page_in_headless_chromium() {
             b.context()
         );
     };
-    // The operator token first (an acknowledge below may need it; it stays in the field).
-    b.type_into("token", TOKEN);
+    // Log in through the form first (an acknowledge below may need it).
+    b.type_into("username", OPERATOR);
+    b.type_into("password", PASSWORD);
+    b.click("btn-login");
+    let logged_in = wait_for(Duration::from_secs(5), || {
+        let who = b.script(
+            r#"const e = document.querySelector('[data-testid="whoami"]'); return e ? e.textContent : null;"#,
+        );
+        who.as_str()
+            .filter(|t| t.contains(OPERATOR) && t.contains("operator"))
+            .map(str::to_owned)
+    });
+    assert!(
+        logged_in.is_some(),
+        "the page never showed \"Logged in as {OPERATOR}\": {:?}{}",
+        b.view(),
+        b.context()
+    );
+    // The session is an HttpOnly cookie: the page's script cannot read it.
+    let cookies = b.script("return document.cookie;");
+    assert!(
+        !cookies.as_str().unwrap_or("").contains("shield_session"),
+        "session cookie visible to scripts: {cookies}"
+    );
     let mut last_ack = None;
     let changed = wait_for(Duration::from_secs(5), || {
         let v = b.view();

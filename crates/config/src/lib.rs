@@ -262,10 +262,11 @@ pub struct HmiConfig {
     pub history_s: f64,
     /// History sample rate [Hz].
     pub history_rate_hz: f64,
-    /// Environment variable holding the operator token.
-    pub token_env: String,
-    /// Operator token from the file (used when the variable is unset).
-    pub token: String,
+    /// The operator accounts file (TOML) as written: a relative path is
+    /// relative to the configuration file's directory (the process resolves it).
+    pub users_file: String,
+    /// Lifetime of a login session [s].
+    pub session_ttl_s: u64,
 }
 
 /// Defaults of the optional `[recording]` keys (the black box).
@@ -644,12 +645,19 @@ impl ConfigFile {
                 "must be an address:port such as 127.0.0.1:8080",
             ));
         }
+        if h.users_file.is_empty() {
+            return Err(v.err(
+                "hmi.users_file",
+                "\"\"",
+                "must name a file, e.g. \"users.toml\"",
+            ));
+        }
         Ok(HmiConfig {
             listen: h.listen.clone(),
             history_s: v.range("hmi.history_s", h.history_s, 10.0, 86_400.0)?,
             history_rate_hz: v.range("hmi.history_rate_hz", h.history_rate_hz, 1.0, 1000.0)?,
-            token_env: h.token_env.clone(),
-            token: h.token.clone(),
+            users_file: h.users_file.clone(),
+            session_ttl_s: v.int("hmi.session_ttl_s", h.session_ttl_s, 1, 604_800)? as u64,
         })
     }
 }

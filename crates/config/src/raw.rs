@@ -290,6 +290,6 @@ pub struct RawHmi {
     pub listen: String,
     pub history_s: f64,
     pub history_rate_hz: f64,
-    pub token_env: String,
-    pub token: String,
+    pub users_file: String,
+    pub session_ttl_s: i64,
 }
