@@ -891,14 +891,17 @@ async fn login(
         return r;
     }
     let user = users.get(&req.username).cloned();
-    let phc = user
-        .as_ref()
-        .map_or_else(|| dummy_hash().to_owned(), |u| u.password_hash.clone());
+    let phc = user.as_ref().map(|u| u.password_hash.clone());
     let password = req.password;
-    // argon2 takes tens of ms: off the async workers.
-    let good = tokio::task::spawn_blocking(move || crate::users::verify_password(&password, &phc))
-        .await
-        .unwrap_or(false);
+    // argon2 takes tens of ms: off the async workers (the dummy hash's first
+    // computation too).
+    let good = tokio::task::spawn_blocking(move || {
+        let known = phc.is_some();
+        let phc = phc.unwrap_or_else(|| dummy_hash().to_owned());
+        crate::users::verify_password(&password, &phc) && known
+    })
+    .await
+    .unwrap_or(false);
     let Some(user) = user.filter(|_| good) else {
         app.user_failures.fail(&ukey, now);
         app.addr_failures.fail(&akey, now);

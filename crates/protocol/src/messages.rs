@@ -830,8 +830,12 @@ mod tests {
         assert_eq!(size_of::<PlantMeasurement>(), 72);
         assert_eq!(size_of::<ThrustCommand>(), 40);
         // Schema 2 added f_hat_n, v_limit_mps, active_faults, thrust_limited; schema 4
-        // the used measurement's seq, time of validity, truth z and applied thrust.
-        assert_eq!(size_of::<ControllerTelemetry>(), 14 * 8 + 26 * 8 + 8 * 4);
+        // the used measurement's seq, time of validity, truth z and applied thrust;
+        // schema 5 the 11 wake-latency bucket counts and their sum.
+        assert_eq!(
+            size_of::<ControllerTelemetry>(),
+            14 * 8 + 26 * 8 + 12 * 8 + 8 * 4
+        );
         assert_eq!(size_of::<Heartbeat>(), 32);
         assert_eq!(size_of::<LinkParams>(), 48);
         assert_eq!(size_of::<OperatorRequest>(), 32);

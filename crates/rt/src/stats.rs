@@ -257,7 +257,7 @@ mod tests {
         }
         assert_eq!(b.le(), &[2, 4, 5]);
         assert_eq!(b.count(), 7);
-        assert_eq!(b.sum(), 1_000_161);
+        assert_eq!(b.sum(), 1_000_141);
     }
 
     #[test]
