@@ -421,7 +421,8 @@ function showSession() {
 async function loadSession() {
   try {
     const r = await fetch('/api/session', { credentials: 'same-origin' });
-    me = r.status === 200 ? await r.json() : null;
+    const j = await r.json();
+    me = j.logged_in ? j : null;
   } catch (e) { me = null; }
   showSession();
 }

@@ -970,12 +970,13 @@ async fn logout(State(app): State<Arc<App>>, headers: HeaderMap) -> Response {
 }
 
 async fn session(State(app): State<Arc<App>>, headers: HeaderMap) -> Response {
+    // Always 200: "not logged in" is an answer, not an error (the page asks on load).
     match app.identify(&headers) {
         Ok(w) => json_value(
             StatusCode::OK,
-            &json!({"user": w.user, "role": w.role.name(), "may_command": w.role.may_command()}),
+            &json!({"logged_in": true, "user": w.user, "role": w.role.name(), "may_command": w.role.may_command()}),
         ),
-        Err(_) => json_value(StatusCode::UNAUTHORIZED, &json!({"error": "not logged in"})),
+        Err(_) => json_value(StatusCode::OK, &json!({"logged_in": false})),
     }
 }
 

@@ -703,6 +703,7 @@ fn hmi_commands_are_authorised_validated_and_forwarded() {
         &[("Authorization", &format!("Bearer {viewer}"))],
         b"",
     );
+    assert_eq!(r.json()["logged_in"], true, "{r:?}");
     assert_eq!(r.json()["role"], "viewer", "{r:?}");
     assert_eq!(r.json()["may_command"], false, "{r:?}");
 
@@ -962,6 +963,14 @@ fn hmi_logins_fail_are_limited_and_sessions_end() {
     assert_eq!(r.json()["logged_out"], true);
     let r = post(port, Some(&token), r#"{"action":"hold"}"#);
     assert_eq!(r.status, 401, "after logout: {r:?}");
+    let r = request(
+        port,
+        "GET",
+        "/api/session",
+        &[("Authorization", &format!("Bearer {token}"))],
+        b"",
+    );
+    assert_eq!(r.json()["logged_in"], false, "{r:?}");
 
     // Expired (session_ttl_s = 2): refused.
     let token = session_of(port, ANNA);

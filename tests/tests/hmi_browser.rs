@@ -617,12 +617,23 @@ fn hmi_page_in_headless_chromium() {
     ));
     let bridge_port = free_port();
     let listen = format!("127.0.0.1:{bridge_port}");
-    // The embedded profile's users file is `users.toml` in the bridge's directory.
-    system_tests::hmi::add_user(&bridge_bin, &dir, None, OPERATOR, "operator", PASSWORD);
+    // The bridge's own copy of the embedded profile, so that its users file
+    // (`users.toml` beside it) is in the test's directory.
+    let hmi_cfg = dir.join("hmi.toml");
+    std::fs::write(&hmi_cfg, shield_config::DEFAULT_TOML).expect("hmi.toml");
+    system_tests::hmi::add_user(
+        &bridge_bin,
+        &dir,
+        Some(&hmi_cfg),
+        OPERATOR,
+        "operator",
+        PASSWORD,
+    );
+    let hmi_cfg = hmi_cfg.display().to_string();
     let bridge = Graceful(Proc::start(
         "hmi-bridge",
         &bridge_bin,
-        &["--listen", &listen],
+        &["--config", &hmi_cfg, "--listen", &listen],
         &env,
         &dir,
     ));
