@@ -179,15 +179,23 @@ fn killed_controller_gives_emulator_safe_thrust_and_a_restarted_controller_recon
     // The take-over of a machine held by the emulator's safe thrust is bumpless: no
     // thrust step at the actuator, the shield never pushed back, no safe state (but a
     // plant stall or a counted stall of the host's, which are not the take-over's).
-    let (fa, x2) = (rec.col("f_u_applied"), rec.col("x2"));
+    // Only the cycles that had a measurement: before the restarted controller's first
+    // one (seq 0; how many depends on the host) its row carries no measured value.
+    let (fa, x2, seq) = (rec.col("f_u_applied"), rec.col("x2"), rec.col("seq"));
     let stop_row = rec.stop_row();
+    let measured = |k: usize| seq[k] > 0.0;
     let max_step = (2..stop_row)
+        .filter(|&k| measured(k) && measured(k - 1))
         .map(|k| (fa[k] - fa[k - 1]).abs())
         .fold(0.0, f64::max);
-    let min_x2 = x2[1..stop_row]
-        .iter()
-        .copied()
+    let min_x2 = (1..stop_row)
+        .filter(|&k| measured(k))
+        .map(|k| x2[k])
         .fold(f64::INFINITY, f64::min);
+    assert!(
+        (1..stop_row).filter(|&k| measured(k)).count() > 100,
+        "too few measured cycles after the restart to judge the take-over"
+    );
     let eps = unexplained_on_this_host(&rec, 1, stop_row, &[]);
     eprintln!(
         "take-over after the restart: largest step of the applied thrust {max_step:.0} N per cycle, smallest x2 {min_x2:.3e} m/s, safe states {eps:?}"
