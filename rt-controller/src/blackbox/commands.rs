@@ -4,9 +4,9 @@ use std::path::Path;
 use std::process::ExitCode;
 use std::time::Instant;
 
-use super::export::export_csv;
+use super::export::export_csv_with;
 use super::reader::Recording;
-use super::replay::{VerifyReport, WhatIfPoint, verify, what_if_open_loop};
+use super::replay::{VerifyReport, WhatIfPoint, verify_with, what_if_open_loop};
 use crate::config::Config;
 use crate::output::OutputError;
 use crate::plot::{Chart, Series, colors, render};
@@ -139,7 +139,7 @@ pub fn replay(
     describe(&rec);
     let Some(config) = config else {
         let start = Instant::now();
-        return match verify(&rec, from, to) {
+        return match verify_with(&rec, from, to, crate::progress::printer("replay")) {
             Ok(r) => print_verify(&r, &rec, start.elapsed().as_secs_f64()),
             Err(e) => {
                 eprintln!("error: {e}");
@@ -458,7 +458,7 @@ pub fn export(
         Err(c) => return c,
     };
     let start = Instant::now();
-    match export_csv(&rec, csv, from, to) {
+    match export_csv_with(&rec, csv, from, to, crate::progress::printer("export")) {
         Ok(r) => {
             println!(
                 "wrote {} rows to {} in {:.2} s{}",

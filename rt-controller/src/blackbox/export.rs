@@ -88,6 +88,17 @@ pub fn export_csv(
     from_s: Option<f64>,
     to_s: Option<f64>,
 ) -> Result<ExportReport, BlackBoxError> {
+    export_csv_with(rec, out, from_s, to_s, |_| {})
+}
+
+/// [`export_csv`], telling `progress` the fraction of the span written.
+pub fn export_csv_with(
+    rec: &Recording,
+    out: &Path,
+    from_s: Option<f64>,
+    to_s: Option<f64>,
+    mut progress: impl FnMut(f64),
+) -> Result<ExportReport, BlackBoxError> {
     let io = |e: std::io::Error| BlackBoxError::Metadata {
         path: out.display().to_string(),
         message: e.to_string(),
@@ -110,6 +121,7 @@ pub fn export_csv(
         if to_s.is_some_and(|to| t_s > to) {
             break;
         }
+        progress(rec.fraction_at(t_s, from_s, to_s));
         let Some(t) = &c.telemetry else {
             r.partial += 1;
             continue;

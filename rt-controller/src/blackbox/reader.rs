@@ -145,6 +145,22 @@ impl Recording {
         }
     }
 
+    /// How far through `from_s..to_s` (controller time, the recording's
+    /// span where open) controller time `t_s` is, in [0, 1]: the progress of
+    /// a replay or an export.
+    pub fn fraction_at(&self, t_s: f64, from_s: Option<f64>, to_s: Option<f64>) -> f64 {
+        let (a, b) = self
+            .set
+            .time_range()
+            .map_or((0.0, 0.0), |(a, b)| (self.t_of(a), self.t_of(b)));
+        let (a, b) = (from_s.map_or(a, |f| f.max(a)), to_s.map_or(b, |t| t.min(b)));
+        if b > a {
+            ((t_s - a) / (b - a)).clamp(0.0, 1.0)
+        } else {
+            0.0
+        }
+    }
+
     /// Controller time [s] of a log time.
     pub fn t_of(&self, log_time_ns: u64) -> f64 {
         (self.info.deadline_of(log_time_ns) as f64 - self.info.t0_ns as f64) * 1e-9

@@ -138,6 +138,16 @@ pub fn verify(
     from_s: Option<f64>,
     to_s: Option<f64>,
 ) -> Result<VerifyReport, BlackBoxError> {
+    verify_with(rec, from_s, to_s, |_| {})
+}
+
+/// [`verify`], telling `progress` the fraction of the span replayed.
+pub fn verify_with(
+    rec: &Recording,
+    from_s: Option<f64>,
+    to_s: Option<f64>,
+    mut progress: impl FnMut(f64),
+) -> Result<VerifyReport, BlackBoxError> {
     let items = match from_s {
         Some(t) => rec.items_from(t)?,
         None => rec.items(),
@@ -185,6 +195,7 @@ pub fn verify(
                 if to_s.is_some_and(|to| t_s > to) {
                     break;
                 }
+                progress(rec.fraction_at(t_s, from_s, to_s));
                 if from_s.is_some_and(|from| t_s < from) {
                     // Run up to the requested start without comparing.
                     if let Some(p) = program.as_mut()
