@@ -372,3 +372,13 @@ impl Recording {
             .unwrap_or(self.rows.len())
     }
 }
+
+/// A finished process's status, stdout and stderr, for an assertion message.
+pub fn show(out: &std::process::Output) -> String {
+    format!(
+        "status {}\n--- stdout\n{}\n--- stderr\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    )
+}

@@ -7,7 +7,7 @@ use std::os::unix::fs::PermissionsExt;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use system_tests::{bin, scratch, workspace_root};
+use system_tests::{bin, scratch, show, workspace_root};
 
 const UNITS: [&str; 4] = [
     "rt-controller.service",
@@ -20,15 +20,6 @@ const CONFIGS: [&str; 4] = ["site.toml", "controller.toml", "emulator.toml", "hm
 
 fn deploy_dir() -> PathBuf {
     workspace_root().join("deploy")
-}
-
-fn show(out: &Output) -> String {
-    format!(
-        "status {}\n--- stdout\n{}\n--- stderr\n{}",
-        out.status,
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    )
 }
 
 /// `systemd-analyze`, or a failure that says how to get it.

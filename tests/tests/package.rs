@@ -26,7 +26,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::Duration;
 
-use system_tests::{Proc, bin, exclusive, scratch, wait_for, workspace_root};
+use system_tests::{Proc, bin, exclusive, scratch, show, wait_for, workspace_root};
 
 const PKG: &str = "shield-plc";
 const USER: &str = "shield-plc";
@@ -41,15 +41,6 @@ const UNIT_DIR: &str = "/usr/lib/systemd/system";
 const RUN_DIR: &str = "/run/shield-plc";
 const STATE_DIR: &str = "/var/lib/shield-plc";
 const CONF_DIR: &str = "/etc/shield-plc";
-
-fn show(out: &Output) -> String {
-    format!(
-        "status {}\n--- stdout\n{}\n--- stderr\n{}",
-        out.status,
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    )
-}
 
 fn run(program: &str, args: &[&str]) -> Output {
     Command::new(program)

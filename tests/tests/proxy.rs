@@ -16,19 +16,10 @@ use std::io::{BufRead, BufReader};
 use std::net::TcpStream;
 use std::os::unix::fs::MetadataExt;
 use std::path::Path;
-use std::process::{Command, Output, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use system_tests::{Proc, bin, scratch, unique_prefix, wait_for, workspace_root};
-
-fn show(out: &Output) -> String {
-    format!(
-        "status {}\n--- stdout\n{}\n--- stderr\n{}",
-        out.status,
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    )
-}
+use system_tests::{Proc, bin, scratch, show, unique_prefix, wait_for, workspace_root};
 
 fn require(tool: &str, debian_package: &str) {
     let found = std::env::var_os("PATH")
