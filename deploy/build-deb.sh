@@ -104,6 +104,8 @@ fi
 
 # --- the tree ---------------------------------------------------------------------
 mkdir -p "$out"
+# Absolute: the steps below change directory (dpkg-shlibdeps runs in $work/src).
+out=$(cd "$out" && pwd)
 work=$(mktemp -d "$out/.build-deb.XXXXXX")
 trap 'rm -rf "$work"' EXIT
 root=$work/root
