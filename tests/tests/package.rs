@@ -276,7 +276,8 @@ fn package_builds_passes_lintian_installs_runs_and_purges_clean() {
     // --- build (unless .ci/run built it: SHIELD_DEB) and lint -------------------
     let dir = scratch("package");
     let deb = match std::env::var_os("SHIELD_DEB") {
-        Some(p) => PathBuf::from(p),
+        // Relative to the workspace (cargo runs this test in tests/).
+        Some(p) => workspace_root().join(p),
         None => {
             let bin_dir = bin("rt-controller").parent().unwrap().to_path_buf();
             let out = Command::new("bash")
