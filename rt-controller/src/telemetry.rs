@@ -104,6 +104,77 @@ pub fn telemetry_of(r: &CycleRecord, out: &Output, c: &TelemetryContext) -> Cont
 #[cfg(test)]
 mod tests {
     use super::*;
+    use shield_protocol::PlantMeasurement;
+
+    fn context() -> TelemetryContext {
+        TelemetryContext {
+            law: LawKind::Backstepping,
+            kb2: 0.1,
+            p_max_n: 1e7,
+            rt_flags: 0,
+            safe_state_entries: 0,
+            wake_latency_p99_ns: 0,
+            wake_latency_max_ns: 0,
+            wake: wake_counts(),
+        }
+    }
+
+    /// Before the first measurement the machine's position, speed and applied
+    /// thrust are unknown, and the sample says so (NaN, which the HMI shows as
+    /// a dash and /metrics leaves out), not 0 m, 0 m/s and 0 N.
+    #[test]
+    fn the_machine_is_unknown_until_the_first_measurement() {
+        use shield_program::{ControllerProgram, Tick};
+        let cfg = crate::config::Config::embedded_default();
+        let pc = crate::setup::program_config(&cfg, cfg.cycle.period_s);
+        let period = pc.period_ns;
+        let t0 = crate::setup::SIM_T0_NS;
+        let mut program = ControllerProgram::new(pc, t0);
+        let tick = |k: u64| Tick {
+            index: k,
+            deadline_ns: t0 + k * period,
+            now_ns: t0 + k * period,
+            elapsed_ns: period,
+        };
+        let first = program.step(&tick(0), None, &[], false);
+        let out = first.record.out.unwrap_or_else(|| {
+            crate::sim::placeholder_output(first.record.f_u_sent_n, first.record.link_fault)
+        });
+        let t = telemetry_of(&first.record, &out, &context());
+        assert_eq!(t.measurement_seq, 0);
+        for (name, v) in [
+            ("x1_m", t.x1_m),
+            ("x2_mps", t.x2_mps),
+            ("f_u_applied_n", t.f_u_applied_n),
+            ("truth_z_m", t.truth_z_m),
+        ] {
+            assert!(v.is_nan(), "{name} = {v} before any measurement");
+        }
+        // The command itself is known: the program's start thrust.
+        assert!(t.f_u_n.is_finite() && t.f_u_n > 0.0, "{}", t.f_u_n);
+
+        // A measurement arrives: its values, and they are held after it.
+        let m = PlantMeasurement {
+            seq: 1,
+            t_valid_ns: t0 + period,
+            x1_m: 0.25,
+            x2_mps: 1e-3,
+            f_u_applied_n: 7.77e6,
+            ..PlantMeasurement::default()
+        };
+        for (k, received) in [(1, Some(m)), (2, None)] {
+            let s = program.step(&tick(k), received, &[], false);
+            let out = s.record.out.unwrap_or_else(|| {
+                crate::sim::placeholder_output(s.record.f_u_sent_n, s.record.link_fault)
+            });
+            let t = telemetry_of(&s.record, &out, &context());
+            assert_eq!(
+                (t.measurement_seq, t.x1_m, t.x2_mps, t.f_u_applied_n),
+                (1, 0.25, 1e-3, 7.77e6),
+                "cycle {k}"
+            );
+        }
+    }
 
     /// The counts of the context become the telemetry's buckets, in order.
     #[test]

@@ -85,7 +85,8 @@ pub struct CycleRecord {
     pub t: f64,
     /// Time since the previous executed deadline [s].
     pub dt: f64,
-    /// The newest accepted measurement (zeroed before the first).
+    /// The newest accepted measurement ([`PlantMeasurement::none`] before the
+    /// first: seq 0, NaN values).
     pub measurement: PlantMeasurement,
     /// Whether it arrived this cycle.
     pub fresh: bool,
@@ -437,7 +438,7 @@ impl ControllerProgram {
             deadline_ns: tick.deadline_ns,
             t,
             dt,
-            measurement: view.measurement.unwrap_or_default(),
+            measurement: view.measurement.unwrap_or_else(PlantMeasurement::none),
             fresh: view.fresh,
             age_ns: view.age_ns,
             link_fault: view.fault,

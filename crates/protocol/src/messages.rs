@@ -231,6 +231,22 @@ impl Default for PlantMeasurement {
     }
 }
 
+impl PlantMeasurement {
+    /// What a controller holds before its first measurement: `seq` 0 and
+    /// every measured quantity NaN (unknown, not zero: a display, a metric or
+    /// a recording of this must not read as a shield at rest at x1 = 0 with no
+    /// thrust on the cylinders).
+    #[must_use]
+    pub fn none() -> Self {
+        Self {
+            x1_m: f64::NAN,
+            x2_mps: f64::NAN,
+            f_u_applied_n: f64::NAN,
+            ..Self::default()
+        }
+    }
+}
+
 message! {
     /// Thrust force command published by the controller every cycle.
     pub struct ThrustCommand: "shield::ThrustCommand" {
