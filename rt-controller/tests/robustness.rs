@@ -174,6 +174,52 @@ fn ground_too_hard_to_move_pushes_at_the_bound_without_tripping() {
     }
 }
 
+/// The machine's friction higher than the controller's model at a speed the
+/// ground does not allow (a campaign scenario beyond the shipped envelope:
+/// model sigma2 x 0.56, Fs x 1.49, sigma1 x 1.39, so the model plans 3 MN
+/// less viscous friction at 1.8 mm/s and the load observer's speed limit is
+/// 1.25 mm/s where the machine makes 0.15 mm/s at P_max), on a stroke-only
+/// machine with this VM's timing. The reference must follow what the machine
+/// does at full thrust, not what the model says it could: with the reference
+/// at the model's limit, |eta2| sat at 0.99 kb2 and a stall of the cycle took
+/// it across (a barrier escape at 37 s). Both laws.
+#[test]
+fn friction_above_the_model_at_an_infeasible_speed_runs_limited_inside_the_barrier() {
+    for law in LAWS {
+        let sc = Scenario {
+            scale: [0.704, 1.494, 0.906, 1.395, 0.561, 0.961],
+            f_u0: 1.01e7,
+            steps: vec![step_at(28.8, -1.01e6)],
+            delay: 3,
+            noise: (8.5e-7, 1.1e-6, 4.9e-6),
+            derived: true,
+            duration_s: 46.0,
+            jitter: Some(shield_scenario::JitterSection {
+                wake_median_us: 26.6,
+                wake_p99_us: 221.0,
+                stall_probability: 0.0026,
+                stall_max_us: Some(1.9e4),
+                late_probability: 0.00029,
+                late_max_samples: 3,
+                seed: 387_863_847,
+            }),
+            ..Scenario::new(law, 10.156e6, 1.83e-3)
+        };
+        assert!(!feasible(9.146e6, 1.83e-3));
+        let o = run(&sc);
+        eprintln!("{}: {o:?}", law.name());
+        assert_eq!(o.trips, 0, "{o:?}");
+        assert!(o.limited_s > 40.0, "{o:?}");
+        if law == LawKind::Backstepping {
+            assert!(
+                o.max_eta2_ratio < 0.8,
+                "|eta2|/kb2 {}: {o:?}",
+                o.max_eta2_ratio
+            );
+        }
+    }
+}
+
 #[test]
 fn model_scales_0_7_and_1_3_are_held() {
     for law in LAWS {

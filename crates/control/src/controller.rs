@@ -260,7 +260,21 @@ pub struct Controller {
     load: LoadObserver,
     capture_left_s: f64,
     velocity: VelocityEstimator,
+    // The thrust is at P_max and the machine lags: the governor holds the
+    // reference speed near the measured one ([`SLIP_SPEED_MARGIN_OF_KB2`]).
+    slipping: bool,
 }
+
+/// While the thrust is at P_max and the machine lags, the reference speed is
+/// held at most this fraction of the barrier kb2 above the measured speed.
+/// The load observer's speed limit comes from the nominal friction model;
+/// where the machine's friction is higher than the model's (a model scale of
+/// 0.6 on sigma2 at 1.8 mm/s: 3 MN more than planned), the machine advances
+/// far slower than that limit at full thrust, and a reference running at the
+/// limit puts |eta2| = |x2 - x2d| next to kb2, where a stall of the cycle
+/// pushes it across. Half the barrier leaves the other half for what the
+/// law's own terms add to eta2, noise and a stall.
+pub const SLIP_SPEED_MARGIN_OF_KB2: f64 = 0.5;
 
 /// Faults after which the law's estimates restart from their initial
 /// values: the law left its barrier or went non-finite (its state is wound
@@ -309,6 +323,7 @@ impl Controller {
                 0.0
             },
             velocity: VelocityEstimator::new(cfg.estimator, &cfg.model),
+            slipping: false,
         }
     }
 
@@ -357,6 +372,7 @@ impl Controller {
         }
         self.law_suspect = false;
         self.prev = None;
+        self.slipping = false;
         self.observer.restart();
         if self.cfg.load.enabled {
             self.load = LoadObserver::new(self.cfg.load, self.cfg.model, f);
@@ -554,7 +570,13 @@ impl Controller {
                 // the machine and starts from where it is at release.
                 self.reference.start_at(inp.t, inp.x1, x2);
             } else {
-                let v = *v_limit.insert(self.load.velocity_achievable());
+                let mut v = self.load.velocity_achievable();
+                if self.slipping {
+                    // What the machine does at full thrust, not what the
+                    // nominal model says it could.
+                    v = v.min(x2 + SLIP_SPEED_MARGIN_OF_KB2 * self.cfg.gains.kb2);
+                }
+                v_limit = Some(v);
                 self.reference
                     .govern(inp.t, v, self.cfg.load.governor_tau_s);
             }
@@ -648,6 +670,14 @@ impl Controller {
             if lagging {
                 self.reference.slip_to(inp.t, inp.x1);
             }
+            if lagging && demand >= p_max * (1.0 - 1e-9) {
+                self.slipping = true;
+            }
+        }
+        if self.slipping && (!law_active || demand < self.cfg.load.thrust_margin * p_max) {
+            // Below the governor's planning thrust (or no law): the model's
+            // limit is what the ground allows again.
+            self.slipping = false;
         }
         if obs_on || derived {
             self.load.record_sent(f_u);
@@ -725,6 +755,7 @@ impl Controller {
     fn recover(&mut self, inp: &Input, x2: f64, z: f64) {
         let f_now = self.interlock.last_output();
         self.reference.reanchor(inp.t, inp.x1, x2);
+        self.slipping = false;
         match &mut self.law {
             Law::Backstepping(b) if self.law_suspect || !b.state().is_finite() => b.reseed(f_now),
             Law::Backstepping(b) => b.reset_bumpless(f_now),
