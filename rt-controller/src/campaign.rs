@@ -780,8 +780,9 @@ pub fn command(a: &CampaignArgs) -> std::process::ExitCode {
         .jobs
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
         .max(1);
+    let il = &cfg.controller.interlock;
     let spec = CampaignSpec {
-        envelope,
+        envelope: envelope.fit_to_machine(il.f_min_n, il.p_max_n, cfg.velocity_max_mps),
         envelope_source,
         count: a.count,
         seed: a.seed,

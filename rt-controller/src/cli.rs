@@ -109,6 +109,10 @@ enum Command {
         /// Envelope file (default: the shipped config/envelope.toml).
         #[arg(long)]
         envelope: Option<PathBuf>,
+        /// Configuration whose thrust range an envelope without a start
+        /// range draws from (default: the embedded default).
+        #[arg(long)]
+        config: Option<PathBuf>,
         /// Seed of the draw.
         #[arg(long, default_value_t = 1)]
         seed: u64,
@@ -516,6 +520,7 @@ pub fn main() -> ExitCode {
         } => crate::blackbox::commands::export(&recording, run.as_deref(), &csv, from, to),
         Command::SampleScenario {
             envelope,
+            config,
             seed,
             index,
             duration,
@@ -524,10 +529,16 @@ pub fn main() -> ExitCode {
                 None => Ok(shield_scenario::envelope::Envelope::embedded_default()),
                 Some(p) => shield_scenario::envelope::Envelope::load(p),
             };
-            let mut env = match env {
-                Ok(e) => e,
-                Err(e) => return usage_error(&e.to_string()),
+            let cfg = match config.as_deref() {
+                None => Ok(Config::embedded_default()),
+                Some(p) => Config::load(p),
             };
+            let (env, cfg) = match (env, cfg) {
+                (Ok(e), Ok(c)) => (e, c),
+                (Err(e), _) | (_, Err(e)) => return usage_error(&e.to_string()),
+            };
+            let il = &cfg.controller.interlock;
+            let mut env = env.fit_to_machine(il.f_min_n, il.p_max_n, cfg.velocity_max_mps);
             if let Some(d) = duration {
                 if !(d.is_finite() && (1e-3..=1e7).contains(&d)) {
                     return usage_error(&format!("--duration {d}: must be in [1e-3, 1e7] s"));

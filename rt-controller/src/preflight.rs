@@ -182,8 +182,9 @@ pub fn preflight_envelope(
     let config_arg = config_path.map_or(String::new(), |p| format!("--config {} ", p.display()));
     let mut envelope = envelope;
     envelope.duration_s = cfg.simulate.preflight_scenario_duration_s;
+    let il = &cfg.controller.interlock;
     let spec = CampaignSpec {
-        envelope,
+        envelope: envelope.fit_to_machine(il.f_min_n, il.p_max_n, cfg.velocity_max_mps),
         envelope_source: envelope_source.clone(),
         count: u64::from(cfg.simulate.preflight_scenarios),
         seed: cfg.simulate.preflight_seed,

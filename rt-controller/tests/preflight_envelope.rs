@@ -27,6 +27,67 @@ fn the_shipped_profile_passes_the_envelope() {
     assert!(v.worst_e1_settled_m < cfg.simulate.preflight_max_abs_e1_m);
 }
 
+/// The shipped envelope states no start-thrust range: it draws from the
+/// machine's own [f_min, P_max], so a site with another P_max starts. (It
+/// stated the default's [1e5, 1.28e7] N, and a machine of 10 MN was refused
+/// by the preflight of its own valid configuration: "start.f_u0_n =
+/// 1.26483e7: must be in [1e5, 1e7]".)
+#[test]
+fn the_shipped_envelope_fits_a_machine_of_another_p_max() {
+    let text = rt_controller::config::DEFAULT_TOML;
+    assert!(text.contains("p_max_n = 1.28e7"));
+    for p_max in ["1.0e7", "2.0e7"] {
+        let cfg = Config::parse(
+            &text.replace("p_max_n = 1.28e7", &format!("p_max_n = {p_max}")),
+            "machine.toml",
+        )
+        .unwrap();
+        let il = cfg.controller.interlock;
+        assert_eq!(il.p_max_n, p_max.parse::<f64>().unwrap());
+        let (env, src) = envelope_of(&cfg, None).unwrap().unwrap();
+        let starts: Vec<f64> = (0..32)
+            .map(|i| {
+                env.clone()
+                    .fit_to_machine(il.f_min_n, il.p_max_n, cfg.velocity_max_mps)
+                    .sample(cfg.simulate.preflight_seed, i)
+                    .start
+                    .and_then(|s| s.f_u0_n)
+                    .unwrap()
+            })
+            .collect();
+        assert!(
+            starts.iter().all(|&f| f >= il.f_min_n && f <= il.p_max_n),
+            "{p_max}: {starts:?}"
+        );
+        assert!(
+            starts.iter().any(|&f| f > 0.9 * il.p_max_n),
+            "{p_max}: the range is the machine's, up to its P_max: {starts:?}"
+        );
+        let v = preflight_envelope(&cfg, env, src, None).unwrap();
+        eprintln!("P_max {p_max}: {v:?}");
+        assert!(v.refused.is_none(), "P_max {p_max}: {:?}", v.refused);
+    }
+}
+
+/// Likewise a site whose operators may command at most 1 mm/s: the shipped
+/// setpoints (0.5-1.5 mm/s) end at its V_max instead of refusing the start
+/// ("reference.velocity_mps = 0.0011897: must be in [0, 0.001]").
+#[test]
+fn the_shipped_envelope_fits_a_machine_of_a_lower_v_max() {
+    let text = rt_controller::config::DEFAULT_TOML;
+    let key = "velocity_max_mps = 0.005 ";
+    assert!(text.contains(key));
+    let cfg = Config::parse(
+        &text.replace(key, "velocity_max_mps = 0.001 "),
+        "machine.toml",
+    )
+    .unwrap();
+    assert_eq!(cfg.velocity_max_mps, 1e-3);
+    let (env, src) = envelope_of(&cfg, None).unwrap().unwrap();
+    let v = preflight_envelope(&cfg, env, src, None).unwrap();
+    assert!(v.refused.is_none(), "{:?}", v.refused);
+}
+
 #[test]
 fn the_old_profile_passes_nominal_and_is_refused_by_the_envelope() {
     let cfg = old_profile();

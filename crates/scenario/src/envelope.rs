@@ -119,8 +119,11 @@ pub struct RampEnvelope {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StartEnvelope {
-    /// Thrust on the cylinders at start [N].
-    pub f_u0_n: Range,
+    /// Thrust on the cylinders at start [N]; absent: the thrust range of the
+    /// configuration the scenarios run on, [actuator.f_min_n,
+    /// actuator.p_max_n] (filled in by [`Envelope::fit_to_machine`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub f_u0_n: Option<Range>,
 }
 
 /// `[reference]`.
@@ -408,7 +411,9 @@ impl Envelope {
             0.0,
             1e9,
         )?;
-        range(&v, "start.f_u0_n", self.start.f_u0_n, 1.0, 1e9)?;
+        if let Some(r) = self.start.f_u0_n {
+            range(&v, "start.f_u0_n", r, 1.0, 1e9)?;
+        }
         let r = &self.reference;
         range(&v, "reference.velocity_mps", r.velocity_mps, 0.0, 1.0)?;
         count(
@@ -503,8 +508,35 @@ impl Envelope {
         Ok(())
     }
 
+    /// This envelope for a machine whose thrust range is [f_min_n, p_max_n]
+    /// and whose operators may command at most v_max_mps: an absent
+    /// start-thrust range becomes the thrust range (the shipped envelope
+    /// leaves it out, so it fits a machine of any P_max; a range the file
+    /// states is kept), and the setpoint ranges end at V_max (no operator can
+    /// command more; a range wholly above it becomes V_max alone).
+    #[must_use]
+    pub fn fit_to_machine(mut self, f_min_n: f64, p_max_n: f64, v_max_mps: f64) -> Self {
+        if self.start.f_u0_n.is_none() {
+            self.start.f_u0_n = Some(Range {
+                min: f_min_n,
+                max: p_max_n,
+                log: false,
+            });
+        }
+        for r in [
+            &mut self.reference.velocity_mps,
+            &mut self.reference.changes.velocity_mps,
+        ] {
+            r.max = r.max.min(v_max_mps);
+            r.min = r.min.min(r.max);
+        }
+        self
+    }
+
     /// Scenario `index` of the campaign with seed `seed`: a function of
-    /// (seed, index) and the envelope alone.
+    /// (seed, index) and the envelope alone. Without a start-thrust range
+    /// (see [`Self::fit_to_machine`]) every scenario starts from the
+    /// configuration's `actuator.f_u0_n`.
     pub fn sample(&self, seed: u64, index: u64) -> Scenario {
         let d = Draws::new(seed, index);
         let l = &self.load;
@@ -621,7 +653,7 @@ impl Envelope {
             duration_s: Some(self.duration_s),
             load: Some(load),
             start: Some(StartSection {
-                f_u0_n: Some(d.real(S_F_U0, self.start.f_u0_n)),
+                f_u0_n: self.start.f_u0_n.map(|r| d.real(S_F_U0, r)),
             }),
             reference: Some(ReferenceSection {
                 velocity_mps: Some(d.real(S_V, r.velocity_mps)),
@@ -956,7 +988,48 @@ mod tests {
             (e.load.earth_pressure_n.min, e.load.earth_pressure_n.max),
             (4e6, 11e6)
         );
-        assert_eq!((e.start.f_u0_n.min, e.start.f_u0_n.max), (1e5, 1.28e7));
+        // The start thrust is the configuration's range: the shipped default's
+        // here, any other machine's where it runs.
+        assert_eq!(e.start.f_u0_n, None);
+        let r = e.clone().fit_to_machine(1e5, 1.28e7, 5e-3).start.f_u0_n;
+        assert_eq!(r.map(|r| (r.min, r.max, r.log)), Some((1e5, 1.28e7, false)));
+        let own = Envelope {
+            start: StartEnvelope {
+                f_u0_n: Some(Range {
+                    min: 5e6,
+                    max: 6e6,
+                    log: false,
+                }),
+            },
+            ..e.clone()
+        };
+        assert_eq!(
+            own.clone().fit_to_machine(1e5, 2e7, 5e-3),
+            own,
+            "a stated range is kept"
+        );
+        assert_eq!(e.sample(1, 0).start.and_then(|s| s.f_u0_n), None);
+        // The setpoints end at the machine's V_max; below it nothing moves.
+        let slow = e.clone().fit_to_machine(1e5, 1.28e7, 1e-3);
+        assert_eq!(
+            (
+                slow.reference.velocity_mps.min,
+                slow.reference.velocity_mps.max
+            ),
+            (5e-4, 1e-3)
+        );
+        assert_eq!(slow.reference.changes.velocity_mps.max, 1e-3);
+        let crawl = e.clone().fit_to_machine(1e5, 1.28e7, 2e-4).reference;
+        assert_eq!(
+            (crawl.velocity_mps.min, crawl.velocity_mps.max),
+            (2e-4, 2e-4)
+        );
+        let fast = e.clone().fit_to_machine(1e5, 1.28e7, 5e-3);
+        assert_eq!(fast.reference, e.reference);
+        for i in 0..20 {
+            let v = slow.sample(1, i).reference.and_then(|r| r.velocity_mps);
+            assert!(v.is_some_and(|v| (5e-4..=1e-3).contains(&v)), "{v:?}");
+        }
         assert_eq!(e.load.steps.delta_n.max, 1.5e6);
         assert_eq!(e.load.ramps.rate_n_per_s.max, 5e5);
         assert_eq!((e.model.scale.min, e.model.scale.max), (0.7, 1.3));
@@ -984,7 +1057,7 @@ mod tests {
 
     #[test]
     fn every_sample_validates_round_trips_and_respects_its_ranges() {
-        let e = env();
+        let e = env().fit_to_machine(1e5, 1.28e7, 5e-3);
         let within = |x: f64, r: Range| x >= r.min && x <= r.max;
         let (mut steps, mut ramps, mut changes) = (0, 0, 0);
         for i in 0..500 {
@@ -1028,7 +1101,7 @@ mod tests {
                 e.load.random_walk_n_per_sqrt_s
             ));
             let f_u0 = s.start.and_then(|st| st.f_u0_n).expect("f_u0");
-            assert!(within(f_u0, e.start.f_u0_n));
+            assert!(within(f_u0, e.start.f_u0_n.expect("range")));
             let r = s.reference.as_ref().expect("reference");
             assert!(within(r.velocity_mps.expect("v"), e.reference.velocity_mps));
             assert!(count(r.velocity_changes.len(), e.reference.changes.count));
