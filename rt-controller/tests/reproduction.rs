@@ -36,8 +36,11 @@ fn paper_case_at_20us_matches_figures_5_to_7() {
         "F_u final {}",
         m.f_u_final
     );
+    // SPEC §3: about 3.8e-7 m (a constant lag) and about 1e-10 m/s. Measured
+    // over these 60 s: 3.68e-7 m and 1.7e-11 m/s (over 300 s, 3.81e-7 m and
+    // 9.1e-11 m/s, docs/REPRODUCTION.md).
     assert!(
-        (2e-7..=6e-7).contains(&m.max_abs_e1_after_10s),
+        (3.4e-7..=4.0e-7).contains(&m.max_abs_e1_after_10s),
         "e1 {}",
         m.max_abs_e1_after_10s
     );
@@ -47,7 +50,7 @@ fn paper_case_at_20us_matches_figures_5_to_7() {
         m.max_abs_eta2_over_kb2
     );
     assert!(
-        m.max_abs_e2_after_10s < 1e-9,
+        m.max_abs_e2_after_10s < 2e-10,
         "e2 {}",
         m.max_abs_e2_after_10s
     );

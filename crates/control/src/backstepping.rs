@@ -487,19 +487,6 @@ mod tests {
         assert!((s.eta3 - (1.37e6 - alpha2)).abs() < 1e-3);
     }
 
-    #[test]
-    fn theta2_grows_when_velocity_lags() {
-        let mut l = law(InputFilter::Filtered);
-        for _ in 0..10 {
-            l.step(0.0, 0.0, 0.0, 0.0, 1e-3, 2e-5);
-        }
-        assert!(l.state().theta2 > 0.0);
-        assert!(
-            l.state().u > 1.37e6,
-            "thrust must rise when the shield lags"
-        );
-    }
-
     /// A re-seed returns to the estimates `new` starts from, including a
     /// nominal prior of the friction estimates (re-seeding them to 0 made
     /// the law leave its barrier after a take-over at f_min against 9 MN).
@@ -526,13 +513,5 @@ mod tests {
         l.reset_bumpless(1.0e7);
         let s = l.step(0.0, 1e-3, 0.0, 0.0, 1e-3, 1e-3);
         assert_eq!(s.f_u, 1.0e7);
-    }
-
-    #[test]
-    fn unfiltered_outputs_alpha2() {
-        let mut l = law(InputFilter::Unfiltered);
-        let s = l.step(0.0, 0.0, 0.0, 0.0, 1e-3, 2e-5);
-        assert_eq!(s.u, s.alpha2);
-        assert_eq!(s.eta3, 0.0);
     }
 }

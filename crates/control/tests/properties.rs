@@ -134,4 +134,38 @@ proptest! {
             prop_assert!(out.f_u_law_n.is_finite() || out.fault.is_some());
         }
     }
+
+    /// The same near the operating point: the controller takes over a
+    /// machine already advancing at 1 mm/s with the steady thrust of SPEC §1
+    /// (1.2569e7 N), the samples carry sensor noise, and the law must keep
+    /// running on them (its own output path, not the interlock's hold, is
+    /// what is checked): after the start capture every cycle is the law's.
+    #[test]
+    fn near_the_operating_point_the_law_runs_and_stays_in_range(
+        law in prop_oneof![Just(LawKind::Backstepping), Just(LawKind::PiFf)],
+        x1_0 in 0.0f64..10.0,
+        noise in proptest::collection::vec((-1e-7f64..1e-7, -1e-6f64..1e-6), 200..400)
+    ) {
+        let cfg = config(law, SafeAction::Hold { rate_n_per_s: 1e6 }, true);
+        let mut c = Controller::new(ControllerConfig {
+            reference: ReferenceConfig { soft_start_tau_s: 0.0, ..cfg.reference },
+            ..cfg
+        });
+        c.start_at(0.0, x1_0, 1e-3, 1.2569e7);
+        let capture = cfg.load.capture_s;
+        let mut active = 0;
+        let n = noise.len();
+        for (k, (n1, n2)) in noise.into_iter().enumerate() {
+            let t = (k + 1) as f64 * 1e-3;
+            let out = c.step(&Input { t, dt: 1e-3, x1: x1_0 + 1e-3 * t + n1, x2: 1e-3 + n2, z_truth: f64::NAN, link_fault: None });
+            prop_assert!(out.f_u_n.is_finite() && (1e5..=1.28e7).contains(&out.f_u_n), "thrust {}", out.f_u_n);
+            prop_assert!(out.fault.is_none(), "cycle {k}: {:?} (eta2/kb2 {})", out.fault, out.barrier_ratio);
+            if t > capture + 2e-3 {
+                prop_assert!(out.law_active, "cycle {k}");
+                prop_assert!(out.f_u_law_n.is_finite());
+                active += 1;
+            }
+        }
+        prop_assert!(active + 60 >= n);
+    }
 }

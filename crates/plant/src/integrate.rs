@@ -301,10 +301,13 @@ mod tests {
         );
         let (e1, e2, ez) = max_errors(&ExponentialStep { substeps: 1 }, &reference);
         eprintln!("exponential 1/ms: max |dx1| {e1:.3e} m, |dx2| {e2:.3e} m/s, |dz| {ez:.3e} m");
-        assert!(e2 < 1e-6, "velocity error {e2:.3e} m/s");
-        assert!(e1 < 1e-6, "displacement error {e1:.3e} m");
+        // SPEC §1: about 3e-7 m/s worst at one step per ms, 2e-8 m/s at
+        // 250 us (measured here: 1.7e-7 m/s, 3.0e-8 m, 2.3e-8 m/s).
+        assert!(e2 < 3e-7, "velocity error {e2:.3e} m/s");
+        assert!(e1 < 6e-8, "displacement error {e1:.3e} m");
         let (_, e2_4, _) = max_errors(&ExponentialStep { substeps: 4 }, &reference);
         eprintln!("exponential 4/ms: max |dx2| {e2_4:.3e} m/s");
+        assert!(e2_4 < 4e-8, "velocity error at 4 substeps {e2_4:.3e} m/s");
         assert!(e2_4 < e2, "refinement must reduce the error");
     }
 

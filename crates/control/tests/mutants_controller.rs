@@ -1,0 +1,443 @@
+//! The controller program in closed loop with a plant of its own: the load
+//! observer's path (start capture, speed governor, load feed, thrust-limited
+//! flag), the recovery blend and the derived velocity, judged against
+//! SPEC's physics (steady thrust F + g(v) + sigma2 v, the speed the ground
+//! allows at the planning thrust), never against values this code printed.
+//!
+//! The plant is written here, independently of `shield-plant`: LuGre
+//! friction (SPEC §1) on the mass M(t), integrated at 20 us with the viscous
+//! term implicit (backward Euler, stable at any step) and z exponential for
+//! the step's velocity. One sample of transport delay: the thrust sent at a
+//! cycle acts over the period after the next sample.
+
+#![allow(clippy::unwrap_used)] // a panic in a test is a failed test
+
+use shield_control::backstepping::{EstimatePrior, FilterStep};
+use shield_control::interlock::{InterlockConfig, SafeAction};
+use shield_control::{
+    BacksteppingGains, Controller, ControllerConfig, Fault, Input, LawKind, LoadObserverConfig,
+    Output, ReferenceConfig, VelocitySource,
+};
+
+const FC: f64 = 6.99e5;
+const FS: f64 = 7.77e6;
+const SIGMA0: f64 = 5e8;
+const SIGMA1: f64 = 200.0;
+const SIGMA2: f64 = 4.1e9;
+const VS: f64 = 3e-4;
+const P_MAX: f64 = 1.28e7;
+const F_MIN: f64 = 1e5;
+const F_U0: f64 = 7.77e6;
+const MS: f64 = 1e-3;
+const V: f64 = 1e-3;
+
+fn g(v: f64) -> f64 {
+    FC + (FS - FC) * (-(v / VS) * (v / VS)).exp()
+}
+
+/// Steady thrust at speed v > 0 against the load F (SPEC §7).
+fn f_need(f: f64, v: f64) -> f64 {
+    f + g(v) + SIGMA2 * v
+}
+
+/// Largest speed at which the steady thrust is `limit` (bisection on the
+/// increasing branch above 1.5 vs, where g is already within 1e-3 of Fc).
+fn v_allowed(f: f64, limit: f64) -> f64 {
+    let (mut lo, mut hi) = (1.5 * VS, 1e-2);
+    assert!(f_need(f, lo) < limit, "the ground allows no advance");
+    for _ in 0..200 {
+        let mid = 0.5 * (lo + hi);
+        if f_need(f, mid) < limit {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    0.5 * (lo + hi)
+}
+
+/// The shield: LuGre friction on M(t), load `f` [N].
+struct Plant {
+    t: f64,
+    x1: f64,
+    x2: f64,
+    z: f64,
+    f: f64,
+}
+
+impl Plant {
+    fn new(f: f64) -> Self {
+        Self {
+            t: 0.0,
+            x1: 0.0,
+            x2: 0.0,
+            z: 0.0,
+            f,
+        }
+    }
+
+    /// Advance by `dt` with the thrust `f_u` held.
+    fn advance(&mut self, f_u: f64, dt: f64) {
+        const N: usize = 50;
+        let h = dt / N as f64;
+        for _ in 0..N {
+            let m = 4e5 + 5e4 * (1.0 - (self.t + 0.5 * h).cos());
+            let gv = g(self.x2);
+            // M x2' = F_u - F - sigma0 z - sigma1 (x2 - sigma0 |x2| z / g) - sigma2 x2,
+            // the (sigma1 + sigma2) x2 term implicit.
+            let explicit =
+                f_u - self.f - SIGMA0 * self.z + SIGMA1 * SIGMA0 * self.x2.abs() * self.z / gv;
+            let x2 = (self.x2 + h / m * explicit) / (1.0 + h * (SIGMA1 + SIGMA2) / m);
+            // z' = x2 - sigma0 |x2| z / g: exponential towards g sgn(x2) / sigma0.
+            let gv = g(x2);
+            let rate = SIGMA0 * x2.abs() / gv;
+            if rate > 0.0 {
+                let z_ss = x2 / rate;
+                self.z = z_ss + (self.z - z_ss) * (-rate * h).exp();
+            }
+            self.x1 += 0.5 * (self.x2 + x2) * h;
+            self.x2 = x2;
+            self.t += h;
+        }
+    }
+}
+
+/// The shipped 1 kHz profile (config/default.toml) as a controller
+/// configuration.
+fn shipped(law: LawKind) -> ControllerConfig {
+    let c = ControllerConfig::example(law);
+    ControllerConfig {
+        gains: BacksteppingGains {
+            c1: 15.0,
+            c2: 4.1e9,
+            c3: 100.0,
+            anti_windup: true,
+            filter_step: FilterStep::Exact,
+            theta2_max: 1.0,
+            estimate_prior: EstimatePrior::Nominal,
+            ..BacksteppingGains::PAPER
+        },
+        reference: ReferenceConfig {
+            velocity_mps: V,
+            soft_start_tau_s: 1.0,
+            retarget_tau_s: 1.0,
+        },
+        interlock: InterlockConfig {
+            f_min_n: F_MIN,
+            p_max_n: P_MAX,
+            action: SafeAction::Hold { rate_n_per_s: 1e6 },
+            recovery_samples: 50,
+            latch_law_faults: true,
+        },
+        load: LoadObserverConfig {
+            enabled: true,
+            bandwidth_rad_per_s: 100.0,
+            delay_samples: 1,
+            mass_kg: 4.5e5,
+            thrust_margin: 0.98,
+            feed_law: true,
+            capture_s: 0.02,
+            governor_tau_s: 0.05,
+        },
+        ..c
+    }
+}
+
+/// A closed loop: controller, plant, one sample of delay.
+struct Loop {
+    c: Controller,
+    p: Plant,
+    k: u32,
+    /// Thrust sent last cycle: acts over the coming period.
+    in_flight: f64,
+    /// Thrust acting now.
+    acting: f64,
+    /// A link fault to report instead of the sample, for so many cycles.
+    link_fault: Option<(Fault, u32)>,
+    /// Measured velocity replaced by NaN (a machine without a velocity sensor).
+    no_x2: bool,
+}
+
+impl Loop {
+    fn new(cfg: ControllerConfig, f_load: f64) -> Self {
+        Self {
+            c: Controller::new(cfg),
+            p: Plant::new(f_load),
+            k: 0,
+            in_flight: F_U0,
+            acting: F_U0,
+            link_fault: None,
+            no_x2: false,
+        }
+    }
+
+    fn cycle(&mut self) -> Output {
+        let t = f64::from(self.k) * MS;
+        let link_fault = match &mut self.link_fault {
+            Some((f, n)) if *n > 0 => {
+                *n -= 1;
+                Some(*f)
+            }
+            _ => None,
+        };
+        let out = self.c.step(&Input {
+            t,
+            dt: MS,
+            x1: self.p.x1,
+            x2: if self.no_x2 { f64::NAN } else { self.p.x2 },
+            z_truth: f64::NAN,
+            link_fault,
+        });
+        assert!(
+            out.f_u_n.is_finite() && (F_MIN..=P_MAX).contains(&out.f_u_n),
+            "t = {t}: thrust {}",
+            out.f_u_n
+        );
+        self.acting = self.in_flight;
+        self.in_flight = out.f_u_n;
+        self.p.advance(self.acting, MS);
+        self.k += 1;
+        out
+    }
+
+    /// Run to time `t_end` [s]; returns every output.
+    fn run_to(&mut self, t_end: f64) -> Vec<Output> {
+        let mut v = Vec::new();
+        while f64::from(self.k) * MS < t_end - 0.5 * MS {
+            v.push(self.cycle());
+        }
+        v
+    }
+}
+
+fn rel(a: f64, b: f64) -> f64 {
+    ((a - b) / b).abs()
+}
+
+/// The paper's ground (F = F_u(0) = 7.77 MN) with the shipped profile: the
+/// capture holds the start thrust for 20 ms, the law then takes the machine
+/// to 1 mm/s with F_u at SPEC's 1.2569e7 N, the load estimate is the load,
+/// and the ground is not too hard (1 mm/s needs 12.569 MN < P_max).
+#[test]
+fn shipped_profile_on_the_papers_ground_reaches_the_papers_steady_state() {
+    let f = 7.77e6;
+    let mut l = Loop::new(shipped(LawKind::Backstepping), f);
+    let outs = l.run_to(8.0);
+    for (k, o) in outs.iter().enumerate() {
+        assert!(o.fault.is_none(), "cycle {k}: {:?}", o.fault);
+        // Capture: 20 cycles of 1 ms with the law suspended and the start thrust held.
+        if k < 19 {
+            assert!(o.load.capturing && !o.law_active, "cycle {k}");
+            assert_eq!(o.f_u_n, F_U0, "cycle {k}: the capture holds the thrust");
+        }
+        if k > 21 {
+            assert!(!o.load.capturing && o.law_active, "cycle {k}");
+        }
+    }
+    let last = outs.last().unwrap();
+    let need = f_need(f, V);
+    assert!((need - 1.2569e7).abs() < 1e3, "SPEC's steady thrust {need}");
+    assert!(
+        rel(last.f_u_n, need) < 2e-3,
+        "F_u {} N, needed {need} N",
+        last.f_u_n
+    );
+    assert!(rel(l.p.x2, V) < 1e-3, "x2 {} m/s", l.p.x2);
+    assert!(
+        rel(last.load.f_hat_n, f) < 1e-3,
+        "F_hat {} N",
+        last.load.f_hat_n
+    );
+    assert!(!last.load.thrust_limited);
+    // The ground allows a little less than 1 mm/s at 0.98 P_max: within the
+    // governor's dead band, so the setpoint is kept.
+    let v_lim = v_allowed(f, 0.98 * P_MAX);
+    assert!(
+        rel(last.load.v_limit_mps, v_lim) < 1e-3,
+        "{} vs {v_lim}",
+        last.load.v_limit_mps
+    );
+    assert_eq!(l.c.reference().target(), V);
+    assert!((last.x2d - V).abs() < 1e-6);
+}
+
+/// Ground too hard for the setpoint (F = 9 MN: 1 mm/s needs 13.8 MN >
+/// P_max). During the capture the law is suspended and the governor idle:
+/// the flag comes from the thrust the setpoint needs, as soon as the load is
+/// estimated. Then the governor lowers the speed to what 0.98 P_max carries,
+/// the machine advances there thrust-limited, and nothing trips.
+#[test]
+fn hard_ground_is_reported_during_the_capture_and_advanced_on_governed() {
+    let f = 9e6;
+    assert!(f_need(f, V) > P_MAX);
+    let v_lim = v_allowed(f, 0.98 * P_MAX);
+    let mut l = Loop::new(shipped(LawKind::Backstepping), f);
+    // The bristles settle at the governed speed with g / (sigma0 v), about 2 s.
+    let outs = l.run_to(12.0);
+    for (k, o) in outs.iter().enumerate() {
+        assert!(o.fault.is_none(), "cycle {k}: {:?}", o.fault);
+        if (5..19).contains(&k) {
+            assert!(o.load.capturing && !o.law_active, "cycle {k}");
+            assert!(
+                o.load.thrust_limited,
+                "cycle {k}: hard ground not reported in the capture"
+            );
+        }
+        if k > 25 {
+            assert!(o.load.thrust_limited, "cycle {k}: {:?}", o.load);
+        }
+    }
+    let last = outs.last().unwrap();
+    assert!(
+        rel(last.load.v_limit_mps, v_lim) < 1e-3,
+        "{} vs {v_lim}",
+        last.load.v_limit_mps
+    );
+    // The governor moves its target in steps of its dead band (1e-5 m/s).
+    let band = shield_control::reference::GOVERNOR_DEADBAND_MPS;
+    let target = l.c.reference().target();
+    assert!(
+        target <= V - band && (target - v_lim).abs() <= band,
+        "target {target}"
+    );
+    assert!(l.c.reference().is_governed());
+    assert_eq!(
+        l.c.reference().setpoint(),
+        V,
+        "the operator's setpoint is kept"
+    );
+    assert!(
+        (l.p.x2 - target).abs() < 1e-6,
+        "x2 {} m/s, target {target}",
+        l.p.x2
+    );
+    assert!(
+        rel(last.f_u_n, f_need(f, target)) < 1e-3,
+        "F_u {}",
+        last.f_u_n
+    );
+    assert!(
+        last.f_u_n <= 0.98 * P_MAX * (1.0 + 1e-3),
+        "F_u {}",
+        last.f_u_n
+    );
+    assert!(
+        rel(last.load.f_hat_n, f) < 1e-3,
+        "F_hat {} N",
+        last.load.f_hat_n
+    );
+}
+
+/// The ground hardens under a running machine (7.77 -> 9 MN at 3 s) and
+/// softens again (-> 7 MN at 6 s): thrust-limited in between at the speed
+/// the ground allows, never a fault, and back at the setpoint afterwards.
+#[test]
+fn a_hard_layer_is_crossed_thrust_limited_and_the_setpoint_returns() {
+    let mut l = Loop::new(shipped(LawKind::Backstepping), 7.77e6);
+    let a = l.run_to(3.0);
+    assert!(!a.last().unwrap().load.thrust_limited);
+    l.p.f = 9e6;
+    let b = l.run_to(6.0);
+    let v_hard = v_allowed(9e6, 0.98 * P_MAX);
+    let lb = b.last().unwrap();
+    assert!(lb.load.thrust_limited);
+    let band = shield_control::reference::GOVERNOR_DEADBAND_MPS;
+    assert!(
+        (l.p.x2 - v_hard).abs() < band + 1e-6,
+        "x2 {} m/s, allowed {v_hard}",
+        l.p.x2
+    );
+    // The lost distance is not caught up: x1d follows the machine.
+    assert!(
+        (lb.x1d - l.p.x1).abs() < 1e-4,
+        "x1d {} x1 {}",
+        lb.x1d,
+        l.p.x1
+    );
+    l.p.f = 7e6;
+    let c = l.run_to(12.0);
+    for (k, o) in a.iter().chain(&b).chain(&c).enumerate() {
+        assert!(o.fault.is_none(), "cycle {k}: {:?}", o.fault);
+    }
+    let lc = c.last().unwrap();
+    assert!(!lc.load.thrust_limited, "{:?}", lc.load);
+    assert!(rel(l.p.x2, V) < 2e-3, "x2 {} m/s", l.p.x2);
+    assert!(rel(lc.f_u_n, f_need(7e6, V)) < 2e-3, "F_u {}", lc.f_u_n);
+}
+
+/// A data fault in a steady run: the thrust is held, the law returns after
+/// the recovery count (50 samples) without a thrust step, and the machine is
+/// back on its reference; the laws differ in what they must blend out.
+#[test]
+fn recovery_after_a_data_gap_has_no_thrust_step() {
+    for law in [LawKind::Backstepping, LawKind::PiFf] {
+        let mut l = Loop::new(shipped(law), 7.77e6);
+        let a = l.run_to(4.0);
+        let before = a.last().unwrap().f_u_n;
+        l.link_fault = Some((Fault::StaleMeasurement, 10));
+        let b = l.run_to(8.0);
+        let mut prev = before;
+        let mut returned = None;
+        for (k, o) in b.iter().enumerate() {
+            assert!(
+                (o.f_u_n - prev).abs() < 2e4,
+                "{law:?} cycle {k}: step {} N",
+                o.f_u_n - prev
+            );
+            prev = o.f_u_n;
+            if o.law_active && returned.is_none() {
+                returned = Some(k);
+            }
+        }
+        assert_eq!(
+            returned,
+            Some(10 + 50 - 1),
+            "{law:?}: 10 faulted + 50 good samples"
+        );
+        let last = b.last().unwrap();
+        assert!(rel(l.p.x2, V) < 2e-3, "{law:?}: x2 {}", l.p.x2);
+        assert!(
+            rel(last.f_u_n, f_need(7.77e6, V)) < 2e-3,
+            "{law:?}: F_u {}",
+            last.f_u_n
+        );
+    }
+}
+
+/// A machine with a stroke sensor only: the velocity is estimated and the
+/// measurement's x2 (NaN here) never read; the run is the same steady state.
+#[test]
+fn a_derived_velocity_reaches_the_same_steady_state() {
+    let cfg = ControllerConfig {
+        velocity: VelocitySource::Derived,
+        ..shipped(LawKind::Backstepping)
+    };
+    let mut l = Loop::new(cfg, 7.77e6);
+    l.no_x2 = true;
+    let outs = l.run_to(8.0);
+    for (k, o) in outs.iter().enumerate() {
+        assert!(
+            o.fault.is_none() && o.rejected.is_none(),
+            "cycle {k}: {:?}",
+            o.fault
+        );
+    }
+    let last = outs.last().unwrap();
+    assert!(rel(l.p.x2, V) < 2e-3, "x2 {}", l.p.x2);
+    assert!(
+        rel(last.x2_used, l.p.x2) < 2e-3,
+        "estimate {} true {}",
+        last.x2_used,
+        l.p.x2
+    );
+    assert!(
+        rel(last.f_u_n, f_need(7.77e6, V)) < 2e-3,
+        "F_u {}",
+        last.f_u_n
+    );
+    assert!(
+        l.c.kinematic_residual_m().abs() < 1e-5,
+        "{}",
+        l.c.kinematic_residual_m()
+    );
+}
