@@ -414,14 +414,26 @@ fn a_derived_velocity_reaches_the_same_steady_state() {
     };
     let mut l = Loop::new(cfg, 7.77e6);
     l.no_x2 = true;
-    let outs = l.run_to(8.0);
-    for (k, o) in outs.iter().enumerate() {
+    let mut outs = Vec::new();
+    let mut worst = 0.0f64;
+    for k in 0..8000 {
+        let x2_true = l.p.x2;
+        let o = l.cycle();
         assert!(
             o.fault.is_none() && o.rejected.is_none(),
             "cycle {k}: {:?}",
             o.fault
         );
+        if k >= 200 {
+            worst = worst.max((o.x2_used - x2_true).abs());
+        }
+        outs.push(o);
     }
+    // The estimate follows the machine through the start, where the bristle
+    // force rises from 0 to Fc over seconds: the prior models it from the
+    // observer's z_hat (measured here 8.3e-8 m/s worst after 0.2 s; with the
+    // bristle force left to the lumped load estimate it is 4e-6 m/s).
+    assert!(worst < 5e-7, "worst velocity estimate error {worst} m/s");
     let last = outs.last().unwrap();
     assert!(rel(l.p.x2, V) < 2e-3, "x2 {}", l.p.x2);
     assert!(
@@ -440,4 +452,147 @@ fn a_derived_velocity_reaches_the_same_steady_state() {
         "{}",
         l.c.kinematic_residual_m()
     );
+}
+
+/// The recovery blend (controller.rs `recover`): the filtered law and PI
+/// continue exactly from the held thrust, but the unfiltered law's first
+/// demand is alpha2 + P_max/2, which at rest on the reference is about
+/// P_max/2 - d_hat = 6.4 MN against the 7.77 MN held. That difference D is
+/// blended out linearly over `recovery_blend_s`: the demand is the law's
+/// output plus D (1 - s / 0.5 s), then the law's alone.
+#[test]
+fn the_unfiltered_laws_recovery_step_is_blended_out_linearly() {
+    let cfg = ControllerConfig::example(LawKind::BacksteppingUnfiltered);
+    assert_eq!(cfg.recovery_blend_s, 0.5);
+    let mut c = Controller::new(cfg);
+    c.hold();
+    let at_rest = |t: f64| Input {
+        t,
+        dt: MS,
+        x1: 0.0,
+        x2: 0.0,
+        z_truth: f64::NAN,
+        link_fault: None,
+    };
+    let mut k = 1u32;
+    for _ in 0..10 {
+        let o = c.step(&at_rest(f64::from(k) * MS));
+        assert!(!o.law_active);
+        assert_eq!(o.f_u_n, F_U0, "the hold keeps the start thrust");
+        k += 1;
+    }
+    assert!(c.resume());
+    // Wait for the recovery count; the machine stands still until then.
+    let (t_r, first) = loop {
+        let t = f64::from(k) * MS;
+        k += 1;
+        let o = c.step(&at_rest(t));
+        if o.law_active {
+            break (t, o);
+        }
+        assert!(k < 100, "no recovery");
+    };
+    // Bumpless: the first demand is the held thrust.
+    assert!(
+        (first.f_u_law_n - F_U0).abs() < 1e-6 * F_U0,
+        "{}",
+        first.f_u_law_n
+    );
+    let d = F_U0 - first.signals.f_u;
+    assert!(
+        (d - (F_U0 - 0.5 * P_MAX)).abs() < 0.05 * d,
+        "law's own first demand {} N",
+        first.signals.f_u
+    );
+    // From here the machine follows the re-anchored reference exactly:
+    // x2d = v (1 - exp(-s / tau)), tau = retarget_tau_s, from x1 = 0.
+    let tau = cfg.reference.retarget_tau_s;
+    for j in 1..700u32 {
+        let t = f64::from(k) * MS;
+        k += 1;
+        let s = t - t_r;
+        let o = c.step(&Input {
+            x1: V * s + V * tau * (-s / tau).exp_m1(),
+            x2: -V * (-s / tau).exp_m1(),
+            ..at_rest(t)
+        });
+        assert!(
+            o.law_active && o.fault.is_none(),
+            "cycle {j}: {:?}",
+            o.fault
+        );
+        let w = (1.0 - f64::from(j) * MS / 0.5).max(0.0);
+        let blend = o.f_u_law_n - o.signals.f_u;
+        assert!(
+            (blend - d * w).abs() < 1e-6 * d,
+            "cycle {j}: blend {blend} N, expected {} N",
+            d * w
+        );
+        assert_eq!(o.f_u_n, o.f_u_law_n.clamp(F_MIN, P_MAX), "cycle {j}");
+    }
+}
+
+/// What the controller hands the law, cycle by cycle, with and without the
+/// load feed: a law of the same kind stepped beside it on the cycle's
+/// measured data, reference and friction state (and, with the feed, the
+/// cycle's load estimate) gives the same demand. The laws themselves are
+/// checked against SPEC in `mutants_backstepping.rs`; this checks the wiring.
+#[test]
+fn the_law_gets_the_cycles_data_and_the_load_feed_only_when_configured() {
+    use shield_control::{Backstepping, InputFilter, PiFf};
+    for law in [LawKind::Backstepping, LawKind::PiFf] {
+        for feed in [false, true] {
+            let base = shipped(law);
+            let cfg = ControllerConfig {
+                load: LoadObserverConfig {
+                    feed_law: feed,
+                    ..base.load
+                },
+                ..base
+            };
+            let mut shadow_b = Backstepping::new(cfg.gains, cfg.model, InputFilter::Filtered, F_U0)
+                .with_thrust_range(F_MIN, P_MAX);
+            let mut shadow_p = PiFf::new(cfg.pi, cfg.model, F_MIN, F_U0);
+            let mut l = Loop::new(cfg, 7.77e6);
+            let mut ran = 0;
+            for k in 0..1500 {
+                let t = f64::from(l.k) * MS;
+                let o = l.cycle();
+                assert!(o.fault.is_none(), "{law:?} feed {feed} cycle {k}");
+                if !o.law_active {
+                    continue;
+                }
+                ran += 1;
+                let x1 = o.signals.eta1 + o.x1d;
+                let want = match law {
+                    LawKind::PiFf => {
+                        if feed {
+                            shadow_p.set_load_feed(Some(l.c.load_observer().w_hat()), o.x2d);
+                        }
+                        // The PI law has no barrier; its u is SPEC's F_u - P_max/2
+                        // and its eta2 the velocity error e2.
+                        assert!(o.barrier_ratio.is_nan());
+                        let u = o.signals.f_u - 0.5 * P_MAX;
+                        assert!((o.signals.u - u).abs() < 1e-6 && (o.state.u - u).abs() < 1e-6);
+                        assert_eq!(o.signals.eta2, o.x2_used - o.x2d);
+                        shadow_p.step(x1, o.x1d, o.x2d, MS)
+                    }
+                    _ => {
+                        if feed {
+                            shadow_b.set_load_feed(Some(o.load.f_hat_n));
+                        }
+                        let r = o.signals.eta2.abs() / cfg.gains.kb2;
+                        assert!((o.barrier_ratio - r).abs() < 1e-12, "{}", o.barrier_ratio);
+                        shadow_b.step(x1, o.x2_used, o.z_used, o.x1d, o.x2d, MS).f_u
+                    }
+                };
+                assert!(
+                    (o.f_u_law_n - want).abs() <= 1e-9 * want,
+                    "{law:?} feed {feed} cycle {k} (t {t}): controller {} N, law {want} N",
+                    o.f_u_law_n
+                );
+            }
+            assert!(ran > 1400, "{law:?}: the law ran {ran} cycles");
+        }
+    }
 }
