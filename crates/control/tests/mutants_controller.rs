@@ -394,6 +394,21 @@ fn recovery_after_a_data_gap_has_no_thrust_step() {
             Some(10 + 50 - 1),
             "{law:?}: 10 faulted + 50 good samples"
         );
+        if law == LawKind::Backstepping {
+            // The barrier margin stays visible while the law is suspended,
+            // on the valid samples only.
+            for (k, o) in b.iter().enumerate().take(59) {
+                if k < 10 {
+                    assert!(o.rejected.is_some() && o.signals.eta2.is_nan(), "cycle {k}");
+                } else {
+                    assert!(
+                        !o.law_active && o.barrier_ratio < 0.5,
+                        "cycle {k}: {}",
+                        o.barrier_ratio
+                    );
+                }
+            }
+        }
         let last = b.last().unwrap();
         assert!(rel(l.p.x2, V) < 2e-3, "{law:?}: x2 {}", l.p.x2);
         assert!(
@@ -595,4 +610,61 @@ fn the_law_gets_the_cycles_data_and_the_load_feed_only_when_configured() {
             assert!(ran > 1400, "{law:?}: the law ran {ran} cycles");
         }
     }
+}
+
+/// Ground the machine cannot advance in at all (F = 10.5 MN: with
+/// stiction Fs = 7.77 MN nothing moves below F + Fs, and 12.8 MN is less):
+/// the law pushes at P_max, thrust-limited, the reference slips with the
+/// machine instead of running away from it, nothing trips; when the ground
+/// softens the machine advances at the setpoint again. And the other bound:
+/// a load that pushes the machine forward faster than the setpoint
+/// (F = -6 MN from the start, 1.3 mm/s at f_min) holds the thrust at f_min
+/// and slips the reference forward.
+#[test]
+fn at_a_thrust_bound_the_reference_slips_with_the_machine_and_nothing_trips() {
+    let mut l = Loop::new(shipped(LawKind::Backstepping), 7.77e6);
+    l.run_to(3.0);
+    l.p.f = 10.5e6;
+    let hard = l.run_to(8.0);
+    let last = hard.last().unwrap();
+    assert!((last.f_u_n - P_MAX).abs() < 1.0, "F_u {}", last.f_u_n);
+    assert!(last.load.thrust_limited);
+    // No steady sliding exists (min of g(v) + sigma2 v is 3.2 MN > 2.3 MN):
+    // the machine creeps to a stop as the bristles take up the load
+    // (sigma2 / sigma0 = 8 s).
+    assert!(l.p.x2 < 0.4 * V, "x2 {}", l.p.x2);
+    // x1d slipped with the machine: it is where the machine is (the
+    // reference's own advance over one period, 1 um, aside).
+    assert!(
+        (last.x1d - l.p.x1).abs() < 2e-5,
+        "x1d {} x1 {}",
+        last.x1d,
+        l.p.x1
+    );
+    l.p.f = 7e6;
+    let soft = l.run_to(16.0);
+    for (k, o) in hard.iter().chain(&soft).enumerate() {
+        assert!(o.fault.is_none(), "cycle {k}: {:?}", o.fault);
+    }
+    assert!(!soft.last().unwrap().load.thrust_limited);
+    assert!(rel(l.p.x2, V) < 2e-3, "x2 {}", l.p.x2);
+
+    // From the start (a step of 13.8 MN under a running machine is a
+    // barrier escape: x2 follows the load within 0.1 ms).
+    let mut l = Loop::new(shipped(LawKind::Backstepping), -6e6);
+    let pushed = l.run_to(8.0);
+    let last = pushed.last().unwrap();
+    for (k, o) in pushed.iter().enumerate() {
+        assert!(o.fault.is_none(), "cycle {k}: {:?}", o.fault);
+    }
+    assert!((last.f_u_n - F_MIN).abs() < 1.0, "F_u {}", last.f_u_n);
+    assert!(last.load.thrust_limited);
+    let v_free = v_allowed(-6e6, F_MIN);
+    assert!(rel(l.p.x2, v_free) < 1e-2, "x2 {} vs {v_free}", l.p.x2);
+    assert!(
+        (last.x1d - l.p.x1).abs() < 2e-5,
+        "x1d {} x1 {}",
+        last.x1d,
+        l.p.x1
+    );
 }
