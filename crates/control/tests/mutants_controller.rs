@@ -668,3 +668,55 @@ fn at_a_thrust_bound_the_reference_slips_with_the_machine_and_nothing_trips() {
         l.p.x1
     );
 }
+
+/// The thrust-limited flag during the start capture of a machine that is
+/// already advancing at the setpoint (0.3 mm/s, 9.7 MN, well inside P_max)
+/// under a friction model with 1.35 Fs: the thrust that holds the speed now
+/// decides, not F_hat + g(v) + sigma2 v, which with the bristle estimate
+/// still at 0 reads about 14 MN. During the capture the governor does not
+/// run, so the flag is this judgement alone.
+#[test]
+fn a_running_machine_inside_the_range_is_not_thrust_limited_under_a_wrong_model() {
+    use shield_control::NominalModel;
+    let v = 3e-4;
+    let f_run = 9.7e6;
+    let base = shipped(LawKind::Backstepping);
+    let model = NominalModel {
+        fs_n: 1.35 * FS,
+        ..NominalModel::PAPER
+    };
+    let cfg = ControllerConfig {
+        model,
+        reference: ReferenceConfig {
+            velocity_mps: v,
+            ..base.reference
+        },
+        f_u0_n: f_run,
+        ..base
+    };
+    let f = f_run - f_need(0.0, v);
+    let mut l = Loop::new(cfg, f);
+    l.p.x2 = v;
+    l.p.z = g(v) / SIGMA0;
+    l.in_flight = f_run;
+    l.c.start_at(0.0, 0.0, v, f_run);
+    // The nominal curve's verdict, for contrast: the load estimate is the
+    // load plus the bristle force (the observer's z_hat starts at 0), plus
+    // the model's g(v) + sigma2 v: above P_max.
+    let g_model = FC + (model.fs_n - FC) * (-(v / VS) * (v / VS)).exp();
+    let naive = (f + g(v)) + g_model + SIGMA2 * v;
+    assert!(naive > P_MAX, "{naive}");
+    let outs = l.run_to(0.019);
+    for (k, o) in outs.iter().enumerate() {
+        assert!(o.load.capturing && o.fault.is_none(), "cycle {k}");
+        assert!((o.f_u_n - f_run).abs() < 1.0, "cycle {k}: {}", o.f_u_n);
+        if k >= 3 {
+            assert!(!o.load.thrust_limited, "cycle {k}: {:?}", o.load);
+        }
+    }
+    assert!(
+        rel(l.p.x2, v) < 1e-3,
+        "the machine kept its speed: {}",
+        l.p.x2
+    );
+}
