@@ -720,3 +720,39 @@ fn a_running_machine_inside_the_range_is_not_thrust_limited_under_a_wrong_model(
         l.p.x2
     );
 }
+
+/// Without the load observer the thrust-limited flag is the bound alone:
+/// a machine 10 mm ahead of its reference drives the PI law to f_min within
+/// a few cycles (Kp = wc J2 = 8.2e10 N/m), and from then on the flag is set;
+/// there is no load estimate and no speed limit to report.
+#[test]
+fn without_the_observer_the_flag_is_the_thrust_bound() {
+    let cfg = ControllerConfig::example(LawKind::PiFf);
+    assert!(!cfg.load.enabled);
+    let mut c = Controller::new(cfg);
+    let mut at_bound = 0;
+    for k in 1..200u32 {
+        let t = f64::from(k) * MS;
+        let o = c.step(&Input {
+            t,
+            dt: MS,
+            x1: 0.01 + V * t,
+            x2: V,
+            z_truth: f64::NAN,
+            link_fault: None,
+        });
+        assert!(o.law_active && o.fault.is_none(), "cycle {k}");
+        assert!(o.load.f_hat_n.is_nan() && o.load.v_limit_mps == f64::INFINITY);
+        assert!(!o.load.capturing);
+        let bound = o.f_u_law_n <= F_MIN * (1.0 + 1e-9);
+        assert_eq!(
+            o.load.thrust_limited, bound,
+            "cycle {k}: demand {}",
+            o.f_u_law_n
+        );
+        if bound {
+            at_bound += 1;
+        }
+    }
+    assert!(at_bound > 190, "{at_bound} cycles at f_min");
+}
