@@ -1,0 +1,376 @@
+//! Decisions of `ControllerProgram::step` checked value by value where the
+//! property test (`properties.rs`) checks invariants: the controller time of
+//! a cycle and of the sample the law runs on, and what every operator answer
+//! carries. The program runs in closed loop with the loopback plant (the
+//! paper's shield advancing at 1 mm/s when the program starts).
+
+#![allow(clippy::unwrap_used)] // a panic in a test is a failed test
+
+use shield_control::{ControllerConfig, LawKind};
+use shield_plant::{LoadProfile, PlantParams, PlantState};
+use shield_program::{
+    ClosedLoop, ControllerProgram, LinkLimits, LoopbackConfig, LoopbackLink,
+    MAX_REQUESTS_PER_CYCLE, ProgramConfig, SensorConfig, Tick,
+};
+use shield_protocol::{
+    OperatorAction, OperatorRequest, OperatorResponse, PlantMeasurement, ResponseCode,
+    SCHEMA_VERSION, measurement_status,
+};
+
+const P: u64 = 1_000_000;
+const T0: u64 = 1_000_000_000;
+const V: f64 = 1e-3;
+const V_MAX: f64 = 5e-3;
+const LOAD: f64 = 7.77e6;
+
+fn closed_loop() -> ClosedLoop {
+    let params = PlantParams {
+        earth_pressure_n: LOAD,
+        ..PlantParams::PAPER
+    };
+    let f_u0_n = params.steady_thrust(V);
+    let controller = ControllerConfig {
+        f_u0_n,
+        ..ControllerConfig::example(LawKind::Backstepping)
+    };
+    let pc = ProgramConfig {
+        controller,
+        limits: LinkLimits {
+            stale_periods: 8,
+            stale_ns: 8 * P,
+            lost_ns: 50 * P,
+            future_tolerance_ns: P,
+            gap_storm_gaps: 20,
+            gap_storm_window: 1000,
+        },
+        period_ns: P,
+        velocity_max_mps: V_MAX,
+        overrun_budget: 10,
+        overrun_window: 100,
+    };
+    let lc = LoopbackConfig {
+        params,
+        load: LoadProfile::constant(LOAD),
+        initial: PlantState {
+            x1: 0.0,
+            x2: V,
+            z: params.g(V) / params.sigma0_n_per_m,
+        },
+        f_u0_n,
+        p_max_n: 1.28e7,
+        t0_ns: T0,
+        period_ns: P,
+        max_substep_s: 2.5e-4,
+        command_delay_samples: 1,
+        measurement_delay_samples: 0,
+        command_timeout_ns: 50 * P,
+        safe_thrust_n: 8.5e6,
+        sensors: SensorConfig::default(),
+        jitter: None,
+    };
+    ClosedLoop::new(ControllerProgram::new(pc, T0), LoopbackLink::new(lc, &[]))
+}
+
+/// The cycle's controller time is its deadline since t0, its dt the
+/// elapsed time; the law runs on the sample's time of validity, so the
+/// reference it is compared with advances 1 mm/s x 1 ms per cycle.
+#[test]
+fn controller_time_is_the_deadline_and_the_law_runs_at_the_samples_time() {
+    let mut cl = closed_loop();
+    let mut prev_x1d = None;
+    let mut ran = 0;
+    for _ in 0..300 {
+        let lt = cl.tick(&[], false);
+        let (tick, _) = lt.input.unwrap();
+        let rec = lt.step.unwrap().record;
+        let t = (tick.deadline_ns - T0) as f64 * 1e-9;
+        assert!((rec.t - t).abs() <= 1e-12, "t {} vs {t}", rec.t);
+        assert!((rec.dt - tick.elapsed_ns as f64 * 1e-9).abs() <= 1e-15);
+        let Some(out) = rec.out else {
+            assert_eq!(rec.t_law, rec.t, "before the take-over");
+            assert!(!cl.program.ran_on_good_sample());
+            continue;
+        };
+        assert_eq!(cl.program.ran_on_good_sample(), ran > 0 || rec.fresh);
+        if rec.fresh {
+            let t_valid = (rec.measurement.t_valid_ns - T0) as f64 * 1e-9;
+            assert!(
+                (rec.t_law - t_valid).abs() <= 1e-12,
+                "t_law {} vs {t_valid}",
+                rec.t_law
+            );
+            assert!(rec.t_law <= rec.t);
+        }
+        assert!(out.law_active && out.fault.is_none(), "{:?}", out.fault);
+        if let Some(p) = prev_x1d {
+            let dx: f64 = out.x1d - p;
+            assert!(
+                (dx - V * 1e-3).abs() < 1e-3 * V * 1e-3,
+                "x1d advanced {dx} m"
+            );
+        }
+        prev_x1d = Some(out.x1d);
+        ran += 1;
+    }
+    assert!(ran > 290, "the law ran {ran} cycles");
+}
+
+fn request(id: u64, action: u32, value_mps: f64) -> OperatorRequest {
+    OperatorRequest {
+        request_id: id,
+        action,
+        value_mps,
+        ..OperatorRequest::default()
+    }
+}
+
+fn answer(cl: &mut ClosedLoop, r: OperatorRequest) -> (OperatorResponse, f64) {
+    let step = cl.tick(&[r], false).step.unwrap();
+    assert_eq!(step.responses.as_slice().len(), 1);
+    (step.responses.as_slice()[0], step.record.v_set_mps)
+}
+
+/// Every answer echoes its request, says accepted exactly when its code is
+/// ok, and carries a value in effect only when it set one (NaN otherwise,
+/// never 0 m/s, which would read as a stop).
+#[test]
+fn every_answer_carries_its_id_code_and_only_a_value_it_set() {
+    let mut cl = closed_loop();
+    for _ in 0..20 {
+        cl.tick(&[], false);
+    }
+    let set = OperatorAction::SetVelocity.as_u32();
+    let cases = [
+        (request(11, set, 2e-3), ResponseCode::Ok, Some(2e-3)),
+        (request(12, set, V_MAX), ResponseCode::Ok, Some(V_MAX)),
+        (
+            request(13, set, V_MAX * (1.0 + 1e-12)),
+            ResponseCode::OutOfRange,
+            None,
+        ),
+        (request(14, set, -1e-6), ResponseCode::OutOfRange, None),
+        (request(15, set, f64::NAN), ResponseCode::NotFinite, None),
+        (
+            request(16, set, f64::INFINITY),
+            ResponseCode::NotFinite,
+            None,
+        ),
+        (request(17, 99, 1e-3), ResponseCode::UnknownAction, None),
+        (
+            OperatorRequest {
+                schema_version: SCHEMA_VERSION + 1,
+                ..request(18, set, 1e-3)
+            },
+            ResponseCode::SchemaMismatch,
+            None,
+        ),
+        (
+            request(19, OperatorAction::Resume.as_u32(), 0.0),
+            ResponseCode::CauseStillPresent,
+            None,
+        ),
+        (
+            request(20, OperatorAction::Acknowledge.as_u32(), 0.0),
+            ResponseCode::Ok,
+            None,
+        ),
+        (
+            request(21, OperatorAction::Hold.as_u32(), 0.0),
+            ResponseCode::Ok,
+            None,
+        ),
+        (
+            request(22, OperatorAction::Resume.as_u32(), 0.0),
+            ResponseCode::Ok,
+            None,
+        ),
+    ];
+    let mut setpoint = V;
+    for (r, code, value) in cases {
+        let (resp, v_set) = answer(&mut cl, r);
+        assert_eq!(resp.request_id, r.request_id);
+        assert_eq!(resp.code, code.as_u32(), "request {}", r.request_id);
+        assert_eq!(
+            resp.accepted,
+            u32::from(code == ResponseCode::Ok),
+            "request {}",
+            r.request_id
+        );
+        match value {
+            Some(v) => {
+                assert_eq!(resp.applied_value_mps, v);
+                setpoint = v;
+            }
+            None => assert!(
+                resp.applied_value_mps.is_nan(),
+                "request {}: {}",
+                r.request_id,
+                resp.applied_value_mps
+            ),
+        }
+        assert_eq!(
+            v_set, setpoint,
+            "request {}: the setpoint in effect",
+            r.request_id
+        );
+    }
+    // At most MAX_REQUESTS_PER_CYCLE answers a cycle.
+    let many: Vec<_> = (0..MAX_REQUESTS_PER_CYCLE as u64 + 3)
+        .map(|i| request(100 + i, set, 1e-3))
+        .collect();
+    let step = cl.tick(&many, false).step.unwrap();
+    let ids: Vec<u64> = step
+        .responses
+        .as_slice()
+        .iter()
+        .map(|r| r.request_id)
+        .collect();
+    let want: Vec<u64> = (0..MAX_REQUESTS_PER_CYCLE as u64)
+        .map(|i| 100 + i)
+        .collect();
+    assert_eq!(ids, want);
+}
+
+/// The program alone, driven by hand with made-up samples.
+fn program() -> ControllerProgram {
+    let controller = ControllerConfig::example(LawKind::Backstepping);
+    ControllerProgram::new(
+        ProgramConfig {
+            controller,
+            limits: LinkLimits {
+                stale_periods: 8,
+                stale_ns: 8 * P,
+                lost_ns: 50 * P,
+                future_tolerance_ns: P,
+                gap_storm_gaps: 20,
+                gap_storm_window: 1000,
+            },
+            period_ns: P,
+            velocity_max_mps: V_MAX,
+            overrun_budget: 10,
+            overrun_window: 100,
+        },
+        T0,
+    )
+}
+
+fn tick(k: u64, elapsed: u64) -> Tick {
+    Tick {
+        index: k,
+        deadline_ns: T0 + k * P,
+        now_ns: T0 + k * P,
+        elapsed_ns: elapsed,
+    }
+}
+
+/// Before the take-over the program commands what the actuator reports it
+/// applies when that is a thrust (finite, > 0; clamped to the range), and
+/// otherwise the start thrust: a report of 0 N or a negative one is not a
+/// thrust to hold (clamped, it would drop the machine to f_min).
+#[test]
+fn before_the_take_over_the_command_is_the_applied_thrust_or_the_start_thrust() {
+    let f_u0 = ControllerConfig::example(LawKind::Backstepping).f_u0_n;
+    for (applied, want) in [
+        (9e6, 9e6),
+        (2e7, 1.28e7),
+        (0.0, f_u0),
+        (-5.0, f_u0),
+        (f64::NAN, f_u0),
+        (f64::INFINITY, f_u0),
+    ] {
+        let mut p = program();
+        for k in 1..4u64 {
+            let m = PlantMeasurement {
+                seq: k,
+                t_valid_ns: T0 + k * P,
+                // Not an answer to a command: no take-over.
+                cmd_seq_applied: 0,
+                f_u_applied_n: applied,
+                status: measurement_status::SENSOR_OK,
+                ..PlantMeasurement::default()
+            };
+            let out = p.step(&tick(k, P), Some(m), &[], false);
+            assert!(!p.started() && !p.ran_on_good_sample());
+            assert_eq!(out.command.f_u_n, want, "applied {applied}");
+        }
+    }
+}
+
+/// The link is supervised in executed cycles: a plant that stops
+/// publishing is stale after `stale_periods` (8) cycles without a new
+/// sample, long before it is lost (50 ms); and deadlines the controller
+/// itself skipped do not make the plant's sequence jumps a gap storm.
+#[test]
+fn staleness_counts_executed_cycles_and_own_skips_are_not_gaps() {
+    let mut p = program();
+    let mut seq = 0;
+    let mut sample = |k: u64| {
+        seq += 1;
+        PlantMeasurement {
+            seq,
+            t_valid_ns: T0 + k * P,
+            cmd_seq_applied: seq,
+            x1_m: V * (k as f64) * 1e-3,
+            x2_mps: V,
+            f_u_applied_n: 7.77e6,
+            status: measurement_status::SENSOR_OK,
+            ..PlantMeasurement::default()
+        }
+    };
+    for k in 1..20u64 {
+        let r = p.step(&tick(k, P), Some(sample(k)), &[], false).record;
+        assert!(r.link_fault.is_none(), "cycle {k}: {:?}", r.link_fault);
+    }
+    let mut first_stale = None;
+    for k in 20..40u64 {
+        let r = p.step(&tick(k, P), None, &[], false).record;
+        if r.link_fault.is_some() && first_stale.is_none() {
+            first_stale = Some((k, r.link_fault));
+        }
+    }
+    assert_eq!(
+        first_stale,
+        Some((20 + 8, Some(shield_control::Fault::StaleMeasurement)))
+    );
+}
+
+/// Sequence jumps: when the controller itself ran late (two deadlines per
+/// cycle) the plant's samples in between are not lost ones; when it ran on
+/// time, a jump is samples the link lost, and 20 of them in the window are a
+/// gap storm.
+#[test]
+fn sequence_jumps_are_a_storm_only_when_the_controller_was_on_time() {
+    for (own_skip, storm_at) in [(true, None), (false, Some(20))] {
+        let mut p = program();
+        let mut first = None;
+        for i in 1..=40u64 {
+            // The plant publishes at every deadline; one in two reaches us.
+            let k = 2 * i;
+            let m = PlantMeasurement {
+                seq: k,
+                t_valid_ns: T0 + k * P,
+                cmd_seq_applied: i,
+                x1_m: V * (k as f64) * 1e-3,
+                x2_mps: V,
+                f_u_applied_n: 7.77e6,
+                status: measurement_status::SENSOR_OK,
+                ..PlantMeasurement::default()
+            };
+            let (index, elapsed) = if own_skip { (k, 2 * P) } else { (i, P) };
+            let t = Tick {
+                index,
+                deadline_ns: T0 + k * P,
+                now_ns: T0 + k * P,
+                elapsed_ns: elapsed,
+            };
+            let r = p.step(&t, Some(m), &[], false).record;
+            if r.link_fault == Some(shield_control::Fault::SequenceGapStorm) && first.is_none() {
+                first = Some(i);
+            }
+            if i > 1 {
+                assert_eq!(r.sequence_gaps, i - 1, "one sample missed per cycle");
+            }
+        }
+        assert_eq!(first, storm_at.map(|n: u64| n + 1), "own skips: {own_skip}");
+    }
+}
