@@ -374,3 +374,49 @@ fn sequence_jumps_are_a_storm_only_when_the_controller_was_on_time() {
         assert_eq!(first, storm_at.map(|n: u64| n + 1), "own skips: {own_skip}");
     }
 }
+
+/// The take-over: on the first sample that answers a command this program
+/// sent (the newest one included), from a plant that follows commands; not
+/// on an answer to a command never sent, nor from a plant in its own safe
+/// behaviour. The record carries the wake-up latency of the cycle.
+#[test]
+fn the_take_over_needs_an_answer_to_a_sent_command_from_a_following_plant() {
+    let sample = |k: u64, answers: u64, status: u32| PlantMeasurement {
+        seq: k,
+        t_valid_ns: T0 + k * P,
+        cmd_seq_applied: answers,
+        x1_m: 0.0,
+        x2_mps: 0.0,
+        f_u_applied_n: 7.77e6,
+        status,
+        ..PlantMeasurement::default()
+    };
+    let ok = measurement_status::SENSOR_OK;
+    let safe = ok | measurement_status::SAFE_BEHAVIOUR;
+    for (answers, status, takes_over) in [
+        (1, ok, true),    // the newest command sent (cycle 1 sent command 1)
+        (2, ok, false),   // never sent
+        (0, ok, false),   // none
+        (1, safe, false), // the plant applies its own safe thrust
+    ] {
+        let mut p = program();
+        let late = 123_000;
+        let first = p.step(
+            &Tick {
+                now_ns: T0 + P + late,
+                ..tick(1, P)
+            },
+            None,
+            &[],
+            false,
+        );
+        assert_eq!(first.command.seq, 1);
+        assert_eq!(first.record.timing.wake_latency_ns, late);
+        p.step(&tick(2, P), Some(sample(2, answers, status)), &[], false);
+        assert_eq!(
+            p.started(),
+            takes_over,
+            "answers {answers}, status {status:#x}"
+        );
+    }
+}
