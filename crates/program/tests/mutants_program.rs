@@ -419,4 +419,22 @@ fn the_take_over_needs_an_answer_to_a_sent_command_from_a_following_plant() {
             "answers {answers}, status {status:#x}"
         );
     }
+    // The law starts bumplessly from the thrust the plant reports, or from
+    // the start thrust when the report is not a thrust.
+    let f_u0 = ControllerConfig::example(LawKind::Backstepping).f_u0_n;
+    for (applied, want) in [(9e6, 9e6), (0.0, f_u0), (-1.0, f_u0), (f64::NAN, f_u0)] {
+        let mut p = program();
+        p.step(&tick(1, P), None, &[], false);
+        let out = p.step(
+            &tick(2, P),
+            Some(PlantMeasurement {
+                f_u_applied_n: applied,
+                ..sample(2, 1, ok)
+            }),
+            &[],
+            false,
+        );
+        assert!(p.started());
+        assert_eq!(out.command.f_u_n, want, "applied {applied}");
+    }
 }
