@@ -348,8 +348,10 @@ fn sequence_jumps_are_a_storm_only_when_the_controller_was_on_time() {
             let k = 2 * i;
             let m = PlantMeasurement {
                 seq: k,
-                t_valid_ns: T0 + k * P,
-                cmd_seq_applied: i,
+                // Sampled half a period before the deadline it arrives at.
+                t_valid_ns: T0 + k * P - P / 2,
+                // The answer to the previous cycle's command.
+                cmd_seq_applied: i - 1,
                 x1_m: V * (k as f64) * 1e-3,
                 x2_mps: V,
                 f_u_applied_n: 7.77e6,
@@ -370,8 +372,21 @@ fn sequence_jumps_are_a_storm_only_when_the_controller_was_on_time() {
             if i > 1 {
                 assert_eq!(r.sequence_gaps, i - 1, "one sample missed per cycle");
             }
+            // The law runs at the sample's time of validity, except on a
+            // cycle with a link fault, which runs at the deadline.
+            if r.out.is_some() {
+                let t_valid = (m.t_valid_ns - T0) as f64 * 1e-9;
+                let want = if r.link_fault.is_some() { r.t } else { t_valid };
+                assert!(
+                    (r.t_law - want).abs() < 1e-12,
+                    "cycle {i}: t_law {} t {}",
+                    r.t_law,
+                    r.t
+                );
+            }
         }
         assert_eq!(first, storm_at.map(|n: u64| n + 1), "own skips: {own_skip}");
+        assert!(p.started());
     }
 }
 
@@ -429,6 +444,9 @@ fn the_take_over_needs_an_answer_to_a_sent_command_from_a_following_plant() {
             &tick(2, P),
             Some(PlantMeasurement {
                 f_u_applied_n: applied,
+                // Sampled half a period before the deadline.
+                t_valid_ns: T0 + 2 * P - P / 2,
+                x1_m: 0.25,
                 ..sample(2, 1, ok)
             }),
             &[],
@@ -436,5 +454,9 @@ fn the_take_over_needs_an_answer_to_a_sent_command_from_a_following_plant() {
         );
         assert!(p.started());
         assert_eq!(out.command.f_u_n, want, "applied {applied}");
+        // The reference starts where the machine was at that time.
+        let o = out.record.out.unwrap();
+        assert!(o.signals.eta1.abs() < 1e-12, "eta1 {}", o.signals.eta1);
+        assert_eq!(out.record.t_law, (2 * P - P / 2) as f64 * 1e-9);
     }
 }
