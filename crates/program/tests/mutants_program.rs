@@ -460,3 +460,46 @@ fn the_take_over_needs_an_answer_to_a_sent_command_from_a_following_plant() {
         assert_eq!(out.record.t_law, (2 * P - P / 2) as f64 * 1e-9);
     }
 }
+
+/// With the `truth` friction source the law uses the emulator's bristle
+/// state when the sample marks it valid, and the observer's otherwise.
+#[test]
+fn the_truth_friction_state_is_used_only_when_marked_valid() {
+    use shield_control::FrictionSource;
+    for valid in [1, 0] {
+        let mut p = ControllerProgram::new(
+            ProgramConfig {
+                controller: ControllerConfig {
+                    friction: FrictionSource::Truth,
+                    ..ControllerConfig::example(LawKind::Backstepping)
+                },
+                ..*program().config()
+            },
+            T0,
+        );
+        p.step(&tick(1, P), None, &[], false);
+        let out = p.step(
+            &tick(2, P),
+            Some(PlantMeasurement {
+                seq: 2,
+                t_valid_ns: T0 + 2 * P,
+                cmd_seq_applied: 1,
+                x1_m: 0.0,
+                x2_mps: 0.0,
+                f_u_applied_n: 7.77e6,
+                truth_valid: valid,
+                truth_z_m: 1.23e-3,
+                status: measurement_status::SENSOR_OK,
+                ..PlantMeasurement::default()
+            }),
+            &[],
+            false,
+        );
+        let z = out.record.out.unwrap().z_used;
+        if valid == 1 {
+            assert_eq!(z, 1.23e-3);
+        } else {
+            assert_eq!(z, 0.0, "the observer's z_hat at rest from z0 = 0");
+        }
+    }
+}
