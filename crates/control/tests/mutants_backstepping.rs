@@ -341,6 +341,17 @@ fn exact_filter_projection_clamp_and_nominal_prior() {
         unclamped.clamp(lo - half_p, hi - half_p) + half_p,
     );
     assert!(u + half_p >= lo && u + half_p <= hi);
+    // Both bounds: a range wholly above, then wholly below, the unclamped u.
+    for (lo, hi) in [
+        (unclamped + half_p + 0.05, unclamped + half_p + 1.0),
+        (unclamped + half_p - 1.0, unclamped + half_p - 0.05),
+    ] {
+        let mut l = law(gw, InputFilter::Filtered).with_thrust_range(lo, hi);
+        l.set_state(STATE);
+        l.step(x1, x2, z, x1d, x2d, dt);
+        let want = if lo > unclamped + half_p { lo } else { hi };
+        close("clamped F_u", l.state().u + half_p, want);
+    }
     // Without anti-windup the same range is not applied.
     let mut l = law(gains(), InputFilter::Filtered).with_thrust_range(lo, hi);
     l.set_state(STATE);
