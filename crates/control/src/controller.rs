@@ -662,16 +662,13 @@ impl Controller {
         if obs_on && at_bound && rejected.is_none() {
             // Thrust at its bound and the machine lags: the reference
             // slips to it (no catching up of a lost distance later).
-            let lagging = if demand >= p_max * (1.0 - 1e-9) {
-                inp.x1 < x1d
-            } else {
-                inp.x1 > x1d
-            };
+            let at_p_max = demand >= p_max * (1.0 - 1e-9);
+            let lagging = if at_p_max { inp.x1 < x1d } else { inp.x1 > x1d };
             if lagging {
                 self.reference.slip_to(inp.t, inp.x1);
-            }
-            if lagging && demand >= p_max * (1.0 - 1e-9) {
-                self.slipping = true;
+                // Behind at P_max: the speed cap of the governor, from the
+                // next cycle on (at f_min the machine runs ahead: no cap).
+                self.slipping |= at_p_max;
             }
         }
         if self.slipping && (!law_active || demand < self.cfg.load.thrust_margin * p_max) {
