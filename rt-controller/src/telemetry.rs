@@ -183,16 +183,7 @@ mod tests {
         for ns in [5_000, 15_000, 30_000, 2_500_000, 50_000_000] {
             wake.record(ns);
         }
-        let c = TelemetryContext {
-            law: LawKind::Backstepping,
-            kb2: 0.1,
-            p_max_n: 1e7,
-            rt_flags: 0,
-            safe_state_entries: 0,
-            wake_latency_p99_ns: 0,
-            wake_latency_max_ns: 0,
-            wake,
-        };
+        let c = TelemetryContext { wake, ..context() };
         let r = CycleRecord {
             index: 0,
             deadline_ns: 0,
