@@ -159,7 +159,11 @@ fn closed_loop_over_shared_memory_meets_the_1khz_profile() {
     // unknown (NaN position), and which cycle first sees the plant depends on
     // how the two processes happen to start.
     let x1 = rec.col("x1");
-    let first = x1.iter().copied().find(|x| x.is_finite()).expect("a measurement");
+    let first = x1
+        .iter()
+        .copied()
+        .find(|x| x.is_finite())
+        .expect("a measurement");
     let advanced = x1.last().unwrap() - first;
     assert!(
         advanced > 5e-3 && advanced < 1e-2,
@@ -205,7 +209,10 @@ fn jitter_check_every_cycle_accounted_and_no_drift() {
     // executed cycles. How many of them the host let run on time is a latency
     // figure (printed above), not asserted: on this shared VM a loaded host
     // has skipped a fifth of them, each one counted.
-    assert!(elapsed >= 3900, "only {elapsed} periods elapsed in a 4 s run");
+    assert!(
+        elapsed >= 3900,
+        "only {elapsed} periods elapsed in a 4 s run"
+    );
     assert!(cycles >= 1000, "only {cycles} cycles executed in 4 s");
 }
 

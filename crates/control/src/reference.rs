@@ -129,11 +129,8 @@ impl Reference {
         let (_, x2d) = self.at(t);
         self.x1_anchor = x1;
         self.t_anchor = t;
-        if self.tau > 0.0 {
-            self.v0 = x2d;
-        } else {
-            self.v0 = self.v;
-        }
+        // Without a time constant x2d is the target itself.
+        self.v0 = x2d;
     }
 
     /// Start the reference at time t from the measured displacement x1 and
@@ -145,13 +142,10 @@ impl Reference {
         self.x1_anchor = x1;
         self.t_anchor = t;
         self.v = self.v_set.min(self.v_limit.max(0.0));
-        if self.cfg.soft_start_tau_s > 0.0 {
-            self.v0 = x2;
-            self.tau = self.cfg.soft_start_tau_s;
-        } else {
-            self.v0 = self.v;
-            self.tau = 0.0;
-        }
+        // With no soft start (tau 0) the reference is the ramp at the
+        // target from here, and v0 is not used.
+        self.v0 = x2;
+        self.tau = self.cfg.soft_start_tau_s;
     }
 
     /// Restart the reference from the measured state (x1, x2) at time t:
