@@ -234,7 +234,7 @@ impl LoadObserver {
     /// Newton solve, which walks the moving branch (v > 0; v = 0 is only
     /// its clamp, where this is the breakaway thrust F_hat + Fs).
     fn thrust_needed_with_g(&self, v: f64, g_v: f64) -> f64 {
-        self.f_hat + g_v * v.signum() + self.model.sigma2_n_s_per_m * v
+        self.f_hat + g_v.copysign(v) + self.model.sigma2_n_s_per_m * v
     }
 
     /// Largest speed [m/s] the estimated load allows at the planning thrust
@@ -283,12 +283,12 @@ impl LoadObserver {
 /// sigma2 v, with `g_v` = g(v). At rest the bristles take up any force in
 /// [-g(0), g(0)] = [-Fs, Fs]; the least thrust that holds the machine still
 /// against the load is the one a need is judged by, so v = 0 gives -g(0)
-/// (f64::signum(0.0) is +1: standing still would otherwise "need" F + Fs).
+/// (the sign of +0.0 is +: standing still would otherwise "need" F + Fs).
 fn steady_friction(m: &NominalModel, v: f64, g_v: f64) -> f64 {
     if v == 0.0 {
         -g_v
     } else {
-        g_v * v.signum() + m.sigma2_n_s_per_m * v
+        g_v.copysign(v) + m.sigma2_n_s_per_m * v
     }
 }
 

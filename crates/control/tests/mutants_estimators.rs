@@ -200,7 +200,9 @@ fn load_observer_governs_to_the_speed_the_estimated_load_allows() {
     }
     // Ground too hard for any steady advance at the bound, yet soft enough
     // that the start of the solve is a positive speed: the cheapest speed.
-    for f in [9.8e6, 1.05e7, 1.15e7] {
+    // (11.8 MN: the solve starts at 11 um/s, below the Stribeck fall, and
+    // its first step overshoots to standing still, which is not an advance.)
+    for f in [9.8e6, 1.05e7, 1.15e7, 1.18e7] {
         let mut o = transparent(4.5e5, f);
         o.update(0.0, 0.0, 1e-3);
         assert!((o.f_hat() - f).abs() < 1.0);
@@ -232,6 +234,12 @@ fn load_observer_knee_is_the_least_steady_thrust_of_the_nominal_curve() {
         },
         NominalModel {
             sigma2_n_s_per_m: 2.0e9,
+            ..M
+        },
+        // Viscous friction nearly as steep as the Stribeck fall at its
+        // steepest (vs / sqrt 2): the knee just above that point, below vs.
+        NominalModel {
+            sigma2_n_s_per_m: 1.9e10,
             ..M
         },
     ] {
@@ -872,6 +880,11 @@ mod metrics {
         acc.push(&at(3e-3, 1e-3, f64::NAN));
         let m = acc.finish(0);
         assert!(m.settle_time_f_u_1pct_s.is_nan() && m.settle_time_f_u_0p1pct_s.is_nan());
+        // The same when the NaN comes between two points of the 1 ms history.
+        let mut acc = MetricsAccumulator::new(0.0);
+        acc.push(&at(0.0, 2.5e-4, 60.0));
+        acc.push(&at(2.5e-4, 2.5e-4, f64::NAN));
+        assert!(acc.finish(0).settle_time_f_u_1pct_s.is_nan());
     }
 }
 

@@ -224,9 +224,9 @@ impl LinkMonitor {
         if let Some(m) = received {
             match self.check(&m, now_ns) {
                 Ok(()) => {
-                    if let Some(prev) = self.last
-                        && m.seq > prev.seq + 1
-                    {
+                    if let Some(prev) = self.last {
+                        // m.seq > prev.seq (checked): the numbers skipped,
+                        // 0 for the next one.
                         self.gap_total += m.seq - prev.seq - 1;
                         if m.seq > prev.seq + deadlines.max(1) && self.gaps.record(index) {
                             fault = Some(Fault::SequenceGapStorm);

@@ -503,3 +503,185 @@ fn the_truth_friction_state_is_used_only_when_marked_valid() {
         }
     }
 }
+
+#[test]
+fn a_window_counter_trips_on_n_events_inside_w_cycles_not_on_w_apart() {
+    use shield_program::WindowCounter;
+    // 3 events within 10 cycles: cycles k .. k + 9. Three events with the
+    // first and the last 10 cycles apart span 11 cycles: no storm.
+    let mut c = WindowCounter::new(3, 10);
+    assert!(!c.record(100));
+    assert!(!c.record(105));
+    assert!(
+        !c.record(110),
+        "3 events over 11 cycles tripped a 10-cycle window"
+    );
+    // The last three now are 105, 110, 114: 9 apart, inside 10 cycles.
+    assert!(c.record(114));
+    assert_eq!(c.total(), 4);
+    // A snapshot continues exactly where the original is (the black box
+    // restores the program from it), whatever the copy held before.
+    let mut copy = WindowCounter::new(3, 10);
+    for k in 0..7 {
+        copy.record(k);
+    }
+    c.snapshot_into(&mut copy);
+    assert_eq!(copy.total(), 4);
+    for (k, idx) in [(0, 200), (1, 230), (2, 235), (3, 239)] {
+        assert_eq!(copy.record(idx), c.record(idx), "event {k} at cycle {idx}");
+    }
+    assert_eq!(copy.total(), c.total());
+    // A snapshot into a counter of another size takes the size too.
+    let mut other = WindowCounter::new(5, 1000);
+    c.snapshot_into(&mut other);
+    assert_eq!(other.record(240), c.record(240));
+    assert_eq!(other.record(400), c.record(400));
+}
+
+mod link_edges {
+    use shield_control::Fault;
+    use shield_program::{LinkLimits, LinkMonitor, Rejection};
+    use shield_protocol::PlantMeasurement;
+
+    const MS: u64 = 1_000_000;
+    const L: LinkLimits = LinkLimits {
+        stale_periods: 5,
+        stale_ns: 5 * MS,
+        lost_ns: 50 * MS,
+        future_tolerance_ns: MS,
+        gap_storm_gaps: 2,
+        gap_storm_window: 100,
+    };
+
+    fn m(seq: u64, t: u64) -> PlantMeasurement {
+        PlantMeasurement {
+            seq,
+            t_valid_ns: t,
+            ..PlantMeasurement::default()
+        }
+    }
+
+    #[test]
+    fn lost_is_more_than_lost_ns_without_a_sample() {
+        let mut l = LinkMonitor::new(L, 0);
+        l.update(1, MS, MS, Some(m(10, MS)));
+        // Exactly lost_ns after the last arrival: not lost yet (the same
+        // peer: a lower sequence number is out of order).
+        let v = l.update(2, 51 * MS, 51 * MS, Some(m(3, 51 * MS)));
+        assert_eq!(v.fault, Some(Fault::OutOfOrderSample));
+        assert_eq!(l.last_rejection(), Some(Rejection::OutOfOrder));
+        // Stale by now (cycles), but not lost.
+        assert_eq!(
+            l.update(9, 51 * MS, 51 * MS, None).fault,
+            Some(Fault::StaleMeasurement)
+        );
+        // One nanosecond more: lost, and what comes next is a new peer.
+        assert_eq!(
+            l.update(10, 51 * MS + 1, 51 * MS + 1, None).fault,
+            Some(Fault::PlantLost)
+        );
+        let v = l.update(11, 52 * MS, 52 * MS, Some(m(1, 52 * MS)));
+        assert!(v.fresh && v.fault.is_none(), "{v:?}");
+        assert_eq!(l.gaps(), 0, "a new peer's first sample is no gap");
+    }
+
+    #[test]
+    fn a_restarted_peer_starts_its_sequence_anew() {
+        let mut l = LinkMonitor::new(L, 0);
+        l.update(1, MS, MS, Some(m(500, MS)));
+        l.peer_restarted();
+        let v = l.update(2, 2 * MS, 2 * MS, Some(m(1, 2 * MS)));
+        assert!(v.fresh && v.fault.is_none(), "{v:?}");
+        assert_eq!(v.measurement.map(|x| x.seq), Some(1));
+    }
+
+    #[test]
+    fn a_fresh_sample_older_than_stale_ns_at_the_previous_deadline_is_stale() {
+        let mut l = LinkMonitor::new(L, 0);
+        l.update(1, 10 * MS, 10 * MS, Some(m(1, 10 * MS)));
+        // At the deadline before, 11 ms: a sample valid at 6 ms is exactly
+        // 5 ms old there (not stale), one valid at 6 ms - 1 ns is.
+        let v = l.update(2, 12 * MS, 12 * MS, Some(m(2, 6 * MS)));
+        assert!(v.fresh);
+        assert_eq!(v.fault, None, "exactly stale_ns old is not stale");
+        let v = l.update(3, 13 * MS, 13 * MS, Some(m(3, 7 * MS - 1)));
+        assert!(v.fresh);
+        assert_eq!(v.fault, Some(Fault::StaleMeasurement));
+        assert_eq!(v.age_ns, 13 * MS - (7 * MS - 1));
+    }
+
+    #[test]
+    fn a_sample_up_to_the_tolerance_ahead_is_accepted() {
+        let mut l = LinkMonitor::new(L, 0);
+        let v = l.update(1, 10 * MS, 10 * MS, Some(m(1, 11 * MS)));
+        assert!(v.fresh && v.fault.is_none(), "{v:?}");
+        let v = l.update(2, 11 * MS, 11 * MS, Some(m(2, 12 * MS + 1)));
+        assert_eq!(v.fault, Some(Fault::OutOfOrderSample));
+        assert_eq!(l.last_rejection(), Some(Rejection::FromTheFuture));
+    }
+
+    #[test]
+    fn after_own_skips_only_the_numbers_beyond_them_count_toward_a_storm() {
+        let mut l = LinkMonitor::new(L, 0);
+        l.update(1, MS, MS, Some(m(1000, MS)));
+        // Late by one deadline (deadlines = 2): a jump of 2 is our lateness.
+        let v = l.update_after(2, 2, 3 * MS, 3 * MS, Some(m(1002, 3 * MS)));
+        assert_eq!(v.fault, None);
+        assert_eq!(l.gaps(), 1, "the number skipped is counted all the same");
+        // Late by one deadline, jump of 4: samples lost beyond our lateness,
+        // twice within the window: a storm.
+        let v = l.update_after(3, 2, 5 * MS, 5 * MS, Some(m(1006, 5 * MS)));
+        assert_eq!(v.fault, None, "one gap is not a storm");
+        let v = l.update_after(4, 2, 7 * MS, 7 * MS, Some(m(1010, 7 * MS)));
+        assert_eq!(v.fault, Some(Fault::SequenceGapStorm));
+        assert_eq!(l.gaps(), 1 + 3 + 3);
+        // On time, consecutive: nothing.
+        let v = l.update(5, 8 * MS, 8 * MS, Some(m(1011, 8 * MS)));
+        assert_eq!(v.fault, None);
+        assert_eq!(l.gaps(), 7);
+    }
+
+    #[test]
+    fn a_snapshot_continues_exactly_where_the_original_is() {
+        let mut a = LinkMonitor::new(L, 0);
+        a.update(1, MS, MS, Some(m(1, MS)));
+        a.update(2, 2 * MS, 2 * MS, Some(m(3, 2 * MS)));
+        a.update(3, 3 * MS, 3 * MS, Some(m(2, 3 * MS)));
+        let mut b = LinkMonitor::new(
+            LinkLimits {
+                stale_periods: 1,
+                lost_ns: MS,
+                ..L
+            },
+            0,
+        );
+        a.snapshot_into(&mut b);
+        assert_eq!(
+            (b.gaps(), b.rejected(), b.last_rejection()),
+            (1, 1, Some(Rejection::OutOfOrder))
+        );
+        let steps = [
+            (4, 4 * MS, Some(m(5, 4 * MS))),
+            (5, 5 * MS, None),
+            (9, 9 * MS, None),
+            (10, 10 * MS, Some(m(6, 10 * MS))),
+            (11, 30 * MS, None),
+        ];
+        // (The view compared without the measurement's NaN truth field.)
+        let key = |v: shield_program::LinkView| {
+            (
+                v.fresh,
+                v.fault,
+                v.age_ns,
+                v.measurement.map(|x| (x.seq, x.t_valid_ns)),
+            )
+        };
+        for (index, t, rx) in steps {
+            assert_eq!(
+                key(b.update(index, t, t, rx)),
+                key(a.update(index, t, t, rx)),
+                "cycle {index}"
+            );
+        }
+    }
+}
