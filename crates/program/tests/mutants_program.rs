@@ -599,9 +599,10 @@ mod link_edges {
     fn a_fresh_sample_older_than_stale_ns_at_the_previous_deadline_is_stale() {
         let mut l = LinkMonitor::new(L, 0);
         l.update(1, 10 * MS, 10 * MS, Some(m(1, 10 * MS)));
-        // At the deadline before, 11 ms: a sample valid at 6 ms is exactly
-        // 5 ms old there (not stale), one valid at 6 ms - 1 ns is.
-        let v = l.update(2, 12 * MS, 12 * MS, Some(m(2, 6 * MS)));
+        // At the deadline before, 10 ms: a sample valid at 5 ms is exactly
+        // 5 ms old there (not stale); at the next, the deadline before is
+        // 12 ms, and one valid at 7 ms - 1 ns is 1 ns older than that.
+        let v = l.update(2, 12 * MS, 12 * MS, Some(m(2, 5 * MS)));
         assert!(v.fresh);
         assert_eq!(v.fault, None, "exactly stale_ns old is not stale");
         let v = l.update(3, 13 * MS, 13 * MS, Some(m(3, 7 * MS - 1)));
