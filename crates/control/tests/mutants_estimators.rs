@@ -554,26 +554,11 @@ mod velocity {
         let mut e = estimator();
         let v0 = 1e-3;
         let mut x = 0.0;
-        for _ in 0..2000 {
-            x += v0 * h;
-            e.update(x, h, f, 0.0);
-        }
+        run_at(&mut e, &mut x, v0, h, f, 2000);
         assert!((e.x2_hat() - v0).abs() < 1e-12);
         let v1 = 0.8e-3;
-        let mut err = Vec::new();
-        for _ in 0..400 {
-            x += v1 * h;
-            err.push(e.update(x, h, f, 0.0) - v1);
-        }
-        // A double pole: e[k] = (A + B k) rho^k, so e[k+2] - 2 rho e[k+1] +
-        // rho^2 e[k] = 0 for every k after the step.
-        for k in 0..300 {
-            let res = err[k + 2] - 2.0 * rho * err[k + 1] + rho * rho * err[k];
-            assert!(
-                res.abs() <= 1e-12,
-                "sample {k}: residual {res} of the double-pole recursion"
-            );
-        }
+        let err = run_at(&mut e, &mut x, v1, h, f, 400);
+        assert_double_pole("1 ms", &err, rho, 300);
         assert!(
             err[399].abs() < 1e-3 * (v0 - v1),
             "still {} m/s off",
@@ -581,16 +566,37 @@ mod velocity {
         );
         // The cycle lengthens to 2 ms (a slower link): the poles move to
         // exp(-omega 2 ms), the gains with them.
-        let (h2, rho2) = (2e-3, (-30.0f64 * 2e-3).exp());
-        let v2 = 1.1e-3;
-        let mut err = Vec::new();
-        for _ in 0..200 {
-            x += v2 * h2;
-            err.push(e.update(x, h2, f, 0.0) - v2);
-        }
-        for k in 0..150 {
-            let res = err[k + 2] - 2.0 * rho2 * err[k + 1] + rho2 * rho2 * err[k];
-            assert!(res.abs() <= 1e-12, "2 ms, sample {k}: residual {res}");
+        let err = run_at(&mut e, &mut x, 1.1e-3, 2e-3, f, 200);
+        assert_double_pole("2 ms", &err, (-30.0f64 * 2e-3).exp(), 150);
+    }
+
+    /// `n` samples of a machine at speed `v`, one every `h`, from the
+    /// displacement `x` on: the estimate's errors.
+    fn run_at(
+        e: &mut VelocityEstimator,
+        x: &mut f64,
+        v: f64,
+        h: f64,
+        f: f64,
+        n: usize,
+    ) -> Vec<f64> {
+        (0..n)
+            .map(|_| {
+                *x += v * h;
+                e.update(*x, h, f, 0.0) - v
+            })
+            .collect()
+    }
+
+    /// A double pole at rho: e[k] = (A + B k) rho^k, so e[k+2] - 2 rho
+    /// e[k+1] + rho^2 e[k] = 0 for every k after the step.
+    fn assert_double_pole(what: &str, err: &[f64], rho: f64, count: usize) {
+        for k in 0..count {
+            let res = err[k + 2] - 2.0 * rho * err[k + 1] + rho * rho * err[k];
+            assert!(
+                res.abs() <= 1e-12,
+                "{what}, sample {k}: residual {res} of the double-pole recursion"
+            );
         }
     }
 

@@ -465,4 +465,138 @@ mod tests {
         assert!(w.record(25));
         assert_eq!(w.total(), 4);
     }
+
+    // The edges of each limit, found missing by a mutation run of this file
+    // (docs/TESTING.md): the limits are "more than", so exactly at one is inside.
+
+    #[test]
+    fn lost_is_more_than_lost_ns_without_a_sample() {
+        let mut l = LinkMonitor::new(L, 0);
+        l.update(1, MS, MS, Some(m(10, MS)));
+        // Exactly lost_ns after the last arrival: not lost yet (the same
+        // peer: a lower sequence number is out of order).
+        let v = l.update(2, 51 * MS, 51 * MS, Some(m(3, 51 * MS)));
+        assert_eq!(v.fault, Some(Fault::OutOfOrderSample));
+        assert_eq!(l.last_rejection(), Some(Rejection::OutOfOrder));
+        // Stale by now (cycles), but not lost.
+        assert_eq!(
+            l.update(9, 51 * MS, 51 * MS, None).fault,
+            Some(Fault::StaleMeasurement)
+        );
+        // One nanosecond more: lost, and what comes next is a new peer.
+        assert_eq!(
+            l.update(10, 51 * MS + 1, 51 * MS + 1, None).fault,
+            Some(Fault::PlantLost)
+        );
+        let v = l.update(11, 52 * MS, 52 * MS, Some(m(1, 52 * MS)));
+        assert!(v.fresh && v.fault.is_none(), "{v:?}");
+        assert_eq!(l.gaps(), 0, "a new peer's first sample is no gap");
+    }
+
+    #[test]
+    fn a_restarted_peer_starts_its_sequence_anew() {
+        let mut l = LinkMonitor::new(L, 0);
+        l.update(1, MS, MS, Some(m(500, MS)));
+        l.peer_restarted();
+        let v = l.update(2, 2 * MS, 2 * MS, Some(m(1, 2 * MS)));
+        assert!(v.fresh && v.fault.is_none(), "{v:?}");
+        assert_eq!(v.measurement.map(|x| x.seq), Some(1));
+    }
+
+    #[test]
+    fn a_fresh_sample_older_than_stale_ns_at_the_previous_deadline_is_stale() {
+        let mut l = LinkMonitor::new(L, 0);
+        l.update(1, 10 * MS, 10 * MS, Some(m(1, 10 * MS)));
+        // At the deadline before, 10 ms: a sample valid at 5 ms is exactly
+        // 5 ms old there (not stale); at the next, the deadline before is
+        // 12 ms, and one valid at 7 ms - 1 ns is 1 ns older than that.
+        let v = l.update(2, 12 * MS, 12 * MS, Some(m(2, 5 * MS)));
+        assert!(v.fresh);
+        assert_eq!(v.fault, None, "exactly stale_ns old is not stale");
+        let v = l.update(3, 13 * MS, 13 * MS, Some(m(3, 7 * MS - 1)));
+        assert!(v.fresh);
+        assert_eq!(v.fault, Some(Fault::StaleMeasurement));
+        assert_eq!(v.age_ns, 13 * MS - (7 * MS - 1));
+    }
+
+    #[test]
+    fn a_sample_up_to_the_tolerance_ahead_is_accepted() {
+        let mut l = LinkMonitor::new(L, 0);
+        let v = l.update(1, 10 * MS, 10 * MS, Some(m(1, 11 * MS)));
+        assert!(v.fresh && v.fault.is_none(), "{v:?}");
+        let v = l.update(2, 11 * MS, 11 * MS, Some(m(2, 12 * MS + 1)));
+        assert_eq!(v.fault, Some(Fault::OutOfOrderSample));
+        assert_eq!(l.last_rejection(), Some(Rejection::FromTheFuture));
+    }
+
+    #[test]
+    fn after_own_skips_only_the_numbers_beyond_them_count_toward_a_storm() {
+        let mut l = LinkMonitor::new(
+            LinkLimits {
+                gap_storm_gaps: 2,
+                ..L
+            },
+            0,
+        );
+        l.update(1, MS, MS, Some(m(1000, MS)));
+        // Late by one deadline (deadlines = 2): a jump of 2 is our lateness.
+        let v = l.update_after(2, 2, 3 * MS, 3 * MS, Some(m(1002, 3 * MS)));
+        assert_eq!(v.fault, None);
+        assert_eq!(l.gaps(), 1, "the number skipped is counted all the same");
+        // Late by one deadline, jump of 4: samples lost beyond our lateness,
+        // twice within the window: a storm.
+        let v = l.update_after(3, 2, 5 * MS, 5 * MS, Some(m(1006, 5 * MS)));
+        assert_eq!(v.fault, None, "one gap is not a storm");
+        let v = l.update_after(4, 2, 7 * MS, 7 * MS, Some(m(1010, 7 * MS)));
+        assert_eq!(v.fault, Some(Fault::SequenceGapStorm));
+        assert_eq!(l.gaps(), 1 + 3 + 3);
+        // On time, consecutive: nothing.
+        let v = l.update(5, 8 * MS, 8 * MS, Some(m(1011, 8 * MS)));
+        assert_eq!(v.fault, None);
+        assert_eq!(l.gaps(), 7);
+    }
+
+    #[test]
+    fn a_snapshot_continues_exactly_where_the_original_is() {
+        let mut a = LinkMonitor::new(L, 0);
+        a.update(1, MS, MS, Some(m(1, MS)));
+        a.update(2, 2 * MS, 2 * MS, Some(m(3, 2 * MS)));
+        a.update(3, 3 * MS, 3 * MS, Some(m(2, 3 * MS)));
+        let mut b = LinkMonitor::new(
+            LinkLimits {
+                stale_periods: 1,
+                lost_ns: MS,
+                ..L
+            },
+            0,
+        );
+        a.snapshot_into(&mut b);
+        assert_eq!(
+            (b.gaps(), b.rejected(), b.last_rejection()),
+            (1, 1, Some(Rejection::OutOfOrder))
+        );
+        let steps = [
+            (4, 4 * MS, Some(m(5, 4 * MS))),
+            (5, 5 * MS, None),
+            (9, 9 * MS, None),
+            (10, 10 * MS, Some(m(6, 10 * MS))),
+            (11, 30 * MS, None),
+        ];
+        // (The view compared without the measurement's NaN truth field.)
+        let key = |v: LinkView| {
+            (
+                v.fresh,
+                v.fault,
+                v.age_ns,
+                v.measurement.map(|x| (x.seq, x.t_valid_ns)),
+            )
+        };
+        for (index, t, rx) in steps {
+            assert_eq!(
+                key(b.update(index, t, t, rx)),
+                key(a.update(index, t, t, rx)),
+                "cycle {index}"
+            );
+        }
+    }
 }
