@@ -260,9 +260,18 @@ fn a_recording_that_cannot_be_written_stops_the_recording_not_the_controller() {
         "{}",
         log_of(&dir, "rt-controller")
     );
-    // The controller ran its cycles and its other recording as usual.
+    // The controller ran its cycles and its other recording as usual: its 3 s of
+    // deadlines, each executed or counted as skipped (how many the host let run on
+    // time is not this test's question).
     let cycles = summary["cycles"].as_u64().unwrap();
-    assert!(cycles > 2000, "{summary}");
+    let elapsed = summary["elapsed_periods"].as_u64().unwrap();
+    assert!(elapsed >= 2900, "{summary}");
+    assert_eq!(
+        cycles + summary["skipped_cycles"].as_u64().unwrap(),
+        elapsed,
+        "{summary}"
+    );
+    assert!(cycles >= 500, "{summary}");
     assert_eq!(summary["rows_written"].as_u64().unwrap(), cycles);
     assert_eq!(summary["dropped_records"].as_u64().unwrap(), 0);
 }
