@@ -11,6 +11,19 @@ use shield_control::{LoadObserver, LoadObserverConfig, NominalModel};
 
 const M: NominalModel = NominalModel::PAPER;
 
+/// |got - want| <= tol, the message naming what and both values.
+fn assert_within(what: &str, got: f64, want: f64, tol: f64) {
+    assert!(
+        (got - want).abs() <= tol,
+        "{what}: {got}, worked out {want} (tolerance {tol})"
+    );
+}
+
+/// The nominal J1(x2) = sigma0 - sigma0 sigma1 |x2| / g(x2) (SPEC §1), for x2 >= 0.
+fn j1_nominal(x2: f64) -> f64 {
+    M.sigma0_n_per_m - M.sigma0_n_per_m * M.sigma1_n_s_per_m * x2 / M.g(x2)
+}
+
 /// The observer with a low-pass so fast that w_hat is w_raw (beta = 1 to the
 /// last bit at any dt used here), so each update shows the raw estimate.
 fn transparent(mass_kg: f64, f_u0: f64) -> LoadObserver {
@@ -56,10 +69,7 @@ fn load_observer_recovers_the_resistance_exactly_in_a_transient_and_across_perio
         x2 = exact_velocity(mass, x2, f_app, w, h);
         obs.update(x2, 0.0, h);
         let got = obs.w_hat();
-        assert!(
-            (got - w).abs() <= 1e-9 * w,
-            "period {k} (h = {h}): w_hat {got} against the machine's {w}"
-        );
+        assert_within(&format!("period {k} (h = {h}): w_hat"), got, w, 1e-9 * w);
         // With z_hat = 0 the face load is w_hat itself.
         assert_eq!(obs.f_hat(), got);
     }
@@ -70,10 +80,9 @@ fn load_observer_subtracts_the_nominal_bristle_force_from_the_face_load() {
     let mut obs = transparent(4.5e5, 1.0e7);
     let (x2, z_hat) = (1e-3, 1.3e-3);
     let f = obs.update(x2, z_hat, 1e-3);
-    let j1 = M.sigma0_n_per_m - M.sigma0_n_per_m * M.sigma1_n_s_per_m * x2 / M.g(x2);
     let w = 1.0e7 - M.j2() * x2;
     assert_eq!(obs.w_hat(), w);
-    assert!((f - (w - j1 * z_hat)).abs() <= 1e-9 * w, "{f}");
+    assert_within("F_hat", f, w - j1_nominal(x2) * z_hat, 1e-9 * w);
     assert_eq!(obs.f_hat(), f);
 }
 
@@ -89,10 +98,11 @@ fn load_observer_restart_forgets_the_previous_velocity() {
     obs.record_sent(f_app);
     obs.update(1.2e-3, 0.0, 1e-3);
     let balance = f_app - M.j2() * 1.2e-3;
-    assert!(
-        (obs.w_hat() - balance).abs() <= 1e-9 * balance,
-        "w_hat {} after a restart, the balance at the new speed is {balance}",
-        obs.w_hat()
+    assert_within(
+        "w_hat after a restart (the balance at the new speed)",
+        obs.w_hat(),
+        balance,
+        1e-9 * balance,
     );
 }
 
@@ -129,11 +139,7 @@ fn load_observer_low_pass_is_the_exact_first_order_step() {
     for _ in 0..4 {
         expect += beta * (raw_new - expect);
     }
-    assert!(
-        (obs.w_hat() - expect).abs() <= 1e-9 * expect,
-        "w_hat {} against {expect}",
-        obs.w_hat()
-    );
+    assert_within("w_hat", obs.w_hat(), expect, 1e-9 * expect);
 }
 
 #[test]
@@ -148,12 +154,7 @@ fn load_observer_at_a_zero_period_keeps_w_hat_and_re_evaluates_the_face_load() {
     let z_hat = 1.0e-3;
     let f = obs.update(x2, z_hat, 0.0);
     assert_eq!(obs.w_hat(), w, "w_hat moved at dt = 0");
-    let j1 = M.sigma0_n_per_m - M.sigma0_n_per_m * M.sigma1_n_s_per_m * x2 / M.g(x2);
-    assert!(
-        (f - (w - j1 * z_hat)).abs() <= 1e-9 * w,
-        "F_hat {f} at dt = 0, expected {}",
-        w - j1 * z_hat
-    );
+    assert_within("F_hat at dt = 0", f, w - j1_nominal(x2) * z_hat, 1e-9 * w);
 }
 
 /// The speed at which F + g(v) + sigma2 v reaches `limit` on the rising
@@ -193,10 +194,7 @@ fn load_observer_governs_to_the_speed_the_estimated_load_allows() {
         assert!((f_hat - f).abs() < 1.0, "F {f}: F_hat {f_hat}");
         let want = speed_at_thrust(f_hat, limit, o.v_knee());
         let got = o.velocity_achievable();
-        assert!(
-            (got - want).abs() <= 1e-9 * want,
-            "F {f}: allowed {got} m/s, the load allows {want} m/s"
-        );
+        assert_within(&format!("F {f}: the speed allowed"), got, want, 1e-9 * want);
     }
     // Ground too hard for any steady advance at the bound, yet soft enough
     // that the start of the solve is a positive speed: the cheapest speed.
@@ -288,17 +286,29 @@ fn load_observer_thrust_needed_is_the_load_plus_the_steady_friction() {
     let curve = |v: f64| M.g(v) + M.sigma2_n_s_per_m * v;
     for v in [1e-4, 5e-4, 1.3e-3, 2.2e-3] {
         let want = f_hat + curve(v);
-        assert!((o.thrust_needed(v) - want).abs() <= 1e-9 * want, "v {v}");
+        assert_within(
+            &format!("thrust needed at {v}"),
+            o.thrust_needed(v),
+            want,
+            1e-9 * want,
+        );
         let want = w_hat + M.j2() * v_now + curve(v) - curve(v_now);
-        assert!(
-            (o.thrust_needed_from(v, v_now) - want).abs() <= 1e-9 * want,
-            "v {v}"
+        assert_within(
+            &format!("thrust needed at {v} from {v_now}"),
+            o.thrust_needed_from(v, v_now),
+            want,
+            1e-9 * want,
         );
     }
     // Backwards the friction opposes the other way: -g(v) + sigma2 v.
     let v = -2e-4;
     let want = f_hat - M.g(v) + M.sigma2_n_s_per_m * v;
-    assert!((o.thrust_needed(v) - want).abs() <= 1e-9 * want.abs());
+    assert_within(
+        "thrust needed backwards",
+        o.thrust_needed(v),
+        want,
+        1e-9 * want.abs(),
+    );
 }
 
 // ------------------------------------------------------------------ PI + FF
@@ -816,18 +826,7 @@ mod metrics {
         // time never counts a NaN as settled.
         let mut acc = MetricsAccumulator::new(0.0);
         for (k, law) in [30.0, f64::NAN, 20.0, 20.0].into_iter().enumerate() {
-            acc.push(&Sample {
-                t: k as f64 * 1e-3,
-                dt: 1e-3,
-                e1: 0.0,
-                e2: 0.0,
-                f_u_law: law,
-                f_u: 20.0,
-                barrier_ratio: 0.0,
-                p_max: P_MAX,
-                thrust_limited: false,
-                load_estimate_error_n: f64::NAN,
-            });
+            acc.push(&at(k as f64 * 1e-3, 1e-3, law));
         }
         let m = acc.finish(0);
         assert_eq!((m.f_u_min, m.f_u_max), (20.0, 30.0));
@@ -836,6 +835,7 @@ mod metrics {
         assert!(m.max_abs_load_estimate_error_n.is_nan());
     }
 
+    /// A cycle with only its time, length and law demand of interest.
     fn at(t: f64, dt: f64, law: f64) -> Sample {
         Sample {
             t,
