@@ -107,14 +107,25 @@ fn killed_controller_gives_emulator_safe_thrust_and_a_restarted_controller_recon
         .is_some()
     );
     let log = log_of(&dir, "plant-emulator");
-    let silent_ms = number_after(&log, "controller lost: no new command for").unwrap();
+    let lost = &log[log.find("controller lost").unwrap()..];
+    let silent_ms = number_after(lost, "controller lost: no new command for").unwrap();
+    // The timeout is checked at every emulator tick; on a host that stalls the emulator
+    // the check itself comes late. What must always hold: never before the timeout, and
+    // at the first check after it expired (the silence exceeds the timeout by less than
+    // the time since the check before, which the emulator logs with it).
+    let previous_ms = number_after(lost, "previous check").expect("the previous check's age");
     eprintln!(
-        "controller killed: emulator says \"controller lost\" after {silent_ms} ms (timeout {timeout_ms} ms); SAFE_BEHAVIOUR seen by the test {seen_ms:.1} ms after the kill, thrust {} N",
+        "controller killed: emulator says \"controller lost\" after {silent_ms} ms (timeout {timeout_ms} ms, previous check {previous_ms} ms before); SAFE_BEHAVIOUR seen by the test {seen_ms:.1} ms after the kill, thrust {} N",
         m.f_u_applied_n
     );
     assert!(
-        silent_ms >= timeout_ms && silent_ms <= timeout_ms + 20.0,
-        "detected after {silent_ms} ms, timeout {timeout_ms} ms"
+        silent_ms >= timeout_ms,
+        "detected after {silent_ms} ms, before the timeout of {timeout_ms} ms"
+    );
+    assert!(
+        silent_ms - timeout_ms <= previous_ms + 0.02,
+        "detected after {silent_ms} ms (timeout {timeout_ms} ms): not at the first check after \
+         the timeout expired (previous check {previous_ms} ms before)"
     );
     std::thread::sleep(Duration::from_millis(300));
     let m = meas.latest().expect("measurements keep coming");

@@ -65,6 +65,10 @@ pub struct Polled {
     pub command: ThrustCommand,
     /// `Some(silence in ns)` when this poll entered the safe behaviour.
     pub entered_safe_after_ns: Option<u64>,
+    /// Time since the previous poll's timeout check [ns] (`None` on the first poll). A
+    /// timeout is detected at the first check after it expired, so the silence exceeds the
+    /// timeout by less than this: a late detection is the plant end's own late check.
+    pub since_previous_check_ns: Option<u64>,
 }
 
 /// Counters of the plant end, for the exit log line.
@@ -107,6 +111,7 @@ pub struct PlantEnd {
     send_error_logged: bool,
     hb_seq: u64,
     next_hb_ns: u64,
+    last_check_ns: Option<u64>,
     counts: EndCounts,
 }
 
@@ -145,6 +150,7 @@ impl PlantEnd {
             send_error_logged: false,
             hb_seq: 0,
             next_hb_ns: now_ns,
+            last_check_ns: None,
             counts: EndCounts::default(),
         })
     }
@@ -230,14 +236,19 @@ impl PlantEnd {
             }
         };
         let entered_safe_after_ns = self.gate.poll_timeout(now_ns);
+        let since_previous_check_ns = self.last_check_ns.map(|t| now_ns.saturating_sub(t));
+        self.last_check_ns = Some(now_ns);
         if let Some(silent_ns) = entered_safe_after_ns {
             let who = if self.gate.ever_commanded() {
                 "controller lost: no new command"
             } else {
                 "no controller yet: no command since start"
             };
+            let previous = since_previous_check_ns.map_or_else(String::new, |g| {
+                format!("; previous check {:.2} ms before", g as f64 * 1e-6)
+            });
             warn!(
-                "{who} for {:.1} ms (timeout {:.1} ms; rejected commands do not count); safe behaviour: applying {} N, releasing the command board",
+                "{who} for {:.2} ms (timeout {:.2} ms{previous}; rejected commands do not count); safe behaviour: applying {} N, releasing the command board",
                 silent_ns as f64 * 1e-6,
                 self.gate.timeout_ns() as f64 * 1e-6,
                 self.gate.f_u_n(),
@@ -249,6 +260,7 @@ impl PlantEnd {
             offer,
             command,
             entered_safe_after_ns,
+            since_previous_check_ns,
         })
     }
 

@@ -205,12 +205,40 @@ impl Ports {
 
     /// Wait up to `timeout` for "command ready"; `Ok(true)` if notified. A signal
     /// interrupting the wait counts as a (spurious) wake-up.
+    ///
+    /// Not `Listener::timed_wait`: in iceoryx2 0.10 it sets `SO_RCVTIMEO` on the event's
+    /// socket, which the kernel rounds up to scheduler ticks (a 1 ms wait took 8.0 ms
+    /// median, 5.7 ms at least, on the reference host; docs/notes-iceoryx2.md). The plant
+    /// end checks the missing-command timeout after every wait, so that wait must end on
+    /// time: `ppoll` on the listener's descriptor has high-resolution timer precision.
     pub fn wait_command_ready(&self, timeout: Duration) -> Result<bool, WaitError> {
-        match self.command_ready.timed_wait(|_| {}, timeout) {
+        let drained = |r: Result<u64, ListenerWaitError>| match r {
             Ok(n) => Ok(n > 0),
             Err(ListenerWaitError::InterruptSignal) => Ok(false),
             Err(e) => Err(WaitError(e)),
+        };
+        if drained(self.command_ready.try_wait(|_| {}))? {
+            return Ok(true);
         }
+        // SAFETY: the descriptor belongs to the listener, which outlives this call; it is
+        // only polled here, never closed or read around iceoryx2.
+        let fd = unsafe { self.command_ready.file_descriptor().native_handle() };
+        let mut pfd = libc::pollfd {
+            fd,
+            events: libc::POLLIN,
+            revents: 0,
+        };
+        let ts = libc::timespec {
+            tv_sec: timeout.as_secs().min(i32::MAX as u64) as libc::time_t,
+            tv_nsec: timeout.subsec_nanos() as libc::c_long,
+        };
+        // SAFETY: one valid pollfd, a valid timespec, no signal mask change.
+        let r = unsafe { libc::ppoll(&mut pfd, 1, &ts, std::ptr::null()) };
+        if r < 0 && std::io::Error::last_os_error().raw_os_error() != Some(libc::EINTR) {
+            // Not expected on a valid descriptor; fall back to iceoryx2's own wait.
+            return drained(self.command_ready.timed_wait(|_| {}, timeout));
+        }
+        drained(self.command_ready.try_wait(|_| {}))
     }
 
     /// Drain pending "command ready" notifications without blocking.
@@ -261,5 +289,55 @@ impl CommandBoard {
     #[must_use]
     pub fn read(&self) -> ThrustCommand {
         *self.entry.get()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::time::Instant;
+
+    use shield_protocol::IsolatedDomain;
+
+    use super::*;
+
+    /// The missing-command timeout is checked after every wait, so a wait must not end
+    /// early without a notification, nor overrun by scheduler ticks. With iceoryx2's
+    /// `timed_wait` (SO_RCVTIMEO) the *shortest* of these 1 ms waits took 5.7 ms here: a
+    /// floor set by the kernel's tick rounding, not by load. Load only lengthens waits, so
+    /// the shortest of 40 is checked, not a percentile.
+    #[test]
+    fn a_wait_for_command_ready_ends_on_time_and_a_notification_ends_it_at_once() {
+        let domain = IsolatedDomain::new("ports-wait").unwrap();
+        let ports = Ports::open(domain.config(), "plant-wait-test", Role::Emulator).unwrap();
+        let period = Duration::from_millis(1);
+        let mut shortest = Duration::MAX;
+        for _ in 0..40 {
+            let t = Instant::now();
+            assert!(
+                !ports.wait_command_ready(period).unwrap(),
+                "nothing was notified"
+            );
+            let took = t.elapsed();
+            assert!(took >= period, "a wait ended early: {took:?}");
+            shortest = shortest.min(took);
+        }
+        assert!(
+            shortest < Duration::from_millis(4),
+            "the shortest 1 ms wait took {shortest:?}: the timeout is rounded, the \
+             missing-command check comes late"
+        );
+
+        let node = create_node(domain.config(), "controller-wait-test").unwrap();
+        let svc = open_event(&node, EVENT_COMMAND_READY).unwrap();
+        let notifier = svc.notifier_builder().create().unwrap();
+        notifier.notify().unwrap();
+        let t = Instant::now();
+        assert!(ports.wait_command_ready(Duration::from_secs(5)).unwrap());
+        assert!(
+            t.elapsed() < Duration::from_secs(1),
+            "a pending notification ends the wait"
+        );
+        // Drained: the next wait times out again.
+        assert!(!ports.wait_command_ready(period).unwrap());
     }
 }
