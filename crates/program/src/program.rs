@@ -289,13 +289,8 @@ impl ControllerProgram {
     }
 
     fn apply_request(&mut self, t: f64, r: &OperatorRequest) -> OperatorResponse {
-        let mut resp = OperatorResponse {
-            request_id: r.request_id,
-            accepted: 0,
-            code: ResponseCode::Ok.as_u32(),
-            applied_value_mps: f64::NAN,
-            ..OperatorResponse::default()
-        };
+        // The value in effect only when one was set: NaN, not 0 m/s (a stop).
+        let mut applied_value_mps = f64::NAN;
         let code = if r.schema_version != SCHEMA_VERSION {
             ResponseCode::SchemaMismatch
         } else {
@@ -327,15 +322,19 @@ impl ControllerProgram {
                         ResponseCode::OutOfRange
                     } else {
                         self.controller.set_velocity(t, v);
-                        resp.applied_value_mps = v;
+                        applied_value_mps = v;
                         ResponseCode::Ok
                     }
                 }
             }
         };
-        resp.code = code.as_u32();
-        resp.accepted = u32::from(code == ResponseCode::Ok);
-        resp
+        OperatorResponse {
+            request_id: r.request_id,
+            accepted: u32::from(code == ResponseCode::Ok),
+            code: code.as_u32(),
+            applied_value_mps,
+            ..OperatorResponse::default()
+        }
     }
 
     /// Controller time [s] of a monotonic instant (before t0: t0).
@@ -539,5 +538,35 @@ impl ControllerProgram {
         // The output stage's rates run command to command (`dt`, this
         // tick's interval), the law on the samples' times (`dt_law`).
         self.controller.step_commanded(&input, dt)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The answers of a cycle are bounded: past `MAX_REQUESTS_PER_CYCLE` a push is
+    /// refused and the answers kept are the first ones. (`step` never offers more,
+    /// so only a direct test reaches the bound.)
+    #[test]
+    fn responses_keep_at_most_the_cycles_capacity() {
+        let mut r = Responses::default();
+        for id in 1..=MAX_REQUESTS_PER_CYCLE as u64 {
+            let resp = OperatorResponse {
+                request_id: id,
+                ..OperatorResponse::default()
+            };
+            assert!(r.push(resp));
+        }
+        let extra = OperatorResponse {
+            request_id: 99,
+            ..OperatorResponse::default()
+        };
+        assert!(!r.push(extra), "full");
+        assert_eq!(r.as_slice().len(), MAX_REQUESTS_PER_CYCLE);
+        assert_eq!(
+            r.as_slice().last().map(|x| x.request_id),
+            Some(MAX_REQUESTS_PER_CYCLE as u64)
+        );
     }
 }

@@ -537,3 +537,55 @@ fn a_window_counter_trips_on_n_events_inside_w_cycles_not_on_w_apart() {
     assert_eq!(other.record(240), c.record(240));
     assert_eq!(other.record(400), c.record(400));
 }
+
+/// A snapshot is the whole state: a slot made at start and filled by
+/// `snapshot_into` in the middle of an advance (a set-point change and
+/// overruns noted) runs on exactly as the program it copies, and its
+/// accessors say the same. The recorder's black-box snapshots rely on it.
+#[test]
+fn a_snapshot_runs_on_exactly_as_the_program_it_copies() {
+    let mut cl = closed_loop();
+    let mut slot = cl.program.clone();
+    for k in 0..400u64 {
+        let req = (k == 150).then(|| request(7, OperatorAction::SetVelocity as u32, 1.5e-3));
+        cl.tick(req.as_slice(), false);
+        if k % 50 == 0 {
+            cl.program.note_overrun(k);
+        }
+    }
+    assert!(cl.program.started() && cl.program.ran_on_good_sample());
+    assert_eq!(cl.program.overruns_noted(), 8);
+    cl.program.snapshot_into(&mut slot);
+    assert_eq!(slot.started(), cl.program.started());
+    assert_eq!(slot.ran_on_good_sample(), cl.program.ran_on_good_sample());
+    assert_eq!(slot.t0_ns(), cl.program.t0_ns());
+    assert_eq!(slot.overruns_noted(), 8);
+    let mut copy = cl.clone();
+    copy.program = slot;
+    for k in 400..700u64 {
+        // Two more overruns reach the budget of 10 in 100 cycles in both.
+        if k == 410 || k == 420 {
+            cl.program.note_overrun(k);
+            copy.program.note_overrun(k);
+        }
+        let a = cl.tick(&[], false);
+        let b = copy.tick(&[], false);
+        assert_eq!(format!("{a:?}"), format!("{b:?}"), "tick {k}");
+    }
+    assert!(
+        cl.program.controller().interlock().is_latched(),
+        "the budget tripped"
+    );
+}
+
+/// The schedule's start and the overrun count as given.
+#[test]
+fn the_start_of_the_schedule_and_the_overruns_noted_are_as_given() {
+    let mut p = program();
+    assert_eq!(p.t0_ns(), T0);
+    assert_eq!(p.overruns_noted(), 0);
+    for (n, k) in [3u64, 9, 40].into_iter().enumerate() {
+        p.note_overrun(k);
+        assert_eq!(p.overruns_noted(), n as u64 + 1);
+    }
+}
