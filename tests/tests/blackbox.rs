@@ -206,7 +206,11 @@ fn a_controller_killed_mid_run_leaves_a_recording_that_replays_up_to_its_last_ch
         "not advancing; {}",
         dir.display()
     );
+    let meas = Sub::<PlantMeasurement>::open(&domain, "bb-kill-meas", SERVICE_MEASUREMENT);
     std::thread::sleep(Duration::from_secs(3));
+    // The controller's command seq counts its executed cycles: the plant's
+    // newest answer says how many at least had run just before the kill.
+    let executed = meas.latest().expect("measurements").cmd_seq_applied;
     ctl.signal(libc::SIGKILL);
     ctl.wait_timeout(Duration::from_secs(2))
         .expect("controller killed");
@@ -220,9 +224,16 @@ fn a_controller_killed_mid_run_leaves_a_recording_that_replays_up_to_its_last_ch
     );
     assert!(text.contains("no end record"), "{text}");
     assert!(text.contains("NOT complete"), "{text}");
-    // At least the run's advancing seconds less the open chunk (<= 1 s).
+    // Every cycle up to the open chunk (<= chunk_max_s = 1 s of cycles, plus
+    // the one being written) survives: a count of cycles, not of seconds,
+    // since a loaded host skips deadlines.
     let replayed = replayed_cycles(&text);
-    assert!(replayed >= 2000, "only {replayed} cycles survived: {text}");
+    eprintln!("{executed} cycles executed at least before the kill, {replayed} replayed");
+    assert!(executed >= 1000, "only {executed} cycles before the kill");
+    assert!(
+        replayed + 1001 >= executed,
+        "only {replayed} of at least {executed} cycles survived: {text}"
+    );
     let rows = export(&rec_dir, &dir.join("export.csv")).lines().count() as u64 - 1;
     assert!(
         rows + 2 >= replayed,
