@@ -116,4 +116,20 @@ fn the_rbf_energy_is_the_papers_sum_of_squared_gaussians() {
         want,
         1e-14,
     );
+    // The paper's centres are symmetric about 0, so a sum over Z + mu_j
+    // equals the sum over Z - mu_j there; a layout off the origin tells them
+    // apart. Worked out: sum_j exp(-2 ((0.3 - mu_j)^2 + (-0.2 - mu_j)^2) / 4).
+    let shifted = RbfLayout {
+        centres: [0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0],
+        width: 2.0,
+    };
+    assert_rel(
+        "S^T S at [0.3, -0.2], centres 0..3",
+        shifted.energy(&SVector::<f64, 2>::from([0.3, -0.2])),
+        SHIFTED_ENERGY,
+        1e-14,
+    );
 }
+
+/// S^T S of the layout with centres 0, 0.5, ..., 3 and width 2 at [0.3, -0.2].
+const SHIFTED_ENERGY: f64 = 2.2234483302847936;
