@@ -65,10 +65,6 @@ pub struct Polled {
     pub command: ThrustCommand,
     /// `Some(silence in ns)` when this poll entered the safe behaviour.
     pub entered_safe_after_ns: Option<u64>,
-    /// Time since the previous poll's timeout check [ns] (`None` on the first poll). A
-    /// timeout is detected at the first check after it expired, so the silence exceeds the
-    /// timeout by less than this: a late detection is the plant end's own late check.
-    pub since_previous_check_ns: Option<u64>,
 }
 
 /// Counters of the plant end, for the exit log line.
@@ -111,6 +107,9 @@ pub struct PlantEnd {
     send_error_logged: bool,
     hb_seq: u64,
     next_hb_ns: u64,
+    /// When the missing-command timeout was last checked: a timeout is detected at the
+    /// first check after it expired, so the log of a detection gives the time since the
+    /// check before (a late detection is then the plant end's own late check).
     last_check_ns: Option<u64>,
     counts: EndCounts,
 }
@@ -260,7 +259,6 @@ impl PlantEnd {
             offer,
             command,
             entered_safe_after_ns,
-            since_previous_check_ns,
         })
     }
 
