@@ -25,15 +25,88 @@ impl RbfLayout {
 
     /// S^T S = sum_j exp(-2 |Z - mu_j 1|^2 / nu^2) (each basis function is
     /// exp(-|Z - mu_j 1|^2 / nu^2), so its square has the factor 2).
+    ///
+    /// For equally spaced centres (the paper's) the terms are a geometric
+    /// recurrence and take 3 exponentials instead of 7
+    /// ([`Self::energy_equally_spaced`]); otherwise, or where a term comes
+    /// near underflow, every node is evaluated ([`Self::energy_by_node`]).
     #[inline]
     pub fn energy<const N: usize>(&self, z: &SVector<f64, N>) -> f64 {
+        self.spacing()
+            .and_then(|d| self.energy_equally_spaced(z, d))
+            .unwrap_or_else(|| self.energy_by_node(z))
+    }
+
+    /// The step d of centres mu_j = mu_0 + j d, when they are equally
+    /// spaced bit for bit (mu_0 + j d == mu_j in f64).
+    #[inline]
+    pub fn spacing(&self) -> Option<f64> {
+        let c = &self.centres;
+        let d = c[1] - c[0];
+        let equal = d.is_finite()
+            && c.iter()
+                .enumerate()
+                .all(|(j, &mu)| c[0] + j as f64 * d == mu);
+        equal.then_some(d)
+    }
+
+    /// The energy node by node: exp(-2 |Z - mu_j 1|^2 / nu^2) summed.
+    #[inline]
+    pub fn energy_by_node<const N: usize>(&self, z: &SVector<f64, N>) -> f64 {
         let inv = 2.0 / (self.width * self.width);
         self.centres
             .iter()
             .map(|&mu| exp_or_zero(-(z.add_scalar(-mu)).norm_squared() * inv))
             .sum()
     }
+
+    /// The energy for centres mu_j = mu_0 + j d, or `None` where a term's
+    /// exponent is below [`RECURRENCE_FLOOR`] (the caller evaluates node by
+    /// node, which also skips the terms that underflow).
+    ///
+    /// With m the mean of Z's n components and w = sum_i (z_i - m)^2,
+    /// |Z - mu 1|^2 = w + n (m - mu)^2 exactly. So with c = 2 n / nu^2 and
+    /// a_j = m - mu_j = a_0 - j d, term j is E_j = exp(-2 w / nu^2 - c a_j^2),
+    /// and E_{j+1} = E_j r_j with r_j = exp(-c (d^2 - 2 a_j d)), whose ratio
+    /// r_{j+1} / r_j = exp(-2 c d^2) is the same for every j. With every
+    /// exponent at or above the floor, each E_j and r_j is a normal number
+    /// (r_j = E_{j+1} / E_j lies in [e^-700, e^700]); each term carries at
+    /// most 2 j + 3 roundings more than its own exp (about 1e-14 relative,
+    /// against the 1e-16 of the node-by-node sum).
+    #[inline]
+    pub fn energy_equally_spaced<const N: usize>(
+        &self,
+        z: &SVector<f64, N>,
+        d: f64,
+    ) -> Option<f64> {
+        let inv = 2.0 / (self.width * self.width);
+        let n = N as f64;
+        let m = z.sum() / n;
+        let w = z.add_scalar(-m).norm_squared();
+        let c = inv * n;
+        let a0 = m - self.centres[0];
+        let a_last = a0 - (NODES - 1) as f64 * d;
+        // The least exponent is at an end node (a_j^2 is convex in j).
+        let least = -inv * w - c * a0.abs().max(a_last.abs()).powi(2);
+        if least.is_nan() || least < RECURRENCE_FLOOR {
+            return None;
+        }
+        let mut term = (-inv * w - c * a0 * a0).exp();
+        let mut ratio = (-c * (d * d - 2.0 * a0 * d)).exp();
+        let q = (-2.0 * c * d * d).exp();
+        let mut sum = term;
+        for _ in 1..NODES {
+            term *= ratio;
+            ratio *= q;
+            sum += term;
+        }
+        Some(sum)
+    }
 }
+
+/// The least exponent [`RbfLayout::energy_equally_spaced`] takes: its terms
+/// and ratios stay normal numbers (exp(-700) ~ 1e-304).
+pub const RECURRENCE_FLOOR: f64 = -700.0;
 
 /// Below this exp(x) is +0 in f64 (exp(-745.14) is under half the least
 /// subnormal, 2^-1075), so it need not be evaluated.
@@ -68,6 +141,112 @@ mod tests {
     fn energy_vanishes_far_away() {
         let s = RbfLayout::PAPER.energy(&SVector::<f64, 3>::from([6e6, 0.0, 0.0]));
         assert_eq!(s, 0.0);
+    }
+
+    /// |a - b| <= rel |b|.
+    fn close(a: f64, b: f64, rel: f64) -> bool {
+        (a - b).abs() <= rel * b.abs()
+    }
+
+    /// Inputs spread over the range the law's networks see (a fixed
+    /// linear-congruential sequence in [-span, span]).
+    fn inputs<const N: usize>(count: usize, span: f64, seed: u64) -> Vec<SVector<f64, N>> {
+        let mut x = seed;
+        let mut next = move || {
+            x = x
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            ((x >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0) * span
+        };
+        (0..count)
+            .map(|_| SVector::<f64, N>::from_fn(|_, _| next()))
+            .collect()
+    }
+
+    fn recurrence_matches_node_by_node_for<const N: usize>(layout: RbfLayout, span: f64) {
+        let d = layout.spacing().expect("equally spaced");
+        for z in inputs::<N>(2000, span, 7 + N as u64) {
+            let want = layout.energy_by_node(&z);
+            let got = layout
+                .energy_equally_spaced(&z, d)
+                .unwrap_or_else(|| panic!("{z:?} fell back"));
+            assert!(close(got, want, 1e-13), "{z:?}: {got} vs {want}");
+            assert_eq!(layout.energy(&z).to_bits(), got.to_bits());
+        }
+    }
+
+    #[test]
+    fn the_recurrence_over_equally_spaced_centres_is_the_node_by_node_sum() {
+        recurrence_matches_node_by_node_for::<2>(RbfLayout::PAPER, 3.0);
+        recurrence_matches_node_by_node_for::<5>(RbfLayout::PAPER, 2.0);
+        recurrence_matches_node_by_node_for::<11>(RbfLayout::PAPER, 1.0);
+        // Off the origin, wider, and a descending layout.
+        let shifted = RbfLayout {
+            centres: [0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0],
+            width: 3.0,
+        };
+        recurrence_matches_node_by_node_for::<2>(shifted, 6.0);
+        let descending = RbfLayout {
+            centres: [3.0, 2.0, 1.0, 0.0, -1.0, -2.0, -3.0],
+            width: 2.0,
+        };
+        recurrence_matches_node_by_node_for::<3>(descending, 4.0);
+        // Every centre the same: the ratio is 1 and each term equal.
+        let one = RbfLayout {
+            centres: [0.25; NODES],
+            width: 2.0,
+        };
+        assert_eq!(one.spacing(), Some(0.0));
+        recurrence_matches_node_by_node_for::<2>(one, 3.0);
+    }
+
+    #[test]
+    fn only_centres_equally_spaced_bit_for_bit_take_the_recurrence() {
+        assert_eq!(RbfLayout::PAPER.spacing(), Some(0.5));
+        let uneven = RbfLayout {
+            centres: [-1.5, -1.0, -0.4, 0.0, 0.5, 1.0, 1.5],
+            width: 2.0,
+        };
+        assert_eq!(uneven.spacing(), None);
+        let last_off = RbfLayout {
+            centres: [-1.5, -1.0, -0.5, 0.0, 0.5, 1.0, 1.6],
+            width: 2.0,
+        };
+        assert_eq!(last_off.spacing(), None);
+        let infinite = RbfLayout {
+            centres: [f64::NEG_INFINITY, 0.0, 0.5, 1.0, 1.5, 2.0, 2.5],
+            width: 2.0,
+        };
+        assert_eq!(infinite.spacing(), None);
+        for z in inputs::<2>(200, 3.0, 3) {
+            assert_eq!(
+                uneven.energy(&z).to_bits(),
+                uneven.energy_by_node(&z).to_bits()
+            );
+        }
+    }
+
+    #[test]
+    fn terms_near_underflow_are_evaluated_node_by_node() {
+        let l = RbfLayout::PAPER;
+        // Exponents -(25 - mu_j)^2 in [-702.25, -552.25]: the end node is
+        // below the floor, yet every term is a normal number.
+        let z = SVector::<f64, 2>::from([25.0, 25.0]);
+        assert_eq!(l.energy_equally_spaced(&z, 0.5), None);
+        let want = l.energy_by_node(&z);
+        assert!(want > 0.0 && want.is_normal());
+        assert_eq!(l.energy(&z).to_bits(), want.to_bits());
+        // Just inside the floor the recurrence still holds.
+        let z = SVector::<f64, 2>::from([24.9, 24.9]);
+        let got = l.energy_equally_spaced(&z, 0.5).expect("inside the floor");
+        assert!(close(got, l.energy_by_node(&z), 1e-13));
+        // The third network's thrust-sized inputs: all terms +0.
+        let z3 = SVector::<f64, 3>::from([6e6, 1.0, -2.0]);
+        assert_eq!(l.energy_equally_spaced(&z3, 0.5), None);
+        assert_eq!(l.energy(&z3), 0.0);
+        // Not a number in, not a number out.
+        let nan = SVector::<f64, 2>::from([f64::NAN, 0.0]);
+        assert!(l.energy(&nan).is_nan());
     }
 
     #[test]

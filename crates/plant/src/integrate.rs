@@ -42,14 +42,28 @@ impl Default for ExponentialStep {
     }
 }
 
-/// (1 - exp(-y)) / y, well conditioned at y -> 0.
+/// Below this [`decay_and_phi`] takes (1 - exp(-y))/y from its series.
+const PHI_SERIES_BELOW: f64 = 1e-2;
+
+/// exp(-y) and phi(y) = (1 - exp(-y)) / y for y >= 0, from one `exp`.
+///
+/// Above [`PHI_SERIES_BELOW`] phi is formed from the exponential: 1 - exp(-y)
+/// loses at most half an ulp of 1 (1.1e-16) to cancellation, so phi's
+/// relative error stays below 1.2e-14 (the integrator's own error is 1e-8
+/// of the state, the tests below). Below it the series to y^5 is used
+/// (truncation y^6/5040 < 2e-16). `expm1` would give phi to an ulp, but
+/// costs about twice an `exp` in glibc, and the plant's substeps make most
+/// of a simulated tick's cost.
 #[inline]
-fn phi(y: f64) -> f64 {
-    if y.abs() < 1e-8 {
-        1.0 - 0.5 * y
+fn decay_and_phi(y: f64) -> (f64, f64) {
+    let decay = (-y).exp();
+    let phi = if y < PHI_SERIES_BELOW {
+        // 1 - y/2 + y^2/6 - y^3/24 + y^4/120 - y^5/720, in Horner form.
+        1.0 - y / 2.0 * (1.0 - y / 3.0 * (1.0 - y / 4.0 * (1.0 - y / 5.0 * (1.0 - y / 6.0))))
     } else {
-        -(-y).exp_m1() / y
-    }
+        (1.0 - decay) / y
+    };
+    (decay, phi)
 }
 
 /// The coefficients of the velocity equation x2' = (a - j2 x2)/m over one
@@ -58,8 +72,11 @@ fn phi(y: f64) -> f64 {
 /// exponentials are evaluated once per substep, not once per update.
 #[derive(Debug, Clone, Copy)]
 struct VelocityDecay {
-    j2: f64,
+    /// 1 / j2.
+    inv_j2: f64,
     h: f64,
+    /// 1 / h.
+    inv_h: f64,
     /// exp(-y), y = j2 h / m.
     decay: f64,
     /// (1 - exp(-y)) / y.
@@ -69,19 +86,20 @@ struct VelocityDecay {
 impl VelocityDecay {
     #[inline]
     fn new(j2: f64, m: f64, h: f64) -> Self {
-        let y = j2 / m * h;
+        let (decay, phi) = decay_and_phi(j2 / m * h);
         Self {
-            j2,
+            inv_j2: 1.0 / j2,
             h,
-            decay: (-y).exp(),
-            phi: phi(y),
+            inv_h: 1.0 / h,
+            decay,
+            phi,
         }
     }
 
     /// Exact solution of x2' = (a - j2 x2)/m over h: returns (delta x1, x2(h)).
     #[inline]
     fn update(&self, x2_0: f64, a: f64) -> (f64, f64) {
-        let x_inf = a / self.j2;
+        let x_inf = a * self.inv_j2;
         let x2_end = x_inf + (x2_0 - x_inf) * self.decay;
         // integral of x2 over the step: x_inf h + (x2_0 - x_inf) (1 - e^-y)/lambda
         let dx1 = x_inf * self.h + (x2_0 - x_inf) * self.h * self.phi;
@@ -89,35 +107,48 @@ impl VelocityDecay {
     }
 }
 
-/// z' = x2 - k z with k = sigma0 |x̄|/g(x̄) frozen at the step's mean
-/// velocity x̄ = dx1/h; the forcing integrates to exactly dx1. `g_xbar` is
-/// g(x̄), passed in because the corrector's friction needs the same value.
+/// The bristle rate k = sigma0 |x̄| / g(x̄) of z' = x2 - k z at the mean
+/// velocity x̄ (J1 = sigma0 - sigma1 k shares it).
 #[inline]
-fn bristle_update(p: &PlantParams, z0: f64, dx1: f64, h: f64, g_xbar: f64) -> f64 {
-    let xbar = dx1 / h;
-    let k = p.sigma0_n_per_m * xbar.abs() / g_xbar;
-    let y = k * h;
-    z0 * (-y).exp() + dx1 * phi(y)
+fn bristle_rate(p: &PlantParams, xbar: f64) -> f64 {
+    p.sigma0_n_per_m * xbar.abs() / p.g(xbar)
 }
+
+/// z' = x2 - k z with k frozen over h (the rate at the step's mean
+/// velocity x̄ = dx1/h); the forcing integrates to exactly dx1.
+#[inline]
+fn bristle_update(z0: f64, dx1: f64, h: f64, k: f64) -> f64 {
+    let (decay, phi) = decay_and_phi(k * h);
+    z0 * decay + dx1 * phi
+}
+
+/// Longest stretch of plant time over which [`ExponentialStep`] holds the
+/// mass M(t) at its value in the stretch's middle [s]. M only sets how fast
+/// the velocity relaxes to (F_u - F - J1 z)/J2, not where to, and it changes
+/// by |amplitude * omega| at most (the paper's: 5e4 kg/s, 1.25e-4 of M per
+/// ms): evaluating it, and the exponentials of J2 h / M, once per 1 ms
+/// instead of once per substep leaves the error against a fine RK4
+/// reference unchanged (the tests below) and removes most of a substep's
+/// libm calls.
+pub const MASS_HOLD_S: f64 = 1e-3;
 
 impl ExponentialStep {
     #[inline]
-    fn substep(p: &PlantParams, t: f64, s: &mut PlantState, f_u: f64, f_load: f64, h: f64) {
-        let v = VelocityDecay::new(p.j2(), p.mass(t + 0.5 * h), h);
+    fn substep(p: &PlantParams, v: &VelocityDecay, s: &mut PlantState, f_u: f64, f_load: f64) {
+        let h = v.h;
         let drive = f_u - f_load;
         // Predictor: friction from the start state gives the mean velocity,
         // which gives the bristle state at mid-step.
         let (dx1_p, _) = v.update(s.x2, drive - p.j1(s.x2) * s.z);
         // The half step's mean velocity (0.5 dx1_p)/(0.5 h) is the whole
-        // step's dx1_p/h: halving is exact, and where it is not (dx1_p
-        // subnormal) (x̄/vs)^2 underflows to 0 in g either way. One g serves
-        // the bristle state and the corrector's J1.
-        let xbar = dx1_p / h;
-        let g_xbar = p.g(xbar);
-        let z_mid = bristle_update(p, s.z, 0.5 * dx1_p, 0.5 * h, g_xbar);
+        // step's dx1_p/h. One bristle rate (one g) serves the bristle state
+        // and the corrector's J1 = sigma0 - sigma1 k.
+        let k_mid = bristle_rate(p, dx1_p * v.inv_h);
+        let z_mid = bristle_update(s.z, 0.5 * dx1_p, 0.5 * h, k_mid);
         // Corrector: friction at mid-step.
-        let (dx1, x2_end) = v.update(s.x2, drive - p.j1_with_g(xbar, g_xbar) * z_mid);
-        s.z = bristle_update(p, s.z, dx1, h, p.g(dx1 / h));
+        let j1_mid = p.sigma0_n_per_m - p.sigma1_n_s_per_m * k_mid;
+        let (dx1, x2_end) = v.update(s.x2, drive - j1_mid * z_mid);
+        s.z = bristle_update(s.z, dx1, h, bristle_rate(p, dx1 * v.inv_h));
         s.x1 += dx1;
         s.x2 = x2_end;
     }
@@ -137,9 +168,20 @@ impl ExponentialStep {
     ) {
         let n = self.substeps.max(1);
         let h = dt / f64::from(n);
-        for i in 0..n {
-            let ts = t + f64::from(i) * h;
-            Self::substep(p, ts, state, f_u, f_load(ts + 0.5 * h), h);
+        // Substeps that share one mass: those within MASS_HOLD_S (the
+        // small tolerance keeps 1 ms / 0.25 ms at 4 where the quotient
+        // rounds below it).
+        let per_mass = ((MASS_HOLD_S / h + 1e-9).floor() as u32).clamp(1, n);
+        let mut first = 0;
+        while first < n {
+            let group = per_mass.min(n - first);
+            let mid = t + (f64::from(first) + 0.5 * f64::from(group)) * h;
+            let v = VelocityDecay::new(p.j2(), p.mass(mid), h);
+            for i in first..first + group {
+                let ts = t + f64::from(i) * h;
+                Self::substep(p, &v, state, f_u, f_load(ts + 0.5 * h));
+            }
+            first += group;
         }
     }
 }
