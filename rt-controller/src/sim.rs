@@ -228,7 +228,7 @@ impl TruthRing {
         let Some(newest) = self.newest else {
             return PlantState::default();
         };
-        let k = (t_s / h_s).round().max(0.0) as u64;
+        let k = shield_plant::round_half_away(t_s / h_s).max(0.0) as u64;
         let k = if k > newest || newest - k >= Self::LEN as u64 {
             newest
         } else {

@@ -60,9 +60,10 @@ impl RbfLayout {
             .sum()
     }
 
-    /// The energy for centres mu_j = mu_0 + j d, or `None` where a term's
-    /// exponent is below [`RECURRENCE_FLOOR`] (the caller evaluates node by
-    /// node, which also skips the terms that underflow).
+    /// The energy for centres mu_j = mu_0 + j d: +0 where every term
+    /// underflows, `None` where some term's exponent is below
+    /// [`RECURRENCE_FLOOR`] (the caller evaluates node by node, which also
+    /// skips the terms that underflow).
     ///
     /// With m the mean of Z's n components and w = sum_i (z_i - m)^2,
     /// |Z - mu 1|^2 = w + n (m - mu)^2 exactly. So with c = 2 n / nu^2 and
@@ -86,6 +87,13 @@ impl RbfLayout {
         let c = inv * n;
         let a0 = m - self.centres[0];
         let a_last = a0 - (NODES - 1) as f64 * d;
+        // Every exponent is at most -inv w: far below exp's underflow each
+        // term is +0, as node by node (the third network's thrust-sized
+        // input, every cycle). The margin of 1 covers the roundings of the
+        // node-by-node exponent.
+        if -inv * w < EXP_UNDERFLOW - 1.0 {
+            return Some(0.0);
+        }
         // The least exponent is at an end node (a_j^2 is convex in j).
         let least = -inv * w - c * a0.abs().max(a_last.abs()).powi(2);
         if least.is_nan() || least < RECURRENCE_FLOOR {
@@ -240,10 +248,23 @@ mod tests {
         let z = SVector::<f64, 2>::from([24.9, 24.9]);
         let got = l.energy_equally_spaced(&z, 0.5).expect("inside the floor");
         assert!(close(got, l.energy_by_node(&z), 1e-13));
-        // The third network's thrust-sized inputs: all terms +0.
+        // The third network's thrust-sized inputs: all terms +0, without
+        // evaluating a node.
         let z3 = SVector::<f64, 3>::from([6e6, 1.0, -2.0]);
-        assert_eq!(l.energy_equally_spaced(&z3, 0.5), None);
-        assert_eq!(l.energy(&z3), 0.0);
+        assert_eq!(l.energy_equally_spaced(&z3, 0.5), Some(0.0));
+        assert_eq!(l.energy_by_node(&z3).to_bits(), 0.0f64.to_bits());
+        // Where the spread alone is just short of underflow, the terms are
+        // subnormal or +0 and node by node decides them.
+        // z = [s/2, -s/2]: w = s^2 / 2, so -inv w = -s^2 / 4 and term j is
+        // exp(-s^2 / 4 - mu_j^2): about -744 to -755 for these s.
+        for spread in [54.4, 54.5, 54.55, 54.6, 54.65, 54.7, 55.0] {
+            let z = SVector::<f64, 2>::from([0.5 * spread, -0.5 * spread]);
+            assert_eq!(
+                l.energy(&z).to_bits(),
+                l.energy_by_node(&z).to_bits(),
+                "{spread}"
+            );
+        }
         // Not a number in, not a number out.
         let nan = SVector::<f64, 2>::from([f64::NAN, 0.0]);
         assert!(l.energy(&nan).is_nan());

@@ -14,4 +14,4 @@ pub use load::{
     LoadProfile, LoadProfileError, LoadRamp, LoadSampler, LoadStep, MAX_LOAD_EVENTS, WALK_KNOT_S,
 };
 pub use model::{PlantParams, PlantState};
-pub use sensor::{Gaussian, SensorModel, XorShift64Star, quantize};
+pub use sensor::{Gaussian, SensorModel, XorShift64Star, quantize, round_half_away};

@@ -254,8 +254,10 @@ fn normal(seed: u64, level: u32, index: u64) -> f64 {
 #[inline]
 fn knot_position(t: f64) -> (u64, f64) {
     let pos = t / WALK_KNOT_S;
-    let n = pos.floor();
-    (n as u64, pos - n)
+    // pos > 0: truncation is floor (a conversion instruction, where
+    // `f64::floor` is a library call on baseline x86-64).
+    let n = pos as u64;
+    (n, pos - n as f64)
 }
 
 /// Standard Brownian motion W (variance t) at knot n and its increment to

@@ -81,10 +81,29 @@ impl Gaussian {
 #[must_use]
 pub fn quantize(x: f64, step: f64) -> f64 {
     if step > 0.0 {
-        (x / step).round() * step
+        round_half_away(x / step) * step
     } else {
         x
     }
+}
+
+/// `x.round()` (half way rounds away from zero), bit for bit, by integer
+/// conversion: on baseline x86-64 (no SSE4.1) `f64::round` is a library
+/// call, and the sensor model quantises every sample.
+#[inline]
+#[must_use]
+pub fn round_half_away(x: f64) -> f64 {
+    // From 2^52 on every f64 is an integer; NaN and infinities round to
+    // themselves.
+    if x.is_nan() || x.abs() >= 4_503_599_627_370_496.0 {
+        return x;
+    }
+    let t = (x as i64) as f64; // toward zero, exactly
+    let d = x - t; // exact below 2^52, with the sign of x (or 0)
+    // A select, not a branch: for noisy samples the half is a coin toss.
+    let away = f64::from(u8::from(d.abs() >= 0.5));
+    // round(-0.3) is -0.
+    (t + away.copysign(x)).copysign(x)
 }
 
 /// What the emulated sensors add to the true state.
@@ -135,6 +154,46 @@ impl SensorModel {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn round_half_away_is_f64_round_bit_for_bit() {
+        let mut edge = vec![
+            0.0,
+            -0.0,
+            0.3,
+            -0.3,
+            0.5,
+            -0.5,
+            1.5,
+            -1.5,
+            2.5,
+            -2.5,
+            0.499_999_999_999_999_94,
+            -0.499_999_999_999_999_94,
+            4_503_599_627_370_495.5,
+            -4_503_599_627_370_495.5,
+            4_503_599_627_370_496.0,
+            9.3e18,
+            -9.3e18,
+            1e300,
+            f64::MIN_POSITIVE,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NAN,
+        ];
+        let mut g = XorShift64Star::new(5);
+        for _ in 0..20_000 {
+            let u = g.next_unit_open0();
+            let scale = [1.0, 10.0, 1e3, 1e6, 1e12][(g.next_u64() % 5) as usize];
+            edge.push((u - 0.5) * scale);
+            // Halves and their neighbours.
+            let h = ((g.next_u64() % 2001) as f64 - 1000.0) + 0.5;
+            edge.extend([h, h.next_up(), h.next_down()]);
+        }
+        for x in edge {
+            assert_eq!(round_half_away(x).to_bits(), x.round().to_bits(), "{x:e}");
+        }
+    }
 
     #[test]
     fn same_seed_same_sequence_and_zero_seed_works() {
