@@ -5,6 +5,13 @@
 //! velocity equation exactly for coefficients frozen over a substep and the
 //! bristle equation exponentially, so it is A-stable and accurate at one
 //! substep per millisecond. [`Rk4`] is kept as the independent cross-check.
+//!
+//! One [`ExponentialStep`] substep: a predictor with the friction of the
+//! start state gives the mean velocity; the bristle rate k = sigma0 |v| / g(v)
+//! at that velocity is frozen over the substep (one `exp` of the Stribeck
+//! curve and one of k h / 2 per substep); the corrector takes the friction
+//! at mid-step; the next substep's predictor starts from the same k. The
+//! errors against RK4 at 2 us substeps are in the tests below (SPEC §1).
 
 use crate::load::LoadProfile;
 use crate::model::{PlantParams, PlantState};
@@ -114,14 +121,6 @@ fn bristle_rate(p: &PlantParams, xbar: f64) -> f64 {
     p.sigma0_n_per_m * xbar.abs() / p.g(xbar)
 }
 
-/// z' = x2 - k z with k frozen over h (the rate at the step's mean
-/// velocity x̄ = dx1/h); the forcing integrates to exactly dx1.
-#[inline]
-fn bristle_update(z0: f64, dx1: f64, h: f64, k: f64) -> f64 {
-    let (decay, phi) = decay_and_phi(k * h);
-    z0 * decay + dx1 * phi
-}
-
 /// Longest stretch of plant time over which [`ExponentialStep`] holds the
 /// mass M(t) at its value in the stretch's middle [s]. M only sets how fast
 /// the velocity relaxes to (F_u - F - J1 z)/J2, not where to, and it changes
@@ -134,23 +133,38 @@ pub const MASS_HOLD_S: f64 = 1e-3;
 
 impl ExponentialStep {
     #[inline]
-    fn substep(p: &PlantParams, v: &VelocityDecay, s: &mut PlantState, f_u: f64, f_load: f64) {
+    fn substep(
+        p: &PlantParams,
+        v: &VelocityDecay,
+        s: &mut PlantState,
+        f_u: f64,
+        f_load: f64,
+        j1_start: f64,
+    ) -> f64 {
         let h = v.h;
         let drive = f_u - f_load;
-        // Predictor: friction from the start state gives the mean velocity,
-        // which gives the bristle state at mid-step.
-        let (dx1_p, _) = v.update(s.x2, drive - p.j1(s.x2) * s.z);
-        // The half step's mean velocity (0.5 dx1_p)/(0.5 h) is the whole
-        // step's dx1_p/h. One bristle rate (one g) serves the bristle state
-        // and the corrector's J1 = sigma0 - sigma1 k.
-        let k_mid = bristle_rate(p, dx1_p * v.inv_h);
-        let z_mid = bristle_update(s.z, 0.5 * dx1_p, 0.5 * h, k_mid);
-        // Corrector: friction at mid-step.
-        let j1_mid = p.sigma0_n_per_m - p.sigma1_n_s_per_m * k_mid;
-        let (dx1, x2_end) = v.update(s.x2, drive - j1_mid * z_mid);
-        s.z = bristle_update(s.z, dx1, h, bristle_rate(p, dx1 * v.inv_h));
+        // Predictor: the friction at the start gives the mean velocity over
+        // the substep.
+        let (dx1_p, _) = v.update(s.x2, drive - j1_start * s.z);
+        // The bristle rate at that mean velocity is frozen over the whole
+        // substep: it gives the bristle state at mid-step, the corrector's
+        // J1 = sigma0 - sigma1 k, the bristle state at the end, and the next
+        // substep's predictor J1. (The half step's mean velocity
+        // (0.5 dx1_p)/(0.5 h) is the whole step's.)
+        let k = bristle_rate(p, dx1_p * v.inv_h);
+        let (decay_half, phi_half) = decay_and_phi(0.5 * k * h);
+        let z_mid = s.z * decay_half + 0.5 * dx1_p * phi_half;
+        let j1 = p.sigma0_n_per_m - p.sigma1_n_s_per_m * k;
+        // Corrector: the friction at mid-step.
+        let (dx1, x2_end) = v.update(s.x2, drive - j1 * z_mid);
+        // The whole step with the same rate, from the half step's
+        // exponential: exp(-y) = exp(-y/2)^2 and
+        // phi(y) = phi(y/2) (1 + exp(-y/2)) / 2, exactly.
+        let phi = phi_half * 0.5 * (1.0 + decay_half);
+        s.z = s.z * (decay_half * decay_half) + dx1 * phi;
         s.x1 += dx1;
         s.x2 = x2_end;
+        j1
     }
 
     /// `advance` against the load `f_load(t)`, evaluated once per substep at
@@ -171,7 +185,8 @@ impl ExponentialStep {
         // Substeps that share one mass: those within MASS_HOLD_S (the
         // small tolerance keeps 1 ms / 0.25 ms at 4 where the quotient
         // rounds below it).
-        let per_mass = ((MASS_HOLD_S / h + 1e-9).floor() as u32).clamp(1, n);
+        let per_mass = ((MASS_HOLD_S / h + 1e-9) as u32).clamp(1, n);
+        let mut j1 = p.j1(state.x2);
         let mut first = 0;
         while first < n {
             let group = per_mass.min(n - first);
@@ -179,7 +194,7 @@ impl ExponentialStep {
             let v = VelocityDecay::new(p.j2(), p.mass(mid), h);
             for i in first..first + group {
                 let ts = t + f64::from(i) * h;
-                Self::substep(p, &v, state, f_u, f_load(ts + 0.5 * h));
+                j1 = Self::substep(p, &v, state, f_u, f_load(ts + 0.5 * h), j1);
             }
             first += group;
         }
