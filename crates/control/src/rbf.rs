@@ -43,10 +43,11 @@ impl RbfLayout {
     pub fn spacing(&self) -> Option<f64> {
         let c = &self.centres;
         let d = c[1] - c[0];
-        let equal = d.is_finite()
-            && c.iter()
-                .enumerate()
-                .all(|(j, &mu)| c[0] + j as f64 * d == mu);
+        // A d that is not finite fails at j = 0 already (0 * inf is NaN).
+        let equal = c
+            .iter()
+            .enumerate()
+            .all(|(j, &mu)| c[0] + j as f64 * d == mu);
         equal.then_some(d)
     }
 
@@ -257,7 +258,7 @@ mod tests {
         // subnormal or +0 and node by node decides them.
         // z = [s/2, -s/2]: w = s^2 / 2, so -inv w = -s^2 / 4 and term j is
         // exp(-s^2 / 4 - mu_j^2): about -744 to -755 for these s.
-        for spread in [54.4, 54.5, 54.55, 54.6, 54.65, 54.7, 55.0] {
+        for spread in [54.4, 54.5, 54.55, 54.592, 54.593, 54.6, 54.65, 54.7, 55.0] {
             let z = SVector::<f64, 2>::from([0.5 * spread, -0.5 * spread]);
             assert_eq!(
                 l.energy(&z).to_bits(),
@@ -265,6 +266,20 @@ mod tests {
                 "{spread}"
             );
         }
+        // The two bounds, hit exactly (integers, so every sum is exact).
+        // Deviations (15, -15, 15, -15, 0) about a mean of 8.5: w = 900, and
+        // the end node's |a_0| = 10, so the least exponent is
+        // -900 / 2 - 2.5 * 100 = -700: the floor itself takes the recurrence.
+        let at_floor = SVector::<f64, 5>::from([23.5, -6.5, 23.5, -6.5, 8.5]);
+        let got = l
+            .energy_equally_spaced(&at_floor, 0.5)
+            .expect("at the floor");
+        assert!(close(got, l.energy_by_node(&at_floor), 1e-13));
+        // Deviations (25, -25, 11, -11, 1, -1): w = 1494, -w / 2 = -747, not
+        // below the all-underflow bound: decided by the floor instead.
+        let at_bound = SVector::<f64, 6>::from([25.0, -25.0, 11.0, -11.0, 1.0, -1.0]);
+        assert_eq!(l.energy_equally_spaced(&at_bound, 0.5), None);
+        assert_eq!(l.energy(&at_bound), 0.0);
         // Not a number in, not a number out.
         let nan = SVector::<f64, 2>::from([f64::NAN, 0.0]);
         assert!(l.energy(&nan).is_nan());

@@ -58,7 +58,7 @@ const PHI_SERIES_BELOW: f64 = 1e-2;
 /// loses at most half an ulp of 1 (1.1e-16) to cancellation, so phi's
 /// relative error stays below 1.2e-14 (the integrator's own error is 1e-8
 /// of the state, the tests below). Below it the series to y^5 is used
-/// (truncation y^6/5040 < 2e-16). `expm1` would give phi to an ulp, but
+/// (truncation y^6/5040 < 2e-16; with rounding within 6e-16). `expm1` would give phi to an ulp, but
 /// costs about twice an `exp` in glibc, and the plant's substeps make most
 /// of a simulated tick's cost.
 #[inline]
@@ -178,7 +178,24 @@ impl ExponentialStep {
         state: &mut PlantState,
         f_u: f64,
         dt: f64,
+        f_load: impl FnMut(f64) -> f64,
+    ) {
+        self.advance_with_mass(p, t, state, f_u, dt, f_load, |t| p.mass(t));
+    }
+
+    /// [`Self::advance_with`] with the mass M(t) taken from `mass` (the
+    /// plant's own, or a probe of the times it is asked at).
+    #[inline]
+    #[allow(clippy::too_many_arguments)]
+    fn advance_with_mass(
+        &self,
+        p: &PlantParams,
+        t: f64,
+        state: &mut PlantState,
+        f_u: f64,
+        dt: f64,
         mut f_load: impl FnMut(f64) -> f64,
+        mut mass: impl FnMut(f64) -> f64,
     ) {
         let n = self.substeps.max(1);
         let h = dt / f64::from(n);
@@ -191,7 +208,7 @@ impl ExponentialStep {
         while first < n {
             let group = per_mass.min(n - first);
             let mid = t + (f64::from(first) + 0.5 * f64::from(group)) * h;
-            let v = VelocityDecay::new(p.j2(), p.mass(mid), h);
+            let v = VelocityDecay::new(p.j2(), mass(mid), h);
             for i in first..first + group {
                 let ts = t + f64::from(i) * h;
                 j1 = Self::substep(p, &v, state, f_u, f_load(ts + 0.5 * h), j1);
@@ -443,15 +460,99 @@ mod tests {
 
     #[test]
     fn steady_state_velocity_is_reached() {
-        let mut s = PlantState {
+        let s = PlantState {
             x1: 0.0,
             x2: 1e-3,
             z: P.g(1e-3) / P.sigma0_n_per_m,
         };
         let f = P.steady_thrust(1e-3);
-        for k in 0..1000 {
-            ExponentialStep::default().advance(&P, k as f64 * 1e-3, &mut s, f, 1e-3);
+        let start = s;
+        for substeps in [1, 4] {
+            let mut s = start;
+            for k in 0..1000 {
+                ExponentialStep { substeps }.advance(&P, k as f64 * 1e-3, &mut s, f, 1e-3);
+            }
+            // The exact steady state of the scheme (z' = 0 and x2' = 0 make
+            // J1 z + J2 x2 = g + sigma2 x2 whatever the substep): only
+            // rounding is left.
+            assert!((s.x2 - 1e-3).abs() < 1e-15, "{substeps}: {}", s.x2);
+            let z = P.g(1e-3) / P.sigma0_n_per_m;
+            assert!((s.z - z).abs() < 1e-15, "{substeps}: {}", s.z);
         }
-        assert!((s.x2 - 1e-3).abs() < 1e-8, "{}", s.x2);
+    }
+
+    #[test]
+    fn decay_and_phi_are_exp_and_the_expm1_quotient() {
+        assert_eq!(decay_and_phi(0.0), (1.0, 1.0));
+        // From the bound on, phi is the quotient of the exponential.
+        let y = PHI_SERIES_BELOW;
+        assert_eq!(
+            decay_and_phi(y).1.to_bits(),
+            ((1.0 - (-y).exp()) / y).to_bits()
+        );
+        for y in [
+            1e-300, 1e-12, 1e-9, 1e-8, 1e-6, 1e-4, 1e-3, 3e-3, 0.005, 0.0099, 0.01, 0.0101, 0.02,
+            0.1, 0.18, 1.0, 2.56, 10.0, 40.0, 800.0,
+        ] {
+            let (decay, phi) = decay_and_phi(y);
+            assert_eq!(decay.to_bits(), (-y).exp().to_bits(), "exp(-{y})");
+            let want = -(-y).exp_m1() / y;
+            // The series to y^5 below 0.01, the cancellation of 1 - e^-y
+            // (at most 1.1e-16 / y relative) above.
+            let tol = if y < PHI_SERIES_BELOW { 6e-16 } else { 1.2e-14 };
+            assert!(
+                (phi - want).abs() <= tol * want,
+                "phi({y}) = {phi}, expm1 gives {want}"
+            );
+        }
+    }
+
+    #[test]
+    fn the_mass_is_taken_once_per_millisecond_at_the_middle_of_its_substeps() {
+        // (substeps, dt [s], times the mass is asked at, after t).
+        let cases: [(u32, f64, &[f64]); 6] = [
+            (4, 1e-3, &[0.5e-3]),
+            (1, 1e-3, &[0.5e-3]),
+            (6, 1.5e-3, &[0.5e-3, 1.25e-3]),
+            (5, 1.02e-3, &[0.408e-3, 0.918e-3]),
+            (8, 2e-3, &[0.5e-3, 1.5e-3]),
+            (3, 1e-2, &[1e-2 / 6.0, 0.5e-2, 2.5e-2 / 3.0]),
+        ];
+        let t0 = 3.25;
+        for (substeps, dt, want) in cases {
+            let mut asked = Vec::new();
+            let mut loads = Vec::new();
+            let mut s = PlantState {
+                x1: 0.0,
+                x2: 1e-3,
+                z: P.g(1e-3) / P.sigma0_n_per_m,
+            };
+            ExponentialStep { substeps }.advance_with_mass(
+                &P,
+                t0,
+                &mut s,
+                P.steady_thrust(1e-3),
+                dt,
+                |t| {
+                    loads.push(t - t0);
+                    P.earth_pressure_n
+                },
+                |t| {
+                    asked.push(t - t0);
+                    P.mass(t)
+                },
+            );
+            // The load at the middle of every substep.
+            let h = dt / f64::from(substeps);
+            assert_eq!(loads.len(), substeps as usize, "{substeps} over {dt}");
+            for (i, l) in loads.iter().enumerate() {
+                assert!((l - (i as f64 + 0.5) * h).abs() < 1e-12, "{loads:?}");
+            }
+            assert_eq!(asked.len(), want.len(), "{substeps} over {dt}: {asked:?}");
+            for (a, w) in asked.iter().zip(want) {
+                assert!((a - w).abs() < 1e-12, "{substeps} over {dt}: {asked:?}");
+            }
+            assert!(s.is_finite());
+        }
     }
 }
