@@ -249,6 +249,13 @@ mod tests {
         let z = SVector::<f64, 2>::from([24.9, 24.9]);
         let got = l.energy_equally_spaced(&z, 0.5).expect("inside the floor");
         assert!(close(got, l.energy_by_node(&z), 1e-13));
+        // The same on the other side, where the last node is the far one.
+        let z = SVector::<f64, 2>::from([-25.0, -25.0]);
+        assert_eq!(l.energy_equally_spaced(&z, 0.5), None);
+        assert_eq!(l.energy(&z).to_bits(), l.energy_by_node(&z).to_bits());
+        let z = SVector::<f64, 2>::from([-24.9, -24.9]);
+        let got = l.energy_equally_spaced(&z, 0.5).expect("inside the floor");
+        assert!(close(got, l.energy_by_node(&z), 1e-13));
         // The third network's thrust-sized inputs: all terms +0, without
         // evaluating a node.
         let z3 = SVector::<f64, 3>::from([6e6, 1.0, -2.0]);
