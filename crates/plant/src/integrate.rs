@@ -204,8 +204,7 @@ impl ExponentialStep {
         // rounds below it).
         let per_mass = ((MASS_HOLD_S / h + 1e-9) as u32).clamp(1, n);
         let mut j1 = p.j1(state.x2);
-        let mut first = 0;
-        while first < n {
+        for first in (0..n).step_by(per_mass as usize) {
             let group = per_mass.min(n - first);
             let mid = t + (f64::from(first) + 0.5 * f64::from(group)) * h;
             let v = VelocityDecay::new(p.j2(), mass(mid), h);
@@ -213,7 +212,6 @@ impl ExponentialStep {
                 let ts = t + f64::from(i) * h;
                 j1 = Self::substep(p, &v, state, f_u, f_load(ts + 0.5 * h), j1);
             }
-            first += group;
         }
     }
 }
