@@ -58,9 +58,9 @@ const PHI_SERIES_BELOW: f64 = 1e-2;
 /// loses at most half an ulp of 1 (1.1e-16) to cancellation, so phi's
 /// relative error stays below 1.2e-14 (the integrator's own error is 1e-8
 /// of the state, the tests below). Below it the series to y^5 is used
-/// (truncation y^6/5040 < 2e-16; with rounding within 6e-16). `expm1` would give phi to an ulp, but
-/// costs about twice an `exp` in glibc, and the plant's substeps make most
-/// of a simulated tick's cost.
+/// (truncation y^6/5040 < 2e-16, within 6e-16 with its roundings). `expm1`
+/// would give phi to an ulp, but costs about twice an `exp` in glibc, and
+/// the plant's substeps make most of a simulated tick's cost.
 #[inline]
 fn decay_and_phi(y: f64) -> (f64, f64) {
     let decay = (-y).exp();
@@ -125,10 +125,10 @@ fn bristle_rate(p: &PlantParams, xbar: f64) -> f64 {
 /// mass M(t) at its value in the stretch's middle [s]. M only sets how fast
 /// the velocity relaxes to (F_u - F - J1 z)/J2, not where to, and it changes
 /// by |amplitude * omega| at most (the paper's: 5e4 kg/s, 1.25e-4 of M per
-/// ms): evaluating it, and the exponentials of J2 h / M, once per 1 ms
+/// ms): evaluating it, and the exponential of J2 h / M, once per 1 ms
 /// instead of once per substep leaves the error against a fine RK4
-/// reference unchanged (the tests below) and removes most of a substep's
-/// libm calls.
+/// reference unchanged (the tests below) and takes a `cos` and an `exp`
+/// out of every substep but one per millisecond.
 pub const MASS_HOLD_S: f64 = 1e-3;
 
 impl ExponentialStep {
