@@ -3,6 +3,7 @@
 //! are killed when the test ends, small waiting helpers, and readers for the controller's
 //! recording and summary; the fault-injection suite's harness in [`faults`] and [`hmi`].
 
+pub mod fake;
 pub mod faults;
 pub mod hmi;
 

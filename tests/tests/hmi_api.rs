@@ -3,18 +3,17 @@
 //! `hmi-bridge` binary queried over plain HTTP/1.1 (a small client over `TcpStream`).
 
 use std::io::{Read, Write};
-use std::net::{TcpListener, TcpStream};
+use std::net::TcpStream;
 use std::path::PathBuf;
 use std::process::Command;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex, OnceLock};
-use std::thread::JoinHandle;
+use std::sync::OnceLock;
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use shield_protocol::{
-    CommandMode, ControllerTelemetry, IsolatedDomain, LawKind, OperatorAction, OperatorRequest,
-    OperatorResponse, QOS_LATEST, ResponseCode, SERVICE_TELEMETRY, SafeReason, rt_flags,
+    CommandMode, IsolatedDomain, LawKind, OperatorAction, ResponseCode, SafeReason,
 };
+use system_tests::fake::{FakeController, V_MAX_MPS, free_port};
 use system_tests::hmi::add_user;
 use system_tests::{Proc, scratch, wait_for, workspace_root};
 
@@ -22,7 +21,6 @@ use system_tests::{Proc, scratch, wait_for, workspace_root};
 const ANNA: (&str, &str, &str) = ("anna", "operator", "anna-password-7f3a");
 const VIKTOR: (&str, &str, &str) = ("viktor", "viewer", "viktor-password-1b2c");
 const ERIK: (&str, &str, &str) = ("erik", "engineer", "erik-password-9d8e");
-const V_MAX_MPS: f64 = 0.005; // velocity_max_mps of the embedded default profile
 
 /// The hmi-bridge binary, built once (only this package, so unrelated crates being edited
 /// elsewhere cannot break this test), in the profile the tests run in.
@@ -50,11 +48,6 @@ fn hmi_bin() -> PathBuf {
         dir.join("hmi-bridge")
     })
     .clone()
-}
-
-fn free_port() -> u16 {
-    let l = TcpListener::bind("127.0.0.1:0").expect("bind port 0");
-    l.local_addr().expect("local addr").port()
 }
 
 // ---------------------------------------------------------------- tiny HTTP client
@@ -216,142 +209,6 @@ fn stderr_of(bridge: &Bridge) -> String {
 /// The audit lines of a log.
 fn audit_lines(log: &str) -> Vec<&str> {
     log.lines().filter(|l| l.contains(" audit: ")).collect()
-}
-
-fn telemetry(seq: u64, base_x1: f64) -> ControllerTelemetry {
-    let mut t = ControllerTelemetry {
-        seq,
-        t_valid_ns: 1_000_000_000 + seq * 1_000_000,
-        cycles: seq,
-        overruns: 3,
-        skipped_cycles: 2,
-        wake_latency_ns: 30_000 + (seq % 10) * 1_000,
-        compute_ns: 4_000,
-        wake_latency_p99_ns: 45_000,
-        wake_latency_max_ns: 800_000,
-        measurement_age_ns: 1_000_000,
-        rejected_measurements: 5,
-        safe_state_entries: 1,
-        t_s: seq as f64 * 1e-3,
-        x1_m: base_x1,
-        x2_mps: 0.002,
-        x1d_m: base_x1 + 0.001,
-        x2d_mps: 0.0021,
-        f_u_n: 1.2e7,
-        f_u_law_n: 1.25e7,
-        p_max_n: 2.0e7,
-        eta2: 0.005,
-        kb2: 0.01,
-        v_set_mps: 0.002,
-        safe: 1,
-        safe_reason: SafeReason::OperatorHold.as_u32(),
-        law_kind: LawKind::Backstepping.as_u32(),
-        mode: CommandMode::SafeHold.as_u32(),
-        rt_flags: rt_flags::RT_FIFO | rt_flags::RT_MLOCK,
-        ..Default::default()
-    };
-    // The controller's own count of every cycle: two of every ten cycles woke within
-    // 20 us, all but one within 50 us, one above 20 ms.
-    let mut le = [seq - 1; 11];
-    le[0] = 0;
-    le[1] = seq / 5;
-    t.set_wake_latency_le(&le);
-    t.wake_latency_sum_ns = seq * 35_000;
-    t
-}
-
-/// The controller side, on its own thread (iceoryx2 ports are not `Send`).
-struct FakeController {
-    stop: Arc<AtomicBool>,
-    publish: Arc<AtomicBool>,
-    refuse_resume: Arc<AtomicBool>,
-    received: Arc<Mutex<Vec<OperatorRequest>>>,
-    thread: Option<JoinHandle<()>>,
-}
-
-impl FakeController {
-    fn start(config: iceoryx2::config::Config, base_x1: f64, serve: bool) -> FakeController {
-        let stop = Arc::new(AtomicBool::new(false));
-        let publish = Arc::new(AtomicBool::new(true));
-        let refuse_resume = Arc::new(AtomicBool::new(false));
-        let received = Arc::new(Mutex::new(Vec::new()));
-        let (st, pb, rr, rc) = (
-            stop.clone(),
-            publish.clone(),
-            refuse_resume.clone(),
-            received.clone(),
-        );
-        let thread = std::thread::spawn(move || {
-            let node = shield_protocol::create_node(&config, "fake-controller").expect("node");
-            let tel = shield_protocol::open_pubsub::<ControllerTelemetry>(
-                &node,
-                SERVICE_TELEMETRY,
-                &QOS_LATEST,
-            )
-            .expect("telemetry service");
-            let publisher = tel.publisher_builder().create().expect("publisher");
-            let op = serve
-                .then(|| shield_protocol::open_operator_service(&node).expect("operator service"));
-            let server = op
-                .as_ref()
-                .map(|s| s.server_builder().create().expect("server"));
-            let mut seq = 0u64;
-            while !st.load(Ordering::Relaxed) {
-                if pb.load(Ordering::Relaxed) {
-                    seq += 1;
-                    publisher
-                        .send_copy(telemetry(seq, base_x1))
-                        .expect("publish");
-                }
-                if let Some(server) = &server {
-                    while let Some(active) = server.receive().expect("server receive") {
-                        let req: OperatorRequest = *active.payload();
-                        rc.lock().expect("lock").push(req);
-                        let (accepted, code, applied) = match OperatorAction::try_from(req.action) {
-                            Ok(OperatorAction::SetVelocity)
-                                if (0.0..=V_MAX_MPS).contains(&req.value_mps) =>
-                            {
-                                (1, ResponseCode::Ok, req.value_mps)
-                            }
-                            Ok(OperatorAction::SetVelocity) => (0, ResponseCode::OutOfRange, 0.002),
-                            Ok(OperatorAction::Resume) if rr.load(Ordering::Relaxed) => {
-                                (0, ResponseCode::RejectedInSafeState, 0.002)
-                            }
-                            Ok(_) => (1, ResponseCode::Ok, 0.002),
-                            Err(_) => (0, ResponseCode::UnknownAction, 0.002),
-                        };
-                        active
-                            .send_copy(OperatorResponse {
-                                request_id: req.request_id,
-                                t_valid_ns: req.t_valid_ns,
-                                applied_value_mps: applied,
-                                accepted,
-                                code: code.as_u32(),
-                                ..Default::default()
-                            })
-                            .expect("respond");
-                    }
-                }
-                std::thread::sleep(Duration::from_millis(1));
-            }
-        });
-        FakeController {
-            stop,
-            publish,
-            refuse_resume,
-            received,
-            thread: Some(thread),
-        }
-    }
-}
-
-impl Drop for FakeController {
-    fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-    }
 }
 
 fn status(port: u16) -> serde_json::Value {
