@@ -10,6 +10,7 @@
 pub mod auth;
 pub mod cli;
 pub mod ipc;
+pub mod opcua;
 pub mod state;
 pub mod users;
 pub mod views;
@@ -24,7 +25,7 @@ use std::sync::{Arc, Mutex, PoisonError};
 use std::time::Duration;
 
 use clap::Parser;
-use shield_config::{ConfigError, ConfigFile, HmiConfig, LinkKeys};
+use shield_config::{ConfigError, ConfigFile, HmiConfig, LinkKeys, MachineConfig, OpcuaConfig};
 use shield_protocol::{LinkEvent, LinkMismatch, LinkParams, watch_link_params};
 pub use shield_rt::{EXIT_CONFIG, EXIT_RUNTIME};
 
@@ -72,6 +73,12 @@ pub struct Config {
     /// `hmi.users_file` resolved: relative to the configuration file's directory, or
     /// to the current directory for the embedded default.
     pub users_file: PathBuf,
+    /// `[opcua]`.
+    pub opcua: OpcuaConfig,
+    /// `opcua.pki_dir` resolved like `users_file`.
+    pub opcua_pki_dir: PathBuf,
+    /// `[machine]`: the identification SCADA reads.
+    pub machine: MachineConfig,
 }
 
 impl Config {
@@ -80,6 +87,7 @@ impl Config {
         let mut c = Self::from_file(&ConfigFile::load(path)?)?;
         let dir = path.parent().unwrap_or_else(|| Path::new(""));
         c.users_file = dir.join(&c.hmi.users_file);
+        c.opcua_pki_dir = dir.join(&c.opcua.pki_dir);
         Ok(c)
     }
 
@@ -93,9 +101,13 @@ impl Config {
     pub fn from_file(f: &ConfigFile) -> Result<Config, ConfigError> {
         let ipc_prefix = f.ipc_prefix()?;
         let hmi = f.hmi()?;
+        let opcua = f.opcua()?;
         Ok(Config {
             source: f.source.clone(),
             users_file: PathBuf::from(&hmi.users_file),
+            opcua_pki_dir: PathBuf::from(&opcua.pki_dir),
+            opcua,
+            machine: f.machine()?,
             hmi,
             link: f.link()?,
             ipc_root_dir: f
@@ -133,6 +145,9 @@ pub enum ServeError {
     /// The HTTP server failed.
     #[error("HTTP server failed: {0}")]
     Http(std::io::Error),
+    /// The OPC UA server could not be built.
+    #[error("{0}")]
+    Opcua(#[from] opcua::OpcuaError),
 }
 
 /// The process: parse, load, serve until SIGINT/SIGTERM.
@@ -277,9 +292,17 @@ pub fn main_entry() -> ExitCode {
             },
         )
     };
+    let opcua = cfg.opcua.enabled.then(|| opcua::OpcuaSettings {
+        cfg: cfg.opcua.clone(),
+        pki_dir: cfg.opcua_pki_dir.clone(),
+        machine: cfg.machine.clone(),
+        velocity_max_mps: cfg.link.velocity_max_mps,
+        p_max_n: cfg.link.p_max_n,
+    });
     let served = rt.block_on(serve(
         listen,
         app,
+        opcua,
         shutdown_tx,
         refused_now,
         &cfg.source,
@@ -332,9 +355,11 @@ async fn shutdown_signal(refused: Arc<tokio::sync::Notify>) -> &'static str {
     }
 }
 
+#[allow(clippy::too_many_arguments)]
 async fn serve(
     listen: SocketAddr,
     app: Arc<App>,
+    opcua: Option<opcua::OpcuaSettings>,
     shutdown_tx: tokio::sync::watch::Sender<bool>,
     refused: Arc<tokio::sync::Notify>,
     source: &str,
@@ -350,6 +375,30 @@ async fn serve(
         })?;
     let local = listener.local_addr().map_err(ServeError::LocalAddr)?;
     tracing::info!("listening on http://{local} (config {source}, IPC prefix tag {tag:?})");
+    let opcua = match opcua {
+        Some(settings) => Some(opcua::start(Arc::clone(&app), settings)?),
+        None => None,
+    };
+    let served = serve_http(listener, app, shutdown_tx, signal).await;
+    if let Some((handle, task)) = opcua {
+        // Sessions are told the server shuts down, then it stops.
+        handle.cancel();
+        if tokio::time::timeout(Duration::from_secs(2), task)
+            .await
+            .is_err()
+        {
+            tracing::warn!("OPC UA server still stopping after 2 s; closing it");
+        }
+    }
+    served
+}
+
+async fn serve_http(
+    listener: tokio::net::TcpListener,
+    app: Arc<App>,
+    shutdown_tx: tokio::sync::watch::Sender<bool>,
+    signal: tokio::task::JoinHandle<&'static str>,
+) -> Result<(), ServeError> {
     let (grace_tx, grace_rx) = tokio::sync::oneshot::channel::<()>();
     let service = web::router(app).into_make_service_with_connect_info::<SocketAddr>();
     let server = axum::serve(listener, service).with_graceful_shutdown(async move {

@@ -129,8 +129,20 @@ pub struct TelemetryView {
     measurement_age_ns: u64,
 }
 
+/// The name of a command mode code.
+#[must_use]
+pub fn mode_name(code: u32) -> Cow<'static, str> {
+    code_name::<CommandMode>(code)
+}
+
+/// The name of a safe-state reason code.
+#[must_use]
+pub fn safe_reason_name(code: u32) -> Cow<'static, str> {
+    code_name::<SafeReason>(code)
+}
+
 /// Names of every active fault of `t`, the primary reason first.
-fn active_fault_names(t: &ControllerTelemetry) -> Vec<Cow<'static, str>> {
+pub fn active_fault_names(t: &ControllerTelemetry) -> Vec<Cow<'static, str>> {
     let primary = (t.safe_reason != SafeReason::None.as_u32()
         && t.active_faults & (1 << t.safe_reason.min(31)) != 0)
         .then_some(t.safe_reason);

@@ -99,7 +99,9 @@ impl App {
         }
     }
 
-    fn take_rate_token(&self) -> bool {
+    /// One token of the bridge's command rate limit, shared by every edge
+    /// ([`RATE_PER_S`] sustained and burst).
+    pub fn take_rate_token(&self) -> bool {
         let mut b = self
             .bucket
             .lock()
@@ -498,6 +500,16 @@ pub fn parse_command(body: &[u8], v_max: f64) -> Result<Command, BadCommand> {
             });
         }
     };
+    Ok(Command {
+        action,
+        value_mps: check_velocity(value, v_max)?,
+    })
+}
+
+/// The bridge's check of a set-velocity value, for every edge: finite and in
+/// [0, `v_max`] m/s (the controller checks again).
+pub fn check_velocity(value: f64, v_max: f64) -> Result<f64, BadCommand> {
+    let range = format!("[0, {v_max}] m/s");
     if !value.is_finite() {
         return Err(BadCommand {
             message: format!("field `value_mps` = {value} is not finite; allowed: {range}"),
@@ -510,21 +522,22 @@ pub fn parse_command(body: &[u8], v_max: f64) -> Result<Command, BadCommand> {
             field: Some("value_mps"),
         });
     }
-    Ok(Command {
-        action,
-        value_mps: value,
-    })
+    Ok(value)
 }
 
 /// Who is commanding, for the audit log and the metrics (before authentication: "-").
 #[derive(Debug, Clone)]
-struct Actor {
-    user: String,
-    role: &'static str,
+pub struct Actor {
+    /// The account name.
+    pub user: String,
+    /// Its role's name.
+    pub role: &'static str,
 }
 
 impl Actor {
-    fn anonymous() -> Actor {
+    /// Not yet authenticated.
+    #[must_use]
+    pub fn anonymous() -> Actor {
         Actor {
             user: "-".into(),
             role: "-",
@@ -533,7 +546,7 @@ impl Actor {
 }
 
 /// Audits and counts one command outcome.
-fn record(
+pub fn record(
     app: &App,
     actor: &Actor,
     command: CommandLabel,
@@ -575,7 +588,9 @@ fn action_name(a: OperatorAction) -> &'static str {
     }
 }
 
-fn label_of(a: OperatorAction) -> CommandLabel {
+/// The metrics label of an action.
+#[must_use]
+pub fn label_of(a: OperatorAction) -> CommandLabel {
     match a {
         OperatorAction::Hold => CommandLabel::Hold,
         OperatorAction::Resume => CommandLabel::Resume,
@@ -723,101 +738,226 @@ async fn command(State(app): State<Arc<App>>, headers: HeaderMap, body: Body) ->
     forward(&app, &actor, cmd, &argument).await
 }
 
-async fn forward(app: &App, actor: &Actor, cmd: Command, argument: &str) -> Response {
-    let request_id = app.next_request_id.fetch_add(1, Ordering::Relaxed);
-    let (tx, rx) = oneshot::channel();
-    let job = CommandJob {
-        request_id,
-        action: cmd.action,
-        value_mps: cmd.value_mps,
-        reply: tx,
-    };
-    let action = action_name(cmd.action);
-    let label = label_of(cmd.action);
-    let sent = app.jobs.send(job).is_ok();
-    let outcome = if sent {
-        // The iceoryx2 thread times out after COMMAND_TIMEOUT; this is only a backstop.
-        match tokio::time::timeout(COMMAND_TIMEOUT + Duration::from_millis(500), rx).await {
-            Ok(Ok(o)) => o,
-            Ok(Err(_)) => CommandOutcome::Unavailable,
-            Err(_) => CommandOutcome::Timeout,
+/// What became of a command handed to the controller; already audited and counted.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Dispatched {
+    /// The controller answered.
+    Answered {
+        /// The request id.
+        request_id: u64,
+        /// The controller applied it.
+        accepted: bool,
+        /// Its response code.
+        code: u32,
+        /// The code's name.
+        code_name: String,
+        /// The velocity set point in force after it [m/s].
+        applied_value_mps: f64,
+    },
+    /// No controller serves operator requests, or it did not answer in time.
+    NoAnswer {
+        /// The request id.
+        request_id: u64,
+        /// Which of the two.
+        why: &'static str,
+    },
+    /// The bridge's iceoryx2 operator channel is down.
+    Unavailable {
+        /// The request id.
+        request_id: u64,
+    },
+}
+
+impl App {
+    /// The one way a command reaches the controller, for every edge (REST, OPC UA):
+    /// the request to the iceoryx2 thread, the wait for the controller's answer, the
+    /// audit record and the counters. Role and rate are the caller's checks before it
+    /// ([`App::take_rate_token`]).
+    pub async fn dispatch(&self, actor: &Actor, cmd: Command, argument: &str) -> Dispatched {
+        let request_id = self.next_request_id.fetch_add(1, Ordering::Relaxed);
+        let (tx, rx) = oneshot::channel();
+        let job = CommandJob {
+            request_id,
+            action: cmd.action,
+            value_mps: cmd.value_mps,
+            reply: tx,
+        };
+        let label = label_of(cmd.action);
+        let sent = self.jobs.send(job).is_ok();
+        let outcome = if sent {
+            // The iceoryx2 thread times out after COMMAND_TIMEOUT; this is only a backstop.
+            match tokio::time::timeout(COMMAND_TIMEOUT + Duration::from_millis(500), rx).await {
+                Ok(Ok(o)) => o,
+                Ok(Err(_)) => CommandOutcome::Unavailable,
+                Err(_) => CommandOutcome::Timeout,
+            }
+        } else {
+            CommandOutcome::Unavailable
+        };
+        match outcome {
+            CommandOutcome::Response(resp) => {
+                let code_name = ResponseCode::try_from(resp.code).map_or_else(
+                    |_| format!("unknown ({})", resp.code),
+                    |c| c.name().to_owned(),
+                );
+                let accepted = resp.accepted != 0;
+                let response = format!("request {request_id}: {code_name}");
+                let result = if accepted {
+                    CommandResult::Accepted
+                } else {
+                    CommandResult::Refused
+                };
+                record(self, actor, label, argument, result, &response);
+                Dispatched::Answered {
+                    request_id,
+                    accepted,
+                    code: resp.code,
+                    code_name,
+                    applied_value_mps: resp.applied_value_mps,
+                }
+            }
+            CommandOutcome::NoServer | CommandOutcome::Timeout => {
+                let why = if outcome == CommandOutcome::NoServer {
+                    "no controller is serving operator requests"
+                } else {
+                    "the controller did not answer within 1 s"
+                };
+                record(
+                    self,
+                    actor,
+                    label,
+                    argument,
+                    CommandResult::Timeout,
+                    &format!("request {request_id}: {why}"),
+                );
+                Dispatched::NoAnswer { request_id, why }
+            }
+            CommandOutcome::Unavailable => {
+                record(
+                    self,
+                    actor,
+                    label,
+                    argument,
+                    CommandResult::Error,
+                    &format!("request {request_id}: iceoryx2 operator channel unavailable"),
+                );
+                Dispatched::Unavailable { request_id }
+            }
         }
-    } else {
-        CommandOutcome::Unavailable
-    };
-    match outcome {
-        CommandOutcome::Response(resp) => {
-            let code_name = ResponseCode::try_from(resp.code).map_or_else(
-                |_| format!("unknown ({})", resp.code),
-                |c| c.name().to_owned(),
-            );
-            let accepted = resp.accepted != 0;
+    }
+}
+
+async fn forward(app: &App, actor: &Actor, cmd: Command, argument: &str) -> Response {
+    let action = action_name(cmd.action);
+    match app.dispatch(actor, cmd, argument).await {
+        Dispatched::Answered {
+            request_id,
+            accepted,
+            code,
+            code_name,
+            applied_value_mps,
+        } => {
             let mut v = json!({
                 "request_id": request_id,
                 "action": action,
                 "accepted": accepted,
-                "code": resp.code,
+                "code": code,
                 "code_name": code_name,
-                "applied_value_mps": resp.applied_value_mps,
+                "applied_value_mps": applied_value_mps,
                 "user": actor.user,
             });
-            let response = format!("request {request_id}: {code_name}");
             if accepted {
-                record(
-                    app,
-                    actor,
-                    label,
-                    argument,
-                    CommandResult::Accepted,
-                    &response,
-                );
                 json_value(StatusCode::OK, &v)
             } else {
                 v["error"] = json!(format!("controller refused: {code_name}"));
-                record(
-                    app,
-                    actor,
-                    label,
-                    argument,
-                    CommandResult::Refused,
-                    &response,
-                );
                 json_value(StatusCode::CONFLICT, &v)
             }
         }
-        CommandOutcome::NoServer | CommandOutcome::Timeout => {
-            let why = if outcome == CommandOutcome::NoServer {
-                "no controller is serving operator requests"
-            } else {
-                "the controller did not answer within 1 s"
-            };
-            record(
-                app,
-                actor,
-                label,
-                argument,
-                CommandResult::Timeout,
-                &format!("request {request_id}: {why}"),
-            );
-            json_value(
-                StatusCode::GATEWAY_TIMEOUT,
-                &json!({"request_id": request_id, "action": action, "error": why}),
-            )
+        Dispatched::NoAnswer { request_id, why } => json_value(
+            StatusCode::GATEWAY_TIMEOUT,
+            &json!({"request_id": request_id, "action": action, "error": why}),
+        ),
+        Dispatched::Unavailable { request_id } => json_value(
+            StatusCode::GATEWAY_TIMEOUT,
+            &json!({"request_id": request_id, "action": action, "error": "iceoryx2 operator channel unavailable"}),
+        ),
+    }
+}
+
+/// The outcome of a password check ([`App::verify_login`]); counted and audited already.
+#[derive(Debug, Clone)]
+pub enum LoginCheck {
+    /// The account exists and the password is its own.
+    Verified(crate::users::User),
+    /// No account exists: writes are disabled.
+    Disabled,
+    /// Too many failed logins for the user or the source.
+    RateLimited,
+    /// Wrong user name or password.
+    Failed,
+}
+
+impl App {
+    /// The one password check of every edge (web login, OPC UA user tokens): the
+    /// failed-login limits per user and per source `akey`, argon2 off the async
+    /// workers (an unknown name costs as much as a wrong password), the login counters
+    /// and the audit record (`source` names where it came from).
+    pub async fn verify_login(
+        &self,
+        username: &str,
+        password: String,
+        source: &str,
+        akey: &str,
+    ) -> LoginCheck {
+        let now = Instant::now();
+        let users = self.users.current();
+        if users.users.is_empty() {
+            self.shared.count_login(LoginResult::Disabled);
+            audit(username, "-", "login", "", "disabled", "-");
+            return LoginCheck::Disabled;
         }
-        CommandOutcome::Unavailable => {
-            record(
-                app,
-                actor,
-                label,
-                argument,
-                CommandResult::Error,
-                &format!("request {request_id}: iceoryx2 operator channel unavailable"),
+        let ukey = user_key(username);
+        if self.user_failures.locked(&ukey, now) || self.addr_failures.locked(akey, now) {
+            self.shared.count_login(LoginResult::RateLimited);
+            tracing::warn!(user = %username, source = %source, "login refused: too many failed logins");
+            audit(
+                username,
+                "-",
+                "login",
+                &format!("from {source}"),
+                "rate_limited",
+                "-",
             );
-            json_value(
-                StatusCode::GATEWAY_TIMEOUT,
-                &json!({"request_id": request_id, "action": action, "error": "iceoryx2 operator channel unavailable"}),
-            )
+            return LoginCheck::RateLimited;
         }
+        let user = users.get(username).cloned();
+        let phc = user.as_ref().map(|u| u.password_hash.clone());
+        // argon2 takes tens of ms: off the async workers (the dummy hash's first
+        // computation too).
+        let good = tokio::task::spawn_blocking(move || {
+            let known = phc.is_some();
+            let phc = phc.unwrap_or_else(|| dummy_hash().to_owned());
+            crate::users::verify_password(&password, &phc) && known
+        })
+        .await
+        .unwrap_or(false);
+        let Some(user) = user.filter(|_| good) else {
+            self.user_failures.fail(&ukey, now);
+            self.addr_failures.fail(akey, now);
+            self.shared.count_login(LoginResult::Failed);
+            tracing::warn!(user = %username, source = %source, "login failed: wrong user name or password");
+            audit(
+                username,
+                "-",
+                "login",
+                &format!("from {source}"),
+                "unauthorized",
+                "-",
+            );
+            return LoginCheck::Failed;
+        };
+        self.user_failures.clear(&ukey);
+        LoginCheck::Verified(user)
     }
 }
 
@@ -862,65 +1002,37 @@ async fn login(
             &json!({"error": "expected {\"username\": string, \"password\": string}"}),
         );
     };
-    let users = app.users.current();
-    if users.users.is_empty() {
-        app.shared.count_login(LoginResult::Disabled);
-        audit(&req.username, "-", "login", "", "disabled", "-");
-        return json_value(StatusCode::FORBIDDEN, &json!({"error": app.access().note}));
-    }
-    let (ukey, akey) = (user_key(&req.username), addr_key(source));
-    if app.user_failures.locked(&ukey, now) || app.addr_failures.locked(&akey, now) {
-        app.shared.count_login(LoginResult::RateLimited);
-        tracing::warn!(user = %req.username, source = %source, "login refused: too many failed logins");
-        audit(
+    let user = match app
+        .verify_login(
             &req.username,
-            "-",
-            "login",
-            &format!("from {source}"),
-            "rate_limited",
-            "-",
-        );
-        let mut r = json_value(
-            StatusCode::TOO_MANY_REQUESTS,
-            &json!({"error": format!("too many failed logins: at most {MAX_FAILURES} per {} s for a user, {MAX_FAILURES_PER_ADDR} for an address; try again later", FAILURE_WINDOW.as_secs())}),
-        );
-        r.headers_mut().insert(
-            header::RETRY_AFTER,
-            HeaderValue::from(FAILURE_WINDOW.as_secs()),
-        );
-        return r;
-    }
-    let user = users.get(&req.username).cloned();
-    let phc = user.as_ref().map(|u| u.password_hash.clone());
-    let password = req.password;
-    // argon2 takes tens of ms: off the async workers (the dummy hash's first
-    // computation too).
-    let good = tokio::task::spawn_blocking(move || {
-        let known = phc.is_some();
-        let phc = phc.unwrap_or_else(|| dummy_hash().to_owned());
-        crate::users::verify_password(&password, &phc) && known
-    })
-    .await
-    .unwrap_or(false);
-    let Some(user) = user.filter(|_| good) else {
-        app.user_failures.fail(&ukey, now);
-        app.addr_failures.fail(&akey, now);
-        app.shared.count_login(LoginResult::Failed);
-        tracing::warn!(user = %req.username, source = %source, "login failed: wrong user name or password");
-        audit(
-            &req.username,
-            "-",
-            "login",
-            &format!("from {source}"),
-            "unauthorized",
-            "-",
-        );
-        return with_www_authenticate(json_value(
-            StatusCode::UNAUTHORIZED,
-            &json!({"error": "wrong user name or password"}),
-        ));
+            req.password,
+            &source.to_string(),
+            &addr_key(source),
+        )
+        .await
+    {
+        LoginCheck::Verified(u) => u,
+        LoginCheck::Disabled => {
+            return json_value(StatusCode::FORBIDDEN, &json!({"error": app.access().note}));
+        }
+        LoginCheck::RateLimited => {
+            let mut r = json_value(
+                StatusCode::TOO_MANY_REQUESTS,
+                &json!({"error": format!("too many failed logins: at most {MAX_FAILURES} per {} s for a user, {MAX_FAILURES_PER_ADDR} for an address; try again later", FAILURE_WINDOW.as_secs())}),
+            );
+            r.headers_mut().insert(
+                header::RETRY_AFTER,
+                HeaderValue::from(FAILURE_WINDOW.as_secs()),
+            );
+            return r;
+        }
+        LoginCheck::Failed => {
+            return with_www_authenticate(json_value(
+                StatusCode::UNAUTHORIZED,
+                &json!({"error": "wrong user name or password"}),
+            ));
+        }
     };
-    app.user_failures.clear(&ukey);
     let token = match app.sessions.create(&user.name, now) {
         Ok(t) => t,
         Err(e) => {

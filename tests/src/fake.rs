@@ -75,6 +75,10 @@ pub struct FakeController {
     pub refuse_resume: Arc<AtomicBool>,
     /// Every operator request received, in order.
     pub received: Arc<Mutex<Vec<OperatorRequest>>>,
+    /// Set: the published safe state follows the accepted commands as the
+    /// controller's does (hold enters it and counts an entry, resume and acknowledge
+    /// leave it); clear: every sample is in the operator hold.
+    pub follow: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
 }
 
@@ -87,11 +91,13 @@ impl FakeController {
         let publish = Arc::new(AtomicBool::new(true));
         let refuse_resume = Arc::new(AtomicBool::new(false));
         let received = Arc::new(Mutex::new(Vec::new()));
-        let (st, pb, rr, rc) = (
+        let follow = Arc::new(AtomicBool::new(false));
+        let (st, pb, rr, rc, fl) = (
             stop.clone(),
             publish.clone(),
             refuse_resume.clone(),
             received.clone(),
+            follow.clone(),
         );
         let thread = std::thread::spawn(move || {
             let node = shield_protocol::create_node(&config, "fake-controller").expect("node");
@@ -108,12 +114,21 @@ impl FakeController {
                 .as_ref()
                 .map(|s| s.server_builder().create().expect("server"));
             let mut seq = 0u64;
+            // (safe, entries) while following the commands.
+            let mut followed = (true, 1u64);
             while !st.load(Ordering::Relaxed) {
                 if pb.load(Ordering::Relaxed) {
                     seq += 1;
-                    publisher
-                        .send_copy(telemetry(seq, base_x1))
-                        .expect("publish");
+                    let mut t = telemetry(seq, base_x1);
+                    if fl.load(Ordering::Relaxed) {
+                        t.safe = u32::from(followed.0);
+                        t.safe_state_entries = followed.1;
+                        if !followed.0 {
+                            t.safe_reason = SafeReason::None.as_u32();
+                            t.mode = CommandMode::Normal.as_u32();
+                        }
+                    }
+                    publisher.send_copy(t).expect("publish");
                 }
                 if let Some(server) = &server {
                     while let Some(active) = server.receive().expect("server receive") {
@@ -132,6 +147,17 @@ impl FakeController {
                             Ok(_) => (1, ResponseCode::Ok, 0.002),
                             Err(_) => (0, ResponseCode::UnknownAction, 0.002),
                         };
+                        if accepted == 1 {
+                            match OperatorAction::try_from(req.action) {
+                                Ok(OperatorAction::Hold) if !followed.0 => {
+                                    followed = (true, followed.1 + 1);
+                                }
+                                Ok(OperatorAction::Resume | OperatorAction::Acknowledge) => {
+                                    followed.0 = false;
+                                }
+                                _ => {}
+                            }
+                        }
                         active
                             .send_copy(OperatorResponse {
                                 request_id: req.request_id,
@@ -152,6 +178,7 @@ impl FakeController {
             publish,
             refuse_resume,
             received,
+            follow,
             thread: Some(thread),
         }
     }

@@ -320,6 +320,27 @@ pub struct HmiConfig {
     pub session_ttl_s: u64,
 }
 
+/// OPC UA server settings (`[opcua]`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct OpcuaConfig {
+    /// Serve OPC UA at all.
+    pub enabled: bool,
+    /// Host name or address the endpoints are bound to and advertised with.
+    pub host: String,
+    /// TCP port.
+    pub port: u16,
+    /// The certificate store (own certificate and key, trusted and rejected client
+    /// certificates) as written: a relative path is relative to the configuration
+    /// file's directory (the process resolves it).
+    pub pki_dir: String,
+    /// Also offer the unencrypted None endpoint (reads only; off by default).
+    pub allow_none_security: bool,
+    /// How often the served values are refreshed from the telemetry [ms].
+    pub sample_interval_ms: u64,
+    /// Most concurrent sessions.
+    pub max_sessions: usize,
+}
+
 /// Longest `machine.id` (it travels in the link parameters).
 pub const MACHINE_ID_MAX: usize = 32;
 
@@ -632,6 +653,45 @@ impl ConfigFile {
             manufacturer: m.manufacturer.clone(),
             model: m.model.clone(),
             serial_number: m.serial_number.clone(),
+        })
+    }
+
+    /// `[opcua]`.
+    pub fn opcua(&self) -> Result<OpcuaConfig, ConfigError> {
+        let v = self.validator();
+        let o = &self.raw.opcua;
+        let bad_listen = || {
+            v.err(
+                "opcua.listen",
+                format!("\"{}\"", o.listen),
+                "must be host:port with a port in [1, 65535], e.g. \"127.0.0.1:4840\" or \"0.0.0.0:4840\"",
+            )
+        };
+        let (host, port) = o.listen.rsplit_once(':').ok_or_else(bad_listen)?;
+        let port: u16 = port.parse().map_err(|_| bad_listen())?;
+        let host_ok = !host.is_empty()
+            && host
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '-' | '_'));
+        if port == 0 || !host_ok {
+            return Err(bad_listen());
+        }
+        if o.pki_dir.is_empty() {
+            return Err(v.err(
+                "opcua.pki_dir",
+                "\"\"",
+                "must name a directory, e.g. \"opcua-pki\"",
+            ));
+        }
+        Ok(OpcuaConfig {
+            enabled: o.enabled,
+            host: host.to_owned(),
+            port,
+            pki_dir: o.pki_dir.clone(),
+            allow_none_security: o.allow_none_security,
+            sample_interval_ms: v.int("opcua.sample_interval_ms", o.sample_interval_ms, 10, 1000)?
+                as u64,
+            max_sessions: v.int("opcua.max_sessions", o.max_sessions, 1, 100)? as usize,
         })
     }
 

@@ -25,6 +25,7 @@ pub struct RawConfig {
     pub emulator: RawEmulator,
     pub ipc: RawIpc,
     pub hmi: RawHmi,
+    pub opcua: RawOpcua,
     pub recording: RawRecording,
     pub machine: RawMachine,
 }
@@ -257,6 +258,19 @@ pub struct RawEmulator {
 pub struct RawIpc {
     pub prefix: String,
     pub root_dir: String,
+}
+
+/// `[opcua]`: the bridge's OPC UA server for the machine's SCADA.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+#[allow(missing_docs)]
+pub struct RawOpcua {
+    pub enabled: bool,
+    pub listen: String,
+    pub pki_dir: String,
+    pub allow_none_security: bool,
+    pub sample_interval_ms: i64,
+    pub max_sessions: i64,
 }
 
 #[derive(Debug, Deserialize)]
