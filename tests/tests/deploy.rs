@@ -1,13 +1,15 @@
-//! The deployment files: the systemd units pass `systemd-analyze verify`, and
+//! The deployment files: the systemd units pass `systemd-analyze verify`,
 //! `deploy/install.sh` / `deploy/uninstall.sh` lay out and remove the stack
-//! in a temporary DESTDIR without overwriting a site's edited config.
+//! in a temporary DESTDIR without overwriting a site's edited config, and the
+//! monitoring in `deploy/grafana/` passes `promtool` (the alert rules, their
+//! unit tests, and the dashboard's queries as PromQL).
 
 use std::fs;
 use std::os::unix::fs::PermissionsExt;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use system_tests::{bin, scratch, show, workspace_root};
+use system_tests::{bin, read_json, scratch, show, workspace_root};
 
 const UNITS: [&str; 4] = [
     "rt-controller.service",
@@ -364,4 +366,88 @@ fn install_and_uninstall_into_destdir() {
     );
     run_script("uninstall.sh", &["--purge"], &dest, prefix, &bin_dir);
     assert!(!conf.exists(), "--purge must remove etc/shield-plc");
+}
+
+/// `promtool`, or a failure that says how to get it.
+fn promtool() -> Command {
+    match Command::new("promtool").arg("--version").output() {
+        Ok(out) if out.status.success() => Command::new("promtool"),
+        Ok(out) => panic!("promtool --version failed:\n{}", show(&out)),
+        Err(e) => panic!(
+            "promtool not found ({e}); it is needed to check deploy/grafana/shield-alerts.yml. \
+             Install it (Debian: apt-get install prometheus, as .ci/run does) and re-run"
+        ),
+    }
+}
+
+/// Run `promtool ARGS` and fail with its output unless it succeeds.
+fn promtool_ok(args: &[&str]) -> String {
+    let out = promtool().args(args).output().expect("run promtool");
+    assert!(
+        out.status.success(),
+        "promtool {} failed:\n{}",
+        args.join(" "),
+        show(&out)
+    );
+    show(&out)
+}
+
+fn grafana_file(name: &str) -> String {
+    deploy_dir()
+        .join("grafana")
+        .join(name)
+        .to_string_lossy()
+        .into_owned()
+}
+
+#[test]
+fn alert_rules_pass_promtool_check_rules() {
+    let out = promtool_ok(&["check", "rules", &grafana_file("shield-alerts.yml")]);
+    assert!(out.contains("SUCCESS"), "{out}");
+}
+
+#[test]
+fn alert_rules_pass_their_promtool_unit_tests() {
+    let out = promtool_ok(&["test", "rules", &grafana_file("shield-alerts.test.yml")]);
+    assert!(out.contains("SUCCESS"), "{out}");
+}
+
+/// Every target expression of the dashboard, with Grafana's variables replaced,
+/// parses as PromQL: `promtool check rules` on a rule file of one recording rule
+/// per target.
+#[test]
+fn dashboard_queries_are_promql() {
+    fn targets(v: &serde_json::Value, out: &mut Vec<(String, String)>) {
+        for p in v["panels"].as_array().into_iter().flatten() {
+            for t in p["targets"].as_array().into_iter().flatten() {
+                let expr = t["expr"].as_str().unwrap_or_default().to_owned();
+                out.push((format!("{} {}", p["title"], t["refId"]), expr));
+            }
+            targets(p, out);
+        }
+    }
+    let dashboard = read_json(Path::new(&grafana_file("shield-thrust.json")));
+    let mut exprs = Vec::new();
+    targets(&dashboard, &mut exprs);
+    assert!(exprs.len() >= 20, "{} targets", exprs.len());
+    let mut rules = String::from("groups:\n  - name: dashboard\n    rules:\n");
+    for (n, (what, expr)) in exprs.iter().enumerate() {
+        assert!(!expr.trim().is_empty(), "{what}: empty expr");
+        let promql = expr
+            .replace("$__rate_interval", "1m")
+            .replace("$__interval", "1m")
+            .replace("$__range", "1h")
+            .replace("$job", ".*")
+            .replace("$instance", ".*");
+        assert!(!promql.contains('$'), "{what}: unknown variable in {expr}");
+        rules.push_str(&format!(
+            "      # {}\n      - record: dashboard:target_{n}\n        expr: {}\n",
+            what.replace('\n', " "),
+            serde_json::Value::String(promql)
+        ));
+    }
+    let dir = scratch("deploy-dashboard-promql");
+    let file = dir.join("dashboard-rules.yml");
+    fs::write(&file, &rules).expect("write rule file");
+    promtool_ok(&["check", "rules", &file.to_string_lossy()]);
 }
