@@ -10,6 +10,7 @@
 pub mod auth;
 pub mod cli;
 pub mod ipc;
+pub mod mqtt;
 pub mod state;
 pub mod users;
 pub mod views;
@@ -24,7 +25,7 @@ use std::sync::{Arc, Mutex, PoisonError};
 use std::time::Duration;
 
 use clap::Parser;
-use shield_config::{ConfigError, ConfigFile, HmiConfig, LinkKeys};
+use shield_config::{ConfigError, ConfigFile, HmiConfig, LinkKeys, MqttConfig};
 use shield_protocol::{LinkEvent, LinkMismatch, LinkParams, watch_link_params};
 pub use shield_rt::{EXIT_CONFIG, EXIT_RUNTIME};
 
@@ -46,6 +47,9 @@ pub struct Cli {
     /// Listen address (overrides hmi.listen), e.g. 127.0.0.1:8080.
     #[arg(long, value_name = "ADDR")]
     pub listen: Option<SocketAddr>,
+    /// MQTT broker (overrides mqtt.broker and enables the MQTT publisher), e.g. 127.0.0.1:1883.
+    #[arg(long, value_name = "HOST:PORT|URL")]
+    pub mqtt_broker: Option<String>,
     /// Manage operator accounts instead of serving.
     #[command(subcommand)]
     pub command: Option<cli::Command>,
@@ -72,6 +76,10 @@ pub struct Config {
     /// `hmi.users_file` resolved: relative to the configuration file's directory, or
     /// to the current directory for the embedded default.
     pub users_file: PathBuf,
+    /// `[mqtt]` (relative paths resolved against [`Config::dir`]).
+    pub mqtt: MqttConfig,
+    /// The configuration file's directory (the current directory for the embedded default).
+    pub dir: PathBuf,
 }
 
 impl Config {
@@ -80,6 +88,7 @@ impl Config {
         let mut c = Self::from_file(&ConfigFile::load(path)?)?;
         let dir = path.parent().unwrap_or_else(|| Path::new(""));
         c.users_file = dir.join(&c.hmi.users_file);
+        c.dir = dir.to_path_buf();
         Ok(c)
     }
 
@@ -93,7 +102,10 @@ impl Config {
     pub fn from_file(f: &ConfigFile) -> Result<Config, ConfigError> {
         let ipc_prefix = f.ipc_prefix()?;
         let hmi = f.hmi()?;
+        let machine = f.machine()?;
         Ok(Config {
+            mqtt: f.mqtt(&machine.id)?,
+            dir: PathBuf::new(),
             source: f.source.clone(),
             users_file: PathBuf::from(&hmi.users_file),
             hmi,
@@ -199,6 +211,11 @@ pub fn main_entry() -> ExitCode {
         ipc_prefix: tag.clone(),
     };
     let shared = Arc::new(Shared::new(settings));
+    let stop = Arc::new(AtomicBool::new(false));
+    let mqtt_thread = match mqtt_start(&cli, &cfg, &shared, &stop) {
+        Ok(h) => h,
+        Err(code) => return code,
+    };
     {
         let cap = shared.lock().history.capacity();
         let kept_s = cap as f64 / cfg.hmi.history_rate_hz;
@@ -233,7 +250,6 @@ pub fn main_entry() -> ExitCode {
         }
     };
 
-    let stop = Arc::new(AtomicBool::new(false));
     let (jobs_tx, jobs_rx) = std::sync::mpsc::channel();
     let ipc_thread = match ipc::spawn(shared.clone(), ipc_config.clone(), jobs_rx, stop.clone()) {
         Ok(h) => h,
@@ -294,6 +310,11 @@ pub fn main_entry() -> ExitCode {
     if ipc_thread.join().is_err() {
         tracing::error!("iceoryx2 thread panicked");
     }
+    if let Some(h) = mqtt_thread
+        && h.join().is_err()
+    {
+        tracing::error!("MQTT thread panicked");
+    }
     if let Some(m) = refused
         .lock()
         .unwrap_or_else(PoisonError::into_inner)
@@ -311,6 +332,54 @@ pub fn main_entry() -> ExitCode {
             tracing::error!("{e}");
             eprintln!("hmi-bridge: {e}");
             ExitCode::from(EXIT_RUNTIME)
+        }
+    }
+}
+
+/// The MQTT publisher when `[mqtt]` is enabled (or `--mqtt-broker` given): its settings
+/// read (password and TLS files), its spool opened, its thread started.
+fn mqtt_start(
+    cli: &Cli,
+    cfg: &Config,
+    shared: &Arc<Shared>,
+    stop: &Arc<AtomicBool>,
+) -> Result<Option<std::thread::JoinHandle<()>>, ExitCode> {
+    let mut m = cfg.mqtt.clone();
+    if let Some(b) = &cli.mqtt_broker {
+        let Some(mut broker) = shield_config::parse_mqtt_broker(b) else {
+            eprintln!(
+                "hmi-bridge: --mqtt-broker {b:?}: must be host:port, mqtt://host[:port] or mqtts://host[:port]"
+            );
+            return Err(ExitCode::from(EXIT_CONFIG));
+        };
+        broker.tls |= !m.ca_file.is_empty();
+        m.broker = Some(broker);
+        m.enabled = true;
+    }
+    if !m.enabled {
+        return Ok(None);
+    }
+    let settings = match mqtt::publisher::Settings::from_config(&m, &cfg.dir) {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("hmi-bridge: {}: {e}", cfg.source);
+            return Err(ExitCode::from(EXIT_CONFIG));
+        }
+    };
+    let stats = Arc::new(mqtt::Stats::default());
+    let _ = shared.mqtt.set(Arc::clone(&stats));
+    tracing::info!(
+        "mqtt: publishing to {}:{} as Sparkplug edge node {}/{}",
+        settings.broker.host,
+        settings.broker.port,
+        settings.group_id,
+        settings.edge_node_id
+    );
+    match mqtt::publisher::spawn(settings, Arc::clone(shared), stats, Arc::clone(stop)) {
+        Ok(h) => Ok(Some(h)),
+        Err(e) => {
+            eprintln!("hmi-bridge: {e}");
+            Err(ExitCode::from(EXIT_RUNTIME))
         }
     }
 }

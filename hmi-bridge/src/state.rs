@@ -335,6 +335,8 @@ pub struct Shared {
     pub settings: Settings,
     commands: [[AtomicU64; CommandResult::ALL.len()]; CommandLabel::ALL.len()],
     logins: [AtomicU64; LoginResult::ALL.len()],
+    /// The MQTT publisher's counters, when it runs.
+    pub mqtt: std::sync::OnceLock<std::sync::Arc<crate::mqtt::Stats>>,
 }
 
 /// What a reader copies out under the lock (no history).
@@ -384,6 +386,7 @@ impl Shared {
             settings,
             commands: Default::default(),
             logins: Default::default(),
+            mqtt: std::sync::OnceLock::new(),
         }
     }
 

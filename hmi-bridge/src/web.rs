@@ -310,7 +310,11 @@ async fn status(State(app): State<Arc<App>>) -> Response {
 
 async fn metrics(State(app): State<Arc<App>>) -> Response {
     let s = app.shared.snapshot();
-    let body = views::metrics_text(&s, &app.shared.command_counts(), &app.shared.login_counts());
+    let mut body =
+        views::metrics_text(&s, &app.shared.command_counts(), &app.shared.login_counts());
+    if let Some(m) = app.shared.mqtt.get() {
+        m.metrics_text(&mut body);
+    }
     (
         [(
             header::CONTENT_TYPE,

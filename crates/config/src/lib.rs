@@ -320,6 +320,92 @@ pub struct HmiConfig {
     pub session_ttl_s: u64,
 }
 
+/// How `[mqtt]` reaches its broker.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct MqttBroker {
+    /// Host name or address.
+    pub host: String,
+    /// TCP port.
+    pub port: u16,
+    /// TLS (`mqtts://`, or a `ca_file` given).
+    pub tls: bool,
+}
+
+/// The MQTT fleet publisher (`[mqtt]`), validated; file paths as written (the process
+/// resolves relative ones against the configuration file's directory).
+#[derive(Debug, Clone, PartialEq)]
+pub struct MqttConfig {
+    /// Publish at all.
+    pub enabled: bool,
+    /// The broker (None when `broker = ""`, allowed only while disabled).
+    pub broker: Option<MqttBroker>,
+    /// Sparkplug group id.
+    pub group_id: String,
+    /// Sparkplug edge node id ("" in the file: `machine.id`).
+    pub edge_node_id: String,
+    /// MQTT client id ("" in the file: `shield-<edge node id>`).
+    pub client_id: String,
+    /// Broker user ("" = anonymous).
+    pub username: String,
+    /// File holding the password ("" = none).
+    pub password_file: String,
+    /// PEM CA certificates ("" = none).
+    pub ca_file: String,
+    /// PEM client certificate chain ("" = none).
+    pub client_cert_file: String,
+    /// PEM client private key ("" = none).
+    pub client_key_file: String,
+    /// Summary NDATA rate [Hz].
+    pub summary_rate_hz: f64,
+    /// Event NDATA on telemetry changes.
+    pub events: bool,
+    /// Spool directory.
+    pub spool_dir: String,
+    /// Unsent messages kept.
+    pub spool_max_messages: usize,
+    /// Spool sync period [ms] (0: after every message).
+    pub fsync_interval_ms: u64,
+    /// MQTT keep-alive [s].
+    pub keep_alive_s: u64,
+}
+
+/// A Sparkplug id (group, edge node): 1 to 64 of [A-Za-z0-9._-] (no `/ + #`).
+fn sparkplug_id_ok(s: &str) -> bool {
+    !s.is_empty()
+        && s.len() <= 64
+        && s.chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
+}
+
+/// `host:port`, `mqtt://host[:port]` or `mqtts://host[:port]` (None: not one of those).
+#[must_use]
+pub fn parse_mqtt_broker(s: &str) -> Option<MqttBroker> {
+    let (rest, tls, default_port) = if let Some(r) = s.strip_prefix("mqtts://") {
+        (r, true, Some(8883))
+    } else if let Some(r) = s.strip_prefix("mqtt://") {
+        (r, false, Some(1883))
+    } else {
+        (s, false, None)
+    };
+    let rest = rest.strip_suffix('/').unwrap_or(rest);
+    let (host, port) = match rest.rsplit_once(':') {
+        Some((h, p)) if !h.ends_with(']') || h.starts_with('[') => {
+            (h, Some(p.parse::<u16>().ok()?))
+        }
+        _ => (rest, None),
+    };
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    let port = port.or(default_port)?;
+    if host.is_empty() || port == 0 || host.contains(['/', '@', ' ']) {
+        return None;
+    }
+    Some(MqttBroker {
+        host: host.to_owned(),
+        port,
+        tls,
+    })
+}
+
 /// Longest `machine.id` (it travels in the link parameters).
 pub const MACHINE_ID_MAX: usize = 32;
 
@@ -744,6 +830,120 @@ impl ConfigFile {
         Ok(root.clone())
     }
 
+    /// `[mqtt]`; `machine_id` fills an empty `edge_node_id`.
+    pub fn mqtt(&self, machine_id: &str) -> Result<MqttConfig, ConfigError> {
+        let v = self.validator();
+        let m = &self.raw.mqtt;
+        let broker = if m.broker.is_empty() {
+            if m.enabled {
+                return Err(v.err(
+                    "mqtt.broker",
+                    "\"\"",
+                    "must name the broker when mqtt.enabled = true: host:port, mqtt://host[:port] or mqtts://host[:port]",
+                ));
+            }
+            None
+        } else {
+            let Some(mut b) = parse_mqtt_broker(&m.broker) else {
+                return Err(v.err(
+                    "mqtt.broker",
+                    format!("{:?}", m.broker),
+                    "must be host:port, mqtt://host[:port] or mqtts://host[:port]",
+                ));
+            };
+            b.tls |= !m.ca_file.is_empty();
+            Some(b)
+        };
+        if broker.as_ref().is_some_and(|b| b.tls) && m.ca_file.is_empty() {
+            return Err(v.err(
+                "mqtt.ca_file",
+                "\"\"",
+                "must name a PEM file of CA certificates for mqtts://",
+            ));
+        }
+        if !sparkplug_id_ok(&m.group_id) {
+            return Err(v.err(
+                "mqtt.group_id",
+                format!("{:?}", m.group_id),
+                "must be 1 to 64 characters of [A-Za-z0-9._-]",
+            ));
+        }
+        let edge_node_id = if m.edge_node_id.is_empty() {
+            machine_id.to_owned()
+        } else {
+            m.edge_node_id.clone()
+        };
+        if !sparkplug_id_ok(&edge_node_id) {
+            return Err(v.err(
+                "mqtt.edge_node_id",
+                format!("{:?}", m.edge_node_id),
+                "must be \"\" (machine.id) or 1 to 64 characters of [A-Za-z0-9._-]",
+            ));
+        }
+        let client_id = if m.client_id.is_empty() {
+            format!("shield-{edge_node_id}")
+        } else {
+            m.client_id.clone()
+        };
+        if client_id.len() > 128 || client_id.chars().any(|c| c.is_control() || c == ' ') {
+            return Err(v.err(
+                "mqtt.client_id",
+                format!("{:?}", m.client_id),
+                "must be at most 128 printable characters without spaces",
+            ));
+        }
+        if !m.password_file.is_empty() && m.username.is_empty() {
+            return Err(v.err(
+                "mqtt.username",
+                "\"\"",
+                "must name the broker user when mqtt.password_file is set",
+            ));
+        }
+        if m.client_cert_file.is_empty() != m.client_key_file.is_empty() {
+            let key = if m.client_cert_file.is_empty() {
+                "mqtt.client_cert_file"
+            } else {
+                "mqtt.client_key_file"
+            };
+            return Err(v.err(
+                key,
+                "\"\"",
+                "must be set together with the other of mqtt.client_cert_file and mqtt.client_key_file",
+            ));
+        }
+        if m.spool_dir.is_empty() {
+            return Err(v.err(
+                "mqtt.spool_dir",
+                "\"\"",
+                "must name a directory, e.g. \"mqtt-spool\"",
+            ));
+        }
+        Ok(MqttConfig {
+            enabled: m.enabled,
+            broker,
+            group_id: m.group_id.clone(),
+            edge_node_id,
+            client_id,
+            username: m.username.clone(),
+            password_file: m.password_file.clone(),
+            ca_file: m.ca_file.clone(),
+            client_cert_file: m.client_cert_file.clone(),
+            client_key_file: m.client_key_file.clone(),
+            summary_rate_hz: v.range("mqtt.summary_rate_hz", m.summary_rate_hz, 0.01, 100.0)?,
+            events: m.events,
+            spool_dir: m.spool_dir.clone(),
+            spool_max_messages: v.int(
+                "mqtt.spool_max_messages",
+                m.spool_max_messages,
+                10,
+                1_000_000,
+            )? as usize,
+            fsync_interval_ms: v.int("mqtt.fsync_interval_ms", m.fsync_interval_ms, 0, 60_000)?
+                as u64,
+            keep_alive_s: v.int("mqtt.keep_alive_s", m.keep_alive_s, 5, 3600)? as u64,
+        })
+    }
+
     /// `[hmi]`.
     pub fn hmi(&self) -> Result<HmiConfig, ConfigError> {
         let v = self.validator();
@@ -1097,6 +1297,116 @@ mod tests {
         f.link().unwrap();
         f.emulator().unwrap();
         f.cycle().unwrap();
+    }
+
+    /// `[mqtt]`: off by default; errors name the file, the key and what is allowed.
+    #[test]
+    fn mqtt_section() {
+        let f = ConfigFile::parse(DEFAULT_TOML, "x.toml").unwrap();
+        let m = f.mqtt("shield-1").unwrap();
+        assert!(!m.enabled);
+        assert_eq!(m.broker, None);
+        assert_eq!(m.edge_node_id, "shield-1");
+        assert_eq!(m.client_id, "shield-shield-1");
+        assert_eq!(m.summary_rate_hz, 1.0);
+        let on = |extra: &[(&str, &str)]| {
+            let mut t = with(
+                "enabled = false\nbroker = \"\"",
+                "enabled = true\nbroker = \"b:1883\"",
+            );
+            for (a, b) in extra {
+                t = t.replacen(a, b, 1);
+            }
+            ConfigFile::parse(&t, "x.toml").unwrap().mqtt("m7")
+        };
+        let m = on(&[]).unwrap();
+        assert_eq!(
+            m.broker,
+            Some(MqttBroker {
+                host: "b".into(),
+                port: 1883,
+                tls: false
+            })
+        );
+        let err = |extra: &[(&str, &str)]| on(extra).unwrap_err().to_string();
+        assert_eq!(
+            err(&[("broker = \"b:1883\"", "broker = \"\"")]),
+            "x.toml: mqtt.broker = \"\": must name the broker when mqtt.enabled = true: host:port, mqtt://host[:port] or mqtts://host[:port]"
+        );
+        assert_eq!(
+            err(&[("broker = \"b:1883\"", "broker = \"b:x\"")]),
+            "x.toml: mqtt.broker = \"b:x\": must be host:port, mqtt://host[:port] or mqtts://host[:port]"
+        );
+        assert_eq!(
+            err(&[("broker = \"b:1883\"", "broker = \"mqtts://b\"")]),
+            "x.toml: mqtt.ca_file = \"\": must name a PEM file of CA certificates for mqtts://"
+        );
+        assert_eq!(
+            err(&[("summary_rate_hz = 1.0", "summary_rate_hz = 0.0")]),
+            "x.toml: mqtt.summary_rate_hz = 0.0: must be in [0.01, 100]"
+        );
+        assert_eq!(
+            err(&[("spool_max_messages = 20000", "spool_max_messages = 5")]),
+            "x.toml: mqtt.spool_max_messages = 5: must be an integer in [10, 1000000]"
+        );
+        assert_eq!(
+            err(&[("keep_alive_s = 30", "keep_alive_s = 1")]),
+            "x.toml: mqtt.keep_alive_s = 1: must be an integer in [5, 3600]"
+        );
+        assert_eq!(
+            err(&[("fsync_interval_ms = 1000", "fsync_interval_ms = -1")]),
+            "x.toml: mqtt.fsync_interval_ms = -1: must be an integer in [0, 60000]"
+        );
+        assert_eq!(
+            err(&[("group_id = \"shield\"", "group_id = \"a/b\"")]),
+            "x.toml: mqtt.group_id = \"a/b\": must be 1 to 64 characters of [A-Za-z0-9._-]"
+        );
+        assert_eq!(
+            err(&[("password_file = \"\"", "password_file = \"pw\"")]),
+            "x.toml: mqtt.username = \"\": must name the broker user when mqtt.password_file is set"
+        );
+        assert!(
+            err(&[("client_cert_file = \"\"", "client_cert_file = \"c.pem\"")])
+                .starts_with("x.toml: mqtt.client_key_file = \"\"")
+        );
+        let m = on(&[
+            (
+                "broker = \"b:1883\"",
+                "broker = \"mqtts://broker.site:8884\"",
+            ),
+            ("ca_file = \"\"", "ca_file = \"ca.pem\""),
+            ("edge_node_id = \"\"", "edge_node_id = \"tbm-7\""),
+        ])
+        .unwrap();
+        assert_eq!(
+            m.broker,
+            Some(MqttBroker {
+                host: "broker.site".into(),
+                port: 8884,
+                tls: true
+            })
+        );
+        assert_eq!(m.client_id, "shield-tbm-7");
+        // An unknown key is refused by the raw schema, naming it.
+        let t = with("keep_alive_s = 30", "keep_alive_s = 30\nkeepalive = 3");
+        assert!(
+            ConfigFile::parse(&t, "x.toml")
+                .unwrap_err()
+                .to_string()
+                .contains("keepalive")
+        );
+    }
+
+    #[test]
+    fn mqtt_broker_forms() {
+        let b = |s: &str| parse_mqtt_broker(s).map(|b| (b.host, b.port, b.tls));
+        assert_eq!(b("localhost:1883"), Some(("localhost".into(), 1883, false)));
+        assert_eq!(b("mqtt://10.0.0.1"), Some(("10.0.0.1".into(), 1883, false)));
+        assert_eq!(b("mqtts://h/"), Some(("h".into(), 8883, true)));
+        assert_eq!(b("[::1]:1884"), Some(("::1".into(), 1884, false)));
+        assert_eq!(b("localhost"), None);
+        assert_eq!(b("h:0"), None);
+        assert_eq!(b("mqtt://u@h:1"), None);
     }
 
     fn with(key_line: &str, replacement: &str) -> String {

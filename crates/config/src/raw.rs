@@ -27,6 +27,7 @@ pub struct RawConfig {
     pub hmi: RawHmi,
     pub recording: RawRecording,
     pub machine: RawMachine,
+    pub mqtt: RawMqtt,
 }
 
 /// `[machine]`: the machine's identity (a site key; SCADA and the fleet
@@ -268,4 +269,27 @@ pub struct RawHmi {
     pub history_rate_hz: f64,
     pub users_file: String,
     pub session_ttl_s: i64,
+}
+
+/// `[mqtt]`: the fleet telemetry publisher of hmi-bridge (Sparkplug B).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+#[allow(missing_docs)]
+pub struct RawMqtt {
+    pub enabled: bool,
+    pub broker: String,
+    pub group_id: String,
+    pub edge_node_id: String,
+    pub client_id: String,
+    pub username: String,
+    pub password_file: String,
+    pub ca_file: String,
+    pub client_cert_file: String,
+    pub client_key_file: String,
+    pub summary_rate_hz: f64,
+    pub events: bool,
+    pub spool_dir: String,
+    pub spool_max_messages: i64,
+    pub fsync_interval_ms: i64,
+    pub keep_alive_s: i64,
 }
