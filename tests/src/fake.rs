@@ -65,6 +65,17 @@ pub fn telemetry(seq: u64, base_x1: f64) -> ControllerTelemetry {
     t
 }
 
+/// CLOCK_MONOTONIC [ns], the clock of `t_valid_ns`.
+pub fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes into the timespec we own.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &raw mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
 /// The controller side, on its own thread (iceoryx2 ports are not `Send`).
 #[allow(missing_debug_implementations)] // holds a thread handle
 pub struct FakeController {
@@ -75,6 +86,12 @@ pub struct FakeController {
     pub refuse_resume: Arc<AtomicBool>,
     /// Every operator request received, in order.
     pub received: Arc<Mutex<Vec<OperatorRequest>>>,
+    /// Cleared: the telemetry says "not in a safe state" (no reason, no fault, automatic
+    /// mode) instead of the operator hold of [`telemetry`].
+    pub safe: Arc<AtomicBool>,
+    /// Set: `t_valid_ns` is the real CLOCK_MONOTONIC time of publishing (for latency
+    /// measurements) instead of the synthetic one of [`telemetry`].
+    pub real_clock: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
 }
 
@@ -87,12 +104,15 @@ impl FakeController {
         let publish = Arc::new(AtomicBool::new(true));
         let refuse_resume = Arc::new(AtomicBool::new(false));
         let received = Arc::new(Mutex::new(Vec::new()));
+        let safe = Arc::new(AtomicBool::new(true));
+        let real_clock = Arc::new(AtomicBool::new(false));
         let (st, pb, rr, rc) = (
             stop.clone(),
             publish.clone(),
             refuse_resume.clone(),
             received.clone(),
         );
+        let (sf, clk) = (safe.clone(), real_clock.clone());
         let thread = std::thread::spawn(move || {
             let node = shield_protocol::create_node(&config, "fake-controller").expect("node");
             let tel = shield_protocol::open_pubsub::<ControllerTelemetry>(
@@ -111,9 +131,17 @@ impl FakeController {
             while !st.load(Ordering::Relaxed) {
                 if pb.load(Ordering::Relaxed) {
                     seq += 1;
-                    publisher
-                        .send_copy(telemetry(seq, base_x1))
-                        .expect("publish");
+                    let mut t = telemetry(seq, base_x1);
+                    if !sf.load(Ordering::Relaxed) {
+                        t.safe = 0;
+                        t.safe_reason = SafeReason::None.as_u32();
+                        t.active_faults = 0;
+                        t.mode = CommandMode::Normal.as_u32();
+                    }
+                    if clk.load(Ordering::Relaxed) {
+                        t.t_valid_ns = monotonic_ns();
+                    }
+                    publisher.send_copy(t).expect("publish");
                 }
                 if let Some(server) = &server {
                     while let Some(active) = server.receive().expect("server receive") {
@@ -152,6 +180,8 @@ impl FakeController {
             publish,
             refuse_resume,
             received,
+            safe,
+            real_clock,
             thread: Some(thread),
         }
     }

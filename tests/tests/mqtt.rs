@@ -1,0 +1,687 @@
+//! hmi-bridge's MQTT publisher (Sparkplug B, store and forward) against a real mosquitto
+//! started here on a free port, the fake controller of `system_tests::fake`, and an
+//! independent subscriber (`tests/python/sparkplug_sub.py`: Eclipse Paho and the official
+//! sparkplug_b.proto with Google's protobuf runtime).
+//!
+//! Needs `mosquitto`, `mosquitto_passwd` and a Python with tests/python/requirements.txt
+//! (`SHIELD_PYTHON`; `.ci/run` installs all of them).
+
+use std::io::{Read, Write};
+use std::net::TcpStream;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use serde_json::Value;
+use shield_protocol::IsolatedDomain;
+use system_tests::fake::{FakeController, free_port};
+use system_tests::{Proc, scratch, wait_for, workspace_root};
+
+fn hmi_bin() -> PathBuf {
+    static BIN: OnceLock<PathBuf> = OnceLock::new();
+    BIN.get_or_init(|| {
+        let exe = std::env::current_exe().expect("test exe");
+        let dir = exe
+            .parent()
+            .and_then(|p| p.parent())
+            .map(PathBuf::from)
+            .expect("target dir");
+        let release = dir.file_name().is_some_and(|n| n == "release");
+        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+        let mut cmd = Command::new(cargo);
+        cmd.current_dir(workspace_root())
+            .args(["build", "-p", "hmi-bridge"]);
+        if release {
+            cmd.arg("--release");
+        }
+        assert!(cmd.status().expect("cargo build").success());
+        dir.join("hmi-bridge")
+    })
+    .clone()
+}
+
+fn python() -> String {
+    std::env::var("SHIELD_PYTHON").unwrap_or_else(|_| "python3".to_string())
+}
+
+fn mosquitto_bin() -> PathBuf {
+    ["/usr/sbin/mosquitto", "/usr/local/sbin/mosquitto"]
+        .iter()
+        .map(PathBuf::from)
+        .find(|p| p.exists())
+        .unwrap_or_else(|| PathBuf::from("mosquitto"))
+}
+
+fn http_get(port: u16, path: &str) -> Option<(u16, String)> {
+    let mut s = TcpStream::connect(("127.0.0.1", port)).ok()?;
+    s.set_read_timeout(Some(Duration::from_secs(5))).ok()?;
+    write!(
+        s,
+        "GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n"
+    )
+    .ok()?;
+    let mut raw = String::new();
+    s.read_to_string(&mut raw).ok()?;
+    let (head, body) = raw.split_once("\r\n\r\n")?;
+    let status = head.split_whitespace().nth(1)?.parse().ok()?;
+    Some((status, body.to_owned()))
+}
+
+/// A sample value of `/metrics` (None: absent or not answering).
+fn metric(port: u16, name: &str) -> Option<f64> {
+    let (_, body) = http_get(port, "/metrics")?;
+    body.lines()
+        .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.parse().ok())
+}
+
+// ---------------------------------------------------------------- broker
+
+struct Broker {
+    proc: Option<Proc>,
+    port: u16,
+    dir: PathBuf,
+    conf: PathBuf,
+}
+
+impl Broker {
+    /// mosquitto on a free port with persistence (and `extra` config lines).
+    fn start(dir: &Path, extra: &str) -> Broker {
+        let port = free_port();
+        std::fs::create_dir_all(dir).expect("broker dir");
+        let conf = dir.join("mosquitto.conf");
+        std::fs::write(
+            &conf,
+            format!(
+                "listener {port} 127.0.0.1\npersistence true\npersistence_location {}/\nautosave_interval 1\nmax_queued_messages 100000\nlog_dest stderr\nlog_type all\n{extra}",
+                dir.display()
+            ),
+        )
+        .expect("mosquitto.conf");
+        let mut b = Broker {
+            proc: None,
+            port,
+            dir: dir.to_path_buf(),
+            conf,
+        };
+        b.restart();
+        b
+    }
+
+    fn restart(&mut self) {
+        let n = std::fs::read_dir(&self.dir).map_or(0, |d| d.count());
+        let proc = Proc::start(
+            &format!("mosquitto-{n}"),
+            &mosquitto_bin(),
+            &["-c", self.conf.to_str().expect("path")],
+            &[],
+            &self.dir,
+        );
+        self.proc = Some(proc);
+        let port = self.port;
+        wait_for(Duration::from_secs(10), || {
+            TcpStream::connect(("127.0.0.1", port)).ok()
+        })
+        .expect("mosquitto listens");
+    }
+
+    /// SIGTERM (mosquitto saves its persistence file) and wait.
+    fn stop(&mut self) {
+        if let Some(mut p) = self.proc.take() {
+            p.signal(libc::SIGTERM);
+            assert!(
+                p.wait_timeout(Duration::from_secs(10)).is_some(),
+                "mosquitto stops"
+            );
+        }
+    }
+
+    fn url(&self) -> String {
+        format!("127.0.0.1:{}", self.port)
+    }
+}
+
+// ---------------------------------------------------------------- subscriber
+
+struct Subscriber {
+    _proc: Proc,
+    out: PathBuf,
+}
+
+impl Subscriber {
+    fn start(dir: &Path, broker: &Broker, client_id: &str, auth: Option<(&str, &str)>) -> Self {
+        let script = workspace_root().join("tests/python/sparkplug_sub.py");
+        let port = broker.port.to_string();
+        let mut args = vec![
+            script.to_str().expect("path"),
+            "127.0.0.1",
+            port.as_str(),
+            client_id,
+            "spBv1.0/#",
+        ];
+        if let Some((u, p)) = auth {
+            args.push(u);
+            args.push(p);
+        }
+        let name = format!("sub-{client_id}");
+        let proc = Proc::start(&name, Path::new(&python()), &args, &[], dir);
+        let s = Subscriber {
+            _proc: proc,
+            out: dir.join(format!("{name}.stdout")),
+        };
+        wait_for(Duration::from_secs(20), || {
+            s.lines()
+                .iter()
+                .any(|l| l.get("subscribed").is_some())
+                .then_some(())
+        })
+        .unwrap_or_else(|| {
+            panic!(
+                "subscriber did not subscribe: {}",
+                std::fs::read_to_string(dir.join(format!("{name}.stderr"))).unwrap_or_default()
+            )
+        });
+        s
+    }
+
+    fn lines(&self) -> Vec<Value> {
+        std::fs::read_to_string(&self.out)
+            .unwrap_or_default()
+            .lines()
+            .filter_map(|l| serde_json::from_str(l).ok())
+            .collect()
+    }
+
+    /// The messages (not the connection lines), in order of receipt.
+    fn messages(&self) -> Vec<Value> {
+        self.lines()
+            .into_iter()
+            .filter(|l| l.get("topic").is_some())
+            .collect()
+    }
+}
+
+fn kind(m: &Value) -> &str {
+    m["topic"]
+        .as_str()
+        .unwrap_or("")
+        .split('/')
+        .nth(2)
+        .unwrap_or("")
+}
+
+fn node(m: &Value) -> &str {
+    m["topic"]
+        .as_str()
+        .unwrap_or("")
+        .split('/')
+        .nth(3)
+        .unwrap_or("")
+}
+
+fn mval<'a>(m: &'a Value, name: &str) -> &'a Value {
+    &m["metrics"][name]["v"]
+}
+
+fn message_seq(m: &Value) -> u64 {
+    mval(m, "Fleet/message_seq").as_u64().expect("message_seq")
+}
+
+fn historical(m: &Value) -> bool {
+    m["metrics"]["Fleet/message_seq"]["h"] == true
+}
+
+fn data(msgs: &[Value], edge: &str) -> Vec<Value> {
+    msgs.iter()
+        .filter(|m| kind(m) == "NDATA" && node(m) == edge)
+        .cloned()
+        .collect()
+}
+
+// ---------------------------------------------------------------- bridge
+
+struct Bridge {
+    proc: Proc,
+    port: u16,
+    dir: PathBuf,
+}
+
+impl Bridge {
+    fn log(&self) -> String {
+        std::fs::read_to_string(self.dir.join("hmi-bridge.stderr")).unwrap_or_default()
+    }
+}
+
+impl Drop for Bridge {
+    fn drop(&mut self) {
+        if let Ok(None) = self.proc.child.try_wait() {
+            self.proc.signal(libc::SIGTERM);
+            let _ = self.proc.wait_timeout(Duration::from_secs(5));
+        }
+    }
+}
+
+/// The bridge with `[mqtt]` enabled (`mqtt` lines replace the shipped defaults).
+fn start_bridge(dir: &Path, tag: &str, machine: &str, mqtt: &[(&str, &str)]) -> Bridge {
+    let cfg = dir.join("hmi.toml");
+    let mut text = shield_config::DEFAULT_TOML
+        .replacen("id = \"shield-1\"", &format!("id = \"{machine}\""), 1)
+        .replacen("enabled = false\nbroker", "enabled = true\nbroker", 1);
+    for (from, to) in mqtt {
+        assert!(text.contains(from), "{from}");
+        text = text.replacen(from, to, 1);
+    }
+    std::fs::write(&cfg, text).expect("config");
+    let port = free_port();
+    let listen = format!("127.0.0.1:{port}");
+    let proc = Proc::start(
+        "hmi-bridge",
+        &hmi_bin(),
+        &["--config", cfg.to_str().expect("path"), "--listen", &listen],
+        &[
+            ("SHIELD_IPC_PREFIX", tag),
+            ("RUST_LOG", "info,hmi_bridge::mqtt=debug"),
+        ],
+        dir,
+    );
+    let b = Bridge {
+        proc,
+        port,
+        dir: dir.to_path_buf(),
+    };
+    wait_for(Duration::from_secs(20), || {
+        http_get(port, "/healthz").filter(|r| r.0 == 200)
+    })
+    .unwrap_or_else(|| panic!("hmi-bridge did not come up: {}", b.log()));
+    b
+}
+
+fn broker_line(b: &Broker) -> String {
+    format!("broker = \"{}\"", b.url())
+}
+
+fn now_s() -> f64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
+}
+
+/// The message_seqs of `d` are one contiguous run, each once, in order of receipt.
+fn assert_contiguous(d: &[Value]) {
+    let seqs: Vec<u64> = d.iter().map(message_seq).collect();
+    for w in seqs.windows(2) {
+        assert_eq!(w[1], w[0] + 1, "message_seq gap or duplicate in {seqs:?}");
+    }
+}
+
+/// Sparkplug `seq`: 0 in each NBIRTH, then +1 (mod 256) per message of that node.
+fn assert_sparkplug_seq(msgs: &[Value], edge: &str) {
+    let mut expect = None;
+    for m in msgs.iter().filter(|m| node(m) == edge) {
+        match kind(m) {
+            "NBIRTH" => {
+                assert_eq!(m["seq"], 0, "NBIRTH seq");
+                expect = Some(1u64);
+            }
+            "NDATA" => {
+                let s = m["seq"].as_u64().expect("seq");
+                if let Some(e) = expect {
+                    assert_eq!(s, e % 256, "Sparkplug seq");
+                }
+                expect = Some(s + 1);
+            }
+            _ => {}
+        }
+    }
+}
+
+// ---------------------------------------------------------------- tests
+
+/// The broker away for 30 s: every message_seq arrives exactly once and in order, the
+/// replayed ones historical, a new NBIRTH with a new bdSeq; events arrive well within the
+/// summary period; units and datatypes in the birth.
+#[test]
+fn broker_outage_store_and_forward() {
+    let dir = scratch("mqtt_outage");
+    let domain = IsolatedDomain::new("mq-out").expect("domain");
+    let mut broker = Broker::start(&dir.join("broker"), "allow_anonymous true\n");
+    let sub = Subscriber::start(&dir, &broker, "observer-outage", None);
+    let ctl = FakeController::start(domain.config().clone(), 2.5, false);
+    let bl = broker_line(&broker);
+    let bridge = start_bridge(
+        &dir,
+        domain.tag(),
+        "tbm-out",
+        &[
+            ("broker = \"\"", bl.as_str()),
+            ("summary_rate_hz = 1.0", "summary_rate_hz = 2.0"),
+            ("fsync_interval_ms = 1000", "fsync_interval_ms = 100"),
+        ],
+    );
+    let port = bridge.port;
+    wait_for(Duration::from_secs(15), || {
+        (data(&sub.messages(), "tbm-out").len() >= 3).then_some(())
+    })
+    .expect("summaries arrive");
+    let msgs = sub.messages();
+    let birth = msgs
+        .iter()
+        .find(|m| kind(m) == "NBIRTH")
+        .expect("NBIRTH")
+        .clone();
+    assert_eq!(birth["topic"], "spBv1.0/shield/NBIRTH/tbm-out");
+    assert_eq!(birth["metrics"]["Thrust/actual"]["u"], "N");
+    assert_eq!(birth["metrics"]["Thrust/actual"]["t"], 10, "Double");
+    assert_eq!(birth["metrics"]["Motion/velocity"]["u"], "m/s");
+    assert_eq!(birth["metrics"]["Cycle/wake_latency_p99"]["u"], "s");
+    assert_eq!(birth["metrics"]["Fleet/message_seq"]["t"], 8, "UInt64");
+    let bd1 = mval(&birth, "bdSeq").as_u64().expect("bdSeq");
+
+    // An event: leaving the safe state, within well under the 500 ms summary period.
+    let t0 = now_s();
+    ctl.safe.store(false, Ordering::Relaxed);
+    let ev = wait_for(Duration::from_secs(5), || {
+        data(&sub.messages(), "tbm-out").into_iter().find(|m| {
+            mval(m, "Fleet/event")
+                .as_str()
+                .is_some_and(|e| e.contains("safe_state_exit"))
+        })
+    })
+    .expect("event message");
+    let latency = ev["rx_wall"].as_f64().expect("rx") - t0;
+    eprintln!("event latency {:.1} ms", latency * 1e3);
+    assert!(latency < 0.2, "event after {latency} s");
+    assert_eq!(mval(&ev, "Safety/safe"), false);
+
+    // The broker goes away for 30 s; an event meanwhile.
+    broker.stop();
+    let down = now_s();
+    wait_for(Duration::from_secs(10), || {
+        (metric(port, "shield_mqtt_connected") == Some(0.0)).then_some(())
+    })
+    .expect("publisher sees the broker gone");
+    std::thread::sleep(Duration::from_secs(5));
+    ctl.safe.store(true, Ordering::Relaxed);
+    std::thread::sleep(Duration::from_secs(25));
+    let queued = metric(port, "shield_mqtt_queued_messages").expect("queued");
+    assert!(queued >= 50.0, "{queued} messages spooled in 30 s at 2 Hz");
+    // The web side kept answering throughout.
+    assert_eq!(http_get(port, "/api/status").map(|r| r.0), Some(200));
+    broker.restart();
+    let up = now_s();
+
+    // Everything arrives: a second birth, then the spool, then live data.
+    let done = wait_for(Duration::from_secs(30), || {
+        let msgs = sub.messages();
+        let births: Vec<&Value> = msgs.iter().filter(|m| kind(m) == "NBIRTH").collect();
+        let b2 = births.get(1)?;
+        let last_at_birth = message_seq(b2);
+        let d = data(&msgs, "tbm-out");
+        (d.iter().any(|m| message_seq(m) > last_at_birth + 2))
+            .then(|| (msgs.clone(), (*b2).clone()))
+    });
+    let (msgs, birth2) =
+        done.unwrap_or_else(|| panic!("no replay after restart: {}", bridge.log()));
+    let d = data(&msgs, "tbm-out");
+    assert_contiguous(&d);
+    assert_eq!(message_seq(&d[0]), 1);
+    let bd2 = mval(&birth2, "bdSeq").as_u64().expect("bdSeq");
+    assert_ne!(bd1, bd2, "new bdSeq on reconnect");
+    let last_at_birth = message_seq(&birth2);
+    // Generated while the broker was down: historical; after the birth: live.
+    let mut replayed = 0;
+    for m in &d {
+        let ts = m["ts"].as_f64().expect("ts") / 1e3;
+        if ts > down + 1.0 && ts < up - 0.5 {
+            assert!(
+                historical(m),
+                "message {} of the outage not historical",
+                message_seq(m)
+            );
+            replayed += 1;
+        }
+        if message_seq(m) > last_at_birth {
+            assert!(!historical(m), "live message {} historical", message_seq(m));
+        }
+    }
+    assert!(replayed >= 50, "{replayed} replayed");
+    // The event during the outage is among them, historical.
+    assert!(d.iter().any(|m| {
+        historical(m)
+            && mval(m, "Fleet/event")
+                .as_str()
+                .is_some_and(|e| e.contains("safe_state_entry"))
+    }));
+    assert_sparkplug_seq(&msgs, "tbm-out");
+    // mosquitto, stopping, publishes the will of every client still connected: the NDEATH
+    // of the first session (its bdSeq) reaches the persistent subscriber before the new
+    // birth. Our clean session leaves no second will to deliver on the broker's return.
+    let deaths: Vec<usize> = (0..msgs.len())
+        .filter(|&i| kind(&msgs[i]) == "NDEATH")
+        .collect();
+    assert_eq!(deaths.len(), 1, "one NDEATH");
+    assert_eq!(mval(&msgs[deaths[0]], "bdSeq").as_u64(), Some(bd1));
+    let birth2_at = (0..msgs.len())
+        .filter(|&i| kind(&msgs[i]) == "NBIRTH")
+        .nth(1)
+        .expect("second birth");
+    assert!(deaths[0] < birth2_at, "NDEATH before the new NBIRTH");
+    eprintln!(
+        "outage: {} data messages, {replayed} replayed, bdSeq {bd1} -> {bd2}",
+        d.len()
+    );
+    assert_eq!(metric(port, "shield_mqtt_dropped_total"), Some(0.0));
+}
+
+/// kill -9 of the bridge and a restart on the same spool: no message_seq missing, order
+/// kept; the unacknowledged tail (at most one sync interval) may come twice. NDEATH by will.
+#[test]
+fn bridge_kill_9_resumes_from_the_spool() {
+    let dir = scratch("mqtt_kill");
+    let domain = IsolatedDomain::new("mq-kill").expect("domain");
+    let broker = Broker::start(&dir.join("broker"), "allow_anonymous true\n");
+    let sub = Subscriber::start(&dir, &broker, "observer-kill", None);
+    let _ctl = FakeController::start(domain.config().clone(), 1.0, false);
+    let bl = broker_line(&broker);
+    let lines = [
+        ("broker = \"\"", bl.as_str()),
+        ("summary_rate_hz = 1.0", "summary_rate_hz = 20.0"),
+        ("fsync_interval_ms = 1000", "fsync_interval_ms = 200"),
+    ];
+    let mut bridge = start_bridge(&dir, domain.tag(), "tbm-kill", &lines);
+    wait_for(Duration::from_secs(15), || {
+        (data(&sub.messages(), "tbm-kill").len() >= 40).then_some(())
+    })
+    .expect("data");
+    bridge.proc.signal(libc::SIGKILL);
+    let _ = bridge.proc.wait_timeout(Duration::from_secs(5));
+    wait_for(Duration::from_secs(10), || {
+        sub.messages()
+            .iter()
+            .any(|m| kind(m) == "NDEATH")
+            .then_some(())
+    })
+    .expect("NDEATH (last will) after kill -9");
+    let before = data(&sub.messages(), "tbm-kill").len();
+    let bridge2 = start_bridge(&dir, domain.tag(), "tbm-kill", &lines);
+    wait_for(Duration::from_secs(15), || {
+        (data(&sub.messages(), "tbm-kill").len() >= before + 20).then_some(())
+    })
+    .expect("data after restart");
+    let msgs = sub.messages();
+    let d = data(&msgs, "tbm-kill");
+    let seqs: Vec<u64> = d.iter().map(message_seq).collect();
+    // In order, nothing missing; duplicates only as a repeat of the tail.
+    let mut max = 0;
+    let mut dups = 0;
+    for &s in &seqs {
+        if s <= max {
+            dups += 1;
+        } else {
+            assert_eq!(s, max + 1, "gap in {seqs:?}");
+            max = s;
+        }
+    }
+    // 200 ms of sync at 20 Hz: at most 4 acknowledged-but-not-recorded, plus the window.
+    assert!(dups <= 8, "{dups} duplicates");
+    let deaths: Vec<&Value> = msgs.iter().filter(|m| kind(m) == "NDEATH").collect();
+    let births: Vec<&Value> = msgs.iter().filter(|m| kind(m) == "NBIRTH").collect();
+    assert_eq!(births.len(), 2);
+    assert_eq!(
+        mval(deaths[0], "bdSeq"),
+        mval(births[0], "bdSeq"),
+        "will of that session"
+    );
+    assert_ne!(mval(births[1], "bdSeq"), mval(births[0], "bdSeq"));
+    eprintln!(
+        "kill -9: {} messages, {dups} duplicate(s), 0 missing",
+        seqs.len()
+    );
+    drop(bridge2);
+}
+
+/// The broker away while more than spool_max_messages are produced: the oldest are
+/// dropped, counted on /metrics and logged; what arrives afterwards is contiguous.
+#[test]
+fn spool_bound_drops_oldest_and_counts() {
+    let dir = scratch("mqtt_bound");
+    let domain = IsolatedDomain::new("mq-bound").expect("domain");
+    let mut broker = Broker::start(&dir.join("broker"), "allow_anonymous true\n");
+    let sub = Subscriber::start(&dir, &broker, "observer-bound", None);
+    let _ctl = FakeController::start(domain.config().clone(), 1.0, false);
+    let bl = broker_line(&broker);
+    let bridge = start_bridge(
+        &dir,
+        domain.tag(),
+        "tbm-bound",
+        &[
+            ("broker = \"\"", bl.as_str()),
+            ("summary_rate_hz = 1.0", "summary_rate_hz = 50.0"),
+            ("spool_max_messages = 20000", "spool_max_messages = 50"),
+        ],
+    );
+    let port = bridge.port;
+    wait_for(Duration::from_secs(15), || {
+        (!data(&sub.messages(), "tbm-bound").is_empty()).then_some(())
+    })
+    .expect("data");
+    broker.stop();
+    // 50 Hz for ~3 s: ~150 messages into a spool of 50.
+    let dropped = wait_for(Duration::from_secs(20), || {
+        metric(port, "shield_mqtt_dropped_total").filter(|&d| d >= 60.0)
+    })
+    .expect("drops counted");
+    assert_eq!(metric(port, "shield_mqtt_queued_messages"), Some(50.0));
+    broker.restart();
+    wait_for(Duration::from_secs(20), || {
+        (metric(port, "shield_mqtt_connected") == Some(1.0)
+            && metric(port, "shield_mqtt_queued_messages").is_some_and(|q| q < 10.0))
+        .then_some(())
+    })
+    .expect("reconnected and drained");
+    let total_dropped = metric(port, "shield_mqtt_dropped_total").expect("dropped");
+    assert!(total_dropped >= dropped);
+    wait_for(Duration::from_secs(5), || {
+        bridge
+            .log()
+            .contains("dropped while the broker was away")
+            .then_some(())
+    })
+    .expect("drops logged");
+    assert!(bridge.log().contains("spool full"));
+    let d = data(&sub.messages(), "tbm-bound");
+    let seqs: Vec<u64> = d.iter().map(message_seq).collect();
+    // One gap (the dropped oldest), exactly the count dropped; contiguous on each side.
+    let gaps: Vec<(u64, u64)> = seqs
+        .windows(2)
+        .filter(|w| w[1] != w[0] + 1)
+        .map(|w| (w[0], w[1]))
+        .collect();
+    assert_eq!(gaps.len(), 1, "{gaps:?}");
+    // Dropped = never acknowledged; one in flight when the broker stopped may have reached
+    // the subscriber without its PUBACK reaching us, so it is counted yet not missing.
+    let missing = (gaps[0].1 - gaps[0].0 - 1) as f64;
+    assert!(
+        missing <= total_dropped && missing + 2.0 >= total_dropped,
+        "{gaps:?}: {missing} missing, {total_dropped} dropped"
+    );
+    assert!(gaps[0].1 > gaps[0].0);
+    eprintln!("bound 50: {total_dropped} dropped, gap {:?}", gaps[0]);
+}
+
+/// A broker that refuses us (wrong password): the web HMI and /metrics keep answering, the
+/// refusal is logged once and visible in metrics; the right password works.
+#[test]
+fn refused_broker_does_not_disturb_the_bridge() {
+    let dir = scratch("mqtt_auth");
+    let domain = IsolatedDomain::new("mq-auth").expect("domain");
+    let bdir = dir.join("broker");
+    std::fs::create_dir_all(&bdir).expect("dir");
+    let pwfile = bdir.join("passwd");
+    let st = Command::new("mosquitto_passwd")
+        .args([
+            "-c",
+            "-b",
+            pwfile.to_str().expect("path"),
+            "tbm",
+            "right-secret-42",
+        ])
+        .status()
+        .expect("mosquitto_passwd");
+    assert!(st.success());
+    let broker = Broker::start(
+        &bdir,
+        &format!(
+            "allow_anonymous false\npassword_file {}\n",
+            pwfile.display()
+        ),
+    );
+    let _ctl = FakeController::start(domain.config().clone(), 1.0, false);
+    std::fs::write(dir.join("mqtt-password"), "wrong-secret\n").expect("pw");
+    let bl = broker_line(&broker);
+    let lines = [
+        ("broker = \"\"", bl.as_str()),
+        ("username = \"\"", "username = \"tbm\""),
+        ("password_file = \"\"", "password_file = \"mqtt-password\""),
+    ];
+    let bridge = start_bridge(&dir, domain.tag(), "tbm-auth", &lines);
+    let port = bridge.port;
+    wait_for(Duration::from_secs(15), || {
+        (metric(port, "shield_mqtt_connection{state=\"refused\"}") == Some(1.0)).then_some(())
+    })
+    .expect("refusal visible in metrics");
+    wait_for(Duration::from_secs(10), || {
+        (metric(port, "shield_mqtt_connect_failures_total").unwrap_or(0.0) >= 3.0).then_some(())
+    })
+    .expect("retries");
+    // The rest keeps serving, promptly.
+    for _ in 0..20 {
+        let t = Instant::now();
+        assert_eq!(http_get(port, "/api/status").map(|r| r.0), Some(200));
+        assert!(metric(port, "shield_controller_connected") == Some(1.0));
+        assert!(t.elapsed() < Duration::from_millis(500));
+    }
+    let log = bridge.log();
+    let refusals = log.matches("broker refused the connection").count();
+    assert_eq!(refusals, 1, "logged once per state change: {log}");
+    drop(bridge);
+
+    // The right password.
+    std::fs::write(dir.join("mqtt-password"), "right-secret-42\n").expect("pw");
+    let sub = Subscriber::start(
+        &dir,
+        &broker,
+        "observer-auth",
+        Some(("tbm", "right-secret-42")),
+    );
+    let bridge = start_bridge(&dir, domain.tag(), "tbm-auth", &lines);
+    wait_for(Duration::from_secs(15), || {
+        (metric(bridge.port, "shield_mqtt_connected") == Some(1.0)).then_some(())
+    })
+    .expect("connected with the right password");
+    wait_for(Duration::from_secs(10), || {
+        (!data(&sub.messages(), "tbm-auth").is_empty()).then_some(())
+    })
+    .expect("data with the right password");
+}
