@@ -1,14 +1,13 @@
 //! MQTT fleet telemetry: the controller's telemetry as Sparkplug B (`spBv1.0/<group>/
 //! NBIRTH|NDATA|NDEATH/<edge node>`) to a site or fleet broker, through an on-disk
-//! store-and-forward queue; and the `fleet` view that reads it back for many machines.
+//! store-and-forward queue.
 //!
 //! Pure parts (no broker, no clock): [`spool`] (the queue), [`payload`] (the protobuf
 //! messages and the metric set), [`events`] (edge detection). The I/O: [`publisher`] (its
 //! own thread and tokio runtime: a broker that is away or refuses us never touches the
-//! iceoryx2 thread or the web server) and [`fleet`].
+//! iceoryx2 thread or the web server).
 
 pub mod events;
-pub mod fleet;
 pub mod payload;
 pub mod publisher;
 pub mod spool;

@@ -1,1 +1,0 @@
-//! The fleet view (filled in below).
