@@ -342,6 +342,7 @@ fn assert_sparkplug_seq(msgs: &[Value], edge: &str) {
 /// replayed ones historical, a new NBIRTH with a new bdSeq; events arrive well within the
 /// summary period; units and datatypes in the birth.
 #[test]
+#[ignore = "needs mosquitto and python3 with tests/python/requirements.txt (paho-mqtt, pysparkplug); .ci/run installs them and sets SHIELD_PYTHON"]
 fn broker_outage_store_and_forward() {
     let dir = scratch("mqtt_outage");
     let domain = IsolatedDomain::new("mq-out").expect("domain");
@@ -477,6 +478,7 @@ fn broker_outage_store_and_forward() {
 /// kill -9 of the bridge and a restart on the same spool: no message_seq missing, order
 /// kept; the unacknowledged tail (at most one sync interval) may come twice. NDEATH by will.
 #[test]
+#[ignore = "needs mosquitto and python3 with tests/python/requirements.txt (paho-mqtt, pysparkplug); .ci/run installs them and sets SHIELD_PYTHON"]
 fn bridge_kill_9_resumes_from_the_spool() {
     let dir = scratch("mqtt_kill");
     let domain = IsolatedDomain::new("mq-kill").expect("domain");
@@ -544,6 +546,7 @@ fn bridge_kill_9_resumes_from_the_spool() {
 /// The broker away while more than spool_max_messages are produced: the oldest are
 /// dropped, counted on /metrics and logged; what arrives afterwards is contiguous.
 #[test]
+#[ignore = "needs mosquitto and python3 with tests/python/requirements.txt (paho-mqtt, pysparkplug); .ci/run installs them and sets SHIELD_PYTHON"]
 fn spool_bound_drops_oldest_and_counts() {
     let dir = scratch("mqtt_bound");
     let domain = IsolatedDomain::new("mq-bound").expect("domain");
@@ -613,6 +616,7 @@ fn spool_bound_drops_oldest_and_counts() {
 /// A broker that refuses us (wrong password): the web HMI and /metrics keep answering, the
 /// refusal is logged once and visible in metrics; the right password works.
 #[test]
+#[ignore = "needs mosquitto and python3 with tests/python/requirements.txt (paho-mqtt, pysparkplug); .ci/run installs them and sets SHIELD_PYTHON"]
 fn refused_broker_does_not_disturb_the_bridge() {
     let dir = scratch("mqtt_auth");
     let domain = IsolatedDomain::new("mq-auth").expect("domain");
