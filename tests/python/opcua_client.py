@@ -216,7 +216,13 @@ async def run(a):
         out["reads"] = len(lat)
 
         # anonymous may not call, nor write
-        await expect_bad(machine.call_method(f"{idx}:Hold"), "anonymous Hold", ["BadUserAccessDenied"])
+        for m in ["Hold", "Resume", "Acknowledge"]:
+            await expect_bad(machine.call_method(f"{idx}:{m}"), f"anonymous {m}", ["BadUserAccessDenied"])
+        await expect_bad(
+            machine.call_method(f"{idx}:SetVelocity", ua.Variant(0.001, ua.VariantType.Double)),
+            "anonymous SetVelocity",
+            ["BadUserAccessDenied"],
+        )
         await expect_bad(
             thrust.write_value(ua.DataValue(ua.Variant(1.0, ua.VariantType.Double))),
             "anonymous write",
@@ -239,12 +245,16 @@ async def run(a):
     c = await connect(client(a.url, cert, key, a.viewer, a.viewer_password, SecurityPolicyAes256Sha256RsaPss))
     try:
         idx, machine = await machine_of(c, a.machine)
-        await expect_bad(machine.call_method(f"{idx}:Hold"), "viewer Hold", ["BadUserAccessDenied"])
+        for m in ["Hold", "Resume", "Acknowledge"]:
+            await expect_bad(machine.call_method(f"{idx}:{m}"), f"viewer {m}", ["BadUserAccessDenied"])
         await expect_bad(
             machine.call_method(f"{idx}:SetVelocity", ua.Variant(0.001, ua.VariantType.Double)),
             "viewer SetVelocity",
             ["BadUserAccessDenied"],
         )
+        hold = await machine.get_child([f"{idx}:Hold"])
+        ux = (await hold.read_attribute(ua.AttributeIds.UserExecutable)).Value.Value
+        check(ux is False, f"Hold is UserExecutable={ux} for a viewer")
     finally:
         await c.disconnect()
 
@@ -252,6 +262,9 @@ async def run(a):
     c = await connect(client(a.url, cert, key, a.operator, a.operator_password))
     try:
         idx, machine = await machine_of(c, a.machine)
+        hold = await machine.get_child([f"{idx}:Hold"])
+        ux = (await hold.read_attribute(ua.AttributeIds.UserExecutable)).Value.Value
+        check(ux is True, f"Hold is UserExecutable={ux} for an operator")
         h = Handler()
         sub = await c.create_subscription(50, h)
         await sub.subscribe_events(c.nodes.server)
