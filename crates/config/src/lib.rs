@@ -1587,6 +1587,54 @@ mod tests {
     }
 
     #[test]
+    fn opcua_section() {
+        let o = ConfigFile::embedded_default().opcua().unwrap();
+        assert!(!o.enabled, "the quick start serves no OPC UA");
+        assert_eq!((o.host.as_str(), o.port), ("127.0.0.1", 4840));
+        assert!(!o.allow_none_security);
+        assert_eq!((o.sample_interval_ms, o.max_sessions), (50, 20));
+        for (bad, allowed) in [
+            ("listen = \"4840\"", "must be host:port"),
+            ("listen = \"127.0.0.1:0\"", "must be host:port"),
+            ("listen = \"127.0.0.1:70000\"", "must be host:port"),
+            ("listen = \"opc.tcp://h:4840\"", "must be host:port"),
+            ("listen = \":4840\"", "must be host:port"),
+        ] {
+            let f = ConfigFile::parse(&with("listen = \"127.0.0.1:4840\"", bad), "x.toml").unwrap();
+            let e = f.opcua().unwrap_err().to_string();
+            assert!(e.starts_with("x.toml: opcua.listen = "), "{bad}: {e}");
+            assert!(e.contains(allowed), "{bad}: {e}");
+        }
+        let f = ConfigFile::parse(
+            &with("sample_interval_ms = 50 ", "sample_interval_ms = 5 "),
+            "x.toml",
+        )
+        .unwrap();
+        assert_eq!(
+            f.opcua().unwrap_err().to_string(),
+            "x.toml: opcua.sample_interval_ms = 5: must be an integer in [10, 1000]"
+        );
+        let f = ConfigFile::parse(&with("pki_dir = \"opcua-pki\"", "pki_dir = \"\""), "x.toml")
+            .unwrap();
+        assert!(
+            f.opcua()
+                .unwrap_err()
+                .to_string()
+                .starts_with("x.toml: opcua.pki_dir = \"\""),
+        );
+        let f = ConfigFile::parse(
+            &with(
+                "listen = \"127.0.0.1:4840\"",
+                "listen = \"plc-7.site:4841\"",
+            ),
+            "x.toml",
+        )
+        .unwrap();
+        let o = f.opcua().unwrap();
+        assert_eq!((o.host.as_str(), o.port), ("plc-7.site", 4841));
+    }
+
+    #[test]
     fn range_errors_name_key_value_and_range() {
         let line = DEFAULT_TOML
             .lines()
