@@ -51,7 +51,7 @@ use tracing::Instrument;
 use crate::state::{CommandLabel, CommandResult, Snapshot, barrier_ratio};
 use crate::users::Role;
 use crate::views::{active_fault_names, mode_name, safe_reason_name};
-use crate::web::{Actor, App, Command, Dispatched, RATE_PER_S, check_velocity, label_of, record};
+use crate::web::{Actor, App, Command, Dispatched, check_velocity, label_of, record};
 
 /// The namespace of the machine's nodes.
 pub const NAMESPACE_URI: &str = "urn:shield-plc:thrust";
@@ -883,14 +883,18 @@ impl AuthManager for Accounts {
 
 /// The served value of every variable from the newest sample: good while fresh,
 /// uncertain (last usable value) when stale, waiting before the first.
-fn values(ns: u16, snap: &Snapshot, points: &[Point], now: DateTime) -> Vec<(NodeId, DataValue)> {
+fn values(
+    ns: u16,
+    snap: &Snapshot,
+    points: &[(NodeId, Point)],
+    now: DateTime,
+) -> Vec<(NodeId, DataValue)> {
     let mut out = Vec::with_capacity(points.len() + 2);
     let connected = snap.connected();
     let age = snap.data_age_s();
     // The receipt time of the sample, on the wall clock (100 ns ticks).
     let source_ts = age.map_or(now, |a| DateTime::from(now.ticks() - (a * 1e7) as i64));
-    for p in points {
-        let id = node(ns, &format!("{}/{}", p.group, p.name));
+    for (id, p) in points {
         let dv = match &snap.latest {
             Some(l) => DataValue {
                 value: Some((p.extract)(&l.tel)),
@@ -911,7 +915,7 @@ fn values(ns: u16, snap: &Snapshot, points: &[Point], now: DateTime) -> Vec<(Nod
                 ..Default::default()
             },
         };
-        out.push((id, dv));
+        out.push((id.clone(), dv));
     }
     out.push((
         node(ns, "Status/Connected"),
@@ -1152,7 +1156,10 @@ async fn feed(
     machine_id: String,
     period: Duration,
 ) {
-    let points = points();
+    let points: Vec<(NodeId, Point)> = points()
+        .into_iter()
+        .map(|p| (node(ns, &format!("{}/{}", p.group, p.name)), p))
+        .collect();
     let mut tick = tokio::time::interval(period);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let mut watch = SafeWatch::default();
@@ -1180,9 +1187,6 @@ async fn feed(
         }
     }
 }
-
-/// The rate limit methods share with the web, for the documentation.
-pub const METHOD_RATE_PER_S: f64 = RATE_PER_S;
 
 #[cfg(test)]
 mod tests {
@@ -1231,6 +1235,74 @@ mod tests {
         assert_eq!(kinds(&w.update(&tel(true, 4))), [false, true]);
         // Two entries between samples, safe now: one entered-and-left, then the entry.
         assert_eq!(kinds(&w.update(&tel(true, 6))), [false, true, true]);
+    }
+
+    fn snap(age_s: Option<f64>) -> Snapshot {
+        Snapshot {
+            now_s: 100.0,
+            latest: age_s.map(|a| crate::state::Latest {
+                tel: ControllerTelemetry {
+                    f_u_n: 1.5e6,
+                    cycles: 42,
+                    ..Default::default()
+                },
+                rx_t_hmi_s: 100.0 - a,
+            }),
+            samples_received: 1,
+            schema_rejected: 0,
+            subscriber_open: true,
+        }
+    }
+
+    #[test]
+    fn served_values_say_whether_the_telemetry_is_fresh() {
+        let ns = 2;
+        let pts: Vec<(NodeId, Point)> = points()
+            .into_iter()
+            .map(|p| (node(ns, &format!("{}/{}", p.group, p.name)), p))
+            .collect();
+        let now = DateTime::now();
+        let get = |v: &[(NodeId, DataValue)], path: &str| {
+            v.iter()
+                .find(|(id, _)| *id == node(ns, path))
+                .map(|(_, d)| d.clone())
+                .expect(path)
+        };
+        let fresh = values(ns, &snap(Some(0.01)), &pts, now);
+        assert_eq!(fresh.len(), pts.len() + 2);
+        let thrust = get(&fresh, "Process/Thrust");
+        assert_eq!(thrust.status, Some(StatusCode::Good));
+        assert_eq!(thrust.value, Some(Variant::Double(1.5e6)));
+        assert_eq!(
+            get(&fresh, "Diagnostics/Cycles").value,
+            Some(Variant::UInt64(42))
+        );
+        assert_eq!(
+            get(&fresh, "Status/Connected").value,
+            Some(Variant::Boolean(true))
+        );
+        // The source timestamp is the receipt, 10 ms before now.
+        let ts = thrust.source_timestamp.expect("source timestamp");
+        assert_eq!(now.ticks() - ts.ticks(), 100_000);
+        let stale = values(ns, &snap(Some(2.0)), &pts, now);
+        assert_eq!(
+            get(&stale, "Process/Thrust").status,
+            Some(StatusCode::UncertainLastUsableValue)
+        );
+        assert_eq!(
+            get(&stale, "Status/Connected").value,
+            Some(Variant::Boolean(false))
+        );
+        assert_eq!(
+            get(&stale, "Status/DataAge").value,
+            Some(Variant::Double(2.0))
+        );
+        let none = values(ns, &snap(None), &pts, now);
+        for (id, d) in &none {
+            if *id != node(ns, "Status/Connected") {
+                assert_eq!(d.status, Some(StatusCode::BadWaitingForInitialData), "{id}");
+            }
+        }
     }
 
     #[test]
