@@ -7,7 +7,7 @@
 //! of the full schema read without complaint (absent optional fields).
 
 use prost::Message as _;
-use shield_protocol::{CommandMode, ControllerTelemetry, SafeReason};
+use shield_protocol::ControllerTelemetry;
 
 /// Sparkplug B datatype codes (`DataType` enum of sparkplug_b.proto).
 pub mod datatype {
@@ -337,34 +337,21 @@ pub const METRICS: [MetricDef; 28] = [
     ),
 ];
 
+/// Every active fault, the primary reason first (the web's and OPC UA's list).
 fn fault_names(t: &ControllerTelemetry) -> String {
-    let primary = (t.safe_reason != SafeReason::None.as_u32()
-        && t.safe_reason < 32
-        && t.active_faults & (1 << t.safe_reason) != 0)
-        .then_some(t.safe_reason);
-    primary
-        .into_iter()
-        .chain(
-            SafeReason::ALL
-                .iter()
-                .map(|c| c.as_u32())
-                .filter(|&c| Some(c) != primary && c < 32 && t.active_faults & (1 << c) != 0),
-        )
-        .map(reason_name)
-        .collect::<Vec<_>>()
-        .join(",")
+    crate::views::active_fault_names(t).join(",")
 }
 
 /// The name of a safe-reason code ("unknown (n)" for a code this build does not know).
 #[must_use]
 pub fn reason_name(code: u32) -> String {
-    SafeReason::try_from(code).map_or_else(|_| format!("unknown ({code})"), |r| r.name().into())
+    crate::views::safe_reason_name(code).into_owned()
 }
 
 /// The name of a command-mode code.
 #[must_use]
 pub fn mode_name(code: u32) -> String {
-    CommandMode::try_from(code).map_or_else(|_| format!("unknown ({code})"), |m| m.name().into())
+    crate::views::mode_name(code).into_owned()
 }
 
 /// The value of metric `name` from a telemetry sample (None: not a telemetry metric).
@@ -523,6 +510,7 @@ pub fn topic(group: &str, kind: &str, edge_node: &str) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use shield_protocol::{CommandMode, SafeReason};
 
     fn tel() -> ControllerTelemetry {
         ControllerTelemetry {
