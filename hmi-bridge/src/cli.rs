@@ -1,6 +1,7 @@
-//! `hmi-bridge user ...`: the operator accounts on the command line. Passwords come from
-//! stdin (`--password-stdin`, or whenever stdin is not a terminal) or a prompt without
-//! echo; `list` never prints a hash; an API token is printed once and kept as its SHA-256.
+//! Sub-commands. `hmi-bridge user ...`: the operator accounts on the command line.
+//! Passwords come from stdin (`--password-stdin`, or whenever stdin is not a terminal) or
+//! a prompt without echo; `list` never prints a hash; an API token is printed once and kept
+//! as its SHA-256. `hmi-bridge fleet ...`: the fleet view ([`crate::mqtt::fleet_server`]).
 
 use std::io::{BufRead as _, IsTerminal as _, Write as _};
 use std::path::PathBuf;
@@ -23,6 +24,9 @@ pub enum Command {
         #[command(subcommand)]
         action: UserAction,
     },
+    /// The fleet view: every machine publishing Sparkplug B to a broker, on a web page
+    /// and as JSON (`/api/fleet`); needs no controller.
+    Fleet(crate::mqtt::fleet_server::FleetArgs),
 }
 
 /// `user` actions.
@@ -69,7 +73,10 @@ fn parse_role(s: &str) -> Result<Role, String> {
 /// Runs a sub-command; exit 2 on a usage error, 1 on a file error.
 #[must_use]
 pub fn run(cmd: &Command, cfg: &Config) -> ExitCode {
-    let Command::User { users_file, action } = cmd;
+    let (users_file, action) = match cmd {
+        Command::User { users_file, action } => (users_file, action),
+        Command::Fleet(args) => return crate::mqtt::fleet_server::run(args),
+    };
     let path = users_file.clone().unwrap_or_else(|| cfg.users_file.clone());
     match user(action, &path) {
         Ok(out) => {

@@ -6,8 +6,13 @@
 //! messages and the metric set), [`events`] (edge detection). The I/O: [`publisher`] (its
 //! own thread and tokio runtime: a broker that is away or refuses us never touches the
 //! iceoryx2 thread or the web server).
+//!
+//! The host side, `hmi-bridge fleet`: [`fleet`] (pure: the state of every edge node of a
+//! group, fed decoded messages) and [`fleet_server`] (the subscriber and its web page).
 
 pub mod events;
+pub mod fleet;
+pub mod fleet_server;
 pub mod payload;
 pub mod publisher;
 pub mod spool;

@@ -34,9 +34,9 @@ use crate::state::Shared;
 /// Publishes in flight (sent, PUBACK outstanding) at most.
 const WINDOW: usize = 32;
 /// First reconnect delay; doubled per failure up to [`BACKOFF_MAX`].
-const BACKOFF_MIN: Duration = Duration::from_millis(250);
+pub(crate) const BACKOFF_MIN: Duration = Duration::from_millis(250);
 /// Longest reconnect delay.
-const BACKOFF_MAX: Duration = Duration::from_secs(4);
+pub(crate) const BACKOFF_MAX: Duration = Duration::from_secs(4);
 /// Telemetry poll period (the controller publishes at up to 1 kHz).
 const POLL: Duration = Duration::from_millis(1);
 
@@ -98,20 +98,39 @@ fn read_pem<T>(
 }
 
 fn tls_config(cfg: &MqttConfig, base: &Path) -> Result<Arc<rustls::ClientConfig>, String> {
+    let client = (!cfg.client_cert_file.is_empty()).then(|| {
+        (
+            resolve(base, &cfg.client_cert_file),
+            resolve(base, &cfg.client_key_file),
+        )
+    });
+    client_tls(
+        &resolve(base, &cfg.ca_file),
+        "mqtt.ca_file",
+        client.as_ref().map(|(c, k)| (c.as_path(), k.as_path())),
+    )
+}
+
+/// A TLS client configuration trusting the PEM CA certificates in `ca` (`ca_key`: what
+/// errors call the file), with a client certificate chain and key when given.
+pub(crate) fn client_tls(
+    ca: &Path,
+    ca_key: &str,
+    client: Option<(&Path, &Path)>,
+) -> Result<Arc<rustls::ClientConfig>, String> {
     let mut roots = rustls::RootCertStore::empty();
-    let ca = resolve(base, &cfg.ca_file);
-    let certs = read_pem(&ca, "mqtt.ca_file", |r| {
+    let certs = read_pem(ca, ca_key, |r| {
         rustls_pemfile::certs(r)
             .collect::<Result<Vec<_>, _>>()
             .map_err(|e| e.to_string())
     })?;
     if certs.is_empty() {
-        return Err(format!("mqtt.ca_file: {}: no certificate", ca.display()));
+        return Err(format!("{ca_key}: {}: no certificate", ca.display()));
     }
     for c in certs {
         roots
             .add(c)
-            .map_err(|e| format!("mqtt.ca_file: {}: {e}", ca.display()))?;
+            .map_err(|e| format!("{ca_key}: {}: {e}", ca.display()))?;
     }
     // ring rather than aws-lc-rs: no C/cmake build of aws-lc on the build hosts. rustls
     // marks it deprecated for lacking post-quantum key exchange, which a site broker does
@@ -122,24 +141,23 @@ fn tls_config(cfg: &MqttConfig, base: &Path) -> Result<Arc<rustls::ClientConfig>
         .with_safe_default_protocol_versions()
         .map_err(|e| format!("TLS: {e}"))?
         .with_root_certificates(roots);
-    let config = if cfg.client_cert_file.is_empty() {
-        builder.with_no_client_auth()
-    } else {
-        let cert_path = resolve(base, &cfg.client_cert_file);
-        let chain = read_pem(&cert_path, "mqtt.client_cert_file", |r| {
-            rustls_pemfile::certs(r)
-                .collect::<Result<Vec<_>, _>>()
-                .map_err(|e| e.to_string())
-        })?;
-        let key_path = resolve(base, &cfg.client_key_file);
-        let key = read_pem(&key_path, "mqtt.client_key_file", |r| {
-            rustls_pemfile::private_key(r)
-                .map_err(|e| e.to_string())?
-                .ok_or_else(|| "no private key".to_owned())
-        })?;
-        builder
-            .with_client_auth_cert(chain, key)
-            .map_err(|e| format!("mqtt.client_cert_file: {e}"))?
+    let config = match client {
+        None => builder.with_no_client_auth(),
+        Some((cert_path, key_path)) => {
+            let chain = read_pem(cert_path, "mqtt.client_cert_file", |r| {
+                rustls_pemfile::certs(r)
+                    .collect::<Result<Vec<_>, _>>()
+                    .map_err(|e| e.to_string())
+            })?;
+            let key = read_pem(key_path, "mqtt.client_key_file", |r| {
+                rustls_pemfile::private_key(r)
+                    .map_err(|e| e.to_string())?
+                    .ok_or_else(|| "no private key".to_owned())
+            })?;
+            builder
+                .with_client_auth_cert(chain, key)
+                .map_err(|e| format!("mqtt.client_cert_file: {e}"))?
+        }
     };
     Ok(Arc::new(config))
 }
@@ -286,7 +304,7 @@ struct Publisher {
 }
 
 /// The state a failed connection puts us in, and what to say about it.
-fn classify(e: &ConnectionError) -> (ConnState, String) {
+pub(crate) fn classify(e: &ConnectionError) -> (ConnState, String) {
     match e {
         ConnectionError::ConnectionRefused(code) => {
             let why = match code {
