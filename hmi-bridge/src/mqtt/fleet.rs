@@ -5,8 +5,10 @@
 //! Online and offline follow the Sparkplug session rules: an NBIRTH opens a session
 //! (online, its `bdSeq` remembered); an NDEATH ends it only when its `bdSeq` is that
 //! session's, so the late will of an older connection never marks a live node offline.
-//! An NDATA of a node whose birth was not seen (the view started after it) makes it
-//! online without a known `bdSeq`; the next NDEATH then ends it.
+//! An NDATA of a node that is not online (the view started, or reconnected to the broker,
+//! after its birth: this product's edge nodes answer no rebirth request) makes it online
+//! without a known `bdSeq`; the next NDEATH then ends it, unless it repeats the `bdSeq` of
+//! the death that ended the previous session.
 
 use std::collections::BTreeMap;
 
@@ -56,6 +58,8 @@ pub struct Node {
     pub birth_ms: Option<u64>,
     /// Receipt time of the NDEATH that ended the session [ms since the Unix epoch].
     pub death_ms: Option<u64>,
+    /// `bdSeq` of that NDEATH.
+    pub death_bdseq: Option<u64>,
     /// Receipt time of the last message of this node [ms since the Unix epoch].
     pub last_seen_ms: u64,
     /// NBIRTH messages received.
@@ -235,9 +239,12 @@ impl Fleet {
             }
             "NDATA" => {
                 node.data += 1;
-                if node.birth_ms.is_none() && node.death_ms.is_none() {
-                    // The view started after the birth: alive, bdSeq unknown.
+                if !node.online {
+                    // A session whose birth this view did not see: alive, bdSeq unknown.
                     node.online = true;
+                    node.bdseq = None;
+                    // Its message_seq may have started again (a new spool): take its values.
+                    node.latest.message_seq = None;
                 }
                 let newer = match (uint(&p, MESSAGE_SEQ), node.latest.message_seq) {
                     (Some(new), Some(held)) => new > held,
@@ -254,9 +261,15 @@ impl Fleet {
                     self.malformed += 1;
                     return Outcome::Malformed;
                 };
-                if node.bdseq.is_none_or(|b| b == bd) {
+                let current = match node.bdseq {
+                    Some(b) => b == bd,
+                    // Session of unknown bdSeq: any death but the one already seen.
+                    None => node.death_bdseq != Some(bd),
+                };
+                if node.online && current {
                     node.online = false;
                     node.death_ms = Some(now_ms);
+                    node.death_bdseq = Some(bd);
                     Outcome::Death
                 } else {
                     node.stale_deaths += 1;
@@ -472,7 +485,7 @@ mod tests {
     }
 
     #[test]
-    fn data_without_a_seen_birth_is_online_and_any_death_ends_it() {
+    fn data_without_a_seen_birth_is_online_and_a_new_death_ends_it() {
         let mut f = Fleet::new("shield");
         f.on_message(&t("NDATA", "b"), &ndata(3.0, 44, ""), 1);
         let n = f.node("b").unwrap();
@@ -482,8 +495,27 @@ mod tests {
             f.on_message(&t("NDEATH", "b"), &ndeath(9), 2),
             Outcome::Death
         );
-        // Data after the death (no new birth) does not bring it back.
-        f.on_message(&t("NDATA", "b"), &ndata(3.0, 45, ""), 3);
+        assert!(!f.node("b").unwrap().online);
+        // A death of an offline node changes nothing.
+        assert_eq!(
+            f.on_message(&t("NDEATH", "b"), &ndeath(10), 3),
+            Outcome::StaleDeath
+        );
+        // Data after the death: a session whose birth was missed (the view was away).
+        f.on_message(&t("NDATA", "b"), &ndata(3.5, 1, ""), 4);
+        let n = f.node("b").unwrap();
+        assert!(n.online);
+        assert_eq!(n.latest.displacement_m, Some(3.5));
+        // The will of the ended session again is stale; another one ends this session.
+        assert_eq!(
+            f.on_message(&t("NDEATH", "b"), &ndeath(9), 5),
+            Outcome::StaleDeath
+        );
+        assert!(f.node("b").unwrap().online);
+        assert_eq!(
+            f.on_message(&t("NDEATH", "b"), &ndeath(11), 6),
+            Outcome::Death
+        );
         assert!(!f.node("b").unwrap().online);
     }
 
