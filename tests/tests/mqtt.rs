@@ -689,3 +689,306 @@ fn refused_broker_does_not_disturb_the_bridge() {
     })
     .expect("data with the right password");
 }
+
+// ---------------------------------------------------------------- fleet view
+
+struct FleetView {
+    proc: Proc,
+    port: u16,
+    dir: PathBuf,
+}
+
+impl FleetView {
+    /// `hmi-bridge fleet` on `broker` (group `shield`), serving on a free port.
+    fn start(dir: &Path, broker: &Broker) -> FleetView {
+        let port = free_port();
+        let listen = format!("127.0.0.1:{port}");
+        let url = broker.url();
+        let proc = Proc::start(
+            "fleet",
+            &hmi_bin(),
+            &["fleet", "--broker", &url, "--listen", &listen],
+            &[("RUST_LOG", "info")],
+            dir,
+        );
+        let v = FleetView {
+            proc,
+            port,
+            dir: dir.to_path_buf(),
+        };
+        wait_for(Duration::from_secs(20), || {
+            v.json()
+                .filter(|f| f["broker"]["connected"] == true)
+                .map(|_| ())
+        })
+        .unwrap_or_else(|| panic!("fleet view not subscribed: {}", v.log()));
+        v
+    }
+
+    fn log(&self) -> String {
+        std::fs::read_to_string(self.dir.join("fleet.stderr")).unwrap_or_default()
+    }
+
+    /// `GET /api/fleet`.
+    fn json(&self) -> Option<Value> {
+        let (status, body) = http_get(self.port, "/api/fleet")?;
+        (status == 200).then(|| serde_json::from_str(&body).ok())?
+    }
+
+    /// The machine `id` of `GET /api/fleet`.
+    fn machine(&self, id: &str) -> Option<Value> {
+        self.json()?["machines"]
+            .as_array()?
+            .iter()
+            .find(|m| m["id"] == id)
+            .cloned()
+    }
+}
+
+impl Drop for FleetView {
+    fn drop(&mut self) {
+        if let Ok(None) = self.proc.child.try_wait() {
+            self.proc.signal(libc::SIGTERM);
+            let _ = self.proc.wait_timeout(Duration::from_secs(5));
+        }
+    }
+}
+
+/// Two machines (two fake controllers on their own iceoryx2 domains, two bridges) publish
+/// to one broker: the fleet view lists both online with their own values; the SIGKILLed
+/// one goes offline by its will (NDEATH) within keep-alive x 1.5, the other stays online;
+/// the broker away: the view says so, reconnects and sees the survivor's new birth.
+#[test]
+#[ignore = "needs mosquitto; .ci/run installs it"]
+fn fleet_view_shows_two_machines_and_a_killed_one_offline() {
+    let dir = scratch("mqtt_fleet");
+    let mut broker = Broker::start(&dir.join("broker"), "allow_anonymous true\n");
+    let view = FleetView::start(&dir, &broker);
+    assert_eq!(
+        view.json().expect("fleet")["machines"],
+        serde_json::json!([])
+    );
+    let (page_status, page) = http_get(view.port, "/").expect("page");
+    assert_eq!(page_status, 200);
+    assert!(page.contains("/api/fleet") && page.contains("broker disconnected"));
+    assert_eq!(http_get(view.port, "/healthz").map(|r| r.0), Some(200));
+
+    let bl = broker_line(&broker);
+    let lines = [
+        ("broker = \"\"", bl.as_str()),
+        ("keep_alive_s = 30", "keep_alive_s = 5"),
+    ];
+    let machines = [("tbm-a", 1.5), ("tbm-b", 4.25)];
+    let domains: Vec<IsolatedDomain> = ["mq-fl-a", "mq-fl-b"]
+        .iter()
+        .map(|n| IsolatedDomain::new(n).expect("domain"))
+        .collect();
+    let _ctls: Vec<FakeController> = domains
+        .iter()
+        .zip(machines)
+        .map(|(d, (_, x1))| FakeController::start(d.config().clone(), x1, false))
+        .collect();
+    let mut bridges: Vec<Bridge> = domains
+        .iter()
+        .zip(machines)
+        .map(|(d, (id, _))| {
+            let bdir = dir.join(id);
+            std::fs::create_dir_all(&bdir).expect("bridge dir");
+            start_bridge(&bdir, d.tag(), id, &lines)
+        })
+        .collect();
+
+    let both = wait_for(Duration::from_secs(20), || {
+        let f = view.json()?;
+        let ms = f["machines"].as_array()?.clone();
+        (ms.len() == 2
+            && ms
+                .iter()
+                .all(|m| m["online"] == true && m["displacement_m"].is_number()))
+        .then_some(ms)
+    })
+    .unwrap_or_else(|| panic!("both machines online: {:?}\n{}", view.json(), view.log()));
+    for (m, (id, x1)) in both.iter().zip(machines) {
+        assert_eq!(m["id"], id, "sorted by id");
+        assert_eq!(m["state"], "online");
+        assert_eq!(m["displacement_m"].as_f64(), Some(x1), "{id}'s own value");
+        assert_eq!(m["thrust_n"].as_f64(), Some(1.2e7));
+        assert_eq!(m["velocity_mps"].as_f64(), Some(0.002));
+        assert_eq!(m["safe"], true);
+        assert_eq!(m["safe_reason"], "operator hold");
+        assert_eq!(m["active_faults"], "", "the fake controller latches no fault");
+        assert_eq!(m["mode"], "safe hold");
+        assert_eq!(m["connected"], true);
+        assert!(m["bdseq"].is_u64(), "{m}");
+        assert_eq!(m["births"], 1);
+        assert!(m["message_seq"].is_u64(), "{m}");
+    }
+
+    // SIGKILL of tbm-a: its will reaches the view.
+    bridges[0].proc.signal(libc::SIGKILL);
+    let killed = Instant::now();
+    let bound = Duration::from_secs_f64(5.0 * 1.5);
+    let offline = wait_for(bound, || {
+        view.machine("tbm-a").filter(|m| m["online"] == false)
+    });
+    let to_offline = killed.elapsed();
+    let offline = offline.unwrap_or_else(|| {
+        panic!(
+            "tbm-a still online {to_offline:?} after SIGKILL: {:?}\n{}",
+            view.machine("tbm-a"),
+            view.log()
+        )
+    });
+    eprintln!(
+        "fleet: tbm-a offline {:.1} ms after SIGKILL (bound {bound:?})",
+        to_offline.as_secs_f64() * 1e3
+    );
+    assert_eq!(offline["state"], "offline");
+    assert_eq!(
+        offline["displacement_m"].as_f64(),
+        Some(1.5),
+        "last values kept"
+    );
+    assert!(offline["death_ms"].is_u64());
+    let _ = bridges[0].proc.wait_timeout(Duration::from_secs(5));
+
+    // tbm-b stays online and keeps reporting (1 Hz summaries).
+    let seq_b = view.machine("tbm-b").expect("tbm-b")["message_seq"]
+        .as_u64()
+        .expect("seq");
+    wait_for(Duration::from_secs(5), || {
+        view.machine("tbm-b")
+            .filter(|m| m["online"] == true && m["message_seq"].as_u64() > Some(seq_b))
+    })
+    .unwrap_or_else(|| panic!("tbm-b not reporting: {:?}", view.machine("tbm-b")));
+    assert_eq!(view.machine("tbm-a").expect("tbm-a")["online"], false);
+
+    // The broker away: the view says so, and comes back with it.
+    let bd_b = view.machine("tbm-b").expect("tbm-b")["bdseq"].clone();
+    broker.stop();
+    let f = wait_for(Duration::from_secs(10), || {
+        view.json().filter(|f| f["broker"]["connected"] == false)
+    })
+    .expect("broker loss seen");
+    eprintln!("fleet: broker away: {}", f["broker"]);
+    assert_eq!(http_get(view.port, "/healthz").map(|r| r.0), Some(200));
+    broker.restart();
+    let b = wait_for(Duration::from_secs(30), || {
+        let f = view.json()?;
+        let b = view.machine("tbm-b")?;
+        (f["broker"]["connected"] == true && b["online"] == true && b["bdseq"] != bd_b).then_some(b)
+    })
+    .unwrap_or_else(|| {
+        panic!(
+            "no new birth of tbm-b after the broker's return: {:?}\n{}",
+            view.json(),
+            view.log()
+        )
+    });
+    assert_eq!(b["displacement_m"].as_f64(), Some(4.25));
+    assert_eq!(view.machine("tbm-a").expect("tbm-a")["online"], false);
+    assert!(view.json().expect("fleet")["broker"]["connections"].as_u64() >= Some(2));
+}
+
+// ---------------------------------------------------------------- latency
+
+/// Nearest-rank percentile of sorted `v`.
+fn pct(v: &[f64], p: f64) -> f64 {
+    let i = ((p / 100.0 * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1;
+    v[i]
+}
+
+/// Telemetry sample at the controller (CLOCK_MONOTONIC at publish) to receipt by the
+/// independent subscriber (its CLOCK_MONOTONIC) of event messages (300 safe-state toggles
+/// 100 ms apart) and of the 1 Hz summaries; prints p50/p90/p99/max. Asserts only that
+/// every event arrives and every latency is finite and positive.
+#[test]
+#[ignore = "needs mosquitto and python3 with tests/python/requirements.txt (paho-mqtt, pysparkplug); .ci/run installs them and sets SHIELD_PYTHON"]
+fn mqtt_end_to_end_latency() {
+    const TOGGLES: usize = 300;
+    let dir = scratch("mqtt_latency");
+    let domain = IsolatedDomain::new("mq-lat").expect("domain");
+    let broker = Broker::start(&dir.join("broker"), "allow_anonymous true\n");
+    let sub = Subscriber::start(&dir, &broker, "observer-latency", None);
+    let ctl = FakeController::start(domain.config().clone(), 2.0, false);
+    ctl.real_clock.store(true, Ordering::Relaxed);
+    let bl = broker_line(&broker);
+    let _bridge = start_bridge(
+        &dir,
+        domain.tag(),
+        "tbm-lat",
+        &[("broker = \"\"", bl.as_str())],
+    );
+    wait_for(Duration::from_secs(15), || {
+        (!data(&sub.messages(), "tbm-lat").is_empty()).then_some(())
+    })
+    .expect("first summary");
+    let is_toggle = |m: &Value| {
+        mval(m, "Fleet/event")
+            .as_str()
+            .is_some_and(|e| e.contains("safe_state_entry") || e.contains("safe_state_exit"))
+    };
+    let mut safe = true;
+    let start = Instant::now();
+    for i in 1..=TOGGLES {
+        safe = !safe;
+        ctl.safe.store(safe, Ordering::Relaxed);
+        let at = start + Duration::from_millis(100 * i as u64);
+        std::thread::sleep(at.saturating_duration_since(Instant::now()));
+    }
+    let msgs = wait_for(Duration::from_secs(15), || {
+        let d = data(&sub.messages(), "tbm-lat");
+        (d.iter().filter(|m| is_toggle(m)).count() >= TOGGLES).then_some(d)
+    })
+    .unwrap_or_else(|| {
+        let d = data(&sub.messages(), "tbm-lat");
+        panic!(
+            "{} of {TOGGLES} event messages received",
+            d.iter().filter(|m| is_toggle(m)).count()
+        )
+    });
+    let latency_ms = |m: &Value| {
+        let rx = m["rx_mono_ns"].as_u64().expect("rx_mono_ns") as f64;
+        let t = mval(m, "Controller/t_valid_ns")
+            .as_u64()
+            .expect("t_valid_ns") as f64;
+        (rx - t) / 1e6
+    };
+    let events: Vec<&Value> = msgs.iter().filter(|m| is_toggle(m)).collect();
+    assert_eq!(events.len(), TOGGLES, "each toggle once");
+    // Exit, entry, exit, ...: none lost, none doubled.
+    for (i, m) in events.iter().enumerate() {
+        let e = mval(m, "Fleet/event").as_str().unwrap_or("");
+        let want = if i % 2 == 0 {
+            "safe_state_exit"
+        } else {
+            "safe_state_entry"
+        };
+        assert!(e.contains(want), "event {i}: {e}");
+        assert!(!historical(m));
+    }
+    let summaries: Vec<&Value> = msgs
+        .iter()
+        .filter(|m| mval(m, "Fleet/event") == "" && !historical(m))
+        .collect();
+    assert!(summaries.len() >= 20, "{} summaries", summaries.len());
+    let loadavg = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    eprintln!("\nload average: {}", loadavg.trim());
+    eprintln!("| messages | n | p50 | p90 | p99 | max |");
+    eprintln!("|---|---:|---:|---:|---:|---:|");
+    for (what, set) in [("events", &events), ("1 Hz summaries", &summaries)] {
+        let mut v: Vec<f64> = set.iter().map(|m| latency_ms(m)).collect();
+        for &l in &v {
+            assert!(l.is_finite() && l > 0.0, "{what}: latency {l} ms");
+        }
+        v.sort_by(f64::total_cmp);
+        eprintln!(
+            "| {what} | {} | {:.2} ms | {:.2} ms | {:.2} ms | {:.2} ms |",
+            v.len(),
+            pct(&v, 50.0),
+            pct(&v, 90.0),
+            pct(&v, 99.0),
+            v[v.len() - 1]
+        );
+    }
+}
