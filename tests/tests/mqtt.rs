@@ -16,7 +16,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use serde_json::Value;
 use shield_protocol::IsolatedDomain;
-use system_tests::fake::{FakeController, free_port};
+use system_tests::fake::{FakeController, free_port, monotonic_ns};
 use system_tests::{Proc, scratch, wait_for, workspace_root};
 
 fn hmi_bin() -> PathBuf {
@@ -816,7 +816,10 @@ fn fleet_view_shows_two_machines_and_a_killed_one_offline() {
         assert_eq!(m["velocity_mps"].as_f64(), Some(0.002));
         assert_eq!(m["safe"], true);
         assert_eq!(m["safe_reason"], "operator hold");
-        assert_eq!(m["active_faults"], "", "the fake controller latches no fault");
+        assert_eq!(
+            m["active_faults"], "",
+            "the fake controller latches no fault"
+        );
         assert_eq!(m["mode"], "safe hold");
         assert_eq!(m["connected"], true);
         assert!(m["bdseq"].is_u64(), "{m}");
@@ -923,13 +926,16 @@ fn mqtt_end_to_end_latency() {
         (!data(&sub.messages(), "tbm-lat").is_empty()).then_some(())
     })
     .expect("first summary");
-    let is_toggle = |m: &Value| {
-        mval(m, "Fleet/event")
-            .as_str()
-            .is_some_and(|e| e.contains("safe_state_entry") || e.contains("safe_state_exit"))
-    };
     let mut safe = true;
+    // Events before this (the controller connecting at start) are not toggles.
+    let start_mono = monotonic_ns();
     let start = Instant::now();
+    let is_toggle = |m: &Value| {
+        m["rx_mono_ns"].as_u64() > Some(start_mono)
+            && mval(m, "Fleet/event")
+                .as_str()
+                .is_some_and(|e| e.contains("safe_state_entry") || e.contains("safe_state_exit"))
+    };
     for i in 1..=TOGGLES {
         safe = !safe;
         ctl.safe.store(safe, Ordering::Relaxed);
@@ -969,7 +975,11 @@ fn mqtt_end_to_end_latency() {
     }
     let summaries: Vec<&Value> = msgs
         .iter()
-        .filter(|m| mval(m, "Fleet/event") == "" && !historical(m))
+        .filter(|m| {
+            mval(m, "Fleet/event") == ""
+                && !historical(m)
+                && mval(m, "Controller/t_valid_ns").is_u64()
+        })
         .collect();
     assert!(summaries.len() >= 20, "{} summaries", summaries.len());
     let loadavg = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
