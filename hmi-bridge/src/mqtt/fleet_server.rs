@@ -155,7 +155,7 @@ async fn subscribe(view: Arc<View>, c: Connect, tls: Option<Arc<rustls::ClientCo
         .topic_filter();
     let mut backoff = BACKOFF_MIN;
     loop {
-        view.set_broker(ConnState::Connecting, "connecting".into());
+        // The state stays the last failure's while retrying: one log line per change.
         let (client, mut el) = AsyncClient::new(options(&c, tls.as_ref()), 64);
         loop {
             match el.poll().await {
