@@ -690,6 +690,370 @@ fn refused_broker_does_not_disturb_the_bridge() {
     .expect("data with the right password");
 }
 
+// ---------------------------------------------------------------- TLS
+
+/// `openssl` with `args` in `dir`; a missing `openssl` fails saying how to install it.
+fn openssl(dir: &Path, args: &[&str]) {
+    let out = Command::new("openssl")
+        .args(args)
+        .current_dir(dir)
+        .output()
+        .unwrap_or_else(|e| {
+            panic!(
+                "openssl: {e}; install it (Debian/Ubuntu: apt-get install openssl; .ci/run installs it)"
+            )
+        });
+    assert!(
+        out.status.success(),
+        "openssl {}: {}",
+        args.join(" "),
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// Extensions of the test PKI: a CA, a server for localhost / 127.0.0.1, a client.
+const PKI_CNF: &str = "\
+[req]
+distinguished_name = dn
+prompt = no
+[dn]
+CN = unused
+[v3_ca]
+basicConstraints = critical, CA:TRUE
+keyUsage = critical, keyCertSign, cRLSign
+subjectKeyIdentifier = hash
+[v3_server]
+basicConstraints = critical, CA:FALSE
+keyUsage = critical, digitalSignature, keyEncipherment
+extendedKeyUsage = serverAuth
+subjectAltName = DNS:localhost, IP:127.0.0.1
+authorityKeyIdentifier = keyid
+[v3_client]
+basicConstraints = critical, CA:FALSE
+keyUsage = critical, digitalSignature
+extendedKeyUsage = clientAuth
+authorityKeyIdentifier = keyid
+";
+
+/// `<name>.key` and a self-signed CA certificate `<name>.crt` in `dir`.
+fn make_ca(dir: &Path, name: &str) {
+    let (key, crt) = (format!("{name}.key"), format!("{name}.crt"));
+    openssl(dir, &["genrsa", "-out", &key, "2048"]);
+    let subj = format!("/CN=shield test {name}");
+    openssl(
+        dir,
+        &[
+            "req",
+            "-new",
+            "-x509",
+            "-config",
+            "pki.cnf",
+            "-extensions",
+            "v3_ca",
+            "-key",
+            &key,
+            "-subj",
+            &subj,
+            "-days",
+            "2",
+            "-out",
+            &crt,
+        ],
+    );
+}
+
+/// `<name>.key` (`ec`: P-256 by `openssl ecparam`, SEC1 with its EC PARAMETERS block;
+/// else RSA by `openssl genrsa`) and `<name>.crt` for `cn` with the extensions `ext`,
+/// signed by the CA `ca`.
+fn make_cert(dir: &Path, ca: &str, name: &str, cn: &str, ext: &str, ec: bool) {
+    let (key, csr, crt) = (
+        format!("{name}.key"),
+        format!("{name}.csr"),
+        format!("{name}.crt"),
+    );
+    if ec {
+        openssl(
+            dir,
+            &["ecparam", "-name", "prime256v1", "-genkey", "-out", &key],
+        );
+    } else {
+        openssl(dir, &["genrsa", "-out", &key, "2048"]);
+    }
+    let subj = format!("/CN={cn}");
+    openssl(
+        dir,
+        &[
+            "req", "-new", "-config", "pki.cnf", "-key", &key, "-subj", &subj, "-out", &csr,
+        ],
+    );
+    let (ca_crt, ca_key) = (format!("{ca}.crt"), format!("{ca}.key"));
+    openssl(
+        dir,
+        &[
+            "x509",
+            "-req",
+            "-in",
+            &csr,
+            "-CA",
+            &ca_crt,
+            "-CAkey",
+            &ca_key,
+            "-CAcreateserial",
+            "-days",
+            "2",
+            "-extfile",
+            "pki.cnf",
+            "-extensions",
+            ext,
+            "-out",
+            &crt,
+        ],
+    );
+}
+
+/// Everything mosquitto logged in `dir` so far (all its runs).
+fn broker_log(dir: &Path) -> String {
+    let mut names: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map(|d| d.filter_map(|e| e.ok().map(|e| e.path())).collect())
+        .unwrap_or_default();
+    names.retain(|p| {
+        p.file_name()
+            .and_then(|n| n.to_str())
+            .is_some_and(|n| n.starts_with("mosquitto-") && n.ends_with(".stderr"))
+    });
+    names.sort();
+    names
+        .iter()
+        .map(|p| std::fs::read_to_string(p).unwrap_or_default())
+        .collect()
+}
+
+/// `/api/status` answers 200, promptly, `n` times.
+fn status_answers(port: u16, n: usize) {
+    for _ in 0..n {
+        let t = Instant::now();
+        assert_eq!(http_get(port, "/api/status").map(|r| r.0), Some(200));
+        assert!(
+            t.elapsed() < Duration::from_millis(500),
+            "{:?}",
+            t.elapsed()
+        );
+    }
+}
+
+/// mosquitto with a TLS listener (client certificate required, then user + password) and
+/// a plain loopback listener for the subscriber: the bridge on `mqtts://localhost:<port>`
+/// with CA, client certificate and key (made here by `openssl`) and a password connects,
+/// its NBIRTH and NDATA arrive. A CA that did not sign the server's certificate: not
+/// connected, `tls_error` in `/metrics`, a certificate failure logged, the web side
+/// answering. No client certificate: the broker does not let it in.
+#[test]
+#[ignore = "needs mosquitto and python3 with tests/python/requirements.txt (paho-mqtt, pysparkplug); .ci/run installs them and sets SHIELD_PYTHON"]
+fn tls_broker_with_client_certificate_and_password() {
+    let dir = scratch("mqtt_tls");
+    let domain = IsolatedDomain::new("mq-tls").expect("domain");
+    let pki = dir.join("pki");
+    std::fs::create_dir_all(&pki).expect("pki dir");
+    std::fs::write(pki.join("pki.cnf"), PKI_CNF).expect("pki.cnf");
+    make_ca(&pki, "ca");
+    make_ca(&pki, "other-ca");
+    make_cert(&pki, "ca", "server", "localhost", "v3_server", false);
+    make_cert(&pki, "ca", "client", "tbm-tls", "v3_client", true);
+    // openssl writes keys 0600; mosquitto started as root reads its files as the user
+    // `mosquitto`. A throwaway key of a test.
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(
+        pki.join("server.key"),
+        std::fs::Permissions::from_mode(0o644),
+    )
+    .expect("chmod server.key");
+
+    let bdir = dir.join("broker");
+    std::fs::create_dir_all(&bdir).expect("broker dir");
+    let pwfile = bdir.join("passwd");
+    let st = Command::new("mosquitto_passwd")
+        .args([
+            "-c",
+            "-b",
+            pwfile.to_str().expect("path"),
+            "tbm",
+            "tls-secret-7",
+        ])
+        .status()
+        .expect("mosquitto_passwd");
+    assert!(st.success());
+    let (plain_port, tls_port) = (free_port(), free_port());
+    let conf = bdir.join("mosquitto.conf");
+    let p = |n: &str| pki.join(n).display().to_string();
+    // per_listener_settings (before the listeners): allow_anonymous and password_file
+    // per listener; mosquitto 2.0 leaves anonymous off on a listener that does not say.
+    std::fs::write(
+        &conf,
+        format!(
+            "per_listener_settings true\nlog_dest stderr\nlog_type all\n\
+             listener {plain_port} 127.0.0.1\nallow_anonymous true\n\
+             listener {tls_port} 127.0.0.1\ncafile {}\ncertfile {}\nkeyfile {}\n\
+             require_certificate true\nuse_identity_as_username false\n\
+             allow_anonymous false\npassword_file {}\n",
+            p("ca.crt"),
+            p("server.crt"),
+            p("server.key"),
+            pwfile.display()
+        ),
+    )
+    .expect("mosquitto.conf");
+    let mut broker = Broker {
+        proc: None,
+        port: plain_port,
+        dir: bdir.clone(),
+        conf,
+    };
+    broker.restart();
+    wait_for(Duration::from_secs(10), || {
+        TcpStream::connect(("127.0.0.1", tls_port)).ok()
+    })
+    .expect("mosquitto listens on the TLS port");
+    let sub = Subscriber::start(&dir, &broker, "observer-tls", None);
+    let _ctl = FakeController::start(domain.config().clone(), 3.0, false);
+    std::fs::write(dir.join("mqtt-password"), "tls-secret-7\n").expect("pw");
+
+    // Paths relative to the configuration file's directory.
+    let bl = format!("broker = \"mqtts://localhost:{tls_port}\"");
+    let good = [
+        ("broker = \"\"", bl.as_str()),
+        ("username = \"\"", "username = \"tbm\""),
+        ("password_file = \"\"", "password_file = \"mqtt-password\""),
+        ("ca_file = \"\"", "ca_file = \"pki/ca.crt\""),
+        (
+            "client_cert_file = \"\"",
+            "client_cert_file = \"pki/client.crt\"",
+        ),
+        (
+            "client_key_file = \"\"",
+            "client_key_file = \"pki/client.key\"",
+        ),
+    ];
+
+    // The right CA, client certificate and password: connected, birth and data arrive.
+    hmi_bin();
+    let t0 = Instant::now();
+    let bridge = start_bridge(&dir, domain.tag(), "tbm-tls", &good);
+    let port = bridge.port;
+    wait_for(Duration::from_secs(15), || {
+        (metric(port, "shield_mqtt_connected") == Some(1.0)).then_some(())
+    })
+    .unwrap_or_else(|| panic!("not connected over TLS: {}", bridge.log()));
+    let connected_after = t0.elapsed();
+    assert_eq!(
+        metric(port, "shield_mqtt_connection{state=\"connected\"}"),
+        Some(1.0)
+    );
+    let msgs = wait_for(Duration::from_secs(15), || {
+        let msgs = sub.messages();
+        (msgs
+            .iter()
+            .any(|m| kind(m) == "NBIRTH" && node(m) == "tbm-tls")
+            && data(&msgs, "tbm-tls")
+                .iter()
+                .any(|m| mval(m, "Motion/displacement").as_f64() == Some(3.0)))
+        .then_some(msgs)
+    })
+    .unwrap_or_else(|| panic!("no NBIRTH + NDATA via TLS: {}", bridge.log()));
+    let birth = msgs.iter().find(|m| kind(m) == "NBIRTH").expect("NBIRTH");
+    assert_eq!(birth["topic"], "spBv1.0/shield/NBIRTH/tbm-tls");
+    let blog = broker_log(&bdir);
+    assert!(
+        blog.contains(&format!("on port {tls_port}")) && blog.contains("u'tbm'"),
+        "the bridge on the TLS listener as tbm: {blog}"
+    );
+    assert!(bridge.log().contains("mqtt: connected to localhost:"));
+    eprintln!(
+        "tls: connected {:.0} ms after start",
+        connected_after.as_secs_f64() * 1e3
+    );
+    drop(bridge);
+    let births = |s: &Subscriber| s.messages().iter().filter(|m| kind(m) == "NBIRTH").count();
+    let births_ok = births(&sub);
+
+    // (a) A CA that did not sign the server's certificate.
+    let mut wrong_ca = good;
+    wrong_ca[3] = ("ca_file = \"\"", "ca_file = \"pki/other-ca.crt\"");
+    let t0 = Instant::now();
+    let bridge = start_bridge(&dir, domain.tag(), "tbm-tls", &wrong_ca);
+    let port = bridge.port;
+    wait_for(Duration::from_secs(15), || {
+        (metric(port, "shield_mqtt_connection{state=\"tls_error\"}") == Some(1.0)
+            && metric(port, "shield_mqtt_connect_failures_total").unwrap_or(0.0) >= 3.0)
+            .then_some(())
+    })
+    .unwrap_or_else(|| panic!("no TLS error with the wrong CA: {}", bridge.log()));
+    assert_eq!(metric(port, "shield_mqtt_connected"), Some(0.0));
+    status_answers(port, 10);
+    let log = bridge.log();
+    let line = log
+        .lines()
+        .find(|l| l.contains("mqtt: localhost:"))
+        .unwrap_or_else(|| panic!("refusal not logged: {log}"))
+        .to_owned();
+    assert_eq!(
+        log.matches("mqtt: localhost:").count(),
+        1,
+        "logged once: {log}"
+    );
+    assert!(
+        line.contains("TLS") && line.contains("certificate"),
+        "a TLS certificate failure: {line}"
+    );
+    eprintln!(
+        "tls (a) wrong CA: 3 failures {:.0} ms after start: {line}",
+        t0.elapsed().as_secs_f64() * 1e3
+    );
+    drop(bridge);
+
+    // (b) No client certificate while the broker requires one.
+    let mut no_cert = good;
+    no_cert[4] = ("client_cert_file = \"\"", "client_cert_file = \"\"");
+    no_cert[5] = ("client_key_file = \"\"", "client_key_file = \"\"");
+    let t0 = Instant::now();
+    let bridge = start_bridge(&dir, domain.tag(), "tbm-tls", &no_cert);
+    let port = bridge.port;
+    wait_for(Duration::from_secs(15), || {
+        (metric(port, "shield_mqtt_connect_failures_total").unwrap_or(0.0) >= 3.0).then_some(())
+    })
+    .unwrap_or_else(|| panic!("no failures without a client certificate: {}", bridge.log()));
+    assert_eq!(metric(port, "shield_mqtt_connected"), Some(0.0));
+    status_answers(port, 10);
+    let log = bridge.log();
+    let line = log
+        .lines()
+        .find(|l| l.contains("mqtt: localhost:"))
+        .unwrap_or_else(|| panic!("refusal not logged: {log}"))
+        .to_owned();
+    assert_eq!(
+        log.matches("mqtt: localhost:").count(),
+        1,
+        "logged once: {log}"
+    );
+    eprintln!(
+        "tls (b) no client certificate: 3 failures {:.0} ms after start: {line}",
+        t0.elapsed().as_secs_f64() * 1e3
+    );
+    // TLS 1.3: the broker's "certificate required" alert arrives after the client's
+    // handshake, on the CONNACK read; still a TLS failure, not "unreachable".
+    assert_eq!(
+        metric(port, "shield_mqtt_connection{state=\"tls_error\"}"),
+        Some(1.0),
+        "{line}"
+    );
+    assert!(
+        line.contains("TLS: ") && line.contains("CertificateRequired"),
+        "{line}"
+    );
+    status_answers(port, 10);
+    drop(bridge);
+    assert_eq!(births(&sub), births_ok, "no birth from a refused bridge");
+}
+
 // ---------------------------------------------------------------- fleet view
 
 struct FleetView {

@@ -21,7 +21,7 @@ use std::time::{Duration, Instant};
 use prost::Message as _;
 use rumqttc::{
     AsyncClient, ConnectReturnCode, ConnectionError, Event, EventLoop, LastWill, MqttOptions,
-    Outgoing, Packet, QoS, TlsConfiguration, Transport,
+    Outgoing, Packet, QoS, StateError, TlsConfiguration, Transport,
 };
 use shield_config::{MqttBroker, MqttConfig};
 
@@ -324,8 +324,28 @@ pub(crate) fn classify(e: &ConnectionError) -> (ConnState, String) {
         ConnectionError::Io(io) if io.kind() == std::io::ErrorKind::InvalidData => {
             (ConnState::Tls, format!("TLS: {io}"))
         }
-        other => (ConnState::Unreachable, other.to_string()),
+        other => match tls_after_handshake(other) {
+            Some(io) => (ConnState::Tls, format!("TLS: {io}")),
+            None => (ConnState::Unreachable, other.to_string()),
+        },
     }
+}
+
+/// A TLS failure reported by a read or write of MQTT rather than by the handshake: a
+/// TLS 1.3 server refuses a client certificate (or its absence) only after the client
+/// has finished its handshake, so the alert ("certificate required", "unknown CA")
+/// arrives as an I/O error of the CONNECT/CONNACK exchange, carrying the rustls error.
+fn tls_after_handshake(e: &ConnectionError) -> Option<&std::io::Error> {
+    let io = match e {
+        ConnectionError::MqttState(StateError::Io(io))
+        | ConnectionError::MqttState(StateError::Deserialization(rumqttc::mqttbytes::Error::Io(
+            io,
+        ))) => io,
+        _ => return None,
+    };
+    io.get_ref()
+        .is_some_and(|inner| inner.is::<rustls::Error>())
+        .then_some(io)
 }
 
 impl Publisher {
@@ -730,5 +750,40 @@ async fn poll_events(
         if tx.send(r).is_err() || end {
             return;
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rustls_io(e: rustls::Error) -> std::io::Error {
+        std::io::Error::new(std::io::ErrorKind::InvalidData, e)
+    }
+
+    #[test]
+    fn tls_alert_after_the_handshake_is_a_tls_error() {
+        let alert = || {
+            rustls_io(rustls::Error::AlertReceived(
+                rustls::AlertDescription::CertificateRequired,
+            ))
+        };
+        let e = ConnectionError::MqttState(StateError::Deserialization(
+            rumqttc::mqttbytes::Error::Io(alert()),
+        ));
+        let (st, detail) = classify(&e);
+        assert_eq!(st, ConnState::Tls, "{detail}");
+        assert!(
+            detail.starts_with("TLS: ") && detail.contains("CertificateRequired"),
+            "{detail}"
+        );
+        let (st, _) = classify(&ConnectionError::MqttState(StateError::Io(alert())));
+        assert_eq!(st, ConnState::Tls);
+        // A peer closing the socket stays "unreachable".
+        let reset = std::io::Error::from(std::io::ErrorKind::ConnectionReset);
+        let (st, _) = classify(&ConnectionError::MqttState(StateError::Io(reset)));
+        assert_eq!(st, ConnState::Unreachable);
+        let (st, _) = classify(&ConnectionError::MqttState(StateError::ConnectionAborted));
+        assert_eq!(st, ConnState::Unreachable);
     }
 }
