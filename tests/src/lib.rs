@@ -48,6 +48,34 @@ pub fn bin(name: &str) -> PathBuf {
     dir.join(name)
 }
 
+/// The hmi-bridge binary, built once (only this package, so unrelated crates being edited
+/// elsewhere cannot break this test), in the profile the tests run in.
+pub fn hmi_bin() -> PathBuf {
+    static BIN: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    BIN.get_or_init(|| {
+        let exe = std::env::current_exe().expect("test exe");
+        let dir = exe
+            .parent()
+            .and_then(|p| p.parent())
+            .map(PathBuf::from)
+            .expect("target dir");
+        let release = dir.file_name().is_some_and(|n| n == "release");
+        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+        let mut cmd = Command::new(cargo);
+        cmd.current_dir(workspace_root())
+            .args(["build", "-p", "hmi-bridge"]);
+        if release {
+            cmd.arg("--release");
+        }
+        assert!(
+            cmd.status().expect("cargo build").success(),
+            "building hmi-bridge failed"
+        );
+        dir.join("hmi-bridge")
+    })
+    .clone()
+}
+
 static EXCLUSIVE: Mutex<()> = Mutex::new(());
 
 /// Held by tests that run a real-time controller: one 1 kHz cycle on the

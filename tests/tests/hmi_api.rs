@@ -6,7 +6,6 @@ use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::path::PathBuf;
 use std::process::Command;
-use std::sync::OnceLock;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
@@ -15,40 +14,12 @@ use shield_protocol::{
 };
 use system_tests::fake::{FakeController, V_MAX_MPS, free_port};
 use system_tests::hmi::add_user;
-use system_tests::{Proc, scratch, wait_for, workspace_root};
+use system_tests::{Proc, hmi_bin, scratch, wait_for};
 
 /// Accounts of the command tests: (name, role, password).
 const ANNA: (&str, &str, &str) = ("anna", "operator", "anna-password-7f3a");
 const VIKTOR: (&str, &str, &str) = ("viktor", "viewer", "viktor-password-1b2c");
 const ERIK: (&str, &str, &str) = ("erik", "engineer", "erik-password-9d8e");
-
-/// The hmi-bridge binary, built once (only this package, so unrelated crates being edited
-/// elsewhere cannot break this test), in the profile the tests run in.
-fn hmi_bin() -> PathBuf {
-    static BIN: OnceLock<PathBuf> = OnceLock::new();
-    BIN.get_or_init(|| {
-        let exe = std::env::current_exe().expect("test exe");
-        let dir = exe
-            .parent()
-            .and_then(|p| p.parent())
-            .map(PathBuf::from)
-            .expect("target dir");
-        let release = dir.file_name().is_some_and(|n| n == "release");
-        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-        let mut cmd = Command::new(cargo);
-        cmd.current_dir(workspace_root())
-            .args(["build", "-p", "hmi-bridge"]);
-        if release {
-            cmd.arg("--release");
-        }
-        assert!(
-            cmd.status().expect("cargo build").success(),
-            "building hmi-bridge failed"
-        );
-        dir.join("hmi-bridge")
-    })
-    .clone()
-}
 
 // ---------------------------------------------------------------- tiny HTTP client
 

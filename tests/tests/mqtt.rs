@@ -6,41 +6,17 @@
 //! Needs `mosquitto`, `mosquitto_passwd` and a Python with tests/python/requirements.txt
 //! (`SHIELD_PYTHON`; `.ci/run` installs all of them).
 
-use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::sync::OnceLock;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use serde_json::Value;
 use shield_protocol::IsolatedDomain;
 use system_tests::fake::{FakeController, free_port, monotonic_ns};
-use system_tests::{Proc, scratch, wait_for, workspace_root};
-
-fn hmi_bin() -> PathBuf {
-    static BIN: OnceLock<PathBuf> = OnceLock::new();
-    BIN.get_or_init(|| {
-        let exe = std::env::current_exe().expect("test exe");
-        let dir = exe
-            .parent()
-            .and_then(|p| p.parent())
-            .map(PathBuf::from)
-            .expect("target dir");
-        let release = dir.file_name().is_some_and(|n| n == "release");
-        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-        let mut cmd = Command::new(cargo);
-        cmd.current_dir(workspace_root())
-            .args(["build", "-p", "hmi-bridge"]);
-        if release {
-            cmd.arg("--release");
-        }
-        assert!(cmd.status().expect("cargo build").success());
-        dir.join("hmi-bridge")
-    })
-    .clone()
-}
+use system_tests::hmi::http_get;
+use system_tests::{Proc, hmi_bin, scratch, wait_for, workspace_root};
 
 fn python() -> String {
     std::env::var("SHIELD_PYTHON").unwrap_or_else(|_| "python3".to_string())
@@ -52,21 +28,6 @@ fn mosquitto_bin() -> PathBuf {
         .map(PathBuf::from)
         .find(|p| p.exists())
         .unwrap_or_else(|| PathBuf::from("mosquitto"))
-}
-
-fn http_get(port: u16, path: &str) -> Option<(u16, String)> {
-    let mut s = TcpStream::connect(("127.0.0.1", port)).ok()?;
-    s.set_read_timeout(Some(Duration::from_secs(5))).ok()?;
-    write!(
-        s,
-        "GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n"
-    )
-    .ok()?;
-    let mut raw = String::new();
-    s.read_to_string(&mut raw).ok()?;
-    let (head, body) = raw.split_once("\r\n\r\n")?;
-    let status = head.split_whitespace().nth(1)?.parse().ok()?;
-    Some((status, body.to_owned()))
 }
 
 /// A sample value of `/metrics` (None: absent or not answering).
@@ -1126,7 +1087,10 @@ impl Drop for FleetView {
 #[ignore = "needs mosquitto; .ci/run installs it"]
 fn fleet_view_shows_two_machines_and_a_killed_one_offline() {
     let dir = scratch("mqtt_fleet");
-    let mut broker = Broker::start(&dir.join("broker"), "allow_anonymous true\n");
+    // `user root`: mosquitto started as root otherwise drops to user `mosquitto`, which
+    // cannot write this directory, and its persistence (the view's session and
+    // subscription across the broker's restart) silently does not work.
+    let mut broker = Broker::start(&dir.join("broker"), "allow_anonymous true\nuser root\n");
     let view = FleetView::start(&dir, &broker);
     assert_eq!(
         view.json().expect("fleet")["machines"],

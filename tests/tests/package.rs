@@ -18,14 +18,14 @@
 
 use std::collections::HashMap;
 use std::fs;
-use std::io::{Read, Write};
-use std::net::TcpStream;
 use std::os::unix::fs::{MetadataExt, PermissionsExt};
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::Duration;
 
+use system_tests::fake::free_port;
+use system_tests::hmi::http_get;
 use system_tests::{Proc, bin, exclusive, scratch, show, wait_for, workspace_root};
 
 const PKG: &str = "shield-plc";
@@ -166,29 +166,6 @@ fn start_unit(unit: &str, extra_args: &[&str], extra_env: &[(&str, &str)], logs:
             .unwrap_or_else(|e| panic!("cannot start {}: {e}", program.display())),
         name: name.to_owned(),
     }
-}
-
-fn http_get(port: u16, path: &str) -> Option<(u16, String)> {
-    let mut s = TcpStream::connect(("127.0.0.1", port)).ok()?;
-    s.set_read_timeout(Some(Duration::from_secs(5))).ok()?;
-    write!(
-        s,
-        "GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n"
-    )
-    .ok()?;
-    let mut raw = String::new();
-    s.read_to_string(&mut raw).ok()?;
-    let code = raw.split_whitespace().nth(1)?.parse().ok()?;
-    let body = raw.split_once("\r\n\r\n")?.1.to_owned();
-    Some((code, body))
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
 }
 
 /// Files (not directories) whose name contains `needle`, under `dir`, recursively.

@@ -135,7 +135,12 @@ struct Connect {
 fn options(c: &Connect, tls: Option<&Arc<rustls::ClientConfig>>) -> MqttOptions {
     let mut o = MqttOptions::new(c.client_id.clone(), c.broker.host.clone(), c.broker.port);
     o.set_keep_alive(KEEP_ALIVE);
-    o.set_clean_session(true);
+    // A persistent session: a broker that keeps sessions (mosquitto `persistence true`)
+    // holds the view's subscription across its own restart and queues what the edge
+    // nodes publish before the view is back, their new NBIRTH above all. With a clean
+    // session that birth is lost whenever a node reconnects first (edge nodes answer no
+    // rebirth request).
+    o.set_clean_session(false);
     o.set_max_packet_size(1024 * 1024, 1024 * 1024);
     if let Some((u, p)) = &c.credentials {
         o.set_credentials(u.clone(), p.clone());
