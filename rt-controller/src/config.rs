@@ -315,6 +315,7 @@ pub fn controller_config(
         f_min_n: f_min,
         p_max_n: p_max,
         action,
+        stop_rate_n_per_s: v.pos("safety.stop_rate_n_per_s", s.stop_rate_n_per_s)?,
         recovery_samples: v.int("safety.recovery_samples", s.recovery_samples, 1, 1_000_000)?
             as u32,
         latch_law_faults: s.latch_law_faults,

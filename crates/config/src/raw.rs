@@ -190,6 +190,7 @@ pub struct RawSafety {
     pub action: String,
     pub ramp_target_n: f64,
     pub ramp_rate_n_per_s: f64,
+    pub stop_rate_n_per_s: f64,
     pub recovery_samples: i64,
     pub recovery_blend_s: f64,
     pub latch_law_faults: bool,

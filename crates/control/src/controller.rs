@@ -121,6 +121,7 @@ impl ControllerConfig {
                 f_min_n: 1e5,
                 p_max_n: 1.28e7,
                 action: SafeAction::Hold { rate_n_per_s: 1e6 },
+                stop_rate_n_per_s: 2e6,
                 recovery_samples: 3,
                 latch_law_faults: true,
             },
@@ -276,6 +277,20 @@ pub struct Controller {
 /// law's own terms add to eta2, noise and a stall.
 pub const SLIP_SPEED_MARGIN_OF_KB2: f64 = 0.5;
 
+/// Time constant with which the standstill trim of an operator hold stops
+/// the remaining creep of the shield [s]. Slow against the thrust loop and
+/// the valves, fast against the bristles' settling (sigma2 / sigma0, about
+/// 8 s with the paper's friction).
+pub const STOP_TRIM_TAU_S: f64 = 1.0;
+
+/// During an operator hold the shield counts as stopped when its accepted
+/// velocity is at most this fraction of the nominal Stribeck velocity
+/// (0.03 mm/s with the paper's 0.3 mm/s): deep in the stiction, where the
+/// friction rises towards Fs and the shield comes to rest whatever the
+/// thrust still does; 1.5 sd of the envelope's noisiest velocity sensor, so
+/// a noisy sample takes the thrust only when the shield is nearly at rest.
+pub const STOP_SETTLED_OF_VS: f64 = 0.1;
+
 /// Faults after which the law's estimates restart from their initial
 /// values: the law left its barrier or went non-finite (its state is wound
 /// up, SPEC §4), or it adapted on a sensor that lied. After other faults the
@@ -388,10 +403,47 @@ impl Controller {
         self.interlock.engage(Fault::Shutdown);
     }
 
-    /// Operator: hold the thrust, from this call on (latched until `resume`,
-    /// whatever else is active).
+    /// Operator: stop the advance, from this call on (latched until
+    /// `resume`, whatever else is active). The thrust ramps at the
+    /// interlock's stop rate to [`Self::standstill_thrust`] and the
+    /// standstill trim then holds the shield still. A hold pressed again
+    /// while one is active (latched, or resumed and waiting for the
+    /// recovery count) latches it again and keeps its standstill thrust.
     pub fn hold(&mut self) {
+        if self.interlock.faults().contains(Fault::OperatorHold) {
+            self.interlock.engage(Fault::OperatorHold);
+            return;
+        }
+        let standstill = self.standstill_thrust();
         self.interlock.engage(Fault::OperatorHold);
+        self.interlock.begin_stop(standstill);
+    }
+
+    /// The thrust that keeps a stopped shield against the face without
+    /// advancing [N]: the earth pressure plus the nominal Coulomb friction,
+    /// the bristle force of a shield that came to rest from sliding (a
+    /// thrust of the earth pressure alone lets the bristles relax and the
+    /// ground push the shield back by about Fc / sigma0, 1.4 mm with the
+    /// paper's friction). The earth pressure is the load observer's
+    /// estimate, or without one the steady force balance of the nominal
+    /// model at the last accepted velocity: the thrust being actuated
+    /// minus the steady friction sgn(v) g(v) + J2 v. Inside the Stribeck velocity that balance says
+    /// nothing (the shield already stands in its stiction), and the thrust
+    /// being actuated is the one that holds it. Not clamped: the interlock
+    /// clamps it.
+    pub fn standstill_thrust(&self) -> f64 {
+        let f_hat = self.load.f_hat();
+        let m = &self.cfg.model;
+        if self.cfg.load.enabled && f_hat.is_finite() {
+            return f_hat + m.fc_n;
+        }
+        let v = self.prev.map_or(0.0, |(_, x2, _)| x2);
+        let f_u = self.interlock.last_output();
+        if v.abs() < m.vs_mps {
+            f_u
+        } else {
+            f_u - v.signum() * m.g(v) - m.j2() * v + m.fc_n
+        }
     }
 
     /// Operator: end an operator hold (true when one was active); the law
@@ -555,6 +607,19 @@ impl Controller {
             FrictionSource::Zero => 0.0,
         };
 
+        if rejected.is_none() {
+            // An operator hold: the shield that came to rest during the ramp
+            // keeps the thrust it stopped at.
+            if x2 <= STOP_SETTLED_OF_VS * self.cfg.model.vs_mps {
+                self.interlock.settle_stop();
+            }
+            // A stopped shield still creeps while its bristles settle and
+            // when the load estimate is off: the trim turns the measured
+            // velocity into a thrust correction (a first-order decay of the
+            // creep over STOP_TRIM_TAU_S on the nominal model).
+            let gain = self.cfg.model.j2() / STOP_TRIM_TAU_S;
+            self.interlock.trim_stop(-gain * x2 * dt);
+        }
         if rejected.is_none() && self.interlock.is_safe() && self.interlock.good_sample() {
             self.recover(inp, x2, z);
         }
@@ -1114,7 +1179,8 @@ mod tests {
         assert!(!out.law_active);
         assert_eq!((out.f_u_n, out.f_u_law_n), (last, last));
         // A hold engaged since the last sample: safe now, moving at the
-        // safe action's rate at most.
+        // stop rate at most.
+        let stop_rate = config(LawKind::Backstepping).interlock.stop_rate_n_per_s;
         c.hold();
         let before = c.interlock().last_output();
         let out = c.hold_cycle(&prev, MS);
@@ -1124,7 +1190,7 @@ mod tests {
             out.f_u_law_n, out.f_u_n,
             "the actuated value while suspended"
         );
-        assert!((out.f_u_n - before).abs() <= 1e6 * MS + 1e-6);
+        assert!((out.f_u_n - before).abs() <= stop_rate * MS + 1e-6);
         assert_eq!(out.rejected, None);
     }
 

@@ -304,6 +304,16 @@ pub enum SafeAction {
 /// Averaging time of the trusted thrust that `SafeAction::Hold` holds [s].
 pub const TRUSTED_THRUST_TAU_S: f64 = 1.0;
 
+/// Half-width of the band in which the standstill trim of an operator hold
+/// may move the standstill thrust, as a fraction of P_max: it corrects a
+/// load estimate that is off by up to 3.2 MN at P_max = 12.8 MN, and a
+/// velocity sensor that lies cannot walk the thrust further.
+pub const STOP_TRIM_BAND_OF_P_MAX: f64 = 0.25;
+
+/// The output of an operator hold has reached the standstill thrust when
+/// it is this close to it [N]; the standstill trim starts then.
+pub const STOP_REACHED_N: f64 = 1.0;
+
 /// Plausibility limits on the measurement.
 #[derive(Debug, Clone, Copy, PartialEq)]
 #[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
@@ -453,8 +463,11 @@ pub struct InterlockConfig {
     pub f_min_n: f64,
     /// Largest thrust ever sent, P_max [N].
     pub p_max_n: f64,
-    /// Safe-state behaviour.
+    /// Safe-state behaviour of every fault but the operator hold.
     pub action: SafeAction,
+    /// Operator hold: the rate at which the thrust ramps to the standstill
+    /// thrust [N/s] ([`Interlock::begin_stop`]).
+    pub stop_rate_n_per_s: f64,
     /// Consecutive good samples before the law takes over again.
     pub recovery_samples: u32,
     /// Latch law faults (barrier escape, non-finite output, overruns) until
@@ -484,6 +497,10 @@ pub struct Interlock {
     last_out: f64,
     trusted: f64,
     entries: u64,
+    // The standstill thrust an operator hold ramps to [N], and the band the
+    // standstill trim keeps it in.
+    stop_target: f64,
+    stop_band: (f64, f64),
 }
 
 impl Interlock {
@@ -499,9 +516,13 @@ impl Interlock {
             last_out: 0.0,
             trusted: 0.0,
             entries: 0,
+            stop_target: 0.0,
+            stop_band: (0.0, 0.0),
         };
         s.last_out = s.clamp(f_u0_n);
         s.trusted = s.last_out;
+        s.stop_target = s.last_out;
+        s.stop_band = (s.last_out, s.last_out);
         s
     }
 
@@ -548,6 +569,12 @@ impl Interlock {
     pub fn engage(&mut self, fault: Fault) {
         if self.active.is_empty() {
             self.entries += 1;
+        }
+        if fault == Fault::OperatorHold && !self.active.contains(fault) {
+            // Until [`Self::begin_stop`] names the standstill thrust, a
+            // hold keeps the thrust being actuated.
+            self.stop_target = self.last_out;
+            self.stop_band = (self.last_out, self.last_out);
         }
         if self.active.insert(fault) {
             self.stamp += 1;
@@ -665,6 +692,64 @@ impl Interlock {
         self.trusted
     }
 
+    /// An operator hold stops the advance: from now on, while the hold is
+    /// active, the output ramps at `stop_rate_n_per_s` to `standstill_n`,
+    /// the thrust that keeps the stopped shield against the face. The
+    /// target is clamped to [f_min, the thrust being actuated] (a stop never
+    /// pushes harder than the advance did), and the standstill trim may
+    /// move it within [`STOP_TRIM_BAND_OF_P_MAX`] of P_max around that, never
+    /// above the thrust being actuated. Called when the hold is engaged,
+    /// before the first output of the hold.
+    pub fn begin_stop(&mut self, standstill_n: f64) {
+        let hi = self.last_out;
+        let f = if standstill_n.is_finite() {
+            standstill_n.clamp(self.cfg.f_min_n, hi)
+        } else {
+            hi
+        };
+        let band = STOP_TRIM_BAND_OF_P_MAX * self.cfg.p_max_n;
+        self.stop_target = f;
+        self.stop_band = ((f - band).max(self.cfg.f_min_n), (f + band).min(hi));
+    }
+
+    /// Standstill trim during an operator hold, once the output has reached
+    /// the standstill thrust: move the target by `df_n` [N] (the controller
+    /// passes minus a gain times the measured velocity, so a shield that
+    /// still creeps forward gets less thrust and one pushed back more),
+    /// kept inside the band [`Self::begin_stop`] set. Does nothing while
+    /// the output is still ramping, or without an active hold. True when
+    /// it trimmed.
+    pub fn trim_stop(&mut self, df_n: f64) -> bool {
+        let ramping = (self.last_out - self.stop_target).abs() > STOP_REACHED_N;
+        if !self.active.contains(Fault::OperatorHold) || ramping || !df_n.is_finite() {
+            return false;
+        }
+        let (lo, hi) = self.stop_band;
+        self.stop_target = (self.stop_target + df_n).clamp(lo, hi);
+        true
+    }
+
+    /// The shield has stopped during an operator hold while the output still
+    /// ramps: the standstill thrust becomes the thrust being actuated. A
+    /// stopped shield sits in its stiction, and every later change of its
+    /// thrust moves it elastically by the change over the bristle stiffness
+    /// (2 um per kN with the paper's friction): it is held with the thrust it
+    /// stopped at. Does nothing once the ramp has ended or without an active
+    /// hold; true when it took the thrust.
+    pub fn settle_stop(&mut self) -> bool {
+        let ramping = (self.last_out - self.stop_target).abs() > STOP_REACHED_N;
+        if !self.active.contains(Fault::OperatorHold) || !ramping {
+            return false;
+        }
+        self.stop_target = self.last_out.clamp(self.stop_band.0, self.stop_band.1);
+        true
+    }
+
+    /// The standstill thrust an operator hold ramps to or holds [N].
+    pub fn stop_target(&self) -> f64 {
+        self.stop_target
+    }
+
     /// The thrust to actuate: the clamped demand in normal state, the safe
     /// action otherwise. Always finite and in [f_min, P_max].
     pub fn output(&mut self, demand: f64, dt: f64) -> f64 {
@@ -674,12 +759,18 @@ impl Interlock {
             self.trusted += (out - self.trusted) * (dt / TRUSTED_THRUST_TAU_S).min(1.0);
             out
         } else {
-            let (target, rate) = match self.cfg.action {
-                SafeAction::Hold { rate_n_per_s } => (self.trusted, rate_n_per_s),
-                SafeAction::Ramp {
-                    target_n,
-                    rate_n_per_s,
-                } => (target_n, rate_n_per_s),
+            let (target, rate) = if self.active.contains(Fault::OperatorHold) {
+                // The operator's stop wins over any fault's action: the
+                // standstill thrust is safe whatever else is wrong.
+                (self.stop_target, self.cfg.stop_rate_n_per_s)
+            } else {
+                match self.cfg.action {
+                    SafeAction::Hold { rate_n_per_s } => (self.trusted, rate_n_per_s),
+                    SafeAction::Ramp {
+                        target_n,
+                        rate_n_per_s,
+                    } => (target_n, rate_n_per_s),
+                }
             };
             let step = (rate * dt).abs();
             let d = (target - self.last_out).clamp(-step, step);
@@ -698,6 +789,7 @@ mod tests {
         f_min_n: 1e5,
         p_max_n: 1.28e7,
         action: SafeAction::Hold { rate_n_per_s: 1e6 },
+        stop_rate_n_per_s: 2e6,
         recovery_samples: 3,
         latch_law_faults: true,
     };
@@ -996,6 +1088,120 @@ mod tests {
             f = i.output(0.0, 1e-3);
         }
         assert!((f - held).abs() < 1.0, "held {f}, expected {held}");
+    }
+
+    #[test]
+    fn an_operator_hold_ramps_to_the_standstill_thrust_at_the_stop_rate() {
+        let mut i = Interlock::new(CFG, 1.2e7);
+        i.engage(Fault::OperatorHold);
+        assert_eq!(i.stop_target(), 1.2e7, "until named, the thrust in effect");
+        i.begin_stop(8.5e6);
+        assert_eq!(i.stop_target(), 8.5e6);
+        // 2e6 N/s, not the fault action's 1e6 N/s, and not to the trusted thrust.
+        assert_eq!(i.output(1.28e7, 0.5), 1.1e7);
+        assert_eq!(i.output(1.28e7, 0.5), 1.0e7);
+        for _ in 0..10 {
+            i.output(1.28e7, 0.5);
+        }
+        assert_eq!(i.last_output(), 8.5e6);
+        // Another fault engaged during the hold does not change the target.
+        i.engage(Fault::StaleMeasurement);
+        assert_eq!(i.output(1.28e7, 0.5), 8.5e6);
+        // A second hold keeps the standstill thrust it already ramps to.
+        i.engage(Fault::OperatorHold);
+        assert_eq!(i.stop_target(), 8.5e6);
+        // Once the hold is resumed and gone, the fault's own action applies:
+        // the trusted thrust (1.2e7 from the start) at 1e6 N/s.
+        i.resume();
+        for _ in 0..CFG.recovery_samples {
+            i.good_sample();
+        }
+        assert!(!i.faults().contains(Fault::OperatorHold));
+        assert!(i.faults().contains(Fault::StaleMeasurement) || !i.is_safe());
+        let mut j = Interlock::new(CFG, 1.2e7);
+        j.engage(Fault::StaleMeasurement);
+        j.begin_stop(5e6);
+        assert_eq!(
+            j.output(0.0, 0.5),
+            1.2e7,
+            "without a hold the stop target is not used"
+        );
+    }
+
+    #[test]
+    fn the_standstill_thrust_is_clamped_to_f_min_and_the_thrust_in_effect() {
+        let mut i = Interlock::new(CFG, 9e6);
+        i.engage(Fault::OperatorHold);
+        i.begin_stop(1.1e7);
+        assert_eq!(i.stop_target(), 9e6, "a stop never pushes harder");
+        i.begin_stop(-3e6);
+        assert_eq!(i.stop_target(), CFG.f_min_n);
+        i.begin_stop(f64::NAN);
+        assert_eq!(i.stop_target(), 9e6, "unknown: hold the thrust in effect");
+        i.begin_stop(f64::NEG_INFINITY);
+        assert_eq!(i.stop_target(), 9e6);
+    }
+
+    #[test]
+    fn the_standstill_trim_moves_the_target_inside_its_band_once_reached() {
+        let band = STOP_TRIM_BAND_OF_P_MAX * CFG.p_max_n;
+        let mut i = Interlock::new(CFG, 1.2e7);
+        assert!(!i.trim_stop(-1e3), "no hold: no trim");
+        i.engage(Fault::OperatorHold);
+        i.begin_stop(6e6);
+        assert!(!i.trim_stop(-1e3), "still ramping: no trim");
+        assert_eq!(i.stop_target(), 6e6);
+        for _ in 0..4 {
+            i.output(0.0, 1.0);
+        }
+        assert_eq!(i.last_output(), 6e6);
+        assert!(i.trim_stop(-1e3));
+        assert_eq!(i.stop_target(), 6e6 - 1e3);
+        assert!(!i.trim_stop(-1e3), "the output has not followed yet");
+        i.output(0.0, 1.0);
+        assert!(i.trim_stop(2.5e3));
+        assert_eq!(i.stop_target(), 6e6 + 1.5e3);
+        assert!(!i.trim_stop(1.0), "below the raised target: ramping");
+        i.output(0.0, 1.0);
+        assert_eq!(i.last_output(), 6e6 + 1.5e3);
+        assert!(!i.trim_stop(f64::NAN), "a non-finite correction is ignored");
+        assert_eq!(i.stop_target(), 6e6 + 1.5e3);
+        assert!(i.trim_stop(-1e9));
+        assert_eq!(i.stop_target(), 6e6 - band, "the band's floor");
+        i.output(0.0, 10.0);
+        assert!(i.trim_stop(1e9));
+        assert_eq!(i.stop_target(), 6e6 + band, "the band's ceiling");
+        // The ceiling is the thrust in effect at the stop, when that is lower.
+        let mut j = Interlock::new(CFG, 7e6);
+        j.engage(Fault::OperatorHold);
+        j.begin_stop(6.5e6);
+        j.output(0.0, 1.0);
+        assert!(j.trim_stop(1e9));
+        assert_eq!(j.stop_target(), 7e6);
+        // The floor is f_min when the band reaches below it.
+        let mut k = Interlock::new(CFG, 2e6);
+        k.engage(Fault::OperatorHold);
+        k.begin_stop(1e6);
+        k.output(0.0, 1.0);
+        assert!(k.trim_stop(-1e9));
+        assert_eq!(k.stop_target(), CFG.f_min_n);
+    }
+
+    #[test]
+    fn the_trim_waits_until_the_output_is_within_one_newton_of_the_target() {
+        let mut i = Interlock::new(CFG, 5e6 + STOP_REACHED_N);
+        i.engage(Fault::OperatorHold);
+        i.begin_stop(5e6);
+        assert!(i.trim_stop(-10.0), "exactly STOP_REACHED_N away: reached");
+        let mut j = Interlock::new(CFG, 5e6 + 2.0 * STOP_REACHED_N);
+        j.engage(Fault::OperatorHold);
+        j.begin_stop(5e6);
+        assert!(!j.trim_stop(-10.0), "further: still ramping");
+        let mut k = Interlock::new(CFG, 5e6 - 2.0 * STOP_REACHED_N);
+        k.engage(Fault::OperatorHold);
+        k.begin_stop(5e6 - 4.0 * STOP_REACHED_N);
+        k.output(0.0, 1e-9);
+        assert!(!k.trim_stop(-10.0), "below the target by more: ramping");
     }
 
     #[test]

@@ -102,10 +102,13 @@ impl Reference {
         self.move_target(t, target, self.cfg.retarget_tau_s);
     }
 
-    /// Governor: the ground allows at most `v_limit` [m/s] now. The target
-    /// drops towards it with time constant `tau_down_s` (the machine is
-    /// already slower: the reference must not run away from it) and rises
-    /// back to the setpoint with the smooth retarget time constant.
+    /// Governor: the ground allows at most `v_limit` [m/s] now. Where the
+    /// reference speed is above it the target drops towards it with time
+    /// constant `tau_down_s` (the machine is already slower: the reference
+    /// must not run away from it); a reference still accelerating towards a
+    /// target that is lowered, but not below where the reference is (after a
+    /// start or a re-anchor at standstill), keeps the smooth retarget time
+    /// constant, as does the rise back to the setpoint.
     pub fn govern(&mut self, t: f64, v_limit: f64, tau_down_s: f64) {
         self.v_limit = if v_limit.is_nan() {
             f64::INFINITY
@@ -114,7 +117,13 @@ impl Reference {
         };
         let target = self.v_set.min(self.v_limit.max(0.0));
         if target < self.v - GOVERNOR_DEADBAND_MPS {
-            self.move_target(t, target, tau_down_s);
+            let ahead = self.at(t).1 > target;
+            let tau = if ahead {
+                tau_down_s
+            } else {
+                self.cfg.retarget_tau_s
+            };
+            self.move_target(t, target, tau);
         } else if target > self.v + GOVERNOR_DEADBAND_MPS
             || (target > self.v && target == self.v_set)
         {
@@ -225,5 +234,23 @@ mod tests {
         let (_, v) = r.at(30.0);
         r.slip_to(30.0, 0.25);
         assert_eq!(r.at(30.0), (0.25, v));
+    }
+
+    /// A re-anchor at standstill (the end of an operator hold) heads for the
+    /// setpoint with the retarget time constant; a governor limit below the
+    /// setpoint but above where the reference is must not turn that
+    /// acceleration into the fast governed reduction.
+    #[test]
+    fn a_lowered_target_above_the_reference_speed_is_approached_smoothly() {
+        let mut r = Reference::new(CFG, 0.0);
+        r.reanchor(10.0, 0.1, 0.0);
+        r.govern(10.0, 8e-4, 0.05);
+        assert_eq!(r.target(), 8e-4);
+        let expected = 8e-4 * (1.0 - (-0.1f64 / CFG.retarget_tau_s).exp());
+        assert!((r.at(10.1).1 - expected).abs() < 1e-12, "{:?}", r.at(10.1));
+        // Below the reference speed the governor acts fast.
+        r.govern(20.0, 5e-4, 0.05);
+        let fast = 5e-4 + (r.at(20.0).1 - 5e-4) * (-1.0f64).exp();
+        assert!((r.at(20.05).1 - fast).abs() < 1e-12, "{:?}", r.at(20.05));
     }
 }

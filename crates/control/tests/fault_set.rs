@@ -15,6 +15,8 @@ use shield_control::{
 const F_MIN: f64 = 1e5;
 const P_MAX: f64 = 1.28e7;
 const PERIOD: f64 = 1e-3;
+/// The operator hold's ramp to the standstill thrust [N/s].
+const STOP_RATE: f64 = 2e6;
 
 fn config(law: LawKind, rate: f64, latch: bool, recovery: u32) -> ControllerConfig {
     let c = ControllerConfig::example(law);
@@ -25,6 +27,7 @@ fn config(law: LawKind, rate: f64, latch: bool, recovery: u32) -> ControllerConf
         },
         interlock: InterlockConfig {
             action: SafeAction::Hold { rate_n_per_s: rate },
+            stop_rate_n_per_s: STOP_RATE,
             recovery_samples: recovery,
             latch_law_faults: latch,
             ..c.interlock
@@ -222,9 +225,12 @@ proptest! {
                     prop_assert!(!was_safe || latched_step.is_empty());
                     prop_assert!(out.faults.is_subset(law_faults), "{:?}", out.faults);
                 }
-                // In the safe state the thrust moves at the configured rate.
+                // In the safe state the thrust moves at the configured rate:
+                // the stop rate during an operator hold, the safe action's
+                // otherwise.
                 if was_safe && out.fault.is_some() {
-                    let step = rate * inp.dt.max(0.0);
+                    let r = if out.faults.contains(Fault::OperatorHold) { STOP_RATE } else { rate };
+                    let step = r * inp.dt.max(0.0);
                     prop_assert!((f - f_prev).abs() <= step * (1.0 + 1e-12) + 1e-6, "{} -> {} with dt {}", f_prev, f, inp.dt);
                 }
                 if !(inp.x1.is_finite() && inp.x2.is_finite()) || inp.link_fault.is_some() {

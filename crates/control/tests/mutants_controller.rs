@@ -126,6 +126,7 @@ fn shipped(law: LawKind) -> ControllerConfig {
             f_min_n: F_MIN,
             p_max_n: P_MAX,
             action: SafeAction::Hold { rate_n_per_s: 1e6 },
+            stop_rate_n_per_s: 2e6,
             recovery_samples: 50,
             latch_law_faults: true,
         },

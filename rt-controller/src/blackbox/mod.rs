@@ -34,8 +34,9 @@ pub const SOFTWARE_VERSION: &str = concat!(
 );
 
 /// Version of the recording's layout (channels, metadata, snapshot
-/// encoding). A reader refuses another.
-pub const RECORDING_FORMAT: u32 = 1;
+/// encoding). A reader refuses another. 2: the interlock's snapshot holds
+/// the operator hold's standstill thrust and trim band.
+pub const RECORDING_FORMAT: u32 = 2;
 
 /// Metadata record written at the start of every file.
 pub const META_RUN: &str = "shield.recording";
