@@ -713,3 +713,96 @@ fn the_safe_ramp_moves_at_its_rate_per_command_across_a_gap_in_the_samples() {
         "thrust step {step} N in one 1 ms cycle of the safe ramp"
     );
 }
+
+/// An operator HOLD through the whole program on the embedded profile, with either
+/// configured fault action: the machine stops (the thrust ramps at
+/// `safety.stop_rate_n_per_s` to the standstill thrust, not to the fault action's
+/// target), stands still, the commands say "safe hold" throughout, and RESUME brings
+/// the law back bumplessly and the advance back to its setpoint.
+fn hold_stops_and_resume_restarts(c: &Config, what: &str) {
+    const HOLD_FOR: u64 = 20_000;
+    let resume_at = AT + HOLD_FOR;
+    let n = resume_at + 15_000;
+    let mut cl = closed_loop(c, &[]);
+    let ticks: Vec<LoopTick> = (0..n)
+        .map(|k| {
+            let r = if k == AT {
+                vec![request(OperatorAction::Hold, 1)]
+            } else if k == resume_at {
+                vec![request(OperatorAction::Resume, 2)]
+            } else {
+                Vec::new()
+            };
+            cl.tick(&r, false)
+        })
+        .collect();
+    assert_thrust_in_range(&ticks);
+    let v = |k: u64| ticks[k as usize].plant.x2;
+    let x = |k: u64| ticks[k as usize].plant.x1;
+    let step = |k: u64| ticks[k as usize].step.unwrap();
+    let v_set = c.controller.reference.velocity_mps;
+    assert!(
+        (v(AT) - v_set).abs() < 0.05 * v_set,
+        "{what}: advancing before HOLD: {} m/s",
+        v(AT)
+    );
+    for k in AT..resume_at {
+        let s = step(k);
+        assert_eq!(
+            s.record.out.unwrap().fault,
+            Some(Fault::OperatorHold),
+            "{what}: tick {k}"
+        );
+        assert_eq!(
+            s.record.mode,
+            shield_protocol::CommandMode::SafeHold,
+            "{what}: tick {k}: an operator HOLD is a hold whatever safety.action is"
+        );
+    }
+    // The stop ramps at the stop rate, never faster.
+    let rate = c.controller.interlock.stop_rate_n_per_s * c.cycle.period_s;
+    let worst = max_thrust_step(&ticks, AT, resume_at);
+    assert!(worst <= rate * (1.0 + 1e-9), "{what}: {worst} N per cycle");
+    // Stopped within 10 s of HOLD, and standing for the rest of it.
+    let stand = AT + 10_000;
+    let creep = x(resume_at) - x(stand);
+    assert!(
+        (stand..resume_at).all(|k| v(k).abs() < 1e-5),
+        "{what}: still moving 10 s after HOLD: max |v| {} m/s",
+        (stand..resume_at).map(|k| v(k).abs()).fold(0.0, f64::max)
+    );
+    assert!(creep.abs() < 1e-4, "{what}: crept {creep} m while held");
+    let travel = x(resume_at) - x(AT);
+    assert!(
+        travel > 0.0 && travel < 5e-3,
+        "{what}: travelled {travel} m after HOLD"
+    );
+    // RESUME: the law back after the recovery count, the hand-over bumpless, the
+    // advance back at its setpoint.
+    let back = (resume_at..n).find(|&k| law_active(&ticks[k as usize]));
+    let back = back.unwrap_or_else(|| panic!("{what}: no law after RESUME"));
+    assert!(back <= resume_at + RECOVERY + 1, "{what}: law back at {back}");
+    let hand_over = max_thrust_step(&ticks, back - 1, back + 1);
+    assert!(hand_over < BUMPLESS_N, "{what}: hand-over step {hand_over} N");
+    let tail = (n - 2000..n).map(v).sum::<f64>() / 2000.0;
+    assert!(
+        (tail - v_set).abs() < 0.05 * v_set,
+        "{what}: speed {tail} m/s 15 s after RESUME, setpoint {v_set}"
+    );
+}
+
+#[test]
+fn an_operator_hold_stops_the_machine_and_resume_restarts_it() {
+    let c = cfg();
+    assert!(matches!(
+        c.controller.interlock.action,
+        shield_control::SafeAction::Hold { .. }
+    ));
+    hold_stops_and_resume_restarts(&c, "safety.action = hold");
+    let mut c = cfg();
+    c.controller.interlock.action = shield_control::SafeAction::Ramp {
+        target_n: 1e6,
+        rate_n_per_s: 1e6,
+    };
+    hold_stops_and_resume_restarts(&c, "safety.action = ramp to 1 MN");
+}

@@ -87,8 +87,13 @@ pub fn law_from_name(name: &str) -> Result<LawKind, UnknownLaw> {
         })
 }
 
-/// The command mode of a cycle in the safe state with `action`.
-pub fn safe_mode(action: SafeAction) -> CommandMode {
+/// The command mode of a cycle in the safe state with `action` and the active
+/// `faults`. An operator HOLD commands the standstill holding thrust whatever
+/// the configured fault action is (the interlock's stop wins), so it is a hold.
+pub fn safe_mode(action: SafeAction, faults: FaultSet) -> CommandMode {
+    if faults.contains(Fault::OperatorHold) {
+        return CommandMode::SafeHold;
+    }
     match action {
         SafeAction::Hold { .. } => CommandMode::SafeHold,
         SafeAction::Ramp { .. } => CommandMode::SafeRamp,
@@ -132,5 +137,27 @@ mod tests {
             1 << SafeReason::OperatorHold.as_u32() | 1 << SafeReason::BarrierEscape.as_u32()
         );
         assert!(SafeReason::ALL.iter().all(|c| c.as_u32() < 32));
+    }
+
+    #[test]
+    fn an_operator_hold_is_a_hold_whatever_the_fault_action() {
+        let hold = SafeAction::Hold { rate_n_per_s: 1e6 };
+        let ramp = SafeAction::Ramp {
+            target_n: 1e5,
+            rate_n_per_s: 1e6,
+        };
+        let stale = FaultSet::only(Fault::StaleMeasurement);
+        assert_eq!(safe_mode(hold, stale), CommandMode::SafeHold);
+        assert_eq!(safe_mode(ramp, stale), CommandMode::SafeRamp);
+        for action in [hold, ramp] {
+            assert_eq!(
+                safe_mode(action, FaultSet::only(Fault::OperatorHold)),
+                CommandMode::SafeHold
+            );
+            let both: FaultSet = [Fault::StaleMeasurement, Fault::OperatorHold]
+                .into_iter()
+                .collect();
+            assert_eq!(safe_mode(action, both), CommandMode::SafeHold);
+        }
     }
 }

@@ -397,7 +397,10 @@ impl ControllerProgram {
             let mode = if stopping {
                 CommandMode::Stopping
             } else if out.fault.is_some() {
-                safe_mode(self.controller.config().interlock.action)
+                safe_mode(
+                    self.controller.config().interlock.action,
+                    self.controller.interlock().faults(),
+                )
             } else {
                 CommandMode::Normal
             };
