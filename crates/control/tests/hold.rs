@@ -12,7 +12,7 @@ use shield_control::{
     Controller, ControllerConfig, EstimatePrior, Fault, FilterStep, Input, LawKind,
     LoadObserverConfig,
 };
-use shield_plant::{quantize, ExponentialStep, Gaussian, PlantParams, PlantState};
+use shield_plant::{ExponentialStep, Gaussian, PlantParams, PlantState, quantize};
 
 const MS: f64 = 1e-3;
 /// Advance before the HOLD [s].
