@@ -277,12 +277,6 @@ pub struct Controller {
 /// law's own terms add to eta2, noise and a stall.
 pub const SLIP_SPEED_MARGIN_OF_KB2: f64 = 0.5;
 
-/// Time constant with which the standstill trim of an operator hold stops
-/// the remaining creep of the shield [s]. Slow against the thrust loop and
-/// the valves, fast against the bristles' settling (sigma2 / sigma0, about
-/// 8 s with the paper's friction).
-pub const STOP_TRIM_TAU_S: f64 = 1.0;
-
 /// During an operator hold the shield counts as stopped when its accepted
 /// velocity is at most this fraction of the nominal Stribeck velocity
 /// (0.03 mm/s with the paper's 0.3 mm/s): deep in the stiction, where the
@@ -615,10 +609,12 @@ impl Controller {
             }
             // A stopped shield still creeps while its bristles settle and
             // when the load estimate is off: the trim turns the measured
-            // velocity into a thrust correction (a first-order decay of the
-            // creep over STOP_TRIM_TAU_S on the nominal model).
-            let gain = self.cfg.model.j2() / STOP_TRIM_TAU_S;
-            self.interlock.trim_stop(-gain * x2 * dt);
+            // velocity into a thrust correction, J2 x2 dt / tau with tau =
+            // 1 s, a first-order decay of the creep on the nominal model;
+            // slow against the thrust loop and the valves, fast against the
+            // bristles' settling (sigma2 / sigma0, about 8 s with the
+            // paper's friction). (Written without the division by 1 s.)
+            self.interlock.trim_stop(-self.cfg.model.j2() * x2 * dt);
         }
         if rejected.is_none() && self.interlock.is_safe() && self.interlock.good_sample() {
             self.recover(inp, x2, z);
@@ -1192,6 +1188,116 @@ mod tests {
         );
         assert!((out.f_u_n - before).abs() <= stop_rate * MS + 1e-6);
         assert_eq!(out.rejected, None);
+    }
+
+    /// The standstill thrust without a load estimate is the steady balance of
+    /// the nominal model at the last accepted speed, from the Stribeck speed up;
+    /// inside it (and before any sample) the thrust being actuated.
+    #[test]
+    fn the_standstill_thrust_without_an_estimate_is_the_steady_balance() {
+        let m = NominalModel::PAPER;
+        let mut with_load = config(LawKind::Backstepping);
+        with_load.load = LoadObserverConfig {
+            enabled: true,
+            ..LoadObserverConfig::OFF
+        };
+        let c = Controller::new(with_load);
+        assert!(c.load.f_hat().is_nan(), "no estimate before a sample");
+        assert_eq!(c.standstill_thrust(), c.interlock().last_output());
+        for (v, balance) in [(m.vs_mps, true), (0.999 * m.vs_mps, false), (V, true)] {
+            let mut c = Controller::new(config(LawKind::Backstepping));
+            for k in 1..5 {
+                c.step(&Input {
+                    x1: v * f64::from(k) * MS,
+                    ..sample(k, v)
+                });
+            }
+            let f_u = c.interlock().last_output();
+            let expected = if balance {
+                f_u - m.g(v) - m.j2() * v + m.fc_n
+            } else {
+                f_u
+            };
+            assert_eq!(c.standstill_thrust(), expected, "at {v} m/s");
+        }
+    }
+
+    /// During a HOLD the thrust ramps at the stop rate while the shield still
+    /// moves, also where the standstill trim alone would be slower (below
+    /// about 0.5 mm/s), and stays where the shield came to rest.
+    #[test]
+    fn the_stop_ramps_while_the_shield_moves_and_settles_when_it_stands() {
+        let cfg = config(LawKind::Backstepping);
+        let per_cycle = cfg.interlock.stop_rate_n_per_s * MS;
+        let mut c = Controller::new(cfg);
+        let mut x1 = 0.0;
+        let mut k = 1;
+        let mut step = |c: &mut Controller, v: f64| {
+            x1 += v * MS;
+            let out = c.step(&Input { x1, ..sample(k, v) });
+            k += 1;
+            out
+        };
+        for _ in 0..20 {
+            step(&mut c, V);
+        }
+        c.hold();
+        let target = c.interlock().stop_target();
+        let mut f = c.interlock().last_output();
+        assert!(f - target > 100.0 * per_cycle, "{f} -> {target}");
+        // The thrust a shield that stops is held with: inside the trim band
+        // around the estimate.
+        let band_hi = target + crate::interlock::STOP_TRIM_BAND_OF_P_MAX * cfg.interlock.p_max_n;
+        let slow = 0.2 * V;
+        assert!(c.cfg.model.j2() * slow * MS < per_cycle);
+        let mut cycles = 0;
+        while f > band_hi - 10.0 * per_cycle {
+            let out = step(&mut c, slow);
+            assert!(
+                (f - out.f_u_n - per_cycle).abs() < 1e-6,
+                "{} N in one cycle at {slow} m/s",
+                f - out.f_u_n
+            );
+            f = out.f_u_n;
+            cycles += 1;
+            assert!(cycles < 10_000);
+        }
+        // At rest: the ramp ends at the thrust it stopped at.
+        let held = step(&mut c, 0.0).f_u_n;
+        assert!(held > target + 50.0 * per_cycle);
+        for _ in 0..10 {
+            assert_eq!(step(&mut c, 0.0).f_u_n, held);
+        }
+    }
+
+    /// The trim of a stopped shield: each accepted sample moves the standstill
+    /// target by -J2 x2 dt / (1 s), so a creep decays in 1 s on the model.
+    #[test]
+    fn the_standstill_trim_decays_the_creep_in_one_second() {
+        let cfg = config(LawKind::Backstepping);
+        let j2 = cfg.model.j2();
+        let mut c = Controller::new(cfg);
+        for k in 1..5 {
+            c.step(&Input {
+                x1: 0.0,
+                ..sample(k, 0.0)
+            });
+        }
+        c.hold();
+        // At rest at HOLD: the standstill thrust is the thrust in effect.
+        let target = c.interlock().stop_target();
+        assert_eq!(target, c.interlock().last_output());
+        let creep = 2e-6;
+        c.step(&Input {
+            x1: creep * MS,
+            ..sample(5, creep)
+        });
+        let moved = c.interlock().stop_target() - target;
+        let expected = -j2 * creep * MS;
+        assert!(
+            (moved - expected).abs() < 1e-9 * expected.abs(),
+            "moved {moved} N, expected {expected} N"
+        );
     }
 
     /// `friction_state = "truth"` uses the emulator's z when it sends one,

@@ -1129,6 +1129,79 @@ mod tests {
     }
 
     #[test]
+    fn faults_and_a_second_hold_during_the_stop_ramp_keep_its_target() {
+        let mut i = Interlock::new(CFG, 1.2e7);
+        i.engage(Fault::OperatorHold);
+        i.begin_stop(8.5e6);
+        assert_eq!(i.output(1.28e7, 0.5), 1.1e7);
+        i.engage(Fault::StaleMeasurement);
+        assert_eq!(i.stop_target(), 8.5e6, "another fault mid-ramp");
+        assert_eq!(i.output(1.28e7, 0.5), 1.0e7);
+        i.engage(Fault::OperatorHold);
+        assert_eq!(i.stop_target(), 8.5e6, "a second hold mid-ramp");
+        assert_eq!(i.output(1.28e7, 0.5), 9.0e6);
+        // Once resumed and cleared, a new hold starts from the thrust in
+        // effect, not from the old hold's target.
+        let mut k = Interlock::new(CFG, 9.0e6);
+        k.engage(Fault::OperatorHold);
+        k.begin_stop(8.5e6);
+        k.output(0.0, 1.0);
+        assert_eq!(k.last_output(), 8.5e6);
+        k.resume();
+        for _ in 0..CFG.recovery_samples {
+            k.good_sample();
+        }
+        assert!(!k.is_safe());
+        k.release();
+        assert_eq!(k.output(1.0e7, 1e-3), 1.0e7);
+        k.engage(Fault::OperatorHold);
+        assert_eq!(
+            k.stop_target(),
+            1.0e7,
+            "a new hold keeps the thrust in effect"
+        );
+        assert_eq!(k.output(0.0, 1.0), 1.0e7);
+    }
+
+    #[test]
+    fn a_shield_that_stops_during_the_ramp_keeps_the_thrust_it_stopped_at() {
+        let mut i = Interlock::new(CFG, 1.2e7);
+        assert!(!i.settle_stop(), "no hold: nothing to settle");
+        i.engage(Fault::OperatorHold);
+        i.begin_stop(8e6);
+        assert_eq!(i.output(0.0, 0.5), 1.1e7);
+        assert!(i.settle_stop());
+        assert_eq!(i.stop_target(), 1.1e7);
+        assert_eq!(i.output(0.0, 0.5), 1.1e7, "held where it stopped");
+        assert!(!i.settle_stop(), "the ramp has ended: nothing to settle");
+        assert_eq!(i.stop_target(), 1.1e7);
+        // Exactly STOP_REACHED_N away counts as reached; further is ramping.
+        let mut j = Interlock::new(CFG, 5e6 + STOP_REACHED_N);
+        j.engage(Fault::OperatorHold);
+        j.begin_stop(5e6);
+        assert!(!j.settle_stop());
+        assert_eq!(j.stop_target(), 5e6);
+        let mut k = Interlock::new(CFG, 5e6 + 2.0 * STOP_REACHED_N);
+        k.engage(Fault::OperatorHold);
+        k.begin_stop(5e6);
+        assert!(k.settle_stop());
+        assert_eq!(k.stop_target(), 5e6 + 2.0 * STOP_REACHED_N);
+        // After RESUME (the hold still active until the recovery count) a
+        // ramp still in progress settles; once the hold is gone, nothing.
+        let mut r = Interlock::new(CFG, 1.2e7);
+        r.engage(Fault::OperatorHold);
+        r.engage(Fault::BarrierEscape);
+        r.begin_stop(8e6);
+        r.output(0.0, 0.5);
+        r.resume();
+        for _ in 0..CFG.recovery_samples {
+            r.good_sample();
+        }
+        assert!(!r.faults().contains(Fault::OperatorHold) && r.is_safe());
+        assert!(!r.settle_stop(), "no hold any more");
+    }
+
+    #[test]
     fn the_standstill_thrust_is_clamped_to_f_min_and_the_thrust_in_effect() {
         let mut i = Interlock::new(CFG, 9e6);
         i.engage(Fault::OperatorHold);
