@@ -10,12 +10,12 @@
 
 use shield_control::{
     Controller, ControllerConfig, EstimatePrior, Fault, FilterStep, Input, LawKind,
-    LoadObserverConfig,
+    LoadObserverConfig, VelocitySource,
 };
 use shield_plant::{ExponentialStep, Gaussian, PlantParams, PlantState, quantize};
 
 const MS: f64 = 1e-3;
-/// Advance before the HOLD [s].
+/// Advance before the HOLD [s], unless a case says otherwise.
 const T_HOLD: f64 = 12.0;
 /// Length of the HOLD [s].
 const HOLD_S: f64 = 25.0;
@@ -71,6 +71,29 @@ struct Case {
     /// Sensors as the envelope's noisiest: x1 noise 0.3 um sd quantised to
     /// 1 um, x2 noise 0.02 mm/s sd (config/envelope.toml).
     noisy: bool,
+    /// A stroke sensor only: the controller derives x2 (docs/CONTROL.md §5).
+    derived: bool,
+    /// When HOLD is pressed [s].
+    t_hold: f64,
+    /// Change of the earth pressure 2 s into the hold [N] (SPEC §7: the face
+    /// pressure is unknown and changes, also while the machine stands).
+    earth_step_n: f64,
+}
+
+impl Case {
+    fn new(law: LawKind, observer: bool, earth_n: f64, v_set: f64) -> Self {
+        Case {
+            law,
+            observer,
+            earth_n,
+            v_set,
+            friction_scale: 1.0,
+            noisy: false,
+            derived: false,
+            t_hold: T_HOLD,
+            earth_step_n: 0.0,
+        }
+    }
 }
 
 #[derive(Debug, Default)]
@@ -106,8 +129,17 @@ struct Stop {
     trips: usize,
 }
 
+fn case_config(case: &Case) -> ControllerConfig {
+    let mut cfg = config(case.law, case.observer, case.v_set);
+    if case.derived {
+        cfg.velocity = VelocitySource::Derived;
+    }
+    cfg
+}
+
 fn run(case: &Case) -> Stop {
-    let cfg = config(case.law, case.observer, case.v_set);
+    let cfg = case_config(case);
+    let t_hold = case.t_hold;
     let p = PlantParams {
         fc_n: cfg.model.fc_n * case.friction_scale,
         fs_n: cfg.model.fs_n * case.friction_scale,
@@ -131,14 +163,25 @@ fn run(case: &Case) -> Stop {
     let mut recent = [f_applied; WINDOW];
     let mut x1_before_end = 0.0;
     let mut limited = false;
-    let total = T_HOLD + HOLD_S + 15.0;
+    let total = t_hold + HOLD_S + 15.0;
+    let earth = |t: f64| {
+        if t > t_hold + 2.0 && t <= t_hold + HOLD_S {
+            case.earth_n + case.earth_step_n
+        } else {
+            case.earth_n
+        }
+    };
     let n = (total / MS).round() as u64;
     for k in 1..=n {
         let t = k as f64 * MS;
-        stepper.advance_with(&p, t - MS, &mut s, f_applied, MS, |_| case.earth_n);
+        let p = PlantParams {
+            earth_pressure_n: earth(t - MS),
+            ..p
+        };
+        stepper.advance_with(&p, t - MS, &mut s, f_applied, MS, earth);
         assert!(s.is_finite(), "plant state {s:?} at {t}");
-        let holding = t > T_HOLD && t <= T_HOLD + HOLD_S;
-        if (t - T_HOLD).abs() < 0.5 * MS {
+        let holding = t > t_hold && t <= t_hold + HOLD_S;
+        if (t - t_hold).abs() < 0.5 * MS {
             c.hold();
             r.v_at_hold = s.x2;
             r.f_at_hold = f_prev;
@@ -146,10 +189,12 @@ fn run(case: &Case) -> Stop {
             r.standstill = c.interlock().stop_target();
             x1_hold = s.x1;
         }
-        if (t - (T_HOLD + HOLD_S)).abs() < 0.5 * MS {
+        if (t - (t_hold + HOLD_S)).abs() < 0.5 * MS {
             r.f_end_hold = f_prev;
             assert!(c.resume(), "a hold was active");
             t_resume = t;
+            // A roll-back after RESUME counts from where the shield stands.
+            x1_max = s.x1;
         }
         let (x1, x2) = if case.noisy {
             (
@@ -159,6 +204,8 @@ fn run(case: &Case) -> Stop {
         } else {
             (s.x1, s.x2)
         };
+        // A stroke sensor only: no velocity reading at all.
+        let x2 = if case.derived { f64::NAN } else { x2 };
         let out = c.step(&Input {
             t,
             dt: MS,
@@ -185,7 +232,7 @@ fn run(case: &Case) -> Stop {
             r.back = r.back.max(x1_max - s.x1);
             r.travel = s.x1 - x1_hold;
             if s.x2.abs() >= STOPPED_MPS {
-                r.stopped_after = t - T_HOLD;
+                r.stopped_after = t - t_hold;
             }
         }
         let slot = (k as usize) % WINDOW;
@@ -194,7 +241,7 @@ fn run(case: &Case) -> Stop {
         if t <= 2.0 {
             r.max_step_start = r.max_step_start.max(change);
         }
-        if t > T_HOLD - 4.0 && t <= T_HOLD {
+        if t > t_hold - 4.0 && t <= t_hold {
             r.max_step_steady = r.max_step_steady.max(change);
         }
         if t > t_resume && t <= t_resume + 2.0 {
@@ -219,17 +266,21 @@ fn run(case: &Case) -> Stop {
 }
 
 fn check(case: &Case) -> Stop {
-    let cfg = config(case.law, case.observer, case.v_set);
+    let cfg = case_config(case);
     let rate = cfg.interlock.stop_rate_n_per_s;
     let r = run(case);
     let what = format!(
-        "{:?} observer {} noisy {} F {:.2} MN v {} mm/s friction x{}: {r:?}",
+        "{:?} observer {} noisy {} derived {} F {:.2} MN (+{:.2} MN in the hold) v {} mm/s \
+         friction x{} HOLD at {} s: {r:?}",
         case.law,
         case.observer,
         case.noisy,
+        case.derived,
         case.earth_n / 1e6,
+        case.earth_step_n / 1e6,
         case.v_set * 1e3,
-        case.friction_scale
+        case.friction_scale,
+        case.t_hold
     );
     println!("{what}");
     assert_eq!(r.trips, 0, "no fault but the hold: {what}");
@@ -245,7 +296,11 @@ fn check(case: &Case) -> Stop {
         !advancing || ramp_s > 0.0,
         "the stop lowers the thrust: {what}"
     );
-    let bound = r.v_at_hold * ramp_s + CREEP_M;
+    // A change dF of the face pressure moves a standing shield elastically
+    // by up to dF / sigma0 (2 mm per MN with the paper's friction) while its
+    // thrust stays; the trim turns it back to at most a fifth of that.
+    let elastic = 0.2 * case.earth_step_n.abs() / cfg.model.sigma0_n_per_m;
+    let bound = r.v_at_hold * ramp_s + CREEP_M + elastic;
     assert!(
         r.travel <= bound,
         "stop distance {:.3} mm > {:.3} mm: {what}",
@@ -259,7 +314,7 @@ fn check(case: &Case) -> Stop {
         ramp_s + SETTLE_S
     );
     assert!(
-        r.back <= 0.1e-3,
+        r.back <= 0.1e-3 + elastic,
         "pushed back {:.3} mm: {what}",
         r.back * 1e3
     );
@@ -294,6 +349,9 @@ fn check(case: &Case) -> Stop {
     } else {
         smooth
     };
+    // A face that changed while the shield stood is learnt by the load
+    // observer as the shield moves again: up to 5 % of the change more.
+    let smooth = smooth + 0.05 * case.earth_step_n.abs();
     assert!(
         !case.observer || r.max_step_resume <= smooth,
         "thrust change {:.0} N in {window_s} s after RESUME, bound {smooth:.0} N: {what}",
@@ -320,12 +378,8 @@ fn check(case: &Case) -> Stop {
 fn hold_stops_the_nominal_shield_and_resume_restarts_it() {
     for (observer, noisy) in [(true, false), (false, false), (true, true)] {
         let r = check(&Case {
-            law: LawKind::Backstepping,
-            observer,
-            earth_n: 7.77e6,
-            v_set: 1e-3,
-            friction_scale: 1.0,
             noisy,
+            ..Case::new(LawKind::Backstepping, observer, 7.77e6, 1e-3)
         });
         // On the nominal model the standstill thrust is the paper's
         // shutdown thrust, F + Fc (its 7.77 MN is F).
@@ -352,23 +406,51 @@ fn hold_stops_the_shield_across_the_envelope() {
         for (earth_n, v_set) in [(4e6, 2e-3), (8.5e6, 0.5e-3), (11e6, 1e-3)] {
             for friction_scale in [0.8, 1.2] {
                 cases.push(Case {
-                    law,
-                    observer: true,
-                    earth_n,
-                    v_set,
                     friction_scale,
                     noisy: friction_scale > 1.0,
+                    ..Case::new(law, true, earth_n, v_set)
                 });
             }
         }
         for (earth_n, v_set, friction_scale) in [(4e6, 2e-3, 0.8), (8.5e6, 0.5e-3, 1.0)] {
             cases.push(Case {
-                law,
-                observer: false,
-                earth_n,
-                v_set,
                 friction_scale,
-                noisy: false,
+                ..Case::new(law, false, earth_n, v_set)
+            });
+        }
+    }
+    for case in &cases {
+        check(case);
+    }
+}
+
+/// What an operator meets besides the steady advance: a HOLD pressed during
+/// the soft start (0.5 s after the take-over, the reference still
+/// accelerating) and right after the start capture; a machine with a stroke
+/// sensor only (x2 derived, noisy, quantised); and the face pressure rising
+/// or falling by 1 MN while the machine stands (the trim holds it: the
+/// stiction carries the change, the trim follows the creep).
+#[test]
+fn hold_stops_the_shield_at_a_start_without_a_velocity_sensor_and_against_a_changing_face() {
+    let mut cases = Vec::new();
+    for law in [LawKind::Backstepping, LawKind::PiFf] {
+        for t_hold in [0.05, 0.5] {
+            cases.push(Case {
+                t_hold,
+                ..Case::new(law, true, 7.77e6, 1e-3)
+            });
+        }
+        for (earth_n, v_set) in [(7.77e6, 1e-3), (4e6, 2e-3)] {
+            cases.push(Case {
+                derived: true,
+                noisy: true,
+                ..Case::new(law, true, earth_n, v_set)
+            });
+        }
+        for earth_step_n in [1e6, -1e6] {
+            cases.push(Case {
+                earth_step_n,
+                ..Case::new(law, true, 7.77e6, 1e-3)
             });
         }
     }
