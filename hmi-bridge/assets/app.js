@@ -1,7 +1,9 @@
 // Shield thrust HMI: live values from /api/stream (SSE, ~20 Hz), history from
-// /api/history, plots drawn on <canvas>, login to /api/login (session cookie), operator
-// commands to /api/command.
-// No external libraries; everything is served by hmi-bridge.
+// /api/history, the alarm and event list from /api/events (fetched when the stream's
+// events_rev moves), plots drawn on <canvas> with the safe-state periods shaded, login to
+// /api/login (session cookie), operator commands to /api/command.
+// Every time shown is the machine's (hmi-bridge's clock and time zone), never this
+// computer's. No external libraries; everything is served by hmi-bridge.
 'use strict';
 
 const KEEP_S = 600;            // longest plot window [s]
@@ -14,6 +16,17 @@ let lastEventAt = 0;           // performance.now() of the last SSE event [ms]
 let lastStatus = null;
 let dirty = true;
 let startedAt = 0;             // performance.now() when the page started [ms]
+// The product's clock: the bridge's wall clock of the newest status and when it arrived.
+let clockMs = null;            // t_unix_ms of the newest status
+let clockAt = 0;               // performance.now() when it arrived [ms]
+let utcOffsetS = 0;            // the machine's offset from UTC [s]
+let faultAction = null;
+// The alarm and event list.
+const EVENTS_SHOWN = 200;
+let eventsRev = null;          // rev of the list shown
+let wantRev = null;            // rev the stream reports
+let eventsBusy = false;
+let safePeriods = [];          // [{from_t_hmi_s, to_t_hmi_s|null, reason}] on the plots' axis
 
 // Plot buffers (SI units, bridge time axis t_hmi_s).
 const buf = { t: [], x1: [], x1d: [], x2: [], x2d: [], fu: [], pmax: [], br: [], lat: [] };
@@ -48,9 +61,11 @@ function fmt(v, digits, scale) {
 function fmtInt(v) {
   return (typeof v === 'number' && isFinite(v)) ? v.toLocaleString('en-US') : '–';
 }
+// True when the text changed.
 function setText(id, text) {
   const el = $(id);
-  if (el && el.textContent !== text) el.textContent = text;
+  if (el && el.textContent !== text) { el.textContent = text; return true; }
+  return false;
 }
 function setFlag(id, on) {
   const el = $(id);
@@ -59,14 +74,69 @@ function setFlag(id, on) {
   el.title = on === true ? 'obtained' : on === false ? 'not obtained' : 'unknown';
 }
 
+// The product's time now [ms since the Unix epoch]: the bridge's stamp plus what elapsed
+// since it arrived (null before the first status).
+function productNowMs() {
+  return clockMs == null ? null : clockMs + (performance.now() - clockAt);
+}
+// HH:MM:SS of a product time in the machine's time zone.
+function machineTime(ms) {
+  if (ms == null || !isFinite(ms)) return '--:--:--';
+  return new Date(ms + utcOffsetS * 1000).toISOString().slice(11, 19);
+}
+
+// Scale an element's font down (from maxPx to minPx) until its text fits its fixed box:
+// a long text is never cut off and never moves anything else.
+function fitText(el, maxPx, minPx) {
+  let px = maxPx;
+  el.style.fontSize = px + 'px';
+  const over = () => el.scrollHeight > el.clientHeight + 1 || el.scrollWidth > el.clientWidth + 1;
+  while (px > minPx && over()) { px -= 1; el.style.fontSize = px + 'px'; }
+  el.dataset.fits = over() ? 'no' : 'yes';
+}
+const FITS = [['safe-reason', 23, 11], ['limited-reason', 23, 11], ['cmd-result', 16, 10], ['whoami', 15, 10]];
+function refit(id) {
+  for (const [fid, maxPx, minPx] of FITS) if (fid === id) fitText($(id), maxPx, minPx);
+}
+function refitAll() { for (const [id] of FITS) refit(id); }
+// Shows exactly one of the alarm line's three elements (a hidden text measures nothing:
+// the one that appears is fitted again).
+let alarmShown = null;
+function alarmLine(which) {
+  $('safe-banner').classList.toggle('hidden', which !== 'safe');
+  $('limited-banner').classList.toggle('hidden', which !== 'limited');
+  $('alarm-ok').classList.toggle('hidden', which !== 'ok');
+  if (which !== alarmShown) {
+    alarmShown = which;
+    if (which === 'safe') refit('safe-reason');
+    if (which === 'limited') refit('limited-reason');
+  }
+}
+function setSafeBanner(cls, title, reason) {
+  $('safe-banner').className = 'banner ' + cls;
+  setText('banner-title', title);
+  if (setText('safe-reason', reason)) refit('safe-reason');
+}
+
 // ---------- live status ----------
 
 function applyStatus(s) {
   lastStatus = s;
   vmaxMps = s.velocity_max_mps;
+  if (typeof s.t_unix_ms === 'number') { clockMs = s.t_unix_ms; clockAt = performance.now(); }
+  if (typeof s.utc_offset_s === 'number') utcOffsetS = s.utc_offset_s;
+  setText('clock', machineTime(productNowMs()));
+  if (s.fault_action !== faultAction) {
+    faultAction = s.fault_action;
+    setText('fault-action', faultAction === 'hold' ? 'holds the thrust of the last second'
+      : faultAction === 'ramp' ? 'ramps the thrust to safety.ramp_target_n'
+      : 'holds or ramps the thrust');
+  }
+  setText('stop-rate', fmt(s.stop_rate_n_per_s, 1, 1e-6));
   setText('vmax', fmt(vmaxMps, 3, 1000));
   setText('vmax2', fmt(vmaxMps, 3, 1000));
   setText('writes', s.writes_enabled ? '' : (s.writes_note || 'Operator commands are disabled on this bridge.'));
+  if (typeof s.events_rev === 'number' && s.events_rev !== wantRev) { wantRev = s.events_rev; pumpEvents(); }
 
   const conn = $('connection');
   conn.textContent = s.connected ? 'CONTROLLER CONNECTED' : 'NO DATA';
@@ -76,23 +146,25 @@ function applyStatus(s) {
   const t = s.telemetry;
   // Values that are no longer live are greyed out, so nobody reads them as current.
   document.body.classList.toggle('stale', !s.connected);
-  const banner = $('safe-banner');
   if (!s.connected) {
-    banner.className = 'banner nodata';
-    setText('banner-title', 'NO DATA');
-    setText('safe-reason', s.data_age_s == null
+    setSafeBanner('nodata', 'NO DATA', s.data_age_s == null
       ? 'no telemetry received from the controller yet'
       : 'last telemetry ' + fmtAge(s.data_age_s) + ' ago');
+    alarmLine('safe');
   } else if (t && t.safe) {
-    banner.className = 'banner';
-    setText('banner-title', 'SAFE STATE');
     // Every active fault, the primary reason first (a PLC's alarm list).
     const faults = t.active_faults && t.active_faults.length ? t.active_faults : [t.safe_reason_name];
-    setText('safe-reason', faults.join(' + ') + ' (mode: ' + t.mode_name + ')');
+    setSafeBanner('', 'SAFE STATE', faults.join(' + ') + ' (mode: ' + t.mode_name + ')');
+    alarmLine('safe');
+  } else if (t && t.thrust_limited) {
+    // Advancing at the limit the ground allows: reported, not a fault.
+    let changed = setText('v_limit', fmt(t.v_limit_mps, 3, 1000));
+    changed = setText('v_set_limited', fmt(t.v_set_mps, 3, 1000)) || changed;
+    changed = setText('p_max_limited', fmt(t.p_max_n, 3, 1e-6)) || changed;
+    alarmLine('limited');
+    if (changed) refit('limited-reason');
   } else {
-    banner.className = 'banner hidden';
-    setText('banner-title', 'SAFE STATE');
-    setText('safe-reason', '');
+    alarmLine('ok');
   }
   if (!t) return;
 
@@ -106,15 +178,17 @@ function applyStatus(s) {
   setText('p_max', fmt(t.p_max_n, 3, 1e-6));
   // The earth-pressure estimate and what the ground allows (not a fault).
   setText('f_hat', fmt(t.f_hat_n, 3, 1e-6));
-  setText('v_limit', fmt(t.v_limit_mps, 3, 1000));
-  setText('limited', t.thrust_limited ? 'THRUST-LIMITED' : '');
-  $('limited').style.color = t.thrust_limited ? 'var(--bad)' : '';
+  // Only what the controller reports: thrust-limited or not (what the ground allows is
+  // in the banner while it is).
+  setText('limited', t.thrust_limited ? 'THRUST-LIMITED' : 'not thrust-limited');
+  $('limited').classList.toggle('on', !!t.thrust_limited);
   // Far outside the barrier (a latched escape) the ratio grows large: fewer decimals.
   const br = Math.abs(num(t.barrier_ratio));
   setText('barrier', fmt(t.barrier_ratio, br >= 1000 ? 0 : br >= 100 ? 1 : br >= 10 ? 2 : 3));
   $('barrier').style.color = num(t.barrier_ratio) >= 0.8 ? 'var(--bad)' : '';
   setText('setpoint', fmt(t.v_set_mps, 3, 1000));
   setText('mode', t.mode_name);
+  setText('mode-big', t.mode_name);
   setText('law', t.law_name);
   setText('safe', t.safe ? 'YES' : 'no');
   $('safe').style.color = t.safe ? 'var(--bad)' : 'var(--ok)';
@@ -169,11 +243,10 @@ function watchdog() {
     const conn = $('connection');
     conn.textContent = 'HMI LINK LOST';
     conn.className = 'badge off';
-    const banner = $('safe-banner');
-    banner.className = 'banner nodata';
-    setText('banner-title', 'NO DATA');
-    setText('safe-reason', 'no connection to hmi-bridge');
+    setSafeBanner('nodata', 'NO DATA', 'no connection to hmi-bridge');
+    alarmLine('safe');
   }
+  setText('clock', machineTime(productNowMs()));
   dirty = true; // keep the time axis moving
 }
 
@@ -250,7 +323,9 @@ function layoutPlot(g, opts, t0) {
   const span = Math.max(hi - lo, opts.yminSpan || Math.abs(hi) * 1e-3 || 1e-9);
   const mid = (hi + lo) / 2;
   lo = mid - span * 0.55; hi = mid + span * 0.55;
-  if (opts.ymin0 && lo < 0 && (mid - span / 2) >= 0) lo = 0;
+  // Non-negative data start at 0, with a little room below so that a trace at 0 (a
+  // barrier ratio of 0, no latency) is drawn above the frame, not under it.
+  if (opts.ymin0 && lo < 0 && (mid - span / 2) >= 0) lo = -0.03 * hi;
   const step = niceStep(hi - lo, 4);
   const ticks = [];
   for (let k = Math.ceil(lo / step - 1e-9); k * step <= hi + step * 1e-9; k++) {
@@ -299,6 +374,14 @@ function drawPlot(canvas, g, opts, L, t0, t1, padL) {
 
   g.save();
   g.beginPath(); g.rect(padL, padT, pw, ph); g.clip();
+  // Safe-state periods (from /api/events, on the same bridge time axis), under the data.
+  g.fillStyle = SAFE_FILL;
+  for (const p of safePeriods) {
+    const a = num(p.from_t_hmi_s), b = p.to_t_hmi_s == null ? t1 : num(p.to_t_hmi_s);
+    if (!isFinite(a) || !isFinite(b) || b < t0 || a > t1) continue;
+    const xa = Math.max(padL, X(a)), xb = Math.min(padL + pw, X(b));
+    g.fillRect(xa, padT, Math.max(xb - xa, 2 * dpr), ph);
+  }
   if (opts.band) {
     // Admissible thrust band (0, P_max] as a shaded area following P_max.
     g.fillStyle = 'rgba(63,185,80,0.15)';
@@ -358,6 +441,7 @@ function drawLine(g, L, i0, i1, X, Y, dpr) {
 }
 
 const C1 = '#4fc3f7', C2 = '#ffb74d', CB = 'rgba(63,185,80,0.9)';
+const SAFE_FILL = 'rgba(248,81,73,0.22)';
 const plots = [
   // The measurement first, its reference dashed on top: both stay visible when they agree.
   ['plot-x1', { lines: [{ ys: buf.x1, scale: 1, color: C1, width: 2.5 }, { ys: buf.x1d, scale: 1, color: C2, dash: [6, 6], width: 1.5 }], yminSpan: 1e-4 }],
@@ -396,16 +480,84 @@ function frame() {
 
 // ---------- operator commands ----------
 
-function showResult(cls, text, status) {
+// The result of the last command, stamped with the machine's time: the bridge's `time`
+// of the answer, else (no answer) the product clock.
+function showResult(cls, text, status, time) {
   const el = $('cmd-result');
   el.className = 'result ' + cls;
-  el.textContent = text;
-  el.dataset.status = String(status);
+  const stamp = time || machineTime(productNowMs());
+  el.textContent = status === 'sending' ? text : text + ' · ' + stamp;
+  el.title = el.textContent;
+  el.dataset.status = String(status === 'sending' ? 0 : status);
+  refit('cmd-result');
 }
 
-function clock() {
-  // 24-hour wall-clock time, as in the control room.
-  return new Date().toTimeString().slice(0, 8);
+// ---------- alarms and events ----------
+
+// Fetches /api/events while the list shown is older than the stream says (one request at a
+// time, at most four a second).
+async function pumpEvents(force) {
+  if (eventsBusy || (!force && wantRev === eventsRev)) return;
+  eventsBusy = true;
+  try {
+    const r = await fetch('/api/events?limit=' + EVENTS_SHOWN, { cache: 'no-store' });
+    if (r.ok) {
+      const j = await r.json();
+      eventsRev = j.rev;
+      renderEvents(j);
+    }
+  } catch (e) { /* the stream's watchdog shows the outage */ }
+  await new Promise((res) => setTimeout(res, 250));
+  eventsBusy = false;
+  if (wantRev != null && wantRev !== eventsRev) pumpEvents();
+}
+
+function el(tag, cls, text) {
+  const e = document.createElement(tag);
+  if (cls) e.className = cls;
+  if (text != null) e.textContent = text;
+  return e;
+}
+
+function renderEvents(j) {
+  safePeriods = Array.isArray(j.safe_periods) ? j.safe_periods : [];
+  dirty = true;
+  const af = $('active-faults');
+  const items = [];
+  for (const f of j.active_faults || []) {
+    const li = el('li', 'fault');
+    li.dataset.code = String(f.code);
+    li.appendChild(el('span', 'fault-name' + (f.clears === 'resume' ? ' resume' : ''), (f.primary ? '▶ ' : '') + f.name));
+    const meta = el('span', 'meta');
+    meta.append(' · since ', el('b', null, f.since.time));
+    if (f.acknowledged) meta.append(' · acknowledged ', el('b', null, f.acknowledged.time), ', clears after good samples');
+    else meta.append(' · ' + ({ acknowledge: 'waits for acknowledge', resume: 'waits for resume',
+      by_itself: 'clears with good data', stop: 'until restart' }[f.clears] || f.clears));
+    li.appendChild(meta);
+    li.title = f.name + ' active since ' + f.since.date_time + ' (controller time ' + fmt(f.since_t_s, 3) + ' s)';
+    items.push(li);
+  }
+  if (!items.length) items.push(el('li', 'none', 'no active fault'));
+  af.replaceChildren(...items);
+  const list = $('event-list');
+  const rows = [];
+  for (const e of j.events || []) {
+    const li = el('li', e.kind + (e.result && e.result !== 'accepted' ? ' refused' : ''));
+    li.dataset.kind = e.kind;
+    li.dataset.testid = 'event';
+    li.appendChild(el('time', 'num', e.at.time));
+    const body = el('span');
+    if (e.user) body.append(el('span', 'who', e.user), ' ');
+    body.appendChild(el('span', 'what', e.text));
+    li.appendChild(body);
+    li.title = e.at.date_time + (e.t_s != null ? ' · controller time ' + fmt(e.t_s, 3) + ' s' : '')
+      + (e.response && e.response !== '-' ? ' · ' + e.response : '') + (e.role ? ' · role ' + e.role : '');
+    rows.push(li);
+  }
+  if (!rows.length) rows.push(el('li', 'empty', 'no events since hmi-bridge started'));
+  list.replaceChildren(...rows);
+  setText('events-note', j.recorded > (j.events || []).length
+    ? '(newest ' + (j.events || []).length + ' of ' + j.recorded + ')' : '');
 }
 
 // ---------- login (the session is an HttpOnly cookie: this script never sees it) ----------
@@ -416,6 +568,7 @@ function showSession() {
   $('login-form').hidden = me != null;
   $('session').hidden = me == null;
   setText('whoami', me ? 'Logged in as ' + me.user + ' (' + me.role + ')' : '–');
+  if (me) refit('whoami');
 }
 
 async function loadSession() {
@@ -433,7 +586,7 @@ async function login(e) {
   const password = $('password').value;
   $('password').value = '';
   if (!username || !password) {
-    showResult('bad', '✘ log in: enter user name and password · ' + clock(), 0);
+    showResult('bad', '✘ log in: enter user name and password', 0);
     return;
   }
   try {
@@ -447,10 +600,10 @@ async function login(e) {
     try { j = await r.json(); } catch (err) { /* non-JSON error body */ }
     if (r.status === 200) {
       me = { user: j.user, role: j.role, may_command: j.may_command };
-      showResult('ok', '✔ logged in as ' + j.user + ' (' + j.role + ') · ' + clock(), r.status);
+      showResult('ok', '✔ logged in as ' + j.user + ' (' + j.role + ')', r.status, j.time);
     } else {
       me = null;
-      showResult('bad', '✘ log in failed (HTTP ' + r.status + '): ' + (j.error || r.statusText) + ' · ' + clock(), r.status);
+      showResult('bad', '✘ log in failed (HTTP ' + r.status + '): ' + (j.error || r.statusText), r.status, j.time);
     }
   } catch (err) {
     showResult('bad', '✘ log in: no connection to hmi-bridge', -1);
@@ -459,20 +612,24 @@ async function login(e) {
 }
 
 async function logout() {
-  try { await fetch('/api/logout', { method: 'POST', credentials: 'same-origin' }); } catch (e) { /* gone anyway */ }
+  let j = {};
+  try {
+    const r = await fetch('/api/logout', { method: 'POST', credentials: 'same-origin' });
+    j = await r.json();
+  } catch (e) { /* gone anyway */ }
   me = null;
   showSession();
-  showResult('', 'logged out · ' + clock(), 0);
+  showResult('', 'logged out', 0, j.time);
 }
 
 async function sendCommand(body, button) {
   const label = body.action.replace('_', ' ');
   if (!me) {
-    showResult('bad', '✘ ' + label + ': log in first · ' + clock(), 0);
+    showResult('bad', '✘ ' + label + ': log in first', 0);
     $('username').focus();
     return;
   }
-  showResult('', label + ': sending…', 0);
+  showResult('', label + ': sending…', 'sending');
   button.disabled = true;
   try {
     const r = await fetch('/api/command', {
@@ -483,16 +640,15 @@ async function sendCommand(body, button) {
     });
     let j = {};
     try { j = await r.json(); } catch (e) { /* non-JSON error body */ }
-    const time = clock();
     if (r.status === 200 && j.accepted) {
       let text = '✔ ' + label + ' accepted (' + j.code_name + ')';
       if (body.action === 'set_velocity') text += ', applied ' + fmt(j.applied_value_mps, 3, 1000) + ' mm/s';
-      showResult('ok', text + ' · ' + time, r.status);
+      showResult('ok', text, r.status, j.time);
     } else if (r.status === 409) {
-      showResult('bad', '✘ ' + label + ' refused by the controller: ' + j.code_name + ' · ' + time, r.status);
+      showResult('bad', '✘ ' + label + ' refused by the controller: ' + j.code_name, r.status, j.time);
     } else {
       if (r.status === 401) { me = null; showSession(); }
-      showResult('bad', '✘ ' + label + ' failed (HTTP ' + r.status + '): ' + (j.error || r.statusText) + ' · ' + time, r.status);
+      showResult('bad', '✘ ' + label + ' failed (HTTP ' + r.status + '): ' + (j.error || r.statusText), r.status, j.time);
     }
   } catch (e) {
     showResult('bad', '✘ ' + label + ': no connection to hmi-bridge', -1);
@@ -513,23 +669,28 @@ function setup() {
   $('btn-ack').addEventListener('click', (e) => sendCommand({ action: 'acknowledge' }, e.currentTarget));
   const apply = (e) => {
     const mmps = parseFloat($('velocity').value);
-    if (!isFinite(mmps)) { showResult('bad', '✘ enter a velocity in mm/s', 0); return; }
+    if (!isFinite(mmps)) { showResult('bad', '✘ set velocity: enter a velocity in mm/s', 0); return; }
     if (vmaxMps != null && (mmps < 0 || mmps > vmaxMps * 1000 + 1e-9)) {
-      showResult('bad', '✘ velocity must be within 0 … ' + fmt(vmaxMps, 3, 1000) + ' mm/s', 0);
+      showResult('bad', '✘ set velocity: must be within 0 … ' + fmt(vmaxMps, 3, 1000) + ' mm/s', 0);
       return;
     }
     sendCommand({ action: 'set_velocity', value_mps: mmps / 1000 }, $('btn-apply'));
   };
   $('btn-apply').addEventListener('click', apply);
   $('velocity').addEventListener('keydown', (e) => { if (e.key === 'Enter') apply(e); });
-  for (const b of document.querySelectorAll('button.win')) {
+  // The plot-window buttons are the ones that carry a window (data-win), nothing else.
+  const wins = document.querySelectorAll('button[data-win]');
+  for (const b of wins) {
     b.addEventListener('click', () => {
-      windowS = Number(b.dataset.win);
-      for (const o of document.querySelectorAll('button.win')) o.classList.toggle('active', o === b);
+      const w = Number(b.dataset.win);
+      if (!(w > 0)) return;
+      windowS = w;
+      for (const o of wins) o.classList.toggle('active', o === b);
       dirty = true;
     });
   }
-  window.addEventListener('resize', () => { dirty = true; });
+  window.addEventListener('resize', () => { dirty = true; refitAll(); });
+  pumpEvents(true);
   setInterval(watchdog, 250);
   loadHistory().finally(connectStream);
   requestAnimationFrame(frame);

@@ -9,6 +9,7 @@
 
 pub mod auth;
 pub mod cli;
+pub mod events;
 pub mod ipc;
 pub mod mqtt;
 pub mod opcua;
@@ -89,6 +90,14 @@ pub struct Config {
     pub mqtt: MqttConfig,
     /// The configuration file's directory (the current directory for the embedded default).
     pub dir: PathBuf,
+    /// `safety.latch_law_faults`: which of the controller's faults wait for an
+    /// acknowledge (the alarm list says so; the bridge does not validate `[safety]`).
+    pub latch_law_faults: bool,
+    /// `safety.action` as written (`hold` or `ramp`): the page says what a fault does.
+    pub fault_action: String,
+    /// `safety.stop_rate_n_per_s`: the rate at which an operator HOLD ramps the thrust to
+    /// the standstill thrust [N/s] (the page's help says it).
+    pub stop_rate_n_per_s: f64,
 }
 
 impl Config {
@@ -128,6 +137,9 @@ impl Config {
                 .ipc_root_dir(|r| shield_protocol::check_config_root_dir(r, &ipc_prefix))?,
             ipc_prefix,
             migration_warning: f.migration_warning(),
+            latch_law_faults: f.raw.safety.latch_law_faults,
+            fault_action: f.raw.safety.action.clone(),
+            stop_rate_n_per_s: f.raw.safety.stop_rate_n_per_s,
         })
     }
 
@@ -226,6 +238,9 @@ pub fn main_entry() -> ExitCode {
         history_rate_hz: cfg.hmi.history_rate_hz,
         velocity_max_mps: cfg.link.velocity_max_mps,
         ipc_prefix: tag.clone(),
+        latch_law_faults: cfg.latch_law_faults,
+        fault_action: cfg.fault_action.clone(),
+        stop_rate_n_per_s: cfg.stop_rate_n_per_s,
     };
     let shared = Arc::new(Shared::new(settings));
     let stop = Arc::new(AtomicBool::new(false));
@@ -515,6 +530,33 @@ mod tests {
             .unwrap();
         let text = shield_config::DEFAULT_TOML.replacen(line, "kb2 = -1.0", 1);
         Config::from_file(&ConfigFile::parse(&text, "x.toml").unwrap()).unwrap();
+    }
+
+    /// What the page says about HOLD and faults comes from the controller's `[safety]`.
+    #[test]
+    fn the_safety_keys_the_page_explains_are_read_from_the_file() {
+        let d = Config::embedded_default();
+        assert_eq!(
+            (
+                d.fault_action.as_str(),
+                d.stop_rate_n_per_s,
+                d.latch_law_faults
+            ),
+            ("hold", 2e6, true)
+        );
+        let text = shield_config::DEFAULT_TOML
+            .replacen("action = \"hold\"", "action = \"ramp\"", 1)
+            .replacen("stop_rate_n_per_s = 2e6", "stop_rate_n_per_s = 5e5", 1)
+            .replacen("latch_law_faults = true", "latch_law_faults = false", 1);
+        let c = Config::from_file(&ConfigFile::parse(&text, "x.toml").unwrap()).unwrap();
+        assert_eq!(
+            (
+                c.fault_action.as_str(),
+                c.stop_rate_n_per_s,
+                c.latch_law_faults
+            ),
+            ("ramp", 5e5, false)
+        );
     }
 
     #[test]

@@ -296,7 +296,7 @@ fn points() -> Vec<Point> {
             "Status",
             DataTypeId::Boolean,
             |t| Variant::Boolean(t.safe != 0),
-            "the controller holds the safe state",
+            "the controller is in its safe state: an operator hold (the advance stopped) or a fault (the thrust held or ramped as safety.action says)",
         ),
         plain(
             "SafeReason",
@@ -382,6 +382,19 @@ fn node(ns: u16, path: &str) -> NodeId {
 fn machine_node(ns: u16) -> NodeId {
     NodeId::new(ns, "Machine")
 }
+
+/// `Hold()`: what an operator HOLD does (the same as the HMI's HOLD button).
+pub const HOLD_DESCRIPTION: &str = "stop the advance: the thrust ramps at safety.stop_rate_n_per_s \
+    to the standstill holding thrust (earth pressure + Coulomb friction) and a trim holds the \
+    shield still; ended only by Resume. A fault's safe state is different: it holds or ramps \
+    the thrust as safety.action says";
+/// `Resume()`.
+pub const RESUME_DESCRIPTION: &str = "end an operator hold: the advance restarts bumplessly from \
+    standstill towards the set point, once no other fault is active";
+/// `Acknowledge()`.
+pub const ACKNOWLEDGE_DESCRIPTION: &str = "acknowledge latched faults (barrier escape, law output, \
+    overruns, an inconsistent sensor) whose cause has cleared; the law takes over after its good \
+    samples. Does not end a hold (Resume does)";
 
 /// The operator methods: browse name, action, input arguments.
 const METHODS: [(&str, OperatorAction); 4] = [
@@ -529,11 +542,9 @@ fn populate(a: &mut AddressSpace, ns: u16, s: &OpcuaSettings) {
     for (name, action) in METHODS {
         let id = node(ns, name);
         let description = match action {
-            OperatorAction::Hold => "hold the machine: thrust to the safe hold".to_owned(),
-            OperatorAction::Resume => "resume advancing from a hold".to_owned(),
-            OperatorAction::Acknowledge => {
-                "acknowledge a safe state whose cause has cleared".to_owned()
-            }
+            OperatorAction::Hold => HOLD_DESCRIPTION.to_owned(),
+            OperatorAction::Resume => RESUME_DESCRIPTION.to_owned(),
+            OperatorAction::Acknowledge => ACKNOWLEDGE_DESCRIPTION.to_owned(),
             OperatorAction::SetVelocity => {
                 format!("set the advance speed set point, value_mps in [0, {v_max}] m/s")
             }
@@ -1251,6 +1262,8 @@ mod tests {
             samples_received: 1,
             schema_rejected: 0,
             subscriber_open: true,
+            unix_ms: 1_700_000_000_000,
+            events_rev: 0,
         }
     }
 
@@ -1309,6 +1322,23 @@ mod tests {
     fn a_safe_state_found_at_start_is_reported() {
         let mut w = SafeWatch::default();
         assert_eq!(kinds(&w.update(&tel(true, 5))), [true]);
+    }
+
+    #[test]
+    fn the_method_descriptions_say_which_stops_and_which_holds() {
+        // HOLD stops the advance; a fault acts as configured; RESUME restarts from
+        // standstill; an acknowledge never ends a hold.
+        assert!(HOLD_DESCRIPTION.starts_with("stop the advance"));
+        for w in [
+            "standstill holding thrust",
+            "stop_rate_n_per_s",
+            "only by Resume",
+            "safety.action",
+        ] {
+            assert!(HOLD_DESCRIPTION.contains(w), "{w}: {HOLD_DESCRIPTION}");
+        }
+        assert!(RESUME_DESCRIPTION.contains("bumplessly from standstill"));
+        assert!(ACKNOWLEDGE_DESCRIPTION.contains("Does not end a hold"));
     }
 
     #[test]

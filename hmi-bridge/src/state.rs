@@ -1,6 +1,6 @@
 //! The shared snapshot between the iceoryx2 thread (writer) and the web side (readers):
-//! the newest telemetry sample, the decimated history ring and the command and login
-//! counters.
+//! the newest telemetry sample, the decimated history ring, the command and login
+//! counters and the alarm and event list ([`crate::events`]).
 //!
 //! One `Mutex` guards it. The writer holds it for one sample update (a few hundred ns); the
 //! readers copy what they need under the lock and format outside it, so neither side ever
@@ -12,6 +12,8 @@ use std::sync::{Mutex, MutexGuard};
 use std::time::Instant;
 
 use shield_protocol::ControllerTelemetry;
+
+use crate::events::{self, EventLog, Operator, Stamp};
 
 /// Telemetry older than this counts as "no data" (controller disconnected) [s].
 pub const STALE_AFTER_S: f64 = 0.5;
@@ -30,6 +32,14 @@ pub struct Settings {
     pub velocity_max_mps: f64,
     /// iceoryx2 prefix tag in use.
     pub ipc_prefix: String,
+    /// `safety.latch_law_faults`: the controller's law faults wait for an acknowledge.
+    pub latch_law_faults: bool,
+    /// `safety.action`: what the controller does with the thrust on a fault (`hold`
+    /// or `ramp`); an operator HOLD always stops the advance.
+    pub fault_action: String,
+    /// `safety.stop_rate_n_per_s`: an operator HOLD ramps the thrust to the standstill
+    /// thrust at this rate [N/s].
+    pub stop_rate_n_per_s: f64,
 }
 
 /// The newest telemetry sample and when this bridge received it.
@@ -337,6 +347,11 @@ pub struct Shared {
     logins: [AtomicU64; LoginResult::ALL.len()],
     /// The MQTT publisher's counters, when it runs.
     pub mqtt: std::sync::OnceLock<std::sync::Arc<crate::mqtt::Stats>>,
+    /// The alarm and event list (its own lock: the sample path takes it only after
+    /// releasing the snapshot's).
+    events: Mutex<EventLog>,
+    /// [`EventLog::rev`], readable without the list's lock.
+    events_rev: AtomicU64,
 }
 
 /// What a reader copies out under the lock (no history).
@@ -352,6 +367,10 @@ pub struct Snapshot {
     pub schema_rejected: u64,
     /// Subscriber open.
     pub subscriber_open: bool,
+    /// Wall clock at the copy [ms since the Unix epoch].
+    pub unix_ms: u64,
+    /// Revision of the alarm and event list.
+    pub events_rev: u64,
 }
 
 impl Snapshot {
@@ -383,11 +402,42 @@ impl Shared {
                 subscriber_opens: 0,
             }),
             start: Instant::now(),
+            events: Mutex::new(EventLog::new(settings.latch_law_faults)),
+            events_rev: AtomicU64::new(0),
             settings,
             commands: Default::default(),
             logins: Default::default(),
             mqtt: std::sync::OnceLock::new(),
         }
+    }
+
+    /// Now on the bridge's clocks: the wall clock and the bridge time.
+    #[must_use]
+    pub fn stamp(&self) -> Stamp {
+        Stamp {
+            unix_ms: unix_ms_now(),
+            t_hmi_s: self.now_s(),
+        }
+    }
+
+    fn event_log(&self) -> MutexGuard<'_, EventLog> {
+        self.events
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// Records an audit record (command, login, logout) in the event list.
+    pub fn log_operator(&self, op: Operator) {
+        let at = self.stamp();
+        let mut l = self.event_log();
+        l.operator(at, op);
+        self.events_rev.store(l.rev(), Ordering::Relaxed);
+    }
+
+    /// A copy of the alarm and event list with the newest `limit` events.
+    #[must_use]
+    pub fn events(&self, limit: usize) -> events::Listing {
+        self.event_log().copy(limit)
     }
 
     /// Bridge time [s since start].
@@ -420,6 +470,14 @@ impl Shared {
         });
         g.samples_received += 1;
         g.history.offer(HistPoint::from_sample(now, tel));
+        drop(g);
+        let at = Stamp {
+            unix_ms: unix_ms_now(),
+            t_hmi_s: now,
+        };
+        let mut l = self.event_log();
+        l.observe(at, tel);
+        self.events_rev.store(l.rev(), Ordering::Relaxed);
         true
     }
 
@@ -433,6 +491,8 @@ impl Shared {
             samples_received: g.samples_received,
             schema_rejected: g.schema_rejected,
             subscriber_open: g.subscriber_open,
+            unix_ms: unix_ms_now(),
+            events_rev: self.events_rev.load(Ordering::Relaxed),
         }
     }
 
@@ -479,6 +539,14 @@ impl Shared {
     }
 }
 
+/// The wall clock [ms since the Unix epoch] (0 if it is set before 1970).
+#[must_use]
+pub fn unix_ms_now() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -507,6 +575,9 @@ mod tests {
             history_rate_hz: 10.0,
             velocity_max_mps: 0.005,
             ipc_prefix: "x".into(),
+            latch_law_faults: true,
+            fault_action: "hold".into(),
+            stop_rate_n_per_s: 2e6,
         });
         let t = ControllerTelemetry {
             seq: 3,

@@ -1,5 +1,6 @@
 //! Formatting of the shared snapshot for the outside: the status JSON (also the SSE event
-//! payload), the history as JSON columns and CSV, and the Prometheus text exposition.
+//! payload), the history as JSON columns and CSV, the alarm and event list, the
+//! product's clock as an operator reads it, and the Prometheus text exposition.
 //! Everything here works on copies taken under the lock, never under it.
 
 use std::borrow::Cow;
@@ -10,6 +11,7 @@ use shield_protocol::{
     CommandMode, ControllerTelemetry, LawKind, SafeReason, WAKE_LATENCY_BOUNDS_NS, rt_flags,
 };
 
+use crate::events::{self, Clears, Stamp};
 use crate::state::{
     CommandCounts, CommandLabel, CommandResult, HistPoint, LoginResult, Settings, Snapshot,
     barrier_ratio,
@@ -237,12 +239,25 @@ pub struct StatusView<'a> {
     writes_note: &'a str,
     history_s: f64,
     history_rate_hz: f64,
+    /// `safety.action`: what a fault does with the thrust (`hold` or `ramp`).
+    fault_action: &'a str,
+    /// `safety.stop_rate_n_per_s`: the ramp of an operator HOLD to the standstill thrust [N/s].
+    stop_rate_n_per_s: f64,
+    /// The bridge's wall clock at the copy [ms since the Unix epoch].
+    t_unix_ms: u64,
+    /// The same as the machine's local time of day, HH:MM:SS.
+    time: String,
+    /// The machine's offset from UTC [s]: the page shows the bridge's stamps in it.
+    utc_offset_s: i64,
+    /// Revision of `GET /api/events` (it changes when the list does).
+    events_rev: u64,
     telemetry: Option<TelemetryView>,
 }
 
 /// The status JSON text.
 #[must_use]
 pub fn status_json(s: &Snapshot, settings: &Settings, access: &Access) -> String {
+    let clock = local_time(s.unix_ms);
     let v = StatusView {
         connected: s.connected(),
         data_age_s: s.data_age_s(),
@@ -256,10 +271,137 @@ pub fn status_json(s: &Snapshot, settings: &Settings, access: &Access) -> String
         writes_note: &access.note,
         history_s: settings.history_s,
         history_rate_hz: settings.history_rate_hz,
+        fault_action: &settings.fault_action,
+        stop_rate_n_per_s: settings.stop_rate_n_per_s,
+        t_unix_ms: s.unix_ms,
+        time: clock.hms,
+        utc_offset_s: clock.utc_offset_s,
+        events_rev: s.events_rev,
         telemetry: s.latest.map(|l| TelemetryView::new(&l.tel, l.rx_t_hmi_s)),
     };
     // Serialising plain numbers/strings cannot fail (non-finite floats become null).
     serde_json::to_string(&v).unwrap_or_else(|_| "{}".into())
+}
+
+/// A wall-clock time as the machine's operators read it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LocalTime {
+    /// Time of day, `HH:MM:SS`.
+    pub hms: String,
+    /// Date and time, `YYYY-MM-DD HH:MM:SS.mmm`.
+    pub full: String,
+    /// The zone's offset from UTC at that time [s] (east positive).
+    pub utc_offset_s: i64,
+}
+
+/// A wall-clock time [ms since the Unix epoch] in the machine's local time zone (the
+/// bridge's `TZ`, else `/etc/localtime`). Every time the HMI shows comes from here or
+/// from `utc_offset_s` applied to the bridge's stamps, never from the browser's clock.
+#[must_use]
+pub fn local_time(unix_ms: u64) -> LocalTime {
+    let secs = libc::time_t::try_from(unix_ms / 1000).unwrap_or(libc::time_t::MAX);
+    let ms = unix_ms % 1000;
+    // SAFETY: localtime_r writes only into the `tm` we pass and reads `secs`; a zeroed
+    // `tm` is a valid value of the plain C struct.
+    let mut tm: libc::tm = unsafe { std::mem::zeroed() };
+    let ok = !unsafe { libc::localtime_r(&raw const secs, &raw mut tm) }.is_null();
+    if !ok {
+        return LocalTime {
+            hms: "--:--:--".into(),
+            full: format!("{unix_ms} ms since 1970"),
+            utc_offset_s: 0,
+        };
+    }
+    let hms = format!("{:02}:{:02}:{:02}", tm.tm_hour, tm.tm_min, tm.tm_sec);
+    let full = format!(
+        "{:04}-{:02}-{:02} {hms}.{ms:03}",
+        i64::from(tm.tm_year) + 1900,
+        tm.tm_mon + 1,
+        tm.tm_mday
+    );
+    // `tm_gmtoff` is a C long: i64 here, i32 on 32-bit targets.
+    #[allow(clippy::useless_conversion)]
+    let utc_offset_s = i64::from(tm.tm_gmtoff);
+    LocalTime {
+        hms,
+        full,
+        utc_offset_s,
+    }
+}
+
+/// The forms of a time stamp every JSON answer carries.
+fn stamp_json(at: Stamp) -> serde_json::Value {
+    let l = local_time(at.unix_ms);
+    serde_json::json!({"t_unix_ms": at.unix_ms, "time": l.hms, "date_time": l.full, "t_hmi_s": at.t_hmi_s})
+}
+
+/// `GET /api/events`: the active faults, the events newest first, the safe-state
+/// periods, and the bridge's clock `now`.
+#[must_use]
+pub fn events_json(c: &events::Listing, now: Stamp) -> String {
+    use serde_json::{Value, json};
+    let active: Vec<Value> = c
+        .active
+        .iter()
+        .map(|f| {
+            json!({
+                "code": f.code,
+                "name": f.name,
+                "primary": f.primary,
+                "since": stamp_json(f.since),
+                "since_t_s": f.since_t_s,
+                "clears": f.clears.name(),
+                "latched": matches!(f.clears, Clears::Acknowledge | Clears::Resume),
+                "waits_for": match f.clears {
+                    Clears::Acknowledge if f.acknowledged.is_some() => "good samples (acknowledged)",
+                    Clears::Acknowledge => "acknowledge",
+                    Clears::Resume => "resume",
+                    Clears::ByItself => "good data",
+                    Clears::Stop => "restart",
+                },
+                "acknowledged": f.acknowledged.map(stamp_json),
+            })
+        })
+        .collect();
+    let list: Vec<Value> = c
+        .events
+        .iter()
+        .map(|e| {
+            let mut v = json!({
+                "id": e.id,
+                "kind": e.kind.name(),
+                "alarm": e.kind.is_alarm(),
+                "text": e.text,
+                "at": stamp_json(e.at),
+                "t_s": e.t_s,
+            });
+            if let Some(o) = &e.operator {
+                v["user"] = json!(o.user);
+                v["role"] = json!(o.role);
+                v["command"] = json!(o.command);
+                v["argument"] = json!(o.argument);
+                v["result"] = json!(o.result);
+                v["response"] = json!(o.response);
+            }
+            v
+        })
+        .collect();
+    let periods: Vec<Value> = c
+        .periods
+        .iter()
+        .map(|p| json!({"from_t_hmi_s": p.from_t_hmi_s, "to_t_hmi_s": p.to_t_hmi_s, "reason": p.reason}))
+        .collect();
+    json!({
+        "rev": c.rev,
+        "now": stamp_json(now),
+        "recorded": c.recorded,
+        "capacity": events::CAPACITY,
+        "count": list.len(),
+        "active_faults": active,
+        "events": list,
+        "safe_periods": periods,
+    })
+    .to_string()
 }
 
 /// History columns (one array per quantity, SI units in the names).
@@ -724,6 +866,8 @@ mod tests {
             samples_received: 1,
             schema_rejected: 0,
             subscriber_open: true,
+            unix_ms: 1_700_000_000_123,
+            events_rev: 7,
         }
     }
 
@@ -851,6 +995,9 @@ mod tests {
                 history_rate_hz: 20.0,
                 velocity_max_mps: 0.005,
                 ipc_prefix: "p".into(),
+                latch_law_faults: true,
+                fault_action: "hold".into(),
+                stop_rate_n_per_s: 1.5e6,
             },
             &Access {
                 writes_enabled: false,
@@ -866,6 +1013,130 @@ mod tests {
         assert_eq!(v["writes_note"], "no account");
         // kb2 = 0: ratio undefined -> null.
         assert!(v["telemetry"]["barrier_ratio"].is_null());
+        // The product's clock: the bridge's stamp, its local form and its zone.
+        assert_eq!(v["t_unix_ms"], 1_700_000_000_123_u64);
+        let l = local_time(1_700_000_000_123);
+        assert_eq!(v["time"], l.hms.as_str());
+        assert_eq!(v["utc_offset_s"], l.utc_offset_s);
+        assert_eq!(v["events_rev"], 7);
+        assert_eq!(v["fault_action"], "hold");
+        assert_eq!(v["stop_rate_n_per_s"], 1.5e6);
+        assert_eq!(v["telemetry"]["thrust_limited"], false);
+    }
+
+    #[test]
+    fn local_time_forms_agree_with_the_offset() {
+        // 2023-11-14 22:13:20.123 UTC.
+        let l = local_time(1_700_000_000_123);
+        assert!(l.utc_offset_s.abs() <= 14 * 3600, "{l:?}");
+        let local_s = 1_700_000_000 + l.utc_offset_s;
+        let sod = local_s.rem_euclid(86_400);
+        let want = format!("{:02}:{:02}:{:02}", sod / 3600, sod / 60 % 60, sod % 60);
+        assert_eq!(l.hms, want, "{l:?}");
+        assert_eq!(l.full.len(), "2023-11-14 22:13:20.123".len(), "{l:?}");
+        assert!(l.full.ends_with(&format!("{want}.123")), "{l:?}");
+        assert!(l.full.starts_with("2023-11-1"), "{l:?}");
+        // Midnight pads, milliseconds keep three digits.
+        let m = local_time(5);
+        assert!(m.full.ends_with(".005"), "{m:?}");
+    }
+
+    fn fault_sample(
+        safe: bool,
+        entries: u64,
+        reason: SafeReason,
+        faults: &[SafeReason],
+    ) -> ControllerTelemetry {
+        ControllerTelemetry {
+            safe: u32::from(safe),
+            safe_state_entries: entries,
+            safe_reason: reason.as_u32(),
+            active_faults: faults.iter().fold(0, |m, f| m | (1 << f.as_u32())),
+            t_s: 12.5,
+            ..Default::default()
+        }
+    }
+
+    fn stamp(t: f64) -> Stamp {
+        Stamp {
+            unix_ms: 1_700_000_000_000 + (t * 1000.0) as u64,
+            t_hmi_s: t,
+        }
+    }
+
+    #[test]
+    fn events_json_has_active_faults_history_periods_and_the_clock() {
+        use crate::events::{EventLog, Operator};
+        let esc = SafeReason::BarrierEscape;
+        let hold = SafeReason::OperatorHold;
+        let mut l = EventLog::new(true);
+        // Samples within the bridge's staleness limit of each other (no telemetry gap).
+        l.observe(stamp(1.6), &fault_sample(false, 0, SafeReason::None, &[]));
+        l.observe(stamp(2.0), &fault_sample(true, 1, esc, &[esc]));
+        l.observe(stamp(2.5), &fault_sample(true, 1, esc, &[esc, hold]));
+        l.operator(
+            stamp(3.0),
+            Operator {
+                user: "anna".into(),
+                role: "operator".into(),
+                command: "acknowledge".into(),
+                argument: String::new(),
+                result: "accepted".into(),
+                response: "request 5: ok".into(),
+            },
+        );
+        let v: serde_json::Value =
+            serde_json::from_str(&events_json(&l.copy(100), stamp(4.0))).expect("json");
+        assert_eq!(v["now"]["t_unix_ms"], 1_700_000_004_000_u64);
+        assert_eq!(v["now"]["time"], local_time(1_700_000_004_000).hms.as_str());
+        assert_eq!(v["capacity"], events::CAPACITY);
+        assert_eq!(v["recorded"], 3);
+        assert_eq!(v["count"], 3);
+        let a = v["active_faults"].as_array().expect("active");
+        assert_eq!(a.len(), 2);
+        assert_eq!(a[0]["name"], "barrier escape |eta2| >= kb2");
+        assert_eq!(a[0]["primary"], true);
+        assert_eq!(a[0]["latched"], true);
+        assert_eq!(a[0]["clears"], "acknowledge");
+        assert_eq!(a[0]["waits_for"], "good samples (acknowledged)");
+        assert_eq!(a[0]["acknowledged"]["t_unix_ms"], 1_700_000_003_000_u64);
+        assert_eq!(a[0]["since"]["t_hmi_s"], 2.0);
+        assert_eq!(a[0]["since_t_s"], 12.5);
+        assert_eq!(a[1]["name"], "operator hold");
+        assert_eq!(a[1]["waits_for"], "resume");
+        assert!(a[1]["acknowledged"].is_null());
+        let e = v["events"].as_array().expect("events");
+        // Newest first: the acknowledge, the hold raised during the safe state, the entry.
+        assert_eq!(e[0]["kind"], "command");
+        assert_eq!(e[0]["alarm"], false);
+        assert_eq!(e[0]["user"], "anna");
+        assert_eq!(e[0]["role"], "operator");
+        assert_eq!(e[0]["command"], "acknowledge");
+        assert_eq!(e[0]["result"], "accepted");
+        assert_eq!(e[0]["response"], "request 5: ok");
+        assert_eq!(e[0]["text"], "acknowledge · accepted");
+        assert!(e[0]["t_s"].is_null());
+        assert_eq!(e[1]["kind"], "fault_raised");
+        assert_eq!(e[1]["text"], "fault active: operator hold");
+        assert_eq!(e[2]["kind"], "safe_entered");
+        assert_eq!(e[2]["alarm"], true);
+        assert_eq!(e[2]["t_s"], 12.5);
+        assert!(e[2].get("user").is_none(), "a machine event has no user");
+        assert!(
+            e.windows(2)
+                .all(|w| w[0]["id"].as_u64() > w[1]["id"].as_u64())
+        );
+        let p = v["safe_periods"].as_array().expect("periods");
+        assert_eq!(p.len(), 1);
+        assert_eq!(p[0]["from_t_hmi_s"], 2.0);
+        assert!(p[0]["to_t_hmi_s"].is_null(), "still in the safe state");
+        assert_eq!(p[0]["reason"], "barrier escape |eta2| >= kb2");
+        // The limit applies to the history, not to the active faults or the periods.
+        let v: serde_json::Value =
+            serde_json::from_str(&events_json(&l.copy(1), stamp(4.0))).expect("json");
+        assert_eq!(v["count"], 1);
+        assert_eq!(v["active_faults"].as_array().map(Vec::len), Some(2));
+        assert_eq!(v["safe_periods"].as_array().map(Vec::len), Some(1));
     }
 }
 

@@ -217,6 +217,35 @@ pub fn audit(
     }
 }
 
+impl App {
+    /// One audit record ([`audit`]) that also goes into the HMI's event list. What an
+    /// unauthenticated caller causes (refusals before authentication, failed and
+    /// rate-limited logins: `role = "-"`) stays in the audit log and the login counters
+    /// only: anyone can send it, and it must not push the operators' record out of the
+    /// bounded list.
+    pub fn audit(
+        &self,
+        user: &str,
+        role: &str,
+        command: &str,
+        argument: &str,
+        result: &str,
+        controller_response: &str,
+    ) {
+        audit(user, role, command, argument, result, controller_response);
+        if role != "-" {
+            self.shared.log_operator(crate::events::Operator {
+                user: user.to_owned(),
+                role: role.to_owned(),
+                command: command.to_owned(),
+                argument: argument.to_owned(),
+                result: result.to_owned(),
+                response: controller_response.to_owned(),
+            });
+        }
+    }
+}
+
 /// All routes.
 pub fn router(app: Arc<App>) -> Router {
     Router::new()
@@ -232,6 +261,7 @@ pub fn router(app: Arc<App>) -> Router {
         .route("/api/stream", get(stream))
         .route("/api/history", get(history_json))
         .route("/api/history.csv", get(history_csv))
+        .route("/api/events", get(events))
         .route("/metrics", get(metrics))
         .route("/api/command", post(command))
         .route("/api/login", post(login))
@@ -390,6 +420,49 @@ async fn history_json(State(app): State<Arc<App>>, RawQuery(q): RawQuery) -> Res
         StatusCode::OK,
         views::history_json(now, seconds, st.history_rate_hz, &pts),
     )
+}
+
+/// `limit=N` of a query string: at most N events, clamped to `[0, max]` (absent: `max`,
+/// everything kept). Not a whole number: the 400 body naming the field and the range.
+fn parse_limit(query: Option<&str>, max: usize) -> Result<usize, serde_json::Value> {
+    let Some(raw) = query.and_then(|q| q.split('&').find_map(|kv| kv.strip_prefix("limit=")))
+    else {
+        return Ok(max);
+    };
+    match raw.parse::<u64>() {
+        Ok(n) => Ok(usize::try_from(n).unwrap_or(usize::MAX).min(max)),
+        Err(_) => Err(json!({
+            "error": format!("query parameter `limit` = {raw:?} must be a whole number of events in [0, {max}]"),
+            "field": "limit",
+            "allowed_min": 0,
+            "allowed_max": max,
+        })),
+    }
+}
+
+async fn events(State(app): State<Arc<App>>, RawQuery(q): RawQuery) -> Response {
+    let limit = match parse_limit(q.as_deref(), crate::events::CAPACITY) {
+        Ok(n) => n,
+        Err(body) => return json_value(StatusCode::BAD_REQUEST, &body),
+    };
+    let copy = app.shared.events(limit);
+    json_response(
+        StatusCode::OK,
+        views::events_json(&copy, app.shared.stamp()),
+    )
+}
+
+/// The bridge's clock for an answer: `t_unix_ms` and the local `time` (HH:MM:SS) an
+/// operator reads.
+fn stamp_fields(v: &mut serde_json::Value) {
+    let ms = crate::state::unix_ms_now();
+    v["t_unix_ms"] = json!(ms);
+    v["time"] = json!(views::local_time(ms).hms);
+}
+
+fn json_stamped(status: StatusCode, mut v: serde_json::Value) -> Response {
+    stamp_fields(&mut v);
+    json_value(status, &v)
 }
 
 async fn history_csv(State(app): State<Arc<App>>, RawQuery(q): RawQuery) -> Response {
@@ -559,7 +632,7 @@ pub fn record(
     controller_response: &str,
 ) {
     app.shared.count_command(command, r);
-    audit(
+    app.audit(
         &actor.user,
         actor.role,
         command.label(),
@@ -580,7 +653,7 @@ fn refuse(
     v: &serde_json::Value,
 ) -> Response {
     record(app, actor, command, argument, r, "-");
-    json_value(status, v)
+    json_stamped(status, v.clone())
 }
 
 fn action_name(a: OperatorAction) -> &'static str {
@@ -871,19 +944,19 @@ async fn forward(app: &App, actor: &Actor, cmd: Command, argument: &str) -> Resp
                 "user": actor.user,
             });
             if accepted {
-                json_value(StatusCode::OK, &v)
+                json_stamped(StatusCode::OK, v)
             } else {
                 v["error"] = json!(format!("controller refused: {code_name}"));
-                json_value(StatusCode::CONFLICT, &v)
+                json_stamped(StatusCode::CONFLICT, v)
             }
         }
-        Dispatched::NoAnswer { request_id, why } => json_value(
+        Dispatched::NoAnswer { request_id, why } => json_stamped(
             StatusCode::GATEWAY_TIMEOUT,
-            &json!({"request_id": request_id, "action": action, "error": why}),
+            json!({"request_id": request_id, "action": action, "error": why}),
         ),
-        Dispatched::Unavailable { request_id } => json_value(
+        Dispatched::Unavailable { request_id } => json_stamped(
             StatusCode::GATEWAY_TIMEOUT,
-            &json!({"request_id": request_id, "action": action, "error": "iceoryx2 operator channel unavailable"}),
+            json!({"request_id": request_id, "action": action, "error": "iceoryx2 operator channel unavailable"}),
         ),
     }
 }
@@ -917,14 +990,14 @@ impl App {
         let users = self.users.current();
         if users.users.is_empty() {
             self.shared.count_login(LoginResult::Disabled);
-            audit(username, "-", "login", "", "disabled", "-");
+            self.audit(username, "-", "login", "", "disabled", "-");
             return LoginCheck::Disabled;
         }
         let ukey = user_key(username);
         if self.user_failures.locked(&ukey, now) || self.addr_failures.locked(akey, now) {
             self.shared.count_login(LoginResult::RateLimited);
             tracing::warn!(user = %username, source = %source, "login refused: too many failed logins");
-            audit(
+            self.audit(
                 username,
                 "-",
                 "login",
@@ -950,7 +1023,7 @@ impl App {
             self.addr_failures.fail(akey, now);
             self.shared.count_login(LoginResult::Failed);
             tracing::warn!(user = %username, source = %source, "login failed: wrong user name or password");
-            audit(
+            self.audit(
                 username,
                 "-",
                 "login",
@@ -1017,12 +1090,12 @@ async fn login(
     {
         LoginCheck::Verified(u) => u,
         LoginCheck::Disabled => {
-            return json_value(StatusCode::FORBIDDEN, &json!({"error": app.access().note}));
+            return json_stamped(StatusCode::FORBIDDEN, json!({"error": app.access().note}));
         }
         LoginCheck::RateLimited => {
-            let mut r = json_value(
+            let mut r = json_stamped(
                 StatusCode::TOO_MANY_REQUESTS,
-                &json!({"error": format!("too many failed logins: at most {MAX_FAILURES} per {} s for a user, {MAX_FAILURES_PER_ADDR} for an address; try again later", FAILURE_WINDOW.as_secs())}),
+                json!({"error": format!("too many failed logins: at most {MAX_FAILURES} per {} s for a user, {MAX_FAILURES_PER_ADDR} for an address; try again later", FAILURE_WINDOW.as_secs())}),
             );
             r.headers_mut().insert(
                 header::RETRY_AFTER,
@@ -1031,9 +1104,9 @@ async fn login(
             return r;
         }
         LoginCheck::Failed => {
-            return with_www_authenticate(json_value(
+            return with_www_authenticate(json_stamped(
                 StatusCode::UNAUTHORIZED,
-                &json!({"error": "wrong user name or password"}),
+                json!({"error": "wrong user name or password"}),
             ));
         }
     };
@@ -1048,7 +1121,7 @@ async fn login(
         }
     };
     app.shared.count_login(LoginResult::Success);
-    audit(
+    app.audit(
         &user.name,
         user.role.name(),
         "login",
@@ -1057,9 +1130,9 @@ async fn login(
         "-",
     );
     let ttl = app.sessions.ttl().as_secs();
-    let mut r = json_value(
+    let mut r = json_stamped(
         StatusCode::OK,
-        &json!({
+        json!({
             "token": token,
             "token_type": "Bearer",
             "user": user.name,
@@ -1077,9 +1150,9 @@ async fn logout(State(app): State<Arc<App>>, headers: HeaderMap) -> Response {
     let who = app.identify(&headers).ok();
     let ended = presented_token(&headers).is_some_and(|t| app.sessions.remove(&t));
     if let Some(w) = &who {
-        audit(&w.user, w.role.name(), "logout", "", "accepted", "-");
+        app.audit(&w.user, w.role.name(), "logout", "", "accepted", "-");
     }
-    let mut r = json_value(StatusCode::OK, &json!({"logged_out": ended}));
+    let mut r = json_stamped(StatusCode::OK, json!({"logged_out": ended}));
     r.headers_mut()
         .insert(header::SET_COOKIE, session_cookie("", 0));
     r
@@ -1143,5 +1216,32 @@ mod tests {
         }
         let e = parse_command(br#"{"action":"set_velocity","value_mps":0.01}"#, v).unwrap_err();
         assert!(e.message.contains("[0, 0.005] m/s"), "{}", e.message);
+    }
+
+    #[test]
+    fn the_event_limit_is_clamped_and_a_bad_one_names_the_field_and_range() {
+        assert_eq!(parse_limit(None, 500), Ok(500));
+        assert_eq!(parse_limit(Some("seconds=3"), 500), Ok(500));
+        assert_eq!(parse_limit(Some("limit=0"), 500), Ok(0));
+        assert_eq!(parse_limit(Some("x=1&limit=20"), 500), Ok(20));
+        assert_eq!(parse_limit(Some("limit=100000"), 500), Ok(500));
+        assert_eq!(
+            parse_limit(Some("limit=99999999999999999999999"), 500).map_err(|_| ()),
+            Err(()),
+            "beyond u64 is not a number of events"
+        );
+        for bad in ["-1", "abc", "1.5", "", "1e3", " 3"] {
+            let e = parse_limit(Some(&format!("limit={bad}")), 500).unwrap_err();
+            assert_eq!(e["field"], "limit", "{bad:?}: {e}");
+            assert_eq!(e["allowed_min"], 0);
+            assert_eq!(e["allowed_max"], 500);
+            let msg = e["error"].as_str().unwrap();
+            assert!(
+                msg.contains("`limit`")
+                    && msg.contains("[0, 500]")
+                    && msg.contains(&format!("{bad:?}")),
+                "{msg}"
+            );
+        }
     }
 }

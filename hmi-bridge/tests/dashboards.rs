@@ -68,6 +68,8 @@ fn full_snapshot() -> Snapshot {
         samples_received: 500,
         schema_rejected: 0,
         subscriber_open: true,
+        unix_ms: 1_700_000_000_000,
+        events_rev: 0,
     }
 }
 
