@@ -2,9 +2,15 @@
 //! W3C WebDriver HTTP API (a small HTTP/1.1 client on `TcpStream`), against the real stack:
 //! `plant-emulator` (lockstep), `rt-controller run` and `hmi-bridge`.
 //!
-//! The page must show live values, send a velocity setpoint that the controller applies, show
-//! and clear the SAFE STATE banner for an operator hold, draw its plots, fit a 1600 x 1000
-//! window and log no console errors. A screenshot lands in the scratch directory, and in
+//! As an operator would: log in, set a velocity, HOLD, RESUME, a setpoint the ground
+//! cannot give (the THRUST-LIMITED banner, whole, and only while the controller reports
+//! it), back to a normal one, log out. After each step the alarm and event list shows it
+//! with the user and the machine's time; the command results carry the machine's time,
+//! not the browser's (the browser runs in another time zone than the bridge); the
+//! safe-state period of the hold is shaded on the plots; the plots still draw after the
+//! logout. At 1100 x 760, 1366 x 768 and 1920 x 1080 the page fits its window without
+//! scrolling, with the banners, the operator panel, the plots and the event list inside
+//! it. No console errors. A screenshot (1100 x 760) lands in the scratch directory, and in
 //! `docs/hmi.png` when `SHIELD_UPDATE_SCREENSHOT=1`.
 //!
 //! Needs the Debian packages `chromium` and `chromium-driver`
@@ -444,8 +450,13 @@ impl Browser {
             r#"const q = (id) => document.querySelector('[data-testid="' + id + '"]');
                const text = (id) => { const e = q(id); return e ? e.textContent.trim() : null; };
                const b = q('safe-banner');
+               const lb = q('limited-banner');
                return {
                  x1: text('x1'), f_u: text('f_u'), setpoint: text('setpoint'),
+                 limited_shown: !!lb && getComputedStyle(lb).display !== 'none',
+                 limited: lb ? lb.innerText.replace(/\s+/g, ' ').trim() : null,
+                 limited_flag: text('limited'),
+                 clock: text('clock'),
                  banner_shown: !!b && getComputedStyle(b).display !== 'none',
                  banner: b ? b.innerText.replace(/\s+/g, ' ').trim() : null,
                  reason: text('safe-reason'),
@@ -460,12 +471,50 @@ impl Browser {
             f_u: text("f_u"),
             setpoint: text("setpoint"),
             banner_shown: v["banner_shown"] == true,
+            limited_shown: v["limited_shown"] == true,
+            limited: text("limited"),
+            limited_flag: text("limited_flag"),
+            clock: text("clock"),
             banner: text("banner"),
             reason: text("reason"),
             result: text("result"),
             result_status: text("result_status"),
             connection: text("connection"),
         }
+    }
+
+    /// A Chrome DevTools Protocol command through chromedriver.
+    fn cdp(&self, cmd: &str, params: Value) -> Value {
+        let r = self.cmd(
+            "POST",
+            "/goog/cdp/execute",
+            Some(json!({"cmd": cmd, "params": params})),
+        );
+        self.ok(r, &format!("CDP {cmd}"))
+    }
+
+    /// Makes the page's viewport exactly `w` x `h` CSS px (a screen of that size with
+    /// the browser full-screen, as on a control-room panel), and waits until the page
+    /// has laid itself out for it.
+    fn viewport(&self, w: u32, h: u32) {
+        self.cdp(
+            "Emulation.setDeviceMetricsOverride",
+            json!({"width": w, "height": h, "deviceScaleFactor": 1, "mobile": false}),
+        );
+        let ok = wait_for(Duration::from_secs(5), || {
+            let v = self.script("return [window.innerWidth, window.innerHeight];");
+            (v[0] == w && v[1] == h).then_some(())
+        });
+        assert!(
+            ok.is_some(),
+            "the viewport did not become {w} x {h}: {}{}",
+            self.script("return [window.innerWidth, window.innerHeight];"),
+            self.context()
+        );
+        // Two animation frames: the resize handler and the plots have run.
+        self.script(
+            "return new Promise((r) => requestAnimationFrame(() => requestAnimationFrame(() => r(true))));",
+        );
     }
 
     fn screenshot(&self) -> Vec<u8> {
@@ -500,6 +549,10 @@ struct View {
     setpoint: Option<String>,
     banner_shown: bool,
     banner: Option<String>,
+    limited_shown: bool,
+    limited: Option<String>,
+    limited_flag: Option<String>,
+    clock: Option<String>,
     reason: Option<String>,
     result: Option<String>,
     result_status: Option<String>,
@@ -580,6 +633,317 @@ fn line_pixels(b: &Browser, testid: &str) -> u64 {
     v.as_u64().unwrap_or(0)
 }
 
+/// The machine's time zone (the bridge's `TZ`) and a different one for the browser: the
+/// page must show the machine's time, and UTC+05:45 is never within seconds of UTC.
+const MACHINE_TZ: &str = "UTC";
+const BROWSER_TZ: &str = "Asia/Kathmandu";
+
+/// The windows the page must fit without scrolling [CSS px].
+const SIZES: [(u32, u32); 3] = [(1100, 760), (1366, 768), (1920, 1080)];
+
+/// A setpoint the ground of the embedded profile cannot give at P_max [mm/s].
+const V_TOO_FAST_MM_PER_S: f64 = 5.0;
+
+/// The rows of the event list as the operator sees them: (kind, text).
+fn event_rows(b: &Browser) -> Vec<(String, String)> {
+    let v = b.script(
+        r#"return Array.from(document.querySelectorAll('[data-testid="event-list"] > li')).map(
+             (li) => [li.dataset.kind || '', li.innerText.replace(/\s+/g, ' ').trim()]);"#,
+    );
+    v.as_array()
+        .map(|rows| {
+            rows.iter()
+                .map(|r| {
+                    (
+                        r[0].as_str().unwrap_or("").to_owned(),
+                        r[1].as_str().unwrap_or("").to_owned(),
+                    )
+                })
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// Waits until the event list has a row of `kind` whose text contains every needle;
+/// returns its text.
+fn wait_event(b: &Browser, what: &str, kind: &str, needles: &[&str]) -> String {
+    let found = wait_for(Duration::from_secs(5), || {
+        event_rows(b)
+            .into_iter()
+            .find(|(k, t)| k == kind && needles.iter().all(|n| t.contains(n)))
+            .map(|(_, t)| t)
+    });
+    found.unwrap_or_else(|| {
+        panic!(
+            "{what}: the event list has no {kind} row with {needles:?}: {:#?}{}",
+            event_rows(b),
+            b.context()
+        )
+    })
+}
+
+/// The text of the active-fault list.
+fn active_faults(b: &Browser) -> String {
+    b.script(
+        r#"return document.querySelector('[data-testid="active-faults"]').innerText.replace(/\s+/g, ' ').trim();"#,
+    )
+    .as_str()
+    .unwrap_or("")
+    .to_owned()
+}
+
+/// Seconds of the day of `HH:MM:SS`.
+fn seconds_of_day(hms: &str) -> Option<i64> {
+    let p: Vec<i64> = hms
+        .split(':')
+        .map(|x| x.parse().ok())
+        .collect::<Option<_>>()?;
+    (hms.len() == 8 && p.len() == 3).then(|| p[0] * 3600 + p[1] * 60 + p[2])
+}
+
+/// The first `HH:MM:SS` of a text (event rows start with it), or the last (command
+/// results end with it).
+fn hms_in(text: &str, last: bool) -> Option<&str> {
+    let mut words = text
+        .split([' ', '·'])
+        .filter(|w| seconds_of_day(w).is_some());
+    if last {
+        words.next_back()
+    } else {
+        words.next()
+    }
+}
+
+/// The page's time `hms` is the machine's (UTC) at the bridge's clock now, within a few
+/// seconds; the browser's own clock (UTC+05:45) would be hours off.
+fn assert_machine_time(what: &str, hms: Option<&str>, bridge_port: u16) {
+    let now_ms = status(bridge_port)["t_unix_ms"]
+        .as_u64()
+        .expect("status has t_unix_ms");
+    let want = i64::try_from(now_ms / 1000 % 86_400).unwrap();
+    let got = hms.and_then(seconds_of_day);
+    let off = got.map(|g| {
+        let d = (g - want).rem_euclid(86_400);
+        d.min(86_400 - d)
+    });
+    assert!(
+        off.is_some_and(|d| d <= 5),
+        "{what}: {hms:?} is not the machine's time (the bridge's clock says {:02}:{:02}:{:02} {MACHINE_TZ}; off by {off:?} s)",
+        want / 3600,
+        want / 60 % 60,
+        want % 60
+    );
+}
+
+/// What the layout check measured.
+#[derive(Debug)]
+struct Fit {
+    page_h: i64,
+    page_w: i64,
+    min_plot_h: f64,
+    events_h: f64,
+}
+
+/// At a `w` x `h` window: nothing to scroll, and every element an operator needs inside
+/// the window with a usable size, the operator panel beside the plots.
+fn check_layout(b: &Browser, w: u32, h: u32, shown: &[&str]) -> Fit {
+    b.viewport(w, h);
+    let mut ids = vec![
+        "clock",
+        "connection",
+        "x1",
+        "x2",
+        "f_u",
+        "barrier",
+        "setpoint",
+        "win-10",
+        "plot-x1",
+        "plot-x2",
+        "plot-fu",
+        "plot-barrier",
+        "plot-latency",
+        "status-panel",
+        "btn-hold",
+        "btn-resume",
+        "btn-ack",
+        "velocity-input",
+        "btn-apply",
+        "cmd-result",
+        "events",
+        "active-faults",
+        "event-list",
+    ];
+    ids.extend_from_slice(shown);
+    let v = b.script(&format!(
+        r#"const d = document.documentElement;
+           const rects = {{}};
+           for (const id of {ids}) {{
+             const e = document.querySelector('[data-testid="' + id + '"]');
+             if (!e) {{ rects[id] = null; continue; }}
+             const r = e.getBoundingClientRect();
+             rects[id] = [r.left, r.top, r.right, r.bottom];
+           }}
+           // Text cut off (an ellipsis or a clipped box) in what is shown.
+           const clipped = [];
+           for (const e of document.querySelectorAll(
+               'header *, .cap, .sub, .big .line, button, figcaption, h2, .alarm-ok, .banner-title, .banner-reason, .session > span, .help, .velrow label, #cmd-result, figure.status dt, figure.status dd')) {{
+             if (e.offsetParent === null && getComputedStyle(e).position !== 'fixed') continue;
+             if (e.scrollWidth > e.clientWidth + 1 || e.scrollHeight > e.clientHeight + 1)
+               clipped.push((e.id || e.className || e.tagName) + ': ' + JSON.stringify(e.textContent.trim())
+                 + ' needs ' + e.scrollWidth + ' x ' + e.scrollHeight + ' px of ' + e.clientWidth + ' x ' + e.clientHeight);
+           }}
+           return {{ scroll: [d.scrollWidth, d.scrollHeight], rects, clipped }};"#,
+        ids = serde_json::to_string(&ids).unwrap()
+    ));
+    let (sw, sh) = (
+        v["scroll"][0].as_i64().unwrap_or(-1),
+        v["scroll"][1].as_i64().unwrap_or(-1),
+    );
+    assert!(
+        sw <= i64::from(w) && sh <= i64::from(h),
+        "{w} x {h}: the page needs scrolling: content {sw} x {sh} px{}",
+        b.context()
+    );
+    assert_eq!(
+        v["clipped"],
+        json!([]),
+        "{w} x {h}: text is cut off{}",
+        b.context()
+    );
+    let (wf, hf) = (f64::from(w), f64::from(h));
+    let rect = |id: &str| -> [f64; 4] {
+        let r = &v["rects"][id];
+        let r: Vec<f64> = r
+            .as_array()
+            .unwrap_or_else(|| panic!("{w} x {h}: no element {id}"))
+            .iter()
+            .map(|x| x.as_f64().unwrap_or(f64::NAN))
+            .collect();
+        [r[0], r[1], r[2], r[3]]
+    };
+    for id in &ids {
+        let [l, t, r, btm] = rect(id);
+        assert!(
+            l >= -0.5
+                && t >= -0.5
+                && r <= wf + 0.5
+                && btm <= hf + 0.5
+                && r - l >= 8.0
+                && btm - t >= 8.0,
+            "{w} x {h}: {id} is not wholly inside the window: left {l}, top {t}, right {r}, bottom {btm}{}",
+            b.context()
+        );
+    }
+    let min_plot_h = [
+        "plot-x1",
+        "plot-x2",
+        "plot-fu",
+        "plot-barrier",
+        "plot-latency",
+    ]
+    .iter()
+    .map(|id| {
+        let [_, t, _, btm] = rect(id);
+        btm - t
+    })
+    .fold(f64::INFINITY, f64::min);
+    assert!(
+        min_plot_h >= 60.0,
+        "{w} x {h}: a plot is only {min_plot_h} px tall"
+    );
+    let [_, et, _, eb] = rect("event-list");
+    assert!(
+        eb - et >= 60.0,
+        "{w} x {h}: the event list is only {} px tall",
+        eb - et
+    );
+    let (hold, plot) = (rect("btn-hold"), rect("plot-x2"));
+    assert!(
+        hold[0] >= plot[2],
+        "{w} x {h}: the operator panel is not beside the plots (HOLD at x = {}, the plots end at x = {})",
+        hold[0],
+        plot[2]
+    );
+    Fit {
+        page_h: sh,
+        page_w: sw,
+        min_plot_h,
+        events_h: eb - et,
+    }
+}
+
+/// The THRUST-LIMITED banner's text is whole: it fits its box (scaled, never cut).
+fn limited_banner_fits(b: &Browser) -> Value {
+    b.script(
+        r#"const e = document.querySelector('[data-testid="limited-reason"]');
+           return { fits: e.dataset.fits, sh: e.scrollHeight, ch: e.clientHeight, sw: e.scrollWidth,
+                    cw: e.clientWidth, px: parseFloat(getComputedStyle(e).fontSize) };"#,
+    )
+}
+
+fn assert_fits(what: &str, f: &Value) {
+    let n = |k: &str| f[k].as_f64().unwrap_or(f64::NAN);
+    assert!(
+        f["fits"] == "yes"
+            && n("sh") <= n("ch") + 1.0
+            && n("sw") <= n("cw") + 1.0
+            && n("px") >= 11.0,
+        "{what}: the text is cut off: {f}"
+    );
+}
+
+/// Count of canvas pixels of the safe-state shading alone (the page's SAFE_FILL,
+/// rgba(248, 81, 73, 0.22), on the canvas's transparent background).
+fn safe_pixels(b: &Browser, testid: &str) -> u64 {
+    let v = b.script(&format!(
+        r#"const c = document.querySelector('[data-testid="{testid}"]');
+           const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+           let n = 0;
+           for (let i = 0; i < d.length; i += 4)
+             if (Math.abs(d[i] - 248) < 12 && Math.abs(d[i + 1] - 81) < 12 && Math.abs(d[i + 2] - 73) < 12
+                 && d[i + 3] > 40 && d[i + 3] < 75) n++;
+           return n;"#
+    ));
+    v.as_u64().unwrap_or(0)
+}
+
+/// Types a velocity [mm/s] into the page and applies it; returns the result line.
+fn apply_velocity(b: &Browser, mm_per_s: f64) -> String {
+    b.type_into("velocity-input", &mm_per_s.to_string());
+    b.click("btn-apply");
+    let accepted = wait_for(Duration::from_secs(5), || {
+        let v = b.view();
+        let text = v.result.clone().unwrap_or_default();
+        (text.contains("set velocity accepted") && v.result_status.as_deref() == Some("200"))
+            .then_some(text)
+    });
+    accepted.unwrap_or_else(|| {
+        panic!(
+            "Apply {mm_per_s} mm/s: the result line never said accepted: {:?}{}",
+            b.view(),
+            b.context()
+        )
+    })
+}
+
+/// Waits until the controller reports thrust-limited = `on`.
+fn wait_limited(b: &Browser, bridge_port: u16, on: bool, within: Duration) -> Duration {
+    let t0 = Instant::now();
+    let mut last_ack = None;
+    let ok = wait_for(within, || {
+        acknowledge_latched(b, &b.view(), "thrust-limited", &mut last_ack);
+        let s = status(bridge_port);
+        (s["telemetry"]["thrust_limited"] == on && s["telemetry"]["safe"] == false).then_some(())
+    });
+    assert!(
+        ok.is_some(),
+        "the controller did not report thrust_limited = {on} within {within:?}: {}{}",
+        status(bridge_port)["telemetry"],
+        b.context()
+    );
+    t0.elapsed()
+}
+
 #[test]
 fn hmi_page_in_headless_chromium() {
     let name = "hmi_browser";
@@ -592,12 +956,20 @@ fn hmi_page_in_headless_chromium() {
         bin("rt-controller"),
         bin("hmi-bridge"),
     );
-    let env = [("SHIELD_IPC_PREFIX", tag.as_str()), ("RUST_LOG", "info")];
+    let env = [
+        ("SHIELD_IPC_PREFIX", tag.as_str()),
+        ("RUST_LOG", "info"),
+        ("TZ", MACHINE_TZ),
+    ];
     let t_start = Instant::now(); // after the build: the timings are the test's own
 
     // The browser starts first: its start-up is the heaviest load of the test and should
     // not land on the running control loop.
     let b = Browser::start(&logs);
+    b.cdp(
+        "Emulation.setTimezoneOverride",
+        json!({"timezoneId": BROWSER_TZ}),
+    );
 
     // --- the stack (the controller records every cycle: evidence if it misbehaves)
     let record = dir.join("run.csv").display().to_string();
@@ -611,7 +983,7 @@ fn hmi_page_in_headless_chromium() {
     let controller = Graceful(Proc::start(
         "rt-controller",
         &controller_bin,
-        &["run", "--duration", "90", "--record", &record],
+        &["run", "--duration", "240", "--record", &record],
         &env,
         &dir,
     ));
@@ -657,6 +1029,7 @@ fn hmi_page_in_headless_chromium() {
     let t_stack = t_start.elapsed();
 
     // --- the page
+    b.viewport(1366, 768);
     let url = format!("http://{listen}/");
     let r = b.cmd("POST", "/url", Some(json!({"url": url})));
     b.ok(r, &format!("open {url}"));
@@ -674,7 +1047,10 @@ fn hmi_page_in_headless_chromium() {
             b.context()
         );
     };
-    // Log in through the form first (an acknowledge below may need it).
+    // The header clock is the machine's, not the browser's.
+    assert_machine_time("header clock", b.view().clock.as_deref(), bridge_port);
+
+    // --- log in through the form (an acknowledge below may need it)
     b.type_into("username", OPERATOR);
     b.type_into("password", PASSWORD);
     b.click("btn-login");
@@ -692,6 +1068,23 @@ fn hmi_page_in_headless_chromium() {
         b.view(),
         b.context()
     );
+    let login_result = b.view().result.unwrap_or_default();
+    assert!(
+        login_result.contains("logged in as"),
+        "login result {login_result:?}"
+    );
+    assert_machine_time(
+        "the login's result",
+        hms_in(&login_result, true),
+        bridge_port,
+    );
+    let row = wait_event(
+        &b,
+        "log in",
+        "login",
+        &[OPERATOR, "log in from 127.0.0.1 · accepted"],
+    );
+    assert_machine_time("the login's event", hms_in(&row, false), bridge_port);
     // The session is an HttpOnly cookie: the page's script cannot read it.
     let cookies = b.script("return document.cookie;");
     assert!(
@@ -719,24 +1112,15 @@ fn hmi_page_in_headless_chromium() {
     wait_banner_cleared(&b, bridge_port, "start-up");
 
     // --- velocity setpoint through the page
-    b.type_into("velocity-input", &V_SET_MM_PER_S.to_string());
-    b.click("btn-apply");
-    let accepted = wait_for(Duration::from_secs(5), || {
-        let v = b.view();
-        let text = v.result.clone().unwrap_or_default();
-        (text.contains("set velocity accepted") && v.result_status.as_deref() == Some("200"))
-            .then_some(text)
-    });
-    let Some(result_text) = accepted else {
-        panic!(
-            "Apply: the result line never said accepted: {:?}{}",
-            b.view(),
-            b.context()
-        );
-    };
+    let result_text = apply_velocity(&b, V_SET_MM_PER_S);
     assert!(
         result_text.starts_with('✔') && result_text.contains("0.800 mm/s"),
         "Apply: result line {result_text:?}"
+    );
+    assert_machine_time(
+        "the set velocity's result",
+        hms_in(&result_text, true),
+        bridge_port,
     );
     let v_set_mps = V_SET_MM_PER_S / 1000.0;
     let applied = wait_for(Duration::from_secs(3), || {
@@ -758,6 +1142,13 @@ fn hmi_page_in_headless_chromium() {
         "the page's setpoint does not show 0.800 mm/s: {:?}",
         b.view()
     );
+    let row = wait_event(
+        &b,
+        "set velocity",
+        "command",
+        &[OPERATOR, "set velocity 0.800 mm/s · accepted"],
+    );
+    assert_machine_time("the set velocity's event", hms_in(&row, false), bridge_port);
 
     // --- operator hold: the SAFE STATE banner with the reason. A latched fault of the
     // controller that happens to arrive just before the click hides the hold reason; then
@@ -793,6 +1184,7 @@ fn hmi_page_in_headless_chromium() {
         b.view(),
         b.context()
     );
+    let t_hold = Instant::now();
     let v = b.view();
     assert!(
         v.result.as_deref().unwrap_or("").contains("hold accepted"),
@@ -811,6 +1203,65 @@ fn hmi_page_in_headless_chromium() {
         "controller status after Hold: {}",
         s["telemetry"]
     );
+    wait_event(&b, "Hold", "command", &[OPERATOR, "hold · accepted"]);
+    let row = wait_event(
+        &b,
+        "Hold",
+        "safe_entered",
+        &["safe state entered: operator hold"],
+    );
+    assert_machine_time(
+        "the safe-state entry's event",
+        hms_in(&row, false),
+        bridge_port,
+    );
+    let faults = wait_for(Duration::from_secs(3), || {
+        let a = active_faults(&b);
+        (a.contains("operator hold") && a.contains("waits for resume")).then_some(a)
+    });
+    assert!(
+        faults.is_some(),
+        "Hold: the active faults do not show the hold waiting for resume: {:?}",
+        active_faults(&b)
+    );
+    // What the page's help says a HOLD does: the shield stops (below 0.01 mm/s, what the
+    // page shows as 0.010) in the mode "safe hold".
+    let help = b
+        .script(r#"return document.querySelector('[data-testid="help"]').innerText;"#)
+        .as_str()
+        .unwrap_or("")
+        .to_owned();
+    let stop_rate = status(bridge_port)["stop_rate_n_per_s"]
+        .as_f64()
+        .expect("status has stop_rate_n_per_s");
+    assert!(
+        help.contains(&format!("ramps at {:.1} MN/s", stop_rate * 1e-6))
+            && help.contains("standstill")
+            && help.contains("safe hold")
+            && help.contains("RESUME"),
+        "the help text does not say what HOLD does: {help:?}"
+    );
+    let stopped = wait_for(Duration::from_secs(15), || {
+        let v = b.view();
+        let mode = b
+            .script(r#"return document.querySelector('[data-testid="mode"]').textContent;"#)
+            .as_str()
+            .unwrap_or("")
+            .to_owned();
+        let x2 = b
+            .script(r#"return document.querySelector('[data-testid="x2"]').textContent;"#)
+            .as_str()
+            .and_then(|t| t.trim().parse::<f64>().ok());
+        (v.banner_shown && mode == "safe hold" && x2.is_some_and(|x| x.abs() <= 0.010))
+            .then(|| t_hold.elapsed())
+    });
+    let during_hold = status(bridge_port)["telemetry"].clone();
+    let Some(stopped_after) = stopped else {
+        panic!(
+            "Hold: the page does not show the shield stopped in safe hold within 15 s: {during_hold}{}",
+            b.context()
+        );
+    };
 
     // --- resume: the banner clears once the controller has its good samples again
     b.click("btn-resume");
@@ -829,9 +1280,20 @@ fn hmi_page_in_headless_chromium() {
     );
     wait_banner_cleared(&b, bridge_port, "Resume");
     let cleared_after = t_click.elapsed();
+    let held_for = t_hold.elapsed();
     let t_resumed = Instant::now();
+    wait_event(&b, "Resume", "command", &[OPERATOR, "resume · accepted"]);
+    wait_event(&b, "Resume", "safe_left", &["safe state left"]);
+    let none = wait_for(Duration::from_secs(3), || {
+        active_faults(&b).contains("no active fault").then_some(())
+    });
+    assert!(
+        none.is_some(),
+        "Resume: active faults {:?}",
+        active_faults(&b)
+    );
 
-    // --- plots: all five draw their line
+    // --- plots: all five draw their line, and the hold is shaded as a safe-state period
     b.click("win-10");
     for id in [
         "plot-x1",
@@ -850,23 +1312,102 @@ fn hmi_page_in_headless_chromium() {
             b.context()
         );
     }
-
-    // The page fits the window: nothing to scroll in a 1600 x 1000 browser window.
-    let fit = b.script(
-        "const d = document.documentElement; \
-         return [d.scrollWidth, d.scrollHeight, window.innerWidth, window.innerHeight];",
-    );
-    let f: Vec<i64> = fit
-        .as_array()
-        .map(|a| a.iter().filter_map(Value::as_i64).collect())
-        .unwrap_or_default();
+    let shaded = safe_pixels(&b, "plot-x2");
     assert!(
-        f.len() == 4 && f[0] <= f[2] && f[1] <= f[3],
-        "the page needs scrolling in the 1600 x 1000 window (content {fit}: width, height, viewport width, height)"
+        shaded > 300,
+        "the hold of {:.1} s is not shaded on the velocity plot ({shaded} pixels){}",
+        held_for.as_secs_f64() - cleared_after.as_secs_f64(),
+        b.context()
     );
 
-    // --- screenshot while the machine advances: a few seconds into the run and after the
-    // resume, so the plots show the motion.
+    // --- thrust-limited: not at 0.8 mm/s (no banner, the flag says so) ...
+    let s = status(bridge_port);
+    if s["telemetry"]["thrust_limited"] == false {
+        let v = b.view();
+        assert!(
+            !v.limited_shown && v.limited_flag.as_deref() == Some("not thrust-limited"),
+            "not thrust-limited, but the page shows {v:?}"
+        );
+    }
+    // ... and at a setpoint the ground cannot give: the banner, whole, at every size.
+    apply_velocity(&b, V_TOO_FAST_MM_PER_S);
+    let t_to_limited = wait_limited(&b, bridge_port, true, Duration::from_secs(30));
+    let banner = wait_for(Duration::from_secs(3), || {
+        let v = b.view();
+        (v.limited_shown && !v.banner_shown).then_some(v)
+    });
+    let Some(v) = banner else {
+        panic!(
+            "thrust-limited, but the page shows no THRUST-LIMITED banner: {:?}{}",
+            b.view(),
+            b.context()
+        );
+    };
+    let text = v.limited.clone().unwrap_or_default();
+    let v_limit = status(bridge_port)["telemetry"]["v_limit_mps"]
+        .as_f64()
+        .unwrap_or(f64::NAN);
+    assert!(
+        text.contains("THRUST-LIMITED")
+            && text.contains("the ground allows")
+            && text.contains("of the set 5.000 mm/s")
+            && text.contains("not a fault"),
+        "the THRUST-LIMITED banner says {text:?} (v_limit {v_limit} m/s)"
+    );
+    assert_eq!(v.limited_flag.as_deref(), Some("THRUST-LIMITED"), "{v:?}");
+    let mut fits = Vec::new();
+    for (w, h) in SIZES {
+        let fit = check_layout(&b, w, h, &["limited-banner", "btn-logout"]);
+        let f = limited_banner_fits(&b);
+        assert_fits(&format!("THRUST-LIMITED banner at {w} x {h}"), &f);
+        fits.push((w, h, fit, f["px"].as_f64().unwrap_or(f64::NAN)));
+    }
+    apply_velocity(&b, V_SET_MM_PER_S);
+    let t_to_free = wait_limited(&b, bridge_port, false, Duration::from_secs(30));
+    let gone = wait_for(Duration::from_secs(3), || {
+        let v = b.view();
+        (!v.limited_shown && v.limited_flag.as_deref() == Some("not thrust-limited")).then_some(())
+    });
+    assert!(
+        gone.is_some(),
+        "no longer thrust-limited, but the page shows {:?}",
+        b.view()
+    );
+
+    // --- a long command result stays in its box: nothing moves, nothing is cut off (it
+    // scales down to 10 px and, longer still, scrolls inside its box)
+    b.viewport(1100, 760);
+    let layout = r#"return ['plot-x1', 'plot-latency', 'btn-hold', 'btn-apply', 'event-list'].map((id) => {
+                      const r = document.querySelector('[data-testid="' + id + '"]').getBoundingClientRect();
+                      return [Math.round(r.left), Math.round(r.top), Math.round(r.width), Math.round(r.height)]; });"#;
+    let before = b.script(layout);
+    let long = b.script(
+        r#"showResult('bad', '✘ set velocity failed (HTTP 400): ' + 'field `value_mps` is outside the allowed range [0, 0.005] m/s; '.repeat(4), 400);
+           const e = document.querySelector('[data-testid="cmd-result"]');
+           return { fits: e.dataset.fits, sh: e.scrollHeight, ch: e.clientHeight, sw: e.scrollWidth, cw: e.clientWidth,
+                    px: parseFloat(getComputedStyle(e).fontSize), overflow_y: getComputedStyle(e).overflowY };"#,
+    );
+    b.script("return new Promise((r) => requestAnimationFrame(() => r(true)));");
+    assert_eq!(
+        before,
+        b.script(layout),
+        "a long result message moved the page"
+    );
+    let n = |k: &str| long[k].as_f64().unwrap_or(f64::NAN);
+    assert!(
+        n("sw") <= n("cw") + 1.0 && n("px") >= 10.0,
+        "a long result message overflows its box sideways: {long}"
+    );
+    assert!(
+        long["fits"] == "yes" || long["overflow_y"] == "auto",
+        "a long result message is cut off: {long}"
+    );
+
+    // --- screenshot while the machine advances (normal state, events and the shaded
+    // hold in the plots), at the smallest window the page is made for. The 10 s plot
+    // window: the hold, its shading and the resume fill the plots; it is not the page's
+    // default (60 s), so the check after the logout below would see a reset too.
+    b.click("win-10");
     let mut last_ack = None;
     let advancing = wait_for(Duration::from_secs(15), || {
         if acknowledge_latched(&b, &b.view(), "before the screenshot", &mut last_ack) {
@@ -875,11 +1416,7 @@ fn hmi_page_in_headless_chromium() {
         let s = status(bridge_port);
         let t = &s["telemetry"];
         let moving = t["x2_mps"].as_f64().unwrap_or(0.0) > 0.5 * v_set_mps;
-        (t["t_s"].as_f64().unwrap_or(0.0) > 9.0
-            && t_resumed.elapsed() > Duration::from_secs(2)
-            && t["safe"] == false
-            && moving)
-            .then_some(())
+        (t_resumed.elapsed() > Duration::from_secs(2) && t["safe"] == false && moving).then_some(())
     });
     assert!(
         advancing.is_some(),
@@ -887,12 +1424,15 @@ fn hmi_page_in_headless_chromium() {
         status(bridge_port)["telemetry"],
         b.context()
     );
+    // The result line of a real command rather than the long test message above.
+    apply_velocity(&b, V_SET_MM_PER_S);
+    let fit_end = check_layout(&b, 1100, 760, &["alarm-ok", "btn-logout"]);
     let png = b.screenshot();
     let (w, h) = (
         u32::from_be_bytes(png[16..20].try_into().unwrap()),
         u32::from_be_bytes(png[20..24].try_into().unwrap()),
     );
-    assert_eq!(w, 1600, "screenshot width");
+    assert_eq!((w, h), (1100, 760), "screenshot size");
     let shot = dir.join("hmi.png");
     std::fs::write(&shot, &png).expect("write screenshot");
     eprintln!("screenshot {w} x {h}: {}", shot.display());
@@ -902,11 +1442,129 @@ fn hmi_page_in_headless_chromium() {
         eprintln!("updated {}", docs.display());
     }
 
+    // --- log out: the login form is back, the event list says so, and the plots keep
+    // drawing (the Log out button is no plot-window button)
+    b.click("btn-logout");
+    let out = wait_for(Duration::from_secs(5), || {
+        let shown = b.script(
+            r#"const f = document.querySelector('[data-testid="login-form"]'); return !!f && getComputedStyle(f).display !== 'none';"#,
+        );
+        (shown == true).then_some(())
+    });
+    assert!(
+        out.is_some(),
+        "Log out: the login form did not come back{}",
+        b.context()
+    );
+    let logout_result = b.view().result.unwrap_or_default();
+    assert!(
+        logout_result.contains("logged out"),
+        "Log out: result {logout_result:?}"
+    );
+    assert_machine_time(
+        "the logout's result",
+        hms_in(&logout_result, true),
+        bridge_port,
+    );
+    wait_event(&b, "Log out", "logout", &[OPERATOR, "log out · accepted"]);
+    std::thread::sleep(Duration::from_millis(1000));
+    let window = b.script("return windowS;");
+    assert_eq!(window, json!(10), "the plot window after logout");
+    for id in [
+        "plot-x1",
+        "plot-x2",
+        "plot-fu",
+        "plot-barrier",
+        "plot-latency",
+    ] {
+        let drawn = wait_for(Duration::from_secs(3), || {
+            (line_pixels(&b, id) > 50).then_some(())
+        });
+        assert!(
+            drawn.is_some(),
+            "{id}: no data line drawn after the logout ({} line pixels){}",
+            line_pixels(&b, id),
+            b.context()
+        );
+    }
+    // Every step is in the list, newest first: logout, ..., login.
+    let rows = event_rows(&b);
+    // The oldest row of each (the velocity is set again later).
+    let pos = |kind: &str, needle: &str| {
+        rows.iter()
+            .rposition(|(k, t)| k == kind && t.contains(needle))
+            .unwrap_or_else(|| panic!("no {kind} row with {needle:?} in {rows:#?}"))
+    };
+    let order = [
+        pos("logout", "log out"),
+        pos("command", "resume · accepted"),
+        pos("command", "hold · accepted"),
+        pos("command", "set velocity 0.800 mm/s"),
+        pos("login", "log in"),
+    ];
+    assert!(
+        order.windows(2).all(|w| w[0] < w[1]),
+        "the event list is not newest first ({order:?}): {rows:#?}"
+    );
+    // The same record for other clients: /api/events, with user, result and the bridge's
+    // clock; the hold is a closed safe-state period; a bad limit is refused naming it.
+    let r = http(
+        bridge_port,
+        "GET",
+        "/api/events?limit=50",
+        None,
+        Duration::from_secs(5),
+    )
+    .expect("GET /api/events");
+    assert_eq!(r.status, 200, "GET /api/events: {}", r.body);
+    let ev: Value = serde_json::from_str(&r.body).expect("/api/events is JSON");
+    let list = ev["events"].as_array().expect("events");
+    assert!(list.len() <= 50 && ev["count"] == list.len(), "{ev}");
+    let hold = list
+        .iter()
+        .find(|e| e["kind"] == "command" && e["command"] == "hold")
+        .unwrap_or_else(|| panic!("/api/events has no hold: {ev}"));
+    assert_eq!(
+        (&hold["user"], &hold["role"], &hold["result"]),
+        (&json!(OPERATOR), &json!("operator"), &json!("accepted")),
+        "{hold}"
+    );
+    let hold_ms = hold["at"]["t_unix_ms"].as_u64().expect("t_unix_ms");
+    let now_ms = ev["now"]["t_unix_ms"].as_u64().expect("now");
+    assert!(
+        hold_ms < now_ms && now_ms - hold_ms < 600_000,
+        "the hold at {hold_ms} ms, now {now_ms} ms"
+    );
+    let periods = ev["safe_periods"].as_array().expect("safe_periods");
+    assert!(
+        periods
+            .iter()
+            .any(|p| p["reason"] == "operator hold" && p["to_t_hmi_s"].is_number()),
+        "no closed operator-hold period in {periods:?}"
+    );
+    let bad = http(
+        bridge_port,
+        "GET",
+        "/api/events?limit=ten",
+        None,
+        Duration::from_secs(5),
+    )
+    .expect("GET /api/events?limit=ten");
+    assert!(
+        bad.status == 400 && bad.body.contains("\"field\":\"limit\""),
+        "a bad limit: {} {}",
+        bad.status,
+        bad.body
+    );
+
     // --- no errors in the browser console
     let console = b.console_log();
     let errors: Vec<&String> = console
         .iter()
         .filter(|l| l.starts_with("SEVERE") || l.starts_with("WARNING"))
+        // Chromium's hint on repeated getImageData: this test's pixel counts read the
+        // canvases back, the page never does.
+        .filter(|l| !l.contains("willReadFrequently"))
         .collect();
     assert!(
         errors.is_empty(),
@@ -928,6 +1586,25 @@ fn hmi_page_in_headless_chromium() {
         eprintln!("browser console:\n{}", console.join("\n"));
     }
 
+    for (w, h, fit, px) in &fits {
+        eprintln!(
+            "hmi_browser: {w} x {h}: page {} x {} px (no scrolling), smallest plot {:.0} px, event list {:.0} px, THRUST-LIMITED text at {px:.0} px",
+            fit.page_w, fit.page_h, fit.min_plot_h, fit.events_h
+        );
+    }
+    eprintln!(
+        "hmi_browser: 1100 x 760 in normal operation: page {} x {} px",
+        fit_end.page_w, fit_end.page_h
+    );
+    eprintln!(
+        "hmi_browser: the page showed the shield stopped (|x2| <= 0.010 mm/s, safe hold) {:.1} s after HOLD: x2 = {} m/s, F_u = {} N, mode {}; thrust-limited {:.1} s after setting {V_TOO_FAST_MM_PER_S} mm/s, free again {:.1} s after {V_SET_MM_PER_S} mm/s",
+        stopped_after.as_secs_f64(),
+        during_hold["x2_mps"],
+        during_hold["f_u_n"],
+        during_hold["mode_name"],
+        t_to_limited.as_secs_f64(),
+        t_to_free.as_secs_f64()
+    );
     eprintln!(
         "hmi_browser: stack up {:.1} s, live values {:.1} s after opening the page, banner cleared {:.0} ms after Resume, total {:.1} s",
         t_stack.as_secs_f64(),
