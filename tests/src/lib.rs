@@ -24,6 +24,41 @@ pub fn workspace_root() -> PathBuf {
         .unwrap_or_default()
 }
 
+/// Whether cargo sets environment variable `name` for the test process it runs (the
+/// package's manifest and metadata, the crate's name, the scratch directory), as
+/// opposed to a shell's and the user's own (CARGO_HOME, CARGO_TARGET_DIR, ...).
+fn set_by_cargo_for_this_test(name: &str) -> bool {
+    name == "OUT_DIR"
+        || name == "CARGO_PRIMARY_PACKAGE"
+        || name == "CARGO_TARGET_TMPDIR"
+        || [
+            "CARGO_MANIFEST_",
+            "CARGO_PKG_",
+            "CARGO_CRATE_",
+            "CARGO_BIN_",
+        ]
+        .iter()
+        .any(|p| name.starts_with(p))
+}
+
+/// `cargo` (the toolchain running these tests), in the workspace root, with the
+/// environment of a shell: without what cargo set for this test process. Build scripts
+/// watch some of those variables (ring's reruns when CARGO_MANIFEST_DIR or CARGO_PKG_*
+/// change), so a build with them differs from the same build from a shell (`./test`,
+/// `./run-stack`, a developer's `cargo build`): each would rebuild ring, rustls and
+/// every crate above them up to hmi-bridge after the other, and replace the binaries.
+fn cargo_as_from_a_shell() -> Command {
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let mut cmd = Command::new(cargo);
+    cmd.current_dir(workspace_root());
+    for (name, _) in std::env::vars_os() {
+        if name.to_str().is_some_and(set_by_cargo_for_this_test) {
+            cmd.env_remove(name);
+        }
+    }
+    cmd
+}
+
 /// Path of a workspace binary, built in the profile the tests run in.
 pub fn bin(name: &str) -> PathBuf {
     let exe = std::env::current_exe().unwrap_or_default();
@@ -35,10 +70,8 @@ pub fn bin(name: &str) -> PathBuf {
         .unwrap_or_default();
     let release = dir.file_name().is_some_and(|n| n == "release");
     BUILD.call_once(|| {
-        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-        let mut cmd = Command::new(cargo);
-        cmd.current_dir(workspace_root())
-            .args(["build", "--bins", "--workspace"]);
+        let mut cmd = cargo_as_from_a_shell();
+        cmd.args(["build", "--bins", "--workspace"]);
         if release {
             cmd.arg("--release");
         }
@@ -60,10 +93,8 @@ pub fn hmi_bin() -> PathBuf {
             .map(PathBuf::from)
             .expect("target dir");
         let release = dir.file_name().is_some_and(|n| n == "release");
-        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-        let mut cmd = Command::new(cargo);
-        cmd.current_dir(workspace_root())
-            .args(["build", "-p", "hmi-bridge"]);
+        let mut cmd = cargo_as_from_a_shell();
+        cmd.args(["build", "-p", "hmi-bridge"]);
         if release {
             cmd.arg("--release");
         }
