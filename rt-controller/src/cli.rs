@@ -427,6 +427,9 @@ pub fn main() -> ExitCode {
                     "--duration {d}: must be a finite number of seconds > 0"
                 ));
             }
+            // From here on SIGINT and SIGTERM stop the service in order, also
+            // during the preflight (checked when it ends, in `run`).
+            let stop = crate::run::install_stop_flag();
             if skip_preflight {
                 tracing::warn!(
                     "preflight skipped (--skip-preflight): the configured law and gains were not checked in the loop"
@@ -491,6 +494,7 @@ pub fn main() -> ExitCode {
                 record,
                 record_dir,
                 summary,
+                stop: Some(stop),
                 #[cfg(feature = "test-hooks")]
                 debug_stall: debug_stall.and_then(|v| (v.len() == 2).then(|| (v[0], v[1]))),
             };

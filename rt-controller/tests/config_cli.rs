@@ -176,3 +176,37 @@ fn log_lines_carry_their_journald_priority_and_no_colour_codes() {
     assert!(!err.starts_with('<'), "{err}");
     let _ = fs::remove_dir_all(&d);
 }
+
+/// SIGTERM (a `systemctl stop`) or a terminal's Ctrl-C while the service is still
+/// in its preflight, before any cycle: an orderly exit with code 0 that says it did
+/// not start, not the signal's default action (exit 143 or 130).
+#[test]
+fn a_stop_during_the_preflight_is_an_orderly_exit() {
+    let prefix = format!("pf{}", std::process::id() % 100_000);
+    for sig in [libc::SIGTERM, libc::SIGINT] {
+        let child = bin()
+            .args(["run", "--duration", "2"])
+            .env("SHIELD_IPC_PREFIX", &prefix)
+            .env("RUST_LOG", "info")
+            .env_remove("JOURNAL_STREAM")
+            .stderr(std::process::Stdio::piped())
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        // The embedded profile's preflight runs for about a second on this
+        // machine (logged as "preflight passed"); the configuration is read in
+        // milliseconds.
+        std::thread::sleep(std::time::Duration::from_millis(250));
+        // SAFETY: kill(2) on our own child, which has not been waited for.
+        assert_eq!(unsafe { libc::kill(child.id() as i32, sig) }, 0);
+        let o = child.wait_with_output().unwrap();
+        let err = text(&o.stderr);
+        assert_eq!(o.status.code(), Some(0), "signal {sig}: {}", show(&o));
+        let pass = err.find("preflight passed");
+        let stop = err.find("not started");
+        assert!(
+            stop.is_some() && pass.is_none_or(|p| p < stop.unwrap()),
+            "signal {sig}: stopped before the cycle: {err}"
+        );
+    }
+}

@@ -39,10 +39,27 @@ pub struct RunOptions {
     pub record_dir: Option<PathBuf>,
     /// JSON summary.
     pub summary: Option<PathBuf>,
+    /// The flag SIGINT and SIGTERM set, when the caller installed it before
+    /// `run` (the CLI does, before the preflight); None: `run` installs it.
+    pub stop: Option<Arc<AtomicBool>>,
     /// Stall the cycle for this long once, this far into the run (watchdog
     /// tests): (after_s, stall_s). Feature `test-hooks` only.
     #[cfg(feature = "test-hooks")]
     pub debug_stall: Option<(f64, f64)>,
+}
+
+/// Install the handlers of SIGINT and SIGTERM: from now on either sets the
+/// returned flag instead of ending the process, so a stop that arrives while
+/// the service starts (the preflight takes about 1.5 s) is an orderly exit
+/// with code 0, as later. A handler that cannot be installed is logged.
+pub fn install_stop_flag() -> Arc<AtomicBool> {
+    let term = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        if let Err(e) = signal_hook::flag::register(sig, Arc::clone(&term)) {
+            tracing::warn!("cannot install the handler for signal {sig}: {e}");
+        }
+    }
+    term
 }
 
 /// Why a helper thread of `run` failed.
@@ -147,6 +164,11 @@ fn operator_server(
 
 /// Run the service; returns the process exit code.
 pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
+    let term = opts.stop.clone().unwrap_or_else(install_stop_flag);
+    if term.load(Ordering::SeqCst) {
+        tracing::info!("stop requested before the cycle started: not started, nothing commanded");
+        return 0;
+    }
     let (tag, ipc) = match shield_protocol::resolve_node_config(&cfg.ipc_prefix, &cfg.ipc_root_dir)
     {
         Ok(r) => (r.tag, r.config),
@@ -319,12 +341,6 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
         .spawn(move || operator_server(op_shared, op_ipc, op_flag));
 
     // Supervision on the main thread.
-    let term = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        if let Err(e) = signal_hook::flag::register(sig, Arc::clone(&term)) {
-            tracing::warn!("cannot install the handler for signal {sig}: {e}");
-        }
-    }
     let notify = SdNotify::from_env();
     let ping = SdNotify::watchdog_ping_interval();
     let hb_service = node.as_ref().and_then(|n| {
