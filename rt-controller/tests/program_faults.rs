@@ -781,9 +781,15 @@ fn hold_stops_and_resume_restarts(c: &Config, what: &str) {
     // advance back at its setpoint.
     let back = (resume_at..n).find(|&k| law_active(&ticks[k as usize]));
     let back = back.unwrap_or_else(|| panic!("{what}: no law after RESUME"));
-    assert!(back <= resume_at + RECOVERY + 1, "{what}: law back at {back}");
+    assert!(
+        back <= resume_at + RECOVERY + 1,
+        "{what}: law back at {back}"
+    );
     let hand_over = max_thrust_step(&ticks, back - 1, back + 1);
-    assert!(hand_over < BUMPLESS_N, "{what}: hand-over step {hand_over} N");
+    assert!(
+        hand_over < BUMPLESS_N,
+        "{what}: hand-over step {hand_over} N"
+    );
     let tail = (n - 2000..n).map(v).sum::<f64>() / 2000.0;
     assert!(
         (tail - v_set).abs() < 0.05 * v_set,
