@@ -127,6 +127,8 @@ for u in "${UNITS[@]}"; do
     {
         printf '# Installed by the shield-plc package: binaries in /usr/bin, this guide in\n'
         printf '# /usr/share/doc/shield-plc/deploy.md. Override settings with\n'
+        # The backticks are quoting in the unit's comment, not a command.
+        # shellcheck disable=SC2016
         printf '# `systemctl edit %s`, not by editing this file.\n' "$u"
         sed -e 's|^\(ExecStart\(Pre\)\{0,1\}=\)/usr/local/bin/|\1/usr/bin/|' \
             -e 's|^Documentation=file:///usr/local/share/doc/shield-plc/README.md|Documentation=file:///usr/share/doc/shield-plc/deploy.md|' \
