@@ -8,6 +8,8 @@
 //! the ground (F = 4 to 11 MN), the plant's friction off the controller's
 //! model by +-20 %, both laws, with and without the load observer.
 
+mod common;
+
 use shield_control::{
     Controller, ControllerConfig, EstimatePrior, Fault, FilterStep, Input, LawKind,
     LoadObserverConfig, VelocitySource,
@@ -37,13 +39,7 @@ fn config(law: LawKind, observer: bool, v_set: f64) -> ControllerConfig {
     let mut c = ControllerConfig {
         load: LoadObserverConfig {
             enabled: observer,
-            bandwidth_rad_per_s: 100.0,
-            delay_samples: 1,
-            mass_kg: 4.5e5,
-            thrust_margin: 0.98,
-            feed_law: true,
-            capture_s: 0.02,
-            governor_tau_s: 0.05,
+            ..common::SHIPPED_LOAD_OBSERVER
         },
         ..ControllerConfig::example(law)
     };

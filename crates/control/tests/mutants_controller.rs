@@ -12,6 +12,8 @@
 
 #![allow(clippy::unwrap_used)] // a panic in a test is a failed test
 
+mod common;
+
 use shield_control::backstepping::{EstimatePrior, FilterStep};
 use shield_control::interlock::{InterlockConfig, SafeAction};
 use shield_control::{
@@ -130,16 +132,7 @@ fn shipped(law: LawKind) -> ControllerConfig {
             recovery_samples: 50,
             latch_law_faults: true,
         },
-        load: LoadObserverConfig {
-            enabled: true,
-            bandwidth_rad_per_s: 100.0,
-            delay_samples: 1,
-            mass_kg: 4.5e5,
-            thrust_margin: 0.98,
-            feed_law: true,
-            capture_s: 0.02,
-            governor_tau_s: 0.05,
-        },
+        load: common::SHIPPED_LOAD_OBSERVER,
         ..c
     }
 }

@@ -11,8 +11,10 @@
 //! at the load it estimates, with its viscous coefficient 0.56 of the
 //! machine's, lies far above what the machine makes at P_max.
 
+mod common;
+
 use shield_control::controller::SLIP_SPEED_MARGIN_OF_KB2;
-use shield_control::{Controller, ControllerConfig, Input, LawKind, LoadObserverConfig};
+use shield_control::{Controller, ControllerConfig, Input, LawKind};
 
 const H: f64 = 1e-3;
 const P_MAX: f64 = 1.28e7;
@@ -21,16 +23,7 @@ const C: f64 = 4.1e9;
 
 fn config(law: LawKind) -> ControllerConfig {
     let mut c = ControllerConfig {
-        load: LoadObserverConfig {
-            enabled: true,
-            bandwidth_rad_per_s: 100.0,
-            delay_samples: 1,
-            mass_kg: 4.5e5,
-            thrust_margin: 0.98,
-            feed_law: true,
-            capture_s: 0.02,
-            governor_tau_s: 0.05,
-        },
+        load: common::SHIPPED_LOAD_OBSERVER,
         ..ControllerConfig::example(law)
     };
     // The shipped profile's soft start and filter gain (config/default.toml).
