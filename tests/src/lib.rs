@@ -47,7 +47,7 @@ fn set_by_cargo_for_this_test(name: &str) -> bool {
 /// change), so a build with them differs from the same build from a shell (`./test`,
 /// `./run-stack`, a developer's `cargo build`): each would rebuild ring, rustls and
 /// every crate above them up to hmi-bridge after the other, and replace the binaries.
-fn cargo_as_from_a_shell() -> Command {
+pub fn cargo_as_from_a_shell() -> Command {
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
     let mut cmd = Command::new(cargo);
     cmd.current_dir(workspace_root());
@@ -81,30 +81,12 @@ pub fn bin(name: &str) -> PathBuf {
     dir.join(name)
 }
 
-/// The hmi-bridge binary, built once (only this package, so unrelated crates being edited
-/// elsewhere cannot break this test), in the profile the tests run in.
+/// The hmi-bridge binary: [`bin`]'s, from the one build of every binary. (A
+/// build of `-p hmi-bridge` alone resolves other features, proc-macro2's and
+/// shield-protocol's among them, so it would compile most of the tree again and
+/// replace the workspace build's binary.)
 pub fn hmi_bin() -> PathBuf {
-    static BIN: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
-    BIN.get_or_init(|| {
-        let exe = std::env::current_exe().expect("test exe");
-        let dir = exe
-            .parent()
-            .and_then(|p| p.parent())
-            .map(PathBuf::from)
-            .expect("target dir");
-        let release = dir.file_name().is_some_and(|n| n == "release");
-        let mut cmd = cargo_as_from_a_shell();
-        cmd.args(["build", "-p", "hmi-bridge"]);
-        if release {
-            cmd.arg("--release");
-        }
-        assert!(
-            cmd.status().expect("cargo build").success(),
-            "building hmi-bridge failed"
-        );
-        dir.join("hmi-bridge")
-    })
-    .clone()
+    bin("hmi-bridge")
 }
 
 static EXCLUSIVE: Mutex<()> = Mutex::new(());
