@@ -13,7 +13,7 @@ use std::collections::VecDeque;
 
 use shield_protocol::{ControllerTelemetry, SafeReason};
 
-use crate::state::STALE_AFTER_S;
+use crate::readout::STALE_AFTER_S;
 
 /// Alarm events kept (safe state, faults).
 pub const ALARM_CAPACITY: usize = 250;

@@ -48,9 +48,9 @@ use shield_config::{MachineConfig, OpcuaConfig};
 use shield_protocol::{ControllerTelemetry, OperatorAction, ResponseCode};
 use tracing::Instrument;
 
-use crate::state::{CommandLabel, CommandResult, Snapshot, barrier_ratio};
+use crate::readout::{active_fault_names, barrier_ratio, mode_name, safe_reason_name};
+use crate::state::{CommandLabel, CommandResult, Snapshot};
 use crate::users::Role;
-use crate::views::{active_fault_names, mode_name, safe_reason_name};
 use crate::web::{Actor, App, Command, Dispatched, check_velocity, label_of, record};
 
 /// The namespace of the machine's nodes.

@@ -14,9 +14,7 @@ use std::time::Instant;
 use shield_protocol::ControllerTelemetry;
 
 use crate::events::{self, EventLog, Operator, Stamp};
-
-/// Telemetry older than this counts as "no data" (controller disconnected) [s].
-pub const STALE_AFTER_S: f64 = 0.5;
+use crate::readout::{STALE_AFTER_S, barrier_ratio};
 
 /// Most history points ever kept, whatever the config asks (~100 MB at 104 B each).
 pub const MAX_HISTORY_POINTS: usize = 1_000_000;
@@ -102,16 +100,6 @@ impl HistPoint {
             safe: u32::from(t.safe != 0),
             mode: t.mode,
         }
-    }
-}
-
-/// |eta2| / kb2, NaN when kb2 is not a positive finite number.
-#[must_use]
-pub fn barrier_ratio(t: &ControllerTelemetry) -> f64 {
-    if t.kb2.is_finite() && t.kb2 > 0.0 {
-        t.eta2.abs() / t.kb2
-    } else {
-        f64::NAN
     }
 }
 
@@ -346,7 +334,7 @@ pub struct Shared {
     commands: [[AtomicU64; CommandResult::ALL.len()]; CommandLabel::ALL.len()],
     logins: [AtomicU64; LoginResult::ALL.len()],
     /// The MQTT publisher's counters, when it runs.
-    pub mqtt: std::sync::OnceLock<std::sync::Arc<crate::mqtt::Stats>>,
+    pub mqtt: std::sync::OnceLock<std::sync::Arc<crate::mqtt_stats::Stats>>,
     /// The alarm and event list (its own lock: the sample path takes it only after
     /// releasing the snapshot's).
     events: Mutex<EventLog>,

@@ -12,9 +12,9 @@ use shield_protocol::{
 };
 
 use crate::events::{self, Clears, Stamp};
+use crate::readout::{active_fault_names, barrier_ratio, code_name};
 use crate::state::{
     CommandCounts, CommandLabel, CommandResult, HistPoint, LoginResult, Settings, Snapshot,
-    barrier_ratio,
 };
 
 /// Whether operator commands are possible, and the sentence the HMI shows about it.
@@ -24,36 +24,6 @@ pub struct Access {
     pub writes_enabled: bool,
     /// What the operator is told (no account: how to add one).
     pub note: String,
-}
-
-fn code_name<T>(v: u32) -> Cow<'static, str>
-where
-    T: TryFrom<u32> + NameOf,
-{
-    match T::try_from(v) {
-        Ok(c) => Cow::Borrowed(c.name_of()),
-        Err(_) => Cow::Owned(format!("unknown ({v})")),
-    }
-}
-
-/// `name()` of the coded enums, as a trait so [`code_name`] can be generic.
-trait NameOf {
-    fn name_of(&self) -> &'static str;
-}
-impl NameOf for CommandMode {
-    fn name_of(&self) -> &'static str {
-        self.name()
-    }
-}
-impl NameOf for SafeReason {
-    fn name_of(&self) -> &'static str {
-        self.name()
-    }
-}
-impl NameOf for LawKind {
-    fn name_of(&self) -> &'static str {
-        self.name()
-    }
 }
 
 /// Decoded real-time privileges of the controller.
@@ -129,35 +99,6 @@ pub struct TelemetryView {
     wake_latency_max_ns: u64,
     compute_ns: u64,
     measurement_age_ns: u64,
-}
-
-/// The name of a command mode code.
-#[must_use]
-pub fn mode_name(code: u32) -> Cow<'static, str> {
-    code_name::<CommandMode>(code)
-}
-
-/// The name of a safe-state reason code.
-#[must_use]
-pub fn safe_reason_name(code: u32) -> Cow<'static, str> {
-    code_name::<SafeReason>(code)
-}
-
-/// Names of every active fault of `t`, the primary reason first.
-pub fn active_fault_names(t: &ControllerTelemetry) -> Vec<Cow<'static, str>> {
-    let primary = (t.safe_reason != SafeReason::None.as_u32()
-        && t.active_faults & (1 << t.safe_reason.min(31)) != 0)
-        .then_some(t.safe_reason);
-    primary
-        .into_iter()
-        .chain(
-            SafeReason::ALL
-                .iter()
-                .map(|c| c.as_u32())
-                .filter(|&c| Some(c) != primary && c < 32 && t.active_faults & (1 << c) != 0),
-        )
-        .map(code_name::<SafeReason>)
-        .collect()
 }
 
 impl TelemetryView {

@@ -339,19 +339,19 @@ pub const METRICS: [MetricDef; 28] = [
 
 /// Every active fault, the primary reason first (the web's and OPC UA's list).
 fn fault_names(t: &ControllerTelemetry) -> String {
-    crate::views::active_fault_names(t).join(",")
+    crate::readout::active_fault_names(t).join(",")
 }
 
 /// The name of a safe-reason code ("unknown (n)" for a code this build does not know).
 #[must_use]
 pub fn reason_name(code: u32) -> String {
-    crate::views::safe_reason_name(code).into_owned()
+    crate::readout::safe_reason_name(code).into_owned()
 }
 
 /// The name of a command-mode code.
 #[must_use]
 pub fn mode_name(code: u32) -> String {
-    crate::views::mode_name(code).into_owned()
+    crate::readout::mode_name(code).into_owned()
 }
 
 /// The value of metric `name` from a telemetry sample (None: not a telemetry metric).
@@ -372,7 +372,7 @@ fn value_of(name: &str, t: &ControllerTelemetry, connected: bool) -> Option<Valu
         "Motion/velocity_reference" => D(t.x2d_mps),
         "Motion/velocity_setpoint" => D(t.v_set_mps),
         "Motion/tracking_error" => D(t.x1_m - t.x1d_m),
-        "Control/barrier_ratio" => D(crate::state::barrier_ratio(t)),
+        "Control/barrier_ratio" => D(crate::readout::barrier_ratio(t)),
         "Control/load_estimate" => D(t.f_hat_n),
         "Control/mode" => S(mode_name(t.mode)),
         "Safety/safe" => B(t.safe != 0),
