@@ -150,6 +150,8 @@ struct Loop {
     link_fault: Option<(Fault, u32)>,
     /// Measured velocity replaced by NaN (a machine without a velocity sensor).
     no_x2: bool,
+    /// The command interval is the sample interval times this (1: `step`).
+    command_dt_scale: f64,
 }
 
 impl Loop {
@@ -162,6 +164,7 @@ impl Loop {
             acting: F_U0,
             link_fault: None,
             no_x2: false,
+            command_dt_scale: 1.0,
         }
     }
 
@@ -174,14 +177,19 @@ impl Loop {
             }
             _ => None,
         };
-        let out = self.c.step(&Input {
+        let inp = Input {
             t,
             dt: MS,
             x1: self.p.x1,
             x2: if self.no_x2 { f64::NAN } else { self.p.x2 },
             z_truth: f64::NAN,
             link_fault,
-        });
+        };
+        let out = if self.command_dt_scale == 1.0 {
+            self.c.step(&inp)
+        } else {
+            self.c.step_commanded(&inp, self.command_dt_scale * MS)
+        };
         assert!(
             out.f_u_n.is_finite() && (F_MIN..=P_MAX).contains(&out.f_u_n),
             "t = {t}: thrust {}",
@@ -749,4 +757,84 @@ fn without_the_observer_the_flag_is_the_thrust_bound() {
         }
     }
     assert!(at_bound > 190, "{at_bound} cycles at f_min");
+}
+
+/// FNV-1a over the `Debug` text of every output: `Debug` prints each f64 as
+/// the shortest text that reads back to the same bits (every NaN as `NaN`).
+fn fingerprint(outs: &[Output]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for o in outs {
+        for b in format!("{o:?}").bytes() {
+            h ^= u64::from(b);
+            h = h.wrapping_mul(0x0100_0000_01b3);
+        }
+    }
+    h
+}
+
+/// Every output of closed-loop runs that pass through each path of
+/// `Controller::step_commanded` (capture, governor, law, blend, a data gap, a
+/// plant lost, an operator hold and resume, a thrust bound both ways with the
+/// slip, a derived velocity, no observer, a command interval that differs
+/// from the sample interval), each bit for bit as the code computed it when
+/// this test was written: a restructuring of the step must leave every one
+/// unchanged. The fingerprints were computed by the step as one function
+/// (before it was cut into its named parts); a change that means to change
+/// the outputs updates them and says why.
+#[test]
+fn the_closed_loop_outputs_are_the_same_to_the_bit() {
+    let run = |cfg: ControllerConfig, no_x2: bool, scale: f64| {
+        let mut l = Loop::new(cfg, 7.77e6);
+        l.no_x2 = no_x2;
+        l.command_dt_scale = scale;
+        let mut outs = l.run_to(1.5);
+        l.link_fault = Some((Fault::StaleMeasurement, 10));
+        outs.extend(l.run_to(2.0));
+        l.link_fault = Some((Fault::PlantLost, 5));
+        outs.extend(l.run_to(2.5));
+        l.c.hold();
+        outs.extend(l.run_to(3.0));
+        l.c.resume();
+        outs.extend(l.run_to(3.5));
+        l.p.f = 10.5e6;
+        outs.extend(l.run_to(4.5));
+        l.p.f = -6e6;
+        outs.extend(l.run_to(5.0));
+        l.p.f = 7e6;
+        l.c.acknowledge();
+        l.c.set_velocity(f64::from(l.k) * MS, 1.5 * V);
+        outs.extend(l.run_to(6.0));
+        assert_eq!(outs.len(), 6000);
+        fingerprint(&outs)
+    };
+    let no_observer = |law| ControllerConfig {
+        load: LoadObserverConfig {
+            enabled: false,
+            ..common::SHIPPED_LOAD_OBSERVER
+        },
+        ..shipped(law)
+    };
+    let derived = ControllerConfig {
+        velocity: VelocitySource::Derived,
+        ..shipped(LawKind::Backstepping)
+    };
+    let got = [
+        run(shipped(LawKind::Backstepping), false, 1.0),
+        run(shipped(LawKind::BacksteppingUnfiltered), false, 1.0),
+        run(shipped(LawKind::PiFf), false, 1.0),
+        run(shipped(LawKind::Backstepping), false, 1.25),
+        run(derived, true, 1.0),
+        run(no_observer(LawKind::Backstepping), false, 1.0),
+        run(no_observer(LawKind::PiFf), false, 1.0),
+    ];
+    let want: [u64; 7] = [
+        15_469_353_416_621_289_893,
+        1_694_461_565_171_714_126,
+        5_939_406_358_862_786_861,
+        3_019_554_939_789_066_490,
+        1_334_363_916_814_177_821,
+        12_689_378_957_437_254_906,
+        3_147_848_798_457_259_560,
+    ];
+    assert_eq!(got, want);
 }
