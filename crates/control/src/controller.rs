@@ -519,14 +519,71 @@ impl Controller {
     /// differ when samples arrive late or after a gap.
     pub fn step_commanded(&mut self, inp: &Input, command_dt: f64) -> Output {
         let dt = inp.dt.max(0.0);
-        // A NaN or backwards time gives 0 (max ignores NaN): the predictor
-        // then expects the last position, which is the conservative guess.
-        let prev = self.prev.map(|(x1, x2, t)| (x1, x2, (inp.t - t).max(0.0)));
-        let derived = self.derived();
-        // With a derived velocity the checks judge x1 against the model's
-        // a-priori velocity (thrust in effect, nominal bristle force, load
-        // estimate): the measurement's x2 is never read.
-        let (f_app, f_fric) = if derived {
+        let prior = self.prior_forces();
+        let rejected = self.validate(inp, prior);
+        let x2 = self.accepted_velocity(inp, dt, rejected, prior);
+        let z = self.observe(inp, x2, dt, rejected);
+        if rejected.is_none() {
+            self.trim_standstill(x2, dt);
+            if self.interlock.is_safe() && self.interlock.good_sample() {
+                self.recover(inp, x2, z);
+            }
+        }
+        let capturing = self.capture_left_s > 0.0 && !self.interlock.is_safe();
+        // The governor's speed limit, kept for the output: nothing below
+        // changes the load estimate it is computed from (a Newton solve).
+        let v_limit = self.plan_reference(inp, x2, rejected, capturing);
+        let (x1d, x2d) = self.reference.at(inp.t);
+        let cycle = Cycle {
+            t: inp.t,
+            x1: inp.x1,
+            x2,
+            z,
+            x1d,
+            x2d,
+            dt,
+        };
+        let (law_active, demand, signals) = self.law_stage(&cycle, capturing, rejected);
+        self.note_suspect();
+        let f_u = self.actuate(demand, command_dt);
+        let bound = if law_active {
+            thrust_bound(
+                demand,
+                self.cfg.interlock.f_min_n,
+                self.cfg.interlock.p_max_n,
+            )
+        } else {
+            None
+        };
+        if self.cfg.load.enabled && rejected.is_none() {
+            self.slip_at_bound(&cycle, bound);
+        }
+        self.release_slip(law_active, demand);
+        let (state, barrier_ratio) = self.reported_state(&signals);
+        Output {
+            f_u_n: f_u,
+            f_u_law_n: if law_active { demand } else { f_u },
+            law_active,
+            fault: self.interlock.primary(),
+            faults: self.interlock.faults(),
+            rejected,
+            x1d,
+            x2d,
+            z_used: z,
+            x2_used: x2,
+            signals,
+            state,
+            barrier_ratio,
+            load: self.load_signals(bound.is_some(), v_limit, x2d, capturing),
+        }
+    }
+
+    /// Validation, before anything is learnt from the sample: the thrust in
+    /// effect and the nominal bristle force J1(x2_prior) z_hat that a
+    /// derived velocity's a-priori value is computed from [N]; NaN with a
+    /// measured velocity, which needs neither.
+    fn prior_forces(&self) -> (f64, f64) {
+        if self.derived() {
             let x2p = self.velocity.x2_hat();
             (
                 self.load.applied(),
@@ -534,7 +591,21 @@ impl Controller {
             )
         } else {
             (f64::NAN, f64::NAN)
-        };
+        }
+    }
+
+    /// Validation: the fault that rejects the sample, if any (the link's
+    /// own, the plausibility limits, then the kinematic checks). With a
+    /// derived velocity the checks judge x1 against the model's a-priori
+    /// velocity (`prior` from [`Self::prior_forces`]): the measurement's x2
+    /// is never read. After a lost plant or an inconsistent measurement the
+    /// last sample is forgotten, so whatever comes back is judged on its
+    /// own, not against the last sample of a plant that went away.
+    fn validate(&mut self, inp: &Input, (f_app, f_fric): (f64, f64)) -> Option<Fault> {
+        // A NaN or backwards time gives 0 (max ignores NaN): the predictor
+        // then expects the last position, which is the conservative guess.
+        let prev = self.prev.map(|(x1, x2, t)| (x1, x2, (inp.t - t).max(0.0)));
+        let derived = self.derived();
         let x2_check = if derived {
             self.velocity.prior(f_app, f_fric)
         } else {
@@ -561,20 +632,37 @@ impl Controller {
             rejected,
             Some(Fault::PlantLost | Fault::InconsistentMeasurement)
         ) {
-            // Whatever comes back is judged on its own, not against the
-            // last sample of a plant that went away.
             self.prev = None;
             self.velocity.reset();
         }
-        let x2 = if !derived {
+        rejected
+    }
+
+    /// Observation: the velocity the cycle uses [m/s]: the measured one, or
+    /// the estimate from the stroke, updated on an accepted sample and
+    /// re-anchored (without a jump) on a rejected one.
+    fn accepted_velocity(
+        &mut self,
+        inp: &Input,
+        dt: f64,
+        rejected: Option<Fault>,
+        (f_app, f_fric): (f64, f64),
+    ) -> f64 {
+        if !self.derived() {
             inp.x2
         } else if rejected.is_none() {
             self.velocity.update(inp.x1, dt, f_app, f_fric)
         } else {
             self.velocity.reanchor();
             self.velocity.x2_hat()
-        };
+        }
+    }
 
+    /// Observation: an accepted sample becomes the last one and advances the
+    /// friction and load observers; a rejected one engages its fault and
+    /// restarts them (their estimates are kept). Returns the bristle
+    /// deflection the law uses [m] (the configured [`FrictionSource`]).
+    fn observe(&mut self, inp: &Input, x2: f64, dt: f64, rejected: Option<Fault>) -> f64 {
         let z_hat = match rejected {
             None => {
                 self.prev = Some((inp.x1, x2, inp.t));
@@ -586,127 +674,169 @@ impl Controller {
                 self.observer.z_hat()
             }
         };
-        let obs_on = self.cfg.load.enabled;
-        if obs_on {
+        if self.cfg.load.enabled {
             if rejected.is_none() {
                 self.load.update(x2, z_hat, dt);
             } else {
                 self.load.restart();
             }
         }
-        let z = match self.cfg.friction {
+        self.friction_used(inp.z_truth, z_hat)
+    }
+
+    /// The bristle deflection the law is given [m]: the observer's, the
+    /// plant's own when it is finite (simulation), or none.
+    fn friction_used(&self, z_truth: f64, z_hat: f64) -> f64 {
+        match self.cfg.friction {
             FrictionSource::Observer => z_hat,
-            FrictionSource::Truth if inp.z_truth.is_finite() => inp.z_truth,
+            FrictionSource::Truth if z_truth.is_finite() => z_truth,
             FrictionSource::Truth => z_hat,
             FrictionSource::Zero => 0.0,
-        };
+        }
+    }
 
-        if rejected.is_none() {
-            // An operator hold: the shield that came to rest during the ramp
-            // keeps the thrust it stopped at.
-            if x2 <= STOP_SETTLED_OF_VS * self.cfg.model.vs_mps {
-                self.interlock.settle_stop();
-            }
-            // A stopped shield still creeps while its bristles settle and
-            // when the load estimate is off: the trim turns the measured
-            // velocity into a thrust correction, J2 x2 dt / tau with tau =
-            // 1 s, a first-order decay of the creep on the nominal model;
-            // slow against the thrust loop and the valves, fast against the
-            // bristles' settling (sigma2 / sigma0, about 8 s with the
-            // paper's friction). (Written without the division by 1 s.)
-            self.interlock.trim_stop(-self.cfg.model.j2() * x2 * dt);
+    /// An operator hold, on an accepted sample at velocity x2 [m/s]: the
+    /// shield that came to rest during the ramp keeps the thrust it stopped
+    /// at. A stopped shield still creeps while its bristles settle and when
+    /// the load estimate is off: the trim turns the measured velocity into a
+    /// thrust correction, J2 x2 dt / tau with tau = 1 s, a first-order decay
+    /// of the creep on the nominal model; slow against the thrust loop and
+    /// the valves, fast against the bristles' settling (sigma2 / sigma0,
+    /// about 8 s with the paper's friction). (Written without the division
+    /// by 1 s.) Outside a hold the interlock ignores both.
+    fn trim_standstill(&mut self, x2: f64, dt: f64) {
+        if x2 <= STOP_SETTLED_OF_VS * self.cfg.model.vs_mps {
+            self.interlock.settle_stop();
         }
-        if rejected.is_none() && self.interlock.is_safe() && self.interlock.good_sample() {
-            self.recover(inp, x2, z);
-        }
+        self.interlock.trim_stop(-self.cfg.model.j2() * x2 * dt);
+    }
 
-        let capturing = self.capture_left_s > 0.0 && !self.interlock.is_safe();
-        // The governor's speed limit, kept for the output: nothing below
-        // changes the load estimate it is computed from (a Newton solve).
-        let mut v_limit = None;
-        if obs_on && rejected.is_none() {
-            if capturing {
-                // Bumpless start from the measured state: the thrust is held
-                // while the observer learns the load; the reference follows
-                // the machine and starts from where it is at release.
-                self.reference.start_at(inp.t, inp.x1, x2);
-            } else {
-                let mut v = self.load.velocity_achievable();
-                if self.slipping {
-                    // What the machine does at full thrust, not what the
-                    // nominal model says it could.
-                    v = v.min(x2 + SLIP_SPEED_MARGIN_OF_KB2 * self.cfg.gains.kb2);
-                }
-                v_limit = Some(v);
-                self.reference
-                    .govern(inp.t, v, self.cfg.load.governor_tau_s);
-            }
+    /// The reference, with the load observer on an accepted sample (else
+    /// untouched, and None): during the start capture it follows the
+    /// machine (a bumpless start from the measured state: the thrust is held
+    /// while the observer learns the load, and the reference starts from
+    /// where the machine is at release); after it the governor holds it
+    /// below the speed the ground allows, returned [m/s]. While the machine
+    /// slips at P_max that speed is what the machine does at full thrust,
+    /// not what the nominal model says it could.
+    fn plan_reference(
+        &mut self,
+        inp: &Input,
+        x2: f64,
+        rejected: Option<Fault>,
+        capturing: bool,
+    ) -> Option<f64> {
+        if !self.cfg.load.enabled || rejected.is_some() {
+            return None;
         }
-        let (x1d, x2d) = self.reference.at(inp.t);
-        let mut signals = BacksteppingSignals {
-            eta1: inp.x1 - x1d,
-            eta2: f64::NAN,
-            eta3: f64::NAN,
-            ..BacksteppingSignals::default()
-        };
-        let mut law_active = false;
-        let mut demand = self.interlock.last_output();
         if capturing {
-            self.capture_left_s -= dt;
-            if self.capture_left_s <= 0.0 {
-                match &mut self.law {
-                    Law::Backstepping(b) => b.reset_bumpless(demand),
-                    Law::PiFf(p) => p.reset_bumpless(demand),
-                }
-            }
-        } else if !self.interlock.is_safe() {
-            law_active = true;
-            demand = match &mut self.law {
-                Law::Backstepping(b) => {
-                    if obs_on && self.cfg.load.feed_law {
-                        b.set_load_feed(Some(self.load.f_hat()));
-                    }
-                    let before = *b.state();
-                    signals = b.step(inp.x1, x2, z, x1d, x2d, dt);
-                    let kb2 = b.gains().kb2;
-                    if signals.d2 <= 0.0 || signals.eta2.abs() >= kb2 {
-                        b.set_state(before);
-                        self.interlock.engage(Fault::BarrierEscape);
-                    } else if !signals.f_u.is_finite() || !b.state().is_finite() {
-                        b.set_state(before);
-                        self.interlock.engage(Fault::NonFiniteLawOutput);
-                    }
-                    signals.f_u
-                }
-                Law::PiFf(p) => {
-                    if obs_on && self.cfg.load.feed_law {
-                        p.set_load_feed(Some(self.load.w_hat()), x2d);
-                    }
-                    let f = p.step(inp.x1, x1d, x2d, dt);
-                    signals.eta2 = x2 - x2d;
-                    signals.f_u = f;
-                    signals.u = f - 0.5 * self.cfg.model.p_max_n;
-                    if !f.is_finite() {
-                        self.interlock.engage(Fault::NonFiniteLawOutput);
-                    }
-                    f
-                }
-            };
-            if self.blend_left_s > 0.0 {
-                let w = (self.blend_left_s / self.cfg.recovery_blend_s).clamp(0.0, 1.0);
-                demand += self.blend_offset * w;
-                self.blend_left_s -= dt;
-            }
+            self.reference.start_at(inp.t, inp.x1, x2);
+            return None;
         }
-        if !law_active
-            && rejected.is_none()
+        let mut v = self.load.velocity_achievable();
+        if self.slipping {
+            v = v.min(x2 + SLIP_SPEED_MARGIN_OF_KB2 * self.cfg.gains.kb2);
+        }
+        self.reference
+            .govern(inp.t, v, self.cfg.load.governor_tau_s);
+        Some(v)
+    }
+
+    /// The law's part of the cycle: (law active, demand [N], signals).
+    /// During the capture the demand is the held thrust and the capture
+    /// counts down; outside the safe state the law steps and a recovery's
+    /// blend is added; otherwise the held thrust. A suspended backstepping
+    /// law still shows its barrier margin eta2 on a valid sample (a rejected
+    /// or stale one would show a margin that is not the machine's).
+    fn law_stage(
+        &mut self,
+        c: &Cycle,
+        capturing: bool,
+        rejected: Option<Fault>,
+    ) -> (bool, f64, BacksteppingSignals) {
+        let held = self.interlock.last_output();
+        if capturing {
+            self.count_down_capture(c.dt, held);
+        } else if !self.interlock.is_safe() {
+            let (demand, signals) = self.step_law(c);
+            return (true, self.blend(demand, c.dt), signals);
+        }
+        let mut signals = suspended_signals(c);
+        if rejected.is_none()
             && let Law::Backstepping(b) = &self.law
         {
-            // Keep the barrier margin visible while the law is suspended, on
-            // samples that are valid (a rejected or stale one would show a
-            // margin that is not the machine's).
-            signals.eta2 = b.eta2(inp.x1, x2, x1d, x2d);
+            signals.eta2 = b.eta2(c.x1, c.x2, c.x1d, c.x2d);
         }
+        (false, held, signals)
+    }
+
+    /// The start capture's clock, by the sample interval dt [s]: at its end
+    /// the law starts bumplessly from the thrust held, `held` [N].
+    fn count_down_capture(&mut self, dt: f64, held: f64) {
+        self.capture_left_s -= dt;
+        if self.capture_left_s <= 0.0 {
+            match &mut self.law {
+                Law::Backstepping(b) => b.reset_bumpless(held),
+                Law::PiFf(p) => p.reset_bumpless(held),
+            }
+        }
+    }
+
+    /// The law's step on the cycle's data, with the load feed when
+    /// configured: (demand [N], signals). The barrier check: a backstepping
+    /// step that breaches the barrier or goes non-finite ([`law_fault`]) is
+    /// rolled back and its fault engaged; a non-finite PI+FF demand engages
+    /// its fault. The PI law reports u = F_u - P_max / 2 and e2 as eta2.
+    fn step_law(&mut self, c: &Cycle) -> (f64, BacksteppingSignals) {
+        let feed = self.cfg.load.enabled && self.cfg.load.feed_law;
+        match &mut self.law {
+            Law::Backstepping(b) => {
+                if feed {
+                    b.set_load_feed(Some(self.load.f_hat()));
+                }
+                let before = *b.state();
+                let signals = b.step(c.x1, c.x2, c.z, c.x1d, c.x2d, c.dt);
+                if let Some(fault) = law_fault(&signals, b.gains().kb2, b.state().is_finite()) {
+                    b.set_state(before);
+                    self.interlock.engage(fault);
+                }
+                (signals.f_u, signals)
+            }
+            Law::PiFf(p) => {
+                if feed {
+                    p.set_load_feed(Some(self.load.w_hat()), c.x2d);
+                }
+                let f = p.step(c.x1, c.x1d, c.x2d, c.dt);
+                if !f.is_finite() {
+                    self.interlock.engage(Fault::NonFiniteLawOutput);
+                }
+                let signals = BacksteppingSignals {
+                    eta2: c.x2 - c.x2d,
+                    f_u: f,
+                    u: f - 0.5 * self.cfg.model.p_max_n,
+                    ..suspended_signals(c)
+                };
+                (f, signals)
+            }
+        }
+    }
+
+    /// The recovery blend: the law's demand [N] plus what is left of the
+    /// difference at the hand-back, falling linearly to 0 over
+    /// `recovery_blend_s`; its clock runs by dt [s] and stops at 0.
+    fn blend(&mut self, demand: f64, dt: f64) -> f64 {
+        if self.blend_left_s > 0.0 {
+            let w = (self.blend_left_s / self.cfg.recovery_blend_s).clamp(0.0, 1.0);
+            self.blend_left_s -= dt;
+            demand + self.blend_offset * w
+        } else {
+            demand
+        }
+    }
+
+    /// A fault of [`LAW_STATE_SUSPECT`] is active: the law's estimates are
+    /// not trusted at the next recovery (which clears the mark).
+    fn note_suspect(&mut self) {
         if !self
             .interlock
             .faults()
@@ -715,49 +845,79 @@ impl Controller {
         {
             self.law_suspect = true;
         }
+    }
+
+    /// The output stage: the interlock turns the demand into the thrust
+    /// sent [N] (its rates by the command interval `command_dt` [s]), and
+    /// the load observer and the velocity estimate, which need the thrust
+    /// in effect, are told it.
+    fn actuate(&mut self, demand: f64, command_dt: f64) -> f64 {
         let f_u = self.interlock.output(demand, command_dt);
-        let p_max = self.cfg.interlock.p_max_n;
-        let f_min = self.cfg.interlock.f_min_n;
-        let at_bound =
-            law_active && (demand >= p_max * (1.0 - 1e-9) || demand <= f_min * (1.0 + 1e-9));
-        if obs_on && at_bound && rejected.is_none() {
-            // Thrust at its bound and the machine lags: the reference
-            // slips to it (no catching up of a lost distance later).
-            let at_p_max = demand >= p_max * (1.0 - 1e-9);
-            let lagging = if at_p_max { inp.x1 < x1d } else { inp.x1 > x1d };
-            if lagging {
-                self.reference.slip_to(inp.t, inp.x1);
-                // Behind at P_max: the speed cap of the governor, from the
-                // next cycle on (at f_min the machine runs ahead: no cap).
-                self.slipping |= at_p_max;
-            }
-        }
-        if self.slipping && (!law_active || demand < self.cfg.load.thrust_margin * p_max) {
-            // Below the governor's planning thrust (or no law): the model's
-            // limit is what the ground allows again.
-            self.slipping = false;
-        }
-        if obs_on || derived {
+        if self.cfg.load.enabled || self.derived() {
             self.load.record_sent(f_u);
         }
-        let load = if obs_on {
-            LoadSignals {
-                f_hat_n: self.load.f_hat(),
-                v_limit_mps: v_limit.unwrap_or_else(|| self.load.velocity_achievable()),
-                // At a bound now, or the ground does not allow the setpoint
-                // even at full thrust (the governor's planning margin aside).
-                thrust_limited: at_bound
-                    || self.reference.is_governed()
-                    || self.thrust_needed_for_setpoint(x2d) > p_max,
-                capturing,
-            }
-        } else {
-            LoadSignals {
+        f_u
+    }
+
+    /// The law's demand is at a thrust bound (`bound`) and the machine lags
+    /// behind the reference: the reference slips to the machine (no catching
+    /// up of a lost distance later). Behind at P_max the governor's speed
+    /// cap holds from the next cycle on; at f_min the machine runs ahead
+    /// (no cap).
+    fn slip_at_bound(&mut self, c: &Cycle, bound: Option<ThrustBound>) {
+        let lagging = match bound {
+            Some(ThrustBound::PMax) => c.x1 < c.x1d,
+            Some(ThrustBound::FMin) => c.x1 > c.x1d,
+            None => false,
+        };
+        if lagging {
+            self.reference.slip_to(c.t, c.x1);
+            self.slipping |= bound == Some(ThrustBound::PMax);
+        }
+    }
+
+    /// The speed cap ends below the governor's planning thrust (or with no
+    /// law): the model's limit is what the ground allows again.
+    fn release_slip(&mut self, law_active: bool, demand: f64) {
+        if self.slipping
+            && (!law_active || demand < self.cfg.load.thrust_margin * self.cfg.interlock.p_max_n)
+        {
+            self.slipping = false;
+        }
+    }
+
+    /// The load observer's report: the estimate, the governor's speed limit
+    /// (`v_limit` when it ran this cycle), and thrust-limited: at a bound
+    /// now (`at_bound`), or the ground does not allow the setpoint even at
+    /// full thrust (the governor's planning margin aside). Without the
+    /// observer only the bound is known.
+    fn load_signals(
+        &self,
+        at_bound: bool,
+        v_limit: Option<f64>,
+        x2d: f64,
+        capturing: bool,
+    ) -> LoadSignals {
+        if !self.cfg.load.enabled {
+            return LoadSignals {
                 thrust_limited: at_bound,
                 ..LoadSignals::UNKNOWN
-            }
-        };
-        let (state, barrier_ratio) = match &self.law {
+            };
+        }
+        LoadSignals {
+            f_hat_n: self.load.f_hat(),
+            v_limit_mps: v_limit.unwrap_or_else(|| self.load.velocity_achievable()),
+            thrust_limited: at_bound
+                || self.reference.is_governed()
+                || self.thrust_needed_for_setpoint(x2d) > self.cfg.interlock.p_max_n,
+            capturing,
+        }
+    }
+
+    /// The law's state and barrier ratio |eta2| / kb2 as reported; the PI
+    /// law has only its u (and no barrier: NaN).
+    fn reported_state(&self, signals: &BacksteppingSignals) -> (BacksteppingState, f64) {
+        match &self.law {
             Law::Backstepping(b) => (*b.state(), signals.eta2.abs() / b.gains().kb2),
             Law::PiFf(_) => (
                 BacksteppingState {
@@ -766,22 +926,6 @@ impl Controller {
                 },
                 f64::NAN,
             ),
-        };
-        Output {
-            f_u_n: f_u,
-            f_u_law_n: if law_active { demand } else { f_u },
-            law_active,
-            fault: self.interlock.primary(),
-            faults: self.interlock.faults(),
-            rejected,
-            x1d,
-            x2d,
-            z_used: z,
-            x2_used: x2,
-            signals,
-            state,
-            barrier_ratio,
-            load,
         }
     }
 
@@ -835,6 +979,70 @@ impl Controller {
             0.0
         };
         self.blend_left_s = self.cfg.recovery_blend_s;
+    }
+}
+
+/// A cycle's accepted state as the law sees it.
+#[derive(Debug, Clone, Copy)]
+struct Cycle {
+    /// Time of validity of the sample [s].
+    t: f64,
+    /// Displacement [m].
+    x1: f64,
+    /// Velocity used (measured or derived) [m/s].
+    x2: f64,
+    /// Bristle deflection used [m].
+    z: f64,
+    /// Reference displacement [m].
+    x1d: f64,
+    /// Reference velocity [m/s].
+    x2d: f64,
+    /// Sample interval [s], never negative.
+    dt: f64,
+}
+
+/// Which thrust bound a demand is at.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum ThrustBound {
+    /// P_max, to 1e-9 relative.
+    PMax,
+    /// f_min, to 1e-9 relative.
+    FMin,
+}
+
+/// The bound the demand [N] is at, if any (within 1e-9 relative of P_max
+/// or f_min: the clamp's bound to round-off).
+fn thrust_bound(demand: f64, f_min: f64, p_max: f64) -> Option<ThrustBound> {
+    if demand >= p_max * (1.0 - 1e-9) {
+        Some(ThrustBound::PMax)
+    } else if demand <= f_min * (1.0 + 1e-9) {
+        Some(ThrustBound::FMin)
+    } else {
+        None
+    }
+}
+
+/// The barrier check of a backstepping step: its signals left the barrier
+/// (d2 = kb2^2 - eta2^2 <= 0, or |eta2| >= kb2: the law's terms are no
+/// longer defined), or its output or state (`state_finite`) is not finite.
+fn law_fault(signals: &BacksteppingSignals, kb2: f64, state_finite: bool) -> Option<Fault> {
+    if signals.d2 <= 0.0 || signals.eta2.abs() >= kb2 {
+        Some(Fault::BarrierEscape)
+    } else if !signals.f_u.is_finite() || !state_finite {
+        Some(Fault::NonFiniteLawOutput)
+    } else {
+        None
+    }
+}
+
+/// The signals of a cycle the law does not run on: eta1 against the
+/// reference, nothing else known (eta2, eta3 NaN).
+fn suspended_signals(c: &Cycle) -> BacksteppingSignals {
+    BacksteppingSignals {
+        eta1: c.x1 - c.x1d,
+        eta2: f64::NAN,
+        eta3: f64::NAN,
+        ..BacksteppingSignals::default()
     }
 }
 
@@ -1353,5 +1561,557 @@ mod tests {
             out.signals.eta2.is_nan() && out.signals.eta3.is_nan(),
             "{out:?}"
         );
+    }
+
+    // The parts of `step_commanded`, each on its own.
+
+    fn with_observer(law: LawKind) -> ControllerConfig {
+        ControllerConfig {
+            load: LoadObserverConfig {
+                enabled: true,
+                capture_s: 0.02,
+                ..LoadObserverConfig::OFF
+            },
+            ..config(law)
+        }
+    }
+
+    /// Equal to the bit, NaN included (`Debug` prints each f64 as the
+    /// shortest text that reads back to the same bits, every NaN as NaN).
+    fn same<T: core::fmt::Debug>(a: &T, b: &T) -> bool {
+        format!("{a:?}") == format!("{b:?}")
+    }
+
+    fn cycle_at(t: f64, x1: f64, x1d: f64) -> Cycle {
+        Cycle {
+            t,
+            x1,
+            x2: V,
+            z: 0.0,
+            x1d,
+            x2d: V,
+            dt: MS,
+        }
+    }
+
+    #[test]
+    fn a_demand_is_at_a_bound_within_1e_9_relative_and_not_beyond() {
+        let (f_min, p_max) = (1e5, 1.28e7);
+        let at_p = p_max * (1.0 - 1e-9);
+        let at_f = f_min * (1.0 + 1e-9);
+        assert_eq!(thrust_bound(p_max, f_min, p_max), Some(ThrustBound::PMax));
+        assert_eq!(thrust_bound(at_p, f_min, p_max), Some(ThrustBound::PMax));
+        assert_eq!(thrust_bound(at_p.next_down(), f_min, p_max), None);
+        assert_eq!(thrust_bound(f_min, f_min, p_max), Some(ThrustBound::FMin));
+        assert_eq!(thrust_bound(at_f, f_min, p_max), Some(ThrustBound::FMin));
+        assert_eq!(thrust_bound(at_f.next_up(), f_min, p_max), None);
+        // The tolerance is 1e-4 N at f_min, not 1 N.
+        assert_eq!(thrust_bound(f_min + 0.5, f_min, p_max), None);
+        assert_eq!(thrust_bound(p_max - 0.5, f_min, p_max), None);
+        assert_eq!(thrust_bound(0.5 * p_max, f_min, p_max), None);
+        assert_eq!(thrust_bound(f64::NAN, f_min, p_max), None);
+    }
+
+    #[test]
+    fn the_barrier_check_names_a_breach_before_a_non_finite_value() {
+        let kb2 = 2e-3;
+        let inside = BacksteppingSignals {
+            eta2: 1e-3,
+            d2: kb2 * kb2 - 1e-6,
+            f_u: 1e7,
+            ..BacksteppingSignals::default()
+        };
+        assert_eq!(law_fault(&inside, kb2, true), None);
+        // Either condition alone is a breach, on its bound.
+        for s in [
+            BacksteppingSignals { d2: 0.0, ..inside },
+            BacksteppingSignals {
+                d2: -1e-9,
+                ..inside
+            },
+            BacksteppingSignals {
+                eta2: kb2,
+                ..inside
+            },
+            BacksteppingSignals {
+                eta2: -kb2,
+                ..inside
+            },
+            BacksteppingSignals {
+                eta2: kb2,
+                d2: 0.0,
+                f_u: f64::NAN,
+                ..inside
+            },
+        ] {
+            assert_eq!(
+                law_fault(&s, kb2, true),
+                Some(Fault::BarrierEscape),
+                "{s:?}"
+            );
+        }
+        let just_inside = BacksteppingSignals {
+            eta2: -kb2.next_down(),
+            d2: f64::MIN_POSITIVE,
+            ..inside
+        };
+        assert_eq!(law_fault(&just_inside, kb2, true), None);
+        for f_u in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+            let s = BacksteppingSignals { f_u, ..inside };
+            assert_eq!(law_fault(&s, kb2, true), Some(Fault::NonFiniteLawOutput));
+        }
+        assert_eq!(
+            law_fault(&inside, kb2, false),
+            Some(Fault::NonFiniteLawOutput)
+        );
+    }
+
+    #[test]
+    fn validation_rejects_on_the_link_first_and_forgets_a_plant_that_went_away() {
+        let mut c = Controller::new(config(LawKind::Backstepping));
+        for k in 1..4 {
+            c.step(&sample(k, V));
+        }
+        let prev = c.prev;
+        assert!(prev.is_some());
+        let prior = c.prior_forces();
+        assert!(prior.0.is_nan() && prior.1.is_nan(), "measured: no prior");
+        // A stale link keeps the last sample; its fault wins over the data's.
+        let stale = Input {
+            x1: f64::NAN,
+            link_fault: Some(Fault::StaleMeasurement),
+            ..sample(4, V)
+        };
+        assert_eq!(c.validate(&stale, prior), Some(Fault::StaleMeasurement));
+        assert_eq!(c.prev, prev);
+        let nan = Input {
+            x1: f64::NAN,
+            ..sample(4, V)
+        };
+        assert_eq!(c.validate(&nan, prior), Some(Fault::NonFiniteMeasurement));
+        assert_eq!(c.prev, prev);
+        // 10 mm ahead of the last sample in 1 ms: a jump.
+        let jump = Input {
+            x1: 0.01,
+            ..sample(4, V)
+        };
+        assert_eq!(c.validate(&jump, prior), Some(Fault::MeasurementJump));
+        assert_eq!(c.validate(&sample(4, V), prior), None);
+        let lost = Input {
+            link_fault: Some(Fault::PlantLost),
+            ..sample(4, V)
+        };
+        assert_eq!(c.validate(&lost, prior), Some(Fault::PlantLost));
+        assert_eq!(c.prev, None);
+        // Judged on its own now: the jump is no longer one.
+        assert_eq!(c.validate(&jump, prior), None);
+    }
+
+    #[test]
+    fn observation_learns_from_an_accepted_sample_and_engages_a_rejected_ones_fault() {
+        let mut c = Controller::new(with_observer(LawKind::Backstepping));
+        let inp = sample(1, V);
+        assert_eq!(
+            c.accepted_velocity(&inp, MS, Some(Fault::PlantLost), (0.0, 0.0)),
+            V
+        );
+        let mut friction = c.observer;
+        let mut load = c.load;
+        let z = c.observe(&inp, V, MS, None);
+        assert_eq!(z, friction.update(&c.cfg.model, V, MS));
+        assert_eq!(c.observer, friction);
+        load.update(V, z, MS);
+        assert_eq!(c.load, load);
+        assert_eq!(c.prev, Some((inp.x1, V, inp.t)));
+        assert!(!c.interlock.is_safe());
+
+        let z_kept = c.observer.z_hat();
+        let z = c.observe(
+            &sample(2, 2.0 * V),
+            2.0 * V,
+            MS,
+            Some(Fault::StaleMeasurement),
+        );
+        assert_eq!(z, z_kept);
+        assert_eq!(
+            c.prev,
+            Some((inp.x1, V, inp.t)),
+            "a rejected sample is not the last"
+        );
+        assert!(c.faults().contains(Fault::StaleMeasurement));
+        load.restart();
+        assert_eq!(c.load, load);
+    }
+
+    #[test]
+    fn a_derived_velocity_is_updated_on_an_accepted_sample_and_reanchored_on_a_rejected_one() {
+        let cfg = ControllerConfig {
+            velocity: VelocitySource::Derived,
+            ..config(LawKind::Backstepping)
+        };
+        let mut c = Controller::new(cfg);
+        let prior = c.prior_forces();
+        assert_eq!(prior.0, c.load.applied());
+        assert_eq!(
+            prior.1,
+            c.cfg.model.j1(c.velocity.x2_hat()) * c.observer.z_hat()
+        );
+        let mut twin = c.velocity;
+        for k in 1..5 {
+            let inp = sample(k, f64::NAN);
+            let x2 = c.accepted_velocity(&inp, MS, None, (7.77e6, 0.0));
+            assert_eq!(x2, twin.update(inp.x1, MS, 7.77e6, 0.0));
+        }
+        let held = c.velocity.x2_hat();
+        let x2 = c.accepted_velocity(
+            &sample(5, f64::NAN),
+            MS,
+            Some(Fault::StaleMeasurement),
+            (7.77e6, 0.0),
+        );
+        assert_eq!(x2, held);
+        twin.reanchor();
+        assert_eq!(c.velocity, twin);
+    }
+
+    #[test]
+    fn the_friction_used_is_the_configured_source() {
+        let mut c = Controller::new(config(LawKind::Backstepping));
+        assert_eq!(c.friction_used(1e-6, 2e-6), 2e-6);
+        c.cfg.friction = FrictionSource::Truth;
+        assert_eq!(c.friction_used(1e-6, 2e-6), 1e-6);
+        assert_eq!(c.friction_used(f64::NAN, 2e-6), 2e-6);
+        assert_eq!(c.friction_used(f64::INFINITY, 2e-6), 2e-6);
+        c.cfg.friction = FrictionSource::Zero;
+        assert_eq!(c.friction_used(1e-6, 2e-6), 0.0);
+    }
+
+    #[test]
+    fn the_standstill_trim_settles_at_the_stopped_speed_and_trims_by_j2_x2_dt() {
+        let mut c = Controller::new(config(LawKind::Backstepping));
+        c.step(&sample(1, V));
+        let before = c.interlock;
+        c.trim_standstill(0.0, MS);
+        assert_eq!(c.interlock, before, "outside a hold nothing changes");
+        c.hold();
+        let settled = STOP_SETTLED_OF_VS * c.cfg.model.vs_mps;
+        let trim = |x2: f64, settle: bool| {
+            let mut twin = c.interlock;
+            if settle {
+                assert!(twin.settle_stop());
+            }
+            twin.trim_stop(-c.cfg.model.j2() * x2 * MS);
+            twin
+        };
+        for (x2, settle) in [(settled, true), (settled.next_up(), false), (-V, true)] {
+            let mut d = c;
+            d.trim_standstill(x2, MS);
+            assert_eq!(d.interlock, trim(x2, settle), "x2 {x2}");
+        }
+    }
+
+    #[test]
+    fn the_reference_follows_the_capture_then_the_governor_on_accepted_samples_only() {
+        let mut c = Controller::new(config(LawKind::Backstepping));
+        let r = c.reference;
+        let inp = Input {
+            x1: 0.2,
+            ..sample(10, V)
+        };
+        assert_eq!(c.plan_reference(&inp, V, None, true), None, "no observer");
+        assert_eq!(c.reference, r);
+
+        let mut c = Controller::new(with_observer(LawKind::Backstepping));
+        let r = c.reference;
+        for capturing in [true, false] {
+            let rejected = Some(Fault::StaleMeasurement);
+            assert_eq!(c.plan_reference(&inp, V, rejected, capturing), None);
+            assert_eq!(c.reference, r);
+        }
+        assert_eq!(c.plan_reference(&inp, 0.5 * V, None, true), None);
+        let mut started = r;
+        started.start_at(inp.t, inp.x1, 0.5 * V);
+        assert_eq!(c.reference, started);
+
+        let v = c.load.velocity_achievable();
+        let mut governed = c.reference;
+        governed.govern(inp.t, v, c.cfg.load.governor_tau_s);
+        assert_eq!(c.plan_reference(&inp, V, None, false), Some(v));
+        assert_eq!(c.reference, governed);
+
+        c.slipping = true;
+        let capped = V + SLIP_SPEED_MARGIN_OF_KB2 * c.cfg.gains.kb2;
+        assert!(capped < v);
+        assert_eq!(c.plan_reference(&inp, V, None, false), Some(capped));
+    }
+
+    #[test]
+    fn the_capture_restarts_the_law_from_the_held_thrust_on_its_last_cycle_only() {
+        for law in [LawKind::Backstepping, LawKind::PiFf] {
+            let mut c = Controller::new(with_observer(law));
+            c.capture_left_s = 1.5 * MS;
+            let untouched = c.law;
+            c.count_down_capture(MS, 9e6);
+            assert_eq!(c.law, untouched, "{law:?}");
+            assert!((c.capture_left_s - 0.5 * MS).abs() < 1e-15);
+            c.count_down_capture(MS, 9e6);
+            let mut reset = untouched;
+            match &mut reset {
+                Law::Backstepping(b) => b.reset_bumpless(9e6),
+                Law::PiFf(p) => p.reset_bumpless(9e6),
+            }
+            assert_ne!(reset, untouched);
+            assert_eq!(c.law, reset, "{law:?}");
+            assert!(c.capture_left_s <= 0.0);
+        }
+    }
+
+    #[test]
+    fn a_law_step_that_breaches_is_rolled_back_and_engages_its_fault() {
+        let mut c = Controller::new(config(LawKind::Backstepping));
+        let law = c.law;
+        // 10 mm/s too fast: |eta2| >= kb2.
+        let cy = Cycle {
+            x2: 10.0 * V,
+            ..cycle_at(MS, V * MS, V * MS)
+        };
+        let (demand, signals) = c.step_law(&cy);
+        assert!(signals.eta2.abs() >= c.cfg.gains.kb2);
+        assert_eq!(demand, signals.f_u);
+        assert_eq!(c.law, law, "rolled back");
+        assert_eq!(c.interlock.primary(), Some(Fault::BarrierEscape));
+
+        let mut c = Controller::new(config(LawKind::Backstepping));
+        let mut twin = law;
+        let cy = cycle_at(MS, V * MS, V * MS);
+        let (demand, signals) = c.step_law(&cy);
+        let Law::Backstepping(b) = &mut twin else {
+            unreachable!()
+        };
+        assert_eq!(signals, b.step(cy.x1, cy.x2, cy.z, cy.x1d, cy.x2d, cy.dt));
+        assert_eq!(demand, signals.f_u);
+        assert_eq!(c.law, twin);
+        assert!(c.faults().is_empty());
+    }
+
+    #[test]
+    fn the_pi_law_reports_its_u_and_e2_and_a_non_finite_demand_is_a_fault() {
+        let mut c = Controller::new(config(LawKind::PiFf));
+        let cy = Cycle {
+            x2: 0.5 * V,
+            ..cycle_at(MS, V * MS - 1e-6, V * MS)
+        };
+        let (f, s) = c.step_law(&cy);
+        assert!(f.is_finite());
+        assert_eq!(s.f_u, f);
+        assert_eq!(s.u, f - 0.5 * c.cfg.model.p_max_n);
+        assert_eq!(s.eta2, 0.5 * V - V);
+        assert_eq!(s.eta1, -1e-6);
+        assert!(s.eta3.is_nan());
+        assert!(c.faults().is_empty());
+        let cy = Cycle { x1: f64::NAN, ..cy };
+        let (f, _) = c.step_law(&cy);
+        assert!(!f.is_finite());
+        assert_eq!(c.interlock.primary(), Some(Fault::NonFiniteLawOutput));
+    }
+
+    #[test]
+    fn a_suspended_law_shows_its_margin_on_a_valid_sample_and_holds_the_thrust() {
+        let mut c = Controller::new(config(LawKind::Backstepping));
+        c.engage(Fault::StaleMeasurement);
+        let held = c.interlock.last_output();
+        let cy = Cycle {
+            x2: 1.5 * V,
+            ..cycle_at(MS, V * MS + 1e-6, V * MS)
+        };
+        let (active, demand, s) = c.law_stage(&cy, false, None);
+        assert!(!active);
+        assert_eq!(demand, held);
+        let Law::Backstepping(b) = &c.law else {
+            unreachable!()
+        };
+        assert_eq!(s.eta2, b.eta2(cy.x1, cy.x2, cy.x1d, cy.x2d));
+        assert_eq!(s.eta1, 1e-6);
+        let (_, _, s) = c.law_stage(&cy, false, Some(Fault::StaleMeasurement));
+        assert!(s.eta2.is_nan() && s.eta3.is_nan());
+        // During the capture the clock runs and the thrust is held.
+        let mut c = Controller::new(with_observer(LawKind::Backstepping));
+        let (active, demand, _) = c.law_stage(&cy, true, None);
+        assert!(!active);
+        assert_eq!(demand, held);
+        assert_eq!(c.capture_left_s, 0.02 - MS);
+        // Outside both the law runs.
+        let (active, demand, s) = c.law_stage(&cy, false, None);
+        assert!(active);
+        assert_eq!(demand, s.f_u);
+    }
+
+    #[test]
+    fn the_blend_adds_the_offset_falling_linearly_and_its_clock_stops_at_zero() {
+        let mut c = Controller::new(config(LawKind::Backstepping));
+        assert_eq!(c.blend(5e6, MS), 5e6);
+        assert_eq!(c.blend_left_s, 0.0);
+        c.blend_offset = 1e5;
+        c.blend_left_s = 0.5;
+        assert_eq!(c.blend(5e6, 0.1), 5e6 + 1e5);
+        assert_eq!(c.blend_left_s, 0.4);
+        assert_eq!(c.blend(5e6, 0.1), 5e6 + 1e5 * (0.4 / 0.5));
+        c.blend_left_s = 0.0;
+        assert_eq!(c.blend(5e6, 0.1), 5e6);
+        assert_eq!(c.blend_left_s, 0.0, "the clock stops at 0");
+        // A weight above 1 is 1.
+        c.blend_left_s = 1.0;
+        assert_eq!(c.blend(5e6, 0.1), 5e6 + 1e5);
+    }
+
+    #[test]
+    fn only_a_fault_of_the_suspect_set_marks_the_law_suspect() {
+        for (fault, suspect) in [
+            (Fault::StaleMeasurement, false),
+            (Fault::OperatorHold, false),
+            (Fault::BarrierEscape, true),
+            (Fault::NonFiniteLawOutput, true),
+            (Fault::InconsistentMeasurement, true),
+        ] {
+            let mut c = Controller::new(config(LawKind::Backstepping));
+            c.note_suspect();
+            assert!(!c.law_suspect);
+            c.engage(fault);
+            c.note_suspect();
+            assert_eq!(c.law_suspect, suspect, "{fault:?}");
+        }
+    }
+
+    #[test]
+    fn the_output_stage_is_the_interlocks_and_tells_the_load_observer_when_it_needs_it() {
+        for (cfg, told) in [
+            (config(LawKind::Backstepping), false),
+            (with_observer(LawKind::Backstepping), true),
+            (
+                ControllerConfig {
+                    velocity: VelocitySource::Derived,
+                    ..config(LawKind::Backstepping)
+                },
+                true,
+            ),
+        ] {
+            let mut c = Controller::new(cfg);
+            let mut interlock = c.interlock;
+            let mut load = c.load;
+            let f = c.actuate(2e7, 2.0 * MS);
+            assert_eq!(f, interlock.output(2e7, 2.0 * MS));
+            assert_eq!(f, c.cfg.interlock.p_max_n);
+            assert_eq!(c.interlock, interlock);
+            if told {
+                load.record_sent(f);
+            }
+            assert!(same(&c.load, &load), "told: {told}");
+        }
+    }
+
+    #[test]
+    fn the_reference_slips_only_to_a_machine_that_lags_at_a_bound() {
+        let mut c = Controller::new(with_observer(LawKind::Backstepping));
+        let t = 0.5;
+        let (x1d, _) = c.reference.at(t);
+        let r = c.reference;
+        let slipped = |x1: f64| {
+            let mut s = r;
+            s.slip_to(t, x1);
+            s
+        };
+        for (bound, x1, slips, caps) in [
+            (Some(ThrustBound::PMax), x1d - 1e-4, true, true),
+            (Some(ThrustBound::PMax), x1d, false, false),
+            (Some(ThrustBound::PMax), x1d + 1e-4, false, false),
+            (Some(ThrustBound::FMin), x1d + 1e-4, true, false),
+            (Some(ThrustBound::FMin), x1d, false, false),
+            (Some(ThrustBound::FMin), x1d - 1e-4, false, false),
+            (None, x1d - 1e-4, false, false),
+        ] {
+            let mut d = c;
+            d.slip_at_bound(&cycle_at(t, x1, x1d), bound);
+            let want = if slips { slipped(x1) } else { r };
+            assert_eq!(d.reference, want, "{bound:?} at {}", x1 - x1d);
+            assert_eq!(d.slipping, caps, "{bound:?} at {}", x1 - x1d);
+        }
+        // A cap once set is kept at f_min (released by `release_slip`).
+        c.slipping = true;
+        c.slip_at_bound(&cycle_at(t, x1d + 1e-4, x1d), Some(ThrustBound::FMin));
+        assert!(c.slipping);
+    }
+
+    #[test]
+    fn the_speed_cap_ends_below_the_planning_thrust_or_without_the_law() {
+        let mut c = Controller::new(with_observer(LawKind::Backstepping));
+        let planning = c.cfg.load.thrust_margin * c.cfg.interlock.p_max_n;
+        for (law_active, demand, kept) in [
+            (true, planning, true),
+            (true, c.cfg.interlock.p_max_n, true),
+            (true, planning.next_down(), false),
+            (false, planning, false),
+        ] {
+            c.slipping = true;
+            c.release_slip(law_active, demand);
+            assert_eq!(c.slipping, kept, "{law_active} {demand}");
+        }
+        c.slipping = false;
+        c.release_slip(true, planning);
+        assert!(!c.slipping);
+    }
+
+    #[test]
+    fn the_load_report_names_the_bound_the_governor_and_the_unknown() {
+        let c = Controller::new(config(LawKind::Backstepping));
+        for at_bound in [false, true] {
+            let s = c.load_signals(at_bound, Some(1e-3), V, true);
+            let want = LoadSignals {
+                thrust_limited: at_bound,
+                ..LoadSignals::UNKNOWN
+            };
+            assert!(same(&s, &want), "{s:?}");
+        }
+        let mut c = Controller::new(with_observer(LawKind::Backstepping));
+        for k in 1..30 {
+            c.step(&sample(k, V));
+        }
+        assert!(c.load.f_hat().is_finite());
+        let s = c.load_signals(false, None, V, true);
+        assert_eq!(s.f_hat_n, c.load.f_hat());
+        assert_eq!(s.v_limit_mps, c.load.velocity_achievable());
+        assert!(s.capturing);
+        assert_eq!(
+            s.thrust_limited,
+            c.thrust_needed_for_setpoint(V) > c.cfg.interlock.p_max_n
+        );
+        let s = c.load_signals(true, Some(3e-4), V, false);
+        assert_eq!(s.v_limit_mps, 3e-4);
+        assert!(s.thrust_limited && !s.capturing);
+    }
+
+    #[test]
+    fn the_reported_state_is_the_laws_and_the_pi_law_has_no_barrier() {
+        let s = BacksteppingSignals {
+            eta2: -1e-3,
+            u: 3e6,
+            ..BacksteppingSignals::default()
+        };
+        let c = Controller::new(config(LawKind::Backstepping));
+        let (state, ratio) = c.reported_state(&s);
+        let Law::Backstepping(b) = &c.law else {
+            unreachable!()
+        };
+        assert_eq!(state, *b.state());
+        assert_eq!(ratio, 1e-3 / c.cfg.gains.kb2);
+        let c = Controller::new(config(LawKind::PiFf));
+        let (state, ratio) = c.reported_state(&s);
+        assert_eq!(
+            state,
+            BacksteppingState {
+                u: 3e6,
+                ..BacksteppingState::default()
+            }
+        );
+        assert!(ratio.is_nan());
     }
 }
