@@ -97,7 +97,6 @@ impl ControllerConfig {
     /// off. Callers change what they test with struct update syntax.
     pub fn example(law: LawKind) -> Self {
         use crate::interlock::SafeAction;
-        use crate::rbf::RbfLayout;
         Self {
             law,
             friction: FrictionSource::Observer,
@@ -105,7 +104,6 @@ impl ControllerConfig {
             gains: BacksteppingGains {
                 c3: 10.0,
                 anti_windup: true,
-                rbf: RbfLayout::PAPER,
                 ..BacksteppingGains::PAPER
             },
             pi: PiFfGains {

@@ -220,143 +220,79 @@ pub(crate) fn open_index(
     }
 }
 
+/// Why a file's summary cannot index it: the file is then walked record by record (the
+/// text starts the truncation report, [`FileIndex::truncation`]).
+#[derive(Debug, thiserror::Error)]
+pub(crate) enum SummaryUnusable {
+    /// The file does not end in a footer record and the end magic.
+    #[error("no footer")]
+    NoFooter,
+    /// The footer says the writer wrote no summary.
+    #[error("footer without summary")]
+    NoSummary,
+    /// The footer's summary offset is before the data or after the footer.
+    #[error("footer points outside the file")]
+    FooterOutside,
+    /// The summary's bytes do not match the footer's CRC.
+    #[error("summary CRC mismatch")]
+    CrcMismatch,
+    /// A summary record's header or body runs past the summary's end.
+    #[error("summary record cut short")]
+    RecordCutShort,
+    /// A summary record does not parse.
+    #[error("unreadable summary record: {0}")]
+    UnreadableRecord(#[source] mcap::McapError),
+    /// A metadata index names bytes outside the data section.
+    #[error("metadata index points outside the data section: {0:?}")]
+    MetadataOutside(records::MetadataIndex),
+    /// A metadata index names a record that is not a metadata record (its opcode).
+    #[error("metadata index points at opcode {0:#04x}")]
+    NotMetadata(u8),
+    /// The metadata record a metadata index names does not parse.
+    #[error("unreadable metadata record: {0}")]
+    UnreadableMetadata(#[source] mcap::McapError),
+    /// A chunk index names bytes outside the data section (the chunk's offset).
+    #[error("chunk index points outside the data section (offset {0})")]
+    ChunkOutside(u64),
+}
+
+/// The records of a summary that indexing uses.
+#[derive(Default)]
+struct SummaryRecords {
+    schemas: HashMap<u16, (records::SchemaHeader, Vec<u8>)>,
+    channels: Vec<records::Channel>,
+    stats: Option<records::Statistics>,
+    chunk_indexes: Vec<records::ChunkIndex>,
+    metadata_indexes: Vec<records::MetadataIndex>,
+}
+
 /// Indexes a complete file from its summary. `Ok(Err(why))`: the file is not complete.
 fn from_summary(
     file: &File,
     path: &Path,
     size: u64,
-) -> Result<std::result::Result<FileIndex, String>> {
-    if size < mcap::MAGIC.len() as u64 + FOOTER_TAIL {
-        return Ok(Err("no footer".into()));
-    }
-    let footer_pos = size - FOOTER_TAIL;
-    let tail = read_at(file, path, footer_pos, FOOTER_TAIL)?;
-    if tail[29..] != *mcap::MAGIC || tail[0] != op::FOOTER || le_u64(&tail, 1) != 20 {
-        return Ok(Err("no footer".into()));
-    }
-    let summary_start = le_u64(&tail, 9);
-    let summary_crc = le_u32(&tail, 25);
-    if summary_start == 0 {
-        return Ok(Err("footer without summary".into()));
-    }
-    if summary_start < mcap::MAGIC.len() as u64 || summary_start > footer_pos {
-        return Ok(Err("footer points outside the file".into()));
-    }
-    let summary = read_at(file, path, summary_start, footer_pos - summary_start)?;
-    if summary_crc != 0 {
-        let mut crc = Crc32::new();
-        crc.update(&summary);
-        crc.update(&tail[..25]);
-        if crc.finish() != summary_crc {
-            return Ok(Err("summary CRC mismatch".into()));
-        }
-    }
-
-    let mut schemas = HashMap::new();
-    let mut channel_records = Vec::new();
-    let mut stats = None;
-    let mut chunk_indexes = Vec::new();
-    let mut metadata_indexes = Vec::new();
-    let mut pos = 0usize;
-    while pos < summary.len() {
-        if summary.len() - pos < RECORD_PREFIX as usize {
-            return Ok(Err("summary record cut short".into()));
-        }
-        let opcode = summary[pos];
-        let len = le_u64(&summary, pos + 1);
-        let body_start = pos + RECORD_PREFIX as usize;
-        let Some(end) = usize::try_from(len)
-            .ok()
-            .and_then(|l| body_start.checked_add(l))
-            .filter(|&e| e <= summary.len())
-        else {
-            return Ok(Err("summary record cut short".into()));
-        };
-        let body = &summary[body_start..end];
-        let parsed = match opcode {
-            op::SCHEMA | op::CHANNEL | op::STATISTICS | op::CHUNK_INDEX | op::METADATA_INDEX => {
-                match mcap::parse_record(opcode, body) {
-                    Ok(r) => Some(r),
-                    Err(e) => return Ok(Err(format!("unreadable summary record: {e}"))),
-                }
-            }
-            _ => None,
-        };
-        match parsed {
-            Some(Record::Schema { header, data }) => {
-                schemas.insert(header.id, (header, data.into_owned()));
-            }
-            Some(Record::Channel(c)) => channel_records.push(c),
-            Some(Record::Statistics(s)) => stats = Some(s),
-            Some(Record::ChunkIndex(c)) => chunk_indexes.push(c),
-            Some(Record::MetadataIndex(m)) => metadata_indexes.push(m),
-            _ => {}
-        }
-        pos = end;
-    }
-
+) -> Result<std::result::Result<FileIndex, SummaryUnusable>> {
+    let (summary, summary_start) = match read_summary(file, path, size)? {
+        Ok(s) => s,
+        Err(why) => return Ok(Err(why)),
+    };
+    let mut records = match parse_summary(&summary) {
+        Ok(r) => r,
+        Err(why) => return Ok(Err(why)),
+    };
     let mut channels = BTreeMap::new();
-    for c in &channel_records {
-        channels.insert(c.id, channel_entry(c, &schemas));
+    for c in &records.channels {
+        channels.insert(c.id, channel_entry(c, &records.schemas));
     }
-
-    metadata_indexes.sort_by_key(|m| m.offset);
-    let mut metadata = Vec::with_capacity(metadata_indexes.len());
-    for m in &metadata_indexes {
-        if m.length <= RECORD_PREFIX
-            || m.offset
-                .checked_add(m.length)
-                .is_none_or(|e| e > summary_start)
-        {
-            return Ok(Err(format!(
-                "metadata index points outside the data section: {m:?}"
-            )));
-        }
-        let rec = read_at(file, path, m.offset, m.length)?;
-        if rec[0] != op::METADATA {
-            return Ok(Err(format!(
-                "metadata index points at opcode {:#04x}",
-                rec[0]
-            )));
-        }
-        match mcap::parse_record(op::METADATA, &rec[RECORD_PREFIX as usize..]) {
-            Ok(Record::Metadata(md)) => metadata.push((md.name, md.metadata)),
-            Ok(_) => {}
-            Err(e) => return Ok(Err(format!("unreadable metadata record: {e}"))),
-        }
-    }
-
-    chunk_indexes.sort_by_key(|c| c.chunk_start_offset);
-    let message_count = stats.as_ref().map(|s| s.message_count);
-    let indexed = message_count == Some(0)
-        || chunk_indexes
-            .iter()
-            .any(|c| !c.message_index_offsets.is_empty());
-    let mut chunks = Vec::with_capacity(chunk_indexes.len());
-    for c in chunk_indexes {
-        if c.chunk_length <= RECORD_PREFIX
-            || c.chunk_start_offset
-                .checked_add(c.chunk_length)
-                .is_none_or(|e| e > summary_start)
-        {
-            return Ok(Err(format!(
-                "chunk index points outside the data section (offset {})",
-                c.chunk_start_offset
-            )));
-        }
-        chunks.push(ChunkInfo {
-            offset: c.chunk_start_offset,
-            length: c.chunk_length,
-            start: c.message_start_time,
-            end: c.message_end_time,
-            indexes: if indexed {
-                MessageIndexes::Offsets(c.message_index_offsets)
-            } else {
-                MessageIndexes::Missing
-            },
-        });
-    }
-
+    let metadata = match read_metadata(file, path, &mut records.metadata_indexes, summary_start)? {
+        Ok(m) => m,
+        Err(why) => return Ok(Err(why)),
+    };
+    let stats = records.stats;
+    let chunks = match chunk_infos(records.chunk_indexes, stats.as_ref(), summary_start) {
+        Ok(c) => c,
+        Err(why) => return Ok(Err(why)),
+    };
     let time_range = match &stats {
         Some(s) if s.message_count > 0 => Some((s.message_start_time, s.message_end_time)),
         Some(_) => None,
@@ -372,6 +308,150 @@ fn from_summary(
         metadata,
         time_range,
     }))
+}
+
+/// The summary section's bytes and its file offset, checked against the footer's CRC.
+fn read_summary(
+    file: &File,
+    path: &Path,
+    size: u64,
+) -> Result<std::result::Result<(Vec<u8>, u64), SummaryUnusable>> {
+    if size < mcap::MAGIC.len() as u64 + FOOTER_TAIL {
+        return Ok(Err(SummaryUnusable::NoFooter));
+    }
+    let footer_pos = size - FOOTER_TAIL;
+    let tail = read_at(file, path, footer_pos, FOOTER_TAIL)?;
+    if tail[29..] != *mcap::MAGIC || tail[0] != op::FOOTER || le_u64(&tail, 1) != 20 {
+        return Ok(Err(SummaryUnusable::NoFooter));
+    }
+    let summary_start = le_u64(&tail, 9);
+    let summary_crc = le_u32(&tail, 25);
+    if summary_start == 0 {
+        return Ok(Err(SummaryUnusable::NoSummary));
+    }
+    if summary_start < mcap::MAGIC.len() as u64 || summary_start > footer_pos {
+        return Ok(Err(SummaryUnusable::FooterOutside));
+    }
+    let summary = read_at(file, path, summary_start, footer_pos - summary_start)?;
+    if summary_crc != 0 {
+        let mut crc = Crc32::new();
+        crc.update(&summary);
+        crc.update(&tail[..25]);
+        if crc.finish() != summary_crc {
+            return Ok(Err(SummaryUnusable::CrcMismatch));
+        }
+    }
+    Ok(Ok((summary, summary_start)))
+}
+
+/// The schema, channel, statistics and index records of a summary section.
+fn parse_summary(summary: &[u8]) -> std::result::Result<SummaryRecords, SummaryUnusable> {
+    let mut records = SummaryRecords::default();
+    let mut pos = 0usize;
+    while pos < summary.len() {
+        if summary.len() - pos < RECORD_PREFIX as usize {
+            return Err(SummaryUnusable::RecordCutShort);
+        }
+        let opcode = summary[pos];
+        let len = le_u64(summary, pos + 1);
+        let body_start = pos + RECORD_PREFIX as usize;
+        let Some(end) = usize::try_from(len)
+            .ok()
+            .and_then(|l| body_start.checked_add(l))
+            .filter(|&e| e <= summary.len())
+        else {
+            return Err(SummaryUnusable::RecordCutShort);
+        };
+        let body = &summary[body_start..end];
+        let parsed = match opcode {
+            op::SCHEMA | op::CHANNEL | op::STATISTICS | op::CHUNK_INDEX | op::METADATA_INDEX => {
+                Some(mcap::parse_record(opcode, body).map_err(SummaryUnusable::UnreadableRecord)?)
+            }
+            _ => None,
+        };
+        match parsed {
+            Some(Record::Schema { header, data }) => {
+                records
+                    .schemas
+                    .insert(header.id, (header, data.into_owned()));
+            }
+            Some(Record::Channel(c)) => records.channels.push(c),
+            Some(Record::Statistics(s)) => records.stats = Some(s),
+            Some(Record::ChunkIndex(c)) => records.chunk_indexes.push(c),
+            Some(Record::MetadataIndex(m)) => records.metadata_indexes.push(m),
+            _ => {}
+        }
+        pos = end;
+    }
+    Ok(records)
+}
+
+/// The metadata records the summary's metadata indexes name, in file order.
+#[allow(clippy::type_complexity)] // the public shape of `FileIndex::metadata`
+fn read_metadata(
+    file: &File,
+    path: &Path,
+    indexes: &mut [records::MetadataIndex],
+    summary_start: u64,
+) -> Result<std::result::Result<Vec<(String, BTreeMap<String, String>)>, SummaryUnusable>> {
+    indexes.sort_by_key(|m| m.offset);
+    let mut metadata = Vec::with_capacity(indexes.len());
+    for m in indexes.iter() {
+        if m.length <= RECORD_PREFIX
+            || m.offset
+                .checked_add(m.length)
+                .is_none_or(|e| e > summary_start)
+        {
+            return Ok(Err(SummaryUnusable::MetadataOutside(m.clone())));
+        }
+        let rec = read_at(file, path, m.offset, m.length)?;
+        if rec[0] != op::METADATA {
+            return Ok(Err(SummaryUnusable::NotMetadata(rec[0])));
+        }
+        match mcap::parse_record(op::METADATA, &rec[RECORD_PREFIX as usize..]) {
+            Ok(Record::Metadata(md)) => metadata.push((md.name, md.metadata)),
+            Ok(_) => {}
+            Err(e) => return Ok(Err(SummaryUnusable::UnreadableMetadata(e))),
+        }
+    }
+    Ok(Ok(metadata))
+}
+
+/// The chunks the summary's chunk indexes name, in file order; their message indexes are
+/// known when the file has any (or no message at all).
+fn chunk_infos(
+    mut chunk_indexes: Vec<records::ChunkIndex>,
+    stats: Option<&records::Statistics>,
+    summary_start: u64,
+) -> std::result::Result<Vec<ChunkInfo>, SummaryUnusable> {
+    chunk_indexes.sort_by_key(|c| c.chunk_start_offset);
+    let message_count = stats.map(|s| s.message_count);
+    let indexed = message_count == Some(0)
+        || chunk_indexes
+            .iter()
+            .any(|c| !c.message_index_offsets.is_empty());
+    let mut chunks = Vec::with_capacity(chunk_indexes.len());
+    for c in chunk_indexes {
+        if c.chunk_length <= RECORD_PREFIX
+            || c.chunk_start_offset
+                .checked_add(c.chunk_length)
+                .is_none_or(|e| e > summary_start)
+        {
+            return Err(SummaryUnusable::ChunkOutside(c.chunk_start_offset));
+        }
+        chunks.push(ChunkInfo {
+            offset: c.chunk_start_offset,
+            length: c.chunk_length,
+            start: c.message_start_time,
+            end: c.message_end_time,
+            indexes: if indexed {
+                MessageIndexes::Offsets(c.message_index_offsets)
+            } else {
+                MessageIndexes::Missing
+            },
+        });
+    }
+    Ok(chunks)
 }
 
 fn chunks_time_range(chunks: &[ChunkInfo]) -> Option<(u64, u64)> {
@@ -413,7 +493,7 @@ fn walk(
     file: &File,
     path: &Path,
     size: u64,
-    no_footer: &str,
+    no_footer: &SummaryUnusable,
     counters: &Counters,
     recover_channels: bool,
 ) -> Result<FileIndex> {
