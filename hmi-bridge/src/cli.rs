@@ -66,8 +66,13 @@ pub enum UserAction {
     },
 }
 
-fn parse_role(s: &str) -> Result<Role, String> {
-    Role::parse(s).ok_or_else(|| format!("{s:?}: must be viewer, operator or engineer"))
+/// A `--role` that names no role.
+#[derive(Debug, thiserror::Error)]
+#[error("{0:?}: must be viewer, operator or engineer")]
+struct UnknownRole(String);
+
+fn parse_role(s: &str) -> Result<Role, UnknownRole> {
+    Role::parse(s).ok_or_else(|| UnknownRole(s.to_owned()))
 }
 
 /// Runs a sub-command; exit 2 on a usage error, 1 on a file error.

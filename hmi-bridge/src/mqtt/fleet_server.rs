@@ -273,25 +273,43 @@ fn router(view: Arc<View>) -> Router {
         .with_state(view)
 }
 
-fn read_password(path: &Path) -> Result<String, String> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| format!("--password-file {}: {e}", path.display()))?;
+/// Why the fleet view's arguments are not usable (exit 2): the option and what is allowed.
+#[derive(Debug, thiserror::Error)]
+pub(crate) enum FleetArgsError {
+    /// `--broker` does not parse.
+    #[error("--broker {0:?}: must be host:port, mqtt://host[:port] or mqtts://host[:port]")]
+    Broker(String),
+    /// A TLS broker without the CA file.
+    #[error("--broker {0:?}: TLS needs --ca-file (PEM CA certificates)")]
+    TlsWithoutCa(String),
+    /// `--group` is not a Sparkplug group id.
+    #[error("--group {0:?}: must be 1 to 64 characters of [A-Za-z0-9._-]")]
+    Group(String),
+    /// The password file cannot be read.
+    #[error("--password-file {}: {source}", path.display())]
+    PasswordFile {
+        /// The file.
+        path: PathBuf,
+        /// What failed.
+        source: std::io::Error,
+    },
+}
+
+fn read_password(path: &Path) -> Result<String, FleetArgsError> {
+    let text = std::fs::read_to_string(path).map_err(|source| FleetArgsError::PasswordFile {
+        path: path.to_owned(),
+        source,
+    })?;
     Ok(text.lines().next().unwrap_or("").to_owned())
 }
 
-fn prepare(a: &FleetArgs) -> Result<Connect, String> {
+fn prepare(a: &FleetArgs) -> Result<Connect, FleetArgsError> {
     let Some(mut broker) = shield_config::parse_mqtt_broker(&a.broker) else {
-        return Err(format!(
-            "--broker {:?}: must be host:port, mqtt://host[:port] or mqtts://host[:port]",
-            a.broker
-        ));
+        return Err(FleetArgsError::Broker(a.broker.clone()));
     };
     broker.tls |= a.ca_file.is_some();
     if broker.tls && a.ca_file.is_none() {
-        return Err(format!(
-            "--broker {:?}: TLS needs --ca-file (PEM CA certificates)",
-            a.broker
-        ));
+        return Err(FleetArgsError::TlsWithoutCa(a.broker.clone()));
     }
     let group_ok = !a.group.is_empty()
         && a.group.len() <= 64
@@ -299,10 +317,7 @@ fn prepare(a: &FleetArgs) -> Result<Connect, String> {
             .chars()
             .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'));
     if !group_ok {
-        return Err(format!(
-            "--group {:?}: must be 1 to 64 characters of [A-Za-z0-9._-]",
-            a.group
-        ));
+        return Err(FleetArgsError::Group(a.group.clone()));
     }
     let credentials = match (&a.username, &a.password_file) {
         (Some(u), Some(f)) => Some((u.clone(), read_password(f)?)),
@@ -437,15 +452,20 @@ mod tests {
             (c.broker.host.as_str(), c.broker.port, c.tls),
             ("127.0.0.1", 1883, false)
         );
-        assert!(prepare(&args("h:x")).unwrap_err().starts_with("--broker"));
-        assert!(
-            prepare(&args("mqtts://h"))
-                .unwrap_err()
-                .contains("--ca-file")
+        assert_eq!(
+            prepare(&args("h:x")).unwrap_err().to_string(),
+            "--broker \"h:x\": must be host:port, mqtt://host[:port] or mqtts://host[:port]"
+        );
+        assert_eq!(
+            prepare(&args("mqtts://h")).unwrap_err().to_string(),
+            "--broker \"mqtts://h\": TLS needs --ca-file (PEM CA certificates)"
         );
         let mut a = args("h:1");
         a.group = "a/b".into();
-        assert!(prepare(&a).unwrap_err().starts_with("--group"));
+        assert_eq!(
+            prepare(&a).unwrap_err().to_string(),
+            "--group \"a/b\": must be 1 to 64 characters of [A-Za-z0-9._-]"
+        );
         let dir = tempfile::tempdir().unwrap();
         let pw = dir.path().join("pw");
         std::fs::write(&pw, "secret\nignored\n").unwrap();

@@ -88,16 +88,94 @@ fn resolve(base: &Path, p: &str) -> PathBuf {
     base.join(p)
 }
 
-fn read_pem<T>(
-    path: &Path,
-    key: &str,
-    f: impl FnOnce(&mut dyn std::io::BufRead) -> Result<T, String>,
-) -> Result<T, String> {
-    let file = std::fs::File::open(path).map_err(|e| format!("{key}: {}: {e}", path.display()))?;
-    f(&mut std::io::BufReader::new(file)).map_err(|e| format!("{key}: {}: {e}", path.display()))
+/// Why a TLS client configuration cannot be built. `key` is what the error calls the file
+/// (a configuration key or a command-line option).
+#[derive(Debug, thiserror::Error)]
+pub enum TlsError {
+    /// A PEM file cannot be opened or read, or is not PEM.
+    #[error("{key}: {}: {source}", path.display())]
+    Read {
+        /// Configuration key or option naming the file.
+        key: &'static str,
+        /// The file.
+        path: PathBuf,
+        /// What failed.
+        source: std::io::Error,
+    },
+    /// The CA file holds no certificate.
+    #[error("{key}: {}: no certificate", path.display())]
+    NoCertificate {
+        /// Configuration key or option naming the file.
+        key: &'static str,
+        /// The file.
+        path: PathBuf,
+    },
+    /// A CA certificate is not one rustls accepts.
+    #[error("{key}: {}: {source}", path.display())]
+    BadCertificate {
+        /// Configuration key or option naming the file.
+        key: &'static str,
+        /// The file.
+        path: PathBuf,
+        /// What rustls says.
+        source: rustls::Error,
+    },
+    /// The client key file holds no private key.
+    #[error("mqtt.client_key_file: {}: no private key", .0.display())]
+    NoPrivateKey(PathBuf),
+    /// The crypto provider offers no safe protocol version.
+    #[error("TLS: {0}")]
+    Protocol(#[source] rustls::Error),
+    /// The client certificate chain and key do not make a client identity.
+    #[error("mqtt.client_cert_file: {0}")]
+    ClientAuth(#[source] rustls::Error),
 }
 
-fn tls_config(cfg: &MqttConfig, base: &Path) -> Result<Arc<rustls::ClientConfig>, String> {
+/// Why the MQTT settings cannot be made from `[mqtt]`: the key and the file (exit 2).
+#[derive(Debug, thiserror::Error)]
+pub enum SettingsError {
+    /// MQTT is on without a broker.
+    #[error("mqtt.broker: no broker configured")]
+    NoBroker,
+    /// The password file cannot be read.
+    #[error("mqtt.password_file: {}: {source}", path.display())]
+    PasswordFile {
+        /// The file.
+        path: PathBuf,
+        /// What failed.
+        source: std::io::Error,
+    },
+    /// The TLS files.
+    #[error(transparent)]
+    Tls(#[from] TlsError),
+}
+
+/// Why the publisher does not start (exit 1).
+#[derive(Debug, thiserror::Error)]
+pub enum SpawnError {
+    /// The spool directory cannot be opened.
+    #[error(transparent)]
+    Spool(#[from] super::spool::SpoolError),
+    /// No thread.
+    #[error("cannot start the MQTT thread: {0}")]
+    Thread(#[source] std::io::Error),
+}
+
+fn read_pem<T>(
+    path: &Path,
+    key: &'static str,
+    f: impl FnOnce(&mut dyn std::io::BufRead) -> std::io::Result<T>,
+) -> Result<T, TlsError> {
+    let read = |source| TlsError::Read {
+        key,
+        path: path.to_owned(),
+        source,
+    };
+    let file = std::fs::File::open(path).map_err(read)?;
+    f(&mut std::io::BufReader::new(file)).map_err(read)
+}
+
+fn tls_config(cfg: &MqttConfig, base: &Path) -> Result<Arc<rustls::ClientConfig>, TlsError> {
     let client = (!cfg.client_cert_file.is_empty()).then(|| {
         (
             resolve(base, &cfg.client_cert_file),
@@ -115,22 +193,25 @@ fn tls_config(cfg: &MqttConfig, base: &Path) -> Result<Arc<rustls::ClientConfig>
 /// errors call the file), with a client certificate chain and key when given.
 pub(crate) fn client_tls(
     ca: &Path,
-    ca_key: &str,
+    ca_key: &'static str,
     client: Option<(&Path, &Path)>,
-) -> Result<Arc<rustls::ClientConfig>, String> {
+) -> Result<Arc<rustls::ClientConfig>, TlsError> {
     let mut roots = rustls::RootCertStore::empty();
     let certs = read_pem(ca, ca_key, |r| {
-        rustls_pemfile::certs(r)
-            .collect::<Result<Vec<_>, _>>()
-            .map_err(|e| e.to_string())
+        rustls_pemfile::certs(r).collect::<Result<Vec<_>, _>>()
     })?;
     if certs.is_empty() {
-        return Err(format!("{ca_key}: {}: no certificate", ca.display()));
+        return Err(TlsError::NoCertificate {
+            key: ca_key,
+            path: ca.to_owned(),
+        });
     }
     for c in certs {
-        roots
-            .add(c)
-            .map_err(|e| format!("{ca_key}: {}: {e}", ca.display()))?;
+        roots.add(c).map_err(|source| TlsError::BadCertificate {
+            key: ca_key,
+            path: ca.to_owned(),
+            source,
+        })?;
     }
     // ring rather than aws-lc-rs: no C/cmake build of aws-lc on the build hosts. rustls
     // marks it deprecated for lacking post-quantum key exchange, which a site broker does
@@ -139,24 +220,21 @@ pub(crate) fn client_tls(
     let provider = rustls::crypto::ring::default_provider();
     let builder = rustls::ClientConfig::builder_with_provider(Arc::new(provider))
         .with_safe_default_protocol_versions()
-        .map_err(|e| format!("TLS: {e}"))?
+        .map_err(TlsError::Protocol)?
         .with_root_certificates(roots);
     let config = match client {
         None => builder.with_no_client_auth(),
         Some((cert_path, key_path)) => {
             let chain = read_pem(cert_path, "mqtt.client_cert_file", |r| {
-                rustls_pemfile::certs(r)
-                    .collect::<Result<Vec<_>, _>>()
-                    .map_err(|e| e.to_string())
+                rustls_pemfile::certs(r).collect::<Result<Vec<_>, _>>()
             })?;
             let key = read_pem(key_path, "mqtt.client_key_file", |r| {
                 rustls_pemfile::private_key(r)
-                    .map_err(|e| e.to_string())?
-                    .ok_or_else(|| "no private key".to_owned())
-            })?;
+            })?
+            .ok_or_else(|| TlsError::NoPrivateKey(key_path.to_owned()))?;
             builder
                 .with_client_auth_cert(chain, key)
-                .map_err(|e| format!("mqtt.client_cert_file: {e}"))?
+                .map_err(TlsError::ClientAuth)?
         }
     };
     Ok(Arc::new(config))
@@ -165,9 +243,9 @@ pub(crate) fn client_tls(
 impl Settings {
     /// Reads the password file and the TLS files of `cfg` (paths relative to `base`, the
     /// configuration file's directory); the error names the key and the file.
-    pub fn from_config(cfg: &MqttConfig, base: &Path) -> Result<Settings, String> {
+    pub fn from_config(cfg: &MqttConfig, base: &Path) -> Result<Settings, SettingsError> {
         let Some(broker) = cfg.broker.clone() else {
-            return Err("mqtt.broker: no broker configured".into());
+            return Err(SettingsError::NoBroker);
         };
         let credentials = if cfg.username.is_empty() {
             None
@@ -176,7 +254,7 @@ impl Settings {
         } else {
             let p = resolve(base, &cfg.password_file);
             let text = std::fs::read_to_string(&p)
-                .map_err(|e| format!("mqtt.password_file: {}: {e}", p.display()))?;
+                .map_err(|source| SettingsError::PasswordFile { path: p, source })?;
             let pw = text.lines().next().unwrap_or("").to_owned();
             Some((cfg.username.clone(), pw))
         };
@@ -213,9 +291,8 @@ pub fn spawn(
     shared: Arc<Shared>,
     stats: Arc<Stats>,
     stop: Arc<AtomicBool>,
-) -> Result<JoinHandle<()>, String> {
-    let (spool, rec) =
-        Spool::open(&settings.spool_dir, settings.spool_max).map_err(|e| e.to_string())?;
+) -> Result<JoinHandle<()>, SpawnError> {
+    let (spool, rec) = Spool::open(&settings.spool_dir, settings.spool_max)?;
     tracing::info!(
         "mqtt: spool {} holds {} unsent message(s) (next message_seq {}){}{}",
         settings.spool_dir.display(),
@@ -251,7 +328,7 @@ pub fn spawn(
             };
             rt.block_on(Publisher::new(settings, shared, stats, spool).run(&stop));
         })
-        .map_err(|e| format!("cannot start the MQTT thread: {e}"))
+        .map_err(SpawnError::Thread)
 }
 
 type EventRx = tokio::sync::mpsc::UnboundedReceiver<Result<Event, ConnectionError>>;
