@@ -8,7 +8,7 @@ use std::process::ExitCode;
 use shield_config::layers::{self, KeyDiff};
 use shield_config::{DEFAULT_TOML, SCHEMA_VERSION, read_file};
 
-use crate::cli::EXIT_CONFIG;
+use shield_rt::{EXIT_CONFIG, EXIT_RUNTIME};
 
 /// `config print-default`: the shipped default, every key documented.
 pub fn print_default() -> ExitCode {
@@ -130,7 +130,7 @@ pub fn migrate(path: &Path, write: bool) -> ExitCode {
         Err(e) => {
             let _ = std::fs::remove_file(&tmp);
             eprintln!("error: {file}: cannot write: {e}");
-            ExitCode::from(crate::cli::EXIT_RUNTIME)
+            ExitCode::from(EXIT_RUNTIME)
         }
     }
 }

@@ -12,8 +12,8 @@ use shield_control::metrics::Metrics;
 use shield_program::codes::LawName;
 use shield_scenario::envelope::Envelope;
 
-use crate::scenario::Applied;
-use crate::sim::{SimResult, SimSpec, simulate, simulate_scenario};
+use crate::scenario::{Applied, simulate_scenario};
+use crate::sim::{SimResult, SimSpec, simulate};
 
 /// Preflight verdict.
 #[derive(Debug, Clone)]
@@ -224,7 +224,7 @@ pub fn preflight_envelope(
                 feasible: f,
                 reasons,
                 reproduce: format!(
-                    "rt-controller sample-scenario {}--seed {} --index {} --duration {} > scenario-{:04}.toml && rt-controller simulate {config_arg}--scenario scenario-{:04}.toml --law {} --out out/scenario-{:04}",
+                    "{wb} sample-scenario {}--seed {} --index {} --duration {} > scenario-{:04}.toml && {wb} simulate {config_arg}--scenario scenario-{:04}.toml --law {} --out out/scenario-{:04}",
                     envelope_arg(&envelope_source),
                     spec.seed,
                     o.index,
@@ -232,7 +232,8 @@ pub fn preflight_envelope(
                     o.index,
                     o.index,
                     o.law.name(),
-                    o.index
+                    o.index,
+                    wb = crate::command::WORKBENCH
                 ),
             });
         }

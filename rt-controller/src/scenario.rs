@@ -11,7 +11,7 @@ use shield_program::{Injected, Injection, TimingJitter};
 use shield_scenario::{Scenario, TimingKind, VelocitySource};
 
 use crate::config::Config;
-use crate::sim::{RunEvents, SimSpec};
+use crate::sim::{RunEvents, SimResult, SimSpec, simulate_with};
 
 /// A scenario applied to a configuration.
 #[derive(Debug, Clone, PartialEq)]
@@ -150,6 +150,21 @@ impl Applied {
         }
         ev
     }
+}
+
+/// A scenario applied to a configuration, run as `spec` says (its period,
+/// delay and law; [`Applied::spec`] is the default).
+pub fn simulate_scenario(
+    applied: &Applied,
+    spec: &SimSpec,
+    progress: impl FnMut(f64),
+) -> SimResult {
+    simulate_with(
+        &applied.cfg,
+        spec,
+        &applied.run_events(spec.period_s),
+        progress,
+    )
 }
 
 #[cfg(test)]

@@ -9,7 +9,9 @@ use shield_control::controller::Output;
 use shield_control::metrics::{Metrics, MetricsAccumulator, Sample};
 use shield_control::{BacksteppingSignals, Fault, LawKind};
 use shield_plant::PlantState;
-use shield_program::{ClosedLoop, ControllerProgram, Injection, LoopbackLink, TimingJitter};
+use shield_program::{
+    ClosedLoop, ControllerProgram, Injection, LoopTick, LoopbackLink, TimingJitter,
+};
 use shield_protocol::{OperatorAction, OperatorRequest};
 
 use crate::setup::{loopback_config, program_config};
@@ -273,21 +275,6 @@ pub fn simulate(cfg: &Config, spec: &SimSpec, progress: impl FnMut(f64)) -> SimR
     simulate_with(cfg, spec, &RunEvents::default(), progress)
 }
 
-/// A scenario applied to a configuration, run as `spec` says (its period,
-/// delay and law; [`crate::scenario::Applied::spec`] is the default).
-pub fn simulate_scenario(
-    applied: &crate::scenario::Applied,
-    spec: &SimSpec,
-    progress: impl FnMut(f64),
-) -> SimResult {
-    simulate_with(
-        &applied.cfg,
-        spec,
-        &applied.run_events(spec.period_s),
-        progress,
-    )
-}
-
 /// The closed loop of `cfg` as `spec` says: the controller program the
 /// service runs, stepped through the loopback link with `events`.
 pub fn simulate_with(
@@ -296,31 +283,49 @@ pub fn simulate_with(
     events: &RunEvents,
     progress: impl FnMut(f64),
 ) -> SimResult {
-    match simulate_recorded(cfg, spec, events, progress, None) {
-        Ok(r) => r,
-        // Without a recording nothing can fail.
-        Err(_) => unreachable!("a simulation without a recording has no file to fail"),
+    let Ok((r, NoSink)) = simulate_observed(cfg, spec, events, progress, |_| Ok(NoSink));
+    r
+}
+
+/// What sees every tick of a simulation besides its metrics (a black-box
+/// recorder of the workbench's); the loop stops at its first error.
+pub trait TickSink {
+    /// Why the sink failed.
+    type Error;
+    /// One tick of the loop, with the operator requests it was given.
+    fn tick(
+        &mut self,
+        cl: &ClosedLoop,
+        lt: &LoopTick,
+        requests: &[OperatorRequest],
+    ) -> Result<(), Self::Error>;
+}
+
+/// The sink of a plain simulation: sees nothing, never fails.
+#[derive(Debug, Clone, Copy)]
+pub struct NoSink;
+
+impl TickSink for NoSink {
+    type Error = std::convert::Infallible;
+    fn tick(
+        &mut self,
+        _: &ClosedLoop,
+        _: &LoopTick,
+        _: &[OperatorRequest],
+    ) -> Result<(), Self::Error> {
+        Ok(())
     }
 }
 
-/// Where a simulation writes its black box.
-#[derive(Debug, Clone, Copy)]
-pub struct RecordTo<'a> {
-    /// The directory.
-    pub dir: &'a std::path::Path,
-    /// The scenario overlaid on the configuration (TOML, "" = none).
-    pub scenario_toml: &'a str,
-}
-
-/// [`simulate_with`], writing every cycle to a black-box recording (the
-/// format of `run --record-dir`).
-pub fn simulate_recorded(
+/// [`simulate_with`], handing every tick to the sink `start` makes of the
+/// loop before its first tick; returns the sink for its owner to finish.
+pub fn simulate_observed<S: TickSink>(
     cfg: &Config,
     spec: &SimSpec,
     events: &RunEvents,
     mut progress: impl FnMut(f64),
-    record: Option<RecordTo<'_>>,
-) -> Result<SimResult, shield_recording::RecordingError> {
+    start: impl FnOnce(&ClosedLoop) -> Result<S, S::Error>,
+) -> Result<(SimResult, S), S::Error> {
     let h = spec.period_s;
     let n = (spec.duration_s / h).round() as u64;
     let mut pc = program_config(cfg, h);
@@ -348,9 +353,7 @@ pub fn simulate_recorded(
     let windows = &events.event_windows_s;
     let mut pending: Option<OperatorRequest> = None;
     let mut truth = TruthRing::new();
-    let mut recorder = record
-        .map(|r| crate::blackbox::sim::SimRecorder::create(cfg, r.dir, r.scenario_toml, &cl))
-        .transpose()?;
+    let mut sink = start(&cl)?;
 
     for k in 0..n {
         let t_k = k as f64 * h;
@@ -375,9 +378,7 @@ pub fn simulate_recorded(
         // A request waits for a tick the controller executes (not a stall).
         let requests = pending.as_slice();
         let lt = cl.tick(requests, false);
-        if let Some(r) = recorder.as_mut() {
-            r.tick(&cl, &lt, requests, false)?;
-        }
+        sink.tick(&cl, &lt, requests)?;
         truth.push(k, lt.plant);
         if let Some(step) = &lt.step {
             if pending.take().is_some() && step.responses.as_slice().iter().any(|r| r.accepted == 0)
@@ -426,10 +427,7 @@ pub fn simulate_recorded(
         }
     }
     progress(1.0);
-    if let Some(r) = recorder {
-        r.finish()?;
-    }
-    Ok(SimResult {
+    let result = SimResult {
         rows,
         metrics: acc.finish(cl.program.controller().interlock().entries()),
         ticks: n,
@@ -437,7 +435,8 @@ pub fn simulate_recorded(
         first_fault,
         refused_setpoints,
         skipped_deadlines: cl.skipped(),
-    })
+    };
+    Ok((result, sink))
 }
 
 #[cfg(test)]

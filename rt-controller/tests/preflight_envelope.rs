@@ -9,7 +9,8 @@
 use rt_controller::config::Config;
 use rt_controller::preflight::{envelope_of, preflight, preflight_envelope};
 use rt_controller::scenario::apply;
-use rt_controller::sim::{SimSpec, simulate_scenario};
+use rt_controller::scenario::simulate_scenario;
+use rt_controller::sim::SimSpec;
 use shield_control::LawKind;
 use shield_scenario::envelope::Envelope;
 

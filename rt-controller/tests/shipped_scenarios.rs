@@ -8,7 +8,7 @@ use std::path::PathBuf;
 
 use rt_controller::config::Config;
 use rt_controller::scenario::apply;
-use rt_controller::sim::simulate_scenario;
+use rt_controller::scenario::simulate_scenario;
 use shield_control::LawKind;
 use shield_program::codes::LawName;
 use shield_scenario::Scenario;

@@ -1,8 +1,9 @@
-//! The black box: every executed cycle's inputs and outputs, the
-//! configuration and the software version, to MCAP files
+//! The black box's record format: every executed cycle's inputs and
+//! outputs, the configuration and the software version, to MCAP files
 //! (`shield-recording` does the files: chunks, rotation, disk budget), and
-//! back: replay through the same `ControllerProgram`, what-if with other
-//! gains, export to CSV. docs/RECORDING.md describes the channels.
+//! the reader that gives them back. The service's recorder writes it; the
+//! workbench replays, what-ifs and exports what the reader gives.
+//! docs/RECORDING.md describes the channels.
 //!
 //! Every message of one cycle carries that cycle's log time (its deadline
 //! on the wall clock), and they are written in the order tick,
@@ -10,13 +11,9 @@
 //! program after a cycle follows that cycle's messages. Each file starts
 //! with the run's metadata and a snapshot, so it can be replayed alone.
 
-pub mod commands;
 pub mod export;
 pub mod frame;
 pub mod reader;
-pub mod replay;
-pub mod sim;
-pub mod whatif;
 pub mod writer;
 
 use shield_protocol::{

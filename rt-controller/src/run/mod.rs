@@ -23,7 +23,7 @@ use shield_protocol::{
 };
 use shield_rt::{Clock, HeartbeatMonitor, Liveness, MonotonicClock, RtRequest, Schedule, SdNotify};
 
-use crate::output::{metrics_json, num};
+use crate::json::{metrics_json, num};
 use crate::setup::program_config;
 use cycle::{NoProbe, Shared};
 use recorder::{RecorderError, RecorderSettings, run_recorder};
@@ -174,7 +174,7 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
         Ok(r) => (r.tag, r.config),
         Err(e) => {
             tracing::error!("{e}");
-            return crate::cli::EXIT_CONFIG;
+            return shield_rt::EXIT_CONFIG;
         }
     };
     let cleaned = ipc::clean_stale_nodes(&ipc);
@@ -275,7 +275,7 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
         Ok(h) => h,
         Err(e) => {
             tracing::error!("cannot start the cycle thread: {e}");
-            return crate::cli::EXIT_RUNTIME;
+            return shield_rt::EXIT_RUNTIME;
         }
     };
     let report = match ready_rx.recv() {
@@ -283,11 +283,11 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
         Ok(Err(e)) => {
             tracing::error!("cannot open the plant link: {e}");
             let _ = cycle.join();
-            return crate::cli::EXIT_RUNTIME;
+            return shield_rt::EXIT_RUNTIME;
         }
         Err(_) => {
             tracing::error!("the cycle thread ended during start-up");
-            return crate::cli::EXIT_RUNTIME;
+            return shield_rt::EXIT_RUNTIME;
         }
     };
     for line in report.summary_lines() {
@@ -438,12 +438,12 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
         Ok(r) => r,
         Err(e) => {
             tracing::error!("{e}");
-            return crate::cli::EXIT_RUNTIME;
+            return shield_rt::EXIT_RUNTIME;
         }
     };
     let Some((safe_state_entries, receive_errors, wall_elapsed_ns)) = cycle_result else {
         tracing::error!("the cycle thread failed");
-        return crate::cli::EXIT_RUNTIME;
+        return shield_rt::EXIT_RUNTIME;
     };
     let mut summary = summary_json(&rec, safe_state_entries, &report, receive_errors, cfg);
     summary["wall_elapsed_s"] = num(wall_elapsed_ns as f64 * 1e-9);
@@ -461,7 +461,7 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
         let text = serde_json::to_string_pretty(&summary).unwrap_or_default();
         if let Err(e) = std::fs::write(path, text + "\n") {
             tracing::error!("{}: {e}", path.display());
-            return crate::cli::EXIT_RUNTIME;
+            return shield_rt::EXIT_RUNTIME;
         }
     }
     0

@@ -5,12 +5,12 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use super::export::export_csv_with;
-use super::reader::Recording;
 use super::replay::{VerifyReport, WhatIfPoint, verify_with, what_if_open_loop};
-use crate::config::Config;
-use crate::output::OutputError;
+use crate::error::OutputError;
 use crate::plot::{Chart, Series, colors, render};
-use crate::setup::program_config;
+use rt_controller::blackbox::reader::Recording;
+use rt_controller::config::Config;
+use rt_controller::setup::program_config;
 use shield_program::codes::LawName;
 use shield_rt::{EXIT_CONFIG, EXIT_RUNTIME};
 
@@ -61,11 +61,11 @@ fn describe(rec: &Recording) {
         ),
         None => println!("  no end record: the recorder did not finish (killed, power loss)"),
     }
-    if i.software_version != super::SOFTWARE_VERSION {
+    if i.software_version != rt_controller::blackbox::SOFTWARE_VERSION {
         println!(
             "  note: recorded by {}, this is {}: bit-identity holds only for the same build",
             i.software_version,
-            super::SOFTWARE_VERSION
+            rt_controller::blackbox::SOFTWARE_VERSION
         );
     }
 }
@@ -232,7 +232,7 @@ fn closed_loop(
     let mut line = String::new();
     for (a, b) in base.rows.iter().zip(&other.rows) {
         line.clear();
-        let mut f = crate::sim::CsvFloats::new(&mut line);
+        let mut f = rt_controller::sim::CsvFloats::new(&mut line);
         for x in [
             a.t + series.t_start_s,
             a.out.f_u_n,
@@ -251,13 +251,14 @@ fn closed_loop(
             .map_err(OutputError::io(&csv))?;
     }
     w.flush().map_err(OutputError::io(&csv))?;
-    let rows =
-        |r: &crate::sim::SimResult, f: &dyn Fn(&crate::sim::Row) -> f64| -> Vec<(f64, f64)> {
-            r.rows
-                .iter()
-                .map(|x| (x.t + series.t_start_s, f(x)))
-                .collect()
-        };
+    let rows = |r: &rt_controller::sim::SimResult,
+                f: &dyn Fn(&rt_controller::sim::Row) -> f64|
+     -> Vec<(f64, f64)> {
+        r.rows
+            .iter()
+            .map(|x| (x.t + series.t_start_s, f(x)))
+            .collect()
+    };
     let recorded = |f: &dyn Fn(&super::whatif::RecordedPoint) -> f64| -> Vec<(f64, f64)> {
         series.points.iter().map(|p| (p.t_s, f(p))).collect()
     };
@@ -358,7 +359,7 @@ fn write_what_if(
     .map_err(OutputError::io(&csv))?;
     for p in points {
         line.clear();
-        let mut f = crate::sim::CsvFloats::new(&mut line);
+        let mut f = rt_controller::sim::CsvFloats::new(&mut line);
         for x in [
             p.t_s,
             p.recorded_f_u_n,

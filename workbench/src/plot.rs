@@ -4,7 +4,7 @@
 use std::path::Path;
 use std::sync::Once;
 
-use crate::output::OutputError;
+use crate::error::OutputError;
 
 use plotters::prelude::*;
 use plotters::style::FontStyle;

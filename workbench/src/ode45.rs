@@ -4,7 +4,7 @@
 //! "sharp oscillation" comes from: an explicit solver at loose tolerance on
 //! a stiff plant chatters, an accurate solve does not (SPEC §3).
 
-use crate::config::Config;
+use rt_controller::config::Config;
 use shield_control::backstepping::BacksteppingState;
 use shield_control::{Backstepping, InputFilter, Reference};
 use shield_plant::PlantState;

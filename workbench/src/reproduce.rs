@@ -6,14 +6,15 @@ use std::fs;
 use std::path::Path;
 use std::time::Instant;
 
-use crate::config::{Config, PAPER_TOML};
+use rt_controller::config::{Config, PAPER_TOML};
 use shield_control::{FrictionSource, LawKind};
 use shield_program::codes::LawName;
 
+use crate::error::OutputError;
 use crate::ode45::{Tolerances, solve_unfiltered};
-use crate::output::{OutputError, summary_json, write_figures};
+use crate::output::{summary_json, write_figures};
 use crate::plot::{Chart, Series, colors, render};
-use crate::sim::{SimResult, SimSpec, simulate};
+use rt_controller::sim::{SimResult, SimSpec, simulate};
 
 /// One reproduced case.
 struct Case {

@@ -2,30 +2,15 @@
 
 use std::fs;
 use std::io::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-use serde_json::{Map, Value, json};
-use shield_control::metrics::Metrics;
+use rt_controller::json::{metrics_json, num};
+use rt_controller::sim::{CSV_HEADER, Row, SimResult, SimSpec};
+use serde_json::{Value, json};
 use shield_program::codes::LawName;
 
+use crate::error::OutputError;
 use crate::plot::{Chart, Series, colors, render};
-use crate::sim::{CSV_HEADER, Row, SimResult, SimSpec};
-
-/// A JSON number, or null for NaN / infinity (JSON has neither).
-pub fn num(v: f64) -> Value {
-    serde_json::Number::from_f64(v).map_or(Value::Null, Value::Number)
-}
-
-/// The SPEC metrics as a JSON object under their documented keys.
-pub fn metrics_json(m: &Metrics) -> Map<String, Value> {
-    let mut o = Map::new();
-    for (k, v) in m.fields() {
-        o.insert(k.to_string(), num(v));
-    }
-    o.insert("safe_state_entries".into(), json!(m.safe_state_entries));
-    o.insert("samples".into(), json!(m.samples));
-    o
-}
 
 /// `summary.json` of a simulation.
 pub fn summary_json(r: &SimResult, spec: &SimSpec, config_source: &str) -> Value {
@@ -79,50 +64,6 @@ pub fn write_csv(path: &Path, rows: &[Row]) -> std::io::Result<()> {
         w.write_all(t.as_bytes())?;
     }
     w.flush()
-}
-
-/// A run's files could not be written.
-#[derive(Debug, thiserror::Error)]
-pub enum OutputError {
-    /// Creating or writing a file or directory failed.
-    #[error("{}: {source}", path.display())]
-    Io {
-        /// The file or directory.
-        path: PathBuf,
-        /// The OS error.
-        source: std::io::Error,
-    },
-    /// A figure could not be drawn.
-    #[error("{}: cannot render: {message}", path.display())]
-    Plot {
-        /// The PNG file.
-        path: PathBuf,
-        /// What plotters said.
-        message: String,
-    },
-    /// A summary could not be encoded.
-    #[error("cannot encode JSON: {0}")]
-    Json(#[from] serde_json::Error),
-    /// A black-box recording could not be written.
-    #[error("black box: {0}")]
-    Recording(#[from] shield_recording::RecordingError),
-}
-
-impl OutputError {
-    /// The error for an I/O failure on `path`.
-    pub fn io(path: &Path) -> impl FnOnce(std::io::Error) -> OutputError + use<> {
-        let path = path.to_path_buf();
-        move |source| OutputError::Io { path, source }
-    }
-
-    /// The error for a drawing failure on `path`.
-    pub fn plot<E: std::fmt::Display>(path: &Path) -> impl FnOnce(E) -> OutputError + use<E> {
-        let path = path.to_path_buf();
-        move |e| OutputError::Plot {
-            path,
-            message: e.to_string(),
-        }
-    }
 }
 
 /// Write `run.csv`, `summary.json` and the PNG figures into `dir`.

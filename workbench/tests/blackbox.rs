@@ -8,18 +8,19 @@
 
 use std::path::{Path, PathBuf};
 
-use rt_controller::blackbox::export::export_csv;
 use rt_controller::blackbox::reader::{Item, Recording};
-use rt_controller::blackbox::replay::{verify, what_if_open_loop};
 use rt_controller::blackbox::{Channel, TOPICS, channels};
 use rt_controller::config::Config;
 use rt_controller::scenario::apply;
 use rt_controller::setup::program_config;
-use rt_controller::sim::{SimResult, simulate_recorded};
+use rt_controller::sim::SimResult;
 use shield_program::{Injected, Injection};
 use shield_protocol::ThrustCommand;
 use shield_recording::{RecordingSet, RecordingWriter};
 use shield_scenario::Scenario;
+use shield_workbench::blackbox::export::export_csv;
+use shield_workbench::blackbox::replay::{verify, what_if_open_loop};
+use shield_workbench::blackbox::sim::simulate_recorded;
 
 fn tmp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("shield-bb-{}-{name}", std::process::id()));
@@ -67,7 +68,7 @@ fn troubled_run(dir: &Path, max_file_mb: f64) -> SimResult {
         .extend([(tick(5.5), 0.0008), (tick(10.0), 0.001)]);
     events.setpoints.sort_by_key(|s| s.0);
     let scenario_toml = applied.scenario.to_toml();
-    let to = rt_controller::sim::RecordTo {
+    let to = shield_workbench::blackbox::sim::RecordTo {
         dir,
         scenario_toml: &scenario_toml,
     };
@@ -355,7 +356,7 @@ fn the_what_if_with_the_recorded_configuration_sends_the_recorded_thrust() {
 
 #[test]
 fn the_closed_loop_what_if_on_a_right_model_reproduces_the_recorded_thrust() {
-    use rt_controller::blackbox::whatif::{
+    use shield_workbench::blackbox::whatif::{
         load_profile_of, recorded_config, recorded_series, resimulate,
     };
     // A softening ground under the shipped profile (its model right).
@@ -374,7 +375,7 @@ fn the_closed_loop_what_if_on_a_right_model_reproduces_the_recorded_thrust() {
         &spec,
         &applied.run_events(spec.period_s),
         |_| {},
-        Some(rt_controller::sim::RecordTo {
+        Some(shield_workbench::blackbox::sim::RecordTo {
             dir: &dir,
             scenario_toml: &toml,
         }),

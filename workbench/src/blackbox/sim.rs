@@ -9,11 +9,14 @@ use shield_protocol::{OperatorRequest, RecordedTick};
 use shield_recording::{RecordingError, WriterStats};
 use shield_rt::LatencyHistogram;
 
-use super::frame::{CycleFrame, OperatorExchange, Snapshot};
-use super::writer::{BlackBoxWriter, EndInfo, RunInfo, run_id, writer_config};
-use crate::config::Config;
-use crate::sim::placeholder_output;
-use crate::telemetry::{TelemetryContext, telemetry_of};
+use rt_controller::blackbox::SOFTWARE_VERSION;
+use rt_controller::blackbox::frame::{CycleFrame, OperatorExchange, Snapshot};
+use rt_controller::blackbox::writer::{BlackBoxWriter, EndInfo, RunInfo, run_id, writer_config};
+use rt_controller::config::Config;
+use rt_controller::sim::{
+    RunEvents, SimResult, SimSpec, TickSink, placeholder_output, simulate_observed,
+};
+use rt_controller::telemetry::{TelemetryContext, telemetry_of, wake_counts};
 use shield_program::codes::LawName;
 
 /// Writes a simulation's cycles.
@@ -39,7 +42,7 @@ impl SimRecorder {
         let pc = cl.program.config();
         let info = RunInfo {
             kind: "simulate".into(),
-            software_version: crate::blackbox::SOFTWARE_VERSION.into(),
+            software_version: SOFTWARE_VERSION.into(),
             config_source: cfg.source.clone(),
             config_toml: cfg.text.clone(),
             scenario_toml: scenario_toml.to_string(),
@@ -75,7 +78,7 @@ impl SimRecorder {
                 safe_state_entries: 0,
                 wake_latency_p99_ns: 0,
                 wake_latency_max_ns: 0,
-                wake: crate::telemetry::wake_counts(),
+                wake: wake_counts(),
             },
             wake: LatencyHistogram::new(),
             exchanges: Vec::new(),
@@ -147,4 +150,46 @@ impl SimRecorder {
         };
         self.writer.finish(&end)
     }
+}
+
+impl TickSink for SimRecorder {
+    type Error = RecordingError;
+    fn tick(
+        &mut self,
+        cl: &ClosedLoop,
+        lt: &LoopTick,
+        requests: &[OperatorRequest],
+    ) -> Result<(), RecordingError> {
+        SimRecorder::tick(self, cl, lt, requests, false)
+    }
+}
+
+/// Where a simulation writes its black box.
+#[derive(Debug, Clone, Copy)]
+pub struct RecordTo<'a> {
+    /// The directory.
+    pub dir: &'a std::path::Path,
+    /// The scenario overlaid on the configuration (TOML, "" = none).
+    pub scenario_toml: &'a str,
+}
+
+/// [`rt_controller::sim::simulate_with`], writing every cycle to a black-box
+/// recording (the format of `run --record-dir`) when `record` says where.
+pub fn simulate_recorded(
+    cfg: &Config,
+    spec: &SimSpec,
+    events: &RunEvents,
+    progress: impl FnMut(f64),
+    record: Option<RecordTo<'_>>,
+) -> Result<SimResult, RecordingError> {
+    let Some(to) = record else {
+        return Ok(rt_controller::sim::simulate_with(
+            cfg, spec, events, progress,
+        ));
+    };
+    let (r, recorder) = simulate_observed(cfg, spec, events, progress, |cl| {
+        SimRecorder::create(cfg, to.dir, to.scenario_toml, cl)
+    })?;
+    recorder.finish()?;
+    Ok(r)
 }

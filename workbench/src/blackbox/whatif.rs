@@ -9,9 +9,9 @@ use shield_plant::{LoadProfile, LoadRamp, MAX_LOAD_EVENTS, PlantState};
 
 use shield_protocol::OperatorAction;
 
-use super::reader::{BlackBoxError, Item, Recording};
-use crate::config::Config;
-use crate::sim::{RunEvents, SimResult, SimSpec, simulate_with};
+use rt_controller::blackbox::reader::{BlackBoxError, Item, Recording};
+use rt_controller::config::Config;
+use rt_controller::sim::{RunEvents, SimResult, SimSpec, simulate_with};
 
 /// One recorded cycle for the comparison.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -142,7 +142,7 @@ pub fn recorded_config(rec: &Recording) -> Result<Config, String> {
     let file = "<recorded scenario>";
     let s = shield_scenario::Scenario::parse(&rec.info.scenario_toml, file)
         .map_err(|e| e.to_string())?;
-    crate::scenario::apply(&base, &s, file)
+    rt_controller::scenario::apply(&base, &s, file)
         .map(|a| a.cfg)
         .map_err(|e| e.to_string())
 }

@@ -7,9 +7,9 @@
 use shield_program::{ControllerProgram, ProgramConfig, Tick};
 use shield_protocol::FieldValue;
 
-use super::frame::Snapshot;
-use super::reader::{BlackBoxError, Item, RecordedCycle, Recording};
-use super::writer::encode_snapshot;
+use rt_controller::blackbox::frame::Snapshot;
+use rt_controller::blackbox::reader::{BlackBoxError, Item, RecordedCycle, Recording};
+use rt_controller::blackbox::writer::encode_snapshot;
 
 /// The first cycle where the replay differs from the recording.
 #[derive(Debug, Clone, PartialEq)]
