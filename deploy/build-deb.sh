@@ -23,7 +23,8 @@
 set -euo pipefail
 umask 022
 
-BINS=(rt-controller plant-emulator hmi-bridge)
+# the three services, and the offline workbench (no unit: run by hand)
+BINS=(rt-controller plant-emulator hmi-bridge shield-workbench)
 UNITS=(rt-controller.service plant-emulator.service hmi-bridge.service shield-plc.target)
 
 say() { printf 'build-deb.sh: %s\n' "$*"; }
@@ -79,10 +80,10 @@ export SOURCE_DATE_EPOCH=${SOURCE_DATE_EPOCH:-$changelog_epoch}
 
 # --- binaries -------------------------------------------------------------------
 if ((build)); then
-    # The three packages by name: a workspace build would include the system
+    # The four packages by name: a workspace build would include the system
     # tests, whose dependency turns on rt-controller's test hooks (--debug-stall).
-    say "building: (cd $src && ${CARGO:-cargo} build --release --locked -p rt-controller -p plant-emulator -p hmi-bridge)"
-    (cd "$src" && "${CARGO:-cargo}" build --release --locked -p rt-controller -p plant-emulator -p hmi-bridge)
+    say "building: (cd $src && ${CARGO:-cargo} build --release --locked -p rt-controller -p plant-emulator -p hmi-bridge -p shield-workbench)"
+    (cd "$src" && "${CARGO:-cargo}" build --release --locked -p rt-controller -p plant-emulator -p hmi-bridge -p shield-workbench)
 fi
 for b in "${BINS[@]}"; do
     [[ -x "$bin_dir/$b" ]] || die "no executable $bin_dir/$b (build first, or set SHIELD_BIN_DIR)"
@@ -166,7 +167,7 @@ install -D -m 0644 "$here/nftables/shield-hmi.nft" "$doc/examples/nftables/shiel
 # The crates linked into the binaries, for the copyright file's note.
 if command -v "${CARGO:-cargo}" >/dev/null; then
     (cd "$src" && "${CARGO:-cargo}" tree --locked --offline -e normal --prefix none \
-        -f '{p} {l}' -p rt-controller -p plant-emulator -p hmi-bridge 2>/dev/null) |
+        -f '{p} {l}' -p rt-controller -p plant-emulator -p hmi-bridge -p shield-workbench 2>/dev/null) |
         grep -v '(/' | sed 's/ (\*)$//' | sort -u >"$doc/third-party-crates.txt" ||
         die "cargo tree failed: cannot list the linked crates"
 else
@@ -187,7 +188,11 @@ for b in "${BINS[@]}"; do
         printf '.SH SYNOPSIS\n.B %s\n[\\fIOPTIONS\\fR]\n' "$b"
         printf '.SH DESCRIPTION\nThe output of \\fB%s \\-\\-help\\fR:\n.PP\n.nf\n' "$b"
         printf '%s\n' "$help" | tail -n +2 | sed -e 's/\\/\\\\/g' -e 's/^\./\\\&./' -e "s/^'/\\\\\&'/"
-        printf '.fi\n.SH FILES\n/etc/shield-plc/ (configuration), /usr/lib/systemd/system/%s.service\n' "$b"
+        if [[ " ${UNITS[*]} " == *" $b.service "* ]]; then
+            printf '.fi\n.SH FILES\n/etc/shield-plc/ (configuration), /usr/lib/systemd/system/%s.service\n' "$b"
+        else
+            printf '.fi\n.SH FILES\n/etc/shield-plc/ (configuration)\n'
+        fi
         printf '.SH SEE ALSO\n/usr/share/doc/shield-plc/deploy.md, /usr/share/doc/shield-plc/config.md\n'
     } | gzip -9n >"$man_dir/$b.1.gz"
     chmod 0644 "$man_dir/$b.1.gz"

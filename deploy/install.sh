@@ -19,7 +19,8 @@
 set -euo pipefail
 
 SERVICE_USER=shield-plc
-BINS=(rt-controller plant-emulator hmi-bridge)
+# the three services, and the offline workbench (no unit: run by hand)
+BINS=(rt-controller plant-emulator hmi-bridge shield-workbench)
 UNITS=(rt-controller.service plant-emulator.service hmi-bridge.service shield-plc.target)
 # The layered files of config/: site.toml holds what all processes share, each
 # process file only what that process changes and names site.toml; every
@@ -86,10 +87,10 @@ doc_dir=$DESTDIR$PREFIX/share/doc/shield-plc
 
 # --- build ------------------------------------------------------------------
 if ((build)); then
-    # The three packages by name: a workspace build would include the system
+    # The four packages by name: a workspace build would include the system
     # tests, whose dependency turns on rt-controller's test hooks (--debug-stall).
-    say "building: (cd $root && ${CARGO:-cargo} build --release -p rt-controller -p plant-emulator -p hmi-bridge)"
-    (cd "$root" && "${CARGO:-cargo}" build --release -p rt-controller -p plant-emulator -p hmi-bridge)
+    say "building: (cd $root && ${CARGO:-cargo} build --release -p rt-controller -p plant-emulator -p hmi-bridge -p shield-workbench)"
+    (cd "$root" && "${CARGO:-cargo}" build --release -p rt-controller -p plant-emulator -p hmi-bridge -p shield-workbench)
     if [[ -z "${SHIELD_BIN_DIR:-}" ]]; then
         bin_dir=${CARGO_TARGET_DIR:-$root/target}/release
     fi

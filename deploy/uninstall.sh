@@ -11,7 +11,8 @@
 set -euo pipefail
 
 SERVICE_USER=shield-plc
-BINS=(rt-controller plant-emulator hmi-bridge)
+# the three services, and the offline workbench (no unit: run by hand)
+BINS=(rt-controller plant-emulator hmi-bridge shield-workbench)
 UNITS=(rt-controller.service plant-emulator.service hmi-bridge.service shield-plc.target)
 
 say() {

@@ -45,7 +45,7 @@ impl From<ModeArg> for EmulatorMode {
 [load] (the earth pressure F(t), on plant time: t = 0 at the first published sample; in \
 lockstep the controller's deadline clock from its first command), [mass] and [sensors] \
 (noise, quantisation, seed; delay_samples > 0 is refused). [start], [reference], [model], \
-[timing] and duration_s are the controller's (rt-controller simulate / check-config \
+[timing] and duration_s are the controller's (shield-workbench simulate / check-config \
 --scenario) and are logged as ignored."
 )]
 struct Cli {

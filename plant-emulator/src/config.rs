@@ -121,7 +121,7 @@ pub fn apply_scenario(cfg: &Config, s: &Scenario, file: &str) -> Result<Config, 
             "the emulator cannot delay its measurements honestly: the plant end stamps each \
              one with the instant its state was true and the command then in effect \
              (docs/ADAPTER.md §6), so a delayed state would be published as the current one; \
-             set 0 here and study the measurement delay with `rt-controller simulate \
+             set 0 here and study the measurement delay with `shield-workbench simulate \
              --scenario` (the loopback link)",
         ));
     }
@@ -130,7 +130,7 @@ pub fn apply_scenario(cfg: &Config, s: &Scenario, file: &str) -> Result<Config, 
     s.apply_to_plant(&mut out.plant, file)?;
     s.apply_to_sensors(&mut out.emulator);
 
-    let controller = "belongs to `rt-controller simulate` / `check-config --scenario`";
+    let controller = "belongs to `shield-workbench simulate` / `check-config --scenario`";
     let mut ignored = Vec::new();
     if let Some(d) = s.duration_s {
         ignored.push(format!(
@@ -368,7 +368,7 @@ events = [ { t_s = 2.0, duration_s = 0.01, kind = "stall" } ]
         {
             assert!(ignored[i].starts_with(key), "{key}: {}", ignored[i]);
             assert!(
-                ignored[i].contains("rt-controller simulate"),
+                ignored[i].contains("shield-workbench simulate"),
                 "{}",
                 ignored[i]
             );

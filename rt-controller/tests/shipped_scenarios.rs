@@ -1,7 +1,7 @@
 #![allow(clippy::unwrap_used)] // a panic in a test is a failed test
 //! The scenario files shipped in `config/scenarios/` parse, apply to the
 //! shipped 1 kHz profile and run through the controller program, for both
-//! laws, as `rt-controller simulate --scenario` runs them: never a trip,
+//! laws, as `shield-workbench simulate --scenario` runs them: never a trip,
 //! settled tracking below 1 um, and the infeasible one thrust-limited.
 
 use std::path::PathBuf;

@@ -3,7 +3,7 @@
 //! and resume, the emulator killed with SIGKILL, a burst of NaN samples
 //! from the plant side while it is away, and the emulator restarted, is
 //! recorded by `rt-controller run --record-dir` and replays bit for bit
-//! with `rt-controller replay`; `export` writes exactly the CSV `run
+//! with `shield-workbench replay`; `export` writes exactly the CSV `run
 //! --record` wrote in the same run. A controller killed with SIGKILL
 //! leaves a recording that replays up to its last chunk and says it is
 //! incomplete.
@@ -64,8 +64,9 @@ fn nan_burst(domain: &Domain) {
     }
 }
 
-fn rt_controller(args: &[&str]) -> (i32, String) {
-    let out = Command::new(bin("rt-controller"))
+/// `shield-workbench ARGS`: its exit code and everything it printed.
+fn workbench(args: &[&str]) -> (i32, String) {
+    let out = Command::new(bin("shield-workbench"))
         .args(args)
         .output()
         .unwrap();
@@ -77,9 +78,9 @@ fn rt_controller(args: &[&str]) -> (i32, String) {
     (out.status.code().unwrap_or(-1), text)
 }
 
-/// `rt-controller export REC --csv OUT`, which must succeed; the CSV's text.
+/// `shield-workbench export REC --csv OUT`, which must succeed; the CSV's text.
 fn export(rec_dir: &Path, csv: &Path) -> String {
-    let (code, text) = rt_controller(&[
+    let (code, text) = workbench(&[
         "export",
         rec_dir.to_str().unwrap(),
         "--csv",
@@ -162,7 +163,7 @@ fn a_recording_of_the_stack_with_faults_replays_bit_for_bit_and_exports_the_run_
         "{summary}"
     );
 
-    let (code, text) = rt_controller(&["replay", rec_dir.to_str().unwrap()]);
+    let (code, text) = workbench(&["replay", rec_dir.to_str().unwrap()]);
     eprintln!("{text}");
     assert_eq!(code, 0, "{text}");
     assert!(text.contains("bit-identical: every command and answer, complete recording"));
@@ -173,7 +174,7 @@ fn a_recording_of_the_stack_with_faults_replays_bit_for_bit_and_exports_the_run_
     );
 
     // Seek: from the middle, bit for bit to the end.
-    let (code, text) = rt_controller(&["replay", rec_dir.to_str().unwrap(), "--from", "2.0"]);
+    let (code, text) = workbench(&["replay", rec_dir.to_str().unwrap(), "--from", "2.0"]);
     assert!(text.contains("bit-identical"), "{text}");
     assert_eq!(code, 0, "{text}");
 
@@ -216,7 +217,7 @@ fn a_controller_killed_mid_run_leaves_a_recording_that_replays_up_to_its_last_ch
         .expect("controller killed");
     stop(&mut emu, &dir);
     assert!(mcap_bytes(&rec_dir) > 0);
-    let (code, text) = rt_controller(&["replay", rec_dir.to_str().unwrap()]);
+    let (code, text) = workbench(&["replay", rec_dir.to_str().unwrap()]);
     eprintln!("{text}");
     assert_eq!(
         code, 3,
@@ -300,7 +301,7 @@ fn an_independent_mcap_reader_decodes_every_channel_from_the_embedded_schemas() 
     let rec_dir = dir.join("recording");
     let _ = std::fs::remove_dir_all(&rec_dir);
     let scenario = system_tests::workspace_root().join("config/scenarios/stop-and-restart.toml");
-    let (code, text) = rt_controller(&[
+    let (code, text) = workbench(&[
         "simulate",
         "--out",
         dir.join("sim").to_str().unwrap(),

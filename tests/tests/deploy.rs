@@ -17,7 +17,13 @@ const UNITS: [&str; 4] = [
     "hmi-bridge.service",
     "shield-plc.target",
 ];
-const BINS: [&str; 3] = ["rt-controller", "plant-emulator", "hmi-bridge"];
+/// The three services and the offline workbench.
+const BINS: [&str; 4] = [
+    "rt-controller",
+    "plant-emulator",
+    "hmi-bridge",
+    "shield-workbench",
+];
 const CONFIGS: [&str; 4] = ["site.toml", "controller.toml", "emulator.toml", "hmi.toml"];
 
 fn deploy_dir() -> PathBuf {

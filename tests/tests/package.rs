@@ -30,7 +30,13 @@ use system_tests::{Proc, bin, exclusive, scratch, show, wait_for, workspace_root
 
 const PKG: &str = "shield-plc";
 const USER: &str = "shield-plc";
-const BINS: [&str; 3] = ["rt-controller", "plant-emulator", "hmi-bridge"];
+/// The three services and the offline workbench.
+const BINS: [&str; 4] = [
+    "rt-controller",
+    "plant-emulator",
+    "hmi-bridge",
+    "shield-workbench",
+];
 const UNITS: [&str; 4] = [
     "rt-controller.service",
     "plant-emulator.service",
@@ -456,6 +462,23 @@ fn package_builds_passes_lintian_installs_runs_and_purges_clean() {
     assert!(
         out.status.success(),
         "check-config as {USER}:\n{}",
+        show(&out)
+    );
+    // The offline commands are the packaged workbench's; the service names it.
+    let out = run(
+        "/usr/bin/shield-workbench",
+        &["sample-scenario", "--index", "3"],
+    );
+    assert!(
+        out.status.success() && String::from_utf8_lossy(&out.stdout).starts_with("# scenario 3 "),
+        "shield-workbench sample-scenario:\n{}",
+        show(&out)
+    );
+    let out = run("/usr/bin/rt-controller", &["simulate", "--out", "unused"]);
+    assert!(
+        out.status.code() == Some(2)
+            && String::from_utf8_lossy(&out.stderr).contains("use `shield-workbench simulate`"),
+        "rt-controller simulate:\n{}",
         show(&out)
     );
 

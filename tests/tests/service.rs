@@ -247,8 +247,11 @@ fn check_config_refuses_a_law_that_fails_the_envelope_and_its_reproduce_commands
         .lines()
         .find_map(|l| l.trim().strip_prefix("reproduce: "))
         .unwrap_or_else(|| panic!("no reproduce line: {out}"));
-    assert!(cmd.starts_with("rt-controller sample-scenario "), "{cmd}");
-    let bin_dir = bin("rt-controller").parent().unwrap().to_path_buf();
+    assert!(
+        cmd.starts_with("shield-workbench sample-scenario "),
+        "{cmd}"
+    );
+    let bin_dir = bin("shield-workbench").parent().unwrap().to_path_buf();
     let run = Command::new("bash")
         .args(["-c", cmd])
         .current_dir(&dir)
@@ -273,7 +276,7 @@ fn an_offline_command_into_a_closed_pipe_does_not_panic() {
     use std::os::unix::process::ExitStatusExt;
     let (reader, writer) = std::io::pipe().unwrap();
     drop(reader);
-    let out = Command::new(bin("rt-controller"))
+    let out = Command::new(bin("shield-workbench"))
         .args(["sample-scenario", "--index", "3"])
         .stdout(writer)
         .stderr(std::process::Stdio::piped())

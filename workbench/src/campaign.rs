@@ -316,7 +316,7 @@ pub fn rerun_command(config: &str, dir: &Path, index: u64, law: LawKind) -> Stri
         format!("--config {config} ")
     };
     format!(
-        "rt-controller simulate {config}--scenario {} --law {} --out {}",
+        "shield-workbench simulate {config}--scenario {} --law {} --out {}",
         dir.join("scenarios")
             .join(format!("{index:04}.toml"))
             .display(),
@@ -654,11 +654,11 @@ mod tests {
         let embedded = rerun_command("", dir, 7, LawKind::PiFf);
         assert_eq!(
             embedded,
-            "rt-controller simulate --scenario out/c/scenarios/0007.toml --law pi-ff --out out/c/rerun-0007-pi-ff"
+            "shield-workbench simulate --scenario out/c/scenarios/0007.toml --law pi-ff --out out/c/rerun-0007-pi-ff"
         );
         let file = rerun_command("site.toml", dir, 7, LawKind::Backstepping);
         assert!(
-            file.starts_with("rt-controller simulate --config site.toml --scenario "),
+            file.starts_with("shield-workbench simulate --config site.toml --scenario "),
             "{file}"
         );
     }
@@ -710,7 +710,7 @@ mod tests {
                 .join("scenarios")
                 .join(format!("{:04}.toml", s.worst.index));
             let text = fs::read_to_string(&p).expect("worst scenario written");
-            assert!(text.contains("re-run: rt-controller simulate"), "{text}");
+            assert!(text.contains("re-run: shield-workbench simulate"), "{text}");
             // The file is the scenario that ran.
             let back = Scenario::parse(&text, "w.toml").expect("parses");
             assert_eq!(back, c.scenarios[s.worst.index as usize]);

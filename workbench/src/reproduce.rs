@@ -146,7 +146,7 @@ pub fn reproduce(out: &Path, duration: Option<f64>) -> Result<(), OutputError> {
 
     let mut md = String::new();
     md.push_str("# Reproduction of Hong et al. (2024): generated tables\n\n");
-    md.push_str("Written by `rt-controller reproduce`. Thrust metrics are taken on the law's demand before the interlock; the actuated thrust never leaves [f_min, P_max] by construction. `-` = not defined (no window after 10 s, or no barrier for the baseline).\n\n");
+    md.push_str("Written by `shield-workbench reproduce`. Thrust metrics are taken on the law's demand before the interlock; the actuated thrust never leaves [f_min, P_max] by construction. `-` = not defined (no window after 10 s, or no barrier for the baseline).\n\n");
     md.push_str(TABLE_HEAD);
     let mut notes = String::new();
     for c in &cases {

@@ -63,7 +63,7 @@ pub enum RecordingError {
     },
     /// A directory holds the files of several runs and no run was chosen.
     #[error(
-        "{}: holds several recording runs ({}); choose one (rt-controller replay/export --run ID)",
+        "{}: holds several recording runs ({}); choose one (shield-workbench replay/export --run ID)",
         path.display(),
         runs.join(", ")
     )]

@@ -3,7 +3,7 @@
 //! the thrust on the cylinders when the cycle starts, setpoint changes, a
 //! controller model that differs from the machine, the mass, the sensors and
 //! the timing of the link. A scenario file overlays a configuration file for
-//! one run: `rt-controller simulate --scenario`, `check-config --scenario`
+//! one run: `shield-workbench simulate --scenario`, `check-config --scenario`
 //! and `plant-emulator --scenario` read the same file, so the same geology is
 //! studied offline and driven live through the stack.
 //!
