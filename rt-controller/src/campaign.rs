@@ -222,36 +222,3 @@ pub fn run_campaign(
         jobs,
     })
 }
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn spec(count: u64, jobs: usize, duration_s: f64) -> CampaignSpec {
-        let mut envelope = Envelope::embedded_default();
-        envelope.duration_s = duration_s;
-        CampaignSpec {
-            envelope,
-            envelope_source: "config/envelope.toml".into(),
-            count,
-            seed: 3,
-            laws: vec![LawKind::Backstepping, LawKind::PiFf],
-            jobs,
-        }
-    }
-
-    #[test]
-    fn a_scenario_that_does_not_fit_the_configuration_is_refused_naming_it() {
-        let cfg = Config::embedded_default();
-        let mut s = spec(2, 1, 1.0);
-        s.envelope.reference.velocity_mps.max = 1.0;
-        s.envelope.reference.velocity_mps.min = 0.9;
-        let e = run_campaign(&cfg, &s, |_, _| {})
-            .expect_err("V_max")
-            .to_string();
-        assert!(
-            e.contains("scenario 0000") && e.contains("reference.velocity_mps"),
-            "{e}"
-        );
-    }
-}

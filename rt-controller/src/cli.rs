@@ -12,6 +12,7 @@ use shield_program::codes::LawName;
 
 use crate::command::{
     WORKBENCH, check_delay, check_duration, check_period, default_sigpipe, load, load_scenario,
+    parse,
 };
 use crate::config::{Config, check_whole_file};
 use crate::preflight::{Verdict, envelope_of, preflight, preflight_envelope, preflight_scenario};
@@ -136,13 +137,9 @@ pub fn main() -> ExitCode {
         eprintln!("{line}");
         return ExitCode::from(EXIT_CONFIG);
     }
-    let cli = match Cli::try_parse() {
+    let cli: Cli = match parse() {
         Ok(c) => c,
-        Err(e) => {
-            let code = if e.use_stderr() { EXIT_CONFIG } else { 0 };
-            let _ = e.print();
-            return ExitCode::from(code);
-        }
+        Err(code) => return code,
     };
     if !matches!(cli.cmd, Command::Run(_)) {
         default_sigpipe();

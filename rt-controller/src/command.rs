@@ -17,6 +17,16 @@ use crate::scenario::{Applied, apply};
 /// refers to one (a moved command, the preflight's reproduce line).
 pub const WORKBENCH: &str = "shield-workbench";
 
+/// The command line of a binary, or the exit code after clap printed why
+/// not (2 for a usage error, 0 for `--help` and `--version`).
+pub fn parse<C: clap::Parser>() -> Result<C, ExitCode> {
+    C::try_parse().map_err(|e| {
+        let code = if e.use_stderr() { EXIT_CONFIG } else { 0 };
+        let _ = e.print();
+        ExitCode::from(code)
+    })
+}
+
 /// `--law NAME`: the names of `law.kind` (one table, `shield_program::codes`).
 pub fn law_arg(name: &str) -> Result<LawKind, shield_program::codes::UnknownLaw> {
     shield_program::codes::law_from_name(name)

@@ -727,4 +727,19 @@ mod tests {
         assert!(dir.join("e1_settled_cdf.png").exists());
         let _ = fs::remove_dir_all(&dir);
     }
+
+    #[test]
+    fn a_scenario_that_does_not_fit_the_configuration_is_refused_naming_it() {
+        let cfg = Config::embedded_default();
+        let mut s = spec(2, 1, 1.0);
+        s.envelope.reference.velocity_mps.max = 1.0;
+        s.envelope.reference.velocity_mps.min = 0.9;
+        let e = run_campaign(&cfg, &s, |_, _| {})
+            .expect_err("V_max")
+            .to_string();
+        assert!(
+            e.contains("scenario 0000") && e.contains("reference.velocity_mps"),
+            "{e}"
+        );
+    }
 }

@@ -8,13 +8,14 @@ use std::time::Instant;
 
 use clap::{Parser, Subcommand};
 use rt_controller::command::{
-    check_delay, check_duration, check_period, default_sigpipe, load, load_scenario, usage_error,
+    check_delay, check_duration, check_period, default_sigpipe, load, load_scenario, parse,
+    usage_error,
 };
 use rt_controller::config::Config;
 use rt_controller::scenario::Applied;
 use shield_control::LawKind;
 use shield_program::codes::LawName;
-use shield_rt::{EXIT_CONFIG, EXIT_RUNTIME};
+use shield_rt::EXIT_RUNTIME;
 
 use crate::blackbox::sim::{RecordTo, simulate_recorded};
 use crate::output::write_run;
@@ -140,13 +141,9 @@ struct SimulateArgs {
 
 /// Entry point of the binary.
 pub fn main() -> ExitCode {
-    let cli = match Cli::try_parse() {
+    let cli: Cli = match parse() {
         Ok(c) => c,
-        Err(e) => {
-            let code = if e.use_stderr() { EXIT_CONFIG } else { 0 };
-            let _ = e.print();
-            return ExitCode::from(code);
-        }
+        Err(code) => return code,
     };
     default_sigpipe();
     match cli.cmd {
