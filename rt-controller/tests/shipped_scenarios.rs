@@ -1,14 +1,14 @@
 #![allow(clippy::unwrap_used)] // a panic in a test is a failed test
 //! The scenario files shipped in `config/scenarios/` parse, apply to the
 //! shipped 1 kHz profile and run through the controller program, for both
-//! laws, as `rt-controller simulate --scenario` runs them: never a trip,
+//! laws, as `shield-workbench simulate --scenario` runs them: never a trip,
 //! settled tracking below 1 um, and the infeasible one thrust-limited.
 
 use std::path::PathBuf;
 
 use rt_controller::config::Config;
 use rt_controller::scenario::apply;
-use rt_controller::sim::simulate_scenario;
+use rt_controller::scenario::simulate_scenario;
 use shield_control::LawKind;
 use shield_program::codes::LawName;
 use shield_scenario::Scenario;
