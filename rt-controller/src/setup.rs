@@ -5,7 +5,7 @@
 use crate::config::Config;
 use shield_config::{duration_ns, period_ns};
 use shield_control::VelocitySource;
-use shield_program::{LinkLimits, LoopbackConfig, ProgramConfig, SensorConfig};
+use shield_program::{LinkLimits, LoopbackConfig, PlantStart, ProgramConfig, SensorConfig};
 
 /// The program of `cfg` at period `period_s` (the config's own period for
 /// the service; `simulate` may override it).
@@ -40,7 +40,10 @@ pub fn loopback_config(cfg: &Config, period_s: f64, delay_samples: u32) -> Loopb
         params: cfg.plant.params,
         load: cfg.plant.load,
         initial: cfg.plant.initial,
-        f_u0_n: cfg.controller.f_u0_n,
+        // The machine is handed over running at the start thrust.
+        start: PlantStart::HandedOver {
+            f_u_n: cfg.controller.f_u0_n,
+        },
         p_max_n: cfg.controller.interlock.p_max_n,
         t0_ns: SIM_T0_NS,
         period_ns: period_ns(period_s),

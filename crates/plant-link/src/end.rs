@@ -17,9 +17,10 @@ use shield_protocol::{
 use shield_rt::Clock;
 use tracing::{debug, info, warn};
 
-use crate::gate::{CommandGate, GateCounts, GateSettings, Offer, Verdict};
 use crate::ports::{CommandBoard, OpenError, Ports, SendFailure, WaitError, remove_stale_nodes};
-use crate::stamp::{Flags, Sample, StampError, Stamper};
+pub use shield_plant_contract::Pacing;
+use shield_plant_contract::gate::{CommandGate, GateCounts, GateSettings, Offer, Verdict};
+use shield_plant_contract::stamp::{Flags, Sample, StampError, Stamper};
 
 /// Retry interval while the command board cannot be opened [ns].
 pub const BOARD_RETRY_NS: u64 = 100_000_000;
@@ -28,18 +29,6 @@ pub const BOARD_RETRY_NS: u64 = 100_000_000;
 pub const BOARD_PROBE_NS: u64 = 100_000_000;
 /// Heartbeat interval [ns].
 pub const HEARTBEAT_NS: u64 = 100_000_000;
-
-/// How the plant is paced.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Pacing {
-    /// Waits for each command and integrates one period per command (simulation only).
-    /// The missing-command timeout is armed by the first accepted command: before it the
-    /// plant is frozen, which is already safe.
-    Lockstep,
-    /// Runs in real time at its own period (hardware, or a free-running simulation). The
-    /// timeout is armed at start: a missing controller matters from the first period.
-    Periodic,
-}
 
 /// Everything a plant end needs to know about itself.
 #[derive(Debug, Clone, PartialEq)]

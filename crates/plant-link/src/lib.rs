@@ -2,7 +2,8 @@
 //! the test plants and every hardware adapter, plus the [`conformance`] suite each of them
 //! must pass. The contract it implements is written out in `docs/ADAPTER.md`.
 //!
-//! Pure (no clock, no I/O, no allocation):
+//! Pure (no clock, no I/O, no allocation), defined in `shield-plant-contract` (which the
+//! loopback of `shield-program` uses too, without this crate's ports) and re-exported here:
 //! * [`gate`]: command validation (schema, monotonic seq, time of validity, finite, range
 //!   (0, P_max], mode), the missing-command timeout and the safe behaviour.
 //! * [`stamp`]: measurements with a strictly increasing seq (from 1 at every start) and
@@ -30,9 +31,9 @@
 pub mod conformance;
 pub mod driver;
 pub mod end;
-pub mod gate;
 pub mod ports;
-pub mod stamp;
+
+pub use shield_plant_contract::{gate, stamp};
 
 pub use driver::{PlantIo, RunError, RunOptions, Summary, run, serve};
 pub use end::{EndCounts, Pacing, PlantEnd, PlantEndSettings, Polled, PublishError};

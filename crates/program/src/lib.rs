@@ -22,8 +22,8 @@ pub mod program;
 
 pub use link::{LinkLimits, LinkMonitor, LinkView, Rejection, WindowCounter};
 pub use loopback::{
-    ClosedLoop, Injected, Injection, LoopTick, LoopbackConfig, LoopbackLink, SensorConfig,
-    TimingJitter,
+    ClosedLoop, Injected, Injection, LoopTick, LoopbackConfig, LoopbackLink,
+    PREVIOUS_CONTROLLER_SEQ, PlantStart, SensorConfig, TimingJitter,
 };
 pub use program::{
     ControllerProgram, CycleRecord, CycleTiming, MAX_REQUESTS_PER_CYCLE, ProgramConfig, Responses,

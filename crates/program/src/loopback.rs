@@ -11,6 +11,16 @@
 //! D_{k + command_delay_samples} on (zero-order hold), after the plant's
 //! command gate has accepted it.
 //!
+//! The plant end is plant-link's, as for every adapter: commands go through
+//! `shield_plant_contract`'s [`CommandGate`] (schema, seq, time of validity,
+//! range, mode, the missing-command timeout and the safe behaviour) and
+//! measurements through its [`Stamper`], a periodic plant end on simulated
+//! time (the timeout armed from t0). The faults injected on the wire (lost,
+//! late, stale, duplicated, reordered, future-stamped, schema) are applied to
+//! what the stamper made; the sensor faults (NaN, inf, jump, frozen) to what
+//! the sensors read. The same link passes the conformance cases on
+//! simulated time (`tests/conformance.rs` of this crate).
+//!
 //! With [`TimingJitter`] the controller wakes at D_k plus a random latency
 //! (a latency of a period or more skips deadlines exactly as the run loop's
 //! `Schedule` does: the cycle runs the newest deadline passed, with its own
@@ -23,9 +33,11 @@ use shield_plant::{
     ExponentialStep, Gaussian, LoadProfile, LoadSampler, PlantParams, PlantState, SensorModel,
     XorShift64Star,
 };
+use shield_plant_contract::{
+    CommandGate, Flags, GateSettings, Sample, SettingsError, Stamper, Verdict,
+};
 use shield_protocol::{
-    CommandMode, OperatorRequest, PlantMeasurement, SCHEMA_VERSION, ThrustCommand,
-    measurement_status,
+    CommandMode, OperatorRequest, PlantMeasurement, SCHEMA_VERSION, SchemaMismatch, ThrustCommand,
 };
 
 use crate::program::{ControllerProgram, StepOutput, Tick};
@@ -108,8 +120,8 @@ pub struct LoopbackConfig {
     pub load: LoadProfile,
     /// Its state at t0.
     pub initial: PlantState,
-    /// Thrust on the cylinders when the cycle starts [N].
-    pub f_u0_n: f64,
+    /// What the actuator applies at t0, before the controller's first command.
+    pub start: PlantStart,
     /// Largest thrust the actuator applies, P_max [N].
     pub p_max_n: f64,
     /// Start of the schedule [ns].
@@ -130,6 +142,29 @@ pub struct LoopbackConfig {
     pub sensors: SensorConfig,
     /// Random wake-up latency and late samples (None: on time, always).
     pub jitter: Option<TimingJitter>,
+}
+
+/// The seq of the command a machine handed over running applies at t0: never one of the
+/// controller's own (which count from 1), so the program does not take over on it.
+pub const PREVIOUS_CONTROLLER_SEQ: u64 = u64::MAX;
+
+/// What the loopback's actuator applies at t0.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum PlantStart {
+    /// A plant end started fresh, as the contract has it (docs/ADAPTER.md §4, §6): its
+    /// safe thrust and no command applied until it accepts the controller's first
+    /// command, the missing-command timeout running from t0.
+    Fresh,
+    /// A machine handed over running (what `simulate`, the campaigns and the preflight
+    /// start from): the command board of the controller before (seq
+    /// [`PREVIOUS_CONTROLLER_SEQ`]) had its thrust `f_u_n` accepted at t0, and this
+    /// controller's board is opened then, as after a controller restart within the
+    /// timeout (§8). The gate applies `f_u_n` until this controller's first command, the
+    /// timeout running from t0. A thrust outside (0, P_max] is rejected: the safe thrust.
+    HandedOver {
+        /// The thrust in effect at t0 [N].
+        f_u_n: f64,
+    },
 }
 
 /// The random timing of a real industrial PC (scenario `[timing.jitter]`).
@@ -261,19 +296,6 @@ pub struct SensorConfig {
     pub stroke_only: bool,
 }
 
-/// The plant's command gate as the loopback models it: a valid command is
-/// applied, an invalid one is not; without commands for the timeout the
-/// plant applies its own safe thrust and says so.
-#[derive(Debug, Clone, Copy, PartialEq)]
-struct Gate {
-    f_u_n: f64,
-    applied_seq: u64,
-    seen_seq: u64,
-    last_accepted_tick: Option<u64>,
-    safe: bool,
-    rejected: bool,
-}
-
 /// The plant behind the delay line.
 #[derive(Debug, Clone)]
 pub struct LoopbackLink {
@@ -286,15 +308,22 @@ pub struct LoopbackLink {
     plant: PlantState,
     /// Ticks the plant has been integrated up to (the plant is at D_tick).
     tick: u64,
-    gate: Gate,
-    /// Commands on their way: (tick from which they act, command).
-    commands: VecDeque<(u64, ThrustCommand)>,
+    /// The gate's limits, timeout and safe thrust.
+    settings: GateSettings,
+    /// plant-link's command gate: the thrust in effect.
+    gate: CommandGate,
+    /// plant-link's stamper: seq and time of validity of the plant end's measurements.
+    stamper: Stamper,
+    /// The plant end refused a command of another schema and ended: nothing is
+    /// published or read from then on, the machine holds its safe thrust.
+    refused: Option<SchemaMismatch>,
+    /// Commands on their way: (tick from which they act, when sent [ns], command).
+    commands: VecDeque<(u64, u64, ThrustCommand)>,
     /// Samples on their way: (delivery tick, sample).
     samples: VecDeque<(u64, PlantMeasurement)>,
     /// The last samples queued for delivery, newest first (what a
     /// duplicate repeats and a reordering delivers again).
     history: [Option<PlantMeasurement>; 3],
-    seq: u64,
     /// Values frozen at the start of a window (x1, x2, t_valid).
     frozen: Option<(f64, f64, u64)>,
     thrust_applied_last: f64,
@@ -306,8 +335,26 @@ pub struct LoopbackLink {
 }
 
 impl LoopbackLink {
-    /// A plant at its initial state applying `f_u0_n`, with `injections`.
+    /// A plant at its initial state behind its gate (`cfg.start`), with `injections`.
+    ///
+    /// # Panics
+    /// When the gate settings (`p_max_n`, `command_timeout_ns`, `safe_thrust_n`) are
+    /// outside what the contract allows ([`GateSettings::new`]); [`LoopbackLink::try_new`]
+    /// returns that error instead. A validated configuration never has them.
     pub fn new(cfg: LoopbackConfig, injections: &[Injection]) -> Self {
+        match Self::try_new(cfg, injections) {
+            Ok(l) => l,
+            Err(e) => panic!("loopback plant end: {e}"),
+        }
+    }
+
+    /// [`LoopbackLink::new`], or the gate setting outside the contract.
+    pub fn try_new(cfg: LoopbackConfig, injections: &[Injection]) -> Result<Self, SettingsError> {
+        let settings = GateSettings::new(
+            cfg.p_max_n,
+            cfg.command_timeout_ns as f64 * 1e-9,
+            cfg.safe_thrust_n,
+        )?;
         let h = cfg.period_ns as f64 * 1e-9;
         let depth = (cfg.command_delay_samples + cfg.measurement_delay_samples) as usize + 64;
         let mut link = Self {
@@ -324,26 +371,22 @@ impl LoopbackLink {
             injections: injections.to_vec(),
             plant: cfg.initial,
             tick: 0,
-            gate: Gate {
-                f_u_n: cfg.f_u0_n,
-                applied_seq: 0,
-                seen_seq: 0,
-                last_accepted_tick: None,
-                safe: false,
-                rejected: false,
-            },
+            settings,
+            gate: start_gate(settings, cfg.start, cfg.t0_ns),
+            stamper: Stamper::new(STAMP_FLAGS),
+            refused: None,
             commands: VecDeque::with_capacity(depth),
             samples: VecDeque::with_capacity(depth),
             history: [None; 3],
-            seq: 0,
             frozen: None,
-            thrust_applied_last: cfg.f_u0_n,
+            thrust_applied_last: 0.0,
             late: cfg.jitter.as_ref().map(LateSamples::new),
             switched_late: None,
             cfg,
         };
+        link.thrust_applied_last = link.thrust_in_effect_n();
         link.sample(0);
-        link
+        Ok(link)
     }
 
     /// The configuration.
@@ -366,9 +409,24 @@ impl LoopbackLink {
         self.load.at((k * self.cfg.period_ns) as f64 * 1e-9)
     }
 
-    /// Thrust in effect now (what acts over the next period) [N].
+    /// Thrust in effect now (what acts over the next period) [N]: the gate's, or the
+    /// safe thrust once the plant end has refused the link.
     pub fn thrust_in_effect_n(&self) -> f64 {
-        self.gate.f_u_n
+        if self.refused.is_some() {
+            self.settings.safe_thrust_n()
+        } else {
+            self.gate.f_u_n()
+        }
+    }
+
+    /// The plant end's command gate (what it accepted, its counters, the safe behaviour).
+    pub fn gate(&self) -> &CommandGate {
+        &self.gate
+    }
+
+    /// `Some` once the plant end refused a command of another schema and ended.
+    pub fn refused(&self) -> Option<SchemaMismatch> {
+        self.refused
     }
 
     /// Deadline of tick k [ns].
@@ -398,10 +456,11 @@ impl LoopbackLink {
     /// commands that come due, and sample it at each deadline passed.
     pub fn advance_to(&mut self, k: u64) {
         while self.tick < k {
-            self.apply_due(self.tick);
+            self.apply_due(self.tick, self.deadline_ns(self.tick));
             let t = (self.tick * self.cfg.period_ns) as f64 * 1e-9;
             let h = self.cfg.period_ns as f64 * 1e-9;
-            self.thrust_applied_last = self.gate.f_u_n;
+            let f_u = self.thrust_in_effect_n();
+            self.thrust_applied_last = f_u;
             let load = &mut self.load;
             match self.switched_late.take() {
                 Some((into_ns, before)) if into_ns < self.cfg.period_ns => {
@@ -421,17 +480,17 @@ impl LoopbackLink {
                         &self.cfg.params,
                         t + h1,
                         &mut self.plant,
-                        self.gate.f_u_n,
+                        f_u,
                         h2,
                         |t| load.sample(t),
                     );
-                    self.thrust_applied_last = (before * h1 + self.gate.f_u_n * h2) / h;
+                    self.thrust_applied_last = (before * h1 + f_u * h2) / h;
                 }
                 _ => self.integrator.advance_with(
                     &self.cfg.params,
                     t,
                     &mut self.plant,
-                    self.gate.f_u_n,
+                    f_u,
                     h,
                     |t| load.sample(t),
                 ),
@@ -439,105 +498,69 @@ impl LoopbackLink {
             self.tick += 1;
             self.sample(self.tick);
         }
-        self.apply_due(self.tick);
+        self.apply_due(self.tick, self.deadline_ns(self.tick));
     }
 
-    /// Commands that act from tick k on go through the gate; then the
-    /// missing-command timeout is checked.
-    fn apply_due(&mut self, k: u64) {
+    /// The plant end starts again at tick k (a crash and a restart): a fresh gate
+    /// (its safe thrust until it accepts a command, the timeout running from now, the
+    /// controller's board read anew), its seq from 1, nothing of its old life on the
+    /// way. Its time of validity still increases (the deadlines do).
+    pub fn restart_plant_end(&mut self, k: u64) {
+        self.commands.clear();
+        self.gate = CommandGate::new(self.settings, Some(self.deadline_ns(k)));
+        self.stamper = Stamper::new(STAMP_FLAGS);
+        self.refused = None;
+        self.history = [None; 3];
+        self.samples.clear();
+        if let Some(l) = &mut self.late {
+            l.fifo_floor = 0;
+        }
+    }
+
+    /// Commands that act from tick k on go through the gate, read at `now_ns`
+    /// (never before they were sent); then the missing-command timeout is checked.
+    fn apply_due(&mut self, k: u64, now_ns: u64) {
         if self.plant_down(k) {
             let restarts_now = self
                 .injections
                 .iter()
                 .any(|i| matches!(i.what, Injected::PlantRestart) && i.from_tick == k);
             if restarts_now {
-                // A restarted plant forgets every command and its sequence.
-                self.commands.clear();
-                self.gate.applied_seq = 0;
-                self.gate.seen_seq = 0;
-                self.gate.last_accepted_tick = None;
-                self.gate.safe = true;
-                self.gate.f_u_n = self.cfg.safe_thrust_n;
-                self.seq = 0;
-                self.history = [None; 3];
-                self.samples.clear();
-                if let Some(l) = &mut self.late {
-                    l.fifo_floor = 0;
-                }
+                self.restart_plant_end(k);
             }
-            self.commands.retain(|(due, _)| *due > k);
+            self.commands.retain(|(due, _, _)| *due > k);
             return;
         }
-        while let Some(&(due, cmd)) = self.commands.front() {
+        if self.refused.is_some() {
+            self.commands.clear();
+            return;
+        }
+        while let Some(&(due, sent_ns, cmd)) = self.commands.front() {
             if due > k {
                 break;
             }
             self.commands.pop_front();
-            self.offer(k, &cmd);
+            if let Verdict::SchemaMismatch(e) = self.gate.offer(&cmd, now_ns.max(sent_ns)).verdict {
+                // The contract's answer to another schema: the link is refused and the
+                // plant end ends (docs/ADAPTER.md §7).
+                self.refused = Some(e);
+                self.commands.clear();
+                return;
+            }
         }
-        let timeout_ticks = self
-            .cfg
-            .command_timeout_ns
-            .div_ceil(self.cfg.period_ns.max(1));
-        if let Some(last) = self.gate.last_accepted_tick
-            && k.saturating_sub(last) > timeout_ticks
-            && !self.gate.safe
-        {
-            self.gate.safe = true;
-            self.gate.f_u_n = self.cfg.safe_thrust_n;
-        }
-    }
-
-    fn offer(&mut self, k: u64, cmd: &ThrustCommand) {
-        if cmd.schema_version != SCHEMA_VERSION || cmd.seq <= self.gate.seen_seq {
-            return;
-        }
-        self.gate.seen_seq = cmd.seq;
-        let valid = cmd.f_u_n.is_finite()
-            && cmd.f_u_n > 0.0
-            && cmd.f_u_n <= self.cfg.p_max_n
-            && CommandMode::try_from(cmd.mode).is_ok();
-        self.gate.rejected = !valid;
-        if valid {
-            self.gate.f_u_n = cmd.f_u_n;
-            self.gate.applied_seq = cmd.seq;
-            self.gate.last_accepted_tick = Some(k);
-            self.gate.safe = false;
-        }
+        self.gate.poll_timeout(now_ns);
     }
 
     /// Make the sample valid at tick k's deadline and queue it for delivery.
     fn sample(&mut self, k: u64) {
-        if self.plant_down(k) {
+        if self.plant_down(k) || self.refused.is_some() {
             return;
         }
         let t_valid = self.deadline_ns(k);
-        self.seq += 1;
-        let mut status = measurement_status::SENSOR_OK | measurement_status::EMULATED;
-        if self.gate.safe {
-            status |= measurement_status::SAFE_BEHAVIOUR;
+        let (mut x1, mut x2) = self.sensor.measure(self.plant.x1, self.plant.x2);
+        if self.cfg.sensors.stroke_only {
+            x2 = f64::NAN;
         }
-        if self.gate.rejected {
-            status |= measurement_status::COMMAND_REJECTED;
-        }
-        let (x1, x2) = self.sensor.measure(self.plant.x1, self.plant.x2);
-        let mut m = PlantMeasurement {
-            seq: self.seq,
-            t_valid_ns: t_valid,
-            cmd_seq_applied: self.gate.applied_seq,
-            x1_m: x1,
-            x2_mps: if self.cfg.sensors.stroke_only {
-                f64::NAN
-            } else {
-                x2
-            },
-            truth_z_m: self.plant.z,
-            f_u_applied_n: self.gate.f_u_n,
-            schema_version: SCHEMA_VERSION,
-            status,
-            truth_valid: 1,
-            reserved: 0,
-        };
         let mut deliver = k + u64::from(self.cfg.measurement_delay_samples);
         if let Some(l) = &mut self.late {
             deliver = l.deliver(deliver);
@@ -553,18 +576,51 @@ impl LoopbackLink {
         if !freezes {
             self.frozen = None;
         }
+        // Sensor faults: what the plant end reads.
+        let mut frozen = self.frozen;
+        for inj in self.injections.iter().filter(|i| i.covers(k)) {
+            match inj.what {
+                Injected::NanX1 => x1 = f64::NAN,
+                Injected::InfX2 => x2 = f64::INFINITY,
+                Injected::JumpX1 { offset_m } => x1 += offset_m,
+                Injected::FrozenX1 => x1 = frozen.get_or_insert((x1, x2, t_valid)).0,
+                Injected::FrozenBoth => {
+                    let f = *frozen.get_or_insert((x1, x2, t_valid));
+                    (x1, x2) = (f.0, f.1);
+                }
+                Injected::Stale => {
+                    frozen.get_or_insert((x1, x2, t_valid));
+                }
+                _ => {}
+            }
+        }
+        self.frozen = frozen;
+        let duplicate = self
+            .active(k, |w| matches!(w, Injected::Duplicated))
+            .and(self.history[0]);
+        let mut m = match duplicate {
+            // The previous measurement again instead of a new one: nothing is stamped.
+            Some(prev) => prev,
+            None => {
+                let sample = Sample {
+                    truth_z_m: Some(self.plant.z),
+                    ..Sample::new(x1, x2, self.thrust_in_effect_n())
+                };
+                match self.stamper.stamp(&sample, t_valid, &self.gate) {
+                    Ok(m) => m,
+                    // Deadlines increase: never reached.
+                    Err(_) => return,
+                }
+            }
+        };
+        // Wire faults: what the controller receives of it.
         for inj in self.injections.iter().filter(|i| i.covers(k)) {
             match inj.what {
                 Injected::Lost => return,
                 Injected::Late { ticks } => deliver += ticks,
                 Injected::Stale => {
-                    let f = *self.frozen.get_or_insert((m.x1_m, m.x2_mps, t_valid));
-                    m.t_valid_ns = f.2;
-                }
-                Injected::Duplicated => {
-                    if let Some(prev) = self.history[0] {
-                        self.seq -= 1;
-                        m = prev;
+                    if let Some(f) = self.frozen {
+                        m.t_valid_ns = f.2;
                     }
                 }
                 Injected::Reordered => {
@@ -574,20 +630,8 @@ impl LoopbackLink {
                     }
                 }
                 Injected::FutureStamped { ahead_ns } => m.t_valid_ns += ahead_ns,
-                Injected::NanX1 => m.x1_m = f64::NAN,
-                Injected::InfX2 => m.x2_mps = f64::INFINITY,
-                Injected::JumpX1 { offset_m } => m.x1_m += offset_m,
-                Injected::FrozenX1 => {
-                    let f = *self.frozen.get_or_insert((m.x1_m, m.x2_mps, t_valid));
-                    m.x1_m = f.0;
-                }
-                Injected::FrozenBoth => {
-                    let f = *self.frozen.get_or_insert((m.x1_m, m.x2_mps, t_valid));
-                    m.x1_m = f.0;
-                    m.x2_mps = f.1;
-                }
                 Injected::Schema { version } => m.schema_version = version,
-                Injected::PlantRestart | Injected::ControllerStall => {}
+                _ => {}
             }
         }
         self.samples.push_back((deliver, m));
@@ -634,20 +678,45 @@ impl LoopbackLink {
     /// before it was sent: without a command delay the thrust before it
     /// holds from D_k to `sent_ns`.
     pub fn send_at(&mut self, k: u64, sent_ns: u64, cmd: &ThrustCommand) {
-        if self.plant_down(k) {
+        if self.plant_down(k) || self.refused.is_some() {
             return;
         }
         let due = k + u64::from(self.cfg.command_delay_samples);
-        self.commands.push_back((due, *cmd));
+        self.commands.push_back((due, sent_ns, *cmd));
         if due == k {
-            let before = self.gate.f_u_n;
-            self.apply_due(k);
+            let before = self.thrust_in_effect_n();
+            self.apply_due(k, sent_ns);
             let into_ns = sent_ns.saturating_sub(self.deadline_ns(k));
-            if into_ns > 0 && self.gate.f_u_n.to_bits() != before.to_bits() {
+            if into_ns > 0 && self.thrust_in_effect_n().to_bits() != before.to_bits() {
                 self.switched_late = Some((into_ns, before));
             }
         }
     }
+}
+
+/// Status bits of the loopback's plant end: simulated, periodic.
+const STAMP_FLAGS: Flags = Flags {
+    emulated: true,
+    lockstep: false,
+};
+
+/// The gate of a plant end started at `t0_ns` as `start` says.
+fn start_gate(settings: GateSettings, start: PlantStart, t0_ns: u64) -> CommandGate {
+    let mut gate = CommandGate::new(settings, Some(t0_ns));
+    if let PlantStart::HandedOver { f_u_n } = start {
+        let previous = ThrustCommand {
+            seq: PREVIOUS_CONTROLLER_SEQ,
+            t_valid_ns: t0_ns,
+            answers_measurement_seq: 0,
+            f_u_n,
+            schema_version: SCHEMA_VERSION,
+            mode: CommandMode::Normal.as_u32(),
+        };
+        gate.offer(&previous, t0_ns);
+        // This controller's board, not yet written.
+        gate.on_board_opened(&ThrustCommand::default());
+    }
+    gate
 }
 
 /// A [`ControllerProgram`] and a [`LoopbackLink`] on simulated time.

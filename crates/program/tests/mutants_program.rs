@@ -10,7 +10,7 @@ use shield_control::{ControllerConfig, LawKind};
 use shield_plant::{LoadProfile, PlantParams, PlantState};
 use shield_program::{
     ClosedLoop, ControllerProgram, LinkLimits, LoopbackConfig, LoopbackLink,
-    MAX_REQUESTS_PER_CYCLE, ProgramConfig, SensorConfig, Tick,
+    MAX_REQUESTS_PER_CYCLE, PlantStart, ProgramConfig, SensorConfig, Tick,
 };
 use shield_protocol::{
     OperatorAction, OperatorRequest, OperatorResponse, PlantMeasurement, ResponseCode,
@@ -56,7 +56,7 @@ fn closed_loop() -> ClosedLoop {
             x2: V,
             z: params.g(V) / params.sigma0_n_per_m,
         },
-        f_u0_n,
+        start: PlantStart::HandedOver { f_u_n: f_u0_n },
         p_max_n: 1.28e7,
         t0_ns: T0,
         period_ns: P,

@@ -41,7 +41,7 @@ use shield_control::{
 use shield_plant::{LoadProfile, PlantParams, PlantState};
 use shield_program::{
     ControllerProgram, LinkLimits, LoopbackConfig, LoopbackLink, MAX_REQUESTS_PER_CYCLE,
-    ProgramConfig, SensorConfig, Tick,
+    PlantStart, ProgramConfig, SensorConfig, Tick,
 };
 use shield_protocol::{
     CommandMode, OperatorAction, OperatorRequest, PlantMeasurement, ResponseCode, SCHEMA_VERSION,
@@ -142,7 +142,7 @@ fn plant(s: &Setup) -> LoopbackConfig {
                 0.0
             },
         },
-        f_u0_n,
+        start: PlantStart::HandedOver { f_u_n: f_u0_n },
         p_max_n: 1.28e7,
         t0_ns: T0,
         period_ns: P,
@@ -436,7 +436,10 @@ fn acknowledgeable() -> FaultSet {
 /// every step.
 fn run(case: &Case, stats: &mut Stats) -> Result<(), TestCaseError> {
     let lc = plant(&case.setup);
-    let pc = program_config(&case.setup, lc.f_u0_n);
+    let PlantStart::HandedOver { f_u_n: f_u0_n } = lc.start else {
+        unreachable!("the cases hand the machine over running")
+    };
+    let pc = program_config(&case.setup, f_u0_n);
     let (f_min, p_max) = (
         pc.controller.interlock.f_min_n,
         pc.controller.interlock.p_max_n,

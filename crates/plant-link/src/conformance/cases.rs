@@ -8,46 +8,23 @@ use shield_protocol::{
     CommandMode, ProcessState, SCHEMA_VERSION, ThrustCommand, measurement_status as st,
 };
 
+use shield_plant_contract::ensure;
+use shield_plant_contract::rules::{
+    self, BAD, Check, bad_kind_reuses_seq, check_stream, ms, near, rejected, safe, show, spoil,
+    thrusts,
+};
+
 use super::{
     Case, CaseDomain, Contract, ControllerEnd, Observer, PlantUnderTest, Received, RunningPlant,
     Violation, mono_ns,
 };
 use crate::end::Pacing;
 
-type Check = Result<(), Violation>;
-
 /// Scheduling slack the suite allows on top of the contract's own figures (timeout, a
 /// period or two): the suite runs on shared, loaded test machines.
 const SLACK: Duration = Duration::from_millis(150);
 /// How long a plant may take to publish its first measurement after it was started.
 const START: Duration = Duration::from_secs(5);
-
-macro_rules! ensure {
-    ($cond:expr, $($fmt:tt)+) => {
-        let holds: bool = $cond;
-        if !holds {
-            return Err(Violation(format!($($fmt)+)));
-        }
-    };
-}
-
-fn ms(ns: u64) -> f64 {
-    ns as f64 * 1e-6
-}
-
-/// Two distinct thrusts inside (safe, P_max] (or below the safe thrust if that is P_max).
-fn thrusts(c: &Contract) -> (f64, f64) {
-    if c.p_max_n - c.safe_thrust_n > 0.01 * c.p_max_n {
-        let span = c.p_max_n - c.safe_thrust_n;
-        (c.safe_thrust_n + 0.5 * span, c.safe_thrust_n + 0.25 * span)
-    } else {
-        (0.9 * c.safe_thrust_n, 0.8 * c.safe_thrust_n)
-    }
-}
-
-fn near(c: &Contract, a: f64, b: f64) -> bool {
-    (a - b).abs() <= c.thrust_tolerance_n + 1e-9 * b.abs()
-}
 
 /// How long one step waits for the next measurement.
 fn step_wait(c: &Contract) -> Duration {
@@ -64,105 +41,8 @@ fn safe_within(c: &Contract) -> Duration {
     timeout(c) + Duration::from_nanos(2 * c.period_ns) + SLACK
 }
 
-fn safe(r: &Received) -> bool {
-    r.m.status & st::SAFE_BEHAVIOUR != 0
-}
-
-fn rejected(r: &Received) -> bool {
-    r.m.status & st::COMMAND_REJECTED != 0
-}
-
-fn show(r: &Received) -> String {
-    format!(
-        "seq {} t_valid {} (received {:+.3} ms later) applied cmd {} f_u {} N status {:#x}",
-        r.m.seq,
-        r.m.t_valid_ns,
-        (r.at_ns as f64 - r.m.t_valid_ns as f64) * 1e-6,
-        r.m.cmd_seq_applied,
-        r.m.f_u_applied_n,
-        r.m.status
-    )
-}
-
 fn show_last(o: &Observer) -> String {
-    o.last().map_or("nothing received".into(), |r| show(&r))
-}
-
-/// The invariants every measurement of every case must hold.
-pub(super) fn check_stream(c: &Contract, received: &[Received]) -> Check {
-    for r in received {
-        let m = &r.m;
-        ensure!(
-            m.schema_version == SCHEMA_VERSION,
-            "measurement of schema {} (ours {SCHEMA_VERSION}): {}",
-            m.schema_version,
-            show(r)
-        );
-        ensure!(
-            m.t_valid_ns <= r.at_ns.saturating_add(c.period_ns),
-            "time of validity more than one period ahead of its receipt: {}",
-            show(r)
-        );
-        ensure!(
-            m.f_u_applied_n.is_finite()
-                && m.f_u_applied_n > 0.0
-                && m.f_u_applied_n <= c.p_max_n + c.thrust_tolerance_n,
-            "applied thrust outside (0, P_max = {} N]: {}",
-            c.p_max_n,
-            show(r)
-        );
-        ensure!(
-            m.status & !st::ALL == 0,
-            "undefined status bits: {}",
-            show(r)
-        );
-        ensure!(
-            (m.status & st::EMULATED != 0) == c.emulated,
-            "EMULATED is {} for a plant that is {}: {}",
-            m.status & st::EMULATED != 0,
-            if c.emulated { "simulated" } else { "hardware" },
-            show(r)
-        );
-        let lockstep = c.pacing == Pacing::Lockstep && !safe(r);
-        ensure!(
-            (m.status & st::LOCKSTEP != 0) == lockstep,
-            "LOCKSTEP must be set exactly when a lockstep plant follows commands: {}",
-            show(r)
-        );
-        if safe(r) {
-            ensure!(
-                near(c, m.f_u_applied_n, c.safe_thrust_n) && m.cmd_seq_applied == 0,
-                "in the safe behaviour the plant applies its safe thrust {} N and no command: {}",
-                c.safe_thrust_n,
-                show(r)
-            );
-        }
-        ensure!(
-            m.truth_valid <= 1 && (m.truth_valid == 0 || m.truth_z_m.is_finite()),
-            "truth_valid {} with z {}: {}",
-            m.truth_valid,
-            m.truth_z_m,
-            show(r)
-        );
-    }
-    for w in received.windows(2) {
-        let (a, b) = (&w[0], &w[1]);
-        if a.life == b.life {
-            ensure!(
-                b.m.seq > a.m.seq,
-                "seq not strictly increasing: {} then {}",
-                show(a),
-                show(b)
-            );
-        }
-        ensure!(
-            b.m.t_valid_ns > a.m.t_valid_ns,
-            "time of validity not strictly increasing: {} then {}",
-            show(a),
-            show(b)
-        );
-    }
-    Ok(())
+    rules::show_last(&o.received)
 }
 
 /// Start an instance and keep it for the end of the case (stop, log).
@@ -414,21 +294,6 @@ fn valid_commands_are_applied<P: PlantUnderTest>(
     check_stream(c, &ctrl.obs.received)
 }
 
-/// The bad commands of [`invalid_commands_are_rejected`].
-const BAD: [&str; 11] = [
-    "NaN",
-    "+inf",
-    "-inf",
-    "zero",
-    "negative",
-    "above P_max",
-    "mode 0",
-    "mode 99",
-    "seq going back",
-    "seq repeated",
-    "from the future",
-];
-
 fn bad_command(
     c: &Contract,
     ctrl: &mut ControllerEnd,
@@ -437,33 +302,19 @@ fn bad_command(
     other_f: f64,
 ) -> ThrustCommand {
     let now = mono_ns();
-    let mut cmd = match kind {
-        "seq going back" | "seq repeated" => ThrustCommand {
-            seq: if kind == "seq repeated" {
-                applied_seq
-            } else {
-                applied_seq - 1
-            },
+    let mut cmd = if bad_kind_reuses_seq(kind) {
+        ThrustCommand {
+            seq: applied_seq,
             t_valid_ns: now,
             answers_measurement_seq: ctrl.obs.last().map_or(0, |r| r.m.seq),
             f_u_n: other_f,
             schema_version: SCHEMA_VERSION,
             mode: CommandMode::Normal.as_u32(),
-        },
-        _ => ctrl.command(other_f, CommandMode::Normal),
+        }
+    } else {
+        ctrl.command(other_f, CommandMode::Normal)
     };
-    match kind {
-        "NaN" => cmd.f_u_n = f64::NAN,
-        "+inf" => cmd.f_u_n = f64::INFINITY,
-        "-inf" => cmd.f_u_n = f64::NEG_INFINITY,
-        "zero" => cmd.f_u_n = 0.0,
-        "negative" => cmd.f_u_n = -0.5 * c.p_max_n,
-        "above P_max" => cmd.f_u_n = c.p_max_n * (1.0 + 1e-6) + 1.0,
-        "mode 0" => cmd.mode = 0,
-        "mode 99" => cmd.mode = 99,
-        "from the future" => cmd.t_valid_ns = now + 1_000_000_000,
-        _ => {}
-    }
+    spoil(c, kind, &mut cmd, applied_seq, now);
     cmd
 }
 
@@ -914,87 +765,4 @@ fn second_source_is_refused<P: PlantUnderTest>(
         "the first plant, after the second was refused",
     )?;
     check_stream(c, &ctrl.obs.received)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use shield_protocol::{PlantMeasurement, Role};
-
-    fn contract(pacing: Pacing) -> Contract {
-        Contract {
-            p_max_n: 1.28e7,
-            command_timeout_ns: 100_000_000,
-            safe_thrust_n: 8.5e6,
-            thrust_tolerance_n: 0.0,
-            period_ns: 1_000_000,
-            pacing,
-            role: Role::Emulator,
-            emulated: true,
-        }
-    }
-
-    fn rec(seq: u64, t: u64, status: u32, f: f64, applied: u64) -> Received {
-        Received {
-            m: PlantMeasurement {
-                seq,
-                t_valid_ns: t,
-                cmd_seq_applied: applied,
-                f_u_applied_n: f,
-                status: status | st::EMULATED | st::SENSOR_OK,
-                ..PlantMeasurement::default()
-            },
-            at_ns: t,
-            life: 0,
-        }
-    }
-
-    #[test]
-    fn the_stream_check_catches_each_broken_rule() {
-        let c = contract(Pacing::Periodic);
-        let good = [rec(1, 10, 0, 8.5e6, 0), rec(2, 20, 0, 1e7, 3)];
-        assert!(check_stream(&c, &good).is_ok());
-        let cases: Vec<(&str, Vec<Received>)> = vec![
-            ("seq", vec![rec(2, 10, 0, 1e7, 1), rec(2, 20, 0, 1e7, 1)]),
-            ("time", vec![rec(1, 10, 0, 1e7, 1), rec(2, 10, 0, 1e7, 1)]),
-            ("thrust", vec![rec(1, 10, 0, 0.0, 1)]),
-            ("lockstep bit", vec![rec(1, 10, st::LOCKSTEP, 1e7, 1)]),
-            ("safe thrust", vec![rec(1, 10, st::SAFE_BEHAVIOUR, 1e7, 0)]),
-            (
-                "safe applied",
-                vec![rec(1, 10, st::SAFE_BEHAVIOUR, 8.5e6, 4)],
-            ),
-            ("bits", vec![rec(1, 10, 1 << 20, 1e7, 1)]),
-        ];
-        for (what, s) in cases {
-            assert!(check_stream(&c, &s).is_err(), "{what}");
-        }
-        let mut future = rec(1, 10, 0, 1e7, 1);
-        future.at_ns = 10 - 1;
-        future.m.t_valid_ns = 10 + 1_000_000;
-        assert!(check_stream(&c, &[future]).is_err());
-        let mut other_schema = rec(1, 10, 0, 1e7, 1);
-        other_schema.m.schema_version = 7;
-        assert!(check_stream(&c, &[other_schema]).is_err());
-        // a lockstep plant sets LOCKSTEP while it follows commands
-        let l = contract(Pacing::Lockstep);
-        assert!(check_stream(&l, &[rec(1, 10, st::LOCKSTEP, 1e7, 1)]).is_ok());
-        assert!(check_stream(&l, &[rec(1, 10, 0, 1e7, 1)]).is_err());
-        assert!(check_stream(&l, &[rec(1, 10, st::SAFE_BEHAVIOUR, 8.5e6, 0)]).is_ok());
-        // a restarted plant may start its seq anew, its time still increases
-        let mut again = rec(1, 30, 0, 1e7, 1);
-        again.life = 1;
-        assert!(check_stream(&c, &[good[0], good[1], again]).is_ok());
-    }
-
-    #[test]
-    fn thrusts_are_distinct_and_valid() {
-        let c = contract(Pacing::Periodic);
-        let (a, b) = thrusts(&c);
-        assert!(a != b && a > c.safe_thrust_n && b > c.safe_thrust_n && a <= c.p_max_n);
-        let mut full = c;
-        full.safe_thrust_n = full.p_max_n;
-        let (a, b) = thrusts(&full);
-        assert!(a != b && a > 0.0 && a < full.p_max_n);
-    }
 }

@@ -52,16 +52,7 @@ pub fn mono_ns() -> u64 {
     MonotonicClock.now_ns()
 }
 
-/// A measurement as the controller's end received it.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Received {
-    /// The measurement.
-    pub m: PlantMeasurement,
-    /// When it was taken from the subscriber [ns, CLOCK_MONOTONIC].
-    pub at_ns: u64,
-    /// Which life of the plant sent it (0, then +1 per [`Observer::next_life`]).
-    pub life: u32,
-}
+pub use shield_plant_contract::rules::Received;
 
 /// Watches a plant end without commanding it: measurement subscriber, "measurement ready"
 /// listener, heartbeat subscriber of one role.

@@ -63,52 +63,26 @@ use std::time::{Duration, Instant};
 
 use iceoryx2::config::Config as IoxConfig;
 use iceoryx2::prelude::*;
-use shield_protocol::{PrefixError, Role, node_config_with_prefix};
+use shield_protocol::{PrefixError, node_config_with_prefix};
 
-pub use controller::{ControllerEnd, ControllerEndError, Observer, Received, mono_ns};
+pub use controller::{ControllerEnd, ControllerEndError, Observer, mono_ns};
 pub use process::{PlantProcess, ProcessPlant};
+pub use shield_plant_contract::rules::{Contract, Received, Violation};
 pub use thread::{PlantThread, ThreadPlant};
 
-use crate::end::{Pacing, PlantEndSettings};
+use crate::end::PlantEndSettings;
 use crate::ports::remove_stale_nodes;
 
-/// What an implementation promises; the cases hold it to exactly this.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Contract {
-    /// Largest admissible thrust P_max [N]; the range is (0, P_max].
-    pub p_max_n: f64,
-    /// Missing-command timeout [ns].
-    pub command_timeout_ns: u64,
-    /// Thrust of the safe behaviour [N].
-    pub safe_thrust_n: f64,
-    /// Largest difference between the reported `f_u_applied_n` and the thrust in effect
-    /// [N] (0 for a simulation; a real actuator's feedback differs).
-    pub thrust_tolerance_n: f64,
-    /// The plant's period [ns] (a lockstep plant: the controller's).
-    pub period_ns: u64,
-    /// Lockstep (one measurement per command) or periodic.
-    pub pacing: Pacing,
-    /// Heartbeat role.
-    pub role: Role,
-    /// The plant says it is simulated (`EMULATED`).
-    pub emulated: bool,
-}
-
-impl Contract {
-    /// The contract of a plant end built on this crate with `settings` at `period_ns`.
-    #[must_use]
-    pub fn of(settings: &PlantEndSettings, period_ns: u64) -> Self {
-        Self {
-            p_max_n: settings.gate.p_max_n(),
-            command_timeout_ns: settings.gate.timeout_ns(),
-            safe_thrust_n: settings.gate.safe_thrust_n(),
-            thrust_tolerance_n: 0.0,
-            period_ns,
-            pacing: settings.pacing,
-            role: settings.role,
-            emulated: settings.emulated,
-        }
-    }
+/// The contract of a plant end built on this crate with `settings` at `period_ns`.
+#[must_use]
+pub fn contract_of(settings: &PlantEndSettings, period_ns: u64) -> Contract {
+    Contract::of_gate(
+        &settings.gate,
+        settings.pacing,
+        settings.role,
+        settings.emulated,
+        period_ns,
+    )
 }
 
 /// How a plant under test ended.
@@ -241,26 +215,9 @@ pub struct CaseFailure {
     pub log: String,
 }
 
-/// A broken rule of the contract, as found by a case.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("{0}")]
-pub struct Violation(pub String);
-
 impl From<ControllerEndError> for Violation {
     fn from(e: ControllerEndError) -> Self {
         Violation(format!("the controller's end failed: {e}"))
-    }
-}
-
-impl From<std::io::Error> for Violation {
-    fn from(e: std::io::Error) -> Self {
-        Violation(format!("cannot start the plant: {e}"))
-    }
-}
-
-impl From<PrefixError> for Violation {
-    fn from(e: PrefixError) -> Self {
-        Violation(format!("prefix tag: {e}"))
     }
 }
 

@@ -64,7 +64,7 @@ where
     }
 
     fn contract(&self) -> Contract {
-        Contract::of(&self.settings, self.options.period_ns)
+        super::contract_of(&self.settings, self.options.period_ns)
     }
 
     fn start(&self, tag: &str) -> std::io::Result<PlantThread> {
