@@ -33,11 +33,13 @@ use shield_plant::{
     ExponentialStep, Gaussian, LoadProfile, LoadSampler, PlantParams, PlantState, SensorModel,
     XorShift64Star,
 };
+use shield_plant_contract::sim::SimPlant;
 use shield_plant_contract::{
-    CommandGate, Flags, GateSettings, Sample, SettingsError, Stamper, Verdict,
+    CommandGate, Contract, Flags, GateSettings, Pacing, Sample, SettingsError, Stamper, Verdict,
 };
 use shield_protocol::{
-    CommandMode, OperatorRequest, PlantMeasurement, SCHEMA_VERSION, SchemaMismatch, ThrustCommand,
+    CommandMode, OperatorRequest, PlantMeasurement, Role, SCHEMA_VERSION, SchemaMismatch,
+    ThrustCommand,
 };
 
 use crate::program::{ControllerProgram, StepOutput, Tick};
@@ -691,6 +693,42 @@ impl LoopbackLink {
                 self.switched_late = Some((into_ns, before));
             }
         }
+    }
+}
+
+/// The loopback as a plant end on simulated time: the conformance cases of
+/// `shield_plant_contract::sim` drive it as they would any adapter.
+impl SimPlant for LoopbackLink {
+    fn contract(&self) -> Contract {
+        Contract::of_gate(
+            &self.settings,
+            Pacing::Periodic,
+            Role::Emulator,
+            STAMP_FLAGS.emulated,
+            self.cfg.period_ns,
+        )
+    }
+
+    fn deadline_ns(&self, k: u64) -> u64 {
+        LoopbackLink::deadline_ns(self, k)
+    }
+
+    fn run_to(&mut self, k: u64) -> Option<PlantMeasurement> {
+        self.advance_to(k);
+        self.receive(k)
+    }
+
+    fn write(&mut self, k: u64, cmd: &ThrustCommand) {
+        self.send(k, cmd);
+    }
+
+    fn restart(&mut self, k: u64) {
+        self.restart_plant_end(k);
+    }
+
+    fn failure(&self) -> Option<String> {
+        self.refused
+            .map(|e| format!("refused the controller's commands: {e}"))
     }
 }
 
