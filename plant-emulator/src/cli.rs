@@ -3,18 +3,16 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Mutex, PoisonError};
+use std::sync::atomic::AtomicBool;
 
 use clap::{Parser, ValueEnum};
 use shield_config::EmulatorMode;
-use shield_plant_link::SettingsError;
-use shield_protocol::{LinkEvent, watch_link_params};
+use shield_plant_link::{RunError as LinkRunError, SettingsError};
 use shield_scenario::Scenario;
-use tracing::{error, info, warn};
+use tracing::{error, info};
 
 use crate::config::{Config, apply_scenario};
-use crate::runtime::{RunOptions, mode_name, plant_end_settings, run};
+use crate::runtime::{RunError, RunOptions, mode_name, plant_end_settings, run};
 
 pub use shield_rt::{EXIT_CONFIG, EXIT_RUNTIME};
 
@@ -156,39 +154,12 @@ pub fn main() -> ExitCode {
         mode,
         duration_s: cli.duration,
     };
-    // The connect check: a controller whose period, P_max, V_max or schema
-    // differ from ours is refused (the run stops, the process exits 2).
-    let refused = Arc::new(Mutex::new(None));
-    let link_check = {
-        let (stop, refused) = (Arc::clone(&stop), Arc::clone(&refused));
-        watch_link_params(
-            iox.clone(),
-            "plant-emulator-link-check",
-            cfg.link_params(),
-            Arc::clone(&stop),
-            move |event| match event {
-                LinkEvent::Agreed(pid) => info!("controller pid {pid}: link parameters agree"),
-                LinkEvent::Unavailable(e) => {
-                    warn!("cannot watch the controller's link parameters: {e}");
-                }
-                LinkEvent::Refused(m) => {
-                    error!("{m}");
-                    *refused.lock().unwrap_or_else(PoisonError::into_inner) = Some(m);
-                    stop.store(true, Ordering::Release);
-                }
-            },
-        )
-    };
+    // The connect check is plant-link's (PlantEndSettings::link): a controller whose
+    // period, P_max, V_max, machine id or schema differ from ours is refused before
+    // its commands are read again (the run stops, the process exits 2).
     let result = run(&cfg, end_settings, &iox, &opts, &stop);
-    stop.store(true, Ordering::Release);
-    if let Ok(h) = link_check {
-        let _ = h.join();
-    }
-    if let Some(m) = refused
-        .lock()
-        .unwrap_or_else(PoisonError::into_inner)
-        .take()
-    {
+    if let Err(RunError::Link(LinkRunError::LinkParams(m))) = &result {
+        error!("{m}");
         eprintln!("error: {}: {m}", cfg.source);
         return ExitCode::from(EXIT_CONFIG);
     }

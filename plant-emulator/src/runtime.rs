@@ -71,6 +71,8 @@ pub fn plant_end_settings(
             EmulatorMode::FreeRunning => Pacing::Periodic,
         },
         emulated: true,
+        // The connect check, in the plant end every adapter uses.
+        link: Some(cfg.link_params()),
     })
 }
 

@@ -193,6 +193,7 @@ fn echo_iceoryx2() -> Result<(), String> {
         )
         .map_err(|e| e.to_string())?,
         pacing: Pacing::Lockstep,
+        link: None,
         emulated: true,
     };
     let opts = RunOptions {

@@ -140,6 +140,7 @@ fn plant_thread(ipc: iceoryx2::config::Config, cfg: Config, stop: Arc<AtomicU64>
         .unwrap(),
         pacing: Pacing::Lockstep,
         emulated: true,
+        link: None,
     };
     let mut shield = Shield {
         params: cfg.plant.params,

@@ -175,6 +175,8 @@ fn in_process() -> InProcess<impl Fn() -> MirrorRig + Send + Sync + 'static> {
         gate: GateSettings::new(P_MAX_N, TIMEOUT_S, SAFE_THRUST_N).unwrap(),
         pacing: Pacing::Periodic,
         emulated: false,
+        // The suite's controller end publishes no link parameters: nothing to refuse.
+        link: None,
     };
     let options = RunOptions {
         period_ns: PERIOD_NS,

@@ -878,14 +878,14 @@ impl ConfigFile {
     /// `ipc.root_dir` ("" = iceoryx2's default), checked by `check`: the
     /// IPC layer's rule for the prefix tag this process will use (the
     /// config crate does not know iceoryx2), its error text the allowed part.
-    pub fn ipc_root_dir(
+    pub fn ipc_root_dir<E: std::fmt::Display>(
         &self,
-        check: impl FnOnce(&str) -> Result<(), String>,
+        check: impl FnOnce(&str) -> Result<(), E>,
     ) -> Result<String, ConfigError> {
         let root = &self.raw.ipc.root_dir;
         check(root).map_err(|e| {
             self.validator()
-                .err("ipc.root_dir", format!("\"{root}\""), &e)
+                .err("ipc.root_dir", format!("\"{root}\""), &e.to_string())
         })?;
         Ok(root.clone())
     }

@@ -20,7 +20,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use iceoryx2::config::Config as IoxConfig;
-use shield_protocol::{ProcessState, SERVICE_COMMAND, SchemaMismatch};
+use shield_protocol::{LinkMismatch, ProcessState, SERVICE_COMMAND, SchemaMismatch};
 use shield_rt::{Clock, MonotonicClock, Schedule, ScheduleError, sleep_until_ns};
 
 use crate::end::{Pacing, PlantEnd, PlantEndSettings};
@@ -91,6 +91,10 @@ pub enum RunError<E: std::error::Error + 'static> {
     /// The controller speaks another schema: refused.
     #[error("refusing the controller's commands on {SERVICE_COMMAND:?}: {0}")]
     Schema(SchemaMismatch),
+    /// The controller's link parameters differ from this plant end's: refused before its
+    /// commands are read again (a configuration error: exit code 2).
+    #[error("refusing the controller: {0}")]
+    LinkParams(LinkMismatch),
     /// Waiting for "command ready" failed.
     #[error(transparent)]
     Wait(#[from] WaitError),
@@ -153,6 +157,7 @@ pub fn run<P: PlantIo>(
             schedule = None;
             end.wait_command_ready(period)?;
             let held = end.thrust_n();
+            end.check_link().map_err(RunError::LinkParams)?;
             let polled = end.poll(&clock).map_err(RunError::Schema)?;
             let now = clock.now_ns();
             if polled.offer.verdict.is_new() {
@@ -195,6 +200,7 @@ pub fn run<P: PlantIo>(
             summary.skipped_periods += tick.skipped;
             plant.advance(tick.elapsed_ns).map_err(RunError::Plant)?;
             end.drain_command_ready();
+            end.check_link().map_err(RunError::LinkParams)?;
             end.poll(&clock).map_err(RunError::Schema)?;
             plant
                 .write_thrust(end.thrust_n())

@@ -11,8 +11,8 @@ use std::time::Duration;
 
 use iceoryx2::config::Config as IoxConfig;
 use shield_protocol::{
-    Heartbeat, PlantMeasurement, ProcessState, Role, SCHEMA_VERSION, SERVICE_COMMAND,
-    SchemaMismatch, ThrustCommand,
+    Heartbeat, LinkMismatch, LinkParams, LinkParamsWatch, PlantMeasurement, ProcessState, Role,
+    SCHEMA_VERSION, SERVICE_COMMAND, SchemaMismatch, ThrustCommand,
 };
 use shield_rt::Clock;
 use tracing::{debug, info, warn};
@@ -43,6 +43,13 @@ pub struct PlantEndSettings {
     pub pacing: Pacing,
     /// The plant is simulated (`EMULATED` status bit).
     pub emulated: bool,
+    /// This plant end's link parameters (period, P_max, V_max, machine id, schema: what
+    /// its configuration says; `LinkParams::ours`). `Some`: the controller's, published on
+    /// `shield/controller/link-params`, are checked before every read of the command
+    /// board, and a controller whose parameters differ is refused
+    /// ([`crate::RunError::LinkParams`]: exit code 2, a configuration error). `None`
+    /// only for test plants that play against a controller end without parameters.
+    pub link: Option<LinkParams>,
 }
 
 /// What one [`PlantEnd::poll`] found.
@@ -83,6 +90,8 @@ pub enum PublishError {
 /// The plant end of the link (see the module doc).
 #[derive(Debug)]
 pub struct PlantEnd {
+    /// The controller's link parameters, watched (declared before the ports: dropped first).
+    link: Option<LinkParamsWatch>,
     ports: Ports,
     iox: IoxConfig,
     settings: PlantEndSettings,
@@ -120,8 +129,13 @@ impl PlantEnd {
             info!("removed stale resources of {cleaned} dead iceoryx2 node(s)");
         }
         let ports = Ports::open(iox, &settings.node_name, settings.role)?;
+        let link = match settings.link {
+            Some(ours) => Some(LinkParamsWatch::open(ports.node(), ours)?),
+            None => None,
+        };
         let armed = (settings.pacing == Pacing::Periodic).then_some(now_ns);
         Ok(Self {
+            link,
             ports,
             iox: iox.clone(),
             gate: CommandGate::new(settings.gate, armed),
@@ -203,6 +217,18 @@ impl PlantEnd {
     /// The gate is given the time *after* the board was read: a command written while the
     /// board was being opened or read is valid no later than that (same host, same clock),
     /// so a correct controller is never "from the future".
+    /// Check the controller's newest link parameters, if any arrived (a plant end without
+    /// [`PlantEndSettings::link`] checks nothing): `Err` names every key that differs.
+    pub fn check_link(&mut self) -> Result<(), LinkMismatch> {
+        let Some(watch) = &mut self.link else {
+            return Ok(());
+        };
+        if let Some(pid) = watch.poll()? {
+            info!("controller pid {pid}: link parameters agree");
+        }
+        Ok(())
+    }
+
     pub fn poll(&mut self, clock: &impl Clock) -> Result<Polled, SchemaMismatch> {
         self.manage_board(clock.now_ns());
         let mut now_ns = clock.now_ns();

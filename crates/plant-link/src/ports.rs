@@ -268,6 +268,12 @@ impl Ports {
     pub fn node_name(&self) -> &str {
         self.node.name().as_str()
     }
+
+    /// The node, for further ports of the plant end (the link-parameter watch).
+    #[must_use]
+    pub fn node(&self) -> &Node<ipc::Service> {
+        &self.node
+    }
 }
 
 /// Read access to the controller's command blackboard (key 0 holds the `ThrustCommand`).

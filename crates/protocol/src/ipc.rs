@@ -220,9 +220,9 @@ impl std::error::Error for RootDirError {}
 /// [`check_root_dir`] for the prefix tag a process with `ipc.prefix = config_prefix`
 /// will use ([`prefix_tag_for`]), as the check `shield_config::ConfigFile::ipc_root_dir`
 /// applies.
-pub fn check_config_root_dir(root_dir: &str, config_prefix: &str) -> Result<(), String> {
+pub fn check_config_root_dir(root_dir: &str, config_prefix: &str) -> Result<(), RootDirError> {
     let (tag, _) = prefix_tag_for(config_prefix);
-    check_root_dir(root_dir, &tag).map_err(|e| e.to_string())
+    check_root_dir(root_dir, &tag)
 }
 
 /// Check `root_dir` ("" = iceoryx2's default, always fine) for prefix tag `tag`: an absolute
@@ -302,12 +302,39 @@ pub struct ResolvedIpc {
     pub config: Config,
 }
 
+/// Why [`resolve_node_config`] refused: the value, where it came from and what is wrong.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ResolveError {
+    /// The prefix tag (from [`SHIELD_IPC_PREFIX`], `ipc.prefix` or the default).
+    #[error("IPC prefix {tag:?} (from {from}): {error}")]
+    Prefix {
+        /// The tag.
+        tag: String,
+        /// Where it came from.
+        from: PrefixSource,
+        /// What is wrong with it.
+        #[source]
+        error: PrefixError,
+    },
+    /// The root directory (from [`SHIELD_IPC_ROOT_DIR`] or `ipc.root_dir`).
+    #[error("{from} = {root_dir:?}: {error}")]
+    RootDir {
+        /// The directory.
+        root_dir: String,
+        /// Where it came from.
+        from: RootDirSource,
+        /// What is wrong with it.
+        #[source]
+        error: RootDirError,
+    },
+}
+
 /// [`node_config`] for the tag of [`prefix_tag_for`] and the root directory of
-/// [`root_dir_for`]; an error is one line naming the variable or key and the value.
+/// [`root_dir_for`]; the error names the variable or key and the value.
 pub fn resolve_node_config(
     config_prefix: &str,
     config_root_dir: &str,
-) -> Result<ResolvedIpc, String> {
+) -> Result<ResolvedIpc, ResolveError> {
     let (tag, tag_source) = prefix_tag_for(config_prefix);
     let (root_dir, root_source) = root_dir_for(config_root_dir);
     match node_config(&tag, &root_dir) {
@@ -318,10 +345,16 @@ pub fn resolve_node_config(
             root_source,
             config,
         }),
-        Err(NodeConfigError::Prefix(e)) => {
-            Err(format!("IPC prefix {tag:?} (from {tag_source}): {e}"))
-        }
-        Err(NodeConfigError::RootDir(e)) => Err(format!("{root_source} = {root_dir:?}: {e}")),
+        Err(NodeConfigError::Prefix(error)) => Err(ResolveError::Prefix {
+            tag,
+            from: tag_source,
+            error,
+        }),
+        Err(NodeConfigError::RootDir(error)) => Err(ResolveError::RootDir {
+            root_dir,
+            from: root_source,
+            error,
+        }),
     }
 }
 
@@ -867,6 +900,38 @@ mod tests {
         // A long tag is what makes a root too long.
         let tag = "x".repeat(MAX_PREFIX_TAG_LEN);
         assert!(check_root_dir("/run/shield-plc", &tag).is_err());
+    }
+
+    #[test]
+    fn resolve_and_config_errors_name_what_failed() {
+        assert_eq!(
+            check_config_root_dir("relative/dir", "p"),
+            Err(RootDirError::NotAbsolute)
+        );
+        assert!(matches!(
+            check_config_root_dir(&format!("/{}", "d".repeat(100)), "p"),
+            Err(RootDirError::SocketPathTooLong { .. })
+        ));
+        assert_eq!(check_config_root_dir("/run/shield-plc", "p"), Ok(()));
+        let e = ResolveError::RootDir {
+            root_dir: "rel".into(),
+            from: RootDirSource::Env,
+            error: RootDirError::NotAbsolute,
+        };
+        assert_eq!(
+            e.to_string(),
+            "SHIELD_IPC_ROOT_DIR = \"rel\": must be \"\" (iceoryx2's default) or an absolute path"
+        );
+        let e = ResolveError::Prefix {
+            tag: "a_b".into(),
+            from: PrefixSource::Config,
+            error: PrefixError::InvalidChar('_'),
+        };
+        assert!(
+            e.to_string()
+                .starts_with("IPC prefix \"a_b\" (from ipc.prefix): ")
+        );
+        assert!(std::error::Error::source(&e).is_some());
     }
 
     #[test]

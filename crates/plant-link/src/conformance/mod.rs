@@ -36,6 +36,7 @@
 //!         gate: GateSettings::new(1.28e7, 0.1, 8.5e6).expect("valid"),
 //!         pacing: Pacing::Periodic,
 //!         emulated: false,
+//!         link: None,
 //!     };
 //!     let options = RunOptions { period_ns: 1_000_000, duration_ns: None };
 //!     ThreadPlant::new("rig", settings, options, Rig::default as fn() -> Rig)
