@@ -93,7 +93,7 @@ pub enum RunError<E: std::error::Error + 'static> {
     Schema(SchemaMismatch),
     /// The controller's link parameters differ from this plant end's: refused before its
     /// commands are read again (a configuration error: exit code 2).
-    #[error("refusing the controller: {0}")]
+    #[error("{0}")]
     LinkParams(LinkMismatch),
     /// Waiting for "command ready" failed.
     #[error(transparent)]
