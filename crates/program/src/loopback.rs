@@ -504,9 +504,9 @@ impl LoopbackLink {
     }
 
     /// The plant end starts again at tick k (a crash and a restart): a fresh gate
-    /// (its safe thrust until it accepts a command, the timeout running from now, the
-    /// controller's board read anew), its seq from 1, nothing of its old life on the
-    /// way. Its time of validity still increases (the deadlines do).
+    /// (its safe thrust until it accepts a command, the timeout running from tick k,
+    /// the controller's board read anew), its seq from 1, nothing of its old life on
+    /// the way. Its time of validity still increases (the deadlines do).
     pub fn restart_plant_end(&mut self, k: u64) {
         self.commands.clear();
         self.gate = CommandGate::new(self.settings, Some(self.deadline_ns(k)));
@@ -523,12 +523,14 @@ impl LoopbackLink {
     /// (never before they were sent); then the missing-command timeout is checked.
     fn apply_due(&mut self, k: u64, now_ns: u64) {
         if self.plant_down(k) {
-            let restarts_now = self
+            let back = self
                 .injections
                 .iter()
-                .any(|i| matches!(i.what, Injected::PlantRestart) && i.from_tick == k);
-            if restarts_now {
-                self.restart_plant_end(k);
+                .find(|i| matches!(i.what, Injected::PlantRestart) && i.from_tick == k)
+                .map(|i| i.from_tick + i.ticks);
+            if let Some(back) = back {
+                // Down from now; the new life starts when it comes back.
+                self.restart_plant_end(back);
             }
             self.commands.retain(|(due, _, _)| *due > k);
             return;

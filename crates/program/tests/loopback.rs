@@ -500,6 +500,15 @@ fn a_plant_restart_is_down_for_its_window_and_comes_back_anew() {
     let mut l = injected(Injected::PlantRestart, 5, 3);
     drive(&mut l, 6, F);
     assert_eq!(l.thrust_applied_n(), SAFE);
+    // Its new life starts when it comes back: the timeout runs from then, however
+    // long it was down.
+    let mut l = injected(Injected::PlantRestart, 5, 2 * TIMEOUT_TICKS);
+    l.advance_to(5 + 2 * TIMEOUT_TICKS + 1);
+    assert!(!l.gate().is_safe());
+    l.advance_to(5 + 3 * TIMEOUT_TICKS - 1);
+    assert!(!l.gate().is_safe());
+    l.advance_to(5 + 3 * TIMEOUT_TICKS);
+    assert!(l.gate().is_safe());
     // A restart while samples are on their way forgets them.
     let mut l = LoopbackLink::new(
         LoopbackConfig {
