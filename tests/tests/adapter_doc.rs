@@ -76,8 +76,14 @@ fn the_adapter_of_the_page_builds_refuses_bad_configuration_and_runs_the_control
     std::fs::write(&bad, base.replacen(line, "safe_thrust_n = 2.0e7", 1)).unwrap();
     for (what, args) in [
         ("no arguments", vec![]),
-        ("a missing file", vec!["--config", "/nonexistent/adapter.toml"]),
-        ("a safe thrust above P_max", vec!["--config", bad.to_str().unwrap()]),
+        (
+            "a missing file",
+            vec!["--config", "/nonexistent/adapter.toml"],
+        ),
+        (
+            "a safe thrust above P_max",
+            vec!["--config", bad.to_str().unwrap()],
+        ),
     ] {
         let out = Command::new(&adapter).args(&args).output().unwrap();
         let err = String::from_utf8_lossy(&out.stderr);
