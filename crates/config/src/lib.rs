@@ -853,7 +853,11 @@ impl ConfigFile {
             noise_x2_mps: v.nonneg("emulator.noise_x2_mps", e.noise_x2_mps)?,
             quantization_x1_m: v.nonneg("emulator.quantization_x1_m", e.quantization_x1_m)?,
             noise_seed: v.int("emulator.noise_seed", e.noise_seed, 0, i64::MAX)? as u64,
-            command_timeout_s: v.pos("emulator.command_timeout_s", e.command_timeout_s)?,
+            // (0, 3600] s: what every plant end's gate accepts (shield-plant-contract).
+            command_timeout_s: {
+                let t = v.pos("emulator.command_timeout_s", e.command_timeout_s)?;
+                v.range("emulator.command_timeout_s", t, 0.0, 3600.0)?
+            },
             safe_thrust_n: v.thrust("emulator.safe_thrust_n", e.safe_thrust_n, p_max)?,
         })
     }
@@ -1689,6 +1693,29 @@ mod tests {
         let p_max = ConfigFile::embedded_default().link().unwrap().p_max_n;
         let ok = ConfigFile::parse(&with(line, &format!("safe_thrust_n = {p_max:e}")), "x.toml");
         assert_eq!(ok.unwrap().emulator().unwrap().safe_thrust_n, p_max);
+    }
+
+    /// The gate of every plant end takes a timeout in (0, 3600] s; the file must not
+    /// promise one it refuses.
+    #[test]
+    fn emulator_command_timeout_is_what_a_plant_end_accepts() {
+        let line = DEFAULT_TOML
+            .lines()
+            .find(|l| l.starts_with("command_timeout_s = "))
+            .unwrap();
+        for (bad, allowed) in [
+            ("0.0", "must be finite and > 0"),
+            ("3601.0", "must be in [0, 3600]"),
+        ] {
+            let e = ConfigFile::parse(&with(line, &format!("command_timeout_s = {bad}")), "x.toml")
+                .unwrap()
+                .emulator()
+                .unwrap_err()
+                .to_string();
+            assert!(e.ends_with(allowed), "{e}");
+        }
+        let ok = ConfigFile::parse(&with(line, "command_timeout_s = 3600.0"), "x.toml");
+        assert_eq!(ok.unwrap().emulator().unwrap().command_timeout_s, 3600.0);
     }
 
     #[test]
