@@ -358,7 +358,6 @@ impl LoopbackLink {
             cfg.safe_thrust_n,
         )?;
         let h = cfg.period_ns as f64 * 1e-9;
-        let depth = (cfg.command_delay_samples + cfg.measurement_delay_samples) as usize + 64;
         let mut link = Self {
             integrator: ExponentialStep {
                 substeps: (h / cfg.max_substep_s).ceil().max(1.0) as u32,
@@ -377,8 +376,9 @@ impl LoopbackLink {
             gate: start_gate(settings, cfg.start, cfg.t0_ns),
             stamper: Stamper::new(STAMP_FLAGS),
             refused: None,
-            commands: VecDeque::with_capacity(depth),
-            samples: VecDeque::with_capacity(depth),
+            // (off the cycle: the queues grow to the delay lines' depth once)
+            commands: VecDeque::new(),
+            samples: VecDeque::new(),
             history: [None; 3],
             frozen: None,
             thrust_applied_last: 0.0,
