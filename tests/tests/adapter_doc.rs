@@ -6,6 +6,8 @@
 //! against the controller the adapter agrees on the link parameters, has its commands
 //! applied, and stops in order on SIGTERM.
 
+#![allow(clippy::unwrap_used)] // a panic in a test is a failed test
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
@@ -68,7 +70,7 @@ fn the_adapter_of_the_page_builds_refuses_bad_configuration_and_runs_the_control
 
     // Bad usage and bad configuration: one line, exit 2.
     let bad = dir.join("bad.toml");
-    let base = std::fs::read_to_string(&config).unwrap();
+    let base = std::fs::read_to_string(config).unwrap();
     let line = base
         .lines()
         .find(|l| l.starts_with("safe_thrust_n = "))

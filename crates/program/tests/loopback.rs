@@ -210,6 +210,20 @@ fn the_plant_integrates_the_thrust_in_effect_against_the_load_at_each_deadline()
         1,
     )
     .unwrap();
+    // The plant meets the step at 5 ms of plant time: identical to the constant load
+    // up to the deadline of tick 5, not after it.
+    let mut stepped = LoopbackLink::new(LoopbackConfig { load, ..config() }, &[]);
+    let mut constant = LoopbackLink::new(config(), &[]);
+    for l in [&mut stepped, &mut constant] {
+        drive(l, 0, F);
+    }
+    for k in 1..=8 {
+        stepped.advance_to(k);
+        constant.advance_to(k);
+        assert_eq!(stepped.plant() == constant.plant(), k <= 5, "tick {k}");
+        stepped.send(k, &cmd(k + 1, k, F));
+        constant.send(k, &cmd(k + 1, k, F));
+    }
     let link = LoopbackLink::new(LoopbackConfig { load, ..config() }, &[]);
     assert_eq!(link.load_at(4), LOAD);
     assert_eq!(link.load_at(5), LOAD + 1e6);
