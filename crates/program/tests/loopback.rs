@@ -736,3 +736,42 @@ fn late_samples_arrive_up_to_the_given_periods_late_and_in_order() {
     assert!(arrivals.iter().flatten().any(|&d| d == 3 * P));
     assert!(arrivals.iter().flatten().any(|&d| d == P));
 }
+
+#[test]
+fn the_rest_of_a_period_after_a_late_command_runs_at_its_plant_time() {
+    // A load step inside the period, after the send: the part after the send meets it
+    // when the period without a split does (to the substeps: 0.3 % of the step here).
+    let load = LoadProfile::new(
+        LOAD,
+        &[LoadStep {
+            t_s: 0.0015,
+            delta_n: 3e6,
+        }],
+        &[],
+        0.0,
+        1,
+    )
+    .unwrap();
+    let run = |late: bool| {
+        let mut l = LoopbackLink::new(LoopbackConfig { load, ..config() }, &[]);
+        l.send(0, &cmd(1, 0, F));
+        l.advance_to(1);
+        if late {
+            // One ulp more: a new thrust, so the period is split at the send.
+            l.send_at(1, T0 + P + P / 4, &cmd(2, 1, F.next_up()));
+        } else {
+            l.send(1, &cmd(2, 1, F));
+        }
+        l.advance_to(2);
+        l.plant()
+    };
+    let (split, whole) = (run(true), run(false));
+    let moved = (truth(2, F)[1].x2 - whole.x2).abs();
+    assert!(moved > 1e-7, "the step moves the machine: {moved}");
+    assert!(
+        (split.x2 - whole.x2).abs() < 0.05 * moved,
+        "{} against {} (the step moves x2 by {moved})",
+        split.x2,
+        whole.x2
+    );
+}
