@@ -529,10 +529,11 @@ impl LoopbackLink {
                 .find(|i| matches!(i.what, Injected::PlantRestart) && i.from_tick == k)
                 .map(|i| i.from_tick + i.ticks);
             if let Some(back) = back {
-                // Down from now; the new life starts when it comes back.
+                // Down from now (the restart forgets the commands on their way, and
+                // none is read while down: `send_at`); the new life starts when it
+                // comes back.
                 self.restart_plant_end(back);
             }
-            self.commands.retain(|(due, _, _)| *due > k);
             return;
         }
         if self.refused.is_some() {

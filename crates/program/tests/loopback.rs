@@ -523,6 +523,50 @@ fn a_plant_restart_is_down_for_its_window_and_comes_back_anew() {
     assert!(!l.gate().is_safe());
     l.advance_to(5 + 3 * TIMEOUT_TICKS);
     assert!(l.gate().is_safe());
+    // Two restarts: each comes back at the end of its own window.
+    let mut l = LoopbackLink::new(
+        config(),
+        &[
+            Injection {
+                from_tick: 5,
+                ticks: 3,
+                what: Injected::PlantRestart,
+            },
+            Injection {
+                from_tick: 20,
+                ticks: 4,
+                what: Injected::PlantRestart,
+            },
+        ],
+    );
+    let got = drive(&mut l, 30, F);
+    let downs: Vec<u64> = (1..=30u64)
+        .filter(|k| got[(k - 1) as usize].is_none())
+        .collect();
+    assert_eq!(downs, [5, 6, 7, 20, 21, 22, 23]);
+    assert_eq!(got[23].unwrap().seq, 1, "the second life starts at tick 24");
+    // With a command delay, what was on its way when it went down is never applied.
+    let mut l = LoopbackLink::new(
+        LoopbackConfig {
+            command_delay_samples: 3,
+            ..config()
+        },
+        &[Injection {
+            from_tick: 5,
+            ticks: 2,
+            what: Injected::PlantRestart,
+        }],
+    );
+    let got = drive(&mut l, 12, F);
+    // Back at 7: the commands of ticks 2..=6 are gone; the one of 7 acts from 10.
+    for k in 7..=10u64 {
+        assert_eq!(
+            got[(k - 1) as usize].unwrap().cmd_seq_applied,
+            0,
+            "tick {k}"
+        );
+    }
+    assert_eq!(got[10].unwrap().cmd_seq_applied, 8);
     // A restart while samples are on their way forgets them.
     let mut l = LoopbackLink::new(
         LoopbackConfig {
