@@ -516,8 +516,14 @@ fn a_plant_restart_is_down_for_its_window_and_comes_back_anew() {
     assert_eq!(l.thrust_applied_n(), SAFE);
     // Its new life starts when it comes back: the timeout runs from then, however
     // long it was down.
-    let mut l = injected(Injected::PlantRestart, 5, 2 * TIMEOUT_TICKS);
-    l.advance_to(5 + 2 * TIMEOUT_TICKS + 1);
+    // (Two windows: the second life's timeout runs from the end of its own.)
+    let window = |from_tick: u64, ticks: u64| Injection {
+        from_tick,
+        ticks,
+        what: Injected::PlantRestart,
+    };
+    let mut l = LoopbackLink::new(config(), &[window(1, 3), window(5, 2 * TIMEOUT_TICKS)]);
+    l.advance_to(5 + 2 * TIMEOUT_TICKS);
     assert!(!l.gate().is_safe());
     l.advance_to(5 + 3 * TIMEOUT_TICKS - 1);
     assert!(!l.gate().is_safe());
@@ -534,17 +540,27 @@ fn a_plant_restart_is_down_for_its_window_and_comes_back_anew() {
             },
             Injection {
                 from_tick: 20,
-                ticks: 4,
+                ticks: 2 * TIMEOUT_TICKS,
                 what: Injected::PlantRestart,
             },
         ],
     );
-    let got = drive(&mut l, 30, F);
-    let downs: Vec<u64> = (1..=30u64)
+    let got = drive(&mut l, 130, F);
+    let downs: Vec<u64> = (1..=130u64)
         .filter(|k| got[(k - 1) as usize].is_none())
         .collect();
-    assert_eq!(downs, [5, 6, 7, 20, 21, 22, 23]);
-    assert_eq!(got[23].unwrap().seq, 1, "the second life starts at tick 24");
+    let expected: Vec<u64> = (5..8).chain(20..20 + 2 * TIMEOUT_TICKS).collect();
+    assert_eq!(downs, expected);
+    let back = 20 + 2 * TIMEOUT_TICKS;
+    assert_eq!(got[(back - 1) as usize].unwrap().seq, 1, "the second life");
+    for k in back..=back + 5 {
+        let m = got[(k - 1) as usize].unwrap();
+        assert_eq!(
+            m.status & st::SAFE_BEHAVIOUR,
+            0,
+            "tick {k}: its timeout runs from {back}"
+        );
+    }
     // With a command delay, what was on its way when it went down is never applied.
     let mut l = LoopbackLink::new(
         LoopbackConfig {
