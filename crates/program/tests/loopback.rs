@@ -283,6 +283,31 @@ fn late_samples_arrive_late_and_the_newest_due_wins() {
     assert_eq!(at(6).unwrap().t_valid_ns, T0 + 6 * P);
     // Due at 8 with the sample of 8: the newest of them is delivered.
     assert_eq!(at(8).unwrap().t_valid_ns, T0 + 8 * P);
+    // Alone (the samples after it lost), it arrives exactly its ticks late.
+    let mut link = LoopbackLink::new(
+        config(),
+        &[
+            Injection {
+                from_tick: 5,
+                ticks: 1,
+                what: Injected::Late { ticks: 3 },
+            },
+            Injection {
+                from_tick: 6,
+                ticks: 10,
+                what: Injected::Lost,
+            },
+        ],
+    );
+    let got = drive(&mut link, 12, F);
+    for k in 5..=12u64 {
+        let m = got[(k - 1) as usize];
+        assert_eq!(
+            m.map(|m| m.t_valid_ns),
+            (k == 8).then_some(T0 + 5 * P),
+            "tick {k}"
+        );
+    }
     // A late sample queued behind later ones is delivered when it is due.
     let mut link = injected(Injected::Late { ticks: 2 }, 5, 1);
     link.send(0, &cmd(1, 0, F));
