@@ -291,10 +291,10 @@ fn a_restarted_plant_is_lost_then_taken_back_bumplessly() {
         (entry, reason),
         (AT + STALE_PERIODS, Fault::StaleMeasurement)
     );
-    // It comes back at AT + len applying its own safe thrust (a lost plant
-    // for the program) until our command, one sample of delay later, is
-    // applied: the first good sample is at AT + len + 2.
-    assert_eq!(back, Some(AT + len + 2 + RECOVERY - 1));
+    // It comes back at AT + len as a fresh plant end (docs/ADAPTER.md §8:
+    // its safe thrust, not in its safe behaviour, its timeout running from
+    // its return), so its first sample is already a good one for the program.
+    assert_eq!(back, Some(AT + len + RECOVERY - 1));
     let s = ticks[(AT + len) as usize].step.unwrap().record;
     assert_eq!(
         s.measurement.seq, 1,

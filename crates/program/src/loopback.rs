@@ -653,15 +653,9 @@ impl LoopbackLink {
     /// The newest sample delivered by tick k since the last call (older
     /// ones are overwritten, as on the real link).
     pub fn receive(&mut self, k: u64) -> Option<PlantMeasurement> {
+        // Late samples can queue behind later ones: deliver anything due, in the
+        // order queued; the last one delivered is the newest.
         let mut newest = None;
-        while let Some(&(due, m)) = self.samples.front() {
-            if due > k {
-                break;
-            }
-            self.samples.pop_front();
-            newest = Some(m);
-        }
-        // Late samples can queue behind later ones: deliver anything due.
         let mut i = 0;
         while i < self.samples.len() {
             if self.samples[i].0 <= k {
