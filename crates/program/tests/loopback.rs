@@ -730,7 +730,8 @@ fn jitter(j: TimingJitter, n: u64) -> (ClosedLoop, Vec<u64>, Vec<Option<u64>>) {
         if let Some(s) = t.step {
             latencies.push(s.record.timing.wake_latency_ns);
             let (tick, m) = t.input.unwrap();
-            assert!(tick.now_ns >= tick.deadline_ns);
+            // The cycle runs the newest deadline passed, as the run loop's schedule.
+            assert!(tick.now_ns >= tick.deadline_ns && tick.now_ns < tick.deadline_ns + P);
             assert_eq!(s.record.timing.executed, cl.executed());
             assert_eq!(s.record.timing.skipped, cl.skipped());
             arrivals.push(m.map(|m| tick.deadline_ns - m.t_valid_ns));
