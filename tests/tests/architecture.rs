@@ -252,3 +252,193 @@ fn every_module_and_file_the_page_names_exists() {
         missing.join("\n")
     );
 }
+
+/// The top-level modules of a crate's `src/` (files and directories, not the root).
+fn top_modules(src: &Path) -> BTreeSet<String> {
+    std::fs::read_dir(src)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter_map(|e| {
+            let name = e.file_name().to_string_lossy().to_string();
+            let stem = name.strip_suffix(".rs").unwrap_or(&name).to_string();
+            (stem != "lib" && stem != "main" && (e.path().is_dir() || name.ends_with(".rs")))
+                .then_some(stem)
+        })
+        .collect()
+}
+
+/// The top-level modules `text` names through `crate::` paths (`crate::a::b`,
+/// `crate::{a, b::c}`), of the ones in `modules`.
+fn crate_refs(text: &str, modules: &BTreeSet<String>) -> BTreeSet<String> {
+    let ident = |s: &str| -> String {
+        s.trim_start()
+            .chars()
+            .take_while(|c| c.is_ascii_alphanumeric() || *c == '_')
+            .collect()
+    };
+    let mut refs = BTreeSet::new();
+    for part in text.split("crate::").skip(1) {
+        if let Some(group) = part.strip_prefix('{') {
+            let group = group.split('}').next().unwrap_or_default();
+            // Top-level names of the group: the first identifier of each item.
+            let mut depth = 0;
+            let mut item = String::new();
+            for c in group.chars().chain(std::iter::once(',')) {
+                match c {
+                    '{' => depth += 1,
+                    '}' => depth -= 1,
+                    ',' if depth == 0 => {
+                        refs.insert(ident(&item));
+                        item.clear();
+                        continue;
+                    }
+                    _ => {}
+                }
+                if depth == 0 {
+                    item.push(c);
+                }
+            }
+        } else {
+            refs.insert(ident(part));
+        }
+    }
+    refs.retain(|r| modules.contains(r));
+    refs
+}
+
+/// Module -> the other top-level modules its production code (before `#[cfg(test)]`,
+/// comments left out) refers to.
+fn module_graph(src: &Path) -> BTreeMap<String, BTreeSet<String>> {
+    let modules = top_modules(src);
+    let mut graph: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
+    let mut stack = vec![src.to_path_buf()];
+    while let Some(dir) = stack.pop() {
+        for entry in std::fs::read_dir(&dir).into_iter().flatten().flatten() {
+            let path = entry.path();
+            if path.is_dir() {
+                stack.push(path);
+                continue;
+            }
+            if path.extension().is_none_or(|e| e != "rs") {
+                continue;
+            }
+            let rel = path.strip_prefix(src).unwrap_or(&path);
+            let first = rel
+                .components()
+                .next()
+                .map(|c| c.as_os_str().to_string_lossy().to_string())
+                .unwrap_or_default();
+            let top = first.strip_suffix(".rs").unwrap_or(&first).to_string();
+            if !modules.contains(&top) {
+                continue;
+            }
+            let mut text = std::fs::read_to_string(&path).unwrap_or_default();
+            if path.parent() == Some(src) {
+                // In a top-level module, `super::` is the crate root.
+                text = text.replace("super::", "crate::");
+            }
+            // Production code: before the tests, without comments (doc links name
+            // modules without importing them).
+            let production: String = text
+                .split("#[cfg(test)]")
+                .next()
+                .unwrap_or_default()
+                .lines()
+                .filter(|l| !l.trim_start().starts_with("//"))
+                .collect::<Vec<_>>()
+                .join("\n");
+            let refs = crate_refs(&production, &modules);
+            graph
+                .entry(top.clone())
+                .or_default()
+                .extend(refs.into_iter().filter(|r| *r != top));
+        }
+    }
+    graph
+}
+
+/// The circles of `graph`: its strongly connected components of more than one module.
+fn circles(graph: &BTreeMap<String, BTreeSet<String>>) -> Vec<BTreeSet<String>> {
+    let reach = |from: &String| -> BTreeSet<String> {
+        let mut seen = BTreeSet::new();
+        let mut todo = vec![from.clone()];
+        while let Some(m) = todo.pop() {
+            for n in graph.get(&m).into_iter().flatten() {
+                if seen.insert(n.clone()) {
+                    todo.push(n.clone());
+                }
+            }
+        }
+        seen
+    };
+    let reached: BTreeMap<&String, BTreeSet<String>> =
+        graph.keys().map(|m| (m, reach(m))).collect();
+    let mut found: Vec<BTreeSet<String>> = Vec::new();
+    for (m, r) in &reached {
+        let circle: BTreeSet<String> = r
+            .iter()
+            .filter(|n| reached.get(n).is_some_and(|back| back.contains(*m)))
+            .cloned()
+            .chain(std::iter::once((*m).clone()))
+            .collect();
+        if circle.len() > 1 && !found.contains(&circle) {
+            found.push(circle);
+        }
+    }
+    found
+}
+
+#[test]
+fn no_crate_has_an_import_circle_between_its_modules() {
+    let root = workspace_root();
+    let mut found = Vec::new();
+    for (name, (dir, _)) in metadata() {
+        let src = dir.join("src");
+        if !src.is_dir() {
+            continue;
+        }
+        let graph = module_graph(&src);
+        for circle in circles(&graph) {
+            let arrows: Vec<String> = circle
+                .iter()
+                .map(|m| {
+                    let to: Vec<&String> =
+                        graph[m].iter().filter(|n| circle.contains(*n)).collect();
+                    format!("{m} -> {to:?}")
+                })
+                .collect();
+            found.push(format!(
+                "{name} ({}): {}",
+                dir.strip_prefix(&root).unwrap_or(&dir).display(),
+                arrows.join("; ")
+            ));
+        }
+    }
+    assert!(
+        found.is_empty(),
+        "import circles between modules (each module's `crate::` paths):\n{}",
+        found.join("\n")
+    );
+}
+
+#[test]
+fn the_circle_finder_finds_a_circle() {
+    let modules: BTreeSet<String> = ["a", "b", "c", "d"].map(String::from).into();
+    let mut graph = BTreeMap::new();
+    graph.insert(
+        "a".to_string(),
+        crate_refs("use crate::{b::X, d};\nfn f() { crate::c::g() }", &modules),
+    );
+    graph.insert(
+        "b".to_string(),
+        crate_refs("use crate::c::{self, Y};", &modules),
+    );
+    graph.insert("c".to_string(), crate_refs("use crate::a;", &modules));
+    graph.insert("d".to_string(), crate_refs("use crate::zz::Q;", &modules));
+    assert_eq!(graph["a"], ["b", "c", "d"].map(String::from).into());
+    assert_eq!(
+        circles(&graph),
+        vec![["a", "b", "c"].map(String::from).into()]
+    );
+}
