@@ -1149,3 +1149,103 @@ mod fault_list_tests {
         assert_eq!(v["f_hat_n"], 9.5e6);
     }
 }
+
+/// Golden comparison of the whole `/metrics` exposition. The expected texts in
+/// `testdata/` were computed from `metrics_text` as it stood before it was cut into one
+/// function per family group (so the cut is proven byte-identical); they change only on
+/// an intended change of the exposition. The build line differs per commit and is
+/// written as `@BUILD_INFO@` there.
+#[cfg(test)]
+mod metrics_golden_tests {
+    use super::*;
+
+    fn build_info_line() -> String {
+        format!(
+            "shield_build_info{{version=\"{}\",commit=\"{}\"}} 1",
+            escape_label(BUILD_VERSION),
+            escape_label(BUILD_COMMIT)
+        )
+    }
+
+    fn expected(golden: &str) -> String {
+        golden.replace("@BUILD_INFO@", &build_info_line())
+    }
+
+    /// A sample where every family has something to say: all codes set, some faults and
+    /// privileges on, counters apart, buckets out of order (clamped), one NaN left out.
+    fn rich_telemetry() -> ControllerTelemetry {
+        let mut t = ControllerTelemetry {
+            seq: 41,
+            cycles: 5_000,
+            overruns: 3,
+            skipped_cycles: 2,
+            wake_latency_p99_ns: 18_500,
+            wake_latency_max_ns: 250_000,
+            compute_ns: 12_345,
+            measurement_age_ns: 1_000_001,
+            rejected_measurements: 7,
+            safe_state_entries: 1,
+            x1_m: 0.125,
+            x1d_m: 0.1255,
+            x2_mps: 4.2e-4,
+            x2d_mps: 4.25e-4,
+            v_set_mps: 5e-4,
+            f_u_n: 1.5e7,
+            f_u_law_n: 1.6e7,
+            p_max_n: 2.4e7,
+            f_hat_n: 9.5e6,
+            v_limit_mps: f64::NAN,
+            kb2: 0.1,
+            eta2: -0.0375,
+            thrust_limited: 1,
+            safe: 1,
+            safe_reason: SafeReason::OverrunBudget.as_u32(),
+            active_faults: (1 << SafeReason::OverrunBudget.as_u32())
+                | (1 << SafeReason::StaleMeasurement.as_u32()),
+            mode: CommandMode::ALL[CommandMode::ALL.len() - 1].as_u32(),
+            law_kind: LawKind::ALL[LawKind::ALL.len() - 1].as_u32(),
+            rt_flags: rt_flags::RT_FIFO | rt_flags::RT_AFFINITY | rt_flags::RT_TIMERSLACK,
+            wake_latency_sum_ns: 91_000_000,
+            ..Default::default()
+        };
+        t.set_wake_latency_le(&[
+            1_000, 4_000, 3_900, 4_900, 4_990, 4_999, 5_000, 5_000, 6_000, 5_000, 5_000,
+        ]);
+        t
+    }
+
+    fn rich_counts() -> (CommandCounts, [u64; LoginResult::ALL.len()]) {
+        let mut counts = CommandCounts::default();
+        for (i, row) in counts.iter_mut().enumerate() {
+            for (j, n) in row.iter_mut().enumerate() {
+                *n = (i * 10 + j) as u64;
+            }
+        }
+        let mut logins = [0; LoginResult::ALL.len()];
+        for (i, n) in logins.iter_mut().enumerate() {
+            *n = 100 + i as u64;
+        }
+        (counts, logins)
+    }
+
+    #[test]
+    fn metrics_with_a_rich_sample_match_the_golden_text() {
+        let (counts, logins) = rich_counts();
+        let m = metrics_text(&tests::snap(Some(rich_telemetry())), &counts, &logins);
+        if let Ok(path) = std::env::var("HMI_WRITE_METRICS_GOLDEN") {
+            std::fs::write(path, m.replace(&build_info_line(), "@BUILD_INFO@")).unwrap();
+        }
+        tests::check_exposition(&m);
+        assert_eq!(m, expected(include_str!("testdata/metrics_rich.prom")));
+    }
+
+    #[test]
+    fn metrics_before_the_first_sample_match_the_golden_text() {
+        let (counts, logins) = rich_counts();
+        let m = metrics_text(&tests::snap(None), &counts, &logins);
+        if let Ok(path) = std::env::var("HMI_WRITE_METRICS_GOLDEN_NO_SAMPLE") {
+            std::fs::write(path, m.replace(&build_info_line(), "@BUILD_INFO@")).unwrap();
+        }
+        assert_eq!(m, expected(include_str!("testdata/metrics_no_sample.prom")));
+    }
+}
