@@ -498,8 +498,39 @@ pub fn metrics_text(
     logins: &[u64; LoginResult::ALL.len()],
 ) -> String {
     let mut o = String::with_capacity(12 * 1024);
+    write_build_info(&mut o);
+    write_bridge_link(&mut o, s);
+    write_operator_requests(&mut o, commands, logins);
+
+    // Everything below describes the controller: only once a sample has arrived.
+    let Some(t) = s.latest.map(|l| l.tel) else {
+        return o;
+    };
+    write_motion(&mut o, &t);
+    write_controller_state(&mut o, &t);
+    write_active_faults(&mut o, &t);
+    write_rt_privileges(&mut o, &t);
+    write_cycle_timing(&mut o, &t);
+    write_wake_latency_histogram(&mut o, &t);
+    o
+}
+
+/// A gauge family with its one unlabelled sample.
+fn gauge(o: &mut String, name: &str, help: &str, v: f64) {
+    family(o, name, "gauge", help);
+    let _ = writeln!(o, "{name} {}", Num(v));
+}
+
+/// A counter family with its one unlabelled sample.
+fn counter(o: &mut String, name: &str, help: &str, v: u64) {
+    family(o, name, "counter", help);
+    let _ = writeln!(o, "{name} {v}");
+}
+
+/// `shield_build_info`: version and commit of this bridge.
+fn write_build_info(o: &mut String) {
     family(
-        &mut o,
+        o,
         "shield_build_info",
         "gauge",
         "The hmi-bridge build: crate version and git commit (always 1).",
@@ -510,42 +541,47 @@ pub fn metrics_text(
         escape_label(BUILD_VERSION),
         escape_label(BUILD_COMMIT)
     );
-    let gauge = |o: &mut String, name: &str, help: &str, v: f64| {
-        family(o, name, "gauge", help);
-        let _ = writeln!(o, "{name} {}", Num(v));
-    };
+}
+
+/// The telemetry link as the bridge sees it: connected, data age, samples taken and
+/// rejected.
+fn write_bridge_link(o: &mut String, s: &Snapshot) {
     gauge(
-        &mut o,
+        o,
         "shield_controller_connected",
         "1 when telemetry arrived within the last 0.5 s, else 0.",
         f64::from(u32::from(s.connected())),
     );
     if let Some(age) = s.data_age_s() {
         gauge(
-            &mut o,
+            o,
             "shield_data_age_seconds",
             "Time since the bridge received the newest telemetry sample (s).",
             age,
         );
     }
-    let counter = |o: &mut String, name: &str, help: &str, v: u64| {
-        family(o, name, "counter", help);
-        let _ = writeln!(o, "{name} {v}");
-    };
     counter(
-        &mut o,
+        o,
         "shield_hmi_telemetry_samples_total",
         "Telemetry samples received by the bridge.",
         s.samples_received,
     );
     counter(
-        &mut o,
+        o,
         "shield_hmi_telemetry_schema_rejected_total",
         "Telemetry samples ignored for a different schema version.",
         s.schema_rejected,
     );
+}
+
+/// Operator commands by command and result, and logins by result.
+fn write_operator_requests(
+    o: &mut String,
+    commands: &CommandCounts,
+    logins: &[u64; LoginResult::ALL.len()],
+) {
     family(
-        &mut o,
+        o,
         "shield_hmi_commands_total",
         "counter",
         "Operator commands handled by the bridge, by command and result (every one is also in the audit log).",
@@ -561,7 +597,7 @@ pub fn metrics_text(
         }
     }
     family(
-        &mut o,
+        o,
         "shield_hmi_logins_total",
         "counter",
         "Logins to the bridge, by result.",
@@ -569,12 +605,10 @@ pub fn metrics_text(
     for (r, n) in LoginResult::ALL.iter().zip(logins) {
         let _ = writeln!(o, "shield_hmi_logins_total{{result=\"{}\"}} {n}", r.label());
     }
+}
 
-    // Everything below describes the controller: only once a sample has arrived.
-    let Some(t) = s.latest.map(|l| l.tel) else {
-        return o;
-    };
-    let t = &t;
+/// Thrust, position, velocity, load and barrier gauges; an unknown one is left out.
+fn write_motion(o: &mut String, t: &ControllerTelemetry) {
     for (name, help, v) in [
         (
             "shield_thrust_newtons",
@@ -640,23 +674,27 @@ pub fn metrics_text(
         // A quantity the controller does not know (NaN: no load estimate yet, kb2 = 0)
         // is left out, like a series before the first sample.
         if v.is_finite() {
-            gauge(&mut o, name, help, v);
+            gauge(o, name, help, v);
         }
     }
+}
+
+/// Thrust-limited and safe flags, and the mode, safe reason and law as state sets.
+fn write_controller_state(o: &mut String, t: &ControllerTelemetry) {
     gauge(
-        &mut o,
+        o,
         "shield_thrust_limited",
         "1 while the advance is thrust-limited (the ground is too hard for the setpoint), else 0.",
         f64::from(u32::from(t.thrust_limited != 0)),
     );
     gauge(
-        &mut o,
+        o,
         "shield_safe_state",
         "1 while the controller is in a safe state, else 0.",
         f64::from(u32::from(t.safe != 0)),
     );
     state_set(
-        &mut o,
+        o,
         "shield_mode",
         "mode",
         "Controller command mode: 1 for the current mode, 0 for the others.",
@@ -664,7 +702,7 @@ pub fn metrics_text(
         &code_name::<CommandMode>(t.mode),
     );
     state_set(
-        &mut o,
+        o,
         "shield_safe_reason",
         "reason",
         "Reason of the (last) safe state: 1 for the current one (\"none\" without), 0 for the others.",
@@ -672,15 +710,19 @@ pub fn metrics_text(
         &code_name::<SafeReason>(t.safe_reason),
     );
     state_set(
-        &mut o,
+        o,
         "shield_law",
         "law",
         "Control law in use: 1 for the active law, 0 for the others.",
         LawKind::ALL.iter().map(|m| m.name()),
         &code_name::<LawKind>(t.law_kind),
     );
+}
+
+/// `shield_fault_active`: one series per fault code, 1 while in the active fault set.
+fn write_active_faults(o: &mut String, t: &ControllerTelemetry) {
     family(
-        &mut o,
+        o,
         "shield_fault_active",
         "gauge",
         "Fault in the controller's active fault set (1) or not (0).",
@@ -694,8 +736,12 @@ pub fn metrics_text(
             u32::from(on)
         );
     }
+}
+
+/// `shield_rt_privilege`: one series per real-time measure the controller asked for.
+fn write_rt_privileges(o: &mut String, t: &ControllerTelemetry) {
     family(
-        &mut o,
+        o,
         "shield_rt_privilege",
         "gauge",
         "Real-time measure obtained by the controller (1) or not (0).",
@@ -713,6 +759,10 @@ pub fn metrics_text(
             u32::from(t.rt_flags & bit != 0)
         );
     }
+}
+
+/// Cycle timing gauges (ns in telemetry, s here) and the cycle and rejection counters.
+fn write_cycle_timing(o: &mut String, t: &ControllerTelemetry) {
     for (name, help, v) in [
         (
             "shield_cycle_wake_latency_p99_seconds",
@@ -735,7 +785,7 @@ pub fn metrics_text(
             t.measurement_age_ns,
         ),
     ] {
-        gauge(&mut o, name, help, v as f64 * 1e-9);
+        gauge(o, name, help, v as f64 * 1e-9);
     }
     for (name, help, v) in [
         (
@@ -764,11 +814,14 @@ pub fn metrics_text(
             t.safe_state_entries,
         ),
     ] {
-        counter(&mut o, name, help, v);
+        counter(o, name, help, v);
     }
+}
 
+/// `shield_cycle_wake_latency_seconds`: the controller's own histogram of every cycle.
+fn write_wake_latency_histogram(o: &mut String, t: &ControllerTelemetry) {
     family(
-        &mut o,
+        o,
         "shield_cycle_wake_latency_seconds",
         "histogram",
         "Wake-up latency of every controller cycle since the controller started, as counted by the controller (s).",
@@ -789,7 +842,6 @@ pub fn metrics_text(
         Num(t.wake_latency_sum_ns as f64 * 1e-9),
         c = t.cycles
     );
-    o
 }
 
 #[cfg(test)]
