@@ -169,7 +169,22 @@ fn velocity_range(s: &OpcuaSettings) -> (f64, f64) {
 /// Every variable of the machine, from the telemetry (one definition: the web's
 /// decoders are reused for names and faults).
 fn points() -> Vec<Point> {
-    let analog = |name, group, unit, range, extract, description| Point {
+    let mut all = process_points();
+    all.extend(status_points());
+    all.extend(diagnostics_points());
+    all
+}
+
+/// A scalar analog variable (Double, with unit and normal range).
+fn analog(
+    name: &'static str,
+    group: &'static str,
+    unit: Unit,
+    range: RangeOf,
+    extract: Extract,
+    description: &'static str,
+) -> Point {
+    Point {
         name,
         group,
         data_type: DataTypeId::Double,
@@ -177,8 +192,18 @@ fn points() -> Vec<Point> {
         array: false,
         extract,
         description,
-    };
-    let plain = |name, group, data_type, extract, description| Point {
+    }
+}
+
+/// A scalar variable without unit or range.
+fn plain(
+    name: &'static str,
+    group: &'static str,
+    data_type: DataTypeId,
+    extract: Extract,
+    description: &'static str,
+) -> Point {
+    Point {
         name,
         group,
         data_type,
@@ -186,7 +211,18 @@ fn points() -> Vec<Point> {
         array: false,
         extract,
         description,
-    };
+    }
+}
+
+/// The "Process" object: thrust, displacement, velocity, barrier and load.
+fn process_points() -> Vec<Point> {
+    let mut process = thrust_and_position_points();
+    process.extend(velocity_barrier_and_load_points());
+    process
+}
+
+/// Process: thrust applied, demanded and its bound; displacement, reference and error.
+fn thrust_and_position_points() -> Vec<Point> {
     vec![
         analog(
             "Thrust",
@@ -236,6 +272,12 @@ fn points() -> Vec<Point> {
             |t| f(t.x1_m - t.x1d_m),
             "tracking error x1 - x1d [m]",
         ),
+    ]
+}
+
+/// Process: velocity, its reference, set point and limit; barrier ratio; load estimate.
+fn velocity_barrier_and_load_points() -> Vec<Point> {
+    vec![
         analog(
             "Velocity",
             "Process",
@@ -284,6 +326,12 @@ fn points() -> Vec<Point> {
             |t| f(t.f_hat_n),
             "estimate of the earth pressure load [N] (NaN while unknown)",
         ),
+    ]
+}
+
+/// The "Status" object: mode, safe state and reason, active faults, thrust limit.
+fn status_points() -> Vec<Point> {
+    vec![
         plain(
             "Mode",
             "Status",
@@ -327,6 +375,12 @@ fn points() -> Vec<Point> {
             |t| Variant::Boolean(t.thrust_limited != 0),
             "advancing thrust-limited (reported, not a fault)",
         ),
+    ]
+}
+
+/// The "Diagnostics" object: the cycle's counters and wake-up latencies.
+fn diagnostics_points() -> Vec<Point> {
+    vec![
         plain(
             "SafeStateEntries",
             "Diagnostics",
@@ -1355,5 +1409,80 @@ mod tests {
         for c in ResponseCode::ALL {
             assert!(status_of_response(c.as_u32()).is_bad());
         }
+    }
+}
+
+/// Fingerprint of every served variable: the list as it stood before `points` was cut
+/// into one function per object, computed from the code of then and kept in
+/// `testdata/opcua_points.txt` (order, names, groups, types, units, ranges, descriptions
+/// and the value each takes from one sample).
+#[cfg(test)]
+mod points_golden_tests {
+    use super::*;
+    use shield_protocol::SafeReason;
+
+    fn settings() -> OpcuaSettings {
+        let file = shield_config::ConfigFile::parse("", "test.toml").expect("empty config");
+        OpcuaSettings {
+            cfg: file.opcua().expect("opcua defaults"),
+            pki_dir: PathBuf::from("pki"),
+            machine: file.machine().expect("machine defaults"),
+            velocity_max_mps: 1.5e-3,
+            p_max_n: 2.4e7,
+        }
+    }
+
+    fn sample() -> ControllerTelemetry {
+        ControllerTelemetry {
+            f_u_n: 1.5e7,
+            f_u_law_n: 1.6e7,
+            p_max_n: 2.4e7,
+            x1_m: 0.125,
+            x1d_m: 0.1255,
+            x2_mps: 4.2e-4,
+            x2d_mps: 4.25e-4,
+            v_set_mps: 5e-4,
+            v_limit_mps: 9e-4,
+            kb2: 0.1,
+            eta2: -0.0375,
+            f_hat_n: 9.5e6,
+            mode: 2,
+            safe: 1,
+            safe_reason: SafeReason::OverrunBudget.as_u32(),
+            active_faults: (1 << SafeReason::OverrunBudget.as_u32())
+                | (1 << SafeReason::StaleMeasurement.as_u32()),
+            thrust_limited: 1,
+            safe_state_entries: 3,
+            cycles: 5_000,
+            overruns: 4,
+            skipped_cycles: 2,
+            wake_latency_p99_ns: 18_500,
+            wake_latency_max_ns: 250_000,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn served_variables_match_the_golden_list() {
+        let s = settings();
+        let t = sample();
+        let mut text = String::new();
+        for p in points() {
+            let analog = p.analog.map(|(u, r)| (u.code, u.symbol, u.name, r(&s)));
+            text.push_str(&format!(
+                "{}/{} {:?} analog={:?} array={} value={:?} | {}\n",
+                p.group,
+                p.name,
+                p.data_type,
+                analog,
+                p.array,
+                (p.extract)(&t),
+                p.description
+            ));
+        }
+        if let Ok(path) = std::env::var("HMI_WRITE_OPCUA_POINTS_GOLDEN") {
+            std::fs::write(path, &text).unwrap();
+        }
+        assert_eq!(text, include_str!("testdata/opcua_points.txt"));
     }
 }
