@@ -466,13 +466,23 @@ fn method_action(ns: u16, id: &NodeId) -> Option<OperatorAction> {
 }
 
 fn populate(a: &mut AddressSpace, ns: u16, s: &OpcuaSettings) {
+    let machine = add_machine_objects(a, ns, &s.machine);
+    add_identification(a, ns, &s.machine);
+    let min_interval = s.cfg.sample_interval_ms as f64;
+    add_point_variables(a, ns, s, min_interval);
+    add_link_variables(a, ns, min_interval);
+    add_methods(a, ns, s.velocity_max_mps, &machine);
+}
+
+/// The Machines folder, the machine object (event notifier) and its group objects;
+/// returns the machine's node.
+fn add_machine_objects(a: &mut AddressSpace, ns: u16, m: &MachineConfig) -> NodeId {
     let machines = NodeId::new(ns, "Machines");
     ObjectBuilder::new(&machines, QualifiedName::new(ns, "Machines"), "Machines")
         .has_type_definition(ObjectTypeId::FolderType)
         .organized_by(ObjectId::ObjectsFolder)
         .insert(a);
     let machine = machine_node(ns);
-    let m = &s.machine;
     ObjectBuilder::new(
         &machine,
         QualifiedName::new(ns, m.id.as_str()),
@@ -491,6 +501,11 @@ fn populate(a: &mut AddressSpace, ns: u16, s: &OpcuaSettings) {
             .component_of(machine.clone())
             .insert(a);
     }
+    machine
+}
+
+/// The Identification properties: manufacturer, model, serial, revision, ids.
+fn add_identification(a: &mut AddressSpace, ns: u16, m: &MachineConfig) {
     let ident = [
         ("Manufacturer", m.manufacturer.clone()),
         ("Model", m.model.clone()),
@@ -516,7 +531,10 @@ fn populate(a: &mut AddressSpace, ns: u16, s: &OpcuaSettings) {
         .property_of(node(ns, "Identification"))
         .insert(a);
     }
-    let min_interval = s.cfg.sample_interval_ms as f64;
+}
+
+/// One variable per telemetry point, with EngineeringUnits and EURange when analog.
+fn add_point_variables(a: &mut AddressSpace, ns: u16, s: &OpcuaSettings, min_interval: f64) {
     for p in points() {
         let id = node(ns, &format!("{}/{}", p.group, p.name));
         let type_def = if p.analog.is_some() {
@@ -537,37 +555,52 @@ fn populate(a: &mut AddressSpace, ns: u16, s: &OpcuaSettings) {
         }
         b.insert(a);
         if let Some((unit, range)) = p.analog {
-            let (low, high) = range(s);
-            for (prop, v) in [
-                (
-                    "EngineeringUnits",
-                    Variant::from(ExtensionObject::from_message(eu_information(unit))),
-                ),
-                (
-                    "EURange",
-                    Variant::from(ExtensionObject::from_message(Range { low, high })),
-                ),
-            ] {
-                let dt = if prop == "EURange" {
-                    DataTypeId::Range
-                } else {
-                    DataTypeId::EUInformation
-                };
-                VariableBuilder::new(
-                    &node(ns, &format!("{}/{}/{prop}", p.group, p.name)),
-                    prop,
-                    prop,
-                )
-                .data_type(dt)
-                .value(v)
-                .access_level(AccessLevel::CURRENT_READ)
-                .user_access_level(AccessLevel::CURRENT_READ)
-                .has_type_definition(VariableTypeId::PropertyType)
-                .property_of(id.clone())
-                .insert(a);
-            }
+            add_analog_properties(a, ns, &p, &id, unit, range(s));
         }
     }
+}
+
+/// The EngineeringUnits and EURange properties of the analog variable `id`.
+fn add_analog_properties(
+    a: &mut AddressSpace,
+    ns: u16,
+    p: &Point,
+    id: &NodeId,
+    unit: Unit,
+    (low, high): (f64, f64),
+) {
+    for (prop, v) in [
+        (
+            "EngineeringUnits",
+            Variant::from(ExtensionObject::from_message(eu_information(unit))),
+        ),
+        (
+            "EURange",
+            Variant::from(ExtensionObject::from_message(Range { low, high })),
+        ),
+    ] {
+        let dt = if prop == "EURange" {
+            DataTypeId::Range
+        } else {
+            DataTypeId::EUInformation
+        };
+        VariableBuilder::new(
+            &node(ns, &format!("{}/{}/{prop}", p.group, p.name)),
+            prop,
+            prop,
+        )
+        .data_type(dt)
+        .value(v)
+        .access_level(AccessLevel::CURRENT_READ)
+        .user_access_level(AccessLevel::CURRENT_READ)
+        .has_type_definition(VariableTypeId::PropertyType)
+        .property_of(id.clone())
+        .insert(a);
+    }
+}
+
+/// Status/Connected and Status/DataAge: how fresh the telemetry is.
+fn add_link_variables(a: &mut AddressSpace, ns: u16, min_interval: f64) {
     for group_var in [
         (
             "Status/Connected",
@@ -592,7 +625,10 @@ fn populate(a: &mut AddressSpace, ns: u16, s: &OpcuaSettings) {
             .component_of(node(ns, group))
             .insert(a);
     }
-    let v_max = s.velocity_max_mps;
+}
+
+/// The operator methods on the machine object, with their arguments.
+fn add_methods(a: &mut AddressSpace, ns: u16, v_max: f64, machine: &NodeId) {
     for (name, action) in METHODS {
         let id = node(ns, name);
         let description = match action {
@@ -1484,5 +1520,92 @@ mod points_golden_tests {
             std::fs::write(path, &text).unwrap();
         }
         assert_eq!(text, include_str!("testdata/opcua_points.txt"));
+    }
+}
+
+/// Fingerprint of the address space `populate` builds: every node reachable from
+/// `Machines`, each attribute (no timestamps) and each reference, sorted. The expected
+/// text in `testdata/opcua_address_space.txt` was computed from `populate` as it stood
+/// before it was cut into named parts; it changes only on an intended change of the
+/// served model.
+#[cfg(test)]
+mod address_space_golden_tests {
+    use std::collections::{BTreeMap, VecDeque};
+
+    use opcua::nodes::DefaultTypeTree;
+    use opcua::types::{
+        AttributeId, BrowseDirection, DataEncoding, NumericRange, TimestampsToReturn,
+    };
+
+    use super::*;
+
+    fn settings() -> OpcuaSettings {
+        let file = shield_config::ConfigFile::parse("", "test.toml").expect("empty config");
+        OpcuaSettings {
+            cfg: file.opcua().expect("opcua defaults"),
+            pki_dir: PathBuf::from("pki"),
+            machine: file.machine().expect("machine defaults"),
+            velocity_max_mps: 1.5e-3,
+            p_max_n: 2.4e7,
+        }
+    }
+
+    fn fingerprint(a: &AddressSpace, ns: u16) -> String {
+        let tree = DefaultTypeTree::new();
+        let mut seen: BTreeMap<String, String> = BTreeMap::new();
+        let mut queue = VecDeque::from([NodeId::new(ns, "Machines")]);
+        while let Some(id) = queue.pop_front() {
+            if seen.contains_key(&id.to_string()) {
+                continue;
+            }
+            let Some(n) = a.find(&id) else {
+                seen.insert(id.to_string(), "(not in the address space)\n".into());
+                continue;
+            };
+            let mut text = String::new();
+            for attr in 1..=27 {
+                let Ok(attr) = AttributeId::from_u32(attr) else {
+                    continue;
+                };
+                if let Some(v) = n.as_node().get_attribute(
+                    TimestampsToReturn::Neither,
+                    attr,
+                    &NumericRange::None,
+                    &DataEncoding::Binary,
+                ) {
+                    text.push_str(&format!("  {attr:?} = {:?} {:?}\n", v.value, v.status));
+                }
+            }
+            let mut refs: Vec<String> = a
+                .find_references(&id, None::<(NodeId, bool)>, &tree, BrowseDirection::Both)
+                .map(|r| {
+                    if r.target_node.namespace == ns {
+                        queue.push_back(r.target_node.clone());
+                    }
+                    format!(
+                        "  ref {:?} {} {}\n",
+                        r.direction, r.reference_type, r.target_node
+                    )
+                })
+                .collect();
+            refs.sort();
+            text.extend(refs);
+            seen.insert(id.to_string(), text);
+        }
+        seen.into_iter()
+            .map(|(id, t)| format!("{id}\n{t}"))
+            .collect()
+    }
+
+    #[test]
+    fn the_address_space_matches_the_golden_text() {
+        let mut a = AddressSpace::new();
+        a.add_namespace(NAMESPACE_URI, 2);
+        populate(&mut a, 2, &settings());
+        let text = fingerprint(&a, 2);
+        if let Ok(path) = std::env::var("HMI_WRITE_OPCUA_SPACE_GOLDEN") {
+            std::fs::write(path, &text).unwrap();
+        }
+        assert_eq!(text, include_str!("testdata/opcua_address_space.txt"));
     }
 }
