@@ -181,48 +181,25 @@ pub enum ServeError {
 /// The process: parse, load, serve until SIGINT/SIGTERM.
 #[must_use]
 pub fn main_entry() -> ExitCode {
-    let cli = match Cli::try_parse() {
+    let cli = match parse_cli() {
         Ok(c) => c,
-        Err(e) => {
-            // --help / --version go to stdout with exit 0; usage errors exit 2.
-            let _ = e.print();
-            return ExitCode::from(if e.use_stderr() { EXIT_CONFIG } else { 0 });
-        }
+        Err(code) => return code,
     };
-    let cfg = match &cli.config {
-        Some(p) => match Config::load(p) {
-            Ok(c) => c,
-            Err(e) => {
-                eprintln!("hmi-bridge: {e}");
-                return ExitCode::from(EXIT_CONFIG);
-            }
-        },
-        None => Config::embedded_default(),
+    let cfg = match load_config(&cli) {
+        Ok(c) => c,
+        Err(code) => return code,
     };
     if let Some(cmd) = &cli.command {
         return cli::run(cmd, &cfg);
     }
-    let listen: SocketAddr = match cli.listen {
-        Some(a) => a,
-        None => match cfg.hmi.listen.parse() {
-            Ok(a) => a,
-            Err(_) => {
-                eprintln!(
-                    "hmi-bridge: {}: hmi.listen = {:?}: must be an address:port such as 127.0.0.1:8080",
-                    cfg.source, cfg.hmi.listen
-                );
-                return ExitCode::from(EXIT_CONFIG);
-            }
-        },
+    let listen = match listen_address(&cli, &cfg) {
+        Ok(a) => a,
+        Err(code) => return code,
     };
-    let (tag, ipc_config) =
-        match shield_protocol::resolve_node_config(&cfg.ipc_prefix, &cfg.ipc_root_dir) {
-            Ok(r) => (r.tag, r.config),
-            Err(e) => {
-                eprintln!("hmi-bridge: {e}");
-                return ExitCode::from(EXIT_CONFIG);
-            }
-        };
+    let (tag, ipc_config) = match ipc_node_config(&cfg) {
+        Ok(r) => r,
+        Err(code) => return code,
+    };
     shield_rt::init_logging();
     if let Some(w) = &cfg.migration_warning {
         tracing::warn!("{w}");
@@ -235,53 +212,18 @@ pub fn main_entry() -> ExitCode {
             return ExitCode::from(EXIT_CONFIG);
         }
     };
-    let settings = Settings {
-        history_s: cfg.hmi.history_s,
-        history_rate_hz: cfg.hmi.history_rate_hz,
-        velocity_max_mps: cfg.link.velocity_max_mps,
-        ipc_prefix: tag.clone(),
-        latch_law_faults: cfg.latch_law_faults,
-        fault_action: cfg.fault_action.clone(),
-        stop_rate_n_per_s: cfg.stop_rate_n_per_s,
-    };
-    let shared = Arc::new(Shared::new(settings));
+    let shared = Arc::new(Shared::new(bridge_settings(&cfg, &tag)));
     let stop = Arc::new(AtomicBool::new(false));
     let mqtt_thread = match mqtt_start(&cli, &cfg, &shared, &stop) {
         Ok(h) => h,
         Err(code) => return code,
     };
-    {
-        let cap = shared.lock().history.capacity();
-        let kept_s = cap as f64 / cfg.hmi.history_rate_hz;
-        if kept_s + 1.0 / cfg.hmi.history_rate_hz < cfg.hmi.history_s {
-            tracing::warn!(
-                "history capped at {cap} points = {kept_s:.0} s (hmi.history_s = {} s)",
-                cfg.hmi.history_s
-            );
-        }
-    }
-    match users.current().users.len() {
-        0 => tracing::warn!(
-            "operator commands disabled: no account in {} (add one with `hmi-bridge user add NAME --role operator`)",
-            cfg.users_file.display()
-        ),
-        n => tracing::info!(
-            "operator commands enabled: {n} account(s) in {}",
-            cfg.users_file.display()
-        ),
-    }
+    warn_if_history_capped(&shared, &cfg);
+    log_operator_accounts(&users, &cfg);
 
-    let rt = match tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .thread_name("hmi-web")
-        .enable_all()
-        .build()
-    {
+    let rt = match web_runtime() {
         Ok(rt) => rt,
-        Err(e) => {
-            eprintln!("hmi-bridge: cannot start the async runtime: {e}");
-            return ExitCode::from(EXIT_RUNTIME);
-        }
+        Err(code) => return code,
     };
 
     let (jobs_tx, jobs_rx) = std::sync::mpsc::channel();
@@ -301,49 +243,183 @@ pub fn main_entry() -> ExitCode {
         shutdown_rx,
     ));
 
-    // The connect check: a controller whose period, P_max, V_max or schema
-    // differ from ours is refused (the server stops, the process exits 2).
     let refused = Arc::new(Mutex::new(None::<LinkMismatch>));
     let refused_now = Arc::new(tokio::sync::Notify::new());
-    let link_check = {
-        let (refused, refused_now) = (Arc::clone(&refused), Arc::clone(&refused_now));
-        watch_link_params(
-            ipc_config.clone(),
-            "hmi-bridge-link-check",
-            cfg.link_params(),
-            Arc::clone(&stop),
-            move |event| match event {
-                LinkEvent::Agreed(pid) => {
-                    tracing::info!("controller pid {pid}: link parameters agree");
-                }
-                LinkEvent::Unavailable(e) => {
-                    tracing::warn!("cannot watch the controller's link parameters: {e}");
-                }
-                LinkEvent::Refused(m) => {
-                    tracing::error!("{m}");
-                    *refused.lock().unwrap_or_else(PoisonError::into_inner) = Some(m);
-                    refused_now.notify_one();
-                }
-            },
-        )
-    };
-    let opcua = cfg.opcua.enabled.then(|| opcua::OpcuaSettings {
-        cfg: cfg.opcua.clone(),
-        pki_dir: cfg.opcua_pki_dir.clone(),
-        machine: cfg.machine.clone(),
-        velocity_max_mps: cfg.link.velocity_max_mps,
-        p_max_n: cfg.link.p_max_n,
-    });
+    let link_check = start_link_check(&ipc_config, &cfg, &stop, &refused, &refused_now);
     let served = rt.block_on(serve(
         listen,
         app,
-        opcua,
+        opcua_settings(&cfg),
         shutdown_tx,
         refused_now,
         &cfg.source,
         &tag,
     ));
     stop.store(true, Ordering::Relaxed);
+    join_workers(rt, link_check, ipc_thread, mqtt_thread);
+    exit_code(&cfg, &refused, served)
+}
+
+/// The command line; `--help` / `--version` print and exit 0, usage errors exit 2.
+fn parse_cli() -> Result<Cli, ExitCode> {
+    match Cli::try_parse() {
+        Ok(c) => Ok(c),
+        Err(e) => {
+            // --help / --version go to stdout with exit 0; usage errors exit 2.
+            let _ = e.print();
+            Err(ExitCode::from(if e.use_stderr() { EXIT_CONFIG } else { 0 }))
+        }
+    }
+}
+
+/// The configuration file given with `--config`, or the embedded default.
+fn load_config(cli: &Cli) -> Result<Config, ExitCode> {
+    match &cli.config {
+        Some(p) => match Config::load(p) {
+            Ok(c) => Ok(c),
+            Err(e) => {
+                eprintln!("hmi-bridge: {e}");
+                Err(ExitCode::from(EXIT_CONFIG))
+            }
+        },
+        None => Ok(Config::embedded_default()),
+    }
+}
+
+/// The HTTP listen address: `--listen`, else `hmi.listen`.
+fn listen_address(cli: &Cli, cfg: &Config) -> Result<SocketAddr, ExitCode> {
+    match cli.listen {
+        Some(a) => Ok(a),
+        None => match cfg.hmi.listen.parse() {
+            Ok(a) => Ok(a),
+            Err(_) => {
+                eprintln!(
+                    "hmi-bridge: {}: hmi.listen = {:?}: must be an address:port such as 127.0.0.1:8080",
+                    cfg.source, cfg.hmi.listen
+                );
+                Err(ExitCode::from(EXIT_CONFIG))
+            }
+        },
+    }
+}
+
+/// The iceoryx2 prefix tag and node configuration.
+fn ipc_node_config(cfg: &Config) -> Result<(String, iceoryx2::config::Config), ExitCode> {
+    match shield_protocol::resolve_node_config(&cfg.ipc_prefix, &cfg.ipc_root_dir) {
+        Ok(r) => Ok((r.tag, r.config)),
+        Err(e) => {
+            eprintln!("hmi-bridge: {e}");
+            Err(ExitCode::from(EXIT_CONFIG))
+        }
+    }
+}
+
+/// What the shared state is built from.
+fn bridge_settings(cfg: &Config, tag: &str) -> Settings {
+    Settings {
+        history_s: cfg.hmi.history_s,
+        history_rate_hz: cfg.hmi.history_rate_hz,
+        velocity_max_mps: cfg.link.velocity_max_mps,
+        ipc_prefix: tag.to_owned(),
+        latch_law_faults: cfg.latch_law_faults,
+        fault_action: cfg.fault_action.clone(),
+        stop_rate_n_per_s: cfg.stop_rate_n_per_s,
+    }
+}
+
+/// Warns when the history buffer keeps less than `hmi.history_s`.
+fn warn_if_history_capped(shared: &Shared, cfg: &Config) {
+    let cap = shared.lock().history.capacity();
+    let kept_s = cap as f64 / cfg.hmi.history_rate_hz;
+    if kept_s + 1.0 / cfg.hmi.history_rate_hz < cfg.hmi.history_s {
+        tracing::warn!(
+            "history capped at {cap} points = {kept_s:.0} s (hmi.history_s = {} s)",
+            cfg.hmi.history_s
+        );
+    }
+}
+
+/// Logs whether operator commands are possible (an account exists) and where to add one.
+fn log_operator_accounts(users: &UserStore, cfg: &Config) {
+    match users.current().users.len() {
+        0 => tracing::warn!(
+            "operator commands disabled: no account in {} (add one with `hmi-bridge user add NAME --role operator`)",
+            cfg.users_file.display()
+        ),
+        n => tracing::info!(
+            "operator commands enabled: {n} account(s) in {}",
+            cfg.users_file.display()
+        ),
+    }
+}
+
+/// The async runtime of the web, OPC UA and signal tasks.
+fn web_runtime() -> Result<tokio::runtime::Runtime, ExitCode> {
+    match tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .thread_name("hmi-web")
+        .enable_all()
+        .build()
+    {
+        Ok(rt) => Ok(rt),
+        Err(e) => {
+            eprintln!("hmi-bridge: cannot start the async runtime: {e}");
+            Err(ExitCode::from(EXIT_RUNTIME))
+        }
+    }
+}
+
+/// The connect check: a controller whose period, P_max, V_max or schema differ from
+/// ours is refused (stored in `refused`, `refused_now` notified: the server stops, the
+/// process exits 2).
+fn start_link_check(
+    ipc_config: &iceoryx2::config::Config,
+    cfg: &Config,
+    stop: &Arc<AtomicBool>,
+    refused: &Arc<Mutex<Option<LinkMismatch>>>,
+    refused_now: &Arc<tokio::sync::Notify>,
+) -> std::io::Result<std::thread::JoinHandle<()>> {
+    let (refused, refused_now) = (Arc::clone(refused), Arc::clone(refused_now));
+    watch_link_params(
+        ipc_config.clone(),
+        "hmi-bridge-link-check",
+        cfg.link_params(),
+        Arc::clone(stop),
+        move |event| match event {
+            LinkEvent::Agreed(pid) => {
+                tracing::info!("controller pid {pid}: link parameters agree");
+            }
+            LinkEvent::Unavailable(e) => {
+                tracing::warn!("cannot watch the controller's link parameters: {e}");
+            }
+            LinkEvent::Refused(m) => {
+                tracing::error!("{m}");
+                *refused.lock().unwrap_or_else(PoisonError::into_inner) = Some(m);
+                refused_now.notify_one();
+            }
+        },
+    )
+}
+
+/// The OPC UA server's settings, when `opcua.enabled`.
+fn opcua_settings(cfg: &Config) -> Option<opcua::OpcuaSettings> {
+    cfg.opcua.enabled.then(|| opcua::OpcuaSettings {
+        cfg: cfg.opcua.clone(),
+        pki_dir: cfg.opcua_pki_dir.clone(),
+        machine: cfg.machine.clone(),
+        velocity_max_mps: cfg.link.velocity_max_mps,
+        p_max_n: cfg.link.p_max_n,
+    })
+}
+
+/// After `stop` is set: joins the link check, ends the runtime, joins the iceoryx2 and
+/// MQTT threads (a panic is logged).
+fn join_workers(
+    rt: tokio::runtime::Runtime,
+    link_check: std::io::Result<std::thread::JoinHandle<()>>,
+    ipc_thread: std::thread::JoinHandle<()>,
+    mqtt_thread: Option<std::thread::JoinHandle<()>>,
+) {
     if let Ok(h) = link_check {
         let _ = h.join();
     }
@@ -357,6 +433,14 @@ pub fn main_entry() -> ExitCode {
     {
         tracing::error!("MQTT thread panicked");
     }
+}
+
+/// Exit 2 for a refused controller link, else 0 after a clean stop or 1 on a serve error.
+fn exit_code(
+    cfg: &Config,
+    refused: &Mutex<Option<LinkMismatch>>,
+    served: Result<(), ServeError>,
+) -> ExitCode {
     if let Some(m) = refused
         .lock()
         .unwrap_or_else(PoisonError::into_inner)
