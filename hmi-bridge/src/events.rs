@@ -331,16 +331,7 @@ impl EventLog {
             faults,
             at,
         });
-        let gap_s = prev.map_or(0.0, |p| at.t_hmi_s - p.at.t_hmi_s);
-        if gap_s > STALE_AFTER_S {
-            self.push(
-                at,
-                Some(t.t_s),
-                Kind::TelemetryGap,
-                format!("no telemetry from the controller for {gap_s:.1} s; receiving again"),
-                None,
-            );
-        }
+        self.note_telemetry_gap(at, t, prev);
         if prev.is_some_and(|p| {
             p.safe == safe
                 && p.entries == entries
@@ -354,85 +345,147 @@ impl EventLog {
         let reason = reason_name(t.safe_reason);
         let names = Self::fault_names(faults, t.safe_reason).join(", ");
         let faults_text = if names.is_empty() { "none" } else { &names };
-        let entered_text = |n: u64| {
-            format!("safe state entered: {reason} (active faults: {faults_text}; entries: {n})")
+        let entered_now = match prev {
+            None => self.note_first_sample(at, t, &reason, faults_text),
+            Some(p) => self.note_safe_transitions(at, t, p, &reason, faults_text),
         };
-        let mut entered_now = false;
-        match prev {
-            None => {
-                if safe {
-                    self.push(
-                        at,
-                        Some(t.t_s),
-                        Kind::SafeEntered,
-                        // Not an entry the bridge saw (the controller starts in its safe
-                        // state without counting it as one).
-                        format!(
-                            "in the safe state at the first telemetry: {reason} (active faults: {faults_text}; entries: {entries})"
-                        ),
-                        None,
-                    );
-                    self.open_period(at.t_hmi_s, None, reason.clone());
-                    entered_now = true;
-                }
-            }
-            Some(p) => {
-                // A smaller count: the controller restarted and counts from zero again.
-                let new_entries = if entries < p.entries {
-                    entries
-                } else {
-                    entries - p.entries
-                };
-                if p.safe && (new_entries > 0 || !safe) {
-                    self.push(
-                        at,
-                        Some(t.t_s),
-                        Kind::SafeLeft,
-                        "safe state left: the controller runs again".to_owned(),
-                        None,
-                    );
-                    self.close_period(at.t_hmi_s);
-                }
-                let hidden = if safe {
-                    new_entries.saturating_sub(1)
-                } else {
-                    new_entries
-                };
-                if hidden > 0 {
-                    self.push(
-                        at,
-                        Some(t.t_s),
-                        Kind::SafeEntered,
-                        format!(
-                            "safe state entered and left between two samples ({hidden} entr{}; last reason: {reason})",
-                            if hidden == 1 { "y" } else { "ies" }
-                        ),
-                        None,
-                    );
-                    self.push(
-                        at,
-                        Some(t.t_s),
-                        Kind::SafeLeft,
-                        "safe state left: the controller runs again".to_owned(),
-                        None,
-                    );
-                    self.open_period(p.at.t_hmi_s, Some(at.t_hmi_s), reason.clone());
-                }
-                if safe && (new_entries > 0 || !p.safe) {
-                    self.push(
-                        at,
-                        Some(t.t_s),
-                        Kind::SafeEntered,
-                        entered_text(entries),
-                        None,
-                    );
-                    self.open_period(at.t_hmi_s, None, reason.clone());
-                    entered_now = true;
-                }
-            }
-        }
         let before = prev.map_or(0, |p| p.faults);
-        let mut changed = primary_changed;
+        let changed = self.track_active_faults(at, t, before, prev.is_some(), entered_now);
+        if primary_changed || changed {
+            for f in &mut self.active {
+                f.primary = f.code == t.safe_reason;
+            }
+            self.rev += 1;
+        }
+    }
+
+    /// A gap longer than the staleness limit since the previous sample is an event.
+    fn note_telemetry_gap(&mut self, at: Stamp, t: &ControllerTelemetry, prev: Option<Seen>) {
+        let gap_s = prev.map_or(0.0, |p| at.t_hmi_s - p.at.t_hmi_s);
+        if gap_s > STALE_AFTER_S {
+            self.push(
+                at,
+                Some(t.t_s),
+                Kind::TelemetryGap,
+                format!("no telemetry from the controller for {gap_s:.1} s; receiving again"),
+                None,
+            );
+        }
+    }
+
+    /// The first sample: a safe state found then is reported (and a period opened).
+    /// Returns whether the safe state was entered with this sample.
+    fn note_first_sample(
+        &mut self,
+        at: Stamp,
+        t: &ControllerTelemetry,
+        reason: &str,
+        faults_text: &str,
+    ) -> bool {
+        if t.safe == 0 {
+            return false;
+        }
+        let entries = t.safe_state_entries;
+        self.push(
+            at,
+            Some(t.t_s),
+            Kind::SafeEntered,
+            // Not an entry the bridge saw (the controller starts in its safe
+            // state without counting it as one).
+            format!(
+                "in the safe state at the first telemetry: {reason} (active faults: {faults_text}; entries: {entries})"
+            ),
+            None,
+        );
+        self.open_period(at.t_hmi_s, None, reason.to_owned());
+        true
+    }
+
+    /// Entries and exits of the safe state since the previous sample `p`, those hidden
+    /// between two samples included. Returns whether the safe state was entered with
+    /// this sample.
+    fn note_safe_transitions(
+        &mut self,
+        at: Stamp,
+        t: &ControllerTelemetry,
+        p: Seen,
+        reason: &str,
+        faults_text: &str,
+    ) -> bool {
+        let safe = t.safe != 0;
+        let entries = t.safe_state_entries;
+        // A smaller count: the controller restarted and counts from zero again.
+        let new_entries = if entries < p.entries {
+            entries
+        } else {
+            entries - p.entries
+        };
+        if p.safe && (new_entries > 0 || !safe) {
+            self.push(
+                at,
+                Some(t.t_s),
+                Kind::SafeLeft,
+                "safe state left: the controller runs again".to_owned(),
+                None,
+            );
+            self.close_period(at.t_hmi_s);
+        }
+        let hidden = if safe {
+            new_entries.saturating_sub(1)
+        } else {
+            new_entries
+        };
+        if hidden > 0 {
+            self.push(
+                at,
+                Some(t.t_s),
+                Kind::SafeEntered,
+                format!(
+                    "safe state entered and left between two samples ({hidden} entr{}; last reason: {reason})",
+                    if hidden == 1 { "y" } else { "ies" }
+                ),
+                None,
+            );
+            self.push(
+                at,
+                Some(t.t_s),
+                Kind::SafeLeft,
+                "safe state left: the controller runs again".to_owned(),
+                None,
+            );
+            self.open_period(p.at.t_hmi_s, Some(at.t_hmi_s), reason.to_owned());
+        }
+        if safe && (new_entries > 0 || !p.safe) {
+            self.push(
+                at,
+                Some(t.t_s),
+                Kind::SafeEntered,
+                format!(
+                    "safe state entered: {reason} (active faults: {faults_text}; entries: {entries})"
+                ),
+                None,
+            );
+            self.open_period(at.t_hmi_s, None, reason.to_owned());
+            return true;
+        }
+        false
+    }
+
+    /// The active fault list against the previous sample's set `before`: raised faults
+    /// added, cleared ones removed, each reported while in the safe state (not on the
+    /// sample that entered it; a raise not on the first sample). Returns whether the
+    /// list changed.
+    fn track_active_faults(
+        &mut self,
+        at: Stamp,
+        t: &ControllerTelemetry,
+        before: u32,
+        had_prev: bool,
+        entered_now: bool,
+    ) -> bool {
+        let safe = t.safe != 0;
+        let faults = t.active_faults & !1;
+        let mut changed = false;
         for code in 1..32u32 {
             let bit = 1u32 << code;
             if faults & bit != 0 && before & bit == 0 {
@@ -446,7 +499,7 @@ impl EventLog {
                     acknowledged: None,
                     primary: false,
                 });
-                if safe && !entered_now && prev.is_some() {
+                if safe && !entered_now && had_prev {
                     self.push(
                         at,
                         Some(t.t_s),
@@ -469,12 +522,7 @@ impl EventLog {
                 }
             }
         }
-        if changed {
-            for f in &mut self.active {
-                f.primary = f.code == t.safe_reason;
-            }
-            self.rev += 1;
-        }
+        changed
     }
 
     /// One audit record (a command, login or logout). An accepted acknowledge marks the
@@ -936,5 +984,104 @@ mod tests {
             &sample(true, 1, SafeReason::Startup, &[SafeReason::Startup]),
         );
         assert_eq!(kinds(&l), [Kind::SafeEntered]);
+    }
+}
+
+/// Fingerprint of `EventLog::observe` over a scripted run (first sample in the safe
+/// state, faults raised and cleared while safe, leaving, entries hidden between
+/// samples, a primary change alone, a telemetry gap, a controller restart). The expected
+/// text in `testdata/events_observe_latch_*.txt` (the whole log after every sample) was computed
+/// from `observe` as it stood before it was cut into named steps; it changes only on an
+/// intended change of the event list.
+#[cfg(test)]
+mod observe_golden_tests {
+    use super::*;
+
+    fn sample(
+        safe: bool,
+        reason: SafeReason,
+        faults: &[SafeReason],
+        entries: u64,
+    ) -> ControllerTelemetry {
+        ControllerTelemetry {
+            safe: u32::from(safe),
+            safe_reason: reason.as_u32(),
+            active_faults: faults.iter().fold(0, |b, c| b | 1 << c.as_u32()),
+            safe_state_entries: entries,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn a_scripted_run_matches_the_golden_log() {
+        use SafeReason as R;
+        let script = [
+            (0.0, sample(true, R::OperatorHold, &[R::OperatorHold], 0)),
+            (
+                0.1,
+                sample(
+                    true,
+                    R::OperatorHold,
+                    &[R::OperatorHold, R::StaleMeasurement],
+                    0,
+                ),
+            ),
+            (
+                0.2,
+                sample(true, R::StaleMeasurement, &[R::StaleMeasurement], 0),
+            ),
+            (0.3, sample(false, R::None, &[], 0)),
+            (0.4, sample(false, R::None, &[], 0)),
+            (0.5, sample(false, R::None, &[], 2)),
+            (
+                0.6,
+                sample(
+                    true,
+                    R::BarrierEscape,
+                    &[R::BarrierEscape, R::OverrunBudget],
+                    5,
+                ),
+            ),
+            (
+                0.7,
+                sample(
+                    true,
+                    R::OverrunBudget,
+                    &[R::BarrierEscape, R::OverrunBudget],
+                    5,
+                ),
+            ),
+            (3.0, sample(true, R::OverrunBudget, &[R::OverrunBudget], 5)),
+            (3.1, sample(false, R::None, &[], 5)),
+            (3.2, sample(true, R::OperatorHold, &[R::OperatorHold], 1)),
+            (3.3, sample(true, R::OperatorHold, &[R::OperatorHold], 1)),
+            (3.4, sample(false, R::None, &[], 1)),
+        ];
+        for latch in [false, true] {
+            let mut log = EventLog::new(latch);
+            let mut text = String::new();
+            for (i, (t_hmi_s, t)) in script.iter().enumerate() {
+                let at = Stamp {
+                    unix_ms: 1_700_000_000_000 + i as u64 * 100,
+                    t_hmi_s: *t_hmi_s,
+                };
+                let t = ControllerTelemetry {
+                    t_s: *t_hmi_s + 10.0,
+                    ..*t
+                };
+                log.observe(at, &t);
+                text.push_str(&format!("{i}: {log:?}\n"));
+            }
+            let path = format!("testdata/events_observe_latch_{latch}.txt");
+            if let Ok(dir) = std::env::var("HMI_WRITE_EVENTS_GOLDEN") {
+                std::fs::write(format!("{dir}/{path}"), &text).unwrap();
+            }
+            let golden = if latch {
+                include_str!("testdata/events_observe_latch_true.txt")
+            } else {
+                include_str!("testdata/events_observe_latch_false.txt")
+            };
+            assert_eq!(text, golden, "{path}");
+        }
     }
 }
