@@ -687,61 +687,12 @@ fn with_www_authenticate(mut r: Response) -> Response {
 }
 
 async fn command(State(app): State<Arc<App>>, headers: HeaderMap, body: Body) -> Response {
-    let too_large = || json!({"error": format!("request body larger than {BODY_LIMIT} bytes")});
-    let unknown = CommandLabel::Unknown;
-    let declared = headers
-        .get(header::CONTENT_LENGTH)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.trim().parse::<u64>().ok());
-    if declared.is_some_and(|n| n > BODY_LIMIT as u64) {
-        return refuse(
-            &app,
-            &Actor::anonymous(),
-            unknown,
-            "",
-            CommandResult::TooLarge,
-            StatusCode::PAYLOAD_TOO_LARGE,
-            &too_large(),
-        );
+    if let Some(r) = refuse_declared_too_large(&app, &headers) {
+        return r;
     }
-    let who = match app.identify(&headers) {
+    let who = match identify_commander(&app, &headers) {
         Ok(who) => who,
-        Err(AuthFailure::Disabled) => {
-            let note = app.access().note;
-            return refuse(
-                &app,
-                &Actor::anonymous(),
-                unknown,
-                "",
-                CommandResult::Forbidden,
-                StatusCode::FORBIDDEN,
-                &json!({ "error": note }),
-            );
-        }
-        Err(AuthFailure::Missing) => {
-            return with_www_authenticate(refuse(
-                &app,
-                &Actor::anonymous(),
-                unknown,
-                "",
-                CommandResult::Unauthorized,
-                StatusCode::UNAUTHORIZED,
-                &unauthorized(
-                    "not logged in: log in on the HMI, or send `Authorization: Bearer <token>` (POST /api/login gives one)",
-                ),
-            ));
-        }
-        Err(AuthFailure::Invalid) => {
-            return with_www_authenticate(refuse(
-                &app,
-                &Actor::anonymous(),
-                unknown,
-                "",
-                CommandResult::Unauthorized,
-                StatusCode::UNAUTHORIZED,
-                &unauthorized("session expired, logged out or unknown token: log in again"),
-            ));
-        }
+        Err(r) => return r,
     };
     let actor = Actor {
         user: who.user.clone(),
@@ -751,68 +702,154 @@ async fn command(State(app): State<Arc<App>>, headers: HeaderMap, body: Body) ->
         return refuse(
             &app,
             &actor,
-            unknown,
+            CommandLabel::Unknown,
             "",
             CommandResult::TooLarge,
             StatusCode::PAYLOAD_TOO_LARGE,
-            &too_large(),
+            &too_large_body(),
         );
     };
     let v_max = app.shared.settings.velocity_max_mps;
     let parsed = parse_command(&bytes, v_max);
-    // The audit names the command even when the role or the rate refuses it.
-    let (label, argument) = match &parsed {
+    let (label, argument) = audit_name(&parsed);
+    if let Some(r) = refuse_role_or_rate(&app, &actor, &who, label, &argument) {
+        return r;
+    }
+    let cmd = match parsed {
+        Ok(c) => c,
+        Err(b) => return refuse_bad_command(&app, &actor, &b, v_max),
+    };
+    forward(&app, &actor, cmd, &argument).await
+}
+
+/// The answer to a body over [`BODY_LIMIT`].
+fn too_large_body() -> serde_json::Value {
+    json!({"error": format!("request body larger than {BODY_LIMIT} bytes")})
+}
+
+/// A declared `Content-Length` over [`BODY_LIMIT`] is refused before anything is read.
+fn refuse_declared_too_large(app: &App, headers: &HeaderMap) -> Option<Response> {
+    let declared = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.trim().parse::<u64>().ok());
+    declared.is_some_and(|n| n > BODY_LIMIT as u64).then(|| {
+        refuse(
+            app,
+            &Actor::anonymous(),
+            CommandLabel::Unknown,
+            "",
+            CommandResult::TooLarge,
+            StatusCode::PAYLOAD_TOO_LARGE,
+            &too_large_body(),
+        )
+    })
+}
+
+/// Who sends the command; the refusal (403 without accounts, 401 with
+/// `WWW-Authenticate` without or with a bad token) otherwise.
+fn identify_commander(app: &App, headers: &HeaderMap) -> Result<Identity, Response> {
+    let anonymous_refusal = |result, status, body: &serde_json::Value| {
+        refuse(
+            app,
+            &Actor::anonymous(),
+            CommandLabel::Unknown,
+            "",
+            result,
+            status,
+            body,
+        )
+    };
+    match app.identify(headers) {
+        Ok(who) => Ok(who),
+        Err(AuthFailure::Disabled) => {
+            let note = app.access().note;
+            Err(anonymous_refusal(
+                CommandResult::Forbidden,
+                StatusCode::FORBIDDEN,
+                &json!({ "error": note }),
+            ))
+        }
+        Err(AuthFailure::Missing) => Err(with_www_authenticate(anonymous_refusal(
+            CommandResult::Unauthorized,
+            StatusCode::UNAUTHORIZED,
+            &unauthorized(
+                "not logged in: log in on the HMI, or send `Authorization: Bearer <token>` (POST /api/login gives one)",
+            ),
+        ))),
+        Err(AuthFailure::Invalid) => Err(with_www_authenticate(anonymous_refusal(
+            CommandResult::Unauthorized,
+            StatusCode::UNAUTHORIZED,
+            &unauthorized("session expired, logged out or unknown token: log in again"),
+        ))),
+    }
+}
+
+/// The command and argument the audit names, even when the role or the rate refuses it.
+fn audit_name(parsed: &Result<Command, BadCommand>) -> (CommandLabel, String) {
+    match parsed {
         Ok(c) if c.action == OperatorAction::SetVelocity => {
             (label_of(c.action), format!("{} m/s", c.value_mps))
         }
         Ok(c) => (label_of(c.action), String::new()),
-        Err(_) => (unknown, String::new()),
-    };
+        Err(_) => (CommandLabel::Unknown, String::new()),
+    }
+}
+
+/// 403 for a role that may not command, else 429 (`Retry-After: 1`) when the rate
+/// limit has no token left; `None` when the command may go on.
+fn refuse_role_or_rate(
+    app: &App,
+    actor: &Actor,
+    who: &Identity,
+    label: CommandLabel,
+    argument: &str,
+) -> Option<Response> {
     if !who.role.may_command() {
-        return refuse(
-            &app,
-            &actor,
+        return Some(refuse(
+            app,
+            actor,
             label,
-            &argument,
+            argument,
             CommandResult::Forbidden,
             StatusCode::FORBIDDEN,
             &json!({"error": format!("user {} has role {}, which may not command (operator or engineer may)", who.user, who.role)}),
-        );
+        ));
     }
     if !app.take_rate_token() {
         let mut r = refuse(
-            &app,
-            &actor,
+            app,
+            actor,
             label,
-            &argument,
+            argument,
             CommandResult::RateLimited,
             StatusCode::TOO_MANY_REQUESTS,
             &json!({"error": format!("rate limit: at most {RATE_PER_S} commands per second")}),
         );
         r.headers_mut()
             .insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
-        return r;
+        return Some(r);
     }
-    let cmd = match parsed {
-        Ok(c) => c,
-        Err(b) => {
-            let mut v = json!({"error": b.message, "field": b.field});
-            if b.field == Some("value_mps") {
-                v["allowed_min_mps"] = json!(0.0);
-                v["allowed_max_mps"] = json!(v_max);
-            }
-            return refuse(
-                &app,
-                &actor,
-                unknown,
-                "",
-                CommandResult::BadRequest,
-                StatusCode::BAD_REQUEST,
-                &v,
-            );
-        }
-    };
-    forward(&app, &actor, cmd, &argument).await
+    None
+}
+
+/// 400 for a body that is not a valid command; an out-of-range velocity also names
+/// the allowed range.
+fn refuse_bad_command(app: &App, actor: &Actor, b: &BadCommand, v_max: f64) -> Response {
+    let mut v = json!({"error": b.message, "field": b.field});
+    if b.field == Some("value_mps") {
+        v["allowed_min_mps"] = json!(0.0);
+        v["allowed_max_mps"] = json!(v_max);
+    }
+    refuse(
+        app,
+        actor,
+        CommandLabel::Unknown,
+        "",
+        CommandResult::BadRequest,
+        StatusCode::BAD_REQUEST,
+        &v,
+    )
 }
 
 /// What became of a command handed to the controller; already audited and counted.
@@ -1243,5 +1280,161 @@ mod tests {
                 "{msg}"
             );
         }
+    }
+}
+
+/// Golden comparison of `POST /api/command`'s refusals and its hand-over to the
+/// controller link: status, the headers a client reads, the body and the counters, for
+/// each way a request can end. The expected text in `testdata/web_command.txt` was
+/// computed from `command` as it stood before it was cut into named checks; it changes
+/// only on an intended change of the API.
+#[cfg(test)]
+mod command_golden_tests {
+    use super::*;
+    use crate::state::Settings;
+    use crate::users::{Role, Users};
+
+    fn settings() -> Settings {
+        Settings {
+            history_s: 10.0,
+            history_rate_hz: 10.0,
+            velocity_max_mps: 1.5e-3,
+            ipc_prefix: "test".into(),
+            latch_law_faults: false,
+            fault_action: "hold".into(),
+            stop_rate_n_per_s: 1e6,
+        }
+    }
+
+    fn app(
+        dir: &std::path::Path,
+        accounts: bool,
+    ) -> (Arc<App>, std::sync::mpsc::Receiver<CommandJob>) {
+        let path = dir.join(if accounts { "users.toml" } else { "none.toml" });
+        if accounts {
+            let mut u = Users::default();
+            u.add("olga", Role::Operator, "operator-password-1")
+                .unwrap();
+            u.add("vic", Role::Viewer, "viewer-password-1").unwrap();
+            u.save(&path).unwrap();
+        }
+        let (jobs_tx, jobs_rx) = std::sync::mpsc::channel();
+        let (_tx, shutdown_rx) = watch::channel(false);
+        let app = App::new(
+            Arc::new(Shared::new(settings())),
+            jobs_tx,
+            UserStore::new(path).unwrap(),
+            Duration::from_secs(600),
+            shutdown_rx,
+        );
+        (Arc::new(app), jobs_rx)
+    }
+
+    fn bearer(token: &str) -> HeaderMap {
+        let mut h = HeaderMap::new();
+        h.insert(
+            header::AUTHORIZATION,
+            HeaderValue::from_str(&format!("Bearer {token}")).unwrap(),
+        );
+        h
+    }
+
+    async fn describe(app: &Arc<App>, case: &str, headers: HeaderMap, body: &str) -> String {
+        let r = command(State(Arc::clone(app)), headers, Body::from(body.to_owned())).await;
+        let status = r.status();
+        let mut hs: Vec<String> = r
+            .headers()
+            .iter()
+            .map(|(k, v)| format!("{k}: {}", v.to_str().unwrap_or("?")))
+            .collect();
+        hs.sort();
+        let bytes = axum::body::to_bytes(r.into_body(), usize::MAX)
+            .await
+            .unwrap();
+        let body = String::from_utf8_lossy(&bytes);
+        // Request ids and stamps follow the wall clock: not part of the comparison.
+        let body = match serde_json::from_str::<serde_json::Value>(&body) {
+            Ok(mut v) => {
+                for key in ["request_id", "t_unix_ms", "time"] {
+                    if let Some(x) = v.get_mut(key) {
+                        *x = json!(format!("<{key}>"));
+                    }
+                }
+                v.to_string()
+            }
+            Err(_) => body.into_owned(),
+        };
+        format!(
+            "{case}: {status} {hs:?} {body} counts={:?}\n",
+            app.shared.command_counts()
+        )
+    }
+
+    #[test]
+    fn command_answers_match_the_golden_text() {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let text = rt.block_on(async {
+            let mut text = String::new();
+            let (none, _jobs) = app(dir.path(), false);
+            text += &describe(
+                &none,
+                "no account",
+                HeaderMap::new(),
+                r#"{"action":"hold"}"#,
+            )
+            .await;
+            let (app, jobs) = app(dir.path(), true);
+            let op = app.sessions.create("olga", Instant::now()).unwrap();
+            let viewer = app.sessions.create("vic", Instant::now()).unwrap();
+            let mut big = bearer(&op);
+            big.insert(
+                header::CONTENT_LENGTH,
+                HeaderValue::from_static("999999999"),
+            );
+            text += &describe(&app, "declared too large", big, "{}").await;
+            text += &describe(&app, "missing", HeaderMap::new(), r#"{"action":"hold"}"#).await;
+            text += &describe(&app, "invalid", bearer("nonsense"), r#"{"action":"hold"}"#).await;
+            let huge = "x".repeat(BODY_LIMIT + 1);
+            text += &describe(&app, "body too large", bearer(&op), &huge).await;
+            text += &describe(
+                &app,
+                "viewer",
+                bearer(&viewer),
+                r#"{"action":"set_velocity","value_mps":0.001}"#,
+            )
+            .await;
+            text += &describe(&app, "viewer bad", bearer(&viewer), "{").await;
+            text += &describe(&app, "bad json", bearer(&op), "{").await;
+            text += &describe(&app, "bad action", bearer(&op), r#"{"action":"fly"}"#).await;
+            text += &describe(
+                &app,
+                "out of range",
+                bearer(&op),
+                r#"{"action":"set_velocity","value_mps":9}"#,
+            )
+            .await;
+            // No controller link answers: the hand-over's own refusal.
+            drop(jobs);
+            text += &describe(&app, "link gone", bearer(&op), r#"{"action":"hold"}"#).await;
+            for i in 0..(RATE_PER_S as usize + 1) {
+                text += &describe(
+                    &app,
+                    &format!("burst {i}"),
+                    bearer(&op),
+                    r#"{"action":"resume"}"#,
+                )
+                .await;
+            }
+            text
+        });
+        let text = text.replace(&dir.path().display().to_string(), "<dir>");
+        if let Ok(path) = std::env::var("HMI_WRITE_COMMAND_GOLDEN") {
+            std::fs::write(path, &text).unwrap();
+        }
+        assert_eq!(text, include_str!("testdata/web_command.txt"));
     }
 }
