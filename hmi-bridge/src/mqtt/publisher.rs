@@ -616,47 +616,7 @@ impl Publisher {
                 bdseq,
             } => {
                 if let Event::Incoming(Packet::ConnAck(_)) = ev {
-                    let session_start_ms = unix_ms();
-                    let (tel, connected) = self.sample();
-                    let birth = payload::birth(
-                        Sample {
-                            tel: tel.as_ref(),
-                            connected,
-                        },
-                        session_start_ms,
-                        self.spool.next_seq() - 1,
-                        bdseq,
-                    );
-                    let mut sent = VecDeque::new();
-                    if let Err(e) = client.try_publish(
-                        self.s.topic("NBIRTH"),
-                        QoS::AtLeastOnce,
-                        false,
-                        birth.encode_to_vec(),
-                    ) {
-                        tracing::warn!("mqtt: birth not sent: {e}");
-                    } else {
-                        sent.push_back(None);
-                    }
-                    self.stats.births.fetch_add(1, Ordering::Relaxed);
-                    self.backoff = BACKOFF_MIN;
-                    self.set_state(ConnState::Connected, &format!("NBIRTH bdSeq {bdseq}"));
-                    self.report_drops();
-                    let next_send = self
-                        .spool
-                        .pending()
-                        .next()
-                        .map_or(self.spool.next_seq(), |r| r.seq);
-                    Conn::Connected {
-                        client,
-                        rx,
-                        poller,
-                        session_start_ms,
-                        sent,
-                        inflight: HashMap::new(),
-                        next_send,
-                        sp_seq: 1,
-                    }
+                    self.start_session(client, rx, poller, bdseq)
                 } else {
                     Conn::Connecting {
                         client,
@@ -676,20 +636,7 @@ impl Publisher {
                 next_send,
                 sp_seq,
             } => {
-                match ev {
-                    Event::Outgoing(Outgoing::Publish(pkid)) => {
-                        if let Some(s) = sent.pop_front() {
-                            inflight.insert(pkid, s);
-                        }
-                    }
-                    Event::Incoming(Packet::PubAck(ack)) => {
-                        if let Some(Some(seq)) = inflight.remove(&ack.pkid) {
-                            self.spool.ack(seq);
-                            self.stats.published.fetch_add(1, Ordering::Relaxed);
-                        }
-                    }
-                    _ => {}
-                }
+                self.track_publish(ev, &mut sent, &mut inflight);
                 Conn::Connected {
                     client,
                     rx,
@@ -702,6 +649,83 @@ impl Publisher {
                 }
             }
             idle @ Conn::Idle { .. } => idle,
+        }
+    }
+
+    /// The broker accepted the connection: publish NBIRTH (bdSeq `bdseq`), reset the
+    /// back-off, report the state and the spool's drops, and resume sending from the
+    /// oldest unacknowledged record.
+    fn start_session(
+        &mut self,
+        client: AsyncClient,
+        rx: EventRx,
+        poller: tokio::task::JoinHandle<()>,
+        bdseq: u64,
+    ) -> Conn {
+        let session_start_ms = unix_ms();
+        let (tel, connected) = self.sample();
+        let birth = payload::birth(
+            Sample {
+                tel: tel.as_ref(),
+                connected,
+            },
+            session_start_ms,
+            self.spool.next_seq() - 1,
+            bdseq,
+        );
+        let mut sent = VecDeque::new();
+        if let Err(e) = client.try_publish(
+            self.s.topic("NBIRTH"),
+            QoS::AtLeastOnce,
+            false,
+            birth.encode_to_vec(),
+        ) {
+            tracing::warn!("mqtt: birth not sent: {e}");
+        } else {
+            sent.push_back(None);
+        }
+        self.stats.births.fetch_add(1, Ordering::Relaxed);
+        self.backoff = BACKOFF_MIN;
+        self.set_state(ConnState::Connected, &format!("NBIRTH bdSeq {bdseq}"));
+        self.report_drops();
+        let next_send = self
+            .spool
+            .pending()
+            .next()
+            .map_or(self.spool.next_seq(), |r| r.seq);
+        Conn::Connected {
+            client,
+            rx,
+            poller,
+            session_start_ms,
+            sent,
+            inflight: HashMap::new(),
+            next_send,
+            sp_seq: 1,
+        }
+    }
+
+    /// A publish handed to the network gets its packet id; a PUBACK acknowledges the
+    /// spool record it carried.
+    fn track_publish(
+        &mut self,
+        ev: Event,
+        sent: &mut VecDeque<Option<u64>>,
+        inflight: &mut HashMap<u16, Option<u64>>,
+    ) {
+        match ev {
+            Event::Outgoing(Outgoing::Publish(pkid)) => {
+                if let Some(s) = sent.pop_front() {
+                    inflight.insert(pkid, s);
+                }
+            }
+            Event::Incoming(Packet::PubAck(ack)) => {
+                if let Some(Some(seq)) = inflight.remove(&ack.pkid) {
+                    self.spool.ack(seq);
+                    self.stats.published.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+            _ => {}
         }
     }
 
