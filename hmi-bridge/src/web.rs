@@ -3,7 +3,7 @@
 //! thread, the audit record of every outcome), login and logout.
 
 use std::convert::Infallible;
-use std::net::SocketAddr;
+use std::net::{IpAddr, SocketAddr};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::Sender;
 use std::sync::{Arc, Mutex, OnceLock};
@@ -1098,23 +1098,9 @@ async fn login(
 ) -> Response {
     let now = Instant::now();
     let source = peer.ip();
-    let Ok(bytes) = axum::body::to_bytes(body, BODY_LIMIT).await else {
-        return json_value(
-            StatusCode::PAYLOAD_TOO_LARGE,
-            &json!({"error": format!("request body larger than {BODY_LIMIT} bytes")}),
-        );
-    };
-    #[derive(serde::Deserialize)]
-    #[serde(deny_unknown_fields)]
-    struct Login {
-        username: String,
-        password: String,
-    }
-    let Ok(req) = serde_json::from_slice::<Login>(&bytes) else {
-        return json_value(
-            StatusCode::BAD_REQUEST,
-            &json!({"error": "expected {\"username\": string, \"password\": string}"}),
-        );
+    let req = match read_login_request(body).await {
+        Ok(req) => req,
+        Err(r) => return r,
     };
     let user = match app
         .verify_login(
@@ -1129,17 +1115,7 @@ async fn login(
         LoginCheck::Disabled => {
             return json_stamped(StatusCode::FORBIDDEN, json!({"error": app.access().note}));
         }
-        LoginCheck::RateLimited => {
-            let mut r = json_stamped(
-                StatusCode::TOO_MANY_REQUESTS,
-                json!({"error": format!("too many failed logins: at most {MAX_FAILURES} per {} s for a user, {MAX_FAILURES_PER_ADDR} for an address; try again later", FAILURE_WINDOW.as_secs())}),
-            );
-            r.headers_mut().insert(
-                header::RETRY_AFTER,
-                HeaderValue::from(FAILURE_WINDOW.as_secs()),
-            );
-            return r;
-        }
+        LoginCheck::RateLimited => return too_many_failed_logins(),
         LoginCheck::Failed => {
             return with_www_authenticate(json_stamped(
                 StatusCode::UNAUTHORIZED,
@@ -1147,6 +1123,50 @@ async fn login(
             ));
         }
     };
+    accept_login(&app, &user, source, now)
+}
+
+/// The body of `POST /api/login`.
+#[derive(serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LoginRequest {
+    username: String,
+    password: String,
+}
+
+/// The login request, or 413 for a body over [`BODY_LIMIT`] and 400 for anything but
+/// `{"username", "password"}`.
+async fn read_login_request(body: Body) -> Result<LoginRequest, Response> {
+    let Ok(bytes) = axum::body::to_bytes(body, BODY_LIMIT).await else {
+        return Err(json_value(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            &json!({"error": format!("request body larger than {BODY_LIMIT} bytes")}),
+        ));
+    };
+    serde_json::from_slice::<LoginRequest>(&bytes).map_err(|_| {
+        json_value(
+            StatusCode::BAD_REQUEST,
+            &json!({"error": "expected {\"username\": string, \"password\": string}"}),
+        )
+    })
+}
+
+/// 429 with `Retry-After` for a user or source over the failed-login limit.
+fn too_many_failed_logins() -> Response {
+    let mut r = json_stamped(
+        StatusCode::TOO_MANY_REQUESTS,
+        json!({"error": format!("too many failed logins: at most {MAX_FAILURES} per {} s for a user, {MAX_FAILURES_PER_ADDR} for an address; try again later", FAILURE_WINDOW.as_secs())}),
+    );
+    r.headers_mut().insert(
+        header::RETRY_AFTER,
+        HeaderValue::from(FAILURE_WINDOW.as_secs()),
+    );
+    r
+}
+
+/// A verified login: a new session, counted and audited, answered with its token (also
+/// as the session cookie).
+fn accept_login(app: &App, user: &crate::users::User, source: IpAddr, now: Instant) -> Response {
     let token = match app.sessions.create(&user.name, now) {
         Ok(t) => t,
         Err(e) => {
@@ -1287,7 +1307,8 @@ mod tests {
 /// controller link: status, the headers a client reads, the body and the counters, for
 /// each way a request can end. The expected text in `testdata/web_command.txt` was
 /// computed from `command` as it stood before it was cut into named checks; it changes
-/// only on an intended change of the API.
+/// only on an intended change of the API. The same for `POST /api/login` in
+/// `testdata/web_login.txt`, computed from `login` before its cut.
 #[cfg(test)]
 mod command_golden_tests {
     use super::*;
@@ -1368,6 +1389,88 @@ mod command_golden_tests {
             "{case}: {status} {hs:?} {body} counts={:?}\n",
             app.shared.command_counts()
         )
+    }
+
+    async fn describe_login(app: &Arc<App>, case: &str, body: &str) -> String {
+        let peer = ConnectInfo(SocketAddr::from(([192, 0, 2, 7], 40_000)));
+        let r = login(State(Arc::clone(app)), peer, Body::from(body.to_owned())).await;
+        let status = r.status();
+        let mut hs: Vec<String> = r
+            .headers()
+            .iter()
+            .map(|(k, v)| format!("{k}: {}", v.to_str().unwrap_or("?")))
+            .collect();
+        hs.sort();
+        let bytes = axum::body::to_bytes(r.into_body(), usize::MAX)
+            .await
+            .unwrap();
+        let mut text = format!("{case}: {status} {hs:?} ");
+        match serde_json::from_slice::<serde_json::Value>(&bytes) {
+            Ok(mut v) => {
+                // A new session token every time: named, not compared.
+                if let Some(t) = v.get("token").and_then(|t| t.as_str()).map(str::to_owned) {
+                    text = text.replace(&t, "<token>");
+                }
+                for key in ["token", "t_unix_ms", "time"] {
+                    if let Some(x) = v.get_mut(key) {
+                        *x = json!(format!("<{key}>"));
+                    }
+                }
+                text += &v.to_string();
+            }
+            Err(_) => text += &String::from_utf8_lossy(&bytes),
+        }
+        format!("{text} logins={:?}\n", app.shared.login_counts())
+    }
+
+    #[test]
+    fn login_answers_match_the_golden_text() {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let text = rt.block_on(async {
+            let mut text = String::new();
+            let (none, _jobs) = app(dir.path(), false);
+            text +=
+                &describe_login(&none, "no account", r#"{"username":"olga","password":"x"}"#).await;
+            let (app, _jobs) = app(dir.path(), true);
+            text += &describe_login(&app, "too large", &"x".repeat(BODY_LIMIT + 1)).await;
+            text += &describe_login(&app, "not json", "{").await;
+            text += &describe_login(
+                &app,
+                "unknown field",
+                r#"{"username":"olga","password":"x","extra":1}"#,
+            )
+            .await;
+            text += &describe_login(
+                &app,
+                "viewer",
+                r#"{"username":"vic","password":"viewer-password-1"}"#,
+            )
+            .await;
+            text += &describe_login(
+                &app,
+                "operator",
+                r#"{"username":"olga","password":"operator-password-1"}"#,
+            )
+            .await;
+            for i in 0..=MAX_FAILURES {
+                text += &describe_login(
+                    &app,
+                    &format!("wrong {i}"),
+                    r#"{"username":"olga","password":"wrong-password"}"#,
+                )
+                .await;
+            }
+            text
+        });
+        let text = text.replace(&dir.path().display().to_string(), "<dir>");
+        if let Ok(path) = std::env::var("HMI_WRITE_LOGIN_GOLDEN") {
+            std::fs::write(path, &text).unwrap();
+        }
+        assert_eq!(text, include_str!("testdata/web_login.txt"));
     }
 
     #[test]
