@@ -748,59 +748,12 @@ impl MachineNodes {
             (OperatorAction::SetVelocity, Some(Variant::Double(v))) => format!("{v} m/s"),
             _ => String::new(),
         };
-        if !role.may_command() {
-            record(app, &actor, label, &argument, CommandResult::Forbidden, "-");
-            return Call::refused(StatusCode::BadUserAccessDenied);
+        if let Err(refused) = admit_call(app, &actor, role, label, &argument) {
+            return refused;
         }
-        if !app.take_rate_token() {
-            record(
-                app,
-                &actor,
-                label,
-                &argument,
-                CommandResult::RateLimited,
-                "-",
-            );
-            return Call::refused(StatusCode::BadTooManyOperations);
-        }
-        let value = match action {
-            OperatorAction::SetVelocity => {
-                let checked = match args {
-                    [Variant::Double(v)] => {
-                        check_velocity(*v, app.shared.settings.velocity_max_mps)
-                            .map_err(|_| StatusCode::BadOutOfRange)
-                    }
-                    [] => Err(StatusCode::BadArgumentsMissing),
-                    [_] => Err(StatusCode::BadTypeMismatch),
-                    _ => Err(StatusCode::BadTooManyArguments),
-                };
-                match checked {
-                    Ok(v) => v,
-                    Err(status) => {
-                        record(
-                            app,
-                            &actor,
-                            CommandLabel::Unknown,
-                            &argument,
-                            CommandResult::BadRequest,
-                            "-",
-                        );
-                        return Call::refused(status);
-                    }
-                }
-            }
-            _ if !args.is_empty() => {
-                record(
-                    app,
-                    &actor,
-                    CommandLabel::Unknown,
-                    "",
-                    CommandResult::BadRequest,
-                    "-",
-                );
-                return Call::refused(StatusCode::BadTooManyArguments);
-            }
-            _ => 0.0,
+        let value = match call_value(app, &actor, action, args, &argument) {
+            Ok(v) => v,
+            Err(refused) => return refused,
         };
         let cmd = Command {
             action,
@@ -810,28 +763,99 @@ impl MachineNodes {
             .dispatch(&actor, cmd, &argument)
             .instrument(tracing::info_span!("opcua"))
             .await;
-        match dispatched {
-            Dispatched::Answered {
-                request_id,
-                accepted,
-                code,
-                code_name,
-                applied_value_mps,
-            } => Call {
-                status: if accepted {
-                    StatusCode::Good
-                } else {
-                    status_of_response(code)
-                },
-                outputs: vec![
-                    Variant::UInt64(request_id),
-                    Variant::from(code_name),
-                    Variant::Double(applied_value_mps),
-                ],
-            },
-            Dispatched::NoAnswer { .. } => Call::refused(StatusCode::BadTimeout),
-            Dispatched::Unavailable { .. } => Call::refused(StatusCode::BadNoCommunication),
+        call_of(dispatched)
+    }
+}
+
+/// The role and the rate limit, in the web's order: a refusal is recorded and answered
+/// BadUserAccessDenied or BadTooManyOperations.
+fn admit_call(
+    app: &App,
+    actor: &Actor,
+    role: Role,
+    label: CommandLabel,
+    argument: &str,
+) -> Result<(), Call> {
+    if !role.may_command() {
+        record(app, actor, label, argument, CommandResult::Forbidden, "-");
+        return Err(Call::refused(StatusCode::BadUserAccessDenied));
+    }
+    if !app.take_rate_token() {
+        record(app, actor, label, argument, CommandResult::RateLimited, "-");
+        return Err(Call::refused(StatusCode::BadTooManyOperations));
+    }
+    Ok(())
+}
+
+/// The velocity of SetVelocity (one Double in range), 0 for the methods without
+/// arguments; a bad argument list is recorded as a bad request and refused.
+fn call_value(
+    app: &App,
+    actor: &Actor,
+    action: OperatorAction,
+    args: &[Variant],
+    argument: &str,
+) -> Result<f64, Call> {
+    match action {
+        OperatorAction::SetVelocity => {
+            let checked = match args {
+                [Variant::Double(v)] => check_velocity(*v, app.shared.settings.velocity_max_mps)
+                    .map_err(|_| StatusCode::BadOutOfRange),
+                [] => Err(StatusCode::BadArgumentsMissing),
+                [_] => Err(StatusCode::BadTypeMismatch),
+                _ => Err(StatusCode::BadTooManyArguments),
+            };
+            checked.map_err(|status| {
+                record(
+                    app,
+                    actor,
+                    CommandLabel::Unknown,
+                    argument,
+                    CommandResult::BadRequest,
+                    "-",
+                );
+                Call::refused(status)
+            })
         }
+        _ if !args.is_empty() => {
+            record(
+                app,
+                actor,
+                CommandLabel::Unknown,
+                "",
+                CommandResult::BadRequest,
+                "-",
+            );
+            Err(Call::refused(StatusCode::BadTooManyArguments))
+        }
+        _ => Ok(0.0),
+    }
+}
+
+/// The method's answer from the controller's: Good or the refusal's status code, with
+/// RequestId, Code and AppliedVelocity; BadTimeout or BadNoCommunication without one.
+fn call_of(dispatched: Dispatched) -> Call {
+    match dispatched {
+        Dispatched::Answered {
+            request_id,
+            accepted,
+            code,
+            code_name,
+            applied_value_mps,
+        } => Call {
+            status: if accepted {
+                StatusCode::Good
+            } else {
+                status_of_response(code)
+            },
+            outputs: vec![
+                Variant::UInt64(request_id),
+                Variant::from(code_name),
+                Variant::Double(applied_value_mps),
+            ],
+        },
+        Dispatched::NoAnswer { .. } => Call::refused(StatusCode::BadTimeout),
+        Dispatched::Unavailable { .. } => Call::refused(StatusCode::BadNoCommunication),
     }
 }
 
@@ -1607,5 +1631,114 @@ mod address_space_golden_tests {
             std::fs::write(path, &text).unwrap();
         }
         assert_eq!(text, include_str!("testdata/opcua_address_space.txt"));
+    }
+}
+
+/// Golden comparison of the OPC UA operator methods (`MachineNodes::call_one`): status
+/// and outputs and the command counters for each way a call can end. The expected text
+/// in `testdata/opcua_calls.txt` was computed from `call_one` as it stood before it was
+/// cut into named checks; it changes only on an intended change of the methods.
+#[cfg(test)]
+mod call_golden_tests {
+    use super::*;
+
+    #[test]
+    fn method_calls_match_the_golden_text() {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let (app, jobs) = crate::web::command_golden_tests::app(dir.path(), true);
+        // No controller link answers: the hand-over's own refusal.
+        drop(jobs);
+        let file = shield_config::ConfigFile::parse("", "test.toml").expect("empty config");
+        let nodes = MachineNodes {
+            app: Arc::clone(&app),
+            settings: OpcuaSettings {
+                cfg: file.opcua().expect("opcua defaults"),
+                pki_dir: PathBuf::from("pki"),
+                machine: file.machine().expect("machine defaults"),
+                velocity_max_mps: 1.5e-3,
+                p_max_n: 2.4e7,
+            },
+            namespace: NamespaceMetadata::default(),
+        };
+        let user = |n: &str| UserToken(format!("{USER_TOKEN_PREFIX}{n}"));
+        let d = Variant::Double;
+        let cases: Vec<(&str, UserToken, OperatorAction, Vec<Variant>)> = vec![
+            (
+                "removed account",
+                user("ghost"),
+                OperatorAction::Hold,
+                vec![],
+            ),
+            (
+                "viewer",
+                user("vic"),
+                OperatorAction::SetVelocity,
+                vec![d(0.001)],
+            ),
+            ("missing", user("olga"), OperatorAction::SetVelocity, vec![]),
+            (
+                "type",
+                user("olga"),
+                OperatorAction::SetVelocity,
+                vec![Variant::Int32(1)],
+            ),
+            (
+                "too many",
+                user("olga"),
+                OperatorAction::SetVelocity,
+                vec![d(0.001), d(0.001)],
+            ),
+            (
+                "out of range",
+                user("olga"),
+                OperatorAction::SetVelocity,
+                vec![d(9.0)],
+            ),
+            (
+                "hold with args",
+                user("olga"),
+                OperatorAction::Hold,
+                vec![d(1.0)],
+            ),
+            (
+                "set velocity",
+                user("olga"),
+                OperatorAction::SetVelocity,
+                vec![d(0.001)],
+            ),
+            (
+                "acknowledge",
+                user("olga"),
+                OperatorAction::Acknowledge,
+                vec![],
+            ),
+            ("resume", user("olga"), OperatorAction::Resume, vec![]),
+            ("hold", user("olga"), OperatorAction::Hold, vec![]),
+            ("burst 1", user("olga"), OperatorAction::Hold, vec![]),
+            ("burst 2", user("olga"), OperatorAction::Hold, vec![]),
+            ("burst 3", user("olga"), OperatorAction::Hold, vec![]),
+            ("burst 4", user("olga"), OperatorAction::Hold, vec![]),
+        ];
+        let text = rt.block_on(async {
+            let mut text = String::new();
+            for (case, token, action, args) in cases {
+                let c = nodes.call_one(&token, action, &args).await;
+                text += &format!(
+                    "{case}: {:?} {:?} counts={:?}\n",
+                    c.status,
+                    c.outputs,
+                    app.shared.command_counts()
+                );
+            }
+            text
+        });
+        if let Ok(path) = std::env::var("HMI_WRITE_OPCUA_CALLS_GOLDEN") {
+            std::fs::write(path, &text).unwrap();
+        }
+        assert_eq!(text, include_str!("testdata/opcua_calls.txt"));
     }
 }

@@ -1310,7 +1310,7 @@ mod tests {
 /// only on an intended change of the API. The same for `POST /api/login` in
 /// `testdata/web_login.txt`, computed from `login` before its cut.
 #[cfg(test)]
-mod command_golden_tests {
+pub(crate) mod command_golden_tests {
     use super::*;
     use crate::state::Settings;
     use crate::users::{Role, Users};
@@ -1327,7 +1327,7 @@ mod command_golden_tests {
         }
     }
 
-    fn app(
+    pub(crate) fn app(
         dir: &std::path::Path,
         accounts: bool,
     ) -> (Arc<App>, std::sync::mpsc::Receiver<CommandJob>) {
