@@ -1176,11 +1176,33 @@ pub fn start(
     app: Arc<App>,
     settings: OpcuaSettings,
 ) -> Result<(ServerHandle, tokio::task::JoinHandle<()>), OpcuaError> {
-    let m = &settings.machine;
     let accounts = Arc::new(Accounts {
         app: Arc::clone(&app),
         ns: std::sync::OnceLock::new(),
     });
+    let b = server_builder(&app, &settings, &accounts);
+    let (server, handle) = b.build().map_err(OpcuaError::Build)?;
+    let nodes = handle
+        .node_managers()
+        .get_of_type::<InMemoryNodeManager<MachineNodes>>()
+        .ok_or(OpcuaError::NodeManager)?;
+    let ns = handle
+        .get_namespace_index(NAMESPACE_URI)
+        .ok_or(OpcuaError::NodeManager)?;
+    let _ = accounts.ns.set(ns);
+    let task = spawn_server(server, app, nodes, handle.clone(), ns, &settings);
+    Ok((handle, task))
+}
+
+/// The server as configured: identity and build info, the PKI, the endpoints
+/// (SignAndEncrypt, None only when allowed), the accounts, the machine's node manager
+/// and the subscription limits of the sample interval.
+fn server_builder(
+    app: &Arc<App>,
+    settings: &OpcuaSettings,
+    accounts: &Arc<Accounts>,
+) -> ServerBuilder {
+    let m = &settings.machine;
     let anonymous = [ANONYMOUS_USER_TOKEN_ID.to_owned()];
     let mut b = ServerBuilder::new()
         .application_name(format!("shield-plc {}", m.id))
@@ -1219,7 +1241,7 @@ pub fn start(
         .default_endpoint("basic256sha256_sign_encrypt")
         .with_authenticator(accounts.clone())
         .with_node_manager(InMemoryNodeManagerBuilder::new(MachineNodesBuilder {
-            app: Arc::clone(&app),
+            app: Arc::clone(app),
             settings: settings.clone(),
         }));
     if settings.cfg.allow_none_security {
@@ -1231,22 +1253,25 @@ pub fn start(
     b.limits_mut().subscriptions.min_sampling_interval_ms = interval_ms;
     b.limits_mut().subscriptions.min_publishing_interval_ms = interval_ms;
     b = b.subscription_poll_interval_ms((settings.cfg.sample_interval_ms / 5).max(10));
-    let (server, handle) = b.build().map_err(OpcuaError::Build)?;
-    let nodes = handle
-        .node_managers()
-        .get_of_type::<InMemoryNodeManager<MachineNodes>>()
-        .ok_or(OpcuaError::NodeManager)?;
-    let ns = handle
-        .get_namespace_index(NAMESPACE_URI)
-        .ok_or(OpcuaError::NodeManager)?;
-    let _ = accounts.ns.set(ns);
+    b
+}
+
+/// Runs the server and its value feed until it stops; logs where it listens.
+fn spawn_server(
+    server: opcua::server::Server,
+    app: Arc<App>,
+    nodes: Arc<InMemoryNodeManager<MachineNodes>>,
+    handle: ServerHandle,
+    ns: u16,
+    settings: &OpcuaSettings,
+) -> tokio::task::JoinHandle<()> {
     let url = settings.endpoint_url();
     let pki = settings.pki_dir.display().to_string();
-    let feed_handle = handle.clone();
-    let machine_id = m.id.clone();
+    let feed_handle = handle;
+    let machine_id = settings.machine.id.clone();
     let period = Duration::from_millis(settings.cfg.sample_interval_ms);
     let none = settings.cfg.allow_none_security;
-    let task = tokio::spawn(async move {
+    tokio::spawn(async move {
         let feed = tokio::spawn(feed(
             app,
             nodes,
@@ -1268,8 +1293,7 @@ pub fn start(
         }
         feed_handle.cancel();
         let _ = feed.await;
-    });
-    Ok((handle, task))
+    })
 }
 
 /// Refreshes the served values every `period` and raises the safe-state events.
