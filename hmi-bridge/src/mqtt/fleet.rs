@@ -161,6 +161,61 @@ fn num(v: Option<f64>) -> Json {
     v.filter(|v| v.is_finite()).map_or(Json::Null, Json::from)
 }
 
+/// NBIRTH: the node is online in a new session (its bdSeq) and the birth's values are
+/// the newest.
+fn on_birth(node: &mut Node, p: &Payload, now_ms: u64) -> Outcome {
+    node.online = true;
+    node.bdseq = uint(p, BDSEQ);
+    node.birth_ms = Some(now_ms);
+    node.death_ms = None;
+    node.births += 1;
+    // The birth's sample is the newest: what follows replays older messages
+    // (message_seq up to the birth's) before live ones.
+    node.latest.take(p);
+    Outcome::Birth
+}
+
+/// NDATA: counted; its values taken unless an older replayed message; a session whose
+/// birth was not seen comes online with bdSeq unknown.
+fn on_data(node: &mut Node, p: &Payload) -> Outcome {
+    node.data += 1;
+    if !node.online {
+        // A session whose birth this view did not see: alive, bdSeq unknown.
+        node.online = true;
+        node.bdseq = None;
+        // Its message_seq may have started again (a new spool): take its values.
+        node.latest.message_seq = None;
+    }
+    let newer = match (uint(p, MESSAGE_SEQ), node.latest.message_seq) {
+        (Some(new), Some(held)) => new > held,
+        _ => true,
+    };
+    if newer {
+        node.latest.take(p);
+    }
+    Outcome::Data
+}
+
+/// NDEATH: ends the live session when its bdSeq is the session's, else a stale death;
+/// `None` for a death without bdSeq (malformed).
+fn on_death(node: &mut Node, p: &Payload, now_ms: u64) -> Option<Outcome> {
+    let bd = uint(p, BDSEQ)?;
+    let current = match node.bdseq {
+        Some(b) => b == bd,
+        // Session of unknown bdSeq: any death but the one already seen.
+        None => node.death_bdseq != Some(bd),
+    };
+    if node.online && current {
+        node.online = false;
+        node.death_ms = Some(now_ms);
+        node.death_bdseq = Some(bd);
+        Some(Outcome::Death)
+    } else {
+        node.stale_deaths += 1;
+        Some(Outcome::StaleDeath)
+    }
+}
+
 impl Fleet {
     /// The fleet of Sparkplug group `group`, no node seen yet.
     #[must_use]
@@ -198,25 +253,10 @@ impl Fleet {
 
     /// One received message (`now_ms`: receipt time, ms since the Unix epoch).
     pub fn on_message(&mut self, topic: &str, bytes: &[u8], now_ms: u64) -> Outcome {
-        let mut parts = topic.split('/');
-        let (Some(ns), Some(group), Some(kind), Some(edge), None) = (
-            parts.next(),
-            parts.next(),
-            parts.next(),
-            parts.next(),
-            parts.next(),
-        ) else {
+        let Some((kind, edge)) = self.node_topic(topic) else {
             self.ignored += 1;
             return Outcome::Ignored;
         };
-        if ns != NAMESPACE
-            || group != self.group
-            || edge.is_empty()
-            || !matches!(kind, "NBIRTH" | "NDATA" | "NDEATH")
-        {
-            self.ignored += 1;
-            return Outcome::Ignored;
-        }
         let decoded = Payload::decode(bytes).ok();
         let node = self.nodes.entry(edge.to_owned()).or_default();
         node.last_seen_ms = now_ms;
@@ -226,57 +266,41 @@ impl Fleet {
             return Outcome::Malformed;
         };
         match kind {
-            "NBIRTH" => {
-                node.online = true;
-                node.bdseq = uint(&p, BDSEQ);
-                node.birth_ms = Some(now_ms);
-                node.death_ms = None;
-                node.births += 1;
-                // The birth's sample is the newest: what follows replays older messages
-                // (message_seq up to the birth's) before live ones.
-                node.latest.take(&p);
-                Outcome::Birth
-            }
-            "NDATA" => {
-                node.data += 1;
-                if !node.online {
-                    // A session whose birth this view did not see: alive, bdSeq unknown.
-                    node.online = true;
-                    node.bdseq = None;
-                    // Its message_seq may have started again (a new spool): take its values.
-                    node.latest.message_seq = None;
-                }
-                let newer = match (uint(&p, MESSAGE_SEQ), node.latest.message_seq) {
-                    (Some(new), Some(held)) => new > held,
-                    _ => true,
-                };
-                if newer {
-                    node.latest.take(&p);
-                }
-                Outcome::Data
-            }
+            "NBIRTH" => on_birth(node, &p, now_ms),
+            "NDATA" => on_data(node, &p),
             _ => {
-                let Some(bd) = uint(&p, BDSEQ) else {
+                let Some(outcome) = on_death(node, &p, now_ms) else {
                     node.malformed += 1;
                     self.malformed += 1;
                     return Outcome::Malformed;
                 };
-                let current = match node.bdseq {
-                    Some(b) => b == bd,
-                    // Session of unknown bdSeq: any death but the one already seen.
-                    None => node.death_bdseq != Some(bd),
-                };
-                if node.online && current {
-                    node.online = false;
-                    node.death_ms = Some(now_ms);
-                    node.death_bdseq = Some(bd);
-                    Outcome::Death
-                } else {
-                    node.stale_deaths += 1;
-                    Outcome::StaleDeath
-                }
+                outcome
             }
         }
+    }
+
+    /// The message kind and edge node id of a topic `spBv1.0/<group>/<kind>/<edge>` of
+    /// this group with a node message kind (NBIRTH, NDATA, NDEATH); `None` for any
+    /// other topic.
+    fn node_topic<'t>(&self, topic: &'t str) -> Option<(&'t str, &'t str)> {
+        let mut parts = topic.split('/');
+        let (Some(ns), Some(group), Some(kind), Some(edge), None) = (
+            parts.next(),
+            parts.next(),
+            parts.next(),
+            parts.next(),
+            parts.next(),
+        ) else {
+            return None;
+        };
+        if ns != NAMESPACE
+            || group != self.group
+            || edge.is_empty()
+            || !matches!(kind, "NBIRTH" | "NDATA" | "NDEATH")
+        {
+            return None;
+        }
+        Some((kind, edge))
     }
 
     /// The machines as `GET /api/fleet` serves them: one object per edge node, sorted by
