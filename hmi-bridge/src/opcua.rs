@@ -169,7 +169,22 @@ fn velocity_range(s: &OpcuaSettings) -> (f64, f64) {
 /// Every variable of the machine, from the telemetry (one definition: the web's
 /// decoders are reused for names and faults).
 fn points() -> Vec<Point> {
-    let analog = |name, group, unit, range, extract, description| Point {
+    let mut all = process_points();
+    all.extend(status_points());
+    all.extend(diagnostics_points());
+    all
+}
+
+/// A scalar analog variable (Double, with unit and normal range).
+fn analog(
+    name: &'static str,
+    group: &'static str,
+    unit: Unit,
+    range: RangeOf,
+    extract: Extract,
+    description: &'static str,
+) -> Point {
+    Point {
         name,
         group,
         data_type: DataTypeId::Double,
@@ -177,8 +192,18 @@ fn points() -> Vec<Point> {
         array: false,
         extract,
         description,
-    };
-    let plain = |name, group, data_type, extract, description| Point {
+    }
+}
+
+/// A scalar variable without unit or range.
+fn plain(
+    name: &'static str,
+    group: &'static str,
+    data_type: DataTypeId,
+    extract: Extract,
+    description: &'static str,
+) -> Point {
+    Point {
         name,
         group,
         data_type,
@@ -186,7 +211,18 @@ fn points() -> Vec<Point> {
         array: false,
         extract,
         description,
-    };
+    }
+}
+
+/// The "Process" object: thrust, displacement, velocity, barrier and load.
+fn process_points() -> Vec<Point> {
+    let mut process = thrust_and_position_points();
+    process.extend(velocity_barrier_and_load_points());
+    process
+}
+
+/// Process: thrust applied, demanded and its bound; displacement, reference and error.
+fn thrust_and_position_points() -> Vec<Point> {
     vec![
         analog(
             "Thrust",
@@ -236,6 +272,12 @@ fn points() -> Vec<Point> {
             |t| f(t.x1_m - t.x1d_m),
             "tracking error x1 - x1d [m]",
         ),
+    ]
+}
+
+/// Process: velocity, its reference, set point and limit; barrier ratio; load estimate.
+fn velocity_barrier_and_load_points() -> Vec<Point> {
+    vec![
         analog(
             "Velocity",
             "Process",
@@ -284,6 +326,12 @@ fn points() -> Vec<Point> {
             |t| f(t.f_hat_n),
             "estimate of the earth pressure load [N] (NaN while unknown)",
         ),
+    ]
+}
+
+/// The "Status" object: mode, safe state and reason, active faults, thrust limit.
+fn status_points() -> Vec<Point> {
+    vec![
         plain(
             "Mode",
             "Status",
@@ -327,6 +375,12 @@ fn points() -> Vec<Point> {
             |t| Variant::Boolean(t.thrust_limited != 0),
             "advancing thrust-limited (reported, not a fault)",
         ),
+    ]
+}
+
+/// The "Diagnostics" object: the cycle's counters and wake-up latencies.
+fn diagnostics_points() -> Vec<Point> {
+    vec![
         plain(
             "SafeStateEntries",
             "Diagnostics",
@@ -412,13 +466,23 @@ fn method_action(ns: u16, id: &NodeId) -> Option<OperatorAction> {
 }
 
 fn populate(a: &mut AddressSpace, ns: u16, s: &OpcuaSettings) {
+    let machine = add_machine_objects(a, ns, &s.machine);
+    add_identification(a, ns, &s.machine);
+    let min_interval = s.cfg.sample_interval_ms as f64;
+    add_point_variables(a, ns, s, min_interval);
+    add_link_variables(a, ns, min_interval);
+    add_methods(a, ns, s.velocity_max_mps, &machine);
+}
+
+/// The Machines folder, the machine object (event notifier) and its group objects;
+/// returns the machine's node.
+fn add_machine_objects(a: &mut AddressSpace, ns: u16, m: &MachineConfig) -> NodeId {
     let machines = NodeId::new(ns, "Machines");
     ObjectBuilder::new(&machines, QualifiedName::new(ns, "Machines"), "Machines")
         .has_type_definition(ObjectTypeId::FolderType)
         .organized_by(ObjectId::ObjectsFolder)
         .insert(a);
     let machine = machine_node(ns);
-    let m = &s.machine;
     ObjectBuilder::new(
         &machine,
         QualifiedName::new(ns, m.id.as_str()),
@@ -437,6 +501,11 @@ fn populate(a: &mut AddressSpace, ns: u16, s: &OpcuaSettings) {
             .component_of(machine.clone())
             .insert(a);
     }
+    machine
+}
+
+/// The Identification properties: manufacturer, model, serial, revision, ids.
+fn add_identification(a: &mut AddressSpace, ns: u16, m: &MachineConfig) {
     let ident = [
         ("Manufacturer", m.manufacturer.clone()),
         ("Model", m.model.clone()),
@@ -462,7 +531,10 @@ fn populate(a: &mut AddressSpace, ns: u16, s: &OpcuaSettings) {
         .property_of(node(ns, "Identification"))
         .insert(a);
     }
-    let min_interval = s.cfg.sample_interval_ms as f64;
+}
+
+/// One variable per telemetry point, with EngineeringUnits and EURange when analog.
+fn add_point_variables(a: &mut AddressSpace, ns: u16, s: &OpcuaSettings, min_interval: f64) {
     for p in points() {
         let id = node(ns, &format!("{}/{}", p.group, p.name));
         let type_def = if p.analog.is_some() {
@@ -483,37 +555,52 @@ fn populate(a: &mut AddressSpace, ns: u16, s: &OpcuaSettings) {
         }
         b.insert(a);
         if let Some((unit, range)) = p.analog {
-            let (low, high) = range(s);
-            for (prop, v) in [
-                (
-                    "EngineeringUnits",
-                    Variant::from(ExtensionObject::from_message(eu_information(unit))),
-                ),
-                (
-                    "EURange",
-                    Variant::from(ExtensionObject::from_message(Range { low, high })),
-                ),
-            ] {
-                let dt = if prop == "EURange" {
-                    DataTypeId::Range
-                } else {
-                    DataTypeId::EUInformation
-                };
-                VariableBuilder::new(
-                    &node(ns, &format!("{}/{}/{prop}", p.group, p.name)),
-                    prop,
-                    prop,
-                )
-                .data_type(dt)
-                .value(v)
-                .access_level(AccessLevel::CURRENT_READ)
-                .user_access_level(AccessLevel::CURRENT_READ)
-                .has_type_definition(VariableTypeId::PropertyType)
-                .property_of(id.clone())
-                .insert(a);
-            }
+            add_analog_properties(a, ns, &p, &id, unit, range(s));
         }
     }
+}
+
+/// The EngineeringUnits and EURange properties of the analog variable `id`.
+fn add_analog_properties(
+    a: &mut AddressSpace,
+    ns: u16,
+    p: &Point,
+    id: &NodeId,
+    unit: Unit,
+    (low, high): (f64, f64),
+) {
+    for (prop, v) in [
+        (
+            "EngineeringUnits",
+            Variant::from(ExtensionObject::from_message(eu_information(unit))),
+        ),
+        (
+            "EURange",
+            Variant::from(ExtensionObject::from_message(Range { low, high })),
+        ),
+    ] {
+        let dt = if prop == "EURange" {
+            DataTypeId::Range
+        } else {
+            DataTypeId::EUInformation
+        };
+        VariableBuilder::new(
+            &node(ns, &format!("{}/{}/{prop}", p.group, p.name)),
+            prop,
+            prop,
+        )
+        .data_type(dt)
+        .value(v)
+        .access_level(AccessLevel::CURRENT_READ)
+        .user_access_level(AccessLevel::CURRENT_READ)
+        .has_type_definition(VariableTypeId::PropertyType)
+        .property_of(id.clone())
+        .insert(a);
+    }
+}
+
+/// Status/Connected and Status/DataAge: how fresh the telemetry is.
+fn add_link_variables(a: &mut AddressSpace, ns: u16, min_interval: f64) {
     for group_var in [
         (
             "Status/Connected",
@@ -538,7 +625,10 @@ fn populate(a: &mut AddressSpace, ns: u16, s: &OpcuaSettings) {
             .component_of(node(ns, group))
             .insert(a);
     }
-    let v_max = s.velocity_max_mps;
+}
+
+/// The operator methods on the machine object, with their arguments.
+fn add_methods(a: &mut AddressSpace, ns: u16, v_max: f64, machine: &NodeId) {
     for (name, action) in METHODS {
         let id = node(ns, name);
         let description = match action {
@@ -658,59 +748,12 @@ impl MachineNodes {
             (OperatorAction::SetVelocity, Some(Variant::Double(v))) => format!("{v} m/s"),
             _ => String::new(),
         };
-        if !role.may_command() {
-            record(app, &actor, label, &argument, CommandResult::Forbidden, "-");
-            return Call::refused(StatusCode::BadUserAccessDenied);
+        if let Err(refused) = admit_call(app, &actor, role, label, &argument) {
+            return refused;
         }
-        if !app.take_rate_token() {
-            record(
-                app,
-                &actor,
-                label,
-                &argument,
-                CommandResult::RateLimited,
-                "-",
-            );
-            return Call::refused(StatusCode::BadTooManyOperations);
-        }
-        let value = match action {
-            OperatorAction::SetVelocity => {
-                let checked = match args {
-                    [Variant::Double(v)] => {
-                        check_velocity(*v, app.shared.settings.velocity_max_mps)
-                            .map_err(|_| StatusCode::BadOutOfRange)
-                    }
-                    [] => Err(StatusCode::BadArgumentsMissing),
-                    [_] => Err(StatusCode::BadTypeMismatch),
-                    _ => Err(StatusCode::BadTooManyArguments),
-                };
-                match checked {
-                    Ok(v) => v,
-                    Err(status) => {
-                        record(
-                            app,
-                            &actor,
-                            CommandLabel::Unknown,
-                            &argument,
-                            CommandResult::BadRequest,
-                            "-",
-                        );
-                        return Call::refused(status);
-                    }
-                }
-            }
-            _ if !args.is_empty() => {
-                record(
-                    app,
-                    &actor,
-                    CommandLabel::Unknown,
-                    "",
-                    CommandResult::BadRequest,
-                    "-",
-                );
-                return Call::refused(StatusCode::BadTooManyArguments);
-            }
-            _ => 0.0,
+        let value = match call_value(app, &actor, action, args, &argument) {
+            Ok(v) => v,
+            Err(refused) => return refused,
         };
         let cmd = Command {
             action,
@@ -720,28 +763,99 @@ impl MachineNodes {
             .dispatch(&actor, cmd, &argument)
             .instrument(tracing::info_span!("opcua"))
             .await;
-        match dispatched {
-            Dispatched::Answered {
-                request_id,
-                accepted,
-                code,
-                code_name,
-                applied_value_mps,
-            } => Call {
-                status: if accepted {
-                    StatusCode::Good
-                } else {
-                    status_of_response(code)
-                },
-                outputs: vec![
-                    Variant::UInt64(request_id),
-                    Variant::from(code_name),
-                    Variant::Double(applied_value_mps),
-                ],
-            },
-            Dispatched::NoAnswer { .. } => Call::refused(StatusCode::BadTimeout),
-            Dispatched::Unavailable { .. } => Call::refused(StatusCode::BadNoCommunication),
+        call_of(dispatched)
+    }
+}
+
+/// The role and the rate limit, in the web's order: a refusal is recorded and answered
+/// BadUserAccessDenied or BadTooManyOperations.
+fn admit_call(
+    app: &App,
+    actor: &Actor,
+    role: Role,
+    label: CommandLabel,
+    argument: &str,
+) -> Result<(), Call> {
+    if !role.may_command() {
+        record(app, actor, label, argument, CommandResult::Forbidden, "-");
+        return Err(Call::refused(StatusCode::BadUserAccessDenied));
+    }
+    if !app.take_rate_token() {
+        record(app, actor, label, argument, CommandResult::RateLimited, "-");
+        return Err(Call::refused(StatusCode::BadTooManyOperations));
+    }
+    Ok(())
+}
+
+/// The velocity of SetVelocity (one Double in range), 0 for the methods without
+/// arguments; a bad argument list is recorded as a bad request and refused.
+fn call_value(
+    app: &App,
+    actor: &Actor,
+    action: OperatorAction,
+    args: &[Variant],
+    argument: &str,
+) -> Result<f64, Call> {
+    match action {
+        OperatorAction::SetVelocity => {
+            let checked = match args {
+                [Variant::Double(v)] => check_velocity(*v, app.shared.settings.velocity_max_mps)
+                    .map_err(|_| StatusCode::BadOutOfRange),
+                [] => Err(StatusCode::BadArgumentsMissing),
+                [_] => Err(StatusCode::BadTypeMismatch),
+                _ => Err(StatusCode::BadTooManyArguments),
+            };
+            checked.map_err(|status| {
+                record(
+                    app,
+                    actor,
+                    CommandLabel::Unknown,
+                    argument,
+                    CommandResult::BadRequest,
+                    "-",
+                );
+                Call::refused(status)
+            })
         }
+        _ if !args.is_empty() => {
+            record(
+                app,
+                actor,
+                CommandLabel::Unknown,
+                "",
+                CommandResult::BadRequest,
+                "-",
+            );
+            Err(Call::refused(StatusCode::BadTooManyArguments))
+        }
+        _ => Ok(0.0),
+    }
+}
+
+/// The method's answer from the controller's: Good or the refusal's status code, with
+/// RequestId, Code and AppliedVelocity; BadTimeout or BadNoCommunication without one.
+fn call_of(dispatched: Dispatched) -> Call {
+    match dispatched {
+        Dispatched::Answered {
+            request_id,
+            accepted,
+            code,
+            code_name,
+            applied_value_mps,
+        } => Call {
+            status: if accepted {
+                StatusCode::Good
+            } else {
+                status_of_response(code)
+            },
+            outputs: vec![
+                Variant::UInt64(request_id),
+                Variant::from(code_name),
+                Variant::Double(applied_value_mps),
+            ],
+        },
+        Dispatched::NoAnswer { .. } => Call::refused(StatusCode::BadTimeout),
+        Dispatched::Unavailable { .. } => Call::refused(StatusCode::BadNoCommunication),
     }
 }
 
@@ -1062,11 +1176,33 @@ pub fn start(
     app: Arc<App>,
     settings: OpcuaSettings,
 ) -> Result<(ServerHandle, tokio::task::JoinHandle<()>), OpcuaError> {
-    let m = &settings.machine;
     let accounts = Arc::new(Accounts {
         app: Arc::clone(&app),
         ns: std::sync::OnceLock::new(),
     });
+    let b = server_builder(&app, &settings, &accounts);
+    let (server, handle) = b.build().map_err(OpcuaError::Build)?;
+    let nodes = handle
+        .node_managers()
+        .get_of_type::<InMemoryNodeManager<MachineNodes>>()
+        .ok_or(OpcuaError::NodeManager)?;
+    let ns = handle
+        .get_namespace_index(NAMESPACE_URI)
+        .ok_or(OpcuaError::NodeManager)?;
+    let _ = accounts.ns.set(ns);
+    let task = spawn_server(server, app, nodes, handle.clone(), ns, &settings);
+    Ok((handle, task))
+}
+
+/// The server as configured: identity and build info, the PKI, the endpoints
+/// (SignAndEncrypt, None only when allowed), the accounts, the machine's node manager
+/// and the subscription limits of the sample interval.
+fn server_builder(
+    app: &Arc<App>,
+    settings: &OpcuaSettings,
+    accounts: &Arc<Accounts>,
+) -> ServerBuilder {
+    let m = &settings.machine;
     let anonymous = [ANONYMOUS_USER_TOKEN_ID.to_owned()];
     let mut b = ServerBuilder::new()
         .application_name(format!("shield-plc {}", m.id))
@@ -1105,7 +1241,7 @@ pub fn start(
         .default_endpoint("basic256sha256_sign_encrypt")
         .with_authenticator(accounts.clone())
         .with_node_manager(InMemoryNodeManagerBuilder::new(MachineNodesBuilder {
-            app: Arc::clone(&app),
+            app: Arc::clone(app),
             settings: settings.clone(),
         }));
     if settings.cfg.allow_none_security {
@@ -1117,22 +1253,25 @@ pub fn start(
     b.limits_mut().subscriptions.min_sampling_interval_ms = interval_ms;
     b.limits_mut().subscriptions.min_publishing_interval_ms = interval_ms;
     b = b.subscription_poll_interval_ms((settings.cfg.sample_interval_ms / 5).max(10));
-    let (server, handle) = b.build().map_err(OpcuaError::Build)?;
-    let nodes = handle
-        .node_managers()
-        .get_of_type::<InMemoryNodeManager<MachineNodes>>()
-        .ok_or(OpcuaError::NodeManager)?;
-    let ns = handle
-        .get_namespace_index(NAMESPACE_URI)
-        .ok_or(OpcuaError::NodeManager)?;
-    let _ = accounts.ns.set(ns);
+    b
+}
+
+/// Runs the server and its value feed until it stops; logs where it listens.
+fn spawn_server(
+    server: opcua::server::Server,
+    app: Arc<App>,
+    nodes: Arc<InMemoryNodeManager<MachineNodes>>,
+    handle: ServerHandle,
+    ns: u16,
+    settings: &OpcuaSettings,
+) -> tokio::task::JoinHandle<()> {
     let url = settings.endpoint_url();
     let pki = settings.pki_dir.display().to_string();
-    let feed_handle = handle.clone();
-    let machine_id = m.id.clone();
+    let feed_handle = handle;
+    let machine_id = settings.machine.id.clone();
     let period = Duration::from_millis(settings.cfg.sample_interval_ms);
     let none = settings.cfg.allow_none_security;
-    let task = tokio::spawn(async move {
+    tokio::spawn(async move {
         let feed = tokio::spawn(feed(
             app,
             nodes,
@@ -1154,8 +1293,7 @@ pub fn start(
         }
         feed_handle.cancel();
         let _ = feed.await;
-    });
-    Ok((handle, task))
+    })
 }
 
 /// Refreshes the served values every `period` and raises the safe-state events.
@@ -1355,5 +1493,276 @@ mod tests {
         for c in ResponseCode::ALL {
             assert!(status_of_response(c.as_u32()).is_bad());
         }
+    }
+}
+
+/// Fingerprint of every served variable: the list as it stood before `points` was cut
+/// into one function per object, computed from the code of then and kept in
+/// `testdata/opcua_points.txt` (order, names, groups, types, units, ranges, descriptions
+/// and the value each takes from one sample).
+#[cfg(test)]
+mod points_golden_tests {
+    use super::*;
+    use shield_protocol::SafeReason;
+
+    fn settings() -> OpcuaSettings {
+        let file = shield_config::ConfigFile::parse("", "test.toml").expect("empty config");
+        OpcuaSettings {
+            cfg: file.opcua().expect("opcua defaults"),
+            pki_dir: PathBuf::from("pki"),
+            machine: file.machine().expect("machine defaults"),
+            velocity_max_mps: 1.5e-3,
+            p_max_n: 2.4e7,
+        }
+    }
+
+    fn sample() -> ControllerTelemetry {
+        ControllerTelemetry {
+            f_u_n: 1.5e7,
+            f_u_law_n: 1.6e7,
+            p_max_n: 2.4e7,
+            x1_m: 0.125,
+            x1d_m: 0.1255,
+            x2_mps: 4.2e-4,
+            x2d_mps: 4.25e-4,
+            v_set_mps: 5e-4,
+            v_limit_mps: 9e-4,
+            kb2: 0.1,
+            eta2: -0.0375,
+            f_hat_n: 9.5e6,
+            mode: 2,
+            safe: 1,
+            safe_reason: SafeReason::OverrunBudget.as_u32(),
+            active_faults: (1 << SafeReason::OverrunBudget.as_u32())
+                | (1 << SafeReason::StaleMeasurement.as_u32()),
+            thrust_limited: 1,
+            safe_state_entries: 3,
+            cycles: 5_000,
+            overruns: 4,
+            skipped_cycles: 2,
+            wake_latency_p99_ns: 18_500,
+            wake_latency_max_ns: 250_000,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn served_variables_match_the_golden_list() {
+        let s = settings();
+        let t = sample();
+        let mut text = String::new();
+        for p in points() {
+            let analog = p.analog.map(|(u, r)| (u.code, u.symbol, u.name, r(&s)));
+            text.push_str(&format!(
+                "{}/{} {:?} analog={:?} array={} value={:?} | {}\n",
+                p.group,
+                p.name,
+                p.data_type,
+                analog,
+                p.array,
+                (p.extract)(&t),
+                p.description
+            ));
+        }
+        if let Ok(path) = std::env::var("HMI_WRITE_OPCUA_POINTS_GOLDEN") {
+            std::fs::write(path, &text).unwrap();
+        }
+        assert_eq!(text, include_str!("testdata/opcua_points.txt"));
+    }
+}
+
+/// Fingerprint of the address space `populate` builds: every node reachable from
+/// `Machines`, each attribute (no timestamps) and each reference, sorted. The expected
+/// text in `testdata/opcua_address_space.txt` was computed from `populate` as it stood
+/// before it was cut into named parts; it changes only on an intended change of the
+/// served model.
+#[cfg(test)]
+mod address_space_golden_tests {
+    use std::collections::{BTreeMap, VecDeque};
+
+    use opcua::nodes::DefaultTypeTree;
+    use opcua::types::{
+        AttributeId, BrowseDirection, DataEncoding, NumericRange, TimestampsToReturn,
+    };
+
+    use super::*;
+
+    fn settings() -> OpcuaSettings {
+        let file = shield_config::ConfigFile::parse("", "test.toml").expect("empty config");
+        OpcuaSettings {
+            cfg: file.opcua().expect("opcua defaults"),
+            pki_dir: PathBuf::from("pki"),
+            machine: file.machine().expect("machine defaults"),
+            velocity_max_mps: 1.5e-3,
+            p_max_n: 2.4e7,
+        }
+    }
+
+    fn fingerprint(a: &AddressSpace, ns: u16) -> String {
+        let tree = DefaultTypeTree::new();
+        let mut seen: BTreeMap<String, String> = BTreeMap::new();
+        let mut queue = VecDeque::from([NodeId::new(ns, "Machines")]);
+        while let Some(id) = queue.pop_front() {
+            if seen.contains_key(&id.to_string()) {
+                continue;
+            }
+            let Some(n) = a.find(&id) else {
+                seen.insert(id.to_string(), "(not in the address space)\n".into());
+                continue;
+            };
+            let mut text = String::new();
+            for attr in 1..=27 {
+                let Ok(attr) = AttributeId::from_u32(attr) else {
+                    continue;
+                };
+                if let Some(v) = n.as_node().get_attribute(
+                    TimestampsToReturn::Neither,
+                    attr,
+                    &NumericRange::None,
+                    &DataEncoding::Binary,
+                ) {
+                    text.push_str(&format!("  {attr:?} = {:?} {:?}\n", v.value, v.status));
+                }
+            }
+            let mut refs: Vec<String> = a
+                .find_references(&id, None::<(NodeId, bool)>, &tree, BrowseDirection::Both)
+                .map(|r| {
+                    if r.target_node.namespace == ns {
+                        queue.push_back(r.target_node.clone());
+                    }
+                    format!(
+                        "  ref {:?} {} {}\n",
+                        r.direction, r.reference_type, r.target_node
+                    )
+                })
+                .collect();
+            refs.sort();
+            text.extend(refs);
+            seen.insert(id.to_string(), text);
+        }
+        seen.into_iter()
+            .map(|(id, t)| format!("{id}\n{t}"))
+            .collect()
+    }
+
+    #[test]
+    fn the_address_space_matches_the_golden_text() {
+        let mut a = AddressSpace::new();
+        a.add_namespace(NAMESPACE_URI, 2);
+        populate(&mut a, 2, &settings());
+        let text = fingerprint(&a, 2);
+        if let Ok(path) = std::env::var("HMI_WRITE_OPCUA_SPACE_GOLDEN") {
+            std::fs::write(path, &text).unwrap();
+        }
+        assert_eq!(text, include_str!("testdata/opcua_address_space.txt"));
+    }
+}
+
+/// Golden comparison of the OPC UA operator methods (`MachineNodes::call_one`): status
+/// and outputs and the command counters for each way a call can end. The expected text
+/// in `testdata/opcua_calls.txt` was computed from `call_one` as it stood before it was
+/// cut into named checks; it changes only on an intended change of the methods.
+#[cfg(test)]
+mod call_golden_tests {
+    use super::*;
+
+    #[test]
+    fn method_calls_match_the_golden_text() {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let (app, jobs) = crate::web::command_golden_tests::app(dir.path(), true);
+        // No controller link answers: the hand-over's own refusal.
+        drop(jobs);
+        let file = shield_config::ConfigFile::parse("", "test.toml").expect("empty config");
+        let nodes = MachineNodes {
+            app: Arc::clone(&app),
+            settings: OpcuaSettings {
+                cfg: file.opcua().expect("opcua defaults"),
+                pki_dir: PathBuf::from("pki"),
+                machine: file.machine().expect("machine defaults"),
+                velocity_max_mps: 1.5e-3,
+                p_max_n: 2.4e7,
+            },
+            namespace: NamespaceMetadata::default(),
+        };
+        let user = |n: &str| UserToken(format!("{USER_TOKEN_PREFIX}{n}"));
+        let d = Variant::Double;
+        let cases: Vec<(&str, UserToken, OperatorAction, Vec<Variant>)> = vec![
+            (
+                "removed account",
+                user("ghost"),
+                OperatorAction::Hold,
+                vec![],
+            ),
+            (
+                "viewer",
+                user("vic"),
+                OperatorAction::SetVelocity,
+                vec![d(0.001)],
+            ),
+            ("missing", user("olga"), OperatorAction::SetVelocity, vec![]),
+            (
+                "type",
+                user("olga"),
+                OperatorAction::SetVelocity,
+                vec![Variant::Int32(1)],
+            ),
+            (
+                "too many",
+                user("olga"),
+                OperatorAction::SetVelocity,
+                vec![d(0.001), d(0.001)],
+            ),
+            (
+                "out of range",
+                user("olga"),
+                OperatorAction::SetVelocity,
+                vec![d(9.0)],
+            ),
+            (
+                "hold with args",
+                user("olga"),
+                OperatorAction::Hold,
+                vec![d(1.0)],
+            ),
+            (
+                "set velocity",
+                user("olga"),
+                OperatorAction::SetVelocity,
+                vec![d(0.001)],
+            ),
+            (
+                "acknowledge",
+                user("olga"),
+                OperatorAction::Acknowledge,
+                vec![],
+            ),
+            ("resume", user("olga"), OperatorAction::Resume, vec![]),
+            ("hold", user("olga"), OperatorAction::Hold, vec![]),
+            ("burst 1", user("olga"), OperatorAction::Hold, vec![]),
+            ("burst 2", user("olga"), OperatorAction::Hold, vec![]),
+            ("burst 3", user("olga"), OperatorAction::Hold, vec![]),
+            ("burst 4", user("olga"), OperatorAction::Hold, vec![]),
+        ];
+        let text = rt.block_on(async {
+            let mut text = String::new();
+            for (case, token, action, args) in cases {
+                let c = nodes.call_one(&token, action, &args).await;
+                text += &format!(
+                    "{case}: {:?} {:?} counts={:?}\n",
+                    c.status,
+                    c.outputs,
+                    app.shared.command_counts()
+                );
+            }
+            text
+        });
+        if let Ok(path) = std::env::var("HMI_WRITE_OPCUA_CALLS_GOLDEN") {
+            std::fs::write(path, &text).unwrap();
+        }
+        assert_eq!(text, include_str!("testdata/opcua_calls.txt"));
     }
 }
