@@ -107,8 +107,10 @@ impl App {
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner);
         let now = Instant::now();
-        let dt = now.duration_since(b.last).as_secs_f64();
-        b.last = now;
+        let dt = now.saturating_duration_since(b.last).as_secs_f64();
+        // Never back: `now` is monotonic, and a test may set `last` ahead to hold the
+        // bucket where it is (no refill while it runs, whatever the machine's speed).
+        b.last = b.last.max(now);
         b.tokens = (b.tokens + dt * RATE_PER_S).min(RATE_PER_S);
         if b.tokens >= 1.0 {
             b.tokens -= 1.0;
@@ -1348,6 +1350,12 @@ pub(crate) mod command_golden_tests {
             Duration::from_secs(600),
             shutdown_rx,
         );
+        // The command bucket does not refill during a test: its answers (which
+        // command of a burst is refused) must not depend on how fast this machine runs.
+        app.bucket
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .last = Instant::now() + Duration::from_secs(3600);
         (Arc::new(app), jobs_rx)
     }
 
