@@ -118,7 +118,7 @@ impl Recording {
             .iter()
             .find(|(n, _)| n == META_RUN)
             .ok_or_else(|| meta_err(format!("no {META_RUN} metadata")))?;
-        let info = RunInfo::from_map(&run.1).map_err(meta_err)?;
+        let info = RunInfo::from_map(&run.1).map_err(|e| meta_err(e.to_string()))?;
         let end = set
             .files
             .last()
@@ -226,10 +226,10 @@ impl<'a> Items<'a> {
         }
         if ch == Channel::Snapshot {
             self.flush();
-            let s = decode_snapshot(&m.data).map_err(|message| BlackBoxError::Decode {
+            let s = decode_snapshot(&m.data).map_err(|e| BlackBoxError::Decode {
                 topic: m.topic.to_string(),
                 log_time_ns: m.log_time_ns,
-                message,
+                message: e.to_string(),
             })?;
             self.out.push_back(Ok(Item::Snapshot(Box::new(s))));
             return Ok(());

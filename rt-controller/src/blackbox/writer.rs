@@ -40,16 +40,69 @@ pub struct RunInfo {
     pub host: String,
 }
 
-fn get<'a>(m: &'a BTreeMap<String, String>, k: &str) -> Result<&'a str, String> {
-    m.get(k)
-        .map(String::as_str)
-        .ok_or_else(|| format!("metadata {META_RUN} lacks {k}"))
+/// Why a file's run metadata cannot be read by this build.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum RunInfoError {
+    /// A key is missing.
+    #[error("metadata {} lacks {key}", META_RUN)]
+    Missing {
+        /// The key.
+        key: String,
+    },
+    /// A number does not parse.
+    #[error("metadata {}.{key} = {value:?} is not a number", META_RUN)]
+    NotANumber {
+        /// The key.
+        key: String,
+        /// Its value as written.
+        value: String,
+    },
+    /// Another recording format.
+    #[error(
+        "recording format {found}, this build reads format {}",
+        RECORDING_FORMAT
+    )]
+    Format {
+        /// The file's format.
+        found: u32,
+    },
+    /// Another message schema.
+    #[error(
+        "recorded with message schema {found}, this build speaks schema {}",
+        SCHEMA_VERSION
+    )]
+    Schema {
+        /// The file's schema.
+        found: u32,
+    },
 }
 
-fn parse<T: std::str::FromStr>(m: &BTreeMap<String, String>, k: &str) -> Result<T, String> {
+/// Why a snapshot of the controller program cannot be encoded or decoded.
+#[derive(Debug, thiserror::Error)]
+pub enum SnapshotError {
+    /// The bytes (postcard).
+    #[error("snapshot: {0}")]
+    Bytes(#[from] postcard::Error),
+    /// Another snapshot format.
+    #[error("snapshot format {found}, this build reads {}", RECORDING_FORMAT)]
+    Format {
+        /// The snapshot's format.
+        found: u32,
+    },
+}
+
+fn get<'a>(m: &'a BTreeMap<String, String>, k: &str) -> Result<&'a str, RunInfoError> {
+    m.get(k)
+        .map(String::as_str)
+        .ok_or_else(|| RunInfoError::Missing { key: k.to_string() })
+}
+
+fn parse<T: std::str::FromStr>(m: &BTreeMap<String, String>, k: &str) -> Result<T, RunInfoError> {
     let v = get(m, k)?;
-    v.parse()
-        .map_err(|_| format!("metadata {META_RUN}.{k} = {v:?} is not a number"))
+    v.parse().map_err(|_| RunInfoError::NotANumber {
+        key: k.to_string(),
+        value: v.to_string(),
+    })
 }
 
 impl RunInfo {
@@ -77,18 +130,14 @@ impl RunInfo {
     }
 
     /// Read it back; refuses another recording format or wire schema.
-    pub fn from_map(m: &BTreeMap<String, String>) -> Result<RunInfo, String> {
+    pub fn from_map(m: &BTreeMap<String, String>) -> Result<RunInfo, RunInfoError> {
         let format: u32 = parse(m, "format")?;
         if format != RECORDING_FORMAT {
-            return Err(format!(
-                "recording format {format}, this build reads format {RECORDING_FORMAT}"
-            ));
+            return Err(RunInfoError::Format { found: format });
         }
         let schema: u32 = parse(m, "schema_version")?;
         if schema != SCHEMA_VERSION {
-            return Err(format!(
-                "recorded with message schema {schema}, this build speaks schema {SCHEMA_VERSION}"
-            ));
+            return Err(RunInfoError::Schema { found: schema });
         }
         Ok(RunInfo {
             kind: get(m, "kind")?.to_string(),
@@ -186,7 +235,7 @@ struct SnapshotOwned {
 }
 
 /// Encode a snapshot.
-pub fn encode_snapshot(s: &Snapshot, out: Vec<u8>) -> Result<Vec<u8>, String> {
+pub fn encode_snapshot(s: &Snapshot, out: Vec<u8>) -> Result<Vec<u8>, SnapshotError> {
     postcard::to_extend(
         &SnapshotRef {
             format: RECORDING_FORMAT,
@@ -197,17 +246,14 @@ pub fn encode_snapshot(s: &Snapshot, out: Vec<u8>) -> Result<Vec<u8>, String> {
         },
         out,
     )
-    .map_err(|e| format!("snapshot: {e}"))
+    .map_err(SnapshotError::from)
 }
 
 /// Decode a snapshot.
-pub fn decode_snapshot(b: &[u8]) -> Result<Snapshot, String> {
-    let s: SnapshotOwned = postcard::from_bytes(b).map_err(|e| format!("snapshot: {e}"))?;
+pub fn decode_snapshot(b: &[u8]) -> Result<Snapshot, SnapshotError> {
+    let s: SnapshotOwned = postcard::from_bytes(b)?;
     if s.format != RECORDING_FORMAT {
-        return Err(format!(
-            "snapshot format {}, this build reads {RECORDING_FORMAT}",
-            s.format
-        ));
+        return Err(SnapshotError::Format { found: s.format });
     }
     Ok(Snapshot {
         after_executed: s.after_executed,

@@ -12,6 +12,7 @@ use shield_protocol::OperatorAction;
 use rt_controller::blackbox::reader::{BlackBoxError, Item, Recording};
 use rt_controller::config::Config;
 use rt_controller::sim::{RunEvents, SimResult, SimSpec, simulate_with};
+use shield_config::ConfigError;
 
 /// One recorded cycle for the comparison.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -133,18 +134,14 @@ pub fn load_profile_of(series: &RecordedSeries) -> Option<LoadProfile> {
 
 /// The recorded configuration as the recording ran it: its file with the
 /// simulation's scenario, if any, overlaid.
-pub fn recorded_config(rec: &Recording) -> Result<Config, String> {
-    let base = Config::parse(&rec.info.config_toml, "<recorded configuration>")
-        .map_err(|e| e.to_string())?;
+pub fn recorded_config(rec: &Recording) -> Result<Config, ConfigError> {
+    let base = Config::parse(&rec.info.config_toml, "<recorded configuration>")?;
     if rec.info.scenario_toml.is_empty() {
         return Ok(base);
     }
     let file = "<recorded scenario>";
-    let s = shield_scenario::Scenario::parse(&rec.info.scenario_toml, file)
-        .map_err(|e| e.to_string())?;
-    rt_controller::scenario::apply(&base, &s, file)
-        .map(|a| a.cfg)
-        .map_err(|e| e.to_string())
+    let s = shield_scenario::Scenario::parse(&rec.info.scenario_toml, file)?;
+    rt_controller::scenario::apply(&base, &s, file).map(|a| a.cfg)
 }
 
 /// `law_cfg`'s law and gains re-simulated from the recording's start on
