@@ -7,9 +7,10 @@
 
 use std::path::Path;
 
+use shield_config::raw::RawConfig;
 use shield_config::{
     ConfigError, ConfigFile, CycleConfig, EmulatorConfig, HmiConfig, LinkKeys, PlantSection,
-    RtConfig, SimulateConfig, WatchdogConfig,
+    RtConfig, SimulateConfig, Validator, WatchdogConfig,
 };
 use shield_control::interlock::{InterlockConfig, SafeAction, ValidationLimits};
 use shield_control::load_observer::MAX_OBSERVER_DELAY;
@@ -127,8 +128,45 @@ pub fn controller_config(
 ) -> Result<ControllerConfig, ConfigError> {
     let v = f.validator();
     let r = &f.raw;
+    // In the order of the file's sections, so the first error a file has is the
+    // one reported.
+    let (f_min, f_u0) = actuator(&v, r, link.p_max_n)?;
+    let model = nominal_model(&v, r, plant, link.p_max_n)?;
+    let reference = reference(&v, r, link.velocity_max_mps)?;
+    let law = law_kind(&v, r)?;
+    let friction = friction_source(&v, r)?;
+    let gains = backstepping_gains(&v, r)?;
+    let load = load_observer(&v, r)?;
+    let pi = PiFfGains {
+        wc_rad_per_s: v.pos("law.pi_ff.wc_rad_per_s", r.law.pi_ff.wc_rad_per_s)?,
+        ki_ratio: v.pos("law.pi_ff.ki_ratio", r.law.pi_ff.ki_ratio)?,
+    };
+    let interlock = interlock(&v, r, f_min, link.p_max_n)?;
+    let limits = validation_limits(&v, r)?;
+    let (velocity, estimator) = sensors(&v, r)?;
+    Ok(ControllerConfig {
+        law,
+        friction,
+        model,
+        gains,
+        pi,
+        reference,
+        interlock,
+        limits,
+        f_u0_n: f_u0,
+        x1_0_m: plant.x1_0_m,
+        z0_m: 0.0,
+        recovery_blend_s: v.pos("safety.recovery_blend_s", r.safety.recovery_blend_s)?,
+        load,
+        velocity,
+        estimator,
+    })
+}
+
+/// `[actuator]`: the least thrust f_min in (0, P_max) and the start thrust in
+/// [f_min, P_max].
+fn actuator(v: &Validator<'_>, r: &RawConfig, p_max: f64) -> Result<(f64, f64), ConfigError> {
     let a = &r.actuator;
-    let p_max = link.p_max_n;
     let f_min = v.pos("actuator.f_min_n", a.f_min_n)?;
     if f_min >= p_max {
         return Err(v.err(
@@ -141,7 +179,17 @@ pub fn controller_config(
         ));
     }
     let f_u0 = v.range("actuator.f_u0_n", a.f_u0_n, f_min, p_max)?;
+    Ok((f_min, f_u0))
+}
 
+/// `[model]`: the controller's nominal friction model; without the section, the
+/// plant's own parameters (a perfect model).
+fn nominal_model(
+    v: &Validator<'_>,
+    r: &RawConfig,
+    plant: &PlantSection,
+    p_max: f64,
+) -> Result<NominalModel, ConfigError> {
     let model = match &r.model {
         None => NominalModel {
             fc_n: plant.fc_n,
@@ -162,7 +210,6 @@ pub fn controller_config(
             p_max_n: p_max,
         },
     };
-
     if model.fs_n < model.fc_n {
         return Err(v.err(
             "model.fs_n",
@@ -173,34 +220,46 @@ pub fn controller_config(
             ),
         ));
     }
+    Ok(model)
+}
 
+/// `[reference]`: the speed setpoint in [0, V_max] and its soft start and retarget.
+fn reference(v: &Validator<'_>, r: &RawConfig, v_max: f64) -> Result<ReferenceConfig, ConfigError> {
     let rf = &r.reference;
-    let v_max = link.velocity_max_mps;
-    let reference = ReferenceConfig {
+    Ok(ReferenceConfig {
         velocity_mps: v.range("reference.velocity_mps", rf.velocity_mps, 0.0, v_max)?,
         soft_start_tau_s: v.nonneg("reference.soft_start_tau_s", rf.soft_start_tau_s)?,
         retarget_tau_s: v.pos("reference.retarget_tau_s", rf.retarget_tau_s)?,
-    };
+    })
+}
 
-    let law = law_from_name(&r.law.kind).map_err(|_| {
+/// `law.kind`, by the one list of law names.
+fn law_kind(v: &Validator<'_>, r: &RawConfig) -> Result<shield_control::LawKind, ConfigError> {
+    law_from_name(&r.law.kind).map_err(|_| {
         v.err(
             "law.kind",
             format!("\"{}\"", r.law.kind),
             &format!("must be one of {}", law_names_quoted()),
         )
-    })?;
-    let friction = match r.law.friction_state.as_str() {
-        "observer" => FrictionSource::Observer,
-        "truth" => FrictionSource::Truth,
-        "zero" => FrictionSource::Zero,
-        other => {
-            return Err(v.err(
-                "law.friction_state",
-                format!("\"{other}\""),
-                "must be one of \"observer\", \"truth\", \"zero\"",
-            ));
-        }
-    };
+    })
+}
+
+/// `law.friction_state`: where the law takes the bristle state from.
+fn friction_source(v: &Validator<'_>, r: &RawConfig) -> Result<FrictionSource, ConfigError> {
+    match r.law.friction_state.as_str() {
+        "observer" => Ok(FrictionSource::Observer),
+        "truth" => Ok(FrictionSource::Truth),
+        "zero" => Ok(FrictionSource::Zero),
+        other => Err(v.err(
+            "law.friction_state",
+            format!("\"{other}\""),
+            "must be one of \"observer\", \"truth\", \"zero\"",
+        )),
+    }
+}
+
+/// `[law.backstepping]`: the paper's gains, adaptation rates and RBF layout.
+fn backstepping_gains(v: &Validator<'_>, r: &RawConfig) -> Result<BacksteppingGains, ConfigError> {
     let b = &r.law.backstepping;
     let rates: [f64; 7] = b.r.as_slice().try_into().map_err(|_| {
         v.err(
@@ -222,7 +281,7 @@ pub fn controller_config(
     for (i, &ci) in centres.iter().enumerate() {
         v.finite(&format!("law.backstepping.rbf_centres[{i}]"), ci)?;
     }
-    let gains = BacksteppingGains {
+    Ok(BacksteppingGains {
         kb2: v.pos("law.backstepping.kb2", b.kb2)?,
         kb3: v.pos("law.backstepping.kb3", b.kb3)?,
         a: v.pos("law.backstepping.a", b.a)?,
@@ -266,35 +325,42 @@ pub fn controller_config(
                 ));
             }
         },
-    };
-    let load = {
-        let o = &r.law.observer;
-        LoadObserverConfig {
-            enabled: o.enabled,
-            bandwidth_rad_per_s: v.range(
-                "law.observer.bandwidth_rad_per_s",
-                o.bandwidth_rad_per_s,
-                1e-3,
-                1e5,
-            )?,
-            delay_samples: v.int(
-                "law.observer.delay_samples",
-                o.delay_samples,
-                0,
-                MAX_OBSERVER_DELAY as i64,
-            )? as u32,
-            mass_kg: v.pos("law.observer.mass_kg", o.mass_kg)?,
-            thrust_margin: v.range("law.observer.thrust_margin", o.thrust_margin, 0.5, 1.0)?,
-            feed_law: o.feed_law,
-            capture_s: v.range("law.observer.capture_s", o.capture_s, 0.0, 10.0)?,
-            governor_tau_s: v.pos("law.observer.governor_tau_s", o.governor_tau_s)?,
-        }
-    };
-    let pi = PiFfGains {
-        wc_rad_per_s: v.pos("law.pi_ff.wc_rad_per_s", r.law.pi_ff.wc_rad_per_s)?,
-        ki_ratio: v.pos("law.pi_ff.ki_ratio", r.law.pi_ff.ki_ratio)?,
-    };
+    })
+}
 
+/// `[law.observer]`: the earth-pressure estimate and the speed governor.
+fn load_observer(v: &Validator<'_>, r: &RawConfig) -> Result<LoadObserverConfig, ConfigError> {
+    let o = &r.law.observer;
+    Ok(LoadObserverConfig {
+        enabled: o.enabled,
+        bandwidth_rad_per_s: v.range(
+            "law.observer.bandwidth_rad_per_s",
+            o.bandwidth_rad_per_s,
+            1e-3,
+            1e5,
+        )?,
+        delay_samples: v.int(
+            "law.observer.delay_samples",
+            o.delay_samples,
+            0,
+            MAX_OBSERVER_DELAY as i64,
+        )? as u32,
+        mass_kg: v.pos("law.observer.mass_kg", o.mass_kg)?,
+        thrust_margin: v.range("law.observer.thrust_margin", o.thrust_margin, 0.5, 1.0)?,
+        feed_law: o.feed_law,
+        capture_s: v.range("law.observer.capture_s", o.capture_s, 0.0, 10.0)?,
+        governor_tau_s: v.pos("law.observer.governor_tau_s", o.governor_tau_s)?,
+    })
+}
+
+/// `[safety]`'s interlock: the thrust range, the safe action (hold, or a ramp to
+/// a target in [f_min, P_max]), the stop rate, recovery and latching.
+fn interlock(
+    v: &Validator<'_>,
+    r: &RawConfig,
+    f_min: f64,
+    p_max: f64,
+) -> Result<InterlockConfig, ConfigError> {
     let s = &r.safety;
     let rate_n_per_s = v.pos("safety.ramp_rate_n_per_s", s.ramp_rate_n_per_s)?;
     let action = match s.action.as_str() {
@@ -311,7 +377,7 @@ pub fn controller_config(
             ));
         }
     };
-    let interlock = InterlockConfig {
+    Ok(InterlockConfig {
         f_min_n: f_min,
         p_max_n: p_max,
         action,
@@ -319,7 +385,13 @@ pub fn controller_config(
         recovery_samples: v.int("safety.recovery_samples", s.recovery_samples, 1, 1_000_000)?
             as u32,
         latch_law_faults: s.latch_law_faults,
-    };
+    })
+}
+
+/// `[safety]`'s measurement plausibility limits (x1 range with x1_min < x1_max,
+/// speed, jump, the kinematic check).
+fn validation_limits(v: &Validator<'_>, r: &RawConfig) -> Result<ValidationLimits, ConfigError> {
+    let s = &r.safety;
     let x1_min = v.finite("safety.x1_min_m", s.x1_min_m)?;
     let x1_max = v.finite("safety.x1_max_m", s.x1_max_m)?;
     if x1_max <= x1_min {
@@ -332,63 +404,49 @@ pub fn controller_config(
             ),
         ));
     }
-    let limits = ValidationLimits {
+    Ok(ValidationLimits {
         x1_min_m: x1_min,
         x1_max_m: x1_max,
         x2_max_abs_mps: v.pos("safety.x2_max_abs_mps", s.x2_max_abs_mps)?,
         max_jump_m: v.pos("safety.max_jump_m", s.max_jump_m)?,
         consistency_limit_m: v.pos("safety.consistency_limit_m", s.consistency_limit_m)?,
         consistency_tau_s: v.pos("safety.consistency_tau_s", s.consistency_tau_s)?,
-    };
-    let (velocity, estimator) = {
-        let sn = &r.sensors;
-        {
-            let velocity = match sn.velocity.as_str() {
-                "measured" => VelocitySource::Measured,
-                "derived" => VelocitySource::Derived,
-                other => {
-                    return Err(v.err(
-                        "sensors.velocity",
-                        format!("\"{other}\""),
-                        "must be \"measured\" or \"derived\"",
-                    ));
-                }
-            };
-            let estimator = VelocityEstimatorConfig {
-                bandwidth_rad_per_s: v.range(
-                    "sensors.estimator_bandwidth_rad_per_s",
-                    sn.estimator_bandwidth_rad_per_s,
-                    1.0,
-                    300.0,
-                )?,
-                frozen_distance_m: v.range(
-                    "sensors.frozen_distance_m",
-                    sn.frozen_distance_m,
-                    1e-6,
-                    1e-2,
-                )?,
-            };
-            (velocity, estimator)
+    })
+}
+
+/// `[sensors]`: where the speed comes from (measured, or derived from the stroke
+/// by the estimator) and the estimator's settings.
+fn sensors(
+    v: &Validator<'_>,
+    r: &RawConfig,
+) -> Result<(VelocitySource, VelocityEstimatorConfig), ConfigError> {
+    let sn = &r.sensors;
+    let velocity = match sn.velocity.as_str() {
+        "measured" => VelocitySource::Measured,
+        "derived" => VelocitySource::Derived,
+        other => {
+            return Err(v.err(
+                "sensors.velocity",
+                format!("\"{other}\""),
+                "must be \"measured\" or \"derived\"",
+            ));
         }
     };
-    let controller = ControllerConfig {
-        law,
-        friction,
-        model,
-        gains,
-        pi,
-        reference,
-        interlock,
-        limits,
-        f_u0_n: f_u0,
-        x1_0_m: plant.x1_0_m,
-        z0_m: 0.0,
-        recovery_blend_s: v.pos("safety.recovery_blend_s", s.recovery_blend_s)?,
-        load,
-        velocity,
-        estimator,
+    let estimator = VelocityEstimatorConfig {
+        bandwidth_rad_per_s: v.range(
+            "sensors.estimator_bandwidth_rad_per_s",
+            sn.estimator_bandwidth_rad_per_s,
+            1.0,
+            300.0,
+        )?,
+        frozen_distance_m: v.range(
+            "sensors.frozen_distance_m",
+            sn.frozen_distance_m,
+            1e-6,
+            1e-2,
+        )?,
     };
-    Ok(controller)
+    Ok((velocity, estimator))
 }
 
 #[cfg(test)]

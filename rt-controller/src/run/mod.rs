@@ -169,17 +169,10 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
         tracing::info!("stop requested before the cycle started: not started, nothing commanded");
         return 0;
     }
-    let (tag, ipc) = match shield_protocol::resolve_node_config(&cfg.ipc_prefix, &cfg.ipc_root_dir)
-    {
-        Ok(r) => (r.tag, r.config),
-        Err(e) => {
-            tracing::error!("{e}");
-            return shield_rt::EXIT_CONFIG;
-        }
+    let ipc = match resolve_ipc(cfg) {
+        Ok(ipc) => ipc,
+        Err(code) => return code,
     };
-    let cleaned = ipc::clean_stale_nodes(&ipc);
-    tracing::info!(prefix = %tag, root_dir = %ipc.global.root_path(), cleaned_stale_nodes = cleaned, "rt-controller starting: law {}, period {} s", cfg.controller.law.name(), cfg.cycle.period_s);
-
     let req = rt_request(cfg);
     let rt_cpu = req.cpu;
     if let Some(c) = cfg.rt.cpu
@@ -192,16 +185,90 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
     }
     let (_process_report, dma_guard) = shield_rt::apply_process_wide(&req);
 
-    let period_ns = cfg.cycle.period_ns();
     let capacity = (16.0 / cfg.cycle.period_s).clamp(1024.0, 65536.0) as usize;
     let shared = Shared::new(capacity);
     let rt_flags_atomic = Arc::new(AtomicU32::new(0));
-    let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<shield_rt::RtReport, IpcError>>();
-
     // The keys the emulator (an adapter) and the HMI must share, published
     // before the cycle opens the plant link, so a peer with another period,
     // P_max, V_max or schema refuses us before our first command.
     let node = create_node(&ipc, "rt-controller-supervisor").ok();
+    let link_params = publish_link_params(node.as_ref(), cfg);
+
+    let blackbox = blackbox_settings(cfg, opts);
+    let (cycle, report) = match start_cycle(cfg, &ipc, req, &shared, &rt_flags_atomic, &blackbox) {
+        Ok(started) => started,
+        Err(code) => return code,
+    };
+    log_rt_report(&report);
+
+    let recorder = spawn_recorder(
+        Arc::clone(&shared),
+        RecorderSettings {
+            record: opts.record.clone(),
+            ipc: ipc.clone(),
+            law: cfg.controller.law,
+            kb2: cfg.controller.gains.kb2,
+            p_max_n: cfg.controller.interlock.p_max_n,
+            metrics_after_s: cfg.simulate.metrics_after_s,
+            rt_flags: Arc::clone(&rt_flags_atomic),
+            blackbox,
+        },
+        rt_cpu,
+    );
+    let op_done = Arc::new(AtomicBool::new(false));
+    let op_shared = Arc::clone(&shared);
+    let op_ipc = ipc.clone();
+    let op_flag = Arc::clone(&op_done);
+    let operator = std::thread::Builder::new()
+        .name("shield-operator".into())
+        .spawn(move || operator_server(op_shared, op_ipc, op_flag));
+
+    Supervisor::new(&shared, node.as_ref(), link_params, cfg.cycle.period_ns()).run(&term, opts);
+
+    let cycle_end = cycle.join().ok().flatten();
+    op_done.store(true, Ordering::Release);
+    let recorder = recorder
+        .map_err(|e| RunError::Spawn("recorder", e))
+        .and_then(|h| h.join().map_err(|_| RunError::Panicked("recorder")))
+        .and_then(|r| r.map_err(RunError::from));
+    let _ = operator.map(|h| h.join());
+    drop(dma_guard);
+    let rec = match recorder {
+        Ok(r) => r,
+        Err(e) => {
+            tracing::error!("{e}");
+            return shield_rt::EXIT_RUNTIME;
+        }
+    };
+    let Some(end) = cycle_end else {
+        tracing::error!("the cycle thread failed");
+        return shield_rt::EXIT_RUNTIME;
+    };
+    report_stop(&rec, &end, &report, cfg, opts)
+}
+
+/// The iceoryx2 configuration of the prefix and root directory, with the stale
+/// nodes of a killed run cleaned; the exit code of a bad configuration.
+fn resolve_ipc(cfg: &Config) -> Result<iceoryx2::config::Config, u8> {
+    let (tag, ipc) = match shield_protocol::resolve_node_config(&cfg.ipc_prefix, &cfg.ipc_root_dir)
+    {
+        Ok(r) => (r.tag, r.config),
+        Err(e) => {
+            tracing::error!("{e}");
+            return Err(shield_rt::EXIT_CONFIG);
+        }
+    };
+    let cleaned = ipc::clean_stale_nodes(&ipc);
+    tracing::info!(prefix = %tag, root_dir = %ipc.global.root_path(), cleaned_stale_nodes = cleaned, "rt-controller starting: law {}, period {} s", cfg.controller.law.name(), cfg.cycle.period_s);
+    Ok(ipc)
+}
+
+/// The link parameters this controller publishes for its peers (None, with a
+/// warning, when the service cannot be opened).
+fn publish_link_params(
+    node: Option<&iceoryx2::node::Node<iceoryx2::service::ipc::Service>>,
+    cfg: &Config,
+) -> Option<LinkParamsPublisher> {
     let keys = cfg.link_keys();
     let ours = LinkParams::ours(
         keys.period_ns(),
@@ -209,14 +276,42 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
         keys.velocity_max_mps,
         keys.machine_id.as_str(),
     );
-    let mut link_params = node.as_ref().and_then(|n| {
+    node.and_then(|n| {
         LinkParamsPublisher::open(n, ours)
             .map_err(|e| tracing::warn!("link parameters not published: {e}"))
             .ok()
-    });
+    })
+}
 
+/// What the cycle thread hands back when it ends.
+#[derive(Debug, Clone, Copy)]
+struct CycleEnd {
+    /// Safe-state entries of the run.
+    safe_state_entries: u64,
+    /// Samples the link could not receive.
+    receive_errors: u64,
+    /// Wall time from the first deadline to the end [ns].
+    wall_elapsed_ns: u64,
+}
+
+/// Starts the cycle thread and waits until it has opened the plant link: its
+/// handle and the real-time rights it got, or the exit code of a failed start.
+fn start_cycle(
+    cfg: &Config,
+    ipc: &iceoryx2::config::Config,
+    req: RtRequest,
+    shared: &Arc<Shared>,
+    rt_flags_atomic: &Arc<AtomicU32>,
+    blackbox: &Option<recorder::BlackBoxSettings>,
+) -> Result<
+    (
+        std::thread::JoinHandle<Option<CycleEnd>>,
+        shield_rt::RtReport,
+    ),
+    u8,
+> {
+    let period_ns = cfg.cycle.period_ns();
     let program_cfg = program_config(cfg, cfg.cycle.period_s);
-    let blackbox = blackbox_settings(cfg, opts);
     let snapshot_every = if blackbox.is_some() {
         (cfg.recording.snapshot_every_s / cfg.cycle.period_s)
             .round()
@@ -225,9 +320,10 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
         0
     };
     let stop_cycles = (0.2 / cfg.cycle.period_s).ceil() as u64;
-    let cycle_shared = Arc::clone(&shared);
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<shield_rt::RtReport, IpcError>>();
+    let cycle_shared = Arc::clone(shared);
     let cycle_ipc = ipc.clone();
-    let cycle_flags = Arc::clone(&rt_flags_atomic);
+    let cycle_flags = Arc::clone(rt_flags_atomic);
     let cycle = shield_rt::spawn_rt_thread("shield-cycle", req, move |report| {
         let node = match create_node(&cycle_ipc, "rt-controller") {
             Ok(n) => n,
@@ -249,10 +345,7 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
         let now = clock.now_ns();
         // First deadline one period from now, on a whole-period grid.
         let start = (now / period_ns + 1) * period_ns;
-        let schedule = match Schedule::new(start, period_ns) {
-            Ok(s) => s,
-            Err(_) => return None,
-        };
+        let schedule = Schedule::new(start, period_ns).ok()?;
         let mut program = ControllerProgram::new(program_cfg, start);
         cycle_shared.enable_snapshots(&program, snapshot_every);
         cycle::run_loop(
@@ -264,32 +357,35 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
             &mut NoProbe,
             stop_cycles,
         );
-        let wall_elapsed_ns = clock.now_ns().saturating_sub(start);
-        Some((
-            program.controller().interlock().entries(),
-            link.receive_errors,
-            wall_elapsed_ns,
-        ))
+        Some(CycleEnd {
+            safe_state_entries: program.controller().interlock().entries(),
+            receive_errors: link.receive_errors,
+            wall_elapsed_ns: clock.now_ns().saturating_sub(start),
+        })
     });
     let cycle = match cycle {
         Ok(h) => h,
         Err(e) => {
             tracing::error!("cannot start the cycle thread: {e}");
-            return shield_rt::EXIT_RUNTIME;
+            return Err(shield_rt::EXIT_RUNTIME);
         }
     };
-    let report = match ready_rx.recv() {
-        Ok(Ok(r)) => r,
+    match ready_rx.recv() {
+        Ok(Ok(report)) => Ok((cycle, report)),
         Ok(Err(e)) => {
             tracing::error!("cannot open the plant link: {e}");
             let _ = cycle.join();
-            return shield_rt::EXIT_RUNTIME;
+            Err(shield_rt::EXIT_RUNTIME)
         }
         Err(_) => {
             tracing::error!("the cycle thread ended during start-up");
-            return shield_rt::EXIT_RUNTIME;
+            Err(shield_rt::EXIT_RUNTIME)
         }
-    };
+    }
+}
+
+/// Logs the real-time rights the cycle got (what failed as a warning).
+fn log_rt_report(report: &shield_rt::RtReport) {
     for line in report.summary_lines() {
         if line.contains("failed") || line.contains("FAILED") || line.contains("Failed") {
             tracing::warn!("real-time: {line}");
@@ -302,24 +398,19 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
             "running without full real-time rights: timing figures will be worse than on a tuned host"
         );
     }
+}
 
-    let rec_shared = Arc::clone(&shared);
-    let rec_settings = RecorderSettings {
-        record: opts.record.clone(),
-        ipc: ipc.clone(),
-        law: cfg.controller.law,
-        kb2: cfg.controller.gains.kb2,
-        p_max_n: cfg.controller.interlock.p_max_n,
-        metrics_after_s: cfg.simulate.metrics_after_s,
-        rt_flags: Arc::clone(&rt_flags_atomic),
-        blackbox,
-    };
-    let recorder = std::thread::Builder::new()
+/// Starts the recorder thread, kept off the cycle's CPU: in kernel mode its file
+/// writes and fsyncs would delay the cycle's wake-up on a kernel without full
+/// preemption.
+fn spawn_recorder(
+    shared: Arc<Shared>,
+    settings: RecorderSettings,
+    rt_cpu: Option<usize>,
+) -> std::io::Result<std::thread::JoinHandle<Result<recorder::RecorderReport, RecorderError>>> {
+    std::thread::Builder::new()
         .name("shield-recorder".into())
         .spawn(move || {
-            // Its file writes and fsyncs stay off the cycle's CPU: in kernel
-            // mode they would delay the cycle's wake-up on a kernel without
-            // full preemption.
             if let Some(cpu) = rt_cpu {
                 match shield_rt::keep_off_cpu(cpu) {
                     shield_rt::Outcome::Obtained => {
@@ -330,123 +421,162 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> u8 {
                     }
                 }
             }
-            run_recorder(rec_shared, rec_settings)
-        });
-    let op_done = Arc::new(AtomicBool::new(false));
-    let op_shared = Arc::clone(&shared);
-    let op_ipc = ipc.clone();
-    let op_flag = Arc::clone(&op_done);
-    let operator = std::thread::Builder::new()
-        .name("shield-operator".into())
-        .spawn(move || operator_server(op_shared, op_ipc, op_flag));
+            run_recorder(shared, settings)
+        })
+}
 
-    // Supervision on the main thread.
-    let notify = SdNotify::from_env();
-    let ping = SdNotify::watchdog_ping_interval();
-    let hb_service = node.as_ref().and_then(|n| {
-        open_pubsub::<HeartbeatMsg>(n, SERVICE_HEARTBEAT_CONTROLLER, &QOS_LATEST).ok()
-    });
-    let hb_pub = hb_service
-        .as_ref()
-        .and_then(|s| s.publisher_builder().create().ok());
-    let hb_arc = Arc::new(shield_rt::Heartbeat::new());
-    let clock = MonotonicClock;
-    // The monitor watches a mirror of the cycle's counter (the cycle's own
-    // heartbeat lives inside `Shared`).
-    let mut monitor = HeartbeatMonitor::new(
-        Arc::clone(&hb_arc),
-        4 * period_ns.max(50_000_000),
-        clock.now_ns(),
-    );
-    let started = Instant::now();
-    let mut ready_sent = false;
-    let mut hb_seq = 0u64;
-    let mut last_ping = Instant::now();
-    #[cfg(feature = "test-hooks")]
-    let mut stall_armed = opts.debug_stall;
-    let mut stopping_sent = false;
-    while !shared.finished.load(Ordering::Acquire) {
-        std::thread::sleep(Duration::from_millis(20));
-        let elapsed = started.elapsed().as_secs_f64();
-        #[cfg(feature = "test-hooks")]
-        if let Some((after, len)) = stall_armed
-            && elapsed >= after
-        {
-            tracing::warn!("debug: stalling the cycle for {len} s");
-            shared.stall_ms.store((len * 1e3) as u64, Ordering::Release);
-            stall_armed = None;
-        }
-        let stop_now =
-            term.load(Ordering::Acquire) || opts.duration_s.is_some_and(|d| elapsed >= d);
-        if stop_now && !shared.stop.load(Ordering::Acquire) {
-            tracing::info!("stopping: thrust to the safe state");
-            shared.stop.store(true, Ordering::Release);
-        }
-        while hb_arc.count() < shared.heartbeat.count() {
-            hb_arc.beat();
-        }
-        let alive = matches!(monitor.check(clock.now_ns()), Liveness::Alive);
-        if let Some(n) = &notify {
-            if !ready_sent && shared.first_good_cycle.load(Ordering::Acquire) {
-                let _ = n.ready();
-                let _ = n.status("running: law active on plant data");
-                ready_sent = true;
-                tracing::info!("ready: first good cycle ran");
-            }
-            if let Some(p) = ping
-                && alive
-                && last_ping.elapsed() >= p
-            {
-                let _ = n.watchdog();
-                last_ping = Instant::now();
-            }
-            if shared.stop.load(Ordering::Acquire) && !stopping_sent {
-                let _ = n.stopping();
-                stopping_sent = true;
-            }
-        }
-        if let Some(p) = link_params.as_mut() {
-            p.publish(clock.now_ns());
-        }
-        if let Some(p) = &hb_pub {
-            hb_seq += 1;
-            let _ = p.send_copy(HeartbeatMsg {
-                seq: hb_seq,
-                t_valid_ns: clock.now_ns(),
-                schema_version: SCHEMA_VERSION,
-                role: Role::Controller.as_u32(),
-                pid: std::process::id(),
-                state: if shared.stop.load(Ordering::Acquire) {
-                    ProcessState::ShuttingDown.as_u32()
-                } else if alive {
-                    ProcessState::Running.as_u32()
-                } else {
-                    ProcessState::Safe.as_u32()
-                },
-            });
+/// The main thread while the cycle runs: the stop (signal or duration), the
+/// mirror of the cycle's heartbeat and its monitor, sd_notify (READY at the first
+/// good cycle, WATCHDOG while alive, STOPPING), the link parameters and the
+/// controller's heartbeat for its peers.
+struct Supervisor<'a> {
+    shared: &'a Shared,
+    notify: Option<SdNotify>,
+    ping: Option<Duration>,
+    hb_pub: Option<
+        iceoryx2::port::publisher::Publisher<iceoryx2::service::ipc::Service, HeartbeatMsg, ()>,
+    >,
+    link_params: Option<LinkParamsPublisher>,
+    hb_arc: Arc<shield_rt::Heartbeat>,
+    monitor: HeartbeatMonitor,
+    clock: MonotonicClock,
+    ready_sent: bool,
+    stopping_sent: bool,
+    hb_seq: u64,
+    last_ping: Instant,
+}
+
+impl<'a> Supervisor<'a> {
+    fn new(
+        shared: &'a Shared,
+        node: Option<&iceoryx2::node::Node<iceoryx2::service::ipc::Service>>,
+        link_params: Option<LinkParamsPublisher>,
+        period_ns: u64,
+    ) -> Self {
+        let hb_service = node.and_then(|n| {
+            open_pubsub::<HeartbeatMsg>(n, SERVICE_HEARTBEAT_CONTROLLER, &QOS_LATEST).ok()
+        });
+        let hb_pub = hb_service
+            .as_ref()
+            .and_then(|s| s.publisher_builder().create().ok());
+        let hb_arc = Arc::new(shield_rt::Heartbeat::new());
+        let clock = MonotonicClock;
+        // The monitor watches a mirror of the cycle's counter (the cycle's own
+        // heartbeat lives inside `Shared`).
+        let monitor = HeartbeatMonitor::new(
+            Arc::clone(&hb_arc),
+            4 * period_ns.max(50_000_000),
+            clock.now_ns(),
+        );
+        Self {
+            shared,
+            notify: SdNotify::from_env(),
+            ping: SdNotify::watchdog_ping_interval(),
+            hb_pub,
+            link_params,
+            hb_arc,
+            monitor,
+            clock,
+            ready_sent: false,
+            stopping_sent: false,
+            hb_seq: 0,
+            last_ping: Instant::now(),
         }
     }
-    let cycle_result = cycle.join().ok().flatten();
-    op_done.store(true, Ordering::Release);
-    let recorder = recorder
-        .map_err(|e| RunError::Spawn("recorder", e))
-        .and_then(|h| h.join().map_err(|_| RunError::Panicked("recorder")))
-        .and_then(|r| r.map_err(RunError::from));
-    let _ = operator.map(|h| h.join());
-    drop(dma_guard);
-    let rec = match recorder {
-        Ok(r) => r,
-        Err(e) => {
-            tracing::error!("{e}");
-            return shield_rt::EXIT_RUNTIME;
+
+    /// Every 20 ms until the cycle has finished.
+    fn run(mut self, term: &AtomicBool, opts: &RunOptions) {
+        let started = Instant::now();
+        #[cfg(feature = "test-hooks")]
+        let mut stall_armed = opts.debug_stall;
+        while !self.shared.finished.load(Ordering::Acquire) {
+            std::thread::sleep(Duration::from_millis(20));
+            let elapsed = started.elapsed().as_secs_f64();
+            #[cfg(feature = "test-hooks")]
+            if let Some((after, len)) = stall_armed
+                && elapsed >= after
+            {
+                tracing::warn!("debug: stalling the cycle for {len} s");
+                self.shared
+                    .stall_ms
+                    .store((len * 1e3) as u64, Ordering::Release);
+                stall_armed = None;
+            }
+            let stop_now =
+                term.load(Ordering::Acquire) || opts.duration_s.is_some_and(|d| elapsed >= d);
+            if stop_now && !self.shared.stop.load(Ordering::Acquire) {
+                tracing::info!("stopping: thrust to the safe state");
+                self.shared.stop.store(true, Ordering::Release);
+            }
+            while self.hb_arc.count() < self.shared.heartbeat.count() {
+                self.hb_arc.beat();
+            }
+            let alive = matches!(self.monitor.check(self.clock.now_ns()), Liveness::Alive);
+            self.notify_systemd(alive);
+            if let Some(p) = self.link_params.as_mut() {
+                p.publish(self.clock.now_ns());
+            }
+            self.publish_heartbeat(alive);
         }
-    };
-    let Some((safe_state_entries, receive_errors, wall_elapsed_ns)) = cycle_result else {
-        tracing::error!("the cycle thread failed");
-        return shield_rt::EXIT_RUNTIME;
-    };
-    let mut summary = summary_json(&rec, safe_state_entries, &report, receive_errors, cfg);
-    summary["wall_elapsed_s"] = num(wall_elapsed_ns as f64 * 1e-9);
+    }
+
+    /// READY at the first good cycle, WATCHDOG while the cycle is alive, STOPPING once.
+    fn notify_systemd(&mut self, alive: bool) {
+        let Some(n) = &self.notify else {
+            return;
+        };
+        if !self.ready_sent && self.shared.first_good_cycle.load(Ordering::Acquire) {
+            let _ = n.ready();
+            let _ = n.status("running: law active on plant data");
+            self.ready_sent = true;
+            tracing::info!("ready: first good cycle ran");
+        }
+        if let Some(p) = self.ping
+            && alive
+            && self.last_ping.elapsed() >= p
+        {
+            let _ = n.watchdog();
+            self.last_ping = Instant::now();
+        }
+        if self.shared.stop.load(Ordering::Acquire) && !self.stopping_sent {
+            let _ = n.stopping();
+            self.stopping_sent = true;
+        }
+    }
+
+    /// The controller's heartbeat for its peers, with its process state.
+    fn publish_heartbeat(&mut self, alive: bool) {
+        let Some(p) = &self.hb_pub else {
+            return;
+        };
+        self.hb_seq += 1;
+        let _ = p.send_copy(HeartbeatMsg {
+            seq: self.hb_seq,
+            t_valid_ns: self.clock.now_ns(),
+            schema_version: SCHEMA_VERSION,
+            role: Role::Controller.as_u32(),
+            pid: std::process::id(),
+            state: if self.shared.stop.load(Ordering::Acquire) {
+                ProcessState::ShuttingDown.as_u32()
+            } else if alive {
+                ProcessState::Running.as_u32()
+            } else {
+                ProcessState::Safe.as_u32()
+            },
+        });
+    }
+}
+
+/// The "stopped" log line and the summary file: the exit code.
+fn report_stop(
+    rec: &recorder::RecorderReport,
+    end: &CycleEnd,
+    report: &shield_rt::RtReport,
+    cfg: &Config,
+    opts: &RunOptions,
+) -> u8 {
+    let mut summary = summary_json(rec, end.safe_state_entries, report, end.receive_errors, cfg);
+    summary["wall_elapsed_s"] = num(end.wall_elapsed_ns as f64 * 1e-9);
     let last = rec.last;
     tracing::info!(
         cycles = last.map_or(0, |r| r.timing.executed),
