@@ -75,8 +75,6 @@ cargo_version=$(sed -n '/^\[workspace.package\]/,/^\[/s/^version *= *"\(.*\)"/\1
 [[ "${version%-*}" == "$cargo_version" ]] ||
     die "deploy/debian/changelog is at $version but Cargo.toml at $cargo_version: add a changelog entry"
 arch=$(dpkg --print-architecture)
-# Reproducible: file dates and gzip headers from the changelog's date.
-export SOURCE_DATE_EPOCH=${SOURCE_DATE_EPOCH:-$changelog_epoch}
 
 # --- binaries -------------------------------------------------------------------
 if ((build)); then
@@ -88,6 +86,11 @@ fi
 for b in "${BINS[@]}"; do
     [[ -x "$bin_dir/$b" ]] || die "no executable $bin_dir/$b (build first, or set SHIELD_BIN_DIR)"
 done
+# Reproducible: file dates and gzip headers from the changelog's date. Exported
+# only after the build: the C parts' build scripts (cc: zstd, lz4, ring) rerun
+# when SOURCE_DATE_EPOCH changes, so exporting it for cargo would compile them and
+# everything above them again, and the next plain build once more.
+export SOURCE_DATE_EPOCH=${SOURCE_DATE_EPOCH:-$changelog_epoch}
 
 # --- configuration: the four layered files once they exist, else the default ----
 # (each process reads the sections it owns; separate files let a site tune
