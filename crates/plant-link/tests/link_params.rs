@@ -4,6 +4,7 @@
 
 #![allow(clippy::unwrap_used)] // a panic in a test is a failed test
 
+use std::convert::Infallible;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -16,7 +17,7 @@ use shield_protocol::{IsolatedDomain, LinkParams, LinkParamsPublisher, Role, cre
 struct Rig(f64);
 
 impl PlantIo for Rig {
-    type Error = std::convert::Infallible;
+    type Error = Infallible;
     fn write_thrust(&mut self, f_u_n: f64) -> Result<(), Self::Error> {
         self.0 = f_u_n;
         Ok(())
@@ -35,7 +36,7 @@ fn ours() -> LinkParams {
 }
 
 /// Serve a rig against a controller publishing `theirs` for up to `for_ms`.
-fn serve_against(theirs: LinkParams, for_ms: u64) -> Result<(), String> {
+fn serve_against(theirs: LinkParams, for_ms: u64) -> Result<(), RunError<Infallible>> {
     let domain = IsolatedDomain::new("plink-params").unwrap();
     let node = create_node(domain.config(), "controller").unwrap();
     let mut publisher = LinkParamsPublisher::open(&node, theirs).unwrap();
@@ -55,11 +56,7 @@ fn serve_against(theirs: LinkParams, for_ms: u64) -> Result<(), String> {
             period_ns: PERIOD_NS,
             duration_ns: None,
         };
-        match serve(&iox, settings, &mut Rig(0.0), &options, &stop2) {
-            Ok(_) => Ok(()),
-            Err(RunError::LinkParams(m)) => Err(m.to_string()),
-            Err(e) => Err(format!("other failure: {e}")),
-        }
+        serve(&iox, settings, &mut Rig(0.0), &options, &stop2).map(|_| ())
     });
     let end = Instant::now() + Duration::from_millis(for_ms);
     // As the controller does: before the link and again with every heartbeat.
@@ -81,12 +78,16 @@ fn serve_against(theirs: LinkParams, for_ms: u64) -> Result<(), String> {
 #[test]
 fn a_controller_with_other_link_parameters_is_refused_naming_the_keys() {
     let theirs = LinkParams::ours(PERIOD_NS, 1.5e7, V_MAX_MPS, "tbm-1");
-    let e = serve_against(theirs, 3000).unwrap_err();
+    let e = match serve_against(theirs, 3000) {
+        Err(RunError::LinkParams(m)) => m.to_string(),
+        other => panic!("refused as a link-parameter mismatch, not {other:?}"),
+    };
     assert!(e.contains("p_max"), "{e}");
     assert!(e.contains("15000000") && e.contains("12800000"), "{e}");
 }
 
 #[test]
 fn a_controller_with_the_same_link_parameters_is_served() {
-    assert_eq!(serve_against(ours(), 300), Ok(()));
+    let r = serve_against(ours(), 300);
+    assert!(r.is_ok(), "{r:?}");
 }
